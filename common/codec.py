@@ -1,0 +1,207 @@
+"""msgpack codec for the message contract, with numpy arrays and optional image compression.
+
+Wire format of a message: a msgpack map ``{"kind": "Frame", "schema_version": 1, ...fields}``.
+Every numpy array becomes ``{"$nd": "raw"|"png"|"jpeg", "dtype": "<u2", "shape": [H, W], "data": bytes}``:
+raw bytes are C-order in the stated dtype; png/jpeg hold one image that decodes to exactly that
+shape and dtype. Only arrays that look like images are compressed: (H, W, 3) uint8 by the colour codec,
+(H, W) uint16 by the depth codec (PNG only: lossless), (H, W) uint8 label maps by PNG when colour or depth
+compression is on.
+
+Decoding never trusts the sender: sizes are checked before anything is allocated.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, TypeVar
+
+import cv2
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ValidationError
+
+from common.messages import MESSAGE_TYPES, SCHEMA_VERSION, Message
+
+M = TypeVar("M", bound=Message)
+
+ColorCodec = Literal["raw", "png", "jpeg"]
+DepthCodec = Literal["raw", "png"]
+
+MAX_MESSAGE_BYTES = 512 * 1024 * 1024
+MAX_ARRAY_BYTES = 256 * 1024 * 1024
+MIN_IMAGE_SIDE = 16  # smaller arrays are not worth compressing
+ALLOWED_DTYPES = {
+    np.dtype(t).str
+    for t in (
+        np.bool_,
+        np.int8,
+        np.uint8,
+        np.int16,
+        np.uint16,
+        np.int32,
+        np.uint32,
+        np.int64,
+        np.uint64,
+        np.float16,
+        np.float32,
+        np.float64,
+    )
+} | {
+    np.dtype(t).newbyteorder(">").str
+    for t in (np.int16, np.uint16, np.int32, np.uint32, np.float32, np.float64)
+}
+
+ENCODING_PREFIX = "application/msgpack;weaksight"
+
+
+class CodecError(ValueError):
+    """A message that cannot be decoded; the text names the field and the offending value."""
+
+
+def encoding_for(cls: type[Message] | Message) -> str:
+    """Zenoh encoding string of a message type: ``application/msgpack;weaksight/Frame/1``."""
+    return f"{ENCODING_PREFIX}/{cls.kind}/{SCHEMA_VERSION}"
+
+
+class Codec:
+    def __init__(
+        self, color: ColorCodec = "raw", depth: DepthCodec = "raw", jpeg_quality: int = 90, png_level: int = 1
+    ):
+        if color not in ("raw", "png", "jpeg"):
+            raise ValueError(f"color codec: {color!r} is not one of raw, png, jpeg")
+        if depth not in ("raw", "png"):
+            raise ValueError(f"depth codec: {depth!r} is not one of raw, png (depth must stay lossless)")
+        self.color, self.depth = color, depth
+        self.jpeg_quality, self.png_level = jpeg_quality, png_level
+
+    # --- encoding -------------------------------------------------------------------------------
+    def encode(self, msg: Message) -> bytes:
+        body = {"kind": msg.kind}
+        body.update(_fields(msg))
+        return msgpack.packb(body, default=self._default, use_bin_type=True)
+
+    def _default(self, obj: Any) -> Any:
+        if isinstance(obj, np.ndarray):
+            return self._pack_array(obj)
+        if isinstance(obj, BaseModel):
+            return _fields(obj)
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if isinstance(obj, tuple | set):
+            return list(obj)
+        raise TypeError(f"cannot encode {type(obj).__name__}")
+
+    def _pack_array(self, a: np.ndarray) -> dict:
+        kind = "raw"
+        img = a.ndim >= 2 and min(a.shape[:2]) >= MIN_IMAGE_SIDE
+        if img and a.dtype == np.uint8 and a.ndim == 3 and a.shape[2] == 3 and self.color != "raw":
+            kind = self.color
+        elif img and a.dtype == np.uint16 and a.ndim == 2 and self.depth == "png":
+            kind = "png"
+        elif img and a.dtype == np.uint8 and a.ndim == 2 and (self.color != "raw" or self.depth != "raw"):
+            kind = "png"
+        if kind == "raw":
+            a = np.ascontiguousarray(a)
+            # a memoryview is packed as bin without an extra copy
+            data = memoryview(a).cast("B") if a.size else b""
+            return {"$nd": "raw", "dtype": a.dtype.str, "shape": list(a.shape), "data": data}
+        if kind == "jpeg":
+            ok, buf = cv2.imencode(".jpg", a[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        else:
+            src = a[..., ::-1] if a.ndim == 3 else a
+            ok, buf = cv2.imencode(
+                ".png", np.ascontiguousarray(src), [cv2.IMWRITE_PNG_COMPRESSION, self.png_level]
+            )
+        if not ok:
+            raise CodecError(f"could not {kind}-encode an array of shape {a.shape}")
+        return {"$nd": kind, "dtype": a.dtype.str, "shape": list(a.shape), "data": buf.tobytes()}
+
+    # --- decoding -------------------------------------------------------------------------------
+    def decode(self, data: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
+        if len(data) > MAX_MESSAGE_BYTES:
+            raise CodecError(f"message: {len(data)} bytes exceeds the {MAX_MESSAGE_BYTES}-byte limit")
+        try:
+            body = msgpack.unpackb(
+                bytes(data),
+                raw=False,
+                strict_map_key=True,
+                object_hook=_unpack_hook,
+                max_bin_len=MAX_ARRAY_BYTES,
+            )
+        except CodecError:
+            raise
+        except Exception as e:  # msgpack raises several unrelated types on garbage
+            raise CodecError(f"message: not valid msgpack ({type(e).__name__}: {e})") from None
+        if not isinstance(body, dict):
+            raise CodecError(f"message: expected a map at top level, got {type(body).__name__}")
+        kind = body.pop("kind", None)
+        cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+        if cls is None:
+            raise CodecError(f"kind: unknown message kind {kind!r}")
+        if expected is not None and cls is not expected:
+            raise CodecError(f"kind: expected {expected.kind}, got {kind!r}")
+        version = body.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise CodecError(
+                f"schema_version: {version!r} is not supported by this reader (schema version {SCHEMA_VERSION})"
+            )
+        try:
+            return cls.model_validate(body)
+        except ValidationError as e:
+            err = e.errors()[0]
+            loc = ".".join(str(p) for p in err["loc"])
+            value = repr(err.get("input"))[:80]
+            raise CodecError(f"{kind}.{loc}: {err['msg']} (value {value})") from None
+
+
+def _fields(model: BaseModel) -> dict:
+    # model_dump() deep-copies numpy arrays (milliseconds per frame); the codec only needs a shallow walk
+    return {name: getattr(model, name) for name in type(model).model_fields}
+
+
+def _unpack_hook(obj: dict) -> Any:
+    if "$nd" not in obj:
+        return obj
+    return unpack_array(obj)
+
+
+def unpack_array(obj: dict) -> np.ndarray:
+    kind, dtype, shape, data = obj.get("$nd"), obj.get("dtype"), obj.get("shape"), obj.get("data")
+    if kind not in ("raw", "png", "jpeg"):
+        raise CodecError(f"array.$nd: unknown array codec {kind!r}")
+    if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
+        raise CodecError(f"array.dtype: {dtype!r} is not an allowed dtype")
+    if (
+        not isinstance(shape, list)
+        or len(shape) > 8
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
+    ):
+        raise CodecError(f"array.shape: {shape!r} is not a list of non-negative ints")
+    if not isinstance(data, bytes):
+        raise CodecError(f"array.data: expected bytes, got {type(data).__name__}")
+    dt = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.float64)) * dt.itemsize
+    if nbytes > MAX_ARRAY_BYTES:
+        raise CodecError(f"array.shape: {shape} claims {nbytes} bytes, over the {MAX_ARRAY_BYTES}-byte limit")
+    if kind == "raw":
+        if len(data) != nbytes:
+            raise CodecError(f"array.data: {len(data)} bytes for shape {shape} {dtype} (needs {nbytes})")
+        return np.frombuffer(data, dtype=dt).reshape(shape)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise CodecError(f"array.data: corrupt {kind} image for shape {shape}")
+    if img.ndim == 3:
+        img = img[..., ::-1]
+    if list(img.shape) != shape or img.dtype != dt:
+        raise CodecError(f"array.data: {kind} image is {img.shape} {img.dtype}, header says {shape} {dtype}")
+    return np.ascontiguousarray(img)
+
+
+DEFAULT_CODEC = Codec()
+
+
+def encode(msg: Message, codec: Codec | None = None) -> bytes:
+    return (codec or DEFAULT_CODEC).encode(msg)
+
+
+def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
+    return DEFAULT_CODEC.decode(data, expected)

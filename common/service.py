@@ -1,0 +1,210 @@
+"""The Service base class every node builds on (in the spirit of a dora-rs node).
+
+A node declares its inputs and outputs in `setup()`, and its loop is a few lines::
+
+    class SegmenterNode(Service):
+        name = "segmenter"
+
+        def setup(self) -> None:
+            self.frames = self.input(self.keys.frame(self.config.camera), Frame, Delivery.LATEST, depth=1)
+            self.out = self.output(self.keys.proposals(self.config.camera), ProposalSet)
+
+        def loop(self) -> None:
+            for frame in self.receive(self.frames):
+                with self.handling(frame):
+                    self.out.put(self.core.process(frame))
+
+The base class gives every service a liveliness token (``<prefix>/alive/<name>/<instance>``), a status
+queryable (``<prefix>/status/<name>/<instance>``), counters, and a graceful stop on SIGINT/SIGTERM.
+One bad message never kills a service: `handling` logs it, counts it and moves on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any, ClassVar, TypeVar
+
+from common.bus import Bus, Delivery, Publisher, Request, Subscription
+from common.config import ServiceConfig
+from common.messages import Message, ServiceStatus
+
+M = TypeVar("M", bound=Message)
+
+
+def default_instance() -> str:
+    return f"{socket.gethostname().split('.')[0]}-{os.getpid()}".replace("_", "-")
+
+
+class Service:
+    name: ClassVar[str] = "service"
+
+    def __init__(self, bus: Bus, config: ServiceConfig):
+        self.bus, self.config, self.keys = bus, config, bus.keys
+        self.instance = config.instance or default_instance()
+        self.log = logging.getLogger(f"weaksight.{self.name}")
+        self.stop_event = threading.Event()
+        self.started = time.time()
+        self.state = "starting"
+        self.inputs: list[Subscription] = []
+        self.outputs: list[Publisher] = []
+        self.errors = 0
+        self.skipped = 0
+        self.last_error = ""
+        self.counters: dict[str, float] = {}
+        self._cleanup: list[Callable[[], None]] = []
+
+    # --- declared by subclasses ---------------------------------------------------------------
+    def setup(self) -> None:
+        """Declare inputs/outputs and build the core."""
+
+    def loop(self) -> None:
+        """The service's main loop; return when `self.running` turns false."""
+        self.stop_event.wait()
+
+    def teardown(self) -> None:
+        """Release what setup took (files, threads)."""
+
+    # --- building blocks ----------------------------------------------------------------------
+    def input(
+        self, key: str, cls: type[M], delivery: Delivery = Delivery.RELIABLE, depth: int = 64
+    ) -> Subscription[M]:
+        sub = self.bus.subscribe(key, cls, delivery, depth)
+        self.inputs.append(sub)
+        return sub
+
+    def output(self, key: str, cls: type[M], delivery: Delivery = Delivery.RELIABLE) -> Publisher[M]:
+        pub = self.bus.publisher(key, cls, delivery)
+        self.outputs.append(pub)
+        return pub
+
+    def serve(
+        self, key: str, handler: Callable[[Request], Any], request_type: type[Message] | None = None
+    ) -> None:
+        def guarded(req: Request) -> Any:
+            try:
+                return handler(req)
+            except Exception as e:
+                self.record_error(f"{key}: {e}")
+                raise
+
+        self._cleanup.append(self.bus.serve(key, guarded, request_type))
+
+    @property
+    def running(self) -> bool:
+        return not self.stop_event.is_set()
+
+    def receive(self, sub: Subscription[M], poll_s: float = 0.2) -> Iterator[M]:
+        """Messages from `sub` until the service stops."""
+        while self.running:
+            msg = sub.recv(poll_s)
+            if msg is not None:
+                yield msg
+
+    @contextlib.contextmanager
+    def handling(self, what: Any = None) -> Iterator[None]:
+        """Run one unit of work; an exception is logged, counted and swallowed so the service goes on."""
+        try:
+            yield
+        except Exception as e:
+            desc = getattr(what, "kind", type(what).__name__ if what is not None else "work")
+            self.record_error(f"{desc}: {type(e).__name__}: {e}")
+            self.log.exception("failed to handle %s", desc)
+
+    def record_error(self, text: str) -> None:
+        self.errors += 1
+        self.last_error = text[:500]
+
+    def count(self, name: str, inc: float = 1) -> None:
+        self.counters[name] = self.counters.get(name, 0) + inc
+
+    # --- status -------------------------------------------------------------------------------
+    def status(self) -> ServiceStatus:
+        decode_errors = sum(s.stats.decode_errors for s in self.inputs)
+        last = self.last_error or next((s.stats.last_error for s in self.inputs if s.stats.last_error), "")
+        counters = dict(self.counters)
+        for s in self.inputs:
+            counters[f"in.{s.key}.lost"] = s.stats.lost
+            counters[f"in.{s.key}.dropped"] = s.stats.dropped
+        return ServiceStatus(
+            service=self.name,
+            instance=self.instance,
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            started=self.started,
+            uptime_s=time.time() - self.started,
+            state=self.state,
+            messages_in=sum(s.stats.received for s in self.inputs),
+            messages_out=sum(p.stats.sent for p in self.outputs),
+            errors=self.errors + decode_errors,
+            dropped=sum(s.stats.dropped + s.stats.lost for s in self.inputs),
+            skipped=self.skipped,
+            last_error=last,
+            counters=counters,
+            config=self.config.model_dump(mode="json"),
+        )
+
+    # --- lifecycle ----------------------------------------------------------------------------
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def install_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop())
+
+    def start(self) -> None:
+        """Declare everything (without running the loop)."""
+        self.setup()
+        self._cleanup.append(
+            self.bus.serve(self.keys.status(self.name, self.instance), lambda _req: self.status())
+        )
+        self._cleanup.append(self.bus.token(self.keys.alive(self.name, self.instance)))
+        self.state = "running"
+        self.log.info("%s/%s running", self.name, self.instance)
+
+    def run(self, install_signals: bool = True) -> None:
+        if install_signals:
+            self.install_signal_handlers()
+        self.start()
+        try:
+            self.loop()
+        finally:
+            self.shutdown()
+
+    def run_in_thread(self) -> threading.Thread:
+        """Start and loop in a background thread (tests and single-process runs)."""
+        self.start()
+
+        def body() -> None:
+            try:
+                self.loop()
+            finally:
+                self.shutdown()
+
+        t = threading.Thread(target=body, name=f"{self.name}-loop", daemon=True)
+        t.start()
+        return t
+
+    def shutdown(self) -> None:
+        if self.state == "stopped":
+            return
+        self.state = "stopping"
+        self.stop_event.set()
+        with contextlib.suppress(Exception):
+            self.teardown()
+        for fn in reversed(self._cleanup):
+            with contextlib.suppress(Exception):
+                fn()
+        for s in self.inputs:
+            with contextlib.suppress(Exception):
+                s.close()
+        self.state = "stopped"
+        self.log.info("%s/%s stopped", self.name, self.instance)

@@ -1,0 +1,205 @@
+"""Synthetic RGB-D videos of table-tops in the bridge's folder format (`common.dataset`), with ground truth."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from common.categories import CATEGORIES, category_id
+from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
+from common.synth.camera import ArcConfig, arc_poses, kinect_intrinsics
+from common.synth.objects import World
+from common.synth.render import SceneRenderer
+from common.synth.scene import Scene, build_scene
+
+VIDEO_FPS = 5.0  # the paper's Kinect v2 videos: 5-6 fps
+SOURCE = "weaksight.synth"
+
+
+def _check_args(split: str, categories, num_objects: int, num_frames: int, width: int, height: int) -> list[str]:
+    if split not in ("train", "test"):
+        raise ValueError(f"split: must be 'train' or 'test', got {split!r}")
+    if num_objects < 1:
+        raise ValueError(f"num_objects: must be >= 1, got {num_objects}")
+    if num_frames < 1:
+        raise ValueError(f"num_frames: must be >= 1, got {num_frames}")
+    if width < 8 or height < 8:
+        raise ValueError(f"width/height: too small ({width}x{height})")
+    cats = list(CATEGORIES) if categories is None else list(categories)
+    if not cats:
+        raise ValueError("categories: empty list")
+    for c in cats:
+        category_id(c)  # raises a clear ValueError for an unknown name
+    return cats
+
+
+def choose_instances(world: World, split: str, categories: list[str], num_objects: int, rng: np.random.Generator):
+    """One category: that category's instances; several: spread over them. Without repeats while possible."""
+    pool = [s for c in categories for s in world.instances(c, split)]
+    if len(categories) > 1:
+        # round-robin over a shuffled category order so a mixed scene really is mixed
+        order = [categories[i] for i in rng.permutation(len(categories))]
+        picks = []
+        per_cat = {c: [world.instances(c, split)[i] for i in rng.permutation(len(world.instances(c, split)))] for c in order}
+        k = 0
+        while len(picks) < num_objects:
+            c = order[k % len(order)]
+            lst = per_cat[c]
+            picks.append(lst[(k // len(order)) % len(lst)])
+            k += 1
+        return picks
+    idx = rng.permutation(len(pool))
+    return [pool[idx[i % len(pool)]] for i in range(num_objects)]
+
+
+def make_scene(
+    *, split: str, categories: list[str], num_objects: int, seed: int, world: World
+) -> tuple[Scene, np.random.Generator]:
+    rng = np.random.default_rng([int(seed), 1234])
+    specs = choose_instances(world, split, categories, num_objects, rng)
+    return build_scene(specs, rng), rng
+
+
+def iter_video_frames(
+    *,
+    split: str = "train",
+    categories: list[str] | None = None,
+    num_objects: int = 6,
+    num_frames: int = 20,
+    seed: int = 0,
+    width: int = 960,
+    height: int = 540,
+    world: World | None = None,
+    noise: bool = True,
+) -> tuple[Intrinsics, Manifest, Iterator[VideoFrame]]:
+    """The frames of one synthetic video without touching disk (the bridge's synthetic source).
+
+    The scene is built eagerly (so the manifest is complete); frames are rendered lazily."""
+    cats = _check_args(split, categories, num_objects, num_frames, width, height)
+    world = world if world is not None else World(seed=0)
+    scene, rng = make_scene(split=split, categories=cats, num_objects=num_objects, seed=seed, world=world)
+    K = kinect_intrinsics(width, height)
+    poses = arc_poses(num_frames, scene.centre, rng, ArcConfig())
+    renderer = SceneRenderer(scene, K, light_seed=int(seed))
+    manifest = Manifest(
+        camera_id=f"synth-{split}-{seed}",
+        fps=VIDEO_FPS,
+        num_frames=num_frames,
+        depth_scale=0.001,
+        categories=list(CATEGORIES),
+        instances=[
+            {
+                "id": o.instance_id,
+                "category": o.spec.category,
+                "category_id": o.category_id,
+                "instance": o.spec.id,
+                "pose": np.round(o.pose(), 6).tolist(),
+                "touching": sorted(o.touching),
+                "color_names": o.spec.params["material"]["color_names"],
+            }
+            for o in scene.objects
+        ],
+        split=split,
+        source=SOURCE,
+        extra={
+            "seed": int(seed),
+            "world_seed": world.seed,
+            "video_categories": cats,
+            "noise": bool(noise),
+            "scene_centre": np.round(scene.centre, 6).tolist(),
+        },
+    )
+
+    def frames() -> Iterator[VideoFrame]:
+        for i, pose in enumerate(poses):
+            r = renderer.render(pose, np.random.default_rng([int(seed), i, 4321]), noise=noise)
+            yield VideoFrame(index=i, color=r.color, depth=r.depth_mm(), pose=pose, instance=r.instance, category=r.category)
+
+    return K, manifest, frames()
+
+
+def generate_video(
+    out_dir: str | Path,
+    *,
+    split: str = "train",
+    categories: list[str] | None = None,
+    num_objects: int = 6,
+    num_frames: int = 20,
+    seed: int = 0,
+    width: int = 960,
+    height: int = 540,
+    world: World | None = None,
+    noise: bool = True,
+    progress=None,
+) -> Path:
+    """Render one video folder (colour, depth, instance and category PNGs, poses, manifest) to out_dir."""
+    K, manifest, frames = iter_video_frames(
+        split=split, categories=categories, num_objects=num_objects, num_frames=num_frames, seed=seed,
+        width=width, height=height, world=world, noise=noise,
+    )
+    out = Path(out_dir)
+    with VideoWriter(out, K, manifest) as w:
+        for f in frames:
+            w.write(f)
+            if progress is not None:
+                progress()
+    return out
+
+
+def generate_dataset(
+    out_dir: str | Path,
+    *,
+    train_videos_per_category: int = 1,
+    test_videos: int = 2,
+    frames_per_video: int = 20,
+    objects_per_video: int = 6,
+    seed: int = 0,
+    width: int = 960,
+    height: int = 540,
+    show_progress: bool = True,
+) -> dict:
+    """Train videos of one category each (the paper's controlled capture) and mixed test videos of unseen
+    instances, under out_dir/train/<category>_<k>/ and out_dir/test/mixed_<k>/."""
+    if train_videos_per_category < 0 or test_videos < 0:
+        raise ValueError(f"train_videos_per_category/test_videos: must be >= 0, got {train_videos_per_category}/{test_videos}")
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    out = Path(out_dir)
+    world = World(seed=seed)
+    jobs = []
+    for ci, cat in enumerate(CATEGORIES):
+        for k in range(train_videos_per_category):
+            jobs.append(("train", [cat], out / "train" / f"{cat}_{k:02d}", seed * 100003 + ci * 1009 + k))
+    for k in range(test_videos):
+        jobs.append(("test", None, out / "test" / f"mixed_{k:02d}", seed * 100003 + 50000 + k))
+    t0 = time.perf_counter()
+    videos = []
+    with Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+        disable=not show_progress,
+    ) as prog:
+        task = prog.add_task("synth frames", total=len(jobs) * frames_per_video)
+        for split, cats, path, vseed in jobs:
+            prog.update(task, description=f"{split} {path.name}")
+            generate_video(
+                path, split=split, categories=cats, num_objects=objects_per_video, num_frames=frames_per_video,
+                seed=vseed, width=width, height=height, world=world, progress=lambda: prog.advance(task),
+            )
+            videos.append({"path": str(path.relative_to(out)), "split": split, "categories": cats or list(CATEGORIES), "seed": vseed})
+    summary = {
+        "out_dir": str(out),
+        "world_seed": seed,
+        "videos": videos,
+        "num_videos": len(videos),
+        "num_frames": len(videos) * frames_per_video,
+        "train_instances": {c: len(world.instances(c, "train")) for c in CATEGORIES},
+        "test_instances": {c: len(world.instances(c, "test")) for c in CATEGORIES},
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+    import json
+
+    (out / "dataset.json").write_text(json.dumps(summary, indent=1))
+    return summary

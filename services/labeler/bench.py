@@ -1,0 +1,329 @@
+"""`weaksight bench gpc`: GPC label propagation at the paper's scale, and GPy's EP beside ours.
+
+The paper labels 524 proposals by hand and propagates to 163,000 with [fc7_RGB, fc7_D] features (2 x 4096),
+10 categories. Here the features are synthetic with class structure (ReLU-like, non-negative): per class and
+block a sparse non-negative prototype, each sample a random mix of its class prototype with another class's
+plus Gaussian noise, through a ReLU; a share of the unlabelled proposals is background (no category).
+The unlabelled features are written to a float16 file once and streamed from an np.memmap in chunks.
+
+Measured: time to fit and ML-II-optimise all one-vs-rest GPCs, time to predict every unlabelled proposal,
+peak resident memory of each phase, GP-label counts and precision at tau, and GPy's EP (nested mode, L-BFGS-B)
+against ours on the same labelled data with a smaller per-block feature size (GPy recomputes the kernel and
+runs a Python-loop EP per objective evaluation, so 2 x 4096 would take it far longer).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PAPER_N_LABELLED = 524
+PAPER_N_UNLABELLED = 163_000
+PAPER_DIM_PER_BLOCK = 4096  # fc7
+PAPER_CLASSES = 10
+
+
+@dataclass
+class SynthSpec:
+    classes: int
+    dim_per_block: int
+    blocks: int = 2
+    active_fraction: float = 0.3  # share of prototype dimensions that fire
+    noise: float = 1.0  # per-dimension noise std (prototype entries are |N(0, 1)|)
+    min_mix: float = 0.45  # a sample's own-class weight is U(min_mix, 1); the rest is another class
+    background_fraction: float = 0.1  # unlabelled proposals that belong to no category
+    seed: int = 0
+
+    def prototypes(self) -> np.ndarray:
+        rng = np.random.default_rng(self.seed)
+        d = self.dim_per_block * self.blocks
+        protos = np.abs(rng.standard_normal((self.classes, d), dtype=np.float32))
+        protos *= rng.random((self.classes, d), dtype=np.float32) < self.active_fraction
+        return protos * 2.0
+
+    def sample(self, rng: np.random.Generator, protos: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        m = labels.shape[0]
+        other = (labels + rng.integers(1, self.classes, m)) % self.classes
+        w = rng.uniform(self.min_mix, 1.0, (m, 1)).astype(np.float32)
+        x = rng.standard_normal((m, protos.shape[1]), dtype=np.float32)
+        x *= self.noise
+        fg = labels >= 0
+        x[fg] += w[fg] * protos[labels[fg]] + (1.0 - w[fg]) * protos[other[fg]]
+        x[~fg] += 0.3 * protos.mean(0)  # background: weak, unspecific structure
+        np.maximum(x, 0.0, out=x)
+        return x
+
+
+def make_labelled(spec: SynthSpec, n: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(spec.seed + 1)
+    y = np.arange(n) % spec.classes  # balanced, as a person labelling a few of each
+    rng.shuffle(y)
+    return spec.sample(rng, spec.prototypes(), y).astype(np.float16), y
+
+
+def write_unlabelled(spec: SynthSpec, n: int, path: Path, chunk: int = 4096) -> np.ndarray:
+    """Write n float16 feature rows to ``path`` chunk by chunk (never all in memory); return true labels."""
+    rng = np.random.default_rng(spec.seed + 2)
+    protos = spec.prototypes()
+    y = rng.integers(0, spec.classes, n)
+    y[rng.random(n) < spec.background_fraction] = -1
+    with open(path, "wb") as f:
+        for i in range(0, n, chunk):
+            f.write(spec.sample(rng, protos, y[i : i + chunk]).astype(np.float16).tobytes())
+    return y
+
+
+class PeakRSS:
+    """Peak resident memory over a phase: the kernel's VmHWM reset through /proc/self/clear_refs, with a
+    psutil sampler as the fallback (and cross-check)."""
+
+    def __init__(self, interval_s: float = 0.05):
+        import psutil
+
+        self._proc = psutil.Process()
+        self.interval_s = interval_s
+
+    def __enter__(self) -> PeakRSS:
+        try:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+            self._hwm_ok = True
+        except OSError:
+            self._hwm_ok = False
+        self.sampled_peak = self._proc.memory_info().rss
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._sample, daemon=True)
+        self._t.start()
+        return self
+
+    def _sample(self):
+        while not self._stop.wait(self.interval_s):
+            self.sampled_peak = max(self.sampled_peak, self._proc.memory_info().rss)
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join()
+        self.sampled_peak = max(self.sampled_peak, self._proc.memory_info().rss)
+        self.hwm = None
+        if self._hwm_ok:
+            for line in open("/proc/self/status"):
+                if line.startswith("VmHWM:"):
+                    self.hwm = int(line.split()[1]) * 1024
+        return False
+
+    @property
+    def peak_bytes(self) -> int:
+        return max(self.sampled_peak, self.hwm or 0)
+
+
+def _gpy_fit(X: np.ndarray, Y01: np.ndarray, theta0: np.ndarray, block_dims, max_iters: int) -> tuple[float, float]:
+    import GPy
+    from GPy.inference.latent_function_inference.expectation_propagation import EP
+
+    B = len(block_dims)
+    edges = np.cumsum([0, *block_dims])
+    kern = None
+    for b in range(B):
+        k = GPy.kern.RBF(
+            block_dims[b],
+            variance=float(np.exp(2 * theta0[b])),
+            lengthscale=float(np.exp(theta0[B + b])),
+            active_dims=list(range(edges[b], edges[b + 1])),
+        )
+        kern = k if kern is None else kern * k
+    t0 = time.perf_counter()
+    m = GPy.models.GPClassification(X, Y01[:, None], kernel=kern, inference_method=EP(ep_mode="nested"))
+    m.optimize("lbfgsb", max_iters=max_iters, messages=False)
+    return time.perf_counter() - t0, float(m.log_likelihood())
+
+
+def _versions() -> dict[str, str]:
+    import scipy
+    import torch
+
+    out = {"python": platform.python_version(), "numpy": np.__version__, "torch": torch.__version__}
+    out["scipy"] = scipy.__version__
+    try:
+        import GPy
+
+        out["GPy"] = GPy.__version__
+    except ImportError:
+        pass
+    return out
+
+
+def run_gpc_bench(
+    n_labelled: int = PAPER_N_LABELLED,
+    n_unlabelled: int = PAPER_N_UNLABELLED,
+    dim_per_block: int = PAPER_DIM_PER_BLOCK,
+    classes: int = PAPER_CLASSES,
+    gpy_dim: int = 256,
+    gpy_classes: int | None = None,
+    quick: bool = False,
+    tau: float = 0.7,
+    chunk_size: int = 4096,
+    workdir: str | os.PathLike | None = None,
+    device: str = "cpu",
+    seed: int = 0,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Fit + optimise, propagate and compare with GPy; returns the figures as a flat-ish dict.
+
+    quick=True shrinks everything (smoke test): 120 labelled, 3,000 unlabelled, 2 x 64 features, 4 classes,
+    GPy on 2 classes at 2 x 16. gpy_classes limits how many one-vs-rest problems GPy solves (None: all);
+    ours is timed on exactly the same problems for the speed-up.
+    """
+    import torch
+
+    from .gpc import BinaryGPC, OneVsRestGPC
+    from .propagation import propagate, propagation_report
+
+    if quick:
+        n_labelled, n_unlabelled, dim_per_block, classes = 120, 3000, 64, 4
+        gpy_dim, gpy_classes = 16, 2 if gpy_classes is None else gpy_classes
+    gpy_classes = classes if gpy_classes is None else min(int(gpy_classes), classes)
+    if min(n_labelled, n_unlabelled, dim_per_block, classes) < 1:
+        raise ValueError("run_gpc_bench: sizes must be positive")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    spec = SynthSpec(classes=classes, dim_per_block=dim_per_block, seed=seed)
+    block_dims = (dim_per_block, dim_per_block)
+    res: dict[str, Any] = {
+        "settings": {
+            "n_labelled": n_labelled,
+            "n_unlabelled": n_unlabelled,
+            "dim_per_block": dim_per_block,
+            "classes": classes,
+            "gpy_dim_per_block": gpy_dim,
+            "gpy_classes": gpy_classes,
+            "tau": tau,
+            "chunk_size": chunk_size,
+            "device": device,
+            "torch_threads": torch.get_num_threads(),
+            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
+            "quick": quick,
+            "synth": spec.__dict__,
+        },
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "load_avg": os.getloadavg()},
+        "versions": _versions(),
+    }
+
+    X_lab, y_lab = make_labelled(spec, n_labelled)
+    tmp = None
+    if workdir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="weaksight-gpc-bench-")
+        workdir = tmp.name
+    key = hashlib.sha1(repr((spec.__dict__, n_unlabelled)).encode()).hexdigest()[:12]
+    path = Path(workdir) / f"unlabelled-{key}.f16"
+    t0 = time.perf_counter()
+    y_unl_path = path.with_suffix(".labels.npy")
+    if path.exists() and y_unl_path.exists():
+        y_unl = np.load(y_unl_path)
+    else:
+        y_unl = write_unlabelled(spec, n_unlabelled, path, chunk=chunk_size)
+        np.save(y_unl_path, y_unl)
+    res["time_generate_s"] = time.perf_counter() - t0
+    X_unl = np.memmap(path, dtype=np.float16, mode="r", shape=(n_unlabelled, 2 * dim_per_block))
+    res["unlabelled_file_bytes"] = path.stat().st_size
+
+    try:
+        # ---- ours at full size: fit + ML-II, then propagate from the memmap
+        gpc = OneVsRestGPC(classes, block_dims, device=device)
+        with PeakRSS() as mem_fit:
+            fit = gpc.fit(X_lab, y_lab, optimize=True)
+        res["fit"] = {
+            "time_s": fit["time_s"],
+            "log_marginal_likelihood_before": fit["log_marginal_likelihood_before"],
+            "log_marginal_likelihood_after": fit["log_marginal_likelihood_after"],
+            "n_objective_evals": fit["n_objective_evals"],
+            "n_lbfgs_iter": fit["n_lbfgs_iter"],
+            "mean_ep_iterations": float(np.mean(fit["ep_iterations"])),
+            "peak_rss_bytes": mem_fit.peak_bytes,
+        }
+        with PeakRSS() as mem_pred:
+            t0 = time.perf_counter()
+            P = gpc.predict_proba(X_unl, chunk_size=chunk_size, progress=progress)
+            t_pred = time.perf_counter() - t0
+        res["propagate"] = {
+            "time_s": t_pred,
+            "per_second": n_unlabelled / t_pred,
+            "peak_rss_bytes": mem_pred.peak_bytes,
+            "peak_rss_sampled_bytes": mem_pred.sampled_peak,
+        }
+        decisions = propagate(P, tau=tau)
+        rep = propagation_report(decisions, classes, y_true=y_unl)
+        res["report"] = {k: rep[k] for k in ("gp_labelled", "precision", "overall_precision", "n_assigned")}
+        res["report"]["n_ambiguous"] = rep["n_ambiguous"]
+
+        # ---- GPy beside ours on the same labelled data at a smaller feature size
+        cols = np.r_[0:gpy_dim, dim_per_block : dim_per_block + gpy_dim]
+        Xs = np.ascontiguousarray(X_lab[:, cols], dtype=np.float64)
+        Y = np.where(y_lab[None, :] == np.arange(gpy_classes)[:, None], 1, -1)
+        ours = BinaryGPC((gpy_dim, gpy_dim), num_tasks=gpy_classes, device=device)
+        t0 = time.perf_counter()
+        ofit = ours.fit(Xs, Y, optimize=True)
+        t_ours = time.perf_counter() - t0
+        theta0 = ours.init_theta(ours.kernel.sqdists(torch.from_numpy(Xs)))[0].numpy()
+        gpy_t, gpy_lml = [], []
+        for c in range(gpy_classes):
+            t, lml = _gpy_fit(Xs, (Y[c] > 0).astype(int), theta0, (gpy_dim, gpy_dim), max_iters=1000)
+            gpy_t.append(t)
+            gpy_lml.append(lml)
+        ours_lml = ofit["log_marginal_likelihood_after"]
+        res["gpy"] = {
+            "dim_per_block": gpy_dim,
+            "classes": gpy_classes,
+            "ours_time_s": t_ours,
+            "gpy_time_s": float(sum(gpy_t)),
+            "gpy_time_per_class_s": gpy_t,
+            "speedup": float(sum(gpy_t)) / t_ours,
+            "ours_log_marginal_likelihood": ours_lml,
+            "gpy_log_marginal_likelihood": gpy_lml,
+            "ours_sum_lml": float(np.sum(ours_lml)),
+            "gpy_sum_lml": float(np.sum(gpy_lml)),
+            "max_abs_lml_diff": float(np.max(np.abs(np.subtract(ours_lml, gpy_lml)))),
+        }
+    finally:
+        del X_unl
+        if tmp is not None:
+            tmp.cleanup()
+    f, p, g = res["fit"], res["propagate"], res["gpy"]
+    res["summary"] = {
+        "fit_optimize_all_s": f["time_s"],
+        "propagate_s": p["time_s"],
+        "peak_rss_gb": max(f["peak_rss_bytes"], p["peak_rss_bytes"]) / 1e9,
+        "speedup_vs_gpy": g["speedup"],
+        "gpy_lml_minus_ours": g["gpy_sum_lml"] - g["ours_sum_lml"],
+        "gp_label_precision": res["report"]["overall_precision"],
+    }
+    return res
+
+
+def main() -> None:  # python -m services.labeler.bench [--quick]
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--workdir", default=None)
+    ap.add_argument("--gpy-dim", type=int, default=256)
+    ap.add_argument("--gpy-classes", type=int, default=None)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    r = run_gpc_bench(quick=a.quick, workdir=a.workdir, gpy_dim=a.gpy_dim, gpy_classes=a.gpy_classes, progress=True)
+    text = json.dumps(r, indent=1, default=str)
+    if a.json:
+        Path(a.json).write_text(text)
+    print(json.dumps(r["summary"], indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,164 @@
+"""Expectation Propagation for GP classification, batched over C independent binary problems.
+
+GPML (Rasmussen and Williams 2006) Algorithm 3.5 in its *parallel* form: every site is updated from its
+cavity at once, then the posterior is recomputed through the Cholesky factor of B = I + S^1/2 K S^1/2
+(S = diag(tau_site)), which has eigenvalues >= 1 and so never needs jitter in float64. All tensors carry a
+leading task axis: K is (C, n, n), sites are (C, n). The C one-vs-rest problems share n but not K (each has
+its own hyper-parameters), so one batched Cholesky serves all of them.
+
+Parallel updates converge to the same fixed point as the sequential sweep; for log-concave sites like the
+probit they are usually as fast, and a per-task damping kicks in if a task oscillates.
+
+log Z_EP is GPML eq. 3.65 written as in Algorithm 3.5 (terms 3.73/3.74), with no term that diverges when a
+site precision tends to zero. Its gradient is GPML eq. 5.27,
+    d log Z_EP / d theta = 1/2 tr((b b^T - S^1/2 B^-1 S^1/2) dK/dtheta),  b = nu - S^1/2 B^-1 S^1/2 K nu,
+exact at convergence because log Z_EP is stationary in the site parameters there.
+Prediction is Algorithm 3.6: mean k*^T b, variance k** - ||L^-1 S^1/2 k*||^2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .likelihoods import Probit
+
+MIN_SITE_PRECISION = 1e-12  # probit sites are positive in exact arithmetic; guard round-off
+DAMPING_SHRINK = 0.5  # a task whose site change grows is damped by this factor...
+MIN_DAMPING = 0.1  # ...down to this
+
+
+class EPError(RuntimeError):
+    """EP could not produce a valid posterior (non-finite values or failed Cholesky)."""
+
+
+@dataclass
+class EPState:
+    """A converged (or stopped) EP approximation for C tasks."""
+
+    tau: torch.Tensor  # (C, n) site precisions, S = diag(tau)
+    nu: torch.Tensor  # (C, n) site natural means
+    tau_cav: torch.Tensor  # (C, n) cavity precisions
+    nu_cav: torch.Tensor  # (C, n) cavity natural means
+    L: torch.Tensor  # (C, n, n) lower Cholesky factor of B
+    mu: torch.Tensor  # (C, n) posterior marginal means
+    var: torch.Tensor  # (C, n) posterior marginal variances
+    log_Z: torch.Tensor  # (C,) log Z_EP
+    n_iter: int
+    max_change: torch.Tensor  # (C,) last relative site change
+    converged: torch.Tensor  # (C,) bool
+
+
+def _cholesky(B: torch.Tensor) -> torch.Tensor:
+    L, info = torch.linalg.cholesky_ex(B)
+    if bool((info == 0).all()):
+        return L
+    eye = torch.eye(B.shape[-1], dtype=B.dtype, device=B.device)
+    for jitter in (1e-10, 1e-8, 1e-6):
+        L, info = torch.linalg.cholesky_ex(B + jitter * eye)
+        if bool((info == 0).all()):
+            return L
+    raise EPError(f"Cholesky of B = I + S^1/2 K S^1/2 failed for tasks {torch.nonzero(info).flatten().tolist()}")
+
+
+def posterior(K: torch.Tensor, tau: torch.Tensor, nu: torch.Tensor):
+    """Posterior marginals of N(f | 0, K) times the Gaussian sites: (L, mu, var)."""
+    sS = torch.sqrt(tau)
+    B = sS[:, :, None] * K * sS[:, None, :]
+    B.diagonal(dim1=-2, dim2=-1).add_(1.0)
+    L = _cholesky(B)
+    V = torch.linalg.solve_triangular(L, sS[:, :, None] * K, upper=False)  # L^-1 S^1/2 K
+    var = K.diagonal(dim1=-2, dim2=-1) - (V * V).sum(-2)
+    # Sigma nu = K nu - V^T (V nu): Sigma = K - V^T V
+    mu = (K @ nu[:, :, None] - V.transpose(-1, -2) @ (V @ nu[:, :, None]))[..., 0]
+    return L, mu, var.clamp_min(torch.finfo(K.dtype).tiny)
+
+
+def run_ep(
+    K: torch.Tensor,
+    y: torch.Tensor,
+    likelihood: Probit | None = None,
+    tau0: torch.Tensor | None = None,
+    nu0: torch.Tensor | None = None,
+    tol: float = 1e-6,
+    max_iter: int = 200,
+    damping: float = 1.0,
+) -> EPState:
+    """Parallel EP to convergence: max relative change of any site parameter below ``tol`` for every task.
+
+    K: (C, n, n) float64 prior covariances; y: (C, n) targets in {-1, +1}; tau0/nu0: warm start (C, n).
+    """
+    if K.ndim != 3 or K.shape[-1] != K.shape[-2]:
+        raise ValueError(f"K: expected (C, n, n), got {tuple(K.shape)}")
+    if y.shape != K.shape[:2]:
+        raise ValueError(f"y: expected shape {tuple(K.shape[:2])}, got {tuple(y.shape)}")
+    lik = likelihood or Probit()
+    C, n = y.shape
+    tau = torch.zeros(C, n, dtype=K.dtype, device=K.device) if tau0 is None else tau0.clone()
+    nu = torch.zeros_like(tau) if nu0 is None else nu0.clone()
+    step = torch.full((C, 1), float(damping), dtype=K.dtype, device=K.device)
+    prev_change = torch.full((C,), float("inf"), dtype=K.dtype, device=K.device)
+    it = 0
+    while True:
+        L, mu, var = posterior(K, tau, nu)
+        tau_cav = (1.0 / var - tau).clamp_min(MIN_SITE_PRECISION)
+        nu_cav = mu / var - nu
+        log_Zh, mu_hat, var_hat = lik.moments(y, nu_cav / tau_cav, 1.0 / tau_cav)
+        tau_new = (1.0 / var_hat - tau_cav).clamp_min(MIN_SITE_PRECISION)
+        nu_new = mu_hat / var_hat - nu_cav
+        change = torch.maximum(
+            ((tau_new - tau).abs() / (1.0 + tau.abs())).amax(-1), ((nu_new - nu).abs() / (1.0 + nu.abs())).amax(-1)
+        )
+        if not bool(torch.isfinite(change).all()):
+            raise EPError("EP produced non-finite site parameters")
+        converged = change < tol
+        if bool(converged.all()) or it >= max_iter:
+            break
+        # a growing change means the parallel update overshoots: damp that task
+        grow = (change > prev_change) & ~converged
+        step[grow] = (step[grow] * DAMPING_SHRINK).clamp_min(MIN_DAMPING)
+        prev_change = change
+        tau = tau + step * (tau_new - tau)
+        nu = nu + step * (nu_new - nu)
+        it += 1
+    log_Z = log_marginal(tau, nu, tau_cav, nu_cav, L, mu, log_Zh)
+    return EPState(tau, nu, tau_cav, nu_cav, L, mu, var, log_Z, it, change, converged)
+
+
+def log_marginal(tau, nu, tau_cav, nu_cav, L, mu, log_Zh) -> torch.Tensor:
+    """log Z_EP (GPML eq. 3.65 in the stable form of Algorithm 3.5), per task."""
+    t = tau_cav + tau
+    return (
+        log_Zh.sum(-1)
+        + 0.5 * torch.log1p(tau / tau_cav).sum(-1)
+        - torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
+        + 0.5 * (nu * mu).sum(-1)  # nu^T Sigma nu
+        - 0.5 * (nu * nu / t).sum(-1)
+        + 0.5 * (nu_cav * (tau / tau_cav * nu_cav - 2.0 * nu) / t).sum(-1)
+    )
+
+
+def predictive_factors(K: torch.Tensor, state: EPState) -> tuple[torch.Tensor, torch.Tensor]:
+    """b = nu - S^1/2 B^-1 S^1/2 K nu (C, n) and W = L^-1 S^1/2 (C, n, n): mean = k*^T b, var = k** - ||W k*||^2."""
+    sS = torch.sqrt(state.tau)
+    Knu = (K @ state.nu[:, :, None])[..., 0]
+    b = state.nu - sS * torch.cholesky_solve((sS * Knu)[:, :, None], state.L)[..., 0]
+    W = torch.linalg.solve_triangular(state.L, torch.diag_embed(sS), upper=False)
+    return b, W
+
+
+def log_marginal_grad_matrix(K: torch.Tensor, state: EPState) -> torch.Tensor:
+    """A = b b^T - S^1/2 B^-1 S^1/2, so that d log Z_EP / d theta = 1/2 sum(A * dK/dtheta) (GPML eq. 5.27)."""
+    b, W = predictive_factors(K, state)
+    return b[:, :, None] * b[:, None, :] - W.transpose(-1, -2) @ W
+
+
+def predict_latent(
+    Ks: torch.Tensor, kss: torch.Tensor, b: torch.Tensor, W: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Latent mean and variance at test points (Algorithm 3.6). Ks: (C, m, n) test-train kernel; kss: (C, m)."""
+    mean = (Ks @ b[:, :, None])[..., 0]
+    V = Ks @ W.transpose(-1, -2)  # (W k*)^T for every test point, one GEMM per task
+    var = (kss - (V * V).sum(-1)).clamp_min(0.0)
+    return mean, var

@@ -1,0 +1,394 @@
+"""GP classifiers for label propagation: batched binary GPCs and the one-vs-rest wrapper the labeler uses.
+
+Inference is EP (``ep.py``), the kernel the product of per-block RBFs (``kernels.py``), the likelihood probit
+(``likelihoods.py``). ML-II maximises sum_c log Z_EP,c over the (C, 2B) log hyper-parameters with L-BFGS-B
+(scipy) on the analytic gradient; the tasks are independent, so the sum's Hessian is block diagonal and the
+shared line search costs little. Each objective evaluation warm-starts EP from the previous site parameters.
+
+Training runs in float64 (EP needs it). Prediction streams the inputs in chunks and computes the test-train
+distances with float32 matmuls (they dominate the cost at 163K x 8192); a memory-mapped input has the pages
+of finished chunks released so resident memory stays at a few chunks whatever the file size.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import mmap
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from .ep import EPError, EPState, log_marginal_grad_matrix, posterior, predict_latent, predictive_factors, run_ep
+from .kernels import ProductRBF
+from .likelihoods import Probit
+
+STATE_VERSION = 1
+
+
+@dataclass
+class GPCConfig:
+    ep_tol: float = 1e-6  # EP convergence during ML-II (relative site change)
+    ep_tol_final: float = 1e-9  # EP convergence of the model that is kept
+    ep_max_iter: int = 300
+    max_iter: int = 60  # L-BFGS iterations of ML-II
+    lbfgs_pgtol: float = 1e-4  # stop when every |d log Z / d theta| is below this
+    log_alpha_init: float = 0.0  # alpha_b = 1, prior variance 1
+    log_alpha_bound: float = 4.6  # each alpha_b within [1/100, 100]
+    log_beta_span: float = 4.6  # each beta_b within the median-distance init x/÷ 100
+    chunk_size: int = 4096  # test points per prediction chunk
+
+
+def _as_features(X: Any, name: str, dim: int) -> np.ndarray:
+    if not isinstance(X, np.ndarray):
+        raise ValueError(f"{name}: expected a numpy array (or memmap), got {type(X).__name__}")
+    if X.ndim != 2 or X.shape[1] != dim:
+        raise ValueError(f"{name}: expected shape (N, {dim}) (sum of block_dims), got {X.shape}")
+    if X.dtype.kind != "f":
+        raise ValueError(f"{name}: expected a float dtype (float16/32/64), got {X.dtype}")
+    return X
+
+
+def _release_pages(X: np.ndarray, row_start: int, row_stop: int) -> None:
+    """Drop the resident pages of rows [row_start, row_stop) of a C-contiguous np.memmap (they stay in the page
+    cache). Anything else is left alone."""
+    mm = getattr(X, "_mmap", None)
+    if not isinstance(mm, mmap.mmap) or not X.flags.c_contiguous or row_stop <= row_start:
+        return
+    base = np.frombuffer(mm, dtype=np.uint8).ctypes.data
+    start = X[row_start:].ctypes.data - base
+    stop = start + (row_stop - row_start) * X.strides[0]
+    page = mmap.PAGESIZE
+    start -= start % page
+    try:
+        mm.madvise(mmap.MADV_DONTNEED, start, stop - start)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
+class BinaryGPC:
+    """T independent binary GP classifiers on the same inputs (one (T, n, n) batch), probit likelihood, EP."""
+
+    def __init__(
+        self,
+        block_dims: Sequence[int],
+        num_tasks: int = 1,
+        device: str | torch.device = "cpu",
+        config: GPCConfig | None = None,
+    ):
+        if int(num_tasks) < 1:
+            raise ValueError(f"num_tasks: need at least 1, got {num_tasks}")
+        self.kernel = ProductRBF(block_dims)
+        self.num_tasks = int(num_tasks)
+        self.device = torch.device(device)
+        self.config = config or GPCConfig()
+        self.likelihood = Probit()
+        self._fitted = False
+
+    # ----------------------------------------------------------------------------------------------- fitting
+    def _targets(self, y: np.ndarray) -> np.ndarray:
+        y = np.asarray(y)
+        if y.ndim == 1:
+            y = y[None, :]
+        if y.shape[0] != self.num_tasks:
+            raise ValueError(f"y: expected {self.num_tasks} task rows, got shape {y.shape}")
+        vals = np.unique(y)
+        if not set(vals.tolist()) <= {-1, 0, 1}:
+            raise ValueError(f"y: binary targets must be in {{-1, +1}} (or {{0, 1}}), got values {vals[:10]}")
+        return np.where(y > 0, 1.0, -1.0)
+
+    def init_theta(self, sqdists: torch.Tensor) -> torch.Tensor:
+        """log alpha_b = config value; log beta_b = log of the median pairwise distance within block b."""
+        n = sqdists.shape[-1]
+        iu = torch.triu_indices(n, n, offset=1, device=sqdists.device)
+        med = torch.stack([torch.sqrt(d[iu[0], iu[1]]).median() for d in sqdists])
+        med = torch.where(med > 0, med, torch.ones_like(med))
+        B = self.kernel.num_blocks
+        theta = torch.empty(self.num_tasks, 2 * B, dtype=torch.float64, device=sqdists.device)
+        theta[:, :B] = self.config.log_alpha_init
+        theta[:, B:] = torch.log(med)[None, :]
+        return theta
+
+    def fit(
+        self, X: np.ndarray, y: np.ndarray, optimize: bool = True, max_iter: int | None = None
+    ) -> dict[str, Any]:
+        """Fit EP at initial hyper-parameters, optionally run ML-II, keep a tightly converged EP.
+
+        Returns per-task log marginal likelihoods before/after, hyper-parameters (alpha, beta per block),
+        timings and EP/L-BFGS counts.
+        """
+        X = _as_features(X, "X", self.kernel.input_dim)
+        Y = self._targets(y)
+        if Y.shape[1] != X.shape[0]:
+            raise ValueError(f"y: expected {X.shape[0]} labels (rows of X), got {Y.shape[1]}")
+        if X.shape[0] < 2:
+            raise ValueError(f"X: need at least 2 labelled examples, got {X.shape[0]}")
+        if not np.isfinite(X).all():
+            raise ValueError("X: contains NaN or infinite values")
+        cfg = self.config
+        t0 = time.perf_counter()
+        X32 = np.ascontiguousarray(X, dtype=np.float32)
+        Xd = torch.from_numpy(X32).to(self.device, torch.float64)
+        Yt = torch.from_numpy(Y).to(self.device, torch.float64)
+        D = self.kernel.sqdists(Xd)
+        theta0 = self.init_theta(D)
+        state0 = run_ep(self.kernel.K(theta0, D), Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter)
+        log_Z_before = state0.log_Z.cpu().numpy().copy()
+        theta, n_evals, n_lbfgs, ep_iters = theta0, 0, 0, [state0.n_iter]
+        warm = (state0.tau, state0.nu)
+        if optimize:
+            theta, n_evals, n_lbfgs, ep_iters, warm = self._ml2(theta0, D, Yt, warm, max_iter or cfg.max_iter)
+        t_opt = time.perf_counter() - t0
+        K = self.kernel.K(theta, D)
+        state = run_ep(K, Yt, self.likelihood, *warm, tol=cfg.ep_tol_final, max_iter=cfg.ep_max_iter)
+        self._set_posterior(X32, Y, theta, K, state)
+        B = self.kernel.num_blocks
+        th = theta.cpu().numpy()
+        info = {
+            "log_marginal_likelihood_before": log_Z_before.tolist(),
+            "log_marginal_likelihood_after": state.log_Z.cpu().numpy().tolist(),
+            "alpha": np.exp(th[:, :B]).tolist(),
+            "beta": np.exp(th[:, B:]).tolist(),
+            "optimized": bool(optimize),
+            "n_objective_evals": n_evals,
+            "n_lbfgs_iter": n_lbfgs,
+            "ep_iterations": ep_iters,
+            "ep_converged": state.converged.cpu().numpy().tolist(),
+            "time_optimize_s": t_opt,
+            "time_s": time.perf_counter() - t0,
+            "model_id": self.model_id,
+        }
+        self.fit_info = info
+        return info
+
+    def _ml2(self, theta0, D, Yt, warm, max_iter):
+        from scipy.optimize import minimize
+
+        cfg = self.config
+        T, P = theta0.shape
+        B = self.kernel.num_blocks
+        lo = theta0.clone()
+        hi = theta0.clone()
+        lo[:, :B], hi[:, :B] = -cfg.log_alpha_bound, cfg.log_alpha_bound
+        lo[:, B:] -= cfg.log_beta_span
+        hi[:, B:] += cfg.log_beta_span
+        bounds = list(zip(lo.flatten().tolist(), hi.flatten().tolist(), strict=True))
+        cache = {"warm": warm, "best": (-np.inf, theta0, warm), "evals": 0, "ep_iters": []}
+
+        def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
+            cache["evals"] += 1
+            theta = torch.from_numpy(x.reshape(T, P)).to(self.device, torch.float64)
+            K = self.kernel.K(theta, D)
+            try:
+                st = run_ep(K, Yt, self.likelihood, *cache["warm"], tol=cfg.ep_tol, max_iter=cfg.ep_max_iter)
+            except EPError:  # a bad warm start at a far line-search point: start cold and damped
+                try:
+                    st = run_ep(K, Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter, damping=0.5)
+                except EPError:
+                    return 1e300, np.zeros_like(x)
+            cache["ep_iters"].append(st.n_iter)
+            total = float(st.log_Z.sum())
+            if not np.isfinite(total):
+                return 1e300, np.zeros_like(x)
+            cache["warm"] = (st.tau, st.nu)
+            if total > cache["best"][0]:
+                cache["best"] = (total, theta, cache["warm"])
+            g = 0.5 * self.kernel.grad_contract(theta, D, K, log_marginal_grad_matrix(K, st))
+            return -total, -g.flatten().cpu().numpy()
+
+        res = minimize(
+            objective,
+            theta0.flatten().cpu().numpy(),
+            jac=True,
+            method="L-BFGS-B",
+            bounds=bounds,
+            options={"maxiter": int(max_iter), "gtol": cfg.lbfgs_pgtol},
+        )
+        _, theta, warm = cache["best"]
+        return theta, cache["evals"], int(res.nit), cache["ep_iters"], warm
+
+    def _set_posterior(self, X32: np.ndarray, Y: np.ndarray, theta: torch.Tensor, K: torch.Tensor, st: EPState):
+        self._X32 = X32
+        self._Y = Y.astype(np.int8)
+        self.theta = theta
+        self.state = st
+        self._b, self._W = predictive_factors(K, st)
+        self._kss = self.kernel.Kdiag(theta)
+        xt = torch.from_numpy(X32).to(self.device)
+        self._xtrain_blocks = [p.block(xt).contiguous() for p in self.kernel.parts]
+        self._xtrain_sqn = [(xb * xb).sum(-1) for xb in self._xtrain_blocks]
+        self._model_id = None
+        self._fitted = True
+
+    @property
+    def log_marginal_likelihood(self) -> np.ndarray:
+        self._check_fitted()
+        return self.state.log_Z.cpu().numpy()
+
+    def _check_fitted(self):
+        if not self._fitted:
+            raise RuntimeError(f"{type(self).__name__}: call fit() (or from_state_dict) before predicting")
+
+    # -------------------------------------------------------------------------------------------- prediction
+    def predict_latent(
+        self, X: np.ndarray, chunk_size: int | None = None, dtype: torch.dtype = torch.float32
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Latent mean and variance (N, T), streamed in chunks."""
+        mean, var = [], []
+        for m, v, _ in self._stream(X, chunk_size, dtype, progress=False):
+            mean.append(m)
+            var.append(v)
+        return np.concatenate(mean), np.concatenate(var)
+
+    def predict_proba(
+        self,
+        X: np.ndarray,
+        chunk_size: int | None = None,
+        dtype: torch.dtype = torch.float32,
+        progress: bool = False,
+    ) -> np.ndarray:
+        """p(y_t = +1 | x) for every row of X and task t, (N, T) float32. X may be a memmap larger than RAM."""
+        X = _as_features(X, "X", self.kernel.input_dim)
+        out = np.empty((X.shape[0], self.num_tasks), dtype=np.float32)
+        for _, _, (i, j, p) in self._stream(X, chunk_size, dtype, progress):
+            out[i:j] = p
+        return out
+
+    def _stream(self, X, chunk_size, dtype, progress):
+        self._check_fitted()
+        X = _as_features(X, "X", self.kernel.input_dim)
+        chunk = int(chunk_size or self.config.chunk_size)
+        if chunk < 1:
+            raise ValueError(f"chunk_size: need >= 1, got {chunk_size}")
+        N = X.shape[0]
+        log_alpha, log_beta = self.kernel.split(self.theta)
+        inv_2b2 = (0.5 * torch.exp(-2.0 * log_beta)).to(dtype)  # (T, B)
+        log_amp = (2.0 * log_alpha.sum(-1)).to(dtype)  # (T,)
+        b, W, kss = self._b.to(dtype), self._W.to(dtype), self._kss.to(dtype)
+        xtr = [x.to(dtype) for x in self._xtrain_blocks]
+        xtr_sqn = [s.to(dtype) for s in self._xtrain_sqn]
+        bar = None
+        if progress:
+            from rich.progress import Progress
+
+            bar = Progress(transient=False)
+            bar.start()
+            task = bar.add_task("GPC predict", total=N)
+        try:
+            for i in range(0, N, chunk):
+                j = min(i + chunk, N)
+                xc = torch.from_numpy(np.ascontiguousarray(X[i:j], dtype=np.float32)).to(self.device, dtype)
+                _release_pages(X, i, j)
+                log_k = log_amp[:, None, None].expand(-1, j - i, xtr[0].shape[0]).clone()
+                for blk, part in enumerate(self.kernel.parts):
+                    xb = part.block(xc)
+                    d = (xb * xb).sum(-1)[:, None] + xtr_sqn[blk][None, :] - 2.0 * (xb @ xtr[blk].T)
+                    log_k -= inv_2b2[:, blk, None, None] * d.clamp_min_(0.0)[None]
+                Ks = torch.exp_(log_k)
+                mean, var = predict_latent(Ks, kss[:, None].expand(-1, j - i), b, W)
+                p = self.likelihood.predict(mean, var)
+                yield mean.T.cpu().numpy(), var.T.cpu().numpy(), (i, j, p.T.float().cpu().numpy())
+                if bar is not None:
+                    bar.update(task, advance=j - i)
+        finally:
+            if bar is not None:
+                bar.stop()
+
+    # ------------------------------------------------------------------------------------------- persistence
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to predict again: hyper-parameters, training inputs/targets and EP sites."""
+        self._check_fitted()
+        return {
+            "kind": type(self).__name__,
+            "version": STATE_VERSION,
+            "block_dims": list(self.kernel.block_dims),
+            "num_tasks": self.num_tasks,
+            "config": asdict(self.config),
+            "theta": self.theta.cpu().numpy().copy(),
+            "X_train": self._X32,
+            "Y_train": self._Y,
+            "site_tau": self.state.tau.cpu().numpy().copy(),
+            "site_nu": self.state.nu.cpu().numpy().copy(),
+            "model_id": self.model_id,
+        }
+
+    @classmethod
+    def from_state_dict(cls, d: dict[str, Any], device: str | torch.device = "cpu") -> BinaryGPC:
+        if d.get("kind") != cls.__name__:
+            raise ValueError(f"state_dict kind: expected {cls.__name__!r}, got {d.get('kind')!r}")
+        if d.get("version") != STATE_VERSION:
+            raise ValueError(f"state_dict version: expected {STATE_VERSION}, got {d.get('version')!r}")
+        self = cls._from_state_args(d, device)
+        dev = self.device
+        X32 = np.ascontiguousarray(d["X_train"], dtype=np.float32)
+        theta = torch.as_tensor(np.asarray(d["theta"], dtype=np.float64), device=dev)
+        Dm = self.kernel.sqdists(torch.from_numpy(X32).to(dev, torch.float64))
+        K = self.kernel.K(theta, Dm)
+        tau = torch.as_tensor(np.asarray(d["site_tau"], dtype=np.float64), device=dev)
+        nu = torch.as_tensor(np.asarray(d["site_nu"], dtype=np.float64), device=dev)
+        L, mu, var = posterior(K, tau, nu)
+        nan = torch.full_like(tau[:, 0], float("nan"))
+        st = EPState(tau, nu, tau, nu, L, mu, var, nan, 0, nan, torch.ones_like(nan, dtype=torch.bool))
+        self._set_posterior(X32, np.asarray(d["Y_train"]), theta, K, st)
+        if d.get("model_id") and d["model_id"] != self.model_id:
+            raise ValueError(f"state_dict model_id: {d['model_id']} does not match its contents ({self.model_id})")
+        return self
+
+    @classmethod
+    def _from_state_args(cls, d, device):
+        return cls(d["block_dims"], num_tasks=d["num_tasks"], device=device, config=GPCConfig(**d["config"]))
+
+    @property
+    def model_id(self) -> str:
+        """Content hash of the fitted model (hyper-parameters, training data, EP sites)."""
+        self._check_fitted()
+        if self._model_id is None:
+            h = hashlib.sha256()
+            h.update(f"{type(self).__name__}:{STATE_VERSION}:{self.kernel.block_dims}:{self.num_tasks}".encode())
+            for a in (self.theta, self._X32, self._Y, self.state.tau, self.state.nu):
+                buf = io.BytesIO()
+                np.save(buf, a.cpu().numpy() if torch.is_tensor(a) else a, allow_pickle=False)
+                h.update(buf.getvalue())
+            self._model_id = "gpc-" + h.hexdigest()[:16]
+        return self._model_id
+
+
+class OneVsRestGPC(BinaryGPC):
+    """One binary GPC per category (y_c = +1 for category c, -1 otherwise), all fitted as one batch."""
+
+    def __init__(
+        self,
+        num_classes: int,
+        block_dims: Sequence[int],
+        device: str | torch.device = "cpu",
+        config: GPCConfig | None = None,
+    ):
+        if int(num_classes) < 1:
+            raise ValueError(f"num_classes: need at least 1, got {num_classes}")
+        super().__init__(block_dims, num_tasks=int(num_classes), device=device, config=config)
+
+    @property
+    def num_classes(self) -> int:
+        return self.num_tasks
+
+    def _targets(self, y: np.ndarray) -> np.ndarray:
+        y = np.asarray(y)
+        if y.ndim != 1:
+            raise ValueError(f"y: expected a 1-D array of class indices, got shape {y.shape}")
+        if y.dtype.kind not in "iu":
+            if y.dtype.kind == "f" and np.all(np.mod(y, 1) == 0):
+                y = y.astype(np.int64)
+            else:
+                raise ValueError(f"y: expected integer class indices, got dtype {y.dtype}")
+        bad = (y < 0) | (y >= self.num_classes)
+        if bad.any():
+            raise ValueError(f"y: class index {int(y[bad][0])} outside [0, {self.num_classes})")
+        return np.where(y[None, :] == np.arange(self.num_classes)[:, None], 1.0, -1.0)
+
+    @classmethod
+    def _from_state_args(cls, d, device):
+        return cls(d["num_tasks"], d["block_dims"], device=device, config=GPCConfig(**d["config"]))

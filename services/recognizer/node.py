@@ -1,0 +1,288 @@
+"""Recognizer node: proposals in, SemanticResult out; the feature queryable; model hot swap and rollback.
+
+Inputs / outputs (keys from common/keys.py):
+
+- ``<prefix>/cam/<camera>/proposals`` (ProposalSet) -> ``<prefix>/cam/<camera>/semantic`` (SemanticResult), one per
+  frame. Keep-newest by default: when the node falls behind, older sets are skipped and counted (`skipped`).
+- ``<prefix>/recognizer/<instance>/features`` queryable: FeatureRequest -> FeatureReply ([fc7_RGB, fc7_D], float16).
+- ``<prefix>/models/announce`` (ModelAnnouncement): ``deploy`` fetches the weights by `fetch_key`, loads them in a
+  background thread beside the running model and stages them; the main loop switches between two frames, so no
+  message is lost and the only pause is the batch in flight. ``rollback`` returns to the previous version (or
+  the named one). ``registered`` is ignored.
+- ``<prefix>/recognizer/<instance>/control`` queryable (reply: Ack): ``?action=rollback[&version=V]``,
+  ``?action=status``, ``?action=deploy&version=V&fetch_key=K``.
+
+Weights fetch protocol (served by the trainer's registry queryable at `fetch_key`):
+``<fetch_key>?describe`` -> Ack(data={"num_chunks", "chunk_bytes", "record": {"sha256", "size_bytes", ...}}),
+``<fetch_key>?chunk=<i>`` -> the raw bytes of chunk i. A server that answers the plain key with the whole file
+as raw bytes also works. The sha256 of the announcement (or of the record) is checked before loading.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import queue
+import threading
+import time
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+
+from common.bus import Bus, BusError, Delivery, Publisher, Request
+from common.codec import CodecError
+from common.config import ServiceConfig
+from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, ProposalSet, SemanticResult
+from common.service import Service
+from services.recognizer.core import ModelSlot, Recognizer, RecognizerConfig
+
+
+class RecognizerNodeConfig(ServiceConfig):
+    camera: str = Field("*", description="camera id to serve, '*' for every camera")
+    net: RecognizerConfig = Field(default_factory=RecognizerConfig, description="model and inference settings")
+    keep_newest: bool = Field(True, description="skip older proposal sets when behind (else queue them all)")
+    queue_depth: int = Field(64, ge=1, description="proposal sets buffered when keep_newest is false")
+    follow_announcements: bool = Field(True, description="hot-swap to models the trainer announces")
+    fetch_timeout_s: float = Field(30.0, gt=0, description="per chunk query")
+    serve_features: bool = True
+
+
+class FetchError(RuntimeError):
+    pass
+
+
+def _decode_ack(bus: Bus, data: bytes | None) -> Ack | None:
+    if not data:
+        return None
+    try:
+        return bus.codec.decode(data, Ack)
+    except (CodecError, ValueError):
+        return None
+
+
+def fetch_weights(bus: Bus, fetch_key: str, expected_sha256: str = "", timeout: float = 30.0) -> bytes:
+    """Fetch a checkpoint's bytes from the registry queryable at `fetch_key` (see the module docstring)."""
+    if not fetch_key:
+        raise FetchError("fetch_key: empty; the announcement does not say where the weights are")
+    replies = bus.request_raw(f"{fetch_key}?describe", None, timeout)
+    if not replies:
+        raise FetchError(f"{fetch_key}: no reply (is the trainer's registry reachable?)")
+    key, data, err = replies[0]
+    if err:
+        raise FetchError(f"{key}: {err}")
+    ack = _decode_ack(bus, data)
+    if ack is None:  # the server sent the whole file as raw bytes
+        blob = data or b""
+    else:
+        if not ack.ok:
+            raise FetchError(f"{fetch_key}: {ack.detail or 'registry refused'}")
+        n = int(ack.data.get("num_chunks", 0))
+        record = ack.data.get("record") or {}
+        expected_sha256 = expected_sha256 or str(record.get("sha256", ""))
+        if n <= 0:
+            raise FetchError(f"{fetch_key}: describe reply has num_chunks={n}")
+        parts = []
+        for i in range(n):
+            rep = bus.request_raw(f"{fetch_key}?chunk={i}", None, timeout)
+            if not rep or rep[0][2] or rep[0][1] is None:
+                why = rep[0][2] if rep else "no reply"
+                raise FetchError(f"{fetch_key}: chunk {i}/{n}: {why}")
+            parts.append(rep[0][1])
+        blob = b"".join(parts)
+        size = int(record.get("size_bytes", 0) or 0)
+        if size and len(blob) != size:
+            raise FetchError(f"{fetch_key}: got {len(blob)} bytes, the record says {size}")
+    if expected_sha256:
+        got = hashlib.sha256(blob).hexdigest()
+        if got != expected_sha256:
+            raise FetchError(f"{fetch_key}: sha256 {got[:12]}... does not match the announced {expected_sha256[:12]}...")
+    return blob
+
+
+class RecognizerNode(Service):
+    name = "recognizer"
+
+    def __init__(self, bus: Bus, config: RecognizerNodeConfig, core: Recognizer | None = None):
+        super().__init__(bus, config)
+        self.config: RecognizerNodeConfig = config
+        self.core = core or Recognizer(config.net)
+        self._semantic: dict[str, Publisher[SemanticResult]] = {}
+        self._jobs: queue.Queue[ModelAnnouncement | None] = queue.Queue()
+        self._loader: threading.Thread | None = None
+        self._slots: dict[str, ModelSlot] = {}  # loaded versions kept for instant rollback (active + previous)
+        self.swap_log: list[dict[str, Any]] = []
+        self.max_frame_ms = 0.0
+
+    # --- setup ---------------------------------------------------------------------------------------
+    def setup(self) -> None:
+        cfg = self.config
+        delivery = Delivery.LATEST if cfg.keep_newest else Delivery.RELIABLE
+        depth = 1 if cfg.keep_newest else cfg.queue_depth
+        self.proposals = self.input(self.keys.proposals(cfg.camera), ProposalSet, delivery, depth=depth)
+        if cfg.follow_announcements:
+            self.announcements = self.input(self.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
+            self._loader = threading.Thread(target=self._announcement_loop, name="recognizer-loader", daemon=True)
+            self._loader.start()
+        if cfg.serve_features:
+            self.serve(self.keys.features(self.instance), self._on_features, FeatureRequest)
+        self.serve(self.keys.recognizer_control(self.instance), self._on_control)
+        self._remember(self.core.active)
+
+    def teardown(self) -> None:
+        self._jobs.put(None)
+
+    def _publisher(self, camera: str) -> Publisher[SemanticResult]:
+        pub = self._semantic.get(camera)
+        if pub is None:
+            pub = self.output(self.keys.semantic(camera), SemanticResult, Delivery.LATEST)
+            self._semantic[camera] = pub
+        return pub
+
+    # --- main loop -----------------------------------------------------------------------------------
+    def loop(self) -> None:
+        for pset in self.receive(self.proposals):
+            with self.handling(pset):
+                self.handle(pset)
+            self.skipped = self.proposals.stats.dropped + self.proposals.stats.lost
+
+    def handle(self, pset: ProposalSet) -> SemanticResult:
+        t0 = time.perf_counter()
+        before = self.core.active.version
+        result = self.core.recognize(pset)  # a staged model becomes active here, between two frames
+        if result.model_version != before:
+            self.swap_log.append({"from": before, "to": result.model_version, "seq": pset.seq, "stamp": time.time()})
+            self.log.info("switched model %s -> %s at %s seq %d", before, result.model_version, pset.camera_id, pset.seq)
+        self._publisher(pset.camera_id).put(result)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.max_frame_ms = max(self.max_frame_ms, ms)
+        self.count("frames")
+        self.count("proposals", len(result.results))
+        self.count("unusable", sum(not r.usable for r in result.results))
+        return result
+
+    def status(self):  # type: ignore[override]
+        st = super().status()
+        st.counters.update(
+            model_is_default=float(self.core.active.is_default),
+            swaps=float(self.core.counters.get("swaps", 0)),
+            max_frame_ms=self.max_frame_ms,
+        )
+        st.counters[f"model:{self.core.active.version}"] = 1.0
+        return st
+
+    # --- features ------------------------------------------------------------------------------------
+    def _on_features(self, req: Request) -> FeatureReply:
+        msg = req.msg
+        if not isinstance(msg, FeatureRequest):
+            return FeatureReply(request_id="", model_version=self.core.model_version, features=np.zeros((0, 0), np.float16), block_dims=(0, 0), error="features: the request carries no FeatureRequest")
+        try:
+            feats, version, dims = self.core.features_with_version(msg.rgb_crops, msg.depth_crops, msg.depth_scale)
+        except ValueError as e:
+            self.record_error(f"features: {e}")
+            return FeatureReply(request_id=msg.request_id, model_version=self.core.model_version, features=np.zeros((0, 0), np.float16), block_dims=(0, 0), error=str(e))
+        self.count("feature_requests")
+        self.count("feature_crops", len(feats))
+        return FeatureReply(request_id=msg.request_id, model_version=version, features=feats, block_dims=dims)
+
+    # --- models --------------------------------------------------------------------------------------
+    def _remember(self, slot: ModelSlot) -> None:
+        self._slots[slot.version] = slot
+        keep = {self.core.active.version, slot.version}
+        if self.core.previous is not None:
+            keep.add(self.core.previous.version)
+        for v in list(self._slots):
+            if v not in keep:
+                del self._slots[v]
+
+    def _announcement_loop(self) -> None:
+        while self.running:
+            ann = self.announcements.recv(0.2)
+            if ann is None:
+                try:
+                    job = self._jobs.get_nowait()
+                except queue.Empty:
+                    continue
+                if job is None:
+                    return
+                ann = job
+            with self.handling(ann):
+                self.apply_announcement(ann)
+
+    def apply_announcement(self, ann: ModelAnnouncement) -> str:
+        """Load (fetching if needed) and stage the announced version; returns what was done. Runs off the main loop."""
+        if ann.action == "registered":
+            return "ignored: registered only"
+        active = self.core.active
+        if ann.action == "rollback" and not ann.version:
+            prev = self.core.rollback()
+            self._remember(prev)
+            return f"staged rollback to {prev.version}"
+        if ann.version == active.version:
+            return f"already running {ann.version}"
+        slot = self._slots.get(ann.version)
+        if slot is None:
+            t0 = time.perf_counter()
+            blob = fetch_weights(self.bus, ann.fetch_key or self.keys.model_fetch(ann.version), ann.sha256, self.config.fetch_timeout_s)
+            slot = self.core.load_slot(blob, version=ann.version)
+            slot.meta.setdefault("rgb_init", ann.rgb_init)
+            self.count("models_loaded")
+            self.log.info("loaded %s (%d bytes) in %.0f ms", ann.version, len(blob), (time.perf_counter() - t0) * 1e3)
+        self._remember(slot)
+        self.core.stage(slot)
+        return f"staged {ann.action} to {slot.version}"
+
+    def _on_control(self, req: Request) -> Ack:
+        action = req.params.get("action", "status")
+        core = self.core
+        info = {
+            "instance": self.instance,
+            "model_version": core.active.version,
+            "model_is_default": core.active.is_default,
+            "previous": core.previous.version if core.previous else None,
+            "arch": core.active.model.arch,
+            "classes": core.active.classes,
+        }
+        if action == "status":
+            return Ack(ok=True, detail=f"running {core.active.version}", data=info)
+        if action == "rollback":
+            version = req.params.get("version", "")
+            try:
+                if version and version in self._slots:
+                    self._remember(self._slots[version])
+                    core.stage(self._slots[version])
+                    detail = f"staged rollback to {version}"
+                elif version:
+                    # not loaded here: fetch it like a deploy, in the loader thread
+                    self._jobs.put(ModelAnnouncement(version=version, action="rollback", arch=core.active.model.arch, classes=core.active.classes, fetch_key=req.params.get("fetch_key", "")))
+                    detail = f"fetching {version} for rollback"
+                else:
+                    prev = core.rollback()
+                    self._remember(prev)
+                    detail = f"staged rollback to {prev.version}"
+            except ValueError as e:
+                return Ack(ok=False, detail=str(e), data=info)
+            return Ack(ok=True, detail=detail, data=info)
+        if action == "deploy":
+            version = req.params.get("version", "")
+            if not version:
+                return Ack(ok=False, detail="deploy: parameter 'version' is required", data=info)
+            self._jobs.put(ModelAnnouncement(version=version, action="deploy", arch=core.active.model.arch, classes=core.active.classes, fetch_key=req.params.get("fetch_key", "")))
+            return Ack(ok=True, detail=f"fetching {version}", data=info)
+        return Ack(ok=False, detail=f"action: unknown {action!r}; expected status, rollback or deploy", data=info)
+
+
+def request_rollback(bus: Bus, instance: str = "*", version: str = "", timeout: float = 5.0) -> list[Ack]:
+    """Ask running recognizers to roll back; returns one Ack per recognizer that answered."""
+    sel = f"{bus.keys.recognizer_control(instance)}?action=rollback"
+    if version:
+        sel += f";version={version}"
+    acks = bus.request(sel, None, Ack, timeout)
+    if not acks:
+        raise BusError(f"{sel}: no recognizer answered")
+    return acks
+
+
+def announce_rollback(bus: Bus, version: str = "", arch: Literal["paper", "lite"] = "lite", classes: list[str] | None = None) -> ModelAnnouncement:
+    ann = ModelAnnouncement(version=version, action="rollback", arch=arch, classes=list(classes or []))
+    bus.publisher(bus.keys.model_announce(), ModelAnnouncement).put(ann)
+    return ann

@@ -1,0 +1,382 @@
+"""Segmenter core: a Frame in, a ProposalSet of boundary-aware 3D objectness proposals out (no Zenoh here).
+
+Methods (``SegmenterConfig.method``):
+
+- ``"paper"``: the paper's rule applied literally on ~1 cm cells: C = C_d AND (C_s OR C_c) with
+  sigma_d = 2 cm, sigma_s = 10 degrees between normals, sigma_c = 8 intensity levels.
+- ``"refined"`` (default): the same cells and thresholds, plus what scores better on ground truth: normals
+  over a wider baseline and smoothed, convex creases connect up to a larger angle (box top to side, the
+  curve of a can), colour alone connects only nearly aligned surfaces, and fragments below the size limit
+  merge into their neighbour instead of being dropped.
+- ``"dbscan"``: the comparison baseline, Open3D plane removal + ``cluster_dbscan`` on a voxel grid
+  (services/segmenter/baseline.py), with the same proposal outputs.
+
+``Segmenter.process`` never raises for a bad frame: it returns status "error" (bad input, named field and
+value), "empty" (nothing found) or "timeout" (the per-frame budget ran out; the count is kept).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy import ndimage
+
+from common.masks import rle_decode
+from common.messages import Frame, Proposal, ProposalSet, RLEMask
+
+
+class SegmenterError(ValueError):
+    """A frame the segmenter cannot work on; the message names the field and the value."""
+
+
+class BudgetExceeded(RuntimeError):
+    pass
+
+
+class SegmenterConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    method: Literal["paper", "refined", "dbscan"] = "refined"
+
+    # cells ("voxels"): s x s pixel blocks about cell_size_m wide at the frame's median depth
+    cell_size_m: float = Field(0.01, gt=0, description="voxel / cell size")
+    block_px: int = Field(0, ge=0, le=64, description="fixed cell side in pixels; 0 = from cell_size_m")
+    min_block_px: int = Field(2, ge=1, le=64)
+    max_block_px: int = Field(12, ge=1, le=64)
+    min_block_valid_share: float = Field(0.5, gt=0, le=1, description="share of a cell's pixels with depth")
+    max_block_depth_std_m: float = Field(0.01, gt=0, description="cells with more depth spread are mixed")
+    min_depth_m: float = Field(0.1, ge=0)
+    max_depth_m: float = Field(5.0, gt=0)
+
+    # the paper's connectability thresholds
+    distance_threshold_m: float = Field(0.02, gt=0, description="sigma_d")
+    normal_angle_deg: float = Field(10.0, gt=0, le=180, description="sigma_s: angle between normals")
+    intensity_threshold: float = Field(8.0, ge=0, description="sigma_c: intensity difference, 0-255")
+
+    # refined mode
+    normal_step_blocks: int = Field(1, ge=1, le=4, description="baseline of the normal differences")
+    normal_smoothing_blocks: int = Field(1, ge=0, le=5, description="box-filter radius on normals")
+    convex_max_angle_deg: float = Field(90.0, ge=0, le=180, description="convex creases connect up to this")
+    convexity_tolerance: float = Field(0.02, description="slack on (p1-p2).(n1-n2) >= 0, per metre")
+    colour_max_angle_deg: float = Field(30.0, ge=0, le=180, description="colour-only links up to this angle")
+    colour_cut_threshold: float = Field(0.0, ge=0, description="cut any edge with a larger intensity step; 0=off")
+    merge_fragments: bool = True
+
+    # RANSAC plane removal
+    plane_distance_m: float = Field(0.01, gt=0, description="inlier distance")
+    plane_normal_angle_deg: float = Field(25.0, gt=0, le=90, description="inlier normal agreement")
+    plane_min_share: float = Field(0.12, gt=0, le=1, description="remove planes while one holds this share")
+    max_planes: int = Field(3, ge=0, le=20)
+    ransac_iterations: int = Field(200, ge=1, le=100000)
+    ransac_sample_points: int = Field(2000, ge=10)
+
+    # cluster size limits
+    min_cluster_points: int = Field(150, ge=1, description="pixels with depth")
+    max_cluster_points: int = Field(2_000_000, ge=1)
+    min_extent_m: float = Field(0.02, ge=0, description="largest side at least this")
+    max_extent_m: float = Field(0.8, gt=0, description="largest side at most this")
+    max_proposals: int = Field(100, ge=1, le=65000)
+
+    # outputs
+    crop_size: int = Field(224, ge=8, le=2048)
+    crop_margin: float = Field(0.1, ge=0, le=2, description="context around the box, share of its side")
+    max_points_per_proposal: int = Field(2000, ge=1)
+    hole_close_px: int = Field(5, ge=0, le=63, description="closing kernel for small mask holes")
+
+    # dbscan baseline
+    dbscan_voxel_m: float = Field(0.01, gt=0)
+    dbscan_min_points: int = Field(5, ge=1)
+
+    time_budget_ms: float = Field(1000.0, gt=0, description="per frame; past it the frame is a timeout")
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _check(self) -> SegmenterConfig:
+        if self.min_block_px > self.max_block_px:
+            raise ValueError(f"min_block_px={self.min_block_px} is above max_block_px={self.max_block_px}")
+        if self.min_depth_m >= self.max_depth_m:
+            raise ValueError(f"min_depth_m={self.min_depth_m} must be below max_depth_m={self.max_depth_m}")
+        if self.min_extent_m >= self.max_extent_m:
+            raise ValueError(f"min_extent_m={self.min_extent_m} must be below max_extent_m={self.max_extent_m}")
+        return self
+
+    @classmethod
+    def paper(cls, **kw) -> SegmenterConfig:
+        return cls(method="paper", **kw)
+
+
+class Clock:
+    """Stage timer with a deadline: `lap()` returns ms since the last lap and raises past the budget."""
+
+    def __init__(self, budget_ms: float):
+        self.t0 = self.last = time.perf_counter()
+        self.budget_s = budget_ms / 1000.0
+
+    def lap(self) -> float:
+        now = time.perf_counter()
+        dt = (now - self.last) * 1000.0
+        self.last = now
+        self.check()
+        return dt
+
+    def check(self) -> None:
+        if time.perf_counter() - self.t0 > self.budget_s:
+            raise BudgetExceeded(f"time budget of {self.budget_s * 1000:.0f} ms exceeded")
+
+    def total(self) -> float:
+        return (time.perf_counter() - self.t0) * 1000.0
+
+
+def validate_frame(frame: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Check a frame; returns (rgb uint8, depth in metres float32 with 0 = no reading, valid mask)."""
+    color, depth = frame.color, frame.depth
+    if not isinstance(color, np.ndarray) or color.ndim != 3 or color.shape[2] != 3:
+        raise SegmenterError(f"color: expected an (H, W, 3) array, got shape {getattr(color, 'shape', None)}")
+    if color.dtype != np.uint8:
+        raise SegmenterError(f"color: expected uint8, got {color.dtype}")
+    if not isinstance(depth, np.ndarray) or depth.ndim != 2:
+        raise SegmenterError(f"depth: expected an (H, W) array, got shape {getattr(depth, 'shape', None)}")
+    if depth.shape != color.shape[:2]:
+        raise SegmenterError(
+            f"depth: size {depth.shape[1]}x{depth.shape[0]} does not match color {color.shape[1]}x{color.shape[0]}"
+        )
+    h, w = depth.shape
+    if h < 8 or w < 8:
+        raise SegmenterError(f"depth: image {w}x{h} is too small (need at least 8x8)")
+    intr = frame.intrinsics
+    if (intr.width, intr.height) != (w, h):
+        raise SegmenterError(f"intrinsics: size {intr.width}x{intr.height} does not match the image {w}x{h}")
+    # a pinhole with a field of view between about 1 and 170 degrees, principal point near the image
+    for name, f, size in (("fx", intr.fx, w), ("fy", intr.fy, h)):
+        if not (np.isfinite(f) and size / (2 * np.tan(np.deg2rad(85))) <= f <= size / (2 * np.tan(np.deg2rad(0.5)))):
+            raise SegmenterError(f"intrinsics.{name}: {f} is not a plausible focal length for {size} pixels")
+    if not 0.2 <= intr.fx / intr.fy <= 5:
+        raise SegmenterError(f"intrinsics: fx/fy = {intr.fx / intr.fy:.3g} is implausible")
+    if not (-w <= intr.cx <= 2 * w and -h <= intr.cy <= 2 * h):
+        raise SegmenterError(f"intrinsics: principal point ({intr.cx}, {intr.cy}) is far outside the {w}x{h} image")
+    if not (1e-6 <= frame.depth_scale <= 10):
+        raise SegmenterError(f"depth_scale: {frame.depth_scale} m per unit is implausible")
+    if depth.dtype == np.uint16:
+        z = depth.astype(np.float32) * np.float32(frame.depth_scale)
+    elif depth.dtype.kind in "fiu":
+        z = depth.astype(np.float32) * np.float32(frame.depth_scale)
+        z[~np.isfinite(z) | (z < 0)] = 0  # NaN / inf / negative readings are "no reading"
+    else:
+        raise SegmenterError(f"depth: expected uint16 (or a numeric array), got {depth.dtype}")
+    return color, z, z > 0
+
+
+def _rle_from_crop(crop: np.ndarray, y0: int, x0: int, h: int, w: int) -> RLEMask:
+    """COCO column-major RLE of a full-image mask that is zero outside the crop (cheap for small crops)."""
+    ch, cw = crop.shape
+    cols = np.zeros((cw, h), bool)
+    cols[:, y0 : y0 + ch] = crop.T
+    flat = cols.ravel()
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    bounds = np.concatenate(([0], change, [flat.size]))
+    runs = np.diff(bounds).astype(np.int64)
+    if flat[0]:
+        runs = np.concatenate(([0], runs))
+    runs[0] += x0 * h
+    if len(runs) % 2 == 1:  # ends in zeros
+        runs[-1] += (w - x0 - cw) * h
+    elif (w - x0 - cw) > 0:
+        runs = np.concatenate((runs, [(w - x0 - cw) * h]))
+    return RLEMask(size=(h, w), counts=runs.astype(np.uint32))
+
+
+def _square_crop(img: np.ndarray, cy: float, cx: float, side: int) -> np.ndarray:
+    """A side x side window centred on (cy, cx), zero-padded where it leaves the image."""
+    h, w = img.shape[:2]
+    y0, x0 = int(round(cy - side / 2)), int(round(cx - side / 2))
+    out = np.zeros((side, side) + img.shape[2:], img.dtype)
+    sy0, sx0 = max(y0, 0), max(x0, 0)
+    sy1, sx1 = min(y0 + side, h), min(x0 + side, w)
+    if sy1 > sy0 and sx1 > sx0:
+        out[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = img[sy0:sy1, sx0:sx1]
+    return out
+
+
+def build_proposals(
+    labels: np.ndarray,
+    frame: Frame,
+    z: np.ndarray,
+    cfg: SegmenterConfig,
+    clock: Clock,
+    rng: np.random.Generator,
+) -> list[Proposal]:
+    """Proposals from a pixel label image (1..K): closed masks, boxes, 3D stats, crops, RLE, points."""
+    H, W = labels.shape
+    intr = frame.intrinsics
+    color = frame.color
+    depth = frame.depth if frame.depth.dtype == np.uint16 else _as_u16(z, frame)
+    slices = ndimage.find_objects(labels)
+    k = cfg.hole_close_px
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k >= 2 else None
+    pad = k
+    out: list[Proposal] = []
+    S = cfg.crop_size
+    for lab, sl in enumerate(slices, start=1):
+        if sl is None:
+            continue
+        clock.check()
+        y0, y1 = max(sl[0].start - pad, 0), min(sl[0].stop + pad, H)
+        x0, x1 = max(sl[1].start - pad, 0), min(sl[1].stop + pad, W)
+        lc = labels[y0:y1, x0:x1]
+        m = lc == lab
+        if kernel is not None:
+            closed = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, kernel).astype(bool)
+            m = closed & ((lc == 0) | m)  # never take another cluster's pixels
+        zc = z[y0:y1, x0:x1]
+        pv, pu = np.nonzero(m & (zc > 0))
+        if len(pv) < cfg.min_cluster_points:
+            continue
+        zz = zc[pv, pu]
+        u = pu + x0
+        v = pv + y0
+        pts = np.stack([(u - intr.cx) / intr.fx * zz, (v - intr.cy) / intr.fy * zz, zz], 1).astype(np.float32)
+        lo, hi = pts.min(0), pts.max(0)
+        ext = hi - lo
+        if ext.max() < cfg.min_extent_m or ext.max() > cfg.max_extent_m:
+            continue
+        rows = np.flatnonzero(m.any(1))
+        colsx = np.flatnonzero(m.any(0))
+        by0, by1 = int(rows[0]), int(rows[-1]) + 1
+        bx0, bx1 = int(colsx[0]), int(colsx[-1]) + 1
+        mtight = m[by0:by1, bx0:bx1]
+        box = (x0 + bx0, y0 + by0, x0 + bx1, y0 + by1)
+        rle = _rle_from_crop(mtight, box[1], box[0], H, W)
+        # crops centred on the box, mask applied
+        side = max(int(round(max(box[2] - box[0], box[3] - box[1]) * (1 + 2 * cfg.crop_margin))), 2)
+        ccy, ccx = (box[1] + box[3]) / 2, (box[0] + box[2]) / 2
+        mwin = _square_crop_mask(mtight, box, ccy, ccx, side)
+        rgbw = _square_crop(color, ccy, ccx, side) * mwin[..., None]
+        depw = _square_crop(depth, ccy, ccx, side) * mwin
+        rgb_crop = cv2.resize(rgbw, (S, S), interpolation=cv2.INTER_AREA if side > S else cv2.INTER_LINEAR)
+        depth_crop = cv2.resize(depw, (S, S), interpolation=cv2.INTER_NEAREST)
+        if len(pts) > cfg.max_points_per_proposal:
+            pts_s = pts[rng.choice(len(pts), cfg.max_points_per_proposal, replace=False)]
+        else:
+            pts_s = pts
+        idx = len(out)
+        out.append(
+            Proposal(
+                proposal_id=f"{frame.camera_id}/{frame.video}/{frame.seq}/{idx}",
+                index=idx,
+                box=box,
+                mask=rle,
+                centroid=tuple(float(c) for c in pts.mean(0)),
+                extent=tuple(float(e) for e in ext),
+                num_points=int(len(pts)),
+                rgb_crop=np.ascontiguousarray(rgb_crop, dtype=np.uint8),
+                depth_crop=np.ascontiguousarray(depth_crop, dtype=np.uint16),
+                points=pts_s,
+            )
+        )
+    return out
+
+
+def _as_u16(z: np.ndarray, frame: Frame) -> np.ndarray:
+    return np.clip(np.round(z / frame.depth_scale), 0, 65535).astype(np.uint16)
+
+
+def _square_crop_mask(mtight: np.ndarray, box: tuple, cy: float, cx: float, side: int) -> np.ndarray:
+    """The tight mask placed in the same square window as `_square_crop` (without a full-image mask)."""
+    y0, x0 = int(round(cy - side / 2)), int(round(cx - side / 2))
+    out = np.zeros((side, side), np.uint8)
+    ty, tx = box[1] - y0, box[0] - x0
+    hh, ww = mtight.shape
+    sy0, sx0 = max(ty, 0), max(tx, 0)
+    sy1, sx1 = min(ty + hh, side), min(tx + ww, side)
+    if sy1 > sy0 and sx1 > sx0:
+        out[sy0:sy1, sx0:sx1] = mtight[sy0 - ty : sy1 - ty, sx0 - tx : sx1 - tx]
+    return out
+
+
+def labels_from_proposals(pset: ProposalSet) -> np.ndarray:
+    """(H, W) int32 instance map from a ProposalSet (proposal index + 1; later proposals never overwrite)."""
+    h, w = pset.image_size
+    out = np.zeros((h, w), np.int32)
+    for p in pset.proposals:
+        m = rle_decode(p.mask) & (out == 0)
+        out[m] = p.index + 1
+    return out
+
+
+class Segmenter:
+    """Stateless per frame apart from counters; safe to call from one thread."""
+
+    def __init__(self, config: SegmenterConfig | None = None):
+        self.config = config or SegmenterConfig()
+        self.counters = {"frames": 0, "ok": 0, "empty": 0, "error": 0, "timeout": 0}
+
+    def process(self, frame: Frame) -> ProposalSet:
+        cfg = self.config
+        clock = Clock(cfg.time_budget_ms)
+        self.counters["frames"] += 1
+        try:
+            shape = tuple(int(x) for x in np.shape(frame.depth)[:2])
+            image_size = shape if len(shape) == 2 else (0, 0)
+        except Exception:  # noqa: BLE001
+            image_size = (0, 0)
+        pset = ProposalSet(
+            camera_id=frame.camera_id,
+            seq=frame.seq,
+            frame_stamp=frame.stamp,
+            video=frame.video,
+            frame_index=frame.frame_index,
+            image_size=image_size,
+            intrinsics=frame.intrinsics,
+            pose=frame.pose,
+            depth_scale=frame.depth_scale,
+            method=cfg.method,
+        )
+        timings: dict[str, float] = {}
+        try:
+            color, z, valid = validate_frame(frame)
+            timings["validate"] = clock.lap()
+            if not valid.any():
+                return self._finish(pset, "empty", "depth: no valid reading in the frame", timings, clock)
+            rng = np.random.default_rng([cfg.seed, frame.seq])
+            intr = frame.intrinsics
+            if cfg.method == "dbscan":
+                from services.segmenter.baseline import segment_dbscan
+
+                labels, info = segment_dbscan(z, valid, intr, cfg, clock)
+                timings.update(info.pop("timings_ms"))
+            else:
+                from services.segmenter.conditional import segment_blocks
+
+                gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY).astype(np.float32)
+                res = segment_blocks(z, valid, gray, intr.fx, intr.fy, intr.cx, intr.cy, cfg, rng, clock)
+                labels = res.labels
+                timings.update(res.timings_ms)
+                info = {"planes": len(res.planes), "truncated": res.num_truncated, "block_px": res.block}
+            pset.proposals = build_proposals(labels, frame, z, cfg, clock, rng)
+            timings["proposals"] = clock.lap()
+            msg = ""
+            if info.get("truncated"):
+                msg = f"kept the {cfg.max_proposals} largest clusters, {info['truncated']} more over max_proposals"
+            status = "ok" if pset.proposals else "empty"
+            if status == "empty" and not msg:
+                msg = f"no cluster within the size limits ({info.get('planes', 0)} planes removed)"
+            return self._finish(pset, status, msg, timings, clock)
+        except BudgetExceeded as e:
+            pset.proposals = []
+            return self._finish(pset, "timeout", str(e), timings, clock)
+        except SegmenterError as e:
+            return self._finish(pset, "error", str(e), timings, clock)
+        except Exception as e:  # noqa: BLE001  (the service must survive any frame)
+            return self._finish(pset, "error", f"{type(e).__name__}: {e}", timings, clock)
+
+    def _finish(self, pset: ProposalSet, status: str, msg: str, timings: dict, clock: Clock) -> ProposalSet:
+        timings["total"] = clock.total()
+        pset.timings_ms = {k: round(float(v), 3) for k, v in timings.items()}
+        pset.status = status
+        pset.error = msg
+        self.counters[status] += 1
+        return pset

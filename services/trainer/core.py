@@ -1,0 +1,216 @@
+"""The trainer's core: one TrainJob + its crops -> a fine-tuned, validated, registered model. No zenoh here.
+
+Initialisation of a job's net (recorded in the model's metadata and registry record):
+  - base_model (a registry version): its streams (and the fusion/heads when the classes are the same).
+  - Depth-Net: a `weaksight trainer pretrain` checkpoint (`depth_init = "views"`), else Xavier (`"random"`).
+  - RGB-Net: `rgb_init = "imagenet"` from torchvision's VGG16 file (paper arch only), `"synthetic"` from a
+    `weaksight trainer pretrain-rgb` checkpoint (or pretrained here on the fly and cached when
+    `rgb_init = "auto"` finds neither), or `"random"`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from services.trainer.finetune import (
+    CropData,
+    FinetuneConfig,
+    Finetuner,
+    ProgressFn,
+    TrainError,
+    evaluate,
+    preset,
+    split_validation,
+)
+from services.trainer.registry import ModelRecord, ModelRegistry
+
+RGB_INITS = ("auto", "imagenet", "synthetic", "random")
+
+
+class JobCancelled(RuntimeError):
+    """Raised from the progress hook when the trainer lost its lease or is stopping; the checkpoint stays."""
+
+
+@dataclass
+class TrainerSettings:
+    work_dir: Path = Path("runs/trainer/work")
+    rgb_init: str = "auto"  # auto | imagenet | synthetic | random
+    imagenet_vgg16_path: Path | None = None
+    rgb_pretrained: Path | None = None  # checkpoint from `weaksight trainer pretrain-rgb`
+    depth_pretrained: Path | None = None  # checkpoint from `weaksight trainer pretrain --views`
+    iterations_scale: float = 1.0  # multiply every step's iterations (quick demos, tests)
+    overrides: dict[str, Any] = field(default_factory=dict)  # per-step field overrides, {"depth": {"lr": 0.01}}
+
+    def __post_init__(self) -> None:
+        if self.rgb_init not in RGB_INITS:
+            raise ValueError(f"rgb_init: {self.rgb_init!r} is not one of {RGB_INITS}")
+        if self.iterations_scale <= 0:
+            raise ValueError(f"iterations_scale: {self.iterations_scale} must be > 0")
+
+
+def job_config(job_preset: str, settings: TrainerSettings, seed: int = 0) -> FinetuneConfig:
+    cfg = preset(job_preset)
+    if settings.iterations_scale != 1.0:
+        cfg = cfg.scaled(settings.iterations_scale)
+    steps = []
+    for s in cfg.steps:
+        ov = settings.overrides.get(s.name, {})
+        unknown = set(ov) - {"batch_size", "lr", "weight_decay", "iterations", "momentum"}
+        if unknown:
+            raise ValueError(f"overrides.{s.name}: unknown field(s) {sorted(unknown)}")
+        steps.append(replace(s, **ov))
+    return replace(cfg, steps=tuple(steps), seed=seed)
+
+
+def _load_streams(model: nn.Module, state: dict[str, torch.Tensor], prefixes: tuple[str, ...]) -> list[str]:
+    ours = model.state_dict()
+    taken = {}
+    for k, v in state.items():
+        if k.startswith(prefixes) and k in ours and ours[k].shape == v.shape and not k.startswith("depth.fc8"):
+            taken[k] = v
+    model.load_state_dict(taken, strict=False)
+    return sorted(taken)
+
+
+def init_model(
+    arch: str,
+    classes: list[str],
+    settings: TrainerSettings,
+    registry: ModelRegistry | None = None,
+    base_model: str | None = None,
+    seed: int = 0,
+    progress: ProgressFn | None = None,
+) -> tuple[nn.Module, dict[str, Any]]:
+    """A two-stream net for a job, initialised as the module docstring says; returns (model, init meta)."""
+    from services.recognizer.checkpoint import import_torchvision_vgg16, load_checkpoint, save_checkpoint
+    from services.recognizer.nets import build_model
+
+    torch.manual_seed(seed)
+    model = build_model(arch, list(classes))
+    info: dict[str, Any] = {"rgb_init": "random", "depth_init": "random", "base_model": None}
+    if base_model:
+        if registry is None:
+            raise TrainError(f"base_model: {base_model!r} given but there is no registry")
+        base, meta = load_checkpoint(registry.path(base_model))
+        if base.arch != arch:
+            raise TrainError(f"base_model {base_model}: arch {base.arch!r} differs from the job's {arch!r}")
+        prefixes = ("rgb.", "depth.") + (("rgb_head.", "depth_head.", "fusion.") if base.classes == list(classes) else ())
+        _load_streams(model, base.state_dict(), prefixes)
+        info.update(rgb_init=meta.get("rgb_init", ""), depth_init=meta.get("depth_init", ""), base_model=registry.resolve(base_model))
+        return model, info
+    if settings.depth_pretrained:
+        dm, _ = load_checkpoint(settings.depth_pretrained)
+        if dm.arch != arch:
+            raise TrainError(f"depth_pretrained: arch {dm.arch!r} differs from the job's {arch!r}")
+        _load_streams(model, dm.state_dict(), ("depth.",))
+        info["depth_init"] = "views"
+    mode = settings.rgb_init
+    if mode in ("auto", "imagenet") and settings.imagenet_vgg16_path and arch == "paper":
+        import_torchvision_vgg16(model, settings.imagenet_vgg16_path)
+        info["rgb_init"] = "imagenet"
+    elif mode == "imagenet":
+        raise TrainError("rgb_init: 'imagenet' needs imagenet_vgg16_path (torchvision's vgg16 file) and arch 'paper'")
+    elif mode in ("auto", "synthetic"):
+        path = settings.rgb_pretrained
+        if path is None or not Path(path).exists():
+            from services.trainer.pretrain import pretrain_rgb_synthetic
+
+            path = Path(settings.work_dir) / f"rgb_synthetic_{arch}.pt"
+            if not path.exists():  # pretrain once per machine and arch, then reuse
+                tmp = build_model(arch, ["synthetic"])
+                m = pretrain_rgb_synthetic(tmp, progress=progress)
+                save_checkpoint(tmp, path, {"kind": "rgb-pretrain", "rgb_init": "synthetic", **m})
+        rm, _ = load_checkpoint(path)
+        _load_streams(model, rm.state_dict(), ("rgb.",))
+        info["rgb_init"] = "synthetic"
+    return model, info
+
+
+@dataclass
+class JobResult:
+    record: ModelRecord
+    model_path: Path
+    metrics: dict[str, float]
+    seconds: float
+    resumed_from: tuple[str, int] | None
+
+
+class TrainerCore:
+    def __init__(self, registry: ModelRegistry, settings: TrainerSettings | None = None):
+        self.registry = registry
+        self.settings = settings or TrainerSettings()
+
+    def job_dir(self, job_id: str) -> Path:
+        d = Path(self.settings.work_dir) / job_id
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def run_job(
+        self,
+        job: Any,
+        crops: dict[str, tuple[np.ndarray, np.ndarray, float]],
+        progress: ProgressFn | None = None,
+        should_stop: Callable[[], bool] | None = None,
+        seed: int = 0,
+    ) -> JobResult:
+        """Fine-tune on the job's samples, validate, save and register. Resumes from the job's checkpoint."""
+        from services.recognizer.checkpoint import save_checkpoint
+
+        t0 = time.perf_counter()
+        cfg = job_config(job.preset, self.settings, seed)
+        data = CropData.from_samples(job.samples, crops, job.classes, job.eta)
+        train_idx, val_idx = split_validation(data, cfg)
+        model, info = init_model(job.arch, job.classes, self.settings, self.registry, job.base_model, seed, progress)
+
+        def hook(stage: str, it: int, total: int, loss: float) -> None:
+            if should_stop is not None and should_stop():
+                raise JobCancelled(f"job {job.job_id}: stopped at {stage} {it}/{total}")
+            if progress is not None:
+                progress(stage, it, total, loss)
+
+        jd = self.job_dir(job.job_id)
+        tuner = Finetuner(model, data.subset(train_idx), cfg, jd / "finetune.pt", run_id=job.job_id, progress=hook)
+        res = tuner.run()
+        metrics = {f"val_{k}": v for k, v in evaluate(model, data.subset(val_idx)).items()}
+        metrics.update({f"train_{k}": v for k, v in evaluate(model, data.subset(train_idx)).items()})
+        for name, ls in res.losses.items():
+            if ls:
+                metrics[f"loss_{name}_last"] = float(np.mean(ls[-10:]))
+        counts = {s: sum(1 for x in data.sources if x == s) for s in ("manual", "gp", "import")}
+        metrics.update({f"n_{k}": float(v) for k, v in counts.items()})
+        metrics["n_val"] = float(len(val_idx))
+        meta = {
+            "kind": "finetune",
+            "job_id": job.job_id,
+            "snapshot_id": job.snapshot_id,
+            "preset": job.preset,
+            "eta": job.eta,
+            "config": cfg.fingerprint(),
+            "metrics": metrics,
+            **info,
+        }
+        model_path = jd / "model.pt"
+        save_checkpoint(model, model_path, meta)
+        rec = self.registry.register(
+            model_path,
+            ModelRecord(
+                version="",
+                arch=job.arch,
+                classes=list(job.classes),
+                job_id=job.job_id,
+                snapshot_id=job.snapshot_id,
+                parent=info.get("base_model"),
+                metrics=metrics,
+                rgb_init=info["rgb_init"],
+                extra={"depth_init": info["depth_init"], "preset": job.preset, "eta": job.eta, "config": cfg.fingerprint()},
+            ),
+        )
+        return JobResult(rec, model_path, metrics, time.perf_counter() - t0, res.resumed_from)
