@@ -100,10 +100,11 @@ class Codec:
         elif img and a.dtype == np.uint8 and a.ndim == 2 and (self.color != "raw" or self.depth != "raw"):
             kind = "png"
         if kind == "raw":
+            shape = list(a.shape)  # before ascontiguousarray, which turns a 0-d array into shape (1,)
             a = np.ascontiguousarray(a)
             # a memoryview is packed as bin without an extra copy
             data = memoryview(a).cast("B") if a.size else b""
-            return {"$nd": "raw", "dtype": a.dtype.str, "shape": list(a.shape), "data": data}
+            return {"$nd": "raw", "dtype": a.dtype.str, "shape": shape, "data": data}
         if kind == "jpeg":
             ok, buf = cv2.imencode(".jpg", a[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         else:

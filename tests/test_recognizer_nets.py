@@ -58,7 +58,12 @@ def test_depthnet_layer_shapes_match_table1(paper: TwoStreamNet) -> None:
     # expected sides at 224 from the table: conv1 s2 p2 k5 -> 112; pool1 k3 s2 p1 -> 57; conv2 same -> 57;
     # pool2 k3 s2 p2 -> 30; conv3 -> 30; pool3 -> 16; conv4, conv5 -> 16; pool5 -> 9
     assert (224 + 4 - 5) // 2 + 1 == 112
-    assert [_caffe_pool(112, 3, 2, 1), _caffe_pool(57, 3, 2, 2), _caffe_pool(30, 3, 2, 2), _caffe_pool(16, 3, 2, 2)] == [57, 30, 16, 9]
+    assert [
+        _caffe_pool(112, 3, 2, 1),
+        _caffe_pool(57, 3, 2, 2),
+        _caffe_pool(30, 3, 2, 2),
+        _caffe_pool(16, 3, 2, 2),
+    ] == [57, 30, 16, 9]
     expected = {
         "conv1": (128, 112, 112),
         "pool1": (128, 57, 57),
@@ -73,7 +78,10 @@ def test_depthnet_layer_shapes_match_table1(paper: TwoStreamNet) -> None:
         "pool5": (512, 9, 9),
     }
     seen: dict[str, tuple[int, ...]] = {}
-    hooks = [getattr(d, n).register_forward_hook(lambda m, i, o, n=n: seen.__setitem__(n, tuple(o.shape[1:]))) for n in expected]
+    hooks = [
+        getattr(d, n).register_forward_hook(lambda m, i, o, n=n: seen.__setitem__(n, tuple(o.shape[1:])))
+        for n in expected
+    ]
     x = torch.rand(1, 1, 224, 224)
     with torch.inference_mode():
         f = d(x)
@@ -86,7 +94,13 @@ def test_depthnet_layer_shapes_match_table1(paper: TwoStreamNet) -> None:
     # Table 1's other parameters
     for name, k, c_out, s, p, g in TABLE1_CONV:
         conv = getattr(d, name)
-        assert (conv.kernel_size, conv.out_channels, conv.stride, conv.padding, conv.groups) == ((k, k), c_out, (s, s), (p, p), g)
+        assert (conv.kernel_size, conv.out_channels, conv.stride, conv.padding, conv.groups) == (
+            (k, k),
+            c_out,
+            (s, s),
+            (p, p),
+            g,
+        )
     for name in ("norm1", "norm2"):
         lrn = getattr(d, name)
         assert (lrn.size, lrn.alpha, lrn.beta) == (5, 5e-4, 0.75)
@@ -104,7 +118,13 @@ def test_depthnet_parameter_counts_match_table1(paper: TwoStreamNet) -> None:
     for name, k, c_out, _s, _p, g in TABLE1_CONV:
         expected[name] = c_out * (c_in // g) * k * k + c_out
         c_in = c_out
-    assert expected == {"conv1": 3_328, "conv2": 819_456, "conv3": 442_752, "conv4": 1_769_984, "conv5": 2_359_808}
+    assert expected == {
+        "conv1": 3_328,
+        "conv2": 819_456,
+        "conv3": 442_752,
+        "conv4": 1_769_984,
+        "conv5": 2_359_808,
+    }
     expected["fc6"] = 512 * 9 * 9 * 4096 + 4096
     expected["fc7"] = 4096 * 4096 + 4096
     expected["fc8"] = 4096 * d.fc8.out_features + d.fc8.out_features
@@ -160,7 +180,10 @@ def test_caffe_pool_sizes_against_formula() -> None:
 
 
 def test_cpu_determinism_fixed_seed() -> None:
-    x_r, x_d = torch.randn(2, 3, 64, 64, generator=torch.Generator().manual_seed(1)), torch.randn(2, 1, 64, 64)
+    x_r, x_d = (
+        torch.randn(2, 3, 64, 64, generator=torch.Generator().manual_seed(1)),
+        torch.randn(2, 1, 64, 64),
+    )
     outs = []
     for _ in range(2):
         torch.manual_seed(123)

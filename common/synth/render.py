@@ -123,22 +123,44 @@ def texture_albedo(p_local: np.ndarray, m: dict) -> np.ndarray:
     return c1[None] * (1 - w) + c2[None] * w
 
 
-def _static_albedo(p: np.ndarray, color, texture: str, seed: int) -> np.ndarray:
+def _texture_image(color, texture: str, seed: int, size_m: tuple[float, float], res_m: float) -> np.ndarray:
+    """A precomputed (rows, cols, 3) albedo image over x, y for the static scenery (looked up per pixel)."""
+    nx, ny = max(2, int(round(size_m[0] / res_m))), max(2, int(round(size_m[1] / res_m)))
+    x, y = np.meshgrid((np.arange(nx) + 0.5) * res_m, (np.arange(ny) + 0.5) * res_m)
+    p = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
     c = np.asarray(color, dtype=np.float32)[None]
     if texture == "wood":
         n = _noise(p, seed, 8.0, 3)
         w = 0.5 + 0.5 * np.sin(120 * p[:, 1] + 6 * n)
-        return np.clip(c * (1 - 0.18 * w[:, None]) + 0.02 * n[:, None], 0, 1)
-    if texture == "noise":
-        return np.clip(c * (1 + 0.10 * _noise(p, seed, 30.0)[:, None]), 0, 1)
-    return c + np.zeros((len(p), 1), dtype=np.float32)
+        img = c * (1 - 0.18 * w[:, None]) + 0.02 * n[:, None]
+    elif texture in ("noise", "room"):
+        img = c * (1 + 0.10 * _noise(p, seed, 30.0)[:, None])
+    else:
+        img = c + 0.0 * p[:, :1]
+    return np.clip(img, 0, 1).astype(np.float32).reshape(ny, nx, 3)
 
 
 # --- renderer ----------------------------------------------------------------------------------------
 
 
 class SceneRenderer:
-    """Holds the raycasting scene of one static table-top; `render(pose)` gives one frame."""
+    """Holds one static table-top; `render(pose)` gives one frame.
+
+    Objects are ray cast with open3d (only the rays inside their projected bounding boxes); the scenery (table,
+    legs, room) is made of axis-aligned boxes and intersected analytically in numpy, which is several times
+    faster than casting every pixel's ray through open3d."""
+
+    texture_res_m: float = 0.004
+    floor_tile_m: float = 1.0
+    _bank_slack: int = 65536
+
+    def _gauss(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        off = int(rng.integers(0, len(self._gauss_bank) - n + 1))
+        return self._gauss_bank[off : off + n]
+
+    def _uniform(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        off = int(rng.integers(0, len(self._unif_bank) - n + 1))
+        return self._unif_bank[off : off + n]
 
     def __init__(
         self,
@@ -153,116 +175,248 @@ class SceneRenderer:
         self.K = intrinsics
         self.sensor = sensor or SensorConfig()
         self.light = light or LightConfig()
+        self.light_seed = light_seed
+        self.n_obj = len(scene.objects)
         self.rc = o3d.t.geometry.RaycastingScene()
-        self._geom: dict[int, tuple[str, int]] = {}  # geometry id -> ("obj", index) | ("static", index)
-        self._tris: dict[int, np.ndarray] = {}
-        self._vnormals: dict[int, np.ndarray] = {}
+        self._tris, self._vnormals, self._verts = [], [], []
+        for obj in scene.objects:
+            gid = self.rc.add_triangles(
+                o3d.core.Tensor(obj.mesh.vertices.astype(np.float32)), o3d.core.Tensor(obj.mesh.triangles.astype(np.uint32))
+            )
+            assert gid == len(self._tris)
+            self._tris.append(obj.mesh.triangles)
+            self._vnormals.append(obj.mesh.vertex_normals().astype(np.float32))
+            self._verts.append(obj.mesh.vertices)
+        # part index -> instance / category id; index -1 (nothing hit) maps to the last slot (background)
+        n_parts = self.n_obj + len(scene.static)
+        self._inst_lut = np.zeros(n_parts + 1, dtype=np.uint16)
+        self._cat_lut = np.zeros(n_parts + 1, dtype=np.uint8)
         for i, obj in enumerate(scene.objects):
-            gid = self._add(obj.mesh)
-            self._geom[gid] = ("obj", i)
-            self._tris[gid] = obj.mesh.triangles
-            self._vnormals[gid] = obj.mesh.vertex_normals().astype(np.float32)
+            self._inst_lut[i], self._cat_lut[i] = obj.instance_id, obj.category_id
+        self._tex = []
         for i, part in enumerate(scene.static):
-            self._geom[self._add(part.mesh)] = ("static", i)
-        self.num_geometries = len(self._geom)
-        # Lookup tables from geometry id to instance/category id (invalid id -> last slot = background).
-        self._inst_lut = np.zeros(self.num_geometries + 1, dtype=np.uint16)
-        self._cat_lut = np.zeros(self.num_geometries + 1, dtype=np.uint8)
-        for gid, (kind, i) in self._geom.items():
-            if kind == "obj":
-                self._inst_lut[gid] = scene.objects[i].instance_id
-                self._cat_lut[gid] = scene.objects[i].category_id
+            if part.name == "table":
+                lo, hi = part.boxes[0]
+                self._tex.append((lo, _texture_image(part.color, part.texture, light_seed + i, (hi - lo)[:2], self.texture_res_m)))
+            elif part.texture == "room":
+                t = self.floor_tile_m
+                self._tex.append((None, _texture_image(part.color, part.texture, light_seed + i, (t, t), self.texture_res_m)))
+            else:
+                self._tex.append((None, None))
         # Pixel rays in the camera frame with z = 1, so the ray parameter t is the z-depth.
         u, v = np.meshgrid(np.arange(intrinsics.width, dtype=np.float32), np.arange(intrinsics.height, dtype=np.float32))
         self._dirs_cam = np.stack(
             [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], -1
         ).reshape(-1, 3)
+        self._inv_len = (1.0 / np.linalg.norm(self._dirs_cam, axis=1)).astype(np.float32)
+        # Per-frame randomness is drawn as a random offset into fixed banks: drawing 2M fresh normals per frame
+        # would cost more than the whole ray cast (still deterministic given the frame's rng).
+        n = intrinsics.width * intrinsics.height
+        br = np.random.default_rng([light_seed, 7])
+        self._gauss_bank = br.standard_normal(n + self._bank_slack, dtype=np.float32)
+        self._unif_bank = br.random(n + self._bank_slack, dtype=np.float32)
         lr = np.random.default_rng([light_seed, 99])
         az, el = lr.uniform(0, 2 * np.pi), np.deg2rad(lr.uniform(45, 80))
         self.light_dir = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], dtype=np.float32)
-        self.light_seed = light_seed
 
-    def _add(self, mesh) -> int:
-        return self.rc.add_triangles(
-            o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
-        )
+    # -- geometry --
+
+    def _object_roi(self, pose: np.ndarray) -> np.ndarray:
+        """Pixel indices inside the projected bounding rectangles of the objects (where object rays can hit)."""
+        H, W = self.K.height, self.K.width
+        mask = np.zeros((H, W), dtype=bool)
+        R, t = pose[:3, :3], pose[:3, 3]
+        for v in self._verts:
+            pc = (v - t) @ R
+            pc = pc[pc[:, 2] > 1e-3]
+            if len(pc) == 0:
+                continue
+            u = self.K.fx * pc[:, 0] / pc[:, 2] + self.K.cx
+            w = self.K.fy * pc[:, 1] / pc[:, 2] + self.K.cy
+            u0, u1 = int(max(0, np.floor(u.min()) - 2)), int(min(W, np.ceil(u.max()) + 3))
+            v0, v1 = int(max(0, np.floor(w.min()) - 2)), int(min(H, np.ceil(w.max()) + 3))
+            if u0 < u1 and v0 < v1:
+                mask[v0:v1, u0:u1] = True
+        return np.flatnonzero(mask.ravel())
+
+    def _project_roi(self, pose: np.ndarray, points: np.ndarray) -> np.ndarray | None:
+        """Flat pixel indices of the bounding rectangle of points projected into the image (None: all)."""
+        H, W = self.K.height, self.K.width
+        R, t = pose[:3, :3], pose[:3, 3]
+        pc = (points - t) @ R
+        if np.any(pc[:, 2] <= 1e-3):
+            return None
+        u = self.K.fx * pc[:, 0] / pc[:, 2] + self.K.cx
+        w = self.K.fy * pc[:, 1] / pc[:, 2] + self.K.cy
+        u0, u1 = int(max(0, np.floor(u.min()) - 2)), int(min(W, np.ceil(u.max()) + 3))
+        v0, v1 = int(max(0, np.floor(w.min()) - 2)), int(min(H, np.ceil(w.max()) + 3))
+        if u0 >= u1 or v0 >= v1:
+            return np.zeros(0, dtype=np.int64)
+        return (np.arange(v0, v1)[:, None] * W + np.arange(u0, u1)[None]).ravel()
 
     def cast(self, pose: np.ndarray) -> dict[str, np.ndarray]:
-        pose = np.asarray(pose, dtype=np.float32)
-        R, t = pose[:3, :3], pose[:3, 3]
+        """Per pixel: z-depth t (inf = nothing), part index (objects first, then scenery; -1 = nothing), the
+        world normal (not yet turned towards the camera) and the world hit point."""
+        pose = np.asarray(pose, dtype=np.float64)
+        R, o = pose[:3, :3].astype(np.float32), pose[:3, 3].astype(np.float32)
         d = self._dirs_cam @ R.T
-        rays = np.concatenate([np.broadcast_to(t, d.shape), d], 1).astype(np.float32)
-        ans = self.rc.cast_rays(o3d.core.Tensor(rays))
-        return {k: ans[k].numpy() for k in ("t_hit", "geometry_ids", "primitive_ids", "primitive_uvs", "primitive_normals")} | {
-            "dirs": d,
-            "origin": t,
-        }
+        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+        n = len(d)
+        t = np.full(n, np.inf, dtype=np.float32)
+        part = np.full(n, -1, dtype=np.int32)
+        normal = np.zeros((n, 3), dtype=np.float32)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            for pi, sp in enumerate(self.scene.static):
+                k = self.n_obj + pi
+                if sp.inside:  # the room: where the ray leaves the box
+                    lo, hi = (b.astype(np.float32) for b in sp.boxes[0])
+                    tx = (np.where(dx > 0, hi[0], lo[0]) - o[0]) / dx
+                    ty = (np.where(dy > 0, hi[1], lo[1]) - o[1]) / dy
+                    tz = (np.where(dz > 0, hi[2], lo[2]) - o[2]) / dz
+                    tr = np.minimum(np.minimum(tx, ty), tz)
+                    closer = tr < t
+                    t[closer], part[closer] = tr[closer], k
+                    for ax, ta, da in ((0, tx, dx), (1, ty, dy), (2, tz, dz)):
+                        m = closer & (ta == tr)
+                        normal[m, ax] = -np.sign(da[m])
+                    continue
+                for lo, hi in sp.boxes:
+                    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+                    if sp.name == "table" and o[2] > hi32[2]:
+                        # the top face as a plane over all rays; sides only for rays that pass its edges
+                        t0 = (hi32[2] - o[2]) / dz
+                        x0, y0 = o[0] + t0 * dx, o[1] + t0 * dy
+                        top = (t0 > 0) & (x0 >= lo32[0]) & (x0 <= hi32[0]) & (y0 >= lo32[1]) & (y0 <= hi32[1]) & (t0 < t)
+                        t[top], part[top] = t0[top], k
+                        normal[top] = (0.0, 0.0, 1.0)
+                        t1 = (lo32[2] - o[2]) / dz
+                        x1, y1 = o[0] + t1 * dx, o[1] + t1 * dy
+                        sub = np.flatnonzero(~top & (dz < 0) & (x1 >= lo32[0]) & (x1 <= hi32[0]) & (y1 >= lo32[1]) & (y1 <= hi32[1]))
+                    else:
+                        sub = self._project_roi(pose, np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])]))
+                        sub = np.arange(n) if sub is None else sub
+                    if len(sub) == 0:
+                        continue
+                    ds = d[sub]
+                    t1s = (lo32 - o) / ds
+                    t2s = (hi32 - o) / ds
+                    tmin = np.minimum(t1s, t2s)
+                    ax = tmin.argmax(1)
+                    tn = tmin[np.arange(len(sub)), ax]
+                    tf = np.maximum(t1s, t2s).min(1)
+                    ok = (tn <= tf) & (tn > 0) & (tn < t[sub])
+                    idx, ax = sub[ok], ax[ok]
+                    t[idx], part[idx] = tn[ok], k
+                    normal[idx] = 0.0
+                    normal[idx, ax] = -np.sign(d[idx, ax])
+        # Objects: cast only inside their image footprint.
+        roi = self._object_roi(pose) if self.n_obj else np.zeros(0, dtype=np.int64)
+        if len(roi):
+            rays = np.empty((len(roi), 6), dtype=np.float32)
+            rays[:, :3] = o
+            rays[:, 3:] = d[roi]
+            ans = self.rc.cast_rays(o3d.core.Tensor(rays))
+            th = ans["t_hit"].numpy()
+            closer = th < t[roi]
+            idx = roi[closer]
+            gid = ans["geometry_ids"].numpy()[closer].astype(np.int64)
+            prim = ans["primitive_ids"].numpy()[closer].astype(np.int64)
+            uv = ans["primitive_uvs"].numpy()[closer]
+            t[idx], part[idx] = th[closer], gid
+            for g in np.unique(gid):
+                sel = gid == g
+                tri = self._tris[g][prim[sel]]
+                vn = self._vnormals[g]
+                a, b = uv[sel, 0:1], uv[sel, 1:2]
+                nn = vn[tri[:, 0]] * (1 - a - b) + vn[tri[:, 1]] * a + vn[tri[:, 2]] * b
+                normal[idx[sel]] = nn / np.maximum(np.sqrt((nn * nn).sum(1)), 1e-9)[:, None]
+        return {"t": t, "part": part, "normal": normal, "dirs": d, "origin": o, "roi": roi}
+
+    # -- shading --
+
+    def _albedo(self, hit: dict) -> tuple[np.ndarray, np.ndarray]:
+        t, part, d, o = hit["t"], hit["part"], hit["dirs"], hit["origin"]
+        n = len(t)
+        albedo = np.empty((n, 3), dtype=np.float32)
+        shine = np.zeros(n, dtype=np.float32)
+        for k in range(len(self.scene.static)):
+            sp = self.scene.static[k]
+            idx = np.flatnonzero(part == self.n_obj + k)
+            if len(idx) == 0:
+                continue
+            lo, img = self._tex[k]
+            if img is None:
+                albedo[idx] = sp.color
+                continue
+            tt = t[idx]
+            px, py = o[0] + d[idx, 0] * tt, o[1] + d[idx, 1] * tt
+            if lo is not None:  # table: texture over its extent
+                ix = np.clip(((px - lo[0]) * (1 / self.texture_res_m)).astype(np.int64), 0, img.shape[1] - 1)
+                iy = np.clip(((py - lo[1]) * (1 / self.texture_res_m)).astype(np.int64), 0, img.shape[0] - 1)
+                albedo[idx] = img[iy, ix]
+            else:  # room: tiled floor, plain walls darkening towards the floor
+                floor = hit["normal"][idx, 2] > 0.5
+                fi = idx[floor]
+                ix = ((px[floor] % self.floor_tile_m) * (1 / self.texture_res_m)).astype(np.int64) % img.shape[1]
+                iy = ((py[floor] % self.floor_tile_m) * (1 / self.texture_res_m)).astype(np.int64) % img.shape[0]
+                albedo[fi] = img[iy, ix]
+                wi = idx[~floor]
+                z0, z1 = sp.boxes[0][0][2], sp.boxes[0][1][2]
+                zf = (o[2] + d[wi, 2] * t[wi] - z0) / (z1 - z0)
+                albedo[wi] = np.asarray(sp.color2, dtype=np.float32)[None] * (0.8 + 0.2 * zf[:, None])
+        roi = hit["roi"]
+        if len(roi):
+            pr = part[roi]
+            for k in np.unique(pr[(pr >= 0) & (pr < self.n_obj)]):
+                idx = roi[pr == k]
+                obj = self.scene.objects[k]
+                mat = obj.spec.params["material"]
+                p = o[None] + d[idx] * t[idx, None]
+                albedo[idx] = texture_albedo((p - obj.translation) @ obj.rotation, mat)
+                shine[idx] = mat["shine"]
+        miss = part < 0
+        albedo[miss] = 0.0
+        return albedo, shine
 
     def render(self, pose: np.ndarray, rng: np.random.Generator | None = None, noise: bool = True) -> RenderResult:
         H, W = self.K.height, self.K.width
         hit = self.cast(pose)
-        t_hit = hit["t_hit"]
-        gids = hit["geometry_ids"].astype(np.int64)
-        valid = np.isfinite(t_hit)
-        gids = np.where(valid, gids, self.num_geometries)
-        inst = self._inst_lut[gids]
-        cat = self._cat_lut[gids]
-        depth_gt = np.where(valid, t_hit, 0.0).astype(np.float32)
-
+        t, part = hit["t"], hit["part"]
+        valid = np.isfinite(t)
+        inst = self._inst_lut[part]  # part -1 indexes the background slot
+        cat = self._cat_lut[part]
+        depth_gt = np.where(valid, t, 0.0).astype(np.float32)
+        albedo, shine = self._albedo(hit)
         d = hit["dirs"]
-        normals = hit["primitive_normals"].astype(np.float32)
-        albedo = np.zeros((H * W, 3), dtype=np.float32)
-        shine = np.zeros(H * W, dtype=np.float32)
-        points = hit["origin"][None] + d * depth_gt[:, None]
-        uvs = hit["primitive_uvs"]
-        prim = hit["primitive_ids"].astype(np.int64)
-        for gid, (kind, i) in self._geom.items():
-            m = gids == gid
-            if not m.any():
-                continue
-            idx = np.flatnonzero(m)
-            if kind == "obj":
-                obj = self.scene.objects[i]
-                tri = self._tris[gid][prim[idx]]
-                vn = self._vnormals[gid]
-                a, b = uvs[idx, 0:1], uvs[idx, 1:2]
-                normals[idx] = vn[tri[:, 0]] * (1 - a - b) + vn[tri[:, 1]] * a + vn[tri[:, 2]] * b
-                p_local = (points[idx] - obj.translation) @ obj.rotation
-                mat = obj.spec.params["material"]
-                albedo[idx] = texture_albedo(p_local, mat)
-                shine[idx] = mat["shine"]
-            else:
-                part = self.scene.static[i]
-                albedo[idx] = _static_albedo(points[idx], part.color, part.texture, self.light_seed + i)
-        nrm = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
-        view = -d / np.linalg.norm(d, axis=1, keepdims=True)
+        nrm = hit["normal"]  # unit length already
+        view = -d * self._inv_len[:, None]
         ndv = (nrm * view).sum(1)
-        flip = ndv < 0  # thin sheets are seen from both sides
-        nrm[flip] *= -1
+        nrm[ndv < 0] *= -1  # thin sheets are seen from both sides
         ndv = np.abs(ndv)
         L = self.light
         ndl = np.clip(nrm @ self.light_dir, 0, None)
-        refl = 2 * ndl[:, None] * nrm - self.light_dir[None]
-        rdv = np.clip((refl * view).sum(1), 0, None)
-        spec = L.specular * shine * rdv**L.specular_power
         shade = L.ambient + L.diffuse * ndl + L.headlight * ndv
-        color = albedo * shade[:, None] + spec[:, None]
+        color = albedo * shade[:, None]
+        shiny = np.flatnonzero(shine > 0)
+        if len(shiny):
+            ns, vs = nrm[shiny], view[shiny]
+            refl = 2 * ndl[shiny, None] * ns - self.light_dir[None]
+            rdv = np.clip((refl * vs).sum(1), 0, None)
+            color[shiny] += (L.specular * shine[shiny] * rdv**L.specular_power)[:, None]
         color[~valid] = 0.0
-
-        depth = depth_gt.copy()
-        dropped = np.zeros(H * W, dtype=bool)
+        color *= 255.0
+        depth = depth_gt
         flying = np.zeros(H * W, dtype=bool)
-        color8f = color * 255.0
         if noise:
             rng = rng if rng is not None else np.random.default_rng(0)
             depth, dropped, flying = self._sensor(depth_gt, valid, ndv, albedo, shine, nrm, view, rng)
-            s = self.sensor.colour_noise
-            color8f = color8f + rng.standard_normal(color8f.shape, dtype=np.float32) * s
+            for ch in range(3):
+                color[:, ch] += self._gauss(rng, H * W) * self.sensor.colour_noise
         else:
-            out_of_range = valid & ((depth_gt < self.sensor.min_range_m) | (depth_gt > self.sensor.max_range_m))
-            depth[out_of_range] = 0.0
-            dropped = out_of_range
-        color8 = np.clip(color8f + 0.5, 0, 255).astype(np.uint8)
+            dropped = valid & ((depth_gt < self.sensor.min_range_m) | (depth_gt > self.sensor.max_range_m))
+            depth = np.where(dropped, 0.0, depth_gt).astype(np.float32)
+        color += 0.5
+        color8 = np.clip(color, 0, 255).astype(np.uint8)
         return RenderResult(
             color=color8.reshape(H, W, 3),
             depth=depth.reshape(H, W),
@@ -278,35 +432,42 @@ class SceneRenderer:
         H, W = self.K.height, self.K.width
         n = H * W
         cos_i = np.clip(ndv, 1e-3, 1.0)
-        tan2 = (1 - cos_i**2) / cos_i**2
-        sigma = (c.noise_base_m + c.noise_quad_m * z * z) * (1 + np.minimum(c.noise_angle_gain * tan2, c.noise_angle_cap))
-        depth = z + rng.standard_normal(n, dtype=np.float32) * sigma
+        tan2 = np.minimum(c.noise_angle_gain * (1.0 / (cos_i * cos_i) - 1.0), c.noise_angle_cap)
+        sigma = (c.noise_base_m + c.noise_quad_m * z * z) * (1.0 + tan2)
+        depth = z + self._gauss(rng, n) * sigma
         # Dropout probabilities, clumped by a coarse random field (Kinect holes come in blobs).
         lum = albedo @ np.array([0.3, 0.5, 0.2], dtype=np.float32)
-        p = np.full(n, c.dropout_rate, dtype=np.float32)
-        p += c.dark_dropout * np.clip((c.dark_albedo - lum) / c.dark_albedo, 0, 1)
-        refl = 2 * ndv[:, None] * nrm - view  # mirror direction of the sensor's own illumination
-        mirror = (refl * view).sum(1)
-        p += np.where((shine > c.shiny_threshold) & (mirror > c.shiny_mirror_cos), c.shiny_dropout * shine, 0.0)
-        p = np.where(cos_i < c.grazing_cos, 1.0, p)
+        p = c.dropout_rate + c.dark_dropout * np.clip((c.dark_albedo - lum) * (1.0 / c.dark_albedo), 0, 1)
+        shiny = np.flatnonzero(shine > c.shiny_threshold)
+        if len(shiny):  # the sensor's own illumination mirrored straight back saturates the pixel
+            mirror = 2 * ndv[shiny] ** 2 - 1  # cos of the angle between view and its reflection
+            p[shiny] += np.where(mirror > c.shiny_mirror_cos, c.shiny_dropout * shine[shiny], 0.0)
+        p[cos_i < c.grazing_cos] = 1.0
         gh, gw = -(-H // c.clump_cells), -(-W // c.clump_cells)
         field = rng.uniform(0.0, 2.0, (gh, gw)).astype(np.float32)
         field = np.repeat(np.repeat(field, c.clump_cells, 0), c.clump_cells, 1)[:H, :W].ravel()
-        dropped = valid & (rng.random(n, dtype=np.float32) < np.clip(p * field, 0, 1))
+        dropped = valid & (self._uniform(rng, n) < p * field)
         # Flying pixels: at depth edges a ToF pixel mixes the near and the far surface.
         zi = z.reshape(H, W)
         best = np.zeros((H, W), dtype=np.float32)
-        for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-            nb = np.roll(zi, (dy, dx), axis=(0, 1))
-            diff = nb - zi
-            best = np.where(np.abs(diff) > np.abs(best), diff, best)
+        for src, dst in (
+            ((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+            ((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+            ((slice(1, None), slice(None)), (slice(None, -1), slice(None))),
+            ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+        ):
+            diff = zi[src] - zi[dst]
+            b = best[dst]
+            np.copyto(b, diff, where=np.abs(diff) > np.abs(b))
         best = best.ravel()
         edge = valid & (np.abs(best) > c.flying_edge_m) & (z + best > 0)
-        flying = edge & (rng.random(n, dtype=np.float32) < c.flying_probability) & ~dropped
-        alpha = rng.uniform(0.15, 0.85, n).astype(np.float32)
-        depth = np.where(flying, z + alpha * best, depth)
-        depth = np.round(depth / c.quantisation_m) * c.quantisation_m
-        out_of_range = (depth < c.min_range_m) | (depth > c.max_range_m)
-        dropped = dropped | (valid & out_of_range)
+        cand = np.flatnonzero(edge & ~dropped)
+        fly = cand[rng.random(len(cand)) < c.flying_probability]
+        depth[fly] = z[fly] + rng.uniform(0.15, 0.85, len(fly)).astype(np.float32) * best[fly]
+        flying = np.zeros(n, dtype=bool)
+        flying[fly] = True
+        depth = np.round(depth * (1.0 / c.quantisation_m)) * c.quantisation_m
+        dropped |= valid & ((depth < c.min_range_m) | (depth > c.max_range_m))
+        flying &= ~dropped
         depth = np.where(valid & ~dropped, depth, 0.0).astype(np.float32)
-        return depth, dropped, flying & ~dropped
+        return depth, dropped, flying

@@ -52,10 +52,20 @@ class PlacedObject:
 
 @dataclass
 class StaticPart:
+    """Static scenery as axis-aligned boxes, so the renderer can intersect it analytically (fast)."""
+
     name: str
-    mesh: Mesh
+    boxes: list[tuple[np.ndarray, np.ndarray]]  # (lo, hi) corners
     color: tuple[float, float, float]
-    texture: str  # "wood", "noise", "plain"
+    texture: str  # "wood", "noise", "plain", "room"
+    inside: bool = False  # seen from inside (the room)
+    color2: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the room: the walls' colour (color = floor)
+
+    @property
+    def mesh(self) -> Mesh:
+        from common.synth.meshes import merge
+
+        return merge([box(hi - lo, 1).translated((lo + hi) / 2) for lo, hi in self.boxes])
 
 
 @dataclass
@@ -93,31 +103,27 @@ def polygons_overlap(a: np.ndarray, b: np.ndarray, gap: float = 0.0) -> bool:
     return True
 
 
+def _box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    return np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+
+
 def _static_parts(rng: np.random.Generator, c: SceneConfig) -> list[StaticPart]:
     tw, td = c.table_size_m
     table_colours = [(0.55, 0.40, 0.25), (0.62, 0.62, 0.60), (0.80, 0.80, 0.78), (0.20, 0.32, 0.25), (0.35, 0.35, 0.38)]
     tc = table_colours[rng.integers(len(table_colours))]
-    top = box([tw, td, c.table_thickness_m], 1).translated([0, 0, -c.table_thickness_m / 2])
+    th, hh = c.table_thickness_m, c.table_height_m
+    top = _box([-tw / 2, -td / 2, -th], [tw / 2, td / 2, 0.0])
     legs = []
     for sx in (-1, 1):
         for sy in (-1, 1):
-            legs.append(box([0.05, 0.05, c.table_height_m - c.table_thickness_m], 1).translated(
-                [sx * (tw / 2 - 0.05), sy * (td / 2 - 0.05), -c.table_thickness_m - (c.table_height_m - c.table_thickness_m) / 2]))
-    r, h = c.room_size_m / 2, c.room_height_m
-    floor = box([2 * r, 2 * r, 0.02], 1).translated([0, 0, -c.table_height_m - 0.01])
-    walls = [
-        box([2 * r, 0.02, h], 1).translated([0, r, -c.table_height_m + h / 2]),
-        box([2 * r, 0.02, h], 1).translated([0, -r, -c.table_height_m + h / 2]),
-        box([0.02, 2 * r, h], 1).translated([r, 0, -c.table_height_m + h / 2]),
-        box([0.02, 2 * r, h], 1).translated([-r, 0, -c.table_height_m + h / 2]),
-    ]
-    from common.synth.meshes import merge
-
+            cx, cy = sx * (tw / 2 - 0.05), sy * (td / 2 - 0.05)
+            legs.append(_box([cx - 0.025, cy - 0.025, -hh], [cx + 0.025, cy + 0.025, -th]))
+    r = c.room_size_m / 2
+    room = _box([-r, -r, -hh], [r, r, c.room_height_m - hh])
     return [
-        StaticPart("table", top, tc, "wood" if tc[0] > tc[2] + 0.15 else "noise"),
-        StaticPart("legs", merge(legs), (0.3, 0.3, 0.32), "plain"),
-        StaticPart("floor", floor, (0.42, 0.40, 0.38), "noise"),
-        StaticPart("walls", merge(walls), (0.78, 0.76, 0.70), "plain"),
+        StaticPart("table", [top], tc, "wood" if tc[0] > tc[2] + 0.15 else "noise"),
+        StaticPart("legs", legs, (0.3, 0.3, 0.32), "plain"),
+        StaticPart("room", [room], (0.42, 0.40, 0.38), "room", inside=True, color2=(0.78, 0.76, 0.70)),
     ]
 
 

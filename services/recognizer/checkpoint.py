@@ -49,7 +49,9 @@ def checkpoint_dict(model: TwoStreamNet, meta: dict[str, Any] | None = None) -> 
     }
 
 
-def save_checkpoint(model: TwoStreamNet, path: str | Path | BinaryIO, meta: dict[str, Any] | None = None) -> None:
+def save_checkpoint(
+    model: TwoStreamNet, path: str | Path | BinaryIO, meta: dict[str, Any] | None = None
+) -> None:
     """Write `model` with its class list, arch, input size and `meta` (version, rgb_init, parent, ...)."""
     if isinstance(path, str | Path):
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -133,7 +135,9 @@ def import_torchvision_vgg16(
             ignored.append(key)
             continue
         if target not in ours:
-            raise CheckpointError(f"state_dict[{key!r}]: no such VGG16 layer (expected convs at features.{VGG16_CONV_INDICES})")
+            raise CheckpointError(
+                f"state_dict[{key!r}]: no such VGG16 layer (expected convs at features.{VGG16_CONV_INDICES})"
+            )
         if tuple(value.shape) != tuple(ours[target].shape):
             raise CheckpointError(
                 f"state_dict[{key!r}]: shape {tuple(value.shape)} does not match VGG16's {tuple(ours[target].shape)}"

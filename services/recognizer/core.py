@@ -31,7 +31,7 @@ class RecognizerConfig:
     arch: Literal["paper", "lite"] = "lite"
     device: str = "cpu"  # "cpu", "cuda", "cuda:1", or "auto" (cuda when available)
     batch_size: int = 32  # crops per forward pass
-    num_threads: int = 0  # torch intra-op threads; 0 leaves torch's default
+    num_threads: int = 1  # torch intra-op threads (0: torch default); 1 is fastest when services share cores
     seed: int = 0  # for the default (untrained) model's weights
     classes: list[str] = field(default_factory=lambda: list(CATEGORIES))
     input_size: int = 0  # 0: the arch's default (224 paper, 64 lite)
@@ -168,10 +168,16 @@ class Recognizer:
             model = model.half()
         return model
 
-    def load_slot(self, source: str | Path | bytes, version: str | None = None, warmup: bool = True) -> ModelSlot:
+    def load_slot(
+        self, source: str | Path | bytes, version: str | None = None, warmup: bool = True
+    ) -> ModelSlot:
         """Load a weaksight checkpoint into a new slot (not yet active); runs one warm-up batch."""
         model, meta = load_checkpoint(source, map_location="cpu")
-        version = version or str(meta.get("version") or "") or (Path(source).stem if isinstance(source, str | Path) else "")
+        version = (
+            version
+            or str(meta.get("version") or "")
+            or (Path(source).stem if isinstance(source, str | Path) else "")
+        )
         if not version:
             raise ValueError("model version: the checkpoint has no meta.version and none was given")
         slot = ModelSlot(self._prepare(model), version, bool(meta.get("is_default", False)), meta)
@@ -222,7 +228,9 @@ class Recognizer:
 
     # ------------------------------------------------------------------------------------------ inference
 
-    def _forward(self, model: TwoStreamNet, rgb: np.ndarray, depth: np.ndarray, depth_scale: float, feats: bool):
+    def _forward(
+        self, model: TwoStreamNet, rgb: np.ndarray, depth: np.ndarray, depth_scale: float, feats: bool
+    ):
         dtype = next(model.parameters()).dtype
         outs = []
         bs = self.config.batch_size
@@ -257,7 +265,9 @@ class Recognizer:
             return np.zeros((0, sum(dims)), np.float16), slot.version, dims
         return self._forward(slot.model, rgb_crops, depth_crops, depth_scale, feats=True), slot.version, dims
 
-    def classify_crops(self, rgb_crops: np.ndarray, depth_crops: np.ndarray, depth_scale: float) -> np.ndarray:
+    def classify_crops(
+        self, rgb_crops: np.ndarray, depth_crops: np.ndarray, depth_scale: float
+    ) -> np.ndarray:
         """Fused softmax probabilities (B, C) for crops of one size."""
         check_crops(rgb_crops, depth_crops)
         return self._forward(self._current().model, rgb_crops, depth_crops, depth_scale, feats=False)
@@ -272,7 +282,15 @@ class Recognizer:
         usable: list[int] = []
         for i, p in enumerate(pset.proposals):
             reason = unusable_reason(p, (h, w), cfg.min_mask_pixels)
-            results.append(ProposalResult(proposal_id=p.proposal_id, index=p.index, usable=not reason, reason=reason, box=tuple(p.box)))
+            results.append(
+                ProposalResult(
+                    proposal_id=p.proposal_id,
+                    index=p.index,
+                    usable=not reason,
+                    reason=reason,
+                    box=tuple(p.box),
+                )
+            )
             if not reason:
                 usable.append(i)
 
@@ -332,7 +350,9 @@ class Recognizer:
         h, w = hw
         labels = np.zeros(h * w, np.uint8)  # column-major, as the RLE runs
         conf = np.zeros(h * w, np.uint8)
-        for i in sorted(usable, key=lambda i: results[i].probability):  # ascending: the most confident paints last
+        for i in sorted(
+            usable, key=lambda i: results[i].probability
+        ):  # ascending: the most confident paints last
             k = min(results[i].class_index + 1, 255)
             c = int(round(results[i].probability * 255))
             for s, e in zip(*_mask_runs(pset.proposals[i].mask), strict=True):

@@ -63,7 +63,9 @@ class CaffeMaxPool2d(nn.Module):
         return F.max_pool2d(x, k, s)
 
     def extra_repr(self) -> str:
-        return f"kernel_size={self.kernel_size}, stride={self.stride}, padding={self.padding}, caffe_ceil=True"
+        return (
+            f"kernel_size={self.kernel_size}, stride={self.stride}, padding={self.padding}, caffe_ceil=True"
+        )
 
 
 def xavier_init(module: nn.Module) -> None:
@@ -79,7 +81,26 @@ def xavier_init(module: nn.Module) -> None:
 
 
 # VGG16 configuration "D": numbers are conv widths (3x3, pad 1), "M" a 2x2 max pool.
-VGG16_CFG: tuple[int | str, ...] = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M")
+VGG16_CFG: tuple[int | str, ...] = (
+    64,
+    64,
+    "M",
+    128,
+    128,
+    "M",
+    256,
+    256,
+    256,
+    "M",
+    512,
+    512,
+    512,
+    "M",
+    512,
+    512,
+    512,
+    "M",
+)
 
 
 class VGG16RGBNet(nn.Module):

@@ -9,8 +9,8 @@ Inputs / outputs (keys from common/keys.py):
   background thread beside the running model and stages them; the main loop switches between two frames, so no
   message is lost and the only pause is the batch in flight. ``rollback`` returns to the previous version (or
   the named one). ``registered`` is ignored.
-- ``<prefix>/recognizer/<instance>/control`` queryable (reply: Ack): ``?action=rollback[&version=V]``,
-  ``?action=status``, ``?action=deploy&version=V&fetch_key=K``.
+- ``<prefix>/recognizer/<instance>/control`` queryable (reply: Ack): ``?action=rollback[;version=V]``,
+  ``?action=status``, ``?action=deploy;version=V[;fetch_key=K]``.
 
 Weights fetch protocol (served by the trainer's registry queryable at `fetch_key`):
 ``<fetch_key>?describe`` -> Ack(data={"num_chunks", "chunk_bytes", "record": {"sha256", "size_bytes", ...}}),
@@ -39,10 +39,15 @@ from services.recognizer.core import ModelSlot, Recognizer, RecognizerConfig
 
 class RecognizerNodeConfig(ServiceConfig):
     camera: str = Field("*", description="camera id to serve, '*' for every camera")
-    net: RecognizerConfig = Field(default_factory=RecognizerConfig, description="model and inference settings")
+    net: RecognizerConfig = Field(
+        default_factory=RecognizerConfig, description="model and inference settings"
+    )
     keep_newest: bool = Field(True, description="skip older proposal sets when behind (else queue them all)")
     queue_depth: int = Field(64, ge=1, description="proposal sets buffered when keep_newest is false")
     follow_announcements: bool = Field(True, description="hot-swap to models the trainer announces")
+    fetch_deployed_on_start: bool = Field(
+        True, description="ask the registry for its deployed model at start"
+    )
     fetch_timeout_s: float = Field(30.0, gt=0, description="per chunk query")
     serve_features: bool = True
 
@@ -60,8 +65,10 @@ def _decode_ack(bus: Bus, data: bytes | None) -> Ack | None:
         return None
 
 
-def fetch_weights(bus: Bus, fetch_key: str, expected_sha256: str = "", timeout: float = 30.0) -> bytes:
-    """Fetch a checkpoint's bytes from the registry queryable at `fetch_key` (see the module docstring)."""
+def fetch_weights(
+    bus: Bus, fetch_key: str, expected_sha256: str = "", timeout: float = 30.0
+) -> tuple[bytes, dict[str, Any]]:
+    """Fetch a checkpoint's bytes (and the registry's record, {} if none) from the queryable at `fetch_key`."""
     if not fetch_key:
         raise FetchError("fetch_key: empty; the announcement does not say where the weights are")
     replies = bus.request_raw(f"{fetch_key}?describe", None, timeout)
@@ -71,13 +78,14 @@ def fetch_weights(bus: Bus, fetch_key: str, expected_sha256: str = "", timeout: 
     if err:
         raise FetchError(f"{key}: {err}")
     ack = _decode_ack(bus, data)
+    record: dict[str, Any] = {}
     if ack is None:  # the server sent the whole file as raw bytes
         blob = data or b""
     else:
         if not ack.ok:
             raise FetchError(f"{fetch_key}: {ack.detail or 'registry refused'}")
         n = int(ack.data.get("num_chunks", 0))
-        record = ack.data.get("record") or {}
+        record = dict(ack.data.get("record") or {})
         expected_sha256 = expected_sha256 or str(record.get("sha256", ""))
         if n <= 0:
             raise FetchError(f"{fetch_key}: describe reply has num_chunks={n}")
@@ -95,8 +103,10 @@ def fetch_weights(bus: Bus, fetch_key: str, expected_sha256: str = "", timeout: 
     if expected_sha256:
         got = hashlib.sha256(blob).hexdigest()
         if got != expected_sha256:
-            raise FetchError(f"{fetch_key}: sha256 {got[:12]}... does not match the announced {expected_sha256[:12]}...")
-    return blob
+            raise FetchError(
+                f"{fetch_key}: sha256 {got[:12]}... does not match the announced {expected_sha256[:12]}..."
+            )
+    return blob, record
 
 
 class RecognizerNode(Service):
@@ -109,7 +119,9 @@ class RecognizerNode(Service):
         self._semantic: dict[str, Publisher[SemanticResult]] = {}
         self._jobs: queue.Queue[ModelAnnouncement | None] = queue.Queue()
         self._loader: threading.Thread | None = None
-        self._slots: dict[str, ModelSlot] = {}  # loaded versions kept for instant rollback (active + previous)
+        self._slots: dict[
+            str, ModelSlot
+        ] = {}  # loaded versions kept for instant rollback (active + previous)
         self.swap_log: list[dict[str, Any]] = []
         self.max_frame_ms = 0.0
 
@@ -121,7 +133,9 @@ class RecognizerNode(Service):
         self.proposals = self.input(self.keys.proposals(cfg.camera), ProposalSet, delivery, depth=depth)
         if cfg.follow_announcements:
             self.announcements = self.input(self.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
-            self._loader = threading.Thread(target=self._announcement_loop, name="recognizer-loader", daemon=True)
+            self._loader = threading.Thread(
+                target=self._announcement_loop, name="recognizer-loader", daemon=True
+            )
             self._loader.start()
         if cfg.serve_features:
             self.serve(self.keys.features(self.instance), self._on_features, FeatureRequest)
@@ -150,8 +164,12 @@ class RecognizerNode(Service):
         before = self.core.active.version
         result = self.core.recognize(pset)  # a staged model becomes active here, between two frames
         if result.model_version != before:
-            self.swap_log.append({"from": before, "to": result.model_version, "seq": pset.seq, "stamp": time.time()})
-            self.log.info("switched model %s -> %s at %s seq %d", before, result.model_version, pset.camera_id, pset.seq)
+            self.swap_log.append(
+                {"from": before, "to": result.model_version, "seq": pset.seq, "stamp": time.time()}
+            )
+            self.log.info(
+                "switched model %s -> %s at %s seq %d", before, result.model_version, pset.camera_id, pset.seq
+            )
         self._publisher(pset.camera_id).put(result)
         ms = (time.perf_counter() - t0) * 1e3
         self.max_frame_ms = max(self.max_frame_ms, ms)
@@ -174,12 +192,26 @@ class RecognizerNode(Service):
     def _on_features(self, req: Request) -> FeatureReply:
         msg = req.msg
         if not isinstance(msg, FeatureRequest):
-            return FeatureReply(request_id="", model_version=self.core.model_version, features=np.zeros((0, 0), np.float16), block_dims=(0, 0), error="features: the request carries no FeatureRequest")
+            return FeatureReply(
+                request_id="",
+                model_version=self.core.model_version,
+                features=np.zeros((0, 0), np.float16),
+                block_dims=(0, 0),
+                error="features: the request carries no FeatureRequest",
+            )
         try:
-            feats, version, dims = self.core.features_with_version(msg.rgb_crops, msg.depth_crops, msg.depth_scale)
+            feats, version, dims = self.core.features_with_version(
+                msg.rgb_crops, msg.depth_crops, msg.depth_scale
+            )
         except ValueError as e:
             self.record_error(f"features: {e}")
-            return FeatureReply(request_id=msg.request_id, model_version=self.core.model_version, features=np.zeros((0, 0), np.float16), block_dims=(0, 0), error=str(e))
+            return FeatureReply(
+                request_id=msg.request_id,
+                model_version=self.core.model_version,
+                features=np.zeros((0, 0), np.float16),
+                block_dims=(0, 0),
+                error=str(e),
+            )
         self.count("feature_requests")
         self.count("feature_crops", len(feats))
         return FeatureReply(request_id=msg.request_id, model_version=version, features=feats, block_dims=dims)
@@ -194,7 +226,24 @@ class RecognizerNode(Service):
             if v not in keep:
                 del self._slots[v]
 
+    def _fetch_deployed(self) -> None:
+        """At start: adopt the registry's deployed model when a registry answers (else keep the default)."""
+        try:
+            blob, record = fetch_weights(
+                self.bus, self.keys.model_fetch("deployed"), "", self.config.fetch_timeout_s
+            )
+        except (FetchError, BusError) as e:
+            self.log.info("no deployed model fetched at start (%s); running %s", e, self.core.active.version)
+            return
+        slot = self.core.load_slot(blob, version=str(record.get("version") or "") or None)
+        self._remember(slot)
+        self.core.stage(slot)
+        self.log.info("staged the registry's deployed model %s", slot.version)
+
     def _announcement_loop(self) -> None:
+        if self.config.fetch_deployed_on_start:
+            with self.handling("fetch deployed"):
+                self._fetch_deployed()
         while self.running:
             ann = self.announcements.recv(0.2)
             if ann is None:
@@ -222,11 +271,14 @@ class RecognizerNode(Service):
         slot = self._slots.get(ann.version)
         if slot is None:
             t0 = time.perf_counter()
-            blob = fetch_weights(self.bus, ann.fetch_key or self.keys.model_fetch(ann.version), ann.sha256, self.config.fetch_timeout_s)
+            key = ann.fetch_key or self.keys.model_fetch(ann.version)
+            blob, _record = fetch_weights(self.bus, key, ann.sha256, self.config.fetch_timeout_s)
             slot = self.core.load_slot(blob, version=ann.version)
             slot.meta.setdefault("rgb_init", ann.rgb_init)
             self.count("models_loaded")
-            self.log.info("loaded %s (%d bytes) in %.0f ms", ann.version, len(blob), (time.perf_counter() - t0) * 1e3)
+            self.log.info(
+                "loaded %s (%d bytes) in %.0f ms", ann.version, len(blob), (time.perf_counter() - t0) * 1e3
+            )
         self._remember(slot)
         self.core.stage(slot)
         return f"staged {ann.action} to {slot.version}"
@@ -253,7 +305,15 @@ class RecognizerNode(Service):
                     detail = f"staged rollback to {version}"
                 elif version:
                     # not loaded here: fetch it like a deploy, in the loader thread
-                    self._jobs.put(ModelAnnouncement(version=version, action="rollback", arch=core.active.model.arch, classes=core.active.classes, fetch_key=req.params.get("fetch_key", "")))
+                    self._jobs.put(
+                        ModelAnnouncement(
+                            version=version,
+                            action="rollback",
+                            arch=core.active.model.arch,
+                            classes=core.active.classes,
+                            fetch_key=req.params.get("fetch_key", ""),
+                        )
+                    )
                     detail = f"fetching {version} for rollback"
                 else:
                     prev = core.rollback()
@@ -266,9 +326,19 @@ class RecognizerNode(Service):
             version = req.params.get("version", "")
             if not version:
                 return Ack(ok=False, detail="deploy: parameter 'version' is required", data=info)
-            self._jobs.put(ModelAnnouncement(version=version, action="deploy", arch=core.active.model.arch, classes=core.active.classes, fetch_key=req.params.get("fetch_key", "")))
+            self._jobs.put(
+                ModelAnnouncement(
+                    version=version,
+                    action="deploy",
+                    arch=core.active.model.arch,
+                    classes=core.active.classes,
+                    fetch_key=req.params.get("fetch_key", ""),
+                )
+            )
             return Ack(ok=True, detail=f"fetching {version}", data=info)
-        return Ack(ok=False, detail=f"action: unknown {action!r}; expected status, rollback or deploy", data=info)
+        return Ack(
+            ok=False, detail=f"action: unknown {action!r}; expected status, rollback or deploy", data=info
+        )
 
 
 def request_rollback(bus: Bus, instance: str = "*", version: str = "", timeout: float = 5.0) -> list[Ack]:
@@ -282,7 +352,9 @@ def request_rollback(bus: Bus, instance: str = "*", version: str = "", timeout: 
     return acks
 
 
-def announce_rollback(bus: Bus, version: str = "", arch: Literal["paper", "lite"] = "lite", classes: list[str] | None = None) -> ModelAnnouncement:
+def announce_rollback(
+    bus: Bus, version: str = "", arch: Literal["paper", "lite"] = "lite", classes: list[str] | None = None
+) -> ModelAnnouncement:
     ann = ModelAnnouncement(version=version, action="rollback", arch=arch, classes=list(classes or []))
     bus.publisher(bus.keys.model_announce(), ModelAnnouncement).put(ann)
     return ann

@@ -23,7 +23,9 @@ VALID_WEIGHT_MIN = 0.5  # a resized depth pixel counts as a reading when at leas
 def check_crops(rgb_crops: np.ndarray, depth_crops: np.ndarray) -> None:
     """Raise ValueError naming the field when the crop arrays do not have the contract's shapes and dtypes."""
     if not isinstance(rgb_crops, np.ndarray) or rgb_crops.dtype != np.uint8:
-        raise ValueError(f"rgb_crops: expected a uint8 array, got {getattr(rgb_crops, 'dtype', type(rgb_crops))}")
+        raise ValueError(
+            f"rgb_crops: expected a uint8 array, got {getattr(rgb_crops, 'dtype', type(rgb_crops))}"
+        )
     if not isinstance(depth_crops, np.ndarray) or depth_crops.dtype != np.uint16:
         raise ValueError(
             f"depth_crops: expected a uint16 array, got {getattr(depth_crops, 'dtype', type(depth_crops))}"
@@ -31,7 +33,9 @@ def check_crops(rgb_crops: np.ndarray, depth_crops: np.ndarray) -> None:
     if rgb_crops.ndim != 4 or rgb_crops.shape[3] != 3 or rgb_crops.shape[1] != rgb_crops.shape[2]:
         raise ValueError(f"rgb_crops: expected shape (B, S, S, 3), got {rgb_crops.shape}")
     if depth_crops.shape != rgb_crops.shape[:3]:
-        raise ValueError(f"depth_crops: expected shape {rgb_crops.shape[:3]} to match rgb_crops, got {depth_crops.shape}")
+        raise ValueError(
+            f"depth_crops: expected shape {rgb_crops.shape[:3]} to match rgb_crops, got {depth_crops.shape}"
+        )
     if rgb_crops.shape[1] == 0:
         raise ValueError(f"rgb_crops: zero-size crops, shape {rgb_crops.shape}")
 
@@ -46,7 +50,12 @@ def _resize(x: torch.Tensor, size: int) -> torch.Tensor:
 
 def prepare_rgb(rgb_crops: np.ndarray, input_size: int) -> torch.Tensor:
     """(B, S, S, 3) uint8 -> (B, 3, n, n) float32, ImageNet-normalised."""
-    x = torch.from_numpy(np.ascontiguousarray(rgb_crops)).permute(0, 3, 1, 2).float().div_(255.0)
+    x = (
+        torch.from_numpy(np.require(rgb_crops, requirements=["C", "W"]))
+        .permute(0, 3, 1, 2)
+        .float()
+        .div_(255.0)
+    )
     x = _resize(x, input_size)
     mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)

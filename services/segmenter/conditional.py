@@ -63,107 +63,126 @@ def _area_mean(img: np.ndarray, s: int, h: int, w: int) -> np.ndarray:
     return cv2.resize(img[: h * s, : w * s], (w, h), interpolation=cv2.INTER_AREA)
 
 
-def block_normals(pts: np.ndarray, ok: np.ndarray, jump_m: float, step: int = 1) -> np.ndarray:
-    """Normals from differences to neighbouring blocks; one-sided where the other side is a depth jump."""
-    h, w, _ = pts.shape
-    nan = np.float32(np.nan)
+def _cross(a: tuple, b: tuple) -> tuple:
+    ax, ay, az = a
+    bx, by, bz = b
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
 
-    def tangent(axis: int) -> np.ndarray:
-        fwd = np.full_like(pts, nan)
-        bwd = np.full_like(pts, nan)
+
+def block_normals(pts: tuple, ok: np.ndarray, jump_m: float, step: int = 1) -> tuple:
+    """Normals (nx, ny, nz) from differences to neighbouring blocks `step` away.
+
+    Each tangent is the sum of the forward and backward differences that are available; a difference
+    across a depth jump (> jump_m per step) or to an invalid block is left out (one-sided at edges).
+    """
+    px, py, pz = pts
+    lim = jump_m * step
+
+    def tangent(axis: int) -> tuple:
         if axis == 1:
-            fwd[:, :-step] = pts[:, step:] - pts[:, :-step]
-            bwd[:, step:] = pts[:, step:] - pts[:, :-step]
-            okf = np.zeros_like(ok)
-            okb = np.zeros_like(ok)
-            okf[:, :-step] = ok[:, step:] & ok[:, :-step]
-            okb[:, step:] = okf[:, :-step]
+            a, b = (slice(None), slice(None, -step)), (slice(None), slice(step, None))
         else:
-            fwd[:-step] = pts[step:] - pts[:-step]
-            bwd[step:] = pts[step:] - pts[:-step]
-            okf = np.zeros_like(ok)
-            okb = np.zeros_like(ok)
-            okf[:-step] = ok[step:] & ok[:-step]
-            okb[step:] = okf[:-step]
-        lim = jump_m * step
-        okf &= np.abs(fwd[..., 2]) < lim
-        okb &= np.abs(bwd[..., 2]) < lim
-        both = (okf & okb)[..., None]
-        return np.where(both, fwd + bwd, np.where(okf[..., None], fwd, np.where(okb[..., None], bwd, nan)))
+            a, b = (slice(None, -step), slice(None)), (slice(step, None), slice(None))
+        dz = pz[b] - pz[a]
+        good = (ok[a] & ok[b] & (np.abs(dz) < lim)).astype(np.float32)
+        out = []
+        for ch, d in ((px, None), (py, None), (pz, dz)):
+            diff = (ch[b] - ch[a] if d is None else d) * good
+            t = np.zeros_like(ch)
+            t[a] += diff
+            t[b] += diff
+            out.append(t)
+        return tuple(out)
 
     tx, ty = tangent(1), tangent(0)
-    n = np.cross(ty, tx)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    nx, ny, nz = _cross(ty, tx)
+    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+    bad = ~ok | (norm < 1e-12)
+    # orient towards the camera at the origin: n . p < 0
+    sign = np.where(nx * px + ny * py + nz * pz > 0, -1.0, 1.0).astype(np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
-        n = n / norm
-    # orient towards the camera at the origin
-    flip = (n * pts).sum(-1) > 0
-    n[flip] *= -1
-    n[~ok] = nan
-    return n.astype(np.float32)
+        inv = np.where(bad, np.nan, sign / norm).astype(np.float32)
+    return nx * inv, ny * inv, nz * inv
 
 
-def smooth_normals(n: np.ndarray, radius: int) -> np.ndarray:
+def smooth_normals(n: tuple, radius: int) -> tuple:
     if radius <= 0:
         return n
-    good = np.isfinite(n[..., 0])
-    filled = np.where(good[..., None], n, 0).astype(np.float32)
+    good = np.isfinite(n[0])
     k = 2 * radius + 1
-    acc = cv2.boxFilter(filled, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    norm = np.linalg.norm(acc, axis=-1, keepdims=True)
+    acc = [
+        cv2.boxFilter(np.where(good, c, 0).astype(np.float32), -1, (k, k), normalize=False,
+                      borderType=cv2.BORDER_CONSTANT)
+        for c in n
+    ]
+    norm = np.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2)
     with np.errstate(invalid="ignore", divide="ignore"):
-        out = acc / norm
-    out[~good] = np.nan
-    return out.astype(np.float32)
+        inv = np.where(good & (norm > 1e-12), 1.0 / norm, np.nan).astype(np.float32)
+    return acc[0] * inv, acc[1] * inv, acc[2] * inv
 
 
 def ransac_planes(
-    pts: np.ndarray, normals: np.ndarray, cfg: SegmenterConfig, rng: np.random.Generator
+    pts: np.ndarray, normals: np.ndarray, grid_shape: tuple[int, int], flat_idx: np.ndarray,
+    cfg: SegmenterConfig, rng: np.random.Generator,
 ) -> tuple[list[Plane], np.ndarray]:
-    """Remove large planes one after another; returns the planes and the per-point 'on a plane' flags."""
+    """Remove large planes one after another; returns the planes and the per-point 'on a plane' flags.
+
+    `pts`/`normals` are (N, 3) for the valid cells whose flat grid indices are `flat_idx`. Triplets are
+    drawn near each other on the grid (a plane is locally likely), scored on a sample in one matrix product.
+    """
     total = len(pts)
+    h, w = grid_shape
     on_plane = np.zeros(total, bool)
     planes: list[Plane] = []
-    cos_lim = np.cos(np.deg2rad(cfg.plane_normal_angle_deg))
+    cos_lim = np.float32(np.cos(np.deg2rad(cfg.plane_normal_angle_deg)))
+    thr = np.float32(cfg.plane_distance_m)
     need = max(3, int(np.ceil(cfg.plane_min_share * total)))
+    pos = np.full(h * w, -1, np.int64)  # grid index -> row in pts
+    pos[flat_idx] = np.arange(total)
+    radius = max(3, min(h, w) // 6)
+    k = cfg.ransac_iterations
     for _ in range(cfg.max_planes):
-        idx = np.flatnonzero(~on_plane)
-        if len(idx) < need:
+        free = np.flatnonzero(~on_plane)
+        if len(free) < need:
             break
-        sample = idx[rng.integers(0, len(idx), min(len(idx), cfg.ransac_sample_points))]
-        sp, sn = pts[sample], normals[sample]
-        tri = rng.integers(0, len(sample), (cfg.ransac_iterations, 3))
-        a, b, c = sp[tri[:, 0]], sp[tri[:, 1]], sp[tri[:, 2]]
+        first = free[rng.integers(0, len(free), k)]
+        fi, fj = np.divmod(flat_idx[first], w)
+        off = rng.integers(-radius, radius + 1, (2, 2, k))
+        second = pos[np.clip(fi + off[0, 0], 0, h - 1) * w + np.clip(fj + off[0, 1], 0, w - 1)]
+        third = pos[np.clip(fi + off[1, 0], 0, h - 1) * w + np.clip(fj + off[1, 1], 0, w - 1)]
+        good = (second >= 0) & (third >= 0)
+        a, b, c = pts[first], pts[np.maximum(second, 0)], pts[np.maximum(third, 0)]
         hyp = np.cross(b - a, c - a)
         norm = np.linalg.norm(hyp, axis=1, keepdims=True)
-        norm[norm < 1e-12] = np.inf
-        hyp = hyp / norm
-        off = -(hyp * a).sum(1)
-        inl = np.abs(sp @ hyp.T + off) < cfg.plane_distance_m
+        norm[(norm[:, 0] < 1e-9) | ~good] = np.inf
+        hyp = (hyp / norm).astype(np.float32)
+        hoff = -(hyp * a).sum(1)
+        sample = free[rng.integers(0, len(free), min(len(free), cfg.ransac_sample_points))]
+        sp, sn = pts[sample], normals[sample]
+        inl = np.abs(sp @ hyp.T + hoff) < thr
         with np.errstate(invalid="ignore"):
             inl &= np.abs(sn @ hyp.T) > cos_lim
-        best = int(np.argmax(inl.sum(0)))
-        pn, po = hyp[best], float(off[best])
-        if not np.isfinite(pn).all():
+        best = int(np.argmax(np.count_nonzero(inl, axis=0)))
+        pn, po = hyp[best].astype(np.float64), float(hoff[best])
+        if not np.isfinite(pn).all() or pn @ pn < 0.5:
             break
-        # least-squares refit on all inliers (twice: the first fit tightens the inlier set)
-        free = ~on_plane
-        for _refit in range(2):
+        fmask = ~on_plane
+        for _refit in range(2):  # least squares on the inliers; the first fit tightens the set
             with np.errstate(invalid="ignore"):
-                sel = free & (np.abs(pts @ pn + po) < cfg.plane_distance_m) & (np.abs(normals @ pn) > cos_lim)
+                sel = fmask & (np.abs(pts @ pn + po) < thr) & (np.abs(normals @ pn) > cos_lim)
             if sel.sum() < 3:
                 break
             q = pts[sel]
-            if len(q) > 20000:
-                q = q[rng.integers(0, len(q), 20000)]
-            mu = q.mean(0)
+            if len(q) > 5000:
+                q = q[rng.integers(0, len(q), 5000)]
+            mu = q.mean(0, dtype=np.float64)
             _, _, vt = np.linalg.svd(q - mu, full_matrices=False)
             pn = vt[2]
             po = float(-pn @ mu)
         if po < 0:
             pn, po = -pn, -po
         with np.errstate(invalid="ignore"):
-            sel = free & (np.abs(pts @ pn + po) < cfg.plane_distance_m) & (np.abs(normals @ pn) > cos_lim)
+            sel = fmask & (np.abs(pts @ pn + po) < thr) & (np.abs(normals @ pn) > cos_lim)
         count = int(sel.sum())
         if count < need:
             break
@@ -183,27 +202,29 @@ def _components(active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> tuple[np.
     return lab[::2, ::2].copy(), int(n)
 
 
-def _edge_tests(
-    pts: np.ndarray, nrm: np.ndarray, inten: np.ndarray, a: tuple, b: tuple, cfg: SegmenterConfig
-) -> tuple[np.ndarray, np.ndarray]:
+def _edge_tests(pts: tuple, nrm: tuple, inten: np.ndarray, a: tuple, b: tuple, cfg: SegmenterConfig) -> tuple:
     """Connectability of block pairs a-b (slices); returns (connected, distance-ok)."""
-    dp = pts[b] - pts[a]
-    dist = np.linalg.norm(dp, axis=-1)
-    c_d = dist < cfg.distance_threshold_m
+    dx, dy, dz = (c[b] - c[a] for c in pts)
+    dist2 = dx * dx + dy * dy + dz * dz
+    c_d = dist2 < np.float32(cfg.distance_threshold_m**2)
+    nax, nay, naz = (c[a] for c in nrm)
+    nbx, nby, nbz = (c[b] for c in nrm)
     with np.errstate(invalid="ignore"):
-        cos = (nrm[a] * nrm[b]).sum(-1)
-        c_s = cos > np.cos(np.deg2rad(cfg.normal_angle_deg))
-        c_c = np.abs(inten[b] - inten[a]) < cfg.intensity_threshold
+        cos = nax * nbx + nay * nby + naz * nbz
+        c_s = cos > np.float32(np.cos(np.deg2rad(cfg.normal_angle_deg)))
+        di = np.abs(inten[b] - inten[a])
+        c_c = di < cfg.intensity_threshold
         if cfg.method == "paper":
             return c_d & (c_s | c_c), c_d
         # refined: a convex crease (box top to side, the curve of a can) connects up to a larger angle;
         # colour alone connects only nearly aligned surfaces; a concave crease needs shape agreement.
-        convex = (dp * (nrm[b] - nrm[a])).sum(-1) >= -cfg.convexity_tolerance * dist
-        c_convex = convex & (cos > np.cos(np.deg2rad(cfg.convex_max_angle_deg)))
-        c_colour = c_c & (cos > np.cos(np.deg2rad(cfg.colour_max_angle_deg)))
+        conv = dx * (nbx - nax) + dy * (nby - nay) + dz * (nbz - naz)
+        convex = conv >= -np.float32(cfg.convexity_tolerance) * np.sqrt(dist2)
+        c_convex = convex & (cos > np.float32(np.cos(np.deg2rad(cfg.convex_max_angle_deg))))
+        c_colour = c_c & (cos > np.float32(np.cos(np.deg2rad(cfg.colour_max_angle_deg))))
         conn = c_d & (c_s | c_convex | c_colour)
         if cfg.colour_cut_threshold > 0:
-            conn &= np.abs(inten[b] - inten[a]) < cfg.colour_cut_threshold
+            conn &= di < cfg.colour_cut_threshold
         return conn, c_d
 
 
@@ -247,7 +268,7 @@ def _merge_fragments(
 def segment_blocks(
     z: np.ndarray,
     valid: np.ndarray,
-    gray: np.ndarray,
+    color: np.ndarray,
     fx: float,
     fy: float,
     cx: float,
@@ -256,7 +277,7 @@ def segment_blocks(
     rng: np.random.Generator,
     clock,
 ) -> BlockResult:
-    """Cluster one frame; `z` in metres (0 invalid), `gray` float32 intensity 0-255."""
+    """Cluster one frame; `z` in metres (0 = invalid), `color` (H, W, 3) uint8 RGB."""
     timings: dict[str, float] = {}
     H, W = z.shape
     s = choose_block_px(z, fx, cfg)
@@ -265,17 +286,19 @@ def segment_blocks(
         raise ValueError(f"image: {W}x{H} is too small for {s}-pixel cells (need at least 3x3 cells)")
     vf = valid.astype(np.float32)
     share = _area_mean(vf, s, h, w)
+    rgb = _area_mean(color, s, h, w).astype(np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
         zb = _area_mean(z, s, h, w) / share
         z2 = _area_mean(z * z, s, h, w) / share
-        ib = _area_mean(gray * vf, s, h, w) / share
+    # intensity per cell (ITU-R 601 luma of the cell's mean colour)
+    ib = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
     std = np.sqrt(np.maximum(z2 - zb * zb, 0))
     ok = (share >= cfg.min_block_valid_share) & (std <= cfg.max_block_depth_std_m)
     ok &= (zb >= cfg.min_depth_m) & (zb <= cfg.max_depth_m)
     zb = np.where(ok, zb, 0).astype(np.float32)
-    uc = (np.arange(w, dtype=np.float32) * s + (s - 1) / 2 - cx) / fx
-    vc = (np.arange(h, dtype=np.float32) * s + (s - 1) / 2 - cy) / fy
-    pts = np.stack([uc[None, :] * zb, vc[:, None] * zb, zb], axis=-1).astype(np.float32)
+    uc = ((np.arange(w, dtype=np.float32) * s + (s - 1) / 2 - cx) / fx).astype(np.float32)
+    vc = ((np.arange(h, dtype=np.float32) * s + (s - 1) / 2 - cy) / fy).astype(np.float32)
+    pts = (uc[None, :] * zb, vc[:, None] * zb, zb)
     timings["cells"] = clock.lap()
 
     if cfg.method == "paper":
@@ -285,9 +308,10 @@ def segment_blocks(
         nrm = smooth_normals(nrm, cfg.normal_smoothing_blocks)
     timings["normals"] = clock.lap()
 
-    flat_ok = ok.ravel()
-    idx_ok = np.flatnonzero(flat_ok)
-    planes, on_plane = ransac_planes(pts.reshape(-1, 3)[idx_ok], nrm.reshape(-1, 3)[idx_ok], cfg, rng)
+    idx_ok = np.flatnonzero(ok)
+    p_ok = np.stack([c.ravel()[idx_ok] for c in pts], 1)
+    n_ok = np.stack([c.ravel()[idx_ok] for c in nrm], 1)
+    planes, on_plane = ransac_planes(p_ok, n_ok, (h, w), idx_ok, cfg, rng)
     active = np.zeros(h * w, bool)
     active[idx_ok[~on_plane]] = True
     active = active.reshape(h, w)
@@ -297,42 +321,41 @@ def segment_blocks(
     av, bv = (slice(None, -1), slice(None)), (slice(1, None), slice(None))
     eh, dh = _edge_tests(pts, nrm, ib, ah, bh, cfg)
     ev, dv = _edge_tests(pts, nrm, ib, av, bv, cfg)
-    eh &= active[ah] & active[bh]
-    ev &= active[av] & active[bv]
-    lab, n = _components(active, eh, ev)
+    both_h = active[ah] & active[bh]
+    both_v = active[av] & active[bv]
+    lab, n = _components(active, eh & both_h, ev & both_v)
     lab[~active] = 0
-    sizes = np.bincount(lab.ravel(), weights=(share * (s * s)).ravel(), minlength=n)
+    weights = (share * (s * s)).ravel()
+    sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
     sizes[0] = 0
     num_raw = n - 1
     if cfg.merge_fragments and cfg.method != "paper":
         flat = np.arange(h * w).reshape(h, w)
-        mh = dh & active[ah] & active[bh]
-        mv = dv & active[av] & active[bv]
+        mh, mv = dh & both_h, dv & both_v
         pairs = np.concatenate(
-            [
-                np.stack([flat[ah][mh], flat[bh][mh]], 1),
-                np.stack([flat[av][mv], flat[bv][mv]], 1),
-            ]
+            [np.stack([flat[ah][mh], flat[bh][mh]], 1), np.stack([flat[av][mv], flat[bv][mv]], 1)]
         )
-        lflat = lab.ravel()
-        mapping = _merge_fragments(lab, sizes, lflat[pairs], cfg.min_cluster_points)
+        mapping = _merge_fragments(lab, sizes, lab.ravel()[pairs], cfg.min_cluster_points)
         lab = mapping[lab]
-        sizes = np.bincount(lab.ravel(), weights=(share * (s * s)).ravel(), minlength=n)
+        sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
         sizes[0] = 0
     timings["cluster"] = clock.lap()
 
     # size limits: pixel count and physical extent per cluster
     keep = (sizes >= cfg.min_cluster_points) & (sizes <= cfg.max_cluster_points)
-    lf = lab.ravel()
-    sel = lf > 0
-    lo = np.full((n, 3), np.inf, np.float32)
-    hi = np.full((n, 3), -np.inf, np.float32)
-    p = pts.reshape(-1, 3)[sel]
-    np.minimum.at(lo, lf[sel], p)
-    np.maximum.at(hi, lf[sel], p)
-    ext = (hi - lo).max(1) + s * lo[:, 2].clip(0) / fx  # a cell's own width counts
-    keep &= (ext >= cfg.min_extent_m) & (ext <= cfg.max_extent_m)
     keep[0] = False
+    lf = lab.ravel()
+    sel = keep[lf]
+    ls = lf[sel]
+    ext = np.zeros(n, np.float32)
+    for c in pts:
+        v = c.ravel()[sel]
+        lo = np.full(n, np.inf, np.float32)
+        hi = np.full(n, -np.inf, np.float32)
+        np.minimum.at(lo, ls, v)
+        np.maximum.at(hi, ls, v)
+        ext = np.maximum(ext, np.where(keep, hi - lo, 0))
+    keep &= (ext >= cfg.min_extent_m) & (ext <= cfg.max_extent_m)
     cand = np.flatnonzero(keep)
     order = cand[np.argsort(-sizes[cand], kind="stable")]
     truncated = max(0, len(order) - cfg.max_proposals)
@@ -340,66 +363,90 @@ def segment_blocks(
     lut = np.zeros(n, np.uint16)
     lut[order] = np.arange(1, len(order) + 1, dtype=np.uint16)
     lb = lut[lab]
-    num_dropped = int(np.count_nonzero(sizes[1:] > 0)) - len(order)
+    num_dropped = int(np.count_nonzero(sizes[1:] > 0)) - len(order) - truncated
     timings["filter"] = clock.lap()
 
-    labels = _pixel_labels(z, valid, lb, zb, s, planes, fx, fy, cx, cy, cfg)
+    labels = _pixel_labels(z, lb, zb, s, planes, pts, fx, fy, cx, cy, cfg)
     timings["pixels"] = clock.lap()
-    return BlockResult(labels, s, planes, num_raw, max(num_dropped - truncated, 0), truncated, timings)
+    return BlockResult(labels, s, planes, num_raw, max(num_dropped, 0), truncated, timings)
 
 
 def _pixel_labels(
     z: np.ndarray,
-    valid: np.ndarray,
     lb: np.ndarray,
     zb: np.ndarray,
     s: int,
     planes: list[Plane],
+    pts: tuple,
     fx: float,
     fy: float,
     cx: float,
     cy: float,
     cfg: SegmenterConfig,
 ) -> np.ndarray:
-    """Back-project block clusters to pixels: every valid pixel joins the nearby block whose depth it matches."""
+    """Back-project block clusters to pixels: each valid pixel in or next to a cluster's cells joins the
+    cell among its own and the 8 around it whose depth it matches best (own cell preferred), so masks follow
+    depth edges at pixel resolution. Only pixels of those cells are touched (no full-image passes)."""
     H, W = z.shape
     h, w = lb.shape
     out = np.zeros((H, W), np.uint16)
     if not lb.any():
         return out
-    tol = cfg.distance_threshold_m
-    hh, ww = h * s, w * s
-    lfull = cv2.resize(lb, (ww, hh), interpolation=cv2.INTER_NEAREST)
-    zfull = cv2.resize(np.where(lb > 0, zb, 0).astype(np.float32), (ww, hh), interpolation=cv2.INTER_NEAREST)
-    zc, vc = z[:hh, :ww], valid[:hh, :ww]
-    own = (lfull > 0) & vc & (np.abs(zc - zfull) < tol)
-    # pixels of blocks next to a cluster (mixed edge blocks, or a cluster's rim) look at the 3x3 blocks around
-    near = cv2.dilate((lb > 0).astype(np.uint8), np.ones((3, 3), np.uint8))
-    nearfull = cv2.resize(near, (ww, hh), interpolation=cv2.INTER_NEAREST).astype(bool)
-    cand = nearfull & vc & ~own
-    cv_, cu = np.nonzero(cand)
-    if len(cv_):
-        zz = zc[cv_, cu]
-        bi, bj = cv_ // s, cu // s
-        lpad = np.pad(lb, 1)
-        zpad = np.pad(np.where(lb > 0, zb, np.inf).astype(np.float32), 1, constant_values=np.inf)
-        best = np.full(len(cv_), tol, np.float32)
-        lab = np.zeros(len(cv_), np.uint16)
+    tol = np.float32(cfg.distance_threshold_m)
+    near = cv2.dilate((lb > 0).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    bi, bj = np.nonzero(near)
+    dy, dx = np.divmod(np.arange(s * s), s)
+    v = (bi[:, None] * s + dy[None, :]).ravel()
+    u = (bj[:, None] * s + dx[None, :]).ravel()
+    zz = z[v, u]
+    has = zz > 0
+    v, u, zz = v[has], u[has], zz[has]
+    bi, bj = v // s, u // s
+    wp = w + 2
+    lpad = np.pad(lb, 1).ravel()
+    zpad = np.pad(np.where(lb > 0, zb, np.inf).astype(np.float32), 1, constant_values=np.inf).ravel()
+    base = (bi + 1) * wp + (bj + 1)
+    own_pref = np.float32(0.25) * tol  # a neighbour cell must match clearly better to win
+    best = np.abs(zz - zpad[base]) - own_pref
+    lab = lpad[base]
+    lab[best >= tol] = 0
+    # cells whose 3x3 neighbourhood is one label: their matching pixels need no neighbour search
+    lp2 = lpad.reshape(h + 2, wp)
+    uniform = np.ones((h, w), bool)
+    for di in (0, 1, 2):
+        for dj in (0, 1, 2):
+            uniform &= lp2[di : di + h, dj : dj + w] == lb
+    look = np.flatnonzero(~(uniform[bi, bj] & (lab > 0)))
+    if len(look):
+        zl, bl = zz[look], base[look]
+        bestl = np.minimum(best[look], tol)
+        labl = lab[look]
         for di in (-1, 0, 1):
             for dj in (-1, 0, 1):
-                dz = np.abs(zz - zpad[bi + 1 + di, bj + 1 + dj])
-                better = dz < best
-                best = np.where(better, dz, best)
-                lab = np.where(better, lpad[bi + 1 + di, bj + 1 + dj], lab)
-        out[cv_, cu] = lab
-    out[:hh, :ww][own] = lfull[own]
+                if di == 0 and dj == 0:
+                    continue
+                nb = bl + (di * wp + dj)
+                dz = np.abs(zl - zpad[nb])
+                better = dz < bestl
+                bestl[better] = dz[better]
+                labl[better] = lpad[nb[better]]
+        lab[look] = labl
     if planes:
-        # pixels on a removed plane stay background even inside an object's block (the object's base)
-        pv, pu = np.nonzero(out)
-        zz = z[pv, pu]
-        q = np.stack([(pu - cx) / fx * zz, (pv - cy) / fy * zz, zz], 1)
-        on = np.zeros(len(pv), bool)
+        # pixels on a removed plane stay background even inside an object's cell (the object's base);
+        # only cells close to a plane are tested per pixel
+        px, py, pz = pts
+        cell_near = np.zeros((h, w), bool)
         for pl in planes:
-            on |= pl.distance(q) < cfg.plane_distance_m
-        out[pv[on], pu[on]] = 0
+            d = np.abs(px * pl.normal[0] + py * pl.normal[1] + pz * pl.normal[2] + pl.offset)
+            cell_near |= d < 3 * cfg.plane_distance_m + cfg.max_block_depth_std_m
+        cell_near = cv2.dilate(cell_near.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        t = np.flatnonzero((lab > 0) & cell_near[bi, bj])
+        if len(t):
+            zt = zz[t]
+            q = np.stack([(u[t] - cx) / fx * zt, (v[t] - cy) / fy * zt, zt], 1)
+            on = np.zeros(len(t), bool)
+            for pl in planes:
+                on |= pl.distance(q) < cfg.plane_distance_m
+            lab[t[on]] = 0
+    out[v, u] = lab
     return out

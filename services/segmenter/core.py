@@ -71,8 +71,8 @@ class SegmenterConfig(BaseModel):
     plane_normal_angle_deg: float = Field(25.0, gt=0, le=90, description="inlier normal agreement")
     plane_min_share: float = Field(0.12, gt=0, le=1, description="remove planes while one holds this share")
     max_planes: int = Field(3, ge=0, le=20)
-    ransac_iterations: int = Field(200, ge=1, le=100000)
-    ransac_sample_points: int = Field(2000, ge=10)
+    ransac_iterations: int = Field(100, ge=1, le=100000)
+    ransac_sample_points: int = Field(1000, ge=10)
 
     # cluster size limits
     min_cluster_points: int = Field(150, ge=1, description="pixels with depth")
@@ -351,8 +351,7 @@ class Segmenter:
             else:
                 from services.segmenter.conditional import segment_blocks
 
-                gray = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY).astype(np.float32)
-                res = segment_blocks(z, valid, gray, intr.fx, intr.fy, intr.cx, intr.cy, cfg, rng, clock)
+                res = segment_blocks(z, valid, color, intr.fx, intr.fy, intr.cx, intr.cy, cfg, rng, clock)
                 labels = res.labels
                 timings.update(res.timings_ms)
                 info = {"planes": len(res.planes), "truncated": res.num_truncated, "block_px": res.block}

@@ -76,6 +76,7 @@ class FinetuneConfig:
     checkpoint_every: int = 25  # iterations between resumable checkpoints
     val_fraction: float = 0.15  # of the manual labels per class, held out for validation metrics
     min_val_per_class: int = 3  # classes with fewer manual labels keep them all for training
+    bn_recalibration_batches: int = 50  # after each step, see recalibrate_batchnorm (lite nets have BN)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def __post_init__(self) -> None:
@@ -217,9 +218,9 @@ def split_validation(data: CropData, cfg: FinetuneConfig) -> tuple[np.ndarray, n
     val: list[int] = []
     for k in range(len(data.classes)):
         manual = [i for i in range(len(data)) if data.labels[i] == k and data.sources[i] != "gp"]
-        n_val = int(len(manual) * cfg.val_fraction)
-        if len(manual) - n_val < 1 or n_val < 1 or len(manual) < cfg.min_val_per_class:
+        if cfg.val_fraction <= 0 or len(manual) < cfg.min_val_per_class:
             continue
+        n_val = max(1, int(len(manual) * cfg.val_fraction))
         val.extend(rng.permutation(manual)[:n_val].tolist())
     val_idx = np.asarray(sorted(val), np.int64)
     train_idx = np.setdiff1d(np.arange(len(data)), val_idx)
@@ -325,6 +326,37 @@ def evaluate(model: nn.Module, data: CropData, batch_size: int = 32) -> dict[str
     model.train(was)
     n = len(data)
     return {"acc": correct["fused"] / n, "acc_rgb": correct["rgb"] / n, "acc_depth": correct["depth"] / n, "loss": loss / n}
+
+
+@torch.no_grad()
+def recalibrate_batchnorm(
+    model: nn.Module, data: CropData, modules: list[nn.Module], batch_size: int, max_batches: int
+) -> int:
+    """Re-estimate the BatchNorm statistics of the trained modules on un-augmented training crops.
+
+    Running averages lag behind weights that moved fast (lr 1e-2, a few hundred iterations), and the eval-mode
+    net is then much worse than the train-mode one; a cumulative pass over the data fixes that ("precise BN").
+    Every DDP rank uses the same (full) data, so the buffers stay identical across ranks. Returns #BN layers.
+    """
+    bns = [m for mod in modules for m in mod.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not bns or max_batches < 1:
+        return 0
+    was = model.training
+    model.eval()
+    saved = [bn.momentum for bn in bns]
+    for bn in bns:
+        bn.reset_running_stats()
+        bn.momentum = None  # cumulative average over the passes below
+        bn.train()
+    n = len(data)
+    for b in range(min(max_batches, -(-n // batch_size))):
+        idx = np.arange(b * batch_size, min((b + 1) * batch_size, n))
+        rgb, d, _, _ = to_tensors(data, idx, model.input_size, None, None)
+        model(rgb, d)
+    for bn, mom in zip(bns, saved, strict=True):
+        bn.momentum = mom
+    model.train(was)
+    return len(bns)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -447,6 +479,9 @@ class Finetuner:
                 if self.progress is not None:
                     self.progress(sc.name, it + 1, sc.iterations, lv)
                 last = it + 1 == sc.iterations
+                if last:
+                    recalibrate_batchnorm(self.model, self.data, step_modules(self.model, sc.name), sc.batch_size,
+                                          self.cfg.bn_recalibration_batches)
                 if self.checkpoint is not None and self.rank == 0 and ((it + 1) % self.cfg.checkpoint_every == 0 or last):
                     nxt = (step_i + 1, 0) if last else (step_i, it + 1)
                     _atomic_torch_save(self._state(nxt[0], nxt[1], opt, losses), self.checkpoint)

@@ -163,6 +163,26 @@ def evaluate_views(depth_net: nn.Module, meshes: list[MeshViews], input_size: in
     return {"view_acc": view_ok / views, "model_acc": model_ok / len(meshes), "test_meshes": float(len(meshes))}
 
 
+@torch.no_grad()
+def _recalibrate_bn(net: nn.Module, views: ViewSet, pairs: np.ndarray, cfg: PretrainConfig, size: int,
+                    max_batches: int = 50) -> None:
+    """Cumulative BatchNorm statistics over training views (see finetune.recalibrate_batchnorm)."""
+    bns = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not bns:
+        return
+    saved = [bn.momentum for bn in bns]
+    for bn in bns:
+        bn.reset_running_stats()
+        bn.momentum = None
+    net.train()
+    order = np.random.default_rng([cfg.seed, 99]).permutation(len(pairs))[: max_batches * cfg.batch_size]
+    for s in range(0, len(order), cfg.batch_size):
+        sel = pairs[order[s : s + cfg.batch_size]]
+        net(views_to_input(np.stack([np.asarray(views.train[i].load()[v]) for i, v in sel]), size))
+    for bn, mom in zip(bns, saved, strict=True):
+        bn.momentum = mom
+
+
 @dataclass
 class PretrainResult:
     model: nn.Module
@@ -205,6 +225,7 @@ def pretrain_depth(
         losses.append(float(loss.detach()))
         if progress is not None:
             progress("pretrain-depth", it + 1, cfg.iterations, losses[-1])
+    _recalibrate_bn(net, views, pairs, cfg, model.input_size)
     metrics = evaluate_views(net, views.test, model.input_size)
     metrics["train_loss_last"] = float(np.mean(losses[-10:]))
     model.eval()

@@ -99,31 +99,47 @@ def run_ep(
     nu = torch.zeros_like(tau) if nu0 is None else nu0.clone()
     step = torch.full((C, 1), float(damping), dtype=K.dtype, device=K.device)
     prev_change = torch.full((C,), float("inf"), dtype=K.dtype, device=K.device)
+    # final quantities of each task, filled in as tasks converge; only unconverged tasks are recomputed
+    out = {k: torch.empty_like(tau) for k in ("tau_cav", "nu_cav", "mu", "var", "log_Zh")}
+    L_out = torch.empty_like(K)
+    change = torch.full((C,), float("inf"), dtype=K.dtype, device=K.device)
+    active = torch.arange(C, device=K.device)
     it = 0
     while True:
-        L, mu, var = posterior(K, tau, nu)
-        tau_cav = (1.0 / var - tau).clamp_min(MIN_SITE_PRECISION)
-        nu_cav = mu / var - nu
-        log_Zh, mu_hat, var_hat = lik.moments(y, nu_cav / tau_cav, 1.0 / tau_cav)
+        Ka, ya = (K, y) if active.numel() == C else (K[active], y[active])
+        ta, na = tau[active], nu[active]
+        L, mu, var = posterior(Ka, ta, na)
+        tau_cav = (1.0 / var - ta).clamp_min(MIN_SITE_PRECISION)
+        nu_cav = mu / var - na
+        log_Zh, mu_hat, var_hat = lik.moments(ya, nu_cav / tau_cav, 1.0 / tau_cav)
         tau_new = (1.0 / var_hat - tau_cav).clamp_min(MIN_SITE_PRECISION)
         nu_new = mu_hat / var_hat - nu_cav
-        change = torch.maximum(
-            ((tau_new - tau).abs() / (1.0 + tau.abs())).amax(-1), ((nu_new - nu).abs() / (1.0 + nu.abs())).amax(-1)
+        ch = torch.maximum(
+            ((tau_new - ta).abs() / (1.0 + ta.abs())).amax(-1), ((nu_new - na).abs() / (1.0 + na.abs())).amax(-1)
         )
-        if not bool(torch.isfinite(change).all()):
+        if not bool(torch.isfinite(ch).all()):
             raise EPError("EP produced non-finite site parameters")
-        converged = change < tol
-        if bool(converged.all()) or it >= max_iter:
+        change[active] = ch
+        done = (ch < tol) | (it >= max_iter)
+        for k, v in (("tau_cav", tau_cav), ("nu_cav", nu_cav), ("mu", mu), ("var", var), ("log_Zh", log_Zh)):
+            out[k][active] = v
+        L_out[active] = L
+        if bool(done.all()):
             break
+        keep = ~done
+        a = active[keep]
         # a growing change means the parallel update overshoots: damp that task
-        grow = (change > prev_change) & ~converged
-        step[grow] = (step[grow] * DAMPING_SHRINK).clamp_min(MIN_DAMPING)
-        prev_change = change
-        tau = tau + step * (tau_new - tau)
-        nu = nu + step * (nu_new - nu)
+        grow = (ch[keep] > prev_change[a])
+        step[a[grow]] = (step[a[grow]] * DAMPING_SHRINK).clamp_min(MIN_DAMPING)
+        prev_change[a] = ch[keep]
+        tau[a] = ta[keep] + step[a] * (tau_new[keep] - ta[keep])
+        nu[a] = na[keep] + step[a] * (nu_new[keep] - na[keep])
+        active = a
         it += 1
-    log_Z = log_marginal(tau, nu, tau_cav, nu_cav, L, mu, log_Zh)
-    return EPState(tau, nu, tau_cav, nu_cav, L, mu, var, log_Z, it, change, converged)
+    log_Z = log_marginal(tau, nu, out["tau_cav"], out["nu_cav"], L_out, out["mu"], out["log_Zh"])
+    return EPState(
+        tau, nu, out["tau_cav"], out["nu_cav"], L_out, out["mu"], out["var"], log_Z, it, change, change < tol
+    )
 
 
 def log_marginal(tau, nu, tau_cav, nu_cav, L, mu, log_Zh) -> torch.Tensor:

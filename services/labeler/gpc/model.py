@@ -159,6 +159,7 @@ class BinaryGPC:
             "ep_iterations": ep_iters,
             "ep_converged": state.converged.cpu().numpy().tolist(),
             "time_optimize_s": t_opt,
+            "trace": list(getattr(self, "_trace", [])) if optimize else [],  # (seconds, sum log Z) per eval
             "time_s": time.perf_counter() - t0,
             "model_id": self.model_id,
         }
@@ -177,7 +178,8 @@ class BinaryGPC:
         lo[:, B:] -= cfg.log_beta_span
         hi[:, B:] += cfg.log_beta_span
         bounds = list(zip(lo.flatten().tolist(), hi.flatten().tolist(), strict=True))
-        cache = {"warm": warm, "best": (-np.inf, theta0, warm), "evals": 0, "ep_iters": []}
+        cache = {"warm": warm, "best": (-np.inf, theta0, warm), "evals": 0, "ep_iters": [], "trace": []}
+        t_start = time.perf_counter()
 
         def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
             cache["evals"] += 1
@@ -195,6 +197,7 @@ class BinaryGPC:
             if not np.isfinite(total):
                 return 1e300, np.zeros_like(x)
             cache["warm"] = (st.tau, st.nu)
+            cache["trace"].append((time.perf_counter() - t_start, total))
             if total > cache["best"][0]:
                 cache["best"] = (total, theta, cache["warm"])
             g = 0.5 * self.kernel.grad_contract(theta, D, K, log_marginal_grad_matrix(K, st))
@@ -209,6 +212,7 @@ class BinaryGPC:
             options={"maxiter": int(max_iter), "gtol": cfg.lbfgs_pgtol},
         )
         _, theta, warm = cache["best"]
+        self._trace = cache["trace"]
         return theta, cache["evals"], int(res.nit), cache["ep_iters"], warm
 
     def _set_posterior(self, X32: np.ndarray, Y: np.ndarray, theta: torch.Tensor, K: torch.Tensor, st: EPState):

@@ -1,0 +1,351 @@
+"""The labeler core: the proposal store, the feature store, the GPC propagation and the train-job queue, tied
+together. Pure Python/numpy/torch: no bus (node.py wires this to Zenoh).
+
+Flow (the paper's weak supervision loop):
+
+1. ``ingest(ProposalSet)``: every proposal is stored (store.py), features computed when a feature function is
+   set (features.py).
+2. ``label(ids, class)``: a person labels a very small subset (CLI, web page, or a CSV/COCO import).
+3. ``propagate(tau)``: one-vs-rest GPCs (gpc/) are fitted with ML-II on the manual/imported labels and the
+   current recognizer model's features; every other proposal is predicted, a category assigned where its
+   probability is >= tau (propagation.py documents the rule when several pass). *Every* decision, assigned or
+   not, is recorded with its confidence, entropy and the GP model id; assigned ones become labels of source
+   ``gp`` (one undoable event), and proposals whose earlier GP label no longer passes lose it.
+4. ``enqueue_job(eta)``: an immutable snapshot of the labelled set goes into the durable queue (queue.py).
+5. ``suggest(n)``: what to label next: highest GP predictive entropy first once a GP exists; before that, a
+   k-center (farthest-first) order on the features, which covers the feature space with few labels.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.categories import CATEGORIES
+from common.messages import LabelEvent, ProposalSet, TrainJob, TrainSample
+from services.labeler.features import (
+    FeatureFn,
+    FeatureStore,
+    compute_features,
+    features_for_sets,
+)
+from services.labeler.queue import DEFAULT_LEASE_S, JobQueue
+from services.labeler.store import IngestResult, LabelerError, ProposalStore
+
+DEFAULT_TAU = 0.7  # tau: the paper's propagation threshold
+TRAIN_SOURCES = ("manual", "import")  # the GP learns from people's labels, never from its own
+KCENTER_POOL = 5000  # k-center runs on at most this many candidates (random subset beyond)
+
+
+@dataclass
+class LabelerSettings:
+    tau: float = DEFAULT_TAU
+    policy: str = "argmax"  # several categories >= tau: keep the argmax (flagged ambiguous) or "reject"
+    optimize: bool = True  # ML-II on the EP marginal likelihood
+    gpc_max_iter: int = 60  # L-BFGS iterations
+    predict_chunk: int = 4096  # rows per GPC prediction chunk
+    device: str = "cpu"  # "cuda" runs the GPC on a GPU
+    durability: str = "full"  # store.py: fsync policy
+    feature_dtype: str = "float16"
+    feature_batch: int = 64  # crops per feature request
+    features_on_ingest: bool = True
+    lease_s: float = DEFAULT_LEASE_S
+    eta: float = 1.0  # loss weight of GP-labelled samples in the jobs we enqueue
+    preset: str = "cpu"
+    arch: str = "lite"
+    classes: list[str] = field(default_factory=lambda: list(CATEGORIES))
+
+
+class Labeler:
+    def __init__(self, root: str | Path, settings: LabelerSettings | None = None, feature_fn: FeatureFn | None = None):
+        self.settings = s = settings or LabelerSettings()
+        self.root = Path(root)
+        self.store = ProposalStore(self.root, durability=s.durability, classes=s.classes)  # type: ignore[arg-type]
+        self.features = FeatureStore(self.root / "features", dtype=s.feature_dtype)
+        self.queue = JobQueue(self.store, lease_s=s.lease_s)
+        self.feature_fn = feature_fn
+        self.classes = self.store.classes
+        (self.root / "gp").mkdir(exist_ok=True)
+
+    def close(self) -> None:
+        self.store.close()
+
+    # --- ingest and labels ------------------------------------------------------------------------
+    def ingest(self, pset: ProposalSet) -> IngestResult:
+        res = self.store.ingest(pset)
+        if res.new and self.feature_fn is not None and self.settings.features_on_ingest:
+            self.features_for_new(pset, res.new)
+        return res
+
+    def features_for_new(self, pset: ProposalSet, new_ids: Sequence[str]) -> str | None:
+        """Features of just-ingested proposals from the message's own crops, grouped by crop size."""
+        if self.feature_fn is None:
+            return None
+        new = set(new_ids)
+        groups: dict[tuple, list] = {}
+        for p in pset.proposals:
+            if p.proposal_id in new:
+                groups.setdefault(p.rgb_crop.shape, []).append(p)
+        v = None
+        for props in groups.values():
+            v = features_for_sets(
+                self.store, self.features, self.feature_fn, [p.proposal_id for p in props],
+                np.stack([p.rgb_crop for p in props]), np.stack([p.depth_crop for p in props]), pset.depth_scale,
+            )
+        return v
+
+    def label(
+        self, ids: Sequence[str], label: str | None, source: str = "manual", user: str = "",
+        confidence: float | None = None, gp_model_id: str | None = None, event_id: str | None = None,
+    ) -> LabelEvent:
+        """Store the label (durable on return) and give back the LabelEvent to publish."""
+        ids = list(ids)
+        ev = self.store.label(ids, label, source, confidence, gp_model_id, user, event_id)  # type: ignore[arg-type]
+        return LabelEvent(event_id=ev, proposal_ids=ids, label=label, source=source,  # type: ignore[arg-type]
+                          confidence=confidence, gp_model_id=gp_model_id, user=user)
+
+    def undo(self, event_id: str | None = None, source: str | None = None, user: str | None = None) -> dict[str, Any]:
+        return self.store.undo(event_id, source, user)
+
+    # --- features -------------------------------------------------------------------------------------
+    def update_features(self, only_missing: bool = True, progress: bool = True) -> dict[str, Any]:
+        """(Re)compute features of every stored proposal with the feature function's current model."""
+        if self.feature_fn is None:
+            raise LabelerError("features: no feature function (no recognizer connected)")
+        return compute_features(self.store, self.features, self.feature_fn, only_missing=only_missing,
+                                batch_size=self.settings.feature_batch, progress=progress)
+
+    def on_model_deployed(self, version: str, progress: bool = True) -> dict[str, Any]:
+        """A new recognizer model: recompute every stored proposal's features (progress bar), then switch."""
+        info = self.update_features(only_missing=True, progress=progress)
+        if info["model_version"] not in (None, version):
+            info["warning"] = f"announced {version} but the recognizer answered with {info['model_version']}"
+        return info
+
+    # --- propagation ----------------------------------------------------------------------------------
+    def _training_set(self, fm) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        labs = self.store.current_labels(TRAIN_SOURCES)
+        rows = np.array([r["row"] - 1 for r in labs], dtype=np.int64)
+        have = fm.has(rows) if len(rows) else np.zeros(0, bool)
+        labs = [r for r, h in zip(labs, have, strict=True) if h]
+        rows = rows[have]
+        y = np.array([self.classes.index(r["label"]) for r in labs], dtype=np.int64)
+        return rows, y, [r["proposal_id"] for r in labs]
+
+    def propagate(self, tau: float | None = None, progress: bool = False, update_features: bool = True) -> dict[str, Any]:
+        """Fit the GPCs on the people's labels, decide every other proposal, record it all; returns the report."""
+        from services.labeler.gpc import GPCConfig, OneVsRestGPC
+        from services.labeler.propagation import predictive_entropy, propagate, propagation_report
+
+        s = self.settings
+        tau = s.tau if tau is None else float(tau)
+        if not 0.0 < tau <= 1.0:
+            raise LabelerError(f"tau: must be in (0, 1], got {tau}")
+        t0 = time.perf_counter()
+        if self.feature_fn is not None and update_features:
+            self.update_features(only_missing=True, progress=progress)
+        fm = self.features.current()
+        if fm is None:
+            raise LabelerError("propagate: no features stored yet (connect a recognizer or compute features first)")
+        rows_tr, y, train_ids = self._training_set(fm)
+        if len(rows_tr) < 2:
+            raise LabelerError(f"propagate: need at least 2 labelled proposals with features, have {len(rows_tr)}")
+        C = len(self.classes)
+        gpc = OneVsRestGPC(C, fm.block_dims, device=s.device,
+                           config=GPCConfig(max_iter=s.gpc_max_iter, chunk_size=s.predict_chunk))
+        fit = gpc.fit(fm.get(rows_tr), y, optimize=s.optimize)
+        t_fit = time.perf_counter() - t0
+        gp_id = gpc.model_id
+        self._save_gp(gpc, fit)
+
+        all_rows = self.store.all_rows()
+        n = self.store.max_row()
+        train_set = set(train_ids)
+        target = [(rid, pid) for rid, pid in all_rows if pid not in train_set]
+        t_rows = np.array([rid - 1 for rid, _ in target], dtype=np.int64)
+        has = fm.has(t_rows) if len(t_rows) else np.zeros(0, bool)
+        target = [t for t, h in zip(target, has, strict=True) if h]
+        t_rows = t_rows[has]
+        t1 = time.perf_counter()
+        P_all = gpc.predict_proba(fm.matrix(n), chunk_size=s.predict_chunk, progress=progress)
+        P = P_all[t_rows]
+        t_pred = time.perf_counter() - t1
+        res = propagate(P, tau=tau, policy=s.policy)  # type: ignore[arg-type]
+        ent = predictive_entropy(P) if len(P) else np.zeros(0)
+
+        # labels: assigned -> gp label; no longer assigned but GP-labelled before -> label removed
+        current = {r["proposal_id"]: r["source"] for r in self.store.current_labels(["gp"])}
+        items, confs = [], []
+        for (_, pid), lab, conf in zip(target, res.labels, res.confidence, strict=True):
+            if lab >= 0:
+                items.append((pid, self.classes[int(lab)]))
+                confs.append(float(conf))
+            elif pid in current:
+                items.append((pid, None))
+                confs.append(float(conf))
+        run_id = uuid.uuid4().hex
+        event_id = None
+        if items:
+            event_id = self.store.label_many(items, source="gp", confidence=confs, gp_model_id=gp_id,
+                                             user="propagation", note=f"run {run_id} tau={tau}")
+        manual = np.bincount(y, minlength=C)
+        rep = propagation_report(res, C, class_names=self.classes, manual_counts=manual)
+        gt = self.store.ground_truth()
+        gt_idx = [i for i, (_, pid) in enumerate(target) if pid in gt]
+        if gt_idx:
+            yt = np.array([-1 if gt[target[i][1]] is None else self.classes.index(gt[target[i][1]]) for i in gt_idx])
+            sub = propagate(P[gt_idx], tau=tau, policy=s.policy)  # type: ignore[arg-type]
+            gtrep = propagation_report(sub, C, y_true=yt, class_names=self.classes)
+            rep.update({k: gtrep[k] for k in ("precision", "overall_precision", "recall", "gp_correct")})
+            rep["precision_over"] = len(gt_idx)
+        rep.update({
+            "run_id": run_id, "gp_model_id": gp_id, "feature_model": fm.model_version, "n_train": int(len(y)),
+            "event_id": event_id, "labels_changed": len(items),
+            "log_marginal_likelihood": fit["log_marginal_likelihood_after"],
+            "time_fit_s": round(t_fit, 3), "time_predict_s": round(t_pred, 3),
+            "time_total_s": round(time.perf_counter() - t0, 3),
+        })
+        dec = [
+            (pid, None if lab < 0 else self.classes[int(lab)], float(c), self.classes[int(tp)],
+             None if ru < 0 else self.classes[int(ru)], float(rc), int(npass), reason_name(int(rs)), float(e))
+            for (_, pid), lab, c, tp, ru, rc, npass, rs, e in zip(
+                target, res.labels, res.confidence, res.top, res.runner_up, res.runner_up_confidence,
+                res.n_passing, res.reason, ent, strict=True)
+        ]
+        self.store.record_gp_run(run_id, gp_id, fm.model_version, tau, s.policy, int(len(y)), dec, rep, event_id)
+        return rep
+
+    def _save_gp(self, gpc, fit: dict[str, Any]) -> Path:
+        sd = gpc.state_dict()
+        arrays = {k: np.asarray(v) for k, v in sd.items() if isinstance(v, np.ndarray)}
+        meta = {k: v for k, v in sd.items() if not isinstance(v, np.ndarray)}
+        meta["fit"] = {k: v for k, v in fit.items() if k != "ep_iterations"}
+        p = self.root / "gp" / f"{gpc.model_id}.npz"
+        np.savez(p, __meta__=np.array(json.dumps(meta)), **arrays)
+        return p
+
+    def load_gp(self, gp_model_id: str):
+        from services.labeler.gpc import OneVsRestGPC
+
+        p = self.root / "gp" / f"{gp_model_id}.npz"
+        if not p.exists():
+            raise LabelerError(f"gp_model_id: no saved GP model {gp_model_id!r}")
+        with np.load(p) as z:
+            meta = json.loads(str(z["__meta__"]))
+            meta.pop("fit", None)
+            meta.update({k: z[k] for k in z.files if k != "__meta__"})
+        return OneVsRestGPC.from_state_dict(meta, device=self.settings.device)
+
+    def report(self) -> dict[str, Any]:
+        counts = self.store.label_counts()
+        last = self.store.last_gp_run()
+        return {
+            "n_proposals": self.store.count(),
+            "feature_model": self.features.current_version,
+            "labels": counts,
+            "last_propagation": None if last is None else last["report"],
+            "jobs": self.queue.list(limit=10),
+        }
+
+    # --- jobs -----------------------------------------------------------------------------------------
+    def enqueue_job(self, eta: float | None = None, preset: str | None = None, arch: str | None = None,
+                    base_model: str | None = None) -> TrainJob:
+        s = self.settings
+        eta = s.eta if eta is None else float(eta)
+        if not 0.0 <= eta <= 1.0:
+            raise LabelerError(f"eta: must be in [0, 1], got {eta}")
+        arch = arch or s.arch
+        if arch not in ("paper", "lite"):
+            raise LabelerError(f"arch: expected 'paper' or 'lite', got {arch!r}")
+        samples = [TrainSample(proposal_id=r["proposal_id"], label=r["label"], source=r["source"],
+                               confidence=r["confidence"]) for r in self.store.current_labels()]
+        if not samples:
+            raise LabelerError("enqueue: nothing is labelled yet")
+        job = TrainJob(classes=self.classes, samples=samples, eta=eta, preset=preset or s.preset, arch=arch,
+                       base_model=base_model or self.features.current_version)
+        return self.queue.enqueue(job)
+
+    # --- active learning --------------------------------------------------------------------------------
+    def suggest(self, n: int = 20, video: str | None = None) -> list[dict[str, Any]]:
+        """Proposals to label next, most informative first.
+
+        With a GP run: the proposals without a person's label, by the GP's predictive entropy (sum over the
+        one-vs-rest classifiers of the binary entropy; high = the GP is unsure). Proposals ingested after that
+        run have no entropy yet and follow in k-center order. Before any GP: k-center greedy (farthest-first
+        traversal from the labelled set) on the features; without features, by objectness score.
+        """
+        if n < 1:
+            raise LabelerError(f"n: need >= 1, got {n}")
+        recs = [r for r in self.store.query(video=video) if r.label is None or r.label_source == "gp"]
+        if not recs:
+            return []
+        dec = self.store.gp_decisions()
+        out: list[dict[str, Any]] = []
+        if dec:
+            scored = sorted((r for r in recs if r.proposal_id in dec),
+                            key=lambda r: -dec[r.proposal_id]["entropy"])
+            for r in scored[:n]:
+                d = dec[r.proposal_id]
+                out.append({"proposal_id": r.proposal_id, "id": r.id, "score": d["entropy"], "method": "entropy",
+                            "top": d["top"], "confidence": d["confidence"]})
+            recs = [r for r in recs if r.proposal_id not in dec]
+        if len(out) < n and recs:
+            out += self._kcenter(recs, n - len(out))
+        return out
+
+    def _kcenter(self, recs: list, n: int) -> list[dict[str, Any]]:
+        fm = self.features.current()
+        rows = np.array([r.id - 1 for r in recs], dtype=np.int64)
+        ok = fm.has(rows) if fm is not None else np.zeros(len(recs), bool)
+        with_f = [r for r, h in zip(recs, ok, strict=True) if h]
+        rest = sorted((r for r, h in zip(recs, ok, strict=True) if not h), key=lambda r: -r.score)
+        out: list[dict[str, Any]] = []
+        if with_f:
+            rng = np.random.default_rng(0)
+            if len(with_f) > KCENTER_POOL:
+                with_f = [with_f[i] for i in sorted(rng.choice(len(with_f), KCENTER_POOL, replace=False))]
+            X = fm.get([r.id - 1 for r in with_f]).astype(np.float32)
+            lab = self.store.current_labels(TRAIN_SOURCES)
+            lab_rows = [r["row"] - 1 for r in lab]
+            lab_rows = [r for r, h in zip(lab_rows, fm.has(lab_rows), strict=True) if h] if lab_rows else []
+            sqn = (X * X).sum(1)
+            d = np.full(len(X), np.inf, np.float32)
+            if lab_rows:
+                C0 = fm.get(lab_rows).astype(np.float32)
+                for i in range(0, len(C0), 256):
+                    c = C0[i : i + 256]
+                    d = np.minimum(d, (sqn[:, None] + (c * c).sum(1)[None] - 2 * X @ c.T).min(1))
+            else:  # nothing labelled: start from the most typical proposal (nearest the mean)
+                i = int(np.argmin(((X - X.mean(0)) ** 2).sum(1)))
+                out.append({"proposal_id": with_f[i].proposal_id, "id": with_f[i].id, "score": None,
+                            "method": "k-center"})
+                d = np.maximum(sqn + sqn[i] - 2 * X @ X[i], 0.0)
+                d[i] = -1.0
+            for _ in range(min(n, len(X)) - len(out)):
+                i = int(np.argmax(d))
+                out.append({"proposal_id": with_f[i].proposal_id, "id": with_f[i].id,
+                            "score": float(np.sqrt(max(d[i], 0.0))) if np.isfinite(d[i]) else None,
+                            "method": "k-center"})
+                dd = np.maximum(sqn + sqn[i] - 2 * X @ X[i], 0.0)
+                d = np.minimum(d, dd)
+                d[i] = -1.0
+        for r in rest[: n - len(out)]:
+            out.append({"proposal_id": r.proposal_id, "id": r.id, "score": r.score, "method": "objectness"})
+        return out
+
+
+def reason_name(i: int) -> str:
+    from services.labeler.propagation import REASONS
+
+    return REASONS[i]
+
+
+def settings_dict(s: LabelerSettings) -> dict[str, Any]:
+    return asdict(s)

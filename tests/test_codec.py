@@ -1,0 +1,272 @@
+"""The msgpack codec: property-based round trips and a clear CodecError on every kind of bad input."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from common.codec import ALLOWED_DTYPES, MAX_ARRAY_BYTES, MIN_IMAGE_SIDE, Codec, CodecError, encoding_for
+from common.messages import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    CameraIntrinsics,
+    Frame,
+    ProposalResult,
+    SemanticResult,
+)
+
+K = CameraIntrinsics(width=64, height=48, fx=50.0, fy=50.0, cx=31.5, cy=23.5)
+RAW, PNG, JPEG = Codec(), Codec("png", "png"), Codec("jpeg", "png", jpeg_quality=95)
+DTYPES = sorted(ALLOWED_DTYPES)
+FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def frame(color: np.ndarray, depth: np.ndarray, **kw) -> Frame:
+    return Frame(camera_id="cam0", seq=kw.pop("seq", 3), intrinsics=K, color=color, depth=depth, **kw)
+
+
+def arrays_of(dtype: str, max_side: int = 12) -> st.SearchStrategy[np.ndarray]:
+    shapes = hnp.array_shapes(min_dims=0, max_dims=4, min_side=0, max_side=max_side)
+    return hnp.arrays(np.dtype(dtype), shapes)
+
+
+def same(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal bit for bit (NaNs included), same dtype and shape."""
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+# --- round trips ---------------------------------------------------------------------------------
+
+
+@FAST
+@given(data=st.data(), dtype=st.sampled_from(DTYPES))
+def test_raw_round_trip_every_dtype_and_shape(data, dtype):
+    a = data.draw(arrays_of(dtype), label="color")
+    b = data.draw(arrays_of(dtype), label="depth")
+    out = RAW.decode(RAW.encode(frame(a, b)), Frame)
+    assert same(out.color, a) and same(out.depth, b)
+
+
+@FAST
+@given(dtype=st.sampled_from(DTYPES), shape=st.lists(st.integers(0, 3), min_size=1, max_size=5))
+def test_empty_arrays_round_trip(dtype, shape):
+    shape[0] = 0  # at least one zero-length axis
+    a = np.zeros(shape, dtype=dtype)
+    out = RAW.decode(RAW.encode(frame(a, a)), Frame)
+    assert out.color.shape == tuple(shape) and out.color.dtype == a.dtype and out.color.size == 0
+
+
+@FAST
+@given(arr=hnp.arrays(np.float32, (7, 9)), step=st.integers(2, 3))
+def test_non_contiguous_arrays_round_trip(arr, step):
+    view = arr[::step, ::-1]
+    out = RAW.decode(RAW.encode(frame(view, arr.T)), Frame)
+    assert same(out.color, np.ascontiguousarray(view)) and same(out.depth, np.ascontiguousarray(arr.T))
+
+
+@pytest.mark.parametrize("codec", [RAW, PNG, JPEG], ids=["raw", "png", "jpeg"])
+def test_large_frame_round_trip(codec):
+    """A 1080x1920 frame (a full-HD RGB-D pair, ~10 MB raw)."""
+    h, w = 1080, 1920
+    yy, xx = np.mgrid[0:h, 0:w]
+    color = np.dstack([(xx * 255 // w), (yy * 255 // h), ((xx + yy) % 256)]).astype(np.uint8)
+    depth = (500 + xx + 2 * yy).astype(np.uint16)
+    out = codec.decode(codec.encode(frame(color, depth)), Frame)
+    assert same(out.depth, depth)  # depth is lossless in every codec
+    if codec is JPEG:
+        assert np.abs(out.color.astype(int) - color).mean() < 3.0
+    else:
+        assert same(out.color, color)
+
+
+def smooth_image(seed: int, h: int, w: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 256, (max(2, h // 8), max(2, w // 8), 3), dtype=np.uint8)
+    import cv2
+
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+@FAST
+@given(
+    seed=st.integers(0, 2**16),
+    h=st.integers(MIN_IMAGE_SIDE, 80),
+    w=st.integers(MIN_IMAGE_SIDE, 80),
+    depth=hnp.arrays(np.uint16, st.tuples(st.just(MIN_IMAGE_SIDE), st.integers(MIN_IMAGE_SIDE, 64))),
+)
+def test_png_is_lossless_jpeg_within_tolerance(seed, h, w, depth):
+    color = smooth_image(seed, h, w)
+    labels = (color[..., 0] // 32).astype(np.uint8)
+    msg = SemanticResult(
+        camera_id="c", seq=0, model_version="v", model_is_default=True, classes=["a"], label_map=labels
+    )
+    for codec in (PNG, JPEG):
+        out = codec.decode(codec.encode(frame(color, depth)), Frame)
+        assert same(out.depth, depth), "16-bit depth must survive PNG bit for bit"
+        lm = codec.decode(codec.encode(msg), SemanticResult).label_map
+        assert same(lm, labels), "label maps are PNG (lossless) whenever compression is on"
+        if codec is PNG:
+            assert same(out.color, color)
+        else:
+            assert out.color.shape == color.shape and out.color.dtype == np.uint8
+            assert np.abs(out.color.astype(int) - color).mean() < 4.0  # quality 95 on a smooth image
+
+
+def test_compression_applies_only_where_it_pays():
+    color = smooth_image(0, 64, 64)
+    depth = np.full((64, 64), 1000, np.uint16)
+    body = msgpack.unpackb(JPEG.encode(frame(color, depth)))
+    assert body["color"]["$nd"] == "jpeg" and body["depth"]["$nd"] == "png"
+    tiny = msgpack.unpackb(JPEG.encode(frame(color[:8, :8], depth[:8, :8])))
+    assert tiny["color"]["$nd"] == "raw" and tiny["depth"]["$nd"] == "raw"  # smaller than MIN_IMAGE_SIDE
+    floaty = msgpack.unpackb(JPEG.encode(frame(color.astype(np.float32), depth.astype(np.float32))))
+    assert floaty["color"]["$nd"] == "raw" and floaty["depth"]["$nd"] == "raw"
+    assert len(PNG.encode(frame(color, depth))) < len(RAW.encode(frame(color, depth))) / 2
+
+
+@FAST
+@given(
+    seq=st.integers(0, 2**62),
+    stamp=st.floats(0, 2e9),
+    video=st.text(max_size=20),
+    pose=st.none() | st.just(np.eye(4).tolist()),
+)
+def test_message_fields_round_trip(seq, stamp, video, pose):
+    f = frame(np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint16), seq=seq, stamp=stamp, video=video, pose=pose)
+    out = RAW.decode(RAW.encode(f), Frame)
+    assert (out.seq, out.stamp, out.video, out.pose, out.intrinsics) == (seq, stamp, video, pose, K)
+
+
+def test_every_message_type_has_a_versioned_encoding():
+    for name, cls in MESSAGE_TYPES.items():
+        assert encoding_for(cls) == f"application/msgpack;weaksight/{name}/{SCHEMA_VERSION}"
+
+
+def test_semantic_result_round_trip_with_nested_models():
+    msg = SemanticResult(
+        camera_id="c",
+        seq=1,
+        model_version="m1",
+        model_is_default=False,
+        classes=["bottles", "cans"],
+        results=[ProposalResult(proposal_id="c/v/1/0", index=0, class_index=1, class_name="cans", probability=0.9)],
+        cloud=np.arange(10, dtype=np.float32).reshape(2, 5),
+    )
+    out = PNG.decode(PNG.encode(msg), SemanticResult)
+    assert out.results == msg.results and same(out.cloud, msg.cloud)
+
+
+def test_unknown_fields_are_ignored_by_readers():
+    """The versioning rule: a newer writer's additive field does not break this reader."""
+    body = msgpack.unpackb(RAW.encode(frame(np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint16))))
+    body["a_field_from_the_future"] = {"x": 1}
+    out = RAW.decode(msgpack.packb(body), Frame)
+    assert out.seq == 3
+
+
+# --- bad input -------------------------------------------------------------------------------------
+
+
+def good_body() -> dict:
+    return msgpack.unpackb(RAW.encode(frame(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.uint16))))
+
+
+@FAST
+@given(cut=st.integers(0, 400))
+def test_truncated_msgpack_is_a_codec_error(cut):
+    data = RAW.encode(frame(np.zeros((8, 8, 3), np.uint8), np.ones((8, 8), np.uint16)))
+    cut = min(cut, len(data) - 1)
+    with pytest.raises(CodecError, match="message: not valid msgpack"):
+        RAW.decode(data[:cut], Frame)
+
+
+@FAST
+@given(junk=st.binary(max_size=200))
+def test_arbitrary_bytes_never_raise_anything_but_codec_error(junk):
+    try:
+        RAW.decode(junk, Frame)
+    except CodecError:
+        pass
+
+
+def mutate(path: list[str], value) -> bytes:
+    body = good_body()
+    d = body
+    for p in path[:-1]:
+        d = d[p]
+    d[path[-1]] = value
+    return msgpack.packb(body)
+
+
+BAD = [
+    (["schema_version"], 2, r"schema_version: 2 is not supported"),
+    (["schema_version"], "1", r"schema_version: '1' is not supported"),
+    (["kind"], "Nope", r"kind: unknown message kind 'Nope'"),
+    (["seq"], "abc", r"Frame\.seq: .*\(value 'abc'\)"),
+    (["seq"], -5, r"Frame\.seq: .*greater than or equal to 0"),
+    (["camera_id"], 12, r"Frame\.camera_id"),
+    (["intrinsics", "fx"], -1.0, r"Frame\.intrinsics\.fx"),
+    (["intrinsics", "width"], 10**9, r"Frame\.intrinsics\.width"),
+    (["depth_scale"], "far", r"Frame\.depth_scale"),
+    (["color", "$nd"], "webp", r"array\.\$nd: unknown array codec 'webp'"),
+    (["color", "dtype"], "|O", r"array\.dtype: '\|O' is not an allowed dtype"),
+    (["color", "dtype"], 7, r"array\.dtype: 7"),
+    (["color", "shape"], [-1, 4], r"array\.shape: \[-1, 4\] is not a list of non-negative ints"),
+    (["color", "shape"], "4x4", r"array\.shape: '4x4'"),
+    (["color", "shape"], [1] * 9, r"array\.shape: .* is not a list"),
+    (["color", "shape"], [True, 4, 3], r"array\.shape"),
+    (["color", "shape"], [10**12, 10**12, 3], r"array\.shape: .* claims .* bytes, over the"),
+    (["color", "shape"], [4, 4, 4], r"array\.data: 48 bytes for shape \[4, 4, 4\]"),
+    (["color", "data"], "text", r"array\.data: expected bytes, got str"),
+    (["depth", "$nd"], "png", r"array\.data: corrupt png image"),
+]
+
+
+@pytest.mark.parametrize("path,value,pattern", BAD, ids=[f"{'.'.join(p)}={v!r}"[:40] for p, v, _ in BAD])
+def test_bad_field_names_the_field(path, value, pattern):
+    with pytest.raises(CodecError, match=pattern):
+        RAW.decode(mutate(path, value), Frame)
+
+
+def test_wrong_message_kind_for_the_stream():
+    msg = SemanticResult(camera_id="c", seq=0, model_version="v", model_is_default=True, classes=[])
+    with pytest.raises(CodecError, match="kind: expected Frame, got 'SemanticResult'"):
+        RAW.decode(RAW.encode(msg), Frame)
+
+
+def test_not_a_map_at_top_level():
+    with pytest.raises(CodecError, match="expected a map at top level, got list"):
+        RAW.decode(msgpack.packb([1, 2, 3]), Frame)
+
+
+def test_500_mb_claimed_by_the_array_header_is_refused_before_allocation():
+    body = good_body()
+    body["color"] = {"$nd": "raw", "dtype": "|u1", "shape": [500_000_000], "data": b"\0" * 16}
+    with pytest.raises(CodecError, match=f"claims 500000000 bytes, over the {MAX_ARRAY_BYTES}-byte limit"):
+        RAW.decode(msgpack.packb(body), Frame)
+
+
+def test_500_mb_claimed_by_a_msgpack_bin_header_is_refused():
+    # bin32 header (0xc6) claiming 500 MB followed by 10 bytes: must not try to read/allocate 500 MB
+    body = msgpack.packb({"kind": "Frame", "schema_version": 1, "x": b"abc"})
+    forged = body[: body.index(b"\xc4\x03")] + b"\xc6" + (500_000_000).to_bytes(4, "big") + b"abcdefghij"
+    with pytest.raises(CodecError, match="not valid msgpack"):
+        RAW.decode(forged, Frame)
+
+
+def test_image_whose_header_lies_about_its_shape():
+    body = msgpack.unpackb(PNG.encode(frame(smooth_image(1, 32, 32), np.ones((32, 32), np.uint16))))
+    body["color"]["shape"] = [16, 64, 3]
+    with pytest.raises(CodecError, match=r"array\.data: png image is \(32, 32, 3\) uint8, header says \[16, 64, 3\]"):
+        PNG.decode(msgpack.packb(body), Frame)
+
+
+def test_invalid_codec_settings_name_the_setting():
+    with pytest.raises(ValueError, match="color codec: 'gif'"):
+        Codec("gif")
+    with pytest.raises(ValueError, match="depth codec: 'jpeg'.*lossless"):
+        Codec("raw", "jpeg")

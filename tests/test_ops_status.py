@@ -1,0 +1,109 @@
+"""`weaksight up` + `weaksight status` end to end: a router and a dummy service as OS processes started by the
+launcher, counters read back through the status queryable, and a kill -9 survived."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import typer
+from ops_helpers import CHILD_ENV, DUMMY, PY, ROOT, free_port, wait_for
+from typer.testing import CliRunner
+
+from common.bus import BusConfig, ZenohBus
+from common.messages import Ack
+from weaksight import ops
+from weaksight.launcher import Launcher
+
+
+def _app() -> typer.Typer:
+    app = typer.Typer()
+    ops.register(app)
+    return app
+
+
+def _status(endpoint: str) -> list[dict]:
+    res = CliRunner().invoke(
+        _app(), ["status", "--connect", endpoint, "--mode", "client", "--no-multicast", "--json", "--timeout", "3"]
+    )
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)
+
+
+def test_up_status_and_restart(tmp_path: Path) -> None:
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    env = "{ " + ", ".join(f'{k} = "{v}"' for k, v in CHILD_ENV.items()) + " }"
+    lf = tmp_path / "launch.toml"
+    lf.write_text(
+        f"""
+[launch]
+env = {env}
+backoff = {{ initial_s = 0.2, factor = 2.0 }}
+stop_timeout_s = 5
+[bus]
+connect = ["{ep}"]
+multicast = false
+[router]
+listen = ["{ep}"]
+config = "{ROOT / "deploy" / "router.json5"}"
+[[service]]
+name = "echo"
+command = ["{PY}", "{DUMMY}", "--connect", "{ep}", "--instance", "echo-1"]
+"""
+    )
+    launcher = Launcher.from_file(lf, run_dir=tmp_path / "run")
+    launcher.start()
+    bus = None
+    try:
+        # the router itself is a service in status; wait for the echo service too
+        rows = wait_for(
+            lambda: (r := _status(ep)) and {x["service"] for x in r} >= {"router", "dummy"} and r,
+            timeout=60,
+            what="router and dummy in status",
+        )
+        echo = next(r for r in rows if r["service"] == "dummy")
+        assert echo["instance"] == "echo-1" and echo["state"] == "running"
+        assert echo["pid"] == launcher.child("echo").pid
+        assert (echo["messages_in"], echo["messages_out"], echo["errors"]) == (0, 0, 0)
+
+        bus = ZenohBus(BusConfig(mode="client", connect=[ep], multicast_scouting=False))
+        pub = bus.publisher("weaksight/test/in", Ack)
+        replies = bus.subscribe("weaksight/test/out", Ack)
+        wait_for(lambda: pub.matching(), what="echo subscriber matched")
+        for i in range(5):
+            pub.put(Ack(ok=True, detail=str(i)))
+        pub.put(Ack(ok=False, detail="bad one"))
+        got = [replies.recv(10) for _ in range(5)]
+        assert [g.detail for g in got] == [f"echo {i}" for i in range(5)]
+
+        def counted():
+            e = next((r for r in _status(ep) if r["service"] == "dummy"), None)
+            return e if e and e["errors"] == 1 else None
+
+        echo = wait_for(counted, timeout=20, what="the bad message counted")
+        assert (echo["messages_in"], echo["messages_out"]) == (6, 5)
+        assert "refusing a not-ok message: bad one" in echo["last_error"]
+
+        # kill -9 the service: the launcher brings it back and status sees the new process
+        old = launcher.child("echo").pid
+        os.kill(old, signal.SIGKILL)
+        t0 = time.monotonic()
+
+        def back():
+            e = next((r for r in _status(ep) if r["service"] == "dummy"), None)
+            return e if e and e["pid"] not in (old, None) else None
+
+        echo = wait_for(back, timeout=60, what="echo back after kill -9")
+        assert echo["pid"] == launcher.child("echo").pid and launcher.child("echo").restarts == 1
+        assert echo["messages_in"] == 0  # a fresh process
+        assert time.monotonic() - t0 >= 0.2
+    finally:
+        if bus is not None:
+            bus.close()
+        launcher.stop()
+    assert {r["state"] for r in launcher.state()} == {"stopped"}
+    assert launcher.child("echo").exit_code == -signal.SIGTERM or launcher.child("echo").exit_code == 0

@@ -1,0 +1,182 @@
+"""Recognizer node on the in-memory bus: hot swap under a stream loses nothing, rollback, keep-newest, features."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from common.bus import Delivery, MemoryBus, MemoryNetwork, Request
+from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult
+from services.recognizer.checkpoint import checkpoint_to_bytes, sha256_hex
+from services.recognizer.core import DEFAULT_VERSION_UNTRAINED, RecognizerConfig
+from services.recognizer.fixtures import make_proposal, make_set
+from services.recognizer.nets import build_model
+from services.recognizer.node import RecognizerNode, RecognizerNodeConfig, fetch_weights, request_rollback
+
+torch.set_num_threads(1)
+CHUNK = 100_000  # small chunks so that the chunked fetch path is exercised
+
+
+def serve_registry(bus: MemoryBus, version: str, blob: bytes) -> None:
+    """A stand-in for the trainer's registry queryable (the protocol documented in node.py)."""
+    n = -(-len(blob) // CHUNK)
+
+    def handler(req: Request):
+        if "describe" in req.params:
+            rec = {"version": version, "sha256": sha256_hex(blob), "size_bytes": len(blob)}
+            return Ack(ok=True, data={"num_chunks": n, "chunk_bytes": CHUNK, "record": rec})
+        i = int(req.params["chunk"])
+        return blob[i * CHUNK : (i + 1) * CHUNK]
+
+    bus.serve(bus.keys.model_fetch(version), handler)
+
+
+def start_node(net: MemoryNetwork, **over) -> RecognizerNode:
+    cfg = RecognizerNodeConfig(
+        instance="rec0",
+        net=RecognizerConfig(arch="lite", batch_size=8),
+        fetch_deployed_on_start=False,
+        **over,
+    )
+    node = RecognizerNode(MemoryBus(network=net), cfg)
+    node.run_in_thread()
+    return node
+
+
+def collect(sub, n: int, timeout: float = 30.0) -> list[tuple[float, SemanticResult]]:
+    out = []
+    deadline = time.time() + timeout
+    while len(out) < n and time.time() < deadline:
+        m = sub.recv(0.5)
+        if m is not None:
+            out.append((time.time(), m))
+    return out
+
+
+@pytest.fixture()
+def net():
+    return MemoryNetwork()
+
+
+def test_hot_swap_under_stream_loses_nothing_and_rollback(net: MemoryNetwork) -> None:
+    client = MemoryBus(network=net)
+    torch.manual_seed(1)
+    blob = checkpoint_to_bytes(
+        build_model("lite", ["x", "y", "z"]), {"version": "v0001", "rgb_init": "synthetic"}
+    )
+    serve_registry(client, "v0001", blob)
+    node = start_node(net, keep_newest=False, queue_depth=256)
+    try:
+        results = client.subscribe(
+            client.keys.semantic("cam0"), SemanticResult, Delivery.RELIABLE, depth=1000
+        )
+        pub = client.publisher(client.keys.proposals("cam0"), type(make_set([])))
+        announce = client.publisher(client.keys.model_announce(), ModelAnnouncement)
+        props = [make_proposal(i, (2 + 8 * i, 2, 8 + 8 * i, 20)) for i in range(4)]
+        n = 80
+        for seq in range(n):
+            pub.put(make_set(props, seq=seq))
+            if seq == 20:
+                announce.put(
+                    ModelAnnouncement(
+                        version="v0001",
+                        arch="lite",
+                        classes=["x", "y", "z"],
+                        fetch_key=client.keys.model_fetch("v0001"),
+                        sha256=sha256_hex(blob),
+                        size_bytes=len(blob),
+                    )
+                )
+            time.sleep(0.01)
+        got = collect(results, n)
+        seqs = [m.seq for _, m in got]
+        assert seqs == list(range(n)), "a message was lost or reordered across the swap"
+        versions = [m.model_version for _, m in got]
+        assert versions[0] == DEFAULT_VERSION_UNTRAINED and versions[-1] == "v0001"
+        k = versions.index("v0001")
+        assert set(versions[:k]) == {DEFAULT_VERSION_UNTRAINED} and set(versions[k:]) == {
+            "v0001"
+        }  # one clean switch
+        assert all(m.model_is_default for _, m in got[:k]) and not any(m.model_is_default for _, m in got[k:])
+        assert got[k][1].classes == ["x", "y", "z"] and len(got[k][1].results[0].probabilities) == 3
+        # no pause longer than a batch: the switch frame took no longer than the slowest frame before it + slack
+        gaps = np.diff([t for t, _ in got])
+        assert gaps.max() < 2.0
+        assert node.swap_log and node.swap_log[0]["to"] == "v0001"
+
+        # rollback through the control queryable (what `weaksight recognizer rollback` sends)
+        acks = request_rollback(client, "rec0")
+        assert acks[0].ok and DEFAULT_VERSION_UNTRAINED in acks[0].detail
+        pub.put(make_set(props, seq=n))
+        ((_, after),) = collect(results, 1)
+        assert after.seq == n and after.model_version == DEFAULT_VERSION_UNTRAINED and after.model_is_default
+        # and a rollback announcement naming the version returns to it without fetching again
+        announce.put(
+            ModelAnnouncement(version="v0001", action="rollback", arch="lite", classes=["x", "y", "z"])
+        )
+        time.sleep(0.5)
+        pub.put(make_set(props, seq=n + 1))
+        ((_, again),) = collect(results, 1)
+        assert again.model_version == "v0001"
+        assert node.counters.get("models_loaded") == 1
+    finally:
+        node.stop()
+        time.sleep(0.3)
+
+
+def test_keep_newest_skips_and_counts(net: MemoryNetwork) -> None:
+    client = MemoryBus(network=net)
+    node = start_node(net)  # keep_newest=True
+    try:
+        results = client.subscribe(
+            client.keys.semantic("cam0"), SemanticResult, Delivery.RELIABLE, depth=1000
+        )
+        pub = client.publisher(client.keys.proposals("cam0"), type(make_set([])))
+        props = [make_proposal(i, (2 + 8 * i, 2, 8 + 8 * i, 20)) for i in range(6)]
+        n = 40
+        for seq in range(n):
+            pub.put(make_set(props, seq=seq))
+        got = collect(results, n, timeout=3.0)
+        seqs = [m.seq for _, m in got]
+        assert seqs[-1] == n - 1  # the newest is always handled
+        assert seqs == sorted(seqs)
+        assert node.skipped > 0 and len(seqs) + node.skipped == n
+        assert node.status().skipped == node.skipped
+    finally:
+        node.stop()
+        time.sleep(0.3)
+
+
+def test_feature_queryable(net: MemoryNetwork) -> None:
+    client = MemoryBus(network=net)
+    node = start_node(net, follow_announcements=False)
+    try:
+        rgb = np.random.default_rng(0).integers(0, 255, (3, 32, 32, 3), dtype=np.uint8)
+        depth = np.full((3, 32, 32), 900, np.uint16)
+        req = FeatureRequest(proposal_ids=["a", "b", "c"], rgb_crops=rgb, depth_crops=depth)
+        rep = client.request_one(client.keys.features("rec0"), req, FeatureReply)
+        assert rep.error == "" and rep.request_id == req.request_id
+        assert rep.features.shape == (3, 512) and rep.features.dtype == np.float16
+        assert tuple(rep.block_dims) == (256, 256) and rep.model_version == DEFAULT_VERSION_UNTRAINED
+        assert np.allclose(rep.features, node.core.features(rgb, depth, 0.001), atol=1e-3)
+        bad = FeatureRequest(rgb_crops=rgb, depth_crops=depth.astype(np.int32))
+        rep = client.request_one(client.keys.features("rec0"), bad, FeatureReply)
+        assert "depth_crops" in rep.error and rep.features.shape[0] == 0
+    finally:
+        node.stop()
+        time.sleep(0.3)
+
+
+def test_fetch_rejects_bad_sha(net: MemoryNetwork) -> None:
+    client = MemoryBus(network=net)
+    blob = checkpoint_to_bytes(build_model("lite", ["x"]), {"version": "v0003"})
+    serve_registry(client, "v0003", blob)
+    data, rec = fetch_weights(client, client.keys.model_fetch("v0003"))
+    assert data == blob and rec["version"] == "v0003"
+    with pytest.raises(RuntimeError, match="sha256"):
+        fetch_weights(client, client.keys.model_fetch("v0003"), expected_sha256="0" * 64)
+    with pytest.raises(RuntimeError, match="no reply"):
+        fetch_weights(client, client.keys.model_fetch("v0009"))

@@ -1,0 +1,184 @@
+"""Trainer node: claims with a lease, a lost lease hands the job to another trainer, a job ends registered
+and announced, progress goes out on the bus, and a killed trainer resumes from its checkpoint."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from common.bus import MemoryBus, MemoryNetwork
+from common.messages import ModelAnnouncement, TrainJob, TrainProgress
+from services.trainer.core import TrainerCore, TrainerSettings
+from services.trainer.node import CropServer, JobQueueClient, JobQueueServer, TrainerConfig, TrainerNode
+from services.trainer.registry import ModelRegistry
+from services.trainer.synthetic import make_synthetic_job
+
+torch.set_num_threads(1)
+CLASSES = ["a", "b", "c"]
+
+
+class FakeQueue:
+    """In-memory stand-in with the labeler JobQueue's semantics (used when the labeler's is unavailable)."""
+
+    def __init__(self, lease_s: float = 60.0):
+        self.jobs: dict[str, TrainJob] = {}
+        self.lease_s = lease_s
+        self.lock = threading.Lock()
+
+    def enqueue(self, job: TrainJob) -> TrainJob:
+        self.jobs[job.job_id] = job.model_copy(update={"state": "queued"})
+        return self.jobs[job.job_id]
+
+    def get(self, job_id: str) -> TrainJob:
+        return self.jobs[job_id]
+
+    def claim(self, trainer, lease_s=None):
+        with self.lock:
+            now = time.time()
+            for j in self.jobs.values():
+                if j.state == "queued" or (j.state == "claimed" and j.lease_until < now):
+                    j.state, j.claimed_by, j.lease_until = "claimed", trainer, now + (lease_s or self.lease_s)
+                    return j.model_copy()
+        return None
+
+    def _owned(self, job_id, trainer):
+        j = self.jobs.get(job_id)
+        if j is None or j.state != "claimed" or j.claimed_by != trainer:
+            raise ValueError(f"job {job_id}: not claimed by {trainer!r}")
+        return j
+
+    def heartbeat(self, job_id, trainer, lease_s=None):
+        with self.lock:
+            j = self._owned(job_id, trainer)
+            j.lease_until = time.time() + (lease_s or self.lease_s)
+            return j.model_copy()
+
+    def complete(self, job_id, trainer, result_model):
+        with self.lock:
+            j = self._owned(job_id, trainer)
+            j.state, j.result_model = "done", result_model
+            return j.model_copy()
+
+    def fail(self, job_id, trainer, error, requeue=False):
+        with self.lock:
+            j = self._owned(job_id, trainer)
+            j.state, j.error = "failed", error
+            return j.model_copy()
+
+
+def make_queue(tmp_path: Path):
+    try:
+        from services.labeler.queue import JobQueue
+        from services.labeler.store import ProposalStore
+
+        return JobQueue(ProposalStore(tmp_path / "labeler", durability="normal", classes=CLASSES))
+    except Exception:  # the labeler's queue is not importable here: use the fake of its interface
+        return FakeQueue()
+
+
+@pytest.fixture
+def world(tmp_path: Path):
+    net = MemoryNetwork()
+    labeler_bus = MemoryBus(network=net)
+    queue = make_queue(tmp_path)
+    job, crops = make_synthetic_job(CLASSES, per_class=6, side=24, preset="cpu")
+    queue.enqueue(job)
+    servers = [JobQueueServer(labeler_bus, queue), CropServer(labeler_bus, lambda ids: {i: crops[i] for i in ids if i in crops})]
+    yield net, queue, job, crops
+    for s in servers:
+        s.close()
+    labeler_bus.close()
+
+
+def node_config(tmp_path: Path, name: str, **kw) -> TrainerConfig:
+    base = dict(
+        instance=name,
+        registry_dir=tmp_path / f"{name}-registry",
+        work_dir=tmp_path / f"{name}-work",
+        lease_s=30.0,
+        heartbeat_s=0.2,
+        poll_s=0.05,
+        rgb_init="random",
+        iterations_scale=0.05,  # cpu preset x 0.05: a few iterations per step
+        progress_bar=False,
+        progress_interval_s=0.01,
+    )
+    base.update(kw)
+    return TrainerConfig(**base)
+
+
+def test_lease_expiry_hands_the_job_to_another_trainer(world, tmp_path: Path):
+    net, queue, job, _ = world
+    a = JobQueueClient(MemoryBus(network=net), "trainer-a")
+    got = a.claim(lease_s=0.3)
+    assert got is not None and got.job_id == job.job_id and got.claimed_by == "trainer-a"
+    b = JobQueueClient(MemoryBus(network=net), "trainer-b")
+    assert b.claim(lease_s=0.3) is None  # leased: nobody else gets it
+    time.sleep(0.45)  # trainer-a "died": no heartbeat
+    again = b.claim(lease_s=30)
+    assert again is not None and again.job_id == job.job_id and again.claimed_by == "trainer-b"
+    assert a.heartbeat(job.job_id, 30) is False  # a lost the job, and is told so
+    assert b.heartbeat(job.job_id, 30) is True
+
+
+def test_node_trains_registers_announces_and_completes(world, tmp_path: Path):
+    net, queue, job, _ = world
+    bus = MemoryBus(network=net)
+    watcher = MemoryBus(network=net)
+    anns = watcher.subscribe(watcher.keys.model_announce(), ModelAnnouncement)
+    progress = watcher.subscribe(watcher.keys.train_progress("*"), TrainProgress, depth=10_000)
+    node = TrainerNode(bus, node_config(tmp_path, "t1"))
+    t = node.run_in_thread()
+    try:
+        ann = anns.recv(120)
+        assert ann is not None, node.last_error
+        assert ann.action == "deploy" and ann.job_id == job.job_id and ann.classes == CLASSES
+        assert ann.fetch_key == bus.keys.model_fetch(ann.version) and ann.rgb_init == "random"
+        deadline = time.time() + 10
+        while queue.get(job.job_id).state != "done" and time.time() < deadline:
+            time.sleep(0.05)
+        done = queue.get(job.job_id)
+        assert done.state == "done" and done.result_model == ann.version
+        rec = node.registry.show(ann.version)
+        assert rec.job_id == job.job_id and rec.snapshot_id == job.snapshot_id and "val_acc" in rec.metrics
+        assert node.registry.deployed() == ann.version and node.registry.verify(ann.version)
+        stages = set()
+        while (p := progress.recv(0.1)) is not None:
+            stages.add(p.stage)
+        assert {"fetch", "depth", "both", "fusion", "done"} <= stages
+    finally:
+        node.stop()
+        t.join(10)
+        bus.close()
+        watcher.close()
+
+
+def test_killed_trainer_resumes_the_same_job_from_its_checkpoint(tmp_path: Path):
+    job, crops = make_synthetic_job(CLASSES, per_class=6, side=24, preset="cpu")
+    settings = TrainerSettings(work_dir=tmp_path / "work", rgb_init="random", iterations_scale=0.1)
+
+    class Killed(Exception):
+        pass
+
+    def die(stage, it, total, loss):
+        if stage == "both" and it == 5:
+            raise Killed  # stands in for SIGKILL (tests/test_trainer_finetune.py does a real one)
+
+    first = TrainerCore(ModelRegistry(tmp_path / "reg"), settings)
+    with pytest.raises(Killed):
+        first.run_job(job, crops, progress=die)
+    assert (tmp_path / "work" / job.job_id / "finetune.pt").exists()
+    res = TrainerCore(ModelRegistry(tmp_path / "reg"), settings).run_job(job, crops)
+    assert res.resumed_from is not None and res.resumed_from[0] == "both"
+    # the same job without interruption gives the same weights
+    ref = TrainerCore(ModelRegistry(tmp_path / "reg2"), TrainerSettings(work_dir=tmp_path / "work2", rgb_init="random", iterations_scale=0.1)).run_job(job, crops)
+    from services.recognizer.checkpoint import load_checkpoint
+
+    a, _ = load_checkpoint(res.model_path)
+    b, _ = load_checkpoint(ref.model_path)
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k

@@ -1,0 +1,96 @@
+"""`weaksight bench ...`: every service's benchmark behind one command, each printing a table and, with
+`--json PATH`, writing its figures with the machine, versions and settings used. `bench all` runs them in
+turn and writes one report."""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from weaksight.benchutil import console, print_table, write_report
+
+app = typer.Typer(help="Benchmarks; each prints a table and writes JSON with --json PATH.", no_args_is_help=True)
+
+# name -> (module, function, what it measures)
+BENCHES: dict[str, tuple[str, str, str]] = {
+    "transport": ("services.bridge.bench", "run_transport_bench", "QHD frames between two processes"),
+    "synth": ("common.synth.bench", "run_synth_bench", "rendering a 540x960 frame with ground truth"),
+    "segmenter": ("services.segmenter.bench", "run_segmenter_bench", "per-frame segmentation vs DBSCAN"),
+    "recognizer": ("services.recognizer.bench", "run_recognizer_bench", "proposals/s, paper and lite nets"),
+    "gpc": ("services.labeler.bench", "run_gpc_bench", "EP-GPC fit + propagation at the paper's scale"),
+    "trainer": ("services.trainer.bench", "run_trainer_bench", "training samples/s and the CPU preset"),
+}
+
+JsonOpt = Annotated[Path | None, typer.Option("--json", help="write the figures as JSON here")]
+QuickOpt = Annotated[bool, typer.Option("--quick", help="a small, fast run (smoke test), not the target figures")]
+
+
+def _flatten(prefix: str, obj: Any, out: dict[str, Any]) -> None:
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    elif not isinstance(obj, list):
+        out[prefix] = obj
+
+
+def show(name: str, figures: dict) -> None:
+    """Print a benchmark's figures: its `rows` (if any) as a table, and every other scalar as key/value."""
+    rows = figures.get("rows") if isinstance(figures, dict) else None
+    if rows:
+        print_table(f"bench {name}", rows)
+    for key, val in figures.items():
+        if key != "rows" and isinstance(val, list) and val and isinstance(val[0], dict):
+            print_table(f"bench {name}: {key}", val)
+    scalars: dict[str, Any] = {}
+    _flatten("", {k: v for k, v in figures.items() if k != "rows"}, scalars)
+    if scalars:
+        print_table(f"bench {name}: summary", [{"figure": k, "value": v} for k, v in scalars.items()])
+
+
+def run_one(name: str, quick: bool) -> dict:
+    module, fn_name, _ = BENCHES[name]
+    fn = getattr(importlib.import_module(module), fn_name)
+    kwargs = {"quick": quick} if "quick" in inspect.signature(fn).parameters else {}
+    t0 = time.perf_counter()
+    figures = fn(**kwargs)
+    figures = dict(figures) if isinstance(figures, dict) else {"result": figures}
+    figures.setdefault("bench_wall_s", round(time.perf_counter() - t0, 2))
+    return figures
+
+
+def _make_command(name: str, doc: str) -> None:
+    def command(json: JsonOpt = None, quick: QuickOpt = False) -> None:
+        figures = run_one(name, quick)
+        show(name, figures)
+        write_report(json, name, figures, {"quick": quick})
+
+    command.__doc__ = f"Benchmark: {doc}."
+    app.command(name)(command)
+
+
+for _name, (_m, _f, _doc) in BENCHES.items():
+    _make_command(_name, _doc)
+
+
+@app.command("all")
+def bench_all(
+    json: JsonOpt = Path("runs/bench.json"),
+    quick: QuickOpt = False,
+    only: Annotated[list[str] | None, typer.Option(help="run only these benchmarks")] = None,
+) -> None:
+    """Run every service benchmark in turn and write one report."""
+    results: dict[str, Any] = {}
+    for name in only or list(BENCHES):
+        console.rule(f"bench {name}")
+        try:
+            results[name] = run_one(name, quick)
+            show(name, results[name])
+        except Exception as e:  # one failing benchmark does not hide the others
+            console.print(f"[red]bench {name} failed: {type(e).__name__}: {e}[/red]")
+            results[name] = {"error": f"{type(e).__name__}: {e}"}
+    write_report(json, "all", results, {"quick": quick, "benches": only or list(BENCHES)})
