@@ -139,7 +139,10 @@ class _Inbox:
         self.last_seq: dict[str, int] = {}
 
     def push(self, item: tuple[str, bytes, bytes | None]) -> None:
+        pid, seq, _ = _unpack_attachment(item[2])
         with self.cond:
+            # gaps are counted on arrival: a sample we overwrite below is `dropped`, never also `lost`
+            self.note_seq(pid, seq)
             if self.delivery is Delivery.LATEST:
                 if len(self.items) >= self.depth:
                     self.items.popleft()
@@ -196,7 +199,6 @@ class Subscription(Generic[M]):
                 return None
             key, payload, att = item
             pid, seq, sent = _unpack_attachment(att)
-            self._inbox.note_seq(pid, seq)
             try:
                 msg = self._codec.decode(payload, self.cls)
             except CodecError as e:

@@ -105,16 +105,32 @@ class Codec:
             # a memoryview is packed as bin without an extra copy
             data = memoryview(a).cast("B") if a.size else b""
             return {"$nd": "raw", "dtype": a.dtype.str, "shape": shape, "data": data}
+        # cvtColor is ~2x faster than handing OpenCV a reversed-channel view (which it copies slowly)
+        src = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2BGR) if a.ndim == 3 else np.ascontiguousarray(a)
         if kind == "jpeg":
-            ok, buf = cv2.imencode(".jpg", a[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+            ok, buf = cv2.imencode(".jpg", src, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         else:
-            src = a[..., ::-1] if a.ndim == 3 else a
-            ok, buf = cv2.imencode(
-                ".png", np.ascontiguousarray(src), [cv2.IMWRITE_PNG_COMPRESSION, self.png_level]
-            )
+            ok, buf = cv2.imencode(".png", src, self._png_params(a))
         if not ok:
             raise CodecError(f"could not {kind}-encode an array of shape {a.shape}")
         return {"$nd": kind, "dtype": a.dtype.str, "shape": list(a.shape), "data": buf.tobytes()}
+
+    def _png_params(self, a: np.ndarray) -> list[int]:
+        params = [cv2.IMWRITE_PNG_COMPRESSION, self.png_level]
+        if self.png_level > 1:
+            return params  # asked for small files: zlib's full search with adaptive filters
+        if a.dtype == np.uint16:
+            # 16-bit depth: adaptive filters + LZ77 cost ~37 ms per 540x960 frame here; Huffman-only without
+            # filters ~15 ms to encode, ~6 ms to decode, for ~15% more bytes (profiled, docs/PROTOCOL.md)
+            return params + [
+                cv2.IMWRITE_PNG_STRATEGY,
+                cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+                cv2.IMWRITE_PNG_FILTER,
+                cv2.IMWRITE_PNG_FILTER_NONE,
+            ]
+        if a.ndim == 2:
+            return params + [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]  # label maps: long runs
+        return params
 
     # --- decoding -------------------------------------------------------------------------------
     def decode(self, data: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
@@ -190,11 +206,13 @@ def unpack_array(obj: dict) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CodecError(f"array.data: corrupt {kind} image for shape {shape}")
-    if img.ndim == 3:
-        img = img[..., ::-1]
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    elif img.ndim == 3:
+        img = np.ascontiguousarray(img[..., ::-1])
     if list(img.shape) != shape or img.dtype != dt:
         raise CodecError(f"array.data: {kind} image is {img.shape} {img.dtype}, header says {shape} {dtype}")
-    return np.ascontiguousarray(img)
+    return img
 
 
 DEFAULT_CODEC = Codec()

@@ -136,7 +136,14 @@ def test_compression_applies_only_where_it_pays():
     pose=st.none() | st.just(np.eye(4).tolist()),
 )
 def test_message_fields_round_trip(seq, stamp, video, pose):
-    f = frame(np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint16), seq=seq, stamp=stamp, video=video, pose=pose)
+    f = frame(
+        np.zeros((2, 2, 3), np.uint8),
+        np.zeros((2, 2), np.uint16),
+        seq=seq,
+        stamp=stamp,
+        video=video,
+        pose=pose,
+    )
     out = RAW.decode(RAW.encode(f), Frame)
     assert (out.seq, out.stamp, out.video, out.pose, out.intrinsics) == (seq, stamp, video, pose, K)
 
@@ -153,7 +160,9 @@ def test_semantic_result_round_trip_with_nested_models():
         model_version="m1",
         model_is_default=False,
         classes=["bottles", "cans"],
-        results=[ProposalResult(proposal_id="c/v/1/0", index=0, class_index=1, class_name="cans", probability=0.9)],
+        results=[
+            ProposalResult(proposal_id="c/v/1/0", index=0, class_index=1, class_name="cans", probability=0.9)
+        ],
         cloud=np.arange(10, dtype=np.float32).reshape(2, 5),
     )
     out = PNG.decode(PNG.encode(msg), SemanticResult)
@@ -261,7 +270,9 @@ def test_500_mb_claimed_by_a_msgpack_bin_header_is_refused():
 def test_image_whose_header_lies_about_its_shape():
     body = msgpack.unpackb(PNG.encode(frame(smooth_image(1, 32, 32), np.ones((32, 32), np.uint16))))
     body["color"]["shape"] = [16, 64, 3]
-    with pytest.raises(CodecError, match=r"array\.data: png image is \(32, 32, 3\) uint8, header says \[16, 64, 3\]"):
+    with pytest.raises(
+        CodecError, match=r"array\.data: png image is \(32, 32, 3\) uint8, header says \[16, 64, 3\]"
+    ):
         PNG.decode(msgpack.packb(body), Frame)
 
 

@@ -8,8 +8,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from ops_helpers import PY, pid_alive, wait_for
+
 from weaksight.launcher import BackoffPolicy, Launcher, LaunchError, ServiceSpec
 
 SLEEPER = [PY, "-c", "import time; time.sleep(120)"]
@@ -25,7 +25,9 @@ def _running_pid(launcher: Launcher, name: str, not_pid: int | None = None) -> i
 
 def test_killed_child_comes_back_with_growing_backoff(tmp_path: Path) -> None:
     backoff = BackoffPolicy(initial_s=0.3, factor=2.0, max_s=5.0, reset_after_s=60.0)
-    launcher = Launcher([ServiceSpec("sleeper", SLEEPER)], run_dir=tmp_path, backoff=backoff, stop_timeout_s=2)
+    launcher = Launcher(
+        [ServiceSpec("sleeper", SLEEPER)], run_dir=tmp_path, backoff=backoff, stop_timeout_s=2
+    )
     launcher.start()
     try:
         pids, gaps = [_running_pid(launcher, "sleeper")], []
@@ -70,7 +72,9 @@ def test_restart_policies(tmp_path: Path) -> None:
 
 def test_max_restarts_gives_up(tmp_path: Path) -> None:
     b = BackoffPolicy(initial_s=0.05, factor=1.0, reset_after_s=60.0, max_restarts=2)
-    with Launcher([ServiceSpec("crasher", [PY, "-c", "raise SystemExit(1)"])], run_dir=tmp_path, backoff=b) as la:
+    with Launcher(
+        [ServiceSpec("crasher", [PY, "-c", "raise SystemExit(1)"])], run_dir=tmp_path, backoff=b
+    ) as la:
         wait_for(lambda: la.child("crasher").state == "failed", what="crasher given up")
     assert la.child("crasher").restarts == 2
 
@@ -87,7 +91,9 @@ def test_stop_escalates_to_sigkill_and_takes_the_process_group(tmp_path: Path) -
     ]
     polite = [PY, "-c", "import time; print('ready', flush=True); time.sleep(120)"]
     launcher = Launcher(
-        [ServiceSpec("stubborn", stubborn), ServiceSpec("polite", polite)], run_dir=tmp_path, stop_timeout_s=0.5
+        [ServiceSpec("stubborn", stubborn), ServiceSpec("polite", polite)],
+        run_dir=tmp_path,
+        stop_timeout_s=0.5,
     )
     launcher.start()
     wait_for(lambda: "\nready\n" in (tmp_path / "stubborn.log").read_text(), what="stubborn ready")

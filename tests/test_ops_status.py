@@ -27,7 +27,8 @@ def _app() -> typer.Typer:
 
 def _status(endpoint: str) -> list[dict]:
     res = CliRunner().invoke(
-        _app(), ["status", "--connect", endpoint, "--mode", "client", "--no-multicast", "--json", "--timeout", "3"]
+        _app(),
+        ["status", "--connect", endpoint, "--mode", "client", "--no-multicast", "--json", "--timeout", "3"],
     )
     assert res.exit_code == 0, res.output
     return json.loads(res.stdout)

@@ -39,7 +39,10 @@ def test_describe_sample_decodes_by_encoding() -> None:
     assert msg["color"].startswith("ndarray(shape=[48, 64, 3], dtype=uint8")
     assert msg["intrinsics"]["fx"] == 50.0
     # a kind this reader does not know, a corrupt payload, and bytes with no weaksight encoding
-    assert "unknown message kind" in ops.describe_sample("k", b"x", "application/msgpack;weaksight/Nope/1", codec)["error"]
+    assert (
+        "unknown message kind"
+        in ops.describe_sample("k", b"x", "application/msgpack;weaksight/Nope/1", codec)["error"]
+    )
     assert "not valid msgpack" in ops.describe_sample("k", b"\xc1\xc1", encoding_for(Frame), codec)["error"]
     raw = ops.describe_sample("k", b"\x00" * 17, "zenoh/bytes", codec)
     assert raw["bytes"] == 17 and "message" not in raw and "error" not in raw
@@ -68,7 +71,9 @@ def test_tap_stream_prints_and_counts() -> None:
         out = Console(file=buf, width=200)
         result: dict = {}
         t = threading.Thread(
-            target=lambda: result.update(rates=ops.tap_stream(tap_bus, "weaksight/**", count=4, out=out, duration=30))
+            target=lambda: result.update(
+                rates=ops.tap_stream(tap_bus, "weaksight/**", count=4, out=out, duration=30)
+            )
         )
         t.start()
         wait_for(lambda: frames.matching(), what="tap subscribed")
@@ -84,7 +89,9 @@ def test_tap_stream_prints_and_counts() -> None:
         assert "weaksight/test/ack  Ack" in text and "detail: x" in text
         assert text.count("\n---\n") == 4
         rates = result["rates"]
-        assert rates["weaksight/cam/cam0/frame"].kind == "Frame" and rates["weaksight/cam/cam0/frame"].count >= 1
+        assert (
+            rates["weaksight/cam/cam0/frame"].kind == "Frame" and rates["weaksight/cam/cam0/frame"].count >= 1
+        )
     finally:
         tap_bus.close()
         pub_bus.close()
@@ -102,7 +109,9 @@ def test_tap_cli_json_and_hz() -> None:
         args = ["--connect", ep, "--mode", "client", "--no-multicast"]
 
         def run(extra: list[str]) -> None:
-            res["r"] = CliRunner(env={"COLUMNS": "200"}).invoke(app, ["tap", "weaksight/cam/*/frame", *extra, *args])
+            res["r"] = CliRunner(env={"COLUMNS": "200"}).invoke(
+                app, ["tap", "weaksight/cam/*/frame", *extra, *args]
+            )
 
         for extra in (["--json", "--count", "2"], ["--hz", "--count", "20", "--window", "2"]):
             t = threading.Thread(target=run, args=(extra,))
@@ -116,7 +125,11 @@ def test_tap_cli_json_and_hz() -> None:
             assert r.exit_code == 0, r.output
             if "--json" in extra:
                 lines = [json.loads(x) for x in r.stdout.splitlines() if x.startswith("{")]
-                assert len(lines) == 2 and lines[0]["kind"] == "Frame" and lines[0]["message"]["camera_id"] == "cam0"
+                assert (
+                    len(lines) == 2
+                    and lines[0]["kind"] == "Frame"
+                    and lines[0]["message"]["camera_id"] == "cam0"
+                )
                 assert lines[1]["seq"] > lines[0]["seq"] >= 0 and lines[0]["latency_ms"] >= 0
             else:
                 row = next(x for x in r.stdout.splitlines() if "weaksight/cam/cam0/frame" in x)

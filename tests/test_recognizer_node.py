@@ -21,14 +21,15 @@ CHUNK = 100_000  # small chunks so that the chunked fetch path is exercised
 
 
 def serve_registry(bus: MemoryBus, version: str, blob: bytes) -> None:
-    """A stand-in for the trainer's registry queryable (the protocol documented in node.py)."""
+    """A stand-in for the trainer's registry queryable (the protocol documented in node.py, as the trainer's)."""
     n = -(-len(blob) // CHUNK)
 
     def handler(req: Request):
-        if "describe" in req.params:
+        if req.params.get("op") == "describe":
             rec = {"version": version, "sha256": sha256_hex(blob), "size_bytes": len(blob)}
             return Ack(ok=True, data={"num_chunks": n, "chunk_bytes": CHUNK, "record": rec})
-        i = int(req.params["chunk"])
+        assert req.params["op"] == "chunk"
+        i = int(req.params["index"])
         return blob[i * CHUNK : (i + 1) * CHUNK]
 
     bus.serve(bus.keys.model_fetch(version), handler)
@@ -180,3 +181,40 @@ def test_fetch_rejects_bad_sha(net: MemoryNetwork) -> None:
         fetch_weights(client, client.keys.model_fetch("v0003"), expected_sha256="0" * 64)
     with pytest.raises(RuntimeError, match="no reply"):
         fetch_weights(client, client.keys.model_fetch("v0009"))
+
+
+def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -> None:
+    """Integration with the trainer's real registry and its queryable (skipped if the trainer is absent)."""
+    tnode = pytest.importorskip("services.trainer.node")
+    treg = pytest.importorskip("services.trainer.registry")
+    from services.recognizer.checkpoint import save_checkpoint
+
+    reg = treg.ModelRegistry(tmp_path / "reg")
+    save_checkpoint(build_model("lite", ["x", "y"]), tmp_path / "m.pt", {"kind": "finetune"})
+    rec = reg.register(tmp_path / "m.pt", treg.ModelRecord(version="", arch="lite", classes=["x", "y"]))
+    reg.promote(rec.version)
+    server_bus = MemoryBus(network=net)
+    tnode.RegistryServer(server_bus, reg, chunk_bytes=50_000)
+    node = start_node(net, fetch_deployed_on_start=True)
+    try:
+        deadline = time.time() + 10
+        while (
+            node.core._staged is None and node.core.active.version != rec.version and time.time() < deadline
+        ):
+            time.sleep(0.1)
+        node.core._current()
+        assert node.core.active.version == rec.version and not node.core.active.is_default
+        # and an announcement as the trainer publishes it on promote
+        save_checkpoint(build_model("lite", ["x", "y", "z"]), tmp_path / "m2.pt", {"kind": "finetune"})
+        rec2 = reg.register(
+            tmp_path / "m2.pt", treg.ModelRecord(version="", arch="lite", classes=["x", "y", "z"])
+        )
+        ann = tnode.announcement(reg.promote(rec2.version), server_bus.keys)
+        server_bus.publisher(server_bus.keys.model_announce(), ModelAnnouncement).put(ann)
+        while node.core._staged is None and time.time() < deadline + 10:
+            time.sleep(0.1)
+        node.core._current()
+        assert node.core.active.version == rec2.version and node.core.active.classes == ["x", "y", "z"]
+    finally:
+        node.stop()
+        time.sleep(0.3)

@@ -139,7 +139,10 @@ def test_freezing_leaves_frozen_parameters_unchanged(step):
     assert frozen and not (changed & frozen), sorted(changed & frozen)  # parameters and BN buffers alike
     trainable = {k for k in before if k.endswith("weight") and not k.startswith(FROZEN[step])}
     assert trainable and trainable <= changed | {k for k in trainable if "bn" in k}
-    assert any(k.startswith({"depth": "depth_head.", "both": "rgb_head.", "fusion": "fusion."}[step]) for k in changed)
+    assert any(
+        k.startswith({"depth": "depth_head.", "both": "rgb_head.", "fusion": "fusion."}[step])
+        for k in changed
+    )
 
 
 def test_batches_are_a_pure_function_of_seed_step_iteration():
@@ -177,7 +180,9 @@ def test_kill_and_resume_gives_the_same_weights(tmp_path: Path):
     script = tmp_path / "run.py"
     script.write_text(RESUME_SCRIPT.format(tests=str(Path(__file__).parent)))
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
-    p = subprocess.run([sys.executable, str(script), str(ckpt), "2"], env=env, capture_output=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, str(script), str(ckpt), "2"], env=env, capture_output=True, timeout=120
+    )
     assert p.returncode == -signal.SIGKILL, p.stderr.decode()[-2000:]
     assert ckpt.exists()  # checkpoint at depth's end (iteration 4 of 4); "both" was killed at 2 (every 3)
 
@@ -232,12 +237,22 @@ def test_augmentation_keeps_shapes_holes_and_registration():
     a_rgb, a_d = augment_crops(rgb, depth, 0.001, np.random.default_rng(1), AugmentConfig())
     assert a_rgb.shape == rgb.shape and a_rgb.dtype == np.uint8 and a_d.dtype == np.uint16
     # a pure flip mirrors both modalities identically
-    flip = AugmentConfig(flip_prob=1.0, max_shift_frac=0.0, scale_range=(1.0, 1.0), brightness=0, contrast=0,
-                         saturation=0, depth_noise_m=0, depth_dropout=0)
+    flip = AugmentConfig(
+        flip_prob=1.0,
+        max_shift_frac=0.0,
+        scale_range=(1.0, 1.0),
+        brightness=0,
+        contrast=0,
+        saturation=0,
+        depth_noise_m=0,
+        depth_dropout=0,
+    )
     f_rgb, f_d = augment_crops(rgb, depth, 0.001, np.random.default_rng(1), flip)
     assert np.array_equal(f_rgb, rgb[:, :, ::-1]) and np.array_equal(f_d, depth[:, :, ::-1])
     # noise never invents readings in holes; dropout removes some
-    noisy = AugmentConfig(flip_prob=0, max_shift_frac=0, scale_range=(1, 1), depth_noise_m=0.005, depth_dropout=0.1)
+    noisy = AugmentConfig(
+        flip_prob=0, max_shift_frac=0, scale_range=(1, 1), depth_noise_m=0.005, depth_dropout=0.1
+    )
     _, n_d = augment_crops(rgb, depth, 0.001, np.random.default_rng(2), noisy)
     assert np.all(n_d[:, :, :5] == 0)
     assert 0.05 < (n_d[:, :, 5:] == 0).mean() < 0.15

@@ -87,7 +87,10 @@ def world(tmp_path: Path):
     queue = make_queue(tmp_path)
     job, crops = make_synthetic_job(CLASSES, per_class=6, side=24, preset="cpu")
     queue.enqueue(job)
-    servers = [JobQueueServer(labeler_bus, queue), CropServer(labeler_bus, lambda ids: {i: crops[i] for i in ids if i in crops})]
+    servers = [
+        JobQueueServer(labeler_bus, queue),
+        CropServer(labeler_bus, lambda ids: {i: crops[i] for i in ids if i in crops}),
+    ]
     yield net, queue, job, crops
     for s in servers:
         s.close()
@@ -175,10 +178,53 @@ def test_killed_trainer_resumes_the_same_job_from_its_checkpoint(tmp_path: Path)
     res = TrainerCore(ModelRegistry(tmp_path / "reg"), settings).run_job(job, crops)
     assert res.resumed_from is not None and res.resumed_from[0] == "both"
     # the same job without interruption gives the same weights
-    ref = TrainerCore(ModelRegistry(tmp_path / "reg2"), TrainerSettings(work_dir=tmp_path / "work2", rgb_init="random", iterations_scale=0.1)).run_job(job, crops)
+    ref = TrainerCore(
+        ModelRegistry(tmp_path / "reg2"),
+        TrainerSettings(work_dir=tmp_path / "work2", rgb_init="random", iterations_scale=0.1),
+    ).run_job(job, crops)
     from services.recognizer.checkpoint import load_checkpoint
 
     a, _ = load_checkpoint(res.model_path)
     b, _ = load_checkpoint(ref.model_path)
     for k, v in a.state_dict().items():
         assert torch.equal(v, b.state_dict()[k]), k
+
+
+def test_initialisation_from_rgb_pretraining_depth_pretraining_and_a_base_model(tmp_path: Path):
+    from services.recognizer.checkpoint import save_checkpoint
+    from services.recognizer.nets import build_model
+    from services.trainer.core import init_model
+
+    torch.manual_seed(1)
+    rgb_src = build_model("lite", ["synthetic"])
+    save_checkpoint(rgb_src, tmp_path / "rgb.pt", {"rgb_init": "synthetic"})
+    depth_src = build_model("lite", ["v1", "v2"], depth_pretrain_classes=2)
+    save_checkpoint(depth_src, tmp_path / "depth.pt", {"depth_init": "views"})
+    settings = TrainerSettings(
+        work_dir=tmp_path / "w",
+        rgb_init="synthetic",
+        rgb_pretrained=tmp_path / "rgb.pt",
+        depth_pretrained=tmp_path / "depth.pt",
+    )
+    m, info = init_model("lite", CLASSES, settings)
+    assert info["rgb_init"] == "synthetic" and info["depth_init"] == "views"
+    for k, v in rgb_src.rgb.state_dict().items():
+        assert torch.equal(m.rgb.state_dict()[k], v), k
+    for k, v in depth_src.depth.state_dict().items():
+        if not k.startswith("fc8"):  # the pretraining head (view classes) is not carried over
+            assert torch.equal(m.depth.state_dict()[k], v), k
+
+    # a job with base_model starts from that version and records it as the parent
+    reg = ModelRegistry(tmp_path / "reg")
+    save_checkpoint(m, tmp_path / "m.pt", {"rgb_init": "synthetic", "depth_init": "views"})
+    from services.trainer.registry import ModelRecord
+
+    v = reg.register(tmp_path / "m.pt", ModelRecord(version="", arch="lite", classes=CLASSES)).version
+    m2, info2 = init_model(
+        "lite", CLASSES, TrainerSettings(work_dir=tmp_path / "w", rgb_init="random"), reg, v
+    )
+    assert info2["base_model"] == v and info2["rgb_init"] == "synthetic"
+    for k, val in m.state_dict().items():
+        assert torch.equal(m2.state_dict()[k], val), k
+    with pytest.raises(ValueError, match="imagenet"):
+        init_model("lite", CLASSES, TrainerSettings(work_dir=tmp_path / "w", rgb_init="imagenet"))

@@ -48,7 +48,9 @@ def write_views(root: Path, classes=("dome", "box", "wedge"), meshes=4, views=30
     for k, c in enumerate(classes):
         (root / c).mkdir(parents=True)
         for i in range(meshes):
-            np.save(root / c / f"{c}_{i:04d}.npy", np.stack([fake_view(k, v, side, rng) for v in range(views)]))
+            np.save(
+                root / c / f"{c}_{i:04d}.npy", np.stack([fake_view(k, v, side, rng) for v in range(views)])
+            )
     return root
 
 
@@ -127,3 +129,15 @@ def test_synthetic_rgb_pretraining_learns_categories():
     out = pretrain_rgb_synthetic(m, RGBPretrainConfig(batch_size=16, iterations=30, num_categories=6))
     assert out["rgb_synthetic_acc"] > 1 / 6 + 0.15  # well above chance after a few dozen steps
     assert any(not torch.equal(before[k], v) for k, v in m.rgb.state_dict().items())
+
+
+def test_npz_views_as_written_by_synth_views(tmp_path: Path):
+    src = write_views(tmp_path / "npy", meshes=2, views=6)
+    dst = tmp_path / "npz"
+    for f in src.rglob("*.npy"):
+        (dst / f.parent.name).mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(dst / f.parent.name / (f.stem + ".npz"), depth=np.load(f))
+    vs = load_views(dst, held_out_fraction=0.5)
+    assert len(vs.train) == 3 and vs.train[0].load().shape == (6, 32, 32)
+    res = pretrain_depth(vs, "lite", PretrainConfig(batch_size=8, iterations=3, views_per_draw=4))
+    assert len(res.losses) == 3 and "model_acc" in res.metrics

@@ -106,7 +106,12 @@ def test_fetch_and_api_over_the_memory_bus(tmp_path: Path):
     ack = client_bus.request_one(client_bus.keys.model_registry_api("promote") + f"?version={v}", None, Ack)
     assert ack.ok and reg.deployed() == v
     a = anns.recv(2.0)
-    assert a is not None and a.version == v and a.action == "deploy" and a.fetch_key == client_bus.keys.model_fetch(v)
+    assert (
+        a is not None
+        and a.version == v
+        and a.action == "deploy"
+        and a.fetch_key == client_bus.keys.model_fetch(v)
+    )
     listed = client_bus.request_one(client_bus.keys.model_registry_api("list"), None, Ack)
     assert [m["version"] for m in listed.data["models"]] == [v]
     bad = client_bus.request_one(client_bus.keys.model_fetch("v0042") + "?op=describe", None, Ack)
@@ -136,7 +141,9 @@ def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path):
         deadline = time.time() + 10
         while True:  # wait until the peers have linked
             try:
-                out = fetch_model(client, client.keys.model_fetch(v_small), tmp_path / "got_small.pt", timeout=5)
+                out = fetch_model(
+                    client, client.keys.model_fetch(v_small), tmp_path / "got_small.pt", timeout=5
+                )
                 break
             except Exception:
                 if time.time() > deadline:

@@ -69,10 +69,21 @@ def test_bridge_status_and_liveliness_across_processes():
         sub = bus.subscribe(bus.keys.frame("camS"), Frame, Delivery.LATEST, depth=1)
         proc = spawn(
             bridge_args(
-                port, prefix, "--source", SOURCE, "--camera-id", "camS", "--rate", "20", "--loop",
-                "--instance", "b1", "--set", "exit_when_done=false",
+                port,
+                prefix,
+                "--source",
+                SOURCE,
+                "--camera-id",
+                "camS",
+                "--rate",
+                "20",
+                "--loop",
+                "--instance",
+                "b1",
+                "--set",
+                "exit_when_done=false",
             )
-        )  # fmt: skip
+        )
         try:
             assert sub.recv(60) is not None, "no frame from the bridge process"
             alive = bus.alive(bus.keys.alive("bridge", "*"), timeout=2.0)

@@ -89,6 +89,9 @@ class LaunchSection(_Strict):
 
 class BusSection(_Strict):
     connect: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(
+        default_factory=list, description="for every service: use port 0 (tcp/127.0.0.1:0), ports must differ"
+    )
     mode: Literal["peer", "client"] | None = None
     multicast: bool | None = None
     zenoh_config: Path | None = None
@@ -224,11 +227,15 @@ class Launcher:
         """Start every child in order (waiting for a router to listen), then supervise in a thread."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._stopping.clear()
-        for child in self.children:
-            with self._lock:
-                self._spawn(child)
-            if child.spec.ready:
-                self._wait_ready(child)
+        try:
+            for child in self.children:
+                with self._lock:
+                    self._spawn(child)
+                if child.spec.ready:
+                    self._wait_ready(child)
+        except BaseException:
+            self.stop()  # a router that never came up (or Ctrl-C meanwhile): leave nothing running
+            raise
         self._thread = threading.Thread(target=self._supervise, name="launcher", daemon=True)
         self._thread.start()
 
@@ -477,7 +484,7 @@ def build_specs(
             cmd += ["--instance", s.instance or _instance_name(s.name)]
             for ep in connect:
                 cmd += ["--connect", ep]
-            for ep in s.listen:
+            for ep in s.listen or lf.bus.listen:
                 cmd += ["--listen", ep]
             if mode:
                 cmd += ["--mode", mode]

@@ -475,7 +475,7 @@ def register(app: typer.Typer) -> None:
             launcher = Launcher.from_file(
                 launch_file,
                 run_dir=run_dir,
-                only=only,
+                only=[n for item in only for n in item.split(",") if n] if only else None,
                 router=not no_router,
                 bus_flags={"connect": connect, "listen": listen, "mode": mode, "no_multicast": no_multicast},
             )

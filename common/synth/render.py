@@ -6,8 +6,10 @@ texture evaluated in the object's own coordinates (so it moves with the object),
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -208,6 +210,7 @@ class SceneRenderer:
         self._dirs_cam = np.stack(
             [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], -1
         ).reshape(-1, 3)
+        self._dirs_planar = np.ascontiguousarray(self._dirs_cam.T)
         self._inv_len = (1.0 / np.linalg.norm(self._dirs_cam, axis=1)).astype(np.float32)
         # Per-frame randomness is drawn as a random offset into fixed banks: drawing 2M fresh normals per frame
         # would cost more than the whole ray cast (still deterministic given the frame's rng).
@@ -254,61 +257,83 @@ class SceneRenderer:
             return np.zeros(0, dtype=np.int64)
         return (np.arange(v0, v1)[:, None] * W + np.arange(u0, u1)[None]).ravel()
 
+    # face codes for axis-aligned scenery: 2 * axis + (normal points to +axis); 6 = not scenery
+    _FACE_NORMALS = np.array(
+        [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1], [0, 0, 0]], dtype=np.float32
+    )
+
+    def _slab(self, o, inv, lo, hi, idx):
+        """Ray/box entry for the rays idx (1-D float32 arrays): (t entry or inf, face code)."""
+        tn = np.full(len(idx), -np.inf, dtype=np.float32)
+        tf = np.full(len(idx), np.inf, dtype=np.float32)
+        face = np.zeros(len(idx), dtype=np.int8)
+        for ax in range(3):
+            iv = inv[ax][idx]
+            t1 = (np.float32(lo[ax]) - o[ax]) * iv
+            t2 = (np.float32(hi[ax]) - o[ax]) * iv
+            near, far = np.minimum(t1, t2), np.maximum(t1, t2)
+            # entering through the face whose normal opposes the ray direction
+            better = near > tn
+            np.copyto(tn, near, where=better)
+            np.copyto(face, (2 * ax + (iv < 0)).astype(np.int8), where=better)
+            np.minimum(tf, far, out=tf)
+        hit = (tn <= tf) & (tn > 0)
+        return np.where(hit, tn, np.float32(np.inf)), face
+
     def cast(self, pose: np.ndarray) -> dict[str, np.ndarray]:
         """Per pixel: z-depth t (inf = nothing), part index (objects first, then scenery; -1 = nothing), the
-        world normal (not yet turned towards the camera) and the world hit point."""
+        unit world normal (not yet turned towards the camera), ray directions and origin."""
         pose = np.asarray(pose, dtype=np.float64)
         R, o = pose[:3, :3].astype(np.float32), pose[:3, 3].astype(np.float32)
-        d = self._dirs_cam @ R.T
-        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
-        n = len(d)
+        dp = R @ self._dirs_planar  # (3, N), rows contiguous
+        dx, dy, dz = dp
+        n = dp.shape[1]
         t = np.full(n, np.inf, dtype=np.float32)
         part = np.full(n, -1, dtype=np.int32)
-        normal = np.zeros((n, 3), dtype=np.float32)
+        face = np.full(n, 6, dtype=np.int8)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            inv = 1.0 / dp
             for pi, sp in enumerate(self.scene.static):
                 k = self.n_obj + pi
-                if sp.inside:  # the room: where the ray leaves the box
-                    lo, hi = (b.astype(np.float32) for b in sp.boxes[0])
-                    tx = (np.where(dx > 0, hi[0], lo[0]) - o[0]) / dx
-                    ty = (np.where(dy > 0, hi[1], lo[1]) - o[1]) / dy
-                    tz = (np.where(dz > 0, hi[2], lo[2]) - o[2]) / dz
-                    tr = np.minimum(np.minimum(tx, ty), tz)
+                if sp.inside:  # the room: where the ray leaves the box, through the face it runs towards
+                    lo, hi = sp.boxes[0]
+                    tr = np.full(n, np.inf, dtype=np.float32)
+                    fr = np.zeros(n, dtype=np.int8)
+                    for ax in range(3):
+                        pos = dp[ax] > 0
+                        ta = (np.where(pos, np.float32(hi[ax]), np.float32(lo[ax])) - o[ax]) * inv[ax]
+                        closer = ta < tr
+                        np.copyto(tr, ta, where=closer)
+                        np.copyto(fr, (2 * ax + ~pos).astype(np.int8), where=closer)  # normal opposes the ray
                     closer = tr < t
-                    t[closer], part[closer] = tr[closer], k
-                    for ax, ta, da in ((0, tx, dx), (1, ty, dy), (2, tz, dz)):
-                        m = closer & (ta == tr)
-                        normal[m, ax] = -np.sign(da[m])
+                    np.copyto(t, tr, where=closer)
+                    np.copyto(face, fr, where=closer)
+                    part[closer] = k
                     continue
                 for lo, hi in sp.boxes:
-                    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
-                    if sp.name == "table" and o[2] > hi32[2]:
+                    if sp.name == "table" and o[2] > hi[2]:
                         # the top face as a plane over all rays; sides only for rays that pass its edges
-                        t0 = (hi32[2] - o[2]) / dz
+                        t0 = (np.float32(hi[2]) - o[2]) * inv[2]
                         x0, y0 = o[0] + t0 * dx, o[1] + t0 * dy
-                        top = (t0 > 0) & (x0 >= lo32[0]) & (x0 <= hi32[0]) & (y0 >= lo32[1]) & (y0 <= hi32[1]) & (t0 < t)
-                        t[top], part[top] = t0[top], k
-                        normal[top] = (0.0, 0.0, 1.0)
-                        t1 = (lo32[2] - o[2]) / dz
+                        top = (t0 > 0) & (x0 >= lo[0]) & (x0 <= hi[0]) & (y0 >= lo[1]) & (y0 <= hi[1]) & (t0 < t)
+                        np.copyto(t, t0, where=top)
+                        face[top] = 5
+                        part[top] = k
+                        t1 = (np.float32(lo[2]) - o[2]) * inv[2]
                         x1, y1 = o[0] + t1 * dx, o[1] + t1 * dy
-                        sub = np.flatnonzero(~top & (dz < 0) & (x1 >= lo32[0]) & (x1 <= hi32[0]) & (y1 >= lo32[1]) & (y1 <= hi32[1]))
+                        sub = np.flatnonzero(~top & (dz < 0) & (x1 >= lo[0]) & (x1 <= hi[0]) & (y1 >= lo[1]) & (y1 <= hi[1]))
                     else:
-                        sub = self._project_roi(pose, np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])]))
+                        corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+                        sub = self._project_roi(pose, corners)
                         sub = np.arange(n) if sub is None else sub
                     if len(sub) == 0:
                         continue
-                    ds = d[sub]
-                    t1s = (lo32 - o) / ds
-                    t2s = (hi32 - o) / ds
-                    tmin = np.minimum(t1s, t2s)
-                    ax = tmin.argmax(1)
-                    tn = tmin[np.arange(len(sub)), ax]
-                    tf = np.maximum(t1s, t2s).min(1)
-                    ok = (tn <= tf) & (tn > 0) & (tn < t[sub])
-                    idx, ax = sub[ok], ax[ok]
-                    t[idx], part[idx] = tn[ok], k
-                    normal[idx] = 0.0
-                    normal[idx, ax] = -np.sign(d[idx, ax])
+                    ts, fs = self._slab(o, inv, lo, hi, sub)
+                    ok = ts < t[sub]
+                    idx = sub[ok]
+                    t[idx], face[idx], part[idx] = ts[ok], fs[ok], k
+        normal = self._FACE_NORMALS[face]
+        d = np.ascontiguousarray(dp.T)
         # Objects: cast only inside their image footprint.
         roi = self._object_roi(pose) if self.n_obj else np.zeros(0, dtype=np.int64)
         if len(roi):
@@ -330,40 +355,41 @@ class SceneRenderer:
                 a, b = uv[sel, 0:1], uv[sel, 1:2]
                 nn = vn[tri[:, 0]] * (1 - a - b) + vn[tri[:, 1]] * a + vn[tri[:, 2]] * b
                 normal[idx[sel]] = nn / np.maximum(np.sqrt((nn * nn).sum(1)), 1e-9)[:, None]
-        return {"t": t, "part": part, "normal": normal, "dirs": d, "origin": o, "roi": roi}
+        return {"t": t, "part": part, "normal": normal, "dirs": d, "dirs_planar": dp, "origin": o, "roi": roi}
 
     # -- shading --
 
     def _albedo(self, hit: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Albedo and shininess per pixel. Scenery textures are looked up with cv2.remap over the whole image
+        (one vectorised pass each) and selected by mask; objects get their procedural texture in the ROI."""
+        H, W = self.K.height, self.K.width
         t, part, d, o = hit["t"], hit["part"], hit["dirs"], hit["origin"]
         n = len(t)
-        albedo = np.empty((n, 3), dtype=np.float32)
+        tf = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
+        dp = hit["dirs_planar"]
+        px, py, pz = (o[k] + dp[k] * tf for k in range(3))
+        albedo = np.zeros((n, 3), dtype=np.float32)
         shine = np.zeros(n, dtype=np.float32)
-        for k in range(len(self.scene.static)):
-            sp = self.scene.static[k]
-            idx = np.flatnonzero(part == self.n_obj + k)
-            if len(idx) == 0:
-                continue
+        inv_res = 1.0 / self.texture_res_m
+        for k, sp in enumerate(self.scene.static):
+            mask = part == self.n_obj + k
             lo, img = self._tex[k]
             if img is None:
-                albedo[idx] = sp.color
-                continue
-            tt = t[idx]
-            px, py = o[0] + d[idx, 0] * tt, o[1] + d[idx, 1] * tt
-            if lo is not None:  # table: texture over its extent
-                ix = np.clip(((px - lo[0]) * (1 / self.texture_res_m)).astype(np.int64), 0, img.shape[1] - 1)
-                iy = np.clip(((py - lo[1]) * (1 / self.texture_res_m)).astype(np.int64), 0, img.shape[0] - 1)
-                albedo[idx] = img[iy, ix]
+                np.copyto(albedo, np.asarray(sp.color, dtype=np.float32), where=mask[:, None])
+            elif lo is not None:  # table: one texture over its extent
+                mx = ((px - np.float32(lo[0])) * inv_res).astype(np.float32).reshape(H, W)
+                my = ((py - np.float32(lo[1])) * inv_res).astype(np.float32).reshape(H, W)
+                tex = cv2.remap(img, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+                np.copyto(albedo, tex.reshape(n, 3), where=mask[:, None])
             else:  # room: tiled floor, plain walls darkening towards the floor
-                floor = hit["normal"][idx, 2] > 0.5
-                fi = idx[floor]
-                ix = ((px[floor] % self.floor_tile_m) * (1 / self.texture_res_m)).astype(np.int64) % img.shape[1]
-                iy = ((py[floor] % self.floor_tile_m) * (1 / self.texture_res_m)).astype(np.int64) % img.shape[0]
-                albedo[fi] = img[iy, ix]
-                wi = idx[~floor]
                 z0, z1 = sp.boxes[0][0][2], sp.boxes[0][1][2]
-                zf = (o[2] + d[wi, 2] * t[wi] - z0) / (z1 - z0)
-                albedo[wi] = np.asarray(sp.color2, dtype=np.float32)[None] * (0.8 + 0.2 * zf[:, None])
+                wall = np.asarray(sp.color2, dtype=np.float32)[None] * (0.8 + (0.2 / (z1 - z0)) * (pz - z0))[:, None]
+                np.copyto(albedo, wall, where=mask[:, None])
+                floor = mask & (hit["normal"][:, 2] > 0.5)
+                mx = (px * inv_res).astype(np.float32).reshape(H, W)
+                my = (py * inv_res).astype(np.float32).reshape(H, W)
+                tex = cv2.remap(img, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP)
+                np.copyto(albedo, tex.reshape(n, 3), where=floor[:, None])
         roi = hit["roi"]
         if len(roi):
             pr = part[roi]
@@ -371,16 +397,17 @@ class SceneRenderer:
                 idx = roi[pr == k]
                 obj = self.scene.objects[k]
                 mat = obj.spec.params["material"]
-                p = o[None] + d[idx] * t[idx, None]
+                p = np.stack([px[idx], py[idx], pz[idx]], 1)
                 albedo[idx] = texture_albedo((p - obj.translation) @ obj.rotation, mat)
                 shine[idx] = mat["shine"]
-        miss = part < 0
-        albedo[miss] = 0.0
         return albedo, shine
 
     def render(self, pose: np.ndarray, rng: np.random.Generator | None = None, noise: bool = True) -> RenderResult:
         H, W = self.K.height, self.K.width
+        clock = time.perf_counter
+        t_start = clock()
         hit = self.cast(pose)
+        t_cast = clock()
         t, part = hit["t"], hit["part"]
         valid = np.isfinite(t)
         inst = self._inst_lut[part]  # part -1 indexes the background slot
@@ -389,34 +416,44 @@ class SceneRenderer:
         albedo, shine = self._albedo(hit)
         d = hit["dirs"]
         nrm = hit["normal"]  # unit length already
-        view = -d * self._inv_len[:, None]
-        ndv = (nrm * view).sum(1)
-        nrm[ndv < 0] *= -1  # thin sheets are seen from both sides
+        view = d * -self._inv_len[:, None]
+        ndv = np.einsum("ij,ij->i", nrm, view)
+        back = ndv < 0
+        nrm[back] *= -1  # thin sheets are seen from both sides
         ndv = np.abs(ndv)
         L = self.light
-        ndl = np.clip(nrm @ self.light_dir, 0, None)
-        shade = L.ambient + L.diffuse * ndl + L.headlight * ndv
+        ndl = np.maximum(nrm @ self.light_dir, 0)
+        shade = (L.ambient * 255.0) + (L.diffuse * 255.0) * ndl + (L.headlight * 255.0) * ndv
         color = albedo * shade[:, None]
         shiny = np.flatnonzero(shine > 0)
         if len(shiny):
             ns, vs = nrm[shiny], view[shiny]
             refl = 2 * ndl[shiny, None] * ns - self.light_dir[None]
-            rdv = np.clip((refl * vs).sum(1), 0, None)
-            color[shiny] += (L.specular * shine[shiny] * rdv**L.specular_power)[:, None]
-        color[~valid] = 0.0
-        color *= 255.0
+            rdv = np.maximum(np.einsum("ij,ij->i", refl, vs), 0)
+            color[shiny] += (255.0 * L.specular * shine[shiny] * rdv**L.specular_power)[:, None]
+        if not valid.all():
+            color[~valid] = 0.0
+        t_shade = clock()
         depth = depth_gt
         flying = np.zeros(H * W, dtype=bool)
         if noise:
             rng = rng if rng is not None else np.random.default_rng(0)
             depth, dropped, flying = self._sensor(depth_gt, valid, ndv, albedo, shine, nrm, view, rng)
-            for ch in range(3):
-                color[:, ch] += self._gauss(rng, H * W) * self.sensor.colour_noise
+            # luminance noise, the same on the three channels (cheap, and what a Bayer sensor mostly shows)
+            color += (self._gauss(rng, H * W) * self.sensor.colour_noise + 0.5)[:, None]
         else:
             dropped = valid & ((depth_gt < self.sensor.min_range_m) | (depth_gt > self.sensor.max_range_m))
             depth = np.where(dropped, 0.0, depth_gt).astype(np.float32)
-        color += 0.5
-        color8 = np.clip(color, 0, 255).astype(np.uint8)
+            color += 0.5
+        np.clip(color, 0, 255, out=color)
+        color8 = color.astype(np.uint8)
+        t_end = clock()
+        self.last_timing_ms = {
+            "cast": 1000 * (t_cast - t_start),
+            "shade": 1000 * (t_shade - t_cast),
+            "sensor": 1000 * (t_end - t_shade),
+            "total": 1000 * (t_end - t_start),
+        }
         return RenderResult(
             color=color8.reshape(H, W, 3),
             depth=depth.reshape(H, W),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import sys
 from typing import Annotated
 
@@ -37,7 +38,9 @@ def run(
     source: Annotated[str | None, typer.Option("--source", "-S", help=SOURCE_HELP)] = None,
     camera_id: Annotated[str | None, typer.Option("--camera-id", help="camera id in the key")] = None,
     rate: Annotated[float | None, typer.Option("--rate", help="frames/s (0 = as fast as possible)")] = None,
-    delivery: Annotated[str | None, typer.Option("--delivery", help="latest (drop old, counted) or reliable")] = None,
+    delivery: Annotated[
+        str | None, typer.Option("--delivery", help="latest (drop old, counted) or reliable")
+    ] = None,
     loop: Annotated[bool | None, typer.Option("--loop/--no-loop", help="start again at the end")] = None,
     start: Annotated[int | None, typer.Option("--start", help="first frame index")] = None,
     stop: Annotated[int | None, typer.Option("--stop", help="one past the last frame index")] = None,
@@ -74,11 +77,13 @@ def run(
         max_frames=max_frames,
         wait_for_subscriber_s=wait_subscriber,
     )
-    codecs = [f"bus.color_codec={color_codec}"] * bool(color_codec) + [f"bus.depth_codec={depth_codec}"] * bool(
-        depth_codec
-    )
+    codecs = [f"bus.color_codec={color_codec}"] * bool(color_codec) + [
+        f"bus.depth_codec={depth_codec}"
+    ] * bool(depth_codec)
     sets = [*(set_ or []), *codecs]
-    cfg = build_config(BridgeConfig, "bridge", config, sets, connect, listen, mode, no_multicast, instance, extra)
+    cfg = build_config(
+        BridgeConfig, "bridge", config, sets, connect, listen, mode, no_multicast, instance, extra
+    )
     if print_config:
         sys.stdout.write(effective_config_toml(cfg, "bridge"))
         return
@@ -96,13 +101,13 @@ def probe(
     from services.bridge.core import SourceError, open_source
 
     try:
-        src = open_source(source, resize=resize, max_frames=frames)
+        src = open_source(source, resize=resize)
     except (SourceError, OSError) as e:
         console.print(f"[red]{e}[/red]")
         raise typer.Exit(2) from None
     with src:
         typer.echo(f"source {source}: {len(src) or 'unknown'} frames per pass at {src.fps:g} fps")
-        for f in src:
+        for f in itertools.islice(src, frames):
             d = f.depth[f.depth > 0]
             rng = f"{d.min() * f.depth_scale:.3f}-{d.max() * f.depth_scale:.3f} m" if d.size else "no depth"
             k = f.intrinsics
@@ -111,6 +116,48 @@ def probe(
                 f"fy={k.fy:.1f} cx={k.cx:.1f} cy={k.cy:.1f} depth {rng} ({d.size / f.depth.size:.0%} valid)"
                 f" pose={'yes' if f.pose else 'no'}"
             )
+
+
+@app.command("bench")
+def bench(
+    seconds: Annotated[float, typer.Option("--seconds", help="throughput phase per run")] = 3.0,
+    frames: Annotated[
+        int, typer.Option("--frames", help="at most this many frames per throughput phase")
+    ] = 2000,
+    shm: Annotated[str, typer.Option("--shm", help="on, off or both")] = "both",
+    latency_frames: Annotated[int, typer.Option("--latency-frames")] = 90,
+    repeats: Annotated[
+        int, typer.Option("--repeats", help="run each configuration N times, keep the best")
+    ] = 1,
+    json_path: Annotated[str | None, typer.Option("--json", help="write the figures as JSON")] = None,
+) -> None:
+    """The transport benchmark (same as `weaksight bench transport`)."""
+    print_transport_bench(seconds, frames, shm, latency_frames, json_path, repeats)
+
+
+def print_transport_bench(
+    seconds: float = 3.0,
+    frames: int = 2000,
+    shm: str = "both",
+    latency_frames: int = 90,
+    json_path: str | None = None,
+    repeats: int = 1,
+) -> dict:
+    """Run the transport bench, print its tables, write --json; the umbrella's `bench transport` calls this."""
+    from services.bridge.bench import run_transport_bench
+    from weaksight.benchutil import print_table, write_report
+
+    modes = {"both": (True, False), "on": (True,), "off": (False,)}
+    if shm not in modes:
+        console.print(f"[red]--shm: {shm!r} is not one of on, off, both[/red]")
+        raise typer.Exit(2)
+    res = run_transport_bench(
+        frames=frames, seconds=seconds, shm=modes[shm], latency_frames=latency_frames, repeats=repeats
+    )
+    print_table("transport: 540x960 RGB + 16-bit depth, two processes, loopback", res["rows"])
+    print_table("targets (issue 2)", res["targets"])
+    write_report(json_path, "transport", res["rows"], {**res["settings"], "targets": res["targets"]})
+    return res
 
 
 def main() -> None:

@@ -115,7 +115,7 @@ class Reader(ABC):
     def __len__(self) -> int:
         return 0
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - most readers hold nothing open
         pass
 
 
@@ -169,7 +169,9 @@ class VideoFolderReader(Reader):
             scale = float(reader.manifest.depth_scale)
             for i in _indices(len(reader), start, stop, stride):
                 vf = reader[i]
-                yield RawFrame(i, vf.color, vf.depth, reader.intrinsics, scale, vf.pose, self._video_id(video))
+                yield RawFrame(
+                    i, vf.color, vf.depth, reader.intrinsics, scale, vf.pose, self._video_id(video)
+                )
 
 
 def _read_tum_list(path: Path) -> list[tuple[float, str]]:
@@ -293,7 +295,9 @@ class UoisSampleReader(Reader):
             )
         except KeyError as e:
             raise SourceError(f"uois: {params}: missing field {e}") from None
-        self.ids = sorted(m.group(1) for f in self.root.iterdir() if (m := re.match(r"^(\d+)-color\.png$", f.name)))
+        self.ids = sorted(
+            m.group(1) for f in self.root.iterdir() if (m := re.match(r"^(\d+)-color\.png$", f.name))
+        )
         if not self.ids:
             raise SourceError(f"uois: {self.root} has no NNNNNN-color.png files")
 
@@ -347,7 +351,9 @@ class ClearGraspSampleReader(Reader):
         except KeyError as e:
             raise SourceError(f"cleargrasp: {ypath}: missing field {e}") from None
         variants = self.VARIANTS if variant == "all" else (variant,)
-        ids = sorted({m.group(1) for f in self.root.iterdir() if (m := re.match(r"^(\d+)-\w+-rgb\.jpg$", f.name))})
+        ids = sorted(
+            {m.group(1) for f in self.root.iterdir() if (m := re.match(r"^(\d+)-\w+-rgb\.jpg$", f.name))}
+        )
         self.items = [(i, v) for i in ids for v in variants if (self.root / f"{i}-{v}-rgb.jpg").is_file()]
         if not self.items:
             raise SourceError(f"cleargrasp: {self.root} has no ID-{variant}-rgb.jpg files")
@@ -391,7 +397,9 @@ def parse_synth_options(text: str) -> SynthOptions:
     opts = SynthOptions()
     for k, v in _parse_kv(text, "synthetic").items():
         if k not in SynthOptions.__dataclass_fields__:
-            raise SourceError(f"synthetic: unknown option {k!r}; known: {', '.join(SynthOptions.__dataclass_fields__)}")
+            raise SourceError(
+                f"synthetic: unknown option {k!r}; known: {', '.join(SynthOptions.__dataclass_fields__)}"
+            )
         try:
             if k == "categories":
                 opts.categories = [c for c in v.split("+") if c]
@@ -465,7 +473,10 @@ def _tabletop_fallback(o: SynthOptions) -> tuple[Intrinsics, float, Iterator[Any
     f = 0.56 * w  # about the Kinect v2 colour camera's field of view
     K = Intrinsics(w, h, f, f, (w - 1) / 2, (h - 1) / 2)
     rng = np.random.default_rng(o.seed)
-    boxes = [(rng.uniform(0.15, 0.85) * w, rng.uniform(0.3, 0.8) * h, rng.uniform(0.05, 0.12) * w) for _ in range(4)]
+    boxes = [
+        (rng.uniform(0.15, 0.85) * w, rng.uniform(0.3, 0.8) * h, rng.uniform(0.05, 0.12) * w)
+        for _ in range(4)
+    ]
     colours = rng.integers(40, 230, size=(len(boxes), 3))
 
     def frames() -> Iterator[VideoFrame]:
@@ -501,7 +512,9 @@ class RealSenseReader(Reader):
             raise SourceError(f"realsense: open3d is not usable here ({type(e).__name__}: {e})") from None
         tio = o3d.t.io
         if not hasattr(tio, "RealSenseSensor"):
-            raise SourceError("realsense: this open3d build has no RealSense support (open3d.t.io.RealSenseSensor)")
+            raise SourceError(
+                "realsense: this open3d build has no RealSense support (open3d.t.io.RealSenseSensor)"
+            )
         devices = tio.RealSenseSensor.enumerate_devices()
         if not devices:
             raise SourceError(
@@ -571,7 +584,9 @@ class RSBagReader(Reader):
 
 def _o3d_metadata(md: Any, default_fps: float) -> tuple[Intrinsics, float, float]:
     k = np.asarray(md.intrinsics.intrinsic_matrix)
-    intr = Intrinsics(int(md.width), int(md.height), float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
+    intr = Intrinsics(
+        int(md.width), int(md.height), float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+    )
     units_per_metre = float(md.depth_scale) or 1000.0  # open3d stores units per metre (1000 for Z16 in mm)
     return intr, 1.0 / units_per_metre, float(getattr(md, "fps", 0) or default_fps)
 
@@ -614,7 +629,9 @@ def _check_raw(raw: RawFrame, where: str) -> None:
     if c.ndim != 3 or c.shape[2] != 3 or c.dtype != np.uint8:
         raise SourceError(f"{where}: colour is {c.dtype} {c.shape}, expected (H, W, 3) uint8")
     if d.shape != c.shape[:2]:
-        raise SourceError(f"{where}: depth {d.shape} does not match colour {c.shape[:2]} (register depth to colour)")
+        raise SourceError(
+            f"{where}: depth {d.shape} does not match colour {c.shape[:2]} (register depth to colour)"
+        )
 
 
 @dataclass
@@ -637,8 +654,10 @@ class FrameSource:
         if not n:
             return 0
         o = self.options
-        per = len(_indices(n, o.start, o.stop, o.stride)) if not isinstance(self.reader, VideoFolderReader) else sum(
-            len(_indices(len(r), o.start, o.stop, o.stride)) for r in self.reader.readers
+        per = (
+            len(_indices(n, o.start, o.stop, o.stride))
+            if not isinstance(self.reader, VideoFolderReader)
+            else sum(len(_indices(len(r), o.start, o.stop, o.stride)) for r in self.reader.readers)
         )
         return min(per, o.max_frames) if o.max_frames else per
 
@@ -738,7 +757,9 @@ def make_reader(spec: str) -> Reader:
         base = shared_data_dir()
         if not arg or not (base / arg).is_dir():
             known = sorted(p.name for p in base.iterdir() if p.is_dir()) if base.is_dir() else []
-            raise SourceError(f"shared: {arg!r} is not a sample folder in {base}; known: {', '.join(known) or 'none'}")
+            raise SourceError(
+                f"shared: {arg!r} is not a sample folder in {base}; known: {', '.join(known) or 'none'}"
+            )
         return sniff_reader(base / arg, variant)
     if kind == "synthetic":
         return SyntheticReader(parse_synth_options(arg))
@@ -747,7 +768,9 @@ def make_reader(spec: str) -> Reader:
         return RealSenseReader(serial, cfg or None)
     if kind == "rsbag":
         return RSBagReader(arg)
-    raise SourceError(f"source: unknown kind {kind!r} in {spec!r}; known: {', '.join(SOURCE_KINDS)} (KIND:ARG)")
+    raise SourceError(
+        f"source: unknown kind {kind!r} in {spec!r}; known: {', '.join(SOURCE_KINDS)} (KIND:ARG)"
+    )
 
 
 def open_source(spec: str, options: SourceOptions | None = None, **kw: Any) -> FrameSource:

@@ -18,11 +18,16 @@ from services.bridge.core import FrameSource, SourceOptions, open_source
 class BridgeConfig(ServiceConfig):
     """Sensor bridge settings. Colour/depth compression are `bus.color_codec` / `bus.depth_codec`."""
 
-    source: str = Field("synthetic", description="folder:PATH | tum:PATH | shared:NAME | synthetic[:k=v,..] | realsense")
+    source: str = Field(
+        "synthetic", description="folder:PATH | tum:PATH | shared:NAME | synthetic[:k=v,..] | realsense"
+    )
     camera_id: str = Field("cam0", description="camera id: the key chunk <prefix>/cam/<camera_id>/frame")
-    rate_hz: float | None = Field(None, ge=0, description="publish rate; None = the source's own fps, 0 = unpaced")
+    rate_hz: float | None = Field(
+        None, ge=0, description="publish rate; None = the source's own fps, 0 = unpaced"
+    )
     delivery: Literal["latest", "reliable"] = Field(
-        "latest", description="latest: drop old frames for new (counted); reliable: block, as fast as consumers allow"
+        "latest",
+        description="latest: drop old frames for new (counted); reliable: block, as fast as consumers allow",
     )
     loop: bool = False
     start: int = Field(0, ge=0, description="first frame index (per video)")
@@ -31,8 +36,12 @@ class BridgeConfig(ServiceConfig):
     resize: float = Field(1.0, gt=0, le=4, description="spatial scale factor; intrinsics are scaled with it")
     max_frames: int | None = Field(None, ge=1, description="stop after this many frames in total")
     wait_for_subscriber_s: float = Field(0.0, ge=0, description="wait up to this long for a subscriber first")
-    exit_when_done: bool = Field(True, description="exit when a finite source is exhausted (else keep serving status)")
-    linger_s: float = Field(0.5, ge=0, description="after the last frame, wait this long before closing the session")
+    exit_when_done: bool = Field(
+        True, description="exit when a finite source is exhausted (else keep serving status)"
+    )
+    linger_s: float = Field(
+        0.5, ge=0, description="after the last frame, wait this long before closing the session"
+    )
 
     @field_validator("camera_id")
     @classmethod

@@ -38,7 +38,9 @@ def _image_key(camera: str, video: str, seq: int) -> str:
     return f"{camera}/{video}/{seq}"
 
 
-def export_coco(store: ProposalStore, include_unlabelled: bool = False, video: str | None = None) -> dict[str, Any]:
+def export_coco(
+    store: ProposalStore, include_unlabelled: bool = False, video: str | None = None
+) -> dict[str, Any]:
     recs = store.query(video=video)
     images: dict[str, dict[str, Any]] = {}
     anns = []
@@ -48,23 +50,42 @@ def export_coco(store: ProposalStore, include_unlabelled: bool = False, video: s
         if img is None:
             name = f"{r.video or r.camera_id}/{r.frame_index if r.frame_index >= 0 else r.seq:06d}.png"
             img = images[key] = {
-                "id": len(images) + 1, "file_name": name, "height": r.image_size[0], "width": r.image_size[1],
-                "weaksight": {"camera_id": r.camera_id, "video": r.video, "seq": r.seq,
-                              "frame_index": r.frame_index, "stamp": r.stamp},
+                "id": len(images) + 1,
+                "file_name": name,
+                "height": r.image_size[0],
+                "width": r.image_size[1],
+                "weaksight": {
+                    "camera_id": r.camera_id,
+                    "video": r.video,
+                    "seq": r.seq,
+                    "frame_index": r.frame_index,
+                    "stamp": r.stamp,
+                },
             }
         if r.label is None and not include_unlabelled:
             continue
         x0, y0, x1, y1 = r.box
-        anns.append({
-            "id": r.id, "image_id": img["id"],
-            "category_id": store.classes.index(r.label) + 1 if r.label else 0,
-            "segmentation": rle_to_coco(store.mask(r)), "area": r.area, "bbox": [x0, y0, x1 - x0, y1 - y0],
-            "iscrowd": 0, "proposal_id": r.proposal_id, "score": r.score, "source": r.label_source,
-            "confidence": r.label_confidence, "gp_model_id": r.gp_model_id,
-        })
+        anns.append(
+            {
+                "id": r.id,
+                "image_id": img["id"],
+                "category_id": store.classes.index(r.label) + 1 if r.label else 0,
+                "segmentation": rle_to_coco(store.mask(r)),
+                "area": r.area,
+                "bbox": [x0, y0, x1 - x0, y1 - y0],
+                "iscrowd": 0,
+                "proposal_id": r.proposal_id,
+                "score": r.score,
+                "source": r.label_source,
+                "confidence": r.label_confidence,
+                "gp_model_id": r.gp_model_id,
+            }
+        )
     return {
         "info": {"description": "weaksight labeler export", "version": "1"},
-        "categories": [{"id": i + 1, "name": c, "supercategory": "object"} for i, c in enumerate(store.classes)],
+        "categories": [
+            {"id": i + 1, "name": c, "supercategory": "object"} for i, c in enumerate(store.classes)
+        ],
         "images": list(images.values()),
         "annotations": anns,
     }
@@ -94,7 +115,9 @@ def coco_labels(store: ProposalStore, src: str | Path | dict) -> list[tuple[str,
     cats = {}
     for c in data["categories"]:
         if c.get("name") not in store.classes:
-            raise LabelerError(f"categories: unknown class {c.get('name')!r}; known: {', '.join(store.classes)}")
+            raise LabelerError(
+                f"categories: unknown class {c.get('name')!r}; known: {', '.join(store.classes)}"
+            )
         cats[c["id"]] = c["name"]
     images = {im["id"]: im for im in data.get("images", [])}
     out, frames = [], {}
@@ -115,13 +138,19 @@ def coco_labels(store: ProposalStore, src: str | Path | dict) -> list[tuple[str,
 def _match_by_mask(store: ProposalStore, a: dict, img: dict | None, frames: dict, n: int) -> str:
     prov = (img or {}).get("weaksight")
     if not prov:
-        raise LabelerError(f"annotations[{n}]: no proposal_id and its image has no weaksight provenance to match by")
+        raise LabelerError(
+            f"annotations[{n}]: no proposal_id and its image has no weaksight provenance to match by"
+        )
     seg = a.get("segmentation")
     if not isinstance(seg, dict):
         raise LabelerError(f"annotations[{n}].segmentation: only RLE masks can be matched (polygons are not)")
     key = _image_key(prov["camera_id"], prov["video"], prov["seq"])
     if key not in frames:
-        recs = [r for r in store.query(video=prov["video"]) if r.camera_id == prov["camera_id"] and r.seq == prov["seq"]]
+        recs = [
+            r
+            for r in store.query(video=prov["video"])
+            if r.camera_id == prov["camera_id"] and r.seq == prov["seq"]
+        ]
         frames[key] = [(r.proposal_id, rle_decode(store.mask(r))) for r in recs]
     m = rle_decode(rle_from_coco(seg))
     best, best_iou = None, 0.0
@@ -133,7 +162,9 @@ def _match_by_mask(store: ProposalStore, a: dict, img: dict | None, frames: dict
         if iou > best_iou:
             best, best_iou = pid, iou
     if best is None or best_iou < MATCH_IOU:
-        raise LabelerError(f"annotations[{n}]: no stored proposal of frame {key} overlaps its mask (best IoU {best_iou:.2f})")
+        raise LabelerError(
+            f"annotations[{n}]: no stored proposal of frame {key} overlaps its mask (best IoU {best_iou:.2f})"
+        )
     return best
 
 
@@ -144,14 +175,22 @@ def read_label_csv(src: str | Path, classes: Sequence[str]) -> list[tuple[str, s
     if not rows:
         raise LabelerError(f"{src}: empty CSV (expected a header 'proposal_id,label[,confidence]')")
     header = [h.strip().lower() for h in rows[0]]
-    if header[:2] != ["proposal_id", "label"] or len(header) > 3 or (len(header) == 3 and header[2] != "confidence"):
-        raise LabelerError(f"{src}: line 1: header must be 'proposal_id,label[,confidence]', got {','.join(rows[0])!r}")
+    if (
+        header[:2] != ["proposal_id", "label"]
+        or len(header) > 3
+        or (len(header) == 3 and header[2] != "confidence")
+    ):
+        raise LabelerError(
+            f"{src}: line 1: header must be 'proposal_id,label[,confidence]', got {','.join(rows[0])!r}"
+        )
     out = []
     for ln, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(header):
-            raise LabelerError(f"{src}: line {ln}: expected {len(header)} fields, got {len(row)} ({','.join(row)!r})")
+            raise LabelerError(
+                f"{src}: line {ln}: expected {len(header)} fields, got {len(row)} ({','.join(row)!r})"
+            )
         pid, lab = row[0].strip(), row[1].strip() or None
         if not pid:
             raise LabelerError(f"{src}: line {ln}: empty proposal_id")
@@ -170,8 +209,11 @@ def read_label_csv(src: str | Path, classes: Sequence[str]) -> list[tuple[str, s
 
 
 def import_labels(
-    store: ProposalStore, items: Sequence[tuple[str, str | None, float | None]], source: str = "import",
-    user: str = "", as_ground_truth: bool = False,
+    store: ProposalStore,
+    items: Sequence[tuple[str, str | None, float | None]],
+    source: str = "import",
+    user: str = "",
+    as_ground_truth: bool = False,
 ) -> dict[str, Any]:
     """Write parsed labels as one event (all or nothing: an unknown id fails the whole import)."""
     if not items:
@@ -179,13 +221,20 @@ def import_labels(
     if as_ground_truth:
         return {"ground_truth": store.set_ground_truth({p: lab for p, lab, _ in items})}
     confs = [c for _, _, c in items]
-    ev = store.label_many([(p, lab) for p, lab, _ in items], source=source,  # type: ignore[arg-type]
-                          confidence=None if all(c is None for c in confs) else confs, user=user,
-                          gp_model_id="imported" if source == "gp" else None, note="import")
+    ev = store.label_many(
+        [(p, lab) for p, lab, _ in items],
+        source=source,  # type: ignore[arg-type]
+        confidence=None if all(c is None for c in confs) else confs,
+        user=user,
+        gp_model_id="imported" if source == "gp" else None,
+        note="import",
+    )
     return {"event_id": ev, "labelled": len(items)}
 
 
-def import_file(store: ProposalStore, path: str | Path, user: str = "", as_ground_truth: bool = False) -> dict[str, Any]:
+def import_file(
+    store: ProposalStore, path: str | Path, user: str = "", as_ground_truth: bool = False
+) -> dict[str, Any]:
     """A .csv or a COCO .json file, by extension."""
     p = Path(path)
     if not p.exists():

@@ -19,9 +19,10 @@ Flow (the paper's weak supervision loop):
 from __future__ import annotations
 
 import json
+import logging
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from common.categories import CATEGORIES
-from common.messages import LabelEvent, ProposalSet, TrainJob, TrainSample
+from common.messages import LabelEvent, Message, ProposalSet, TrainJob, TrainSample
 from services.labeler.features import (
     FeatureFn,
     FeatureStore,
@@ -39,6 +40,7 @@ from services.labeler.features import (
 from services.labeler.queue import DEFAULT_LEASE_S, JobQueue
 from services.labeler.store import IngestResult, LabelerError, ProposalStore
 
+log = logging.getLogger("weaksight.labeler")
 DEFAULT_TAU = 0.7  # tau: the paper's propagation threshold
 TRAIN_SOURCES = ("manual", "import")  # the GP learns from people's labels, never from its own
 KCENTER_POOL = 5000  # k-center runs on at most this many candidates (random subset beyond)
@@ -64,7 +66,9 @@ class LabelerSettings:
 
 
 class Labeler:
-    def __init__(self, root: str | Path, settings: LabelerSettings | None = None, feature_fn: FeatureFn | None = None):
+    def __init__(
+        self, root: str | Path, settings: LabelerSettings | None = None, feature_fn: FeatureFn | None = None
+    ):
         self.settings = s = settings or LabelerSettings()
         self.root = Path(root)
         self.store = ProposalStore(self.root, durability=s.durability, classes=s.classes)  # type: ignore[arg-type]
@@ -73,6 +77,38 @@ class Labeler:
         self.feature_fn = feature_fn
         self.classes = self.store.classes
         (self.root / "gp").mkdir(exist_ok=True)
+        # called with each LabelEvent / TrainJob after it is committed (the node publishes them)
+        self.listeners: list[Callable[[Message], None]] = []
+
+    def _emit(self, msg: Message) -> None:
+        for fn in list(self.listeners):
+            try:
+                fn(msg)
+            except Exception:  # a failing listener must not undo a committed fact
+                log.exception("labeler listener failed on %s", msg.kind)
+
+    def _emit_current(
+        self, event_id: str, proposal_ids: Sequence[str], gp_model_id: str | None = None
+    ) -> None:
+        """LabelEvents describing the new current labels of proposals, grouped by (label, source)."""
+        cur = {
+            r["proposal_id"]: r for r in self.store.current_labels() if r["proposal_id"] in set(proposal_ids)
+        }
+        groups: dict[tuple, list[str]] = {}
+        for pid in proposal_ids:
+            r = cur.get(pid)
+            key = (None, "manual", None) if r is None else (r["label"], r["source"], r["gp_model_id"])
+            groups.setdefault(key, []).append(pid)
+        for k, ((lab, src, gid), ids) in enumerate(groups.items()):
+            self._emit(
+                LabelEvent(
+                    event_id=f"{event_id}-{k}",
+                    proposal_ids=ids,
+                    label=lab,
+                    source=src,
+                    gp_model_id=gid or gp_model_id,
+                )
+            )
 
     def close(self) -> None:
         self.store.close()
@@ -96,31 +132,61 @@ class Labeler:
         v = None
         for props in groups.values():
             v = features_for_sets(
-                self.store, self.features, self.feature_fn, [p.proposal_id for p in props],
-                np.stack([p.rgb_crop for p in props]), np.stack([p.depth_crop for p in props]), pset.depth_scale,
+                self.store,
+                self.features,
+                self.feature_fn,
+                [p.proposal_id for p in props],
+                np.stack([p.rgb_crop for p in props]),
+                np.stack([p.depth_crop for p in props]),
+                pset.depth_scale,
             )
         return v
 
     def label(
-        self, ids: Sequence[str], label: str | None, source: str = "manual", user: str = "",
-        confidence: float | None = None, gp_model_id: str | None = None, event_id: str | None = None,
+        self,
+        ids: Sequence[str],
+        label: str | None,
+        source: str = "manual",
+        user: str = "",
+        confidence: float | None = None,
+        gp_model_id: str | None = None,
+        event_id: str | None = None,
     ) -> LabelEvent:
         """Store the label (durable on return) and give back the LabelEvent to publish."""
         ids = list(ids)
         ev = self.store.label(ids, label, source, confidence, gp_model_id, user, event_id)  # type: ignore[arg-type]
-        return LabelEvent(event_id=ev, proposal_ids=ids, label=label, source=source,  # type: ignore[arg-type]
-                          confidence=confidence, gp_model_id=gp_model_id, user=user)
+        msg = LabelEvent(
+            event_id=ev,
+            proposal_ids=ids,
+            label=label,
+            source=source,  # type: ignore[arg-type]
+            confidence=confidence,
+            gp_model_id=gp_model_id,
+            user=user,
+        )
+        self._emit(msg)
+        return msg
 
-    def undo(self, event_id: str | None = None, source: str | None = None, user: str | None = None) -> dict[str, Any]:
-        return self.store.undo(event_id, source, user)
+    def undo(
+        self, event_id: str | None = None, source: str | None = None, user: str | None = None
+    ) -> dict[str, Any]:
+        info = self.store.undo(event_id, source, user)
+        self._emit_current("undo-" + info["event_id"], info["proposal_ids"])
+        return info
 
     # --- features -------------------------------------------------------------------------------------
     def update_features(self, only_missing: bool = True, progress: bool = True) -> dict[str, Any]:
         """(Re)compute features of every stored proposal with the feature function's current model."""
         if self.feature_fn is None:
             raise LabelerError("features: no feature function (no recognizer connected)")
-        return compute_features(self.store, self.features, self.feature_fn, only_missing=only_missing,
-                                batch_size=self.settings.feature_batch, progress=progress)
+        return compute_features(
+            self.store,
+            self.features,
+            self.feature_fn,
+            only_missing=only_missing,
+            batch_size=self.settings.feature_batch,
+            progress=progress,
+        )
 
     def on_model_deployed(self, version: str, progress: bool = True) -> dict[str, Any]:
         """A new recognizer model: recompute every stored proposal's features (progress bar), then switch."""
@@ -139,7 +205,9 @@ class Labeler:
         y = np.array([self.classes.index(r["label"]) for r in labs], dtype=np.int64)
         return rows, y, [r["proposal_id"] for r in labs]
 
-    def propagate(self, tau: float | None = None, progress: bool = False, update_features: bool = True) -> dict[str, Any]:
+    def propagate(
+        self, tau: float | None = None, progress: bool = False, update_features: bool = True
+    ) -> dict[str, Any]:
         """Fit the GPCs on the people's labels, decide every other proposal, record it all; returns the report."""
         from services.labeler.gpc import GPCConfig, OneVsRestGPC
         from services.labeler.propagation import predictive_entropy, propagate, propagation_report
@@ -153,13 +221,21 @@ class Labeler:
             self.update_features(only_missing=True, progress=progress)
         fm = self.features.current()
         if fm is None:
-            raise LabelerError("propagate: no features stored yet (connect a recognizer or compute features first)")
+            raise LabelerError(
+                "propagate: no features stored yet (connect a recognizer or compute features first)"
+            )
         rows_tr, y, train_ids = self._training_set(fm)
         if len(rows_tr) < 2:
-            raise LabelerError(f"propagate: need at least 2 labelled proposals with features, have {len(rows_tr)}")
+            raise LabelerError(
+                f"propagate: need at least 2 labelled proposals with features, have {len(rows_tr)}"
+            )
         C = len(self.classes)
-        gpc = OneVsRestGPC(C, fm.block_dims, device=s.device,
-                           config=GPCConfig(max_iter=s.gpc_max_iter, chunk_size=s.predict_chunk))
+        gpc = OneVsRestGPC(
+            C,
+            fm.block_dims,
+            device=s.device,
+            config=GPCConfig(max_iter=s.gpc_max_iter, chunk_size=s.predict_chunk),
+        )
         fit = gpc.fit(fm.get(rows_tr), y, optimize=s.optimize)
         t_fit = time.perf_counter() - t0
         gp_id = gpc.model_id
@@ -193,33 +269,69 @@ class Labeler:
         run_id = uuid.uuid4().hex
         event_id = None
         if items:
-            event_id = self.store.label_many(items, source="gp", confidence=confs, gp_model_id=gp_id,
-                                             user="propagation", note=f"run {run_id} tau={tau}")
+            event_id = self.store.label_many(
+                items,
+                source="gp",
+                confidence=confs,
+                gp_model_id=gp_id,
+                user="propagation",
+                note=f"run {run_id} tau={tau}",
+            )
+            self._emit_current(event_id, [pid for pid, _ in items], gp_id)
         manual = np.bincount(y, minlength=C)
         rep = propagation_report(res, C, class_names=self.classes, manual_counts=manual)
         gt = self.store.ground_truth()
         gt_idx = [i for i, (_, pid) in enumerate(target) if pid in gt]
         if gt_idx:
-            yt = np.array([-1 if gt[target[i][1]] is None else self.classes.index(gt[target[i][1]]) for i in gt_idx])
+            yt = np.array(
+                [-1 if gt[target[i][1]] is None else self.classes.index(gt[target[i][1]]) for i in gt_idx]
+            )
             sub = propagate(P[gt_idx], tau=tau, policy=s.policy)  # type: ignore[arg-type]
             gtrep = propagation_report(sub, C, y_true=yt, class_names=self.classes)
             rep.update({k: gtrep[k] for k in ("precision", "overall_precision", "recall", "gp_correct")})
             rep["precision_over"] = len(gt_idx)
-        rep.update({
-            "run_id": run_id, "gp_model_id": gp_id, "feature_model": fm.model_version, "n_train": int(len(y)),
-            "event_id": event_id, "labels_changed": len(items),
-            "log_marginal_likelihood": fit["log_marginal_likelihood_after"],
-            "time_fit_s": round(t_fit, 3), "time_predict_s": round(t_pred, 3),
-            "time_total_s": round(time.perf_counter() - t0, 3),
-        })
+        rep.update(
+            {
+                "run_id": run_id,
+                "gp_model_id": gp_id,
+                "feature_model": fm.model_version,
+                "n_train": int(len(y)),
+                "event_id": event_id,
+                "labels_changed": len(items),
+                "log_marginal_likelihood": fit["log_marginal_likelihood_after"],
+                "time_fit_s": round(t_fit, 3),
+                "time_predict_s": round(t_pred, 3),
+                "time_total_s": round(time.perf_counter() - t0, 3),
+            }
+        )
         dec = [
-            (pid, None if lab < 0 else self.classes[int(lab)], float(c), self.classes[int(tp)],
-             None if ru < 0 else self.classes[int(ru)], float(rc), int(npass), reason_name(int(rs)), float(e))
+            (
+                pid,
+                None if lab < 0 else self.classes[int(lab)],
+                float(c),
+                self.classes[int(tp)],
+                None if ru < 0 else self.classes[int(ru)],
+                float(rc),
+                int(npass),
+                reason_name(int(rs)),
+                float(e),
+            )
             for (_, pid), lab, c, tp, ru, rc, npass, rs, e in zip(
-                target, res.labels, res.confidence, res.top, res.runner_up, res.runner_up_confidence,
-                res.n_passing, res.reason, ent, strict=True)
+                target,
+                res.labels,
+                res.confidence,
+                res.top,
+                res.runner_up,
+                res.runner_up_confidence,
+                res.n_passing,
+                res.reason,
+                ent,
+                strict=True,
+            )
         ]
-        self.store.record_gp_run(run_id, gp_id, fm.model_version, tau, s.policy, int(len(y)), dec, rep, event_id)
+        self.store.record_gp_run(
+            run_id, gp_id, fm.model_version, tau, s.policy, int(len(y)), dec, rep, event_id
+        )
         return rep
 
     def _save_gp(self, gpc, fit: dict[str, Any]) -> Path:
@@ -255,8 +367,13 @@ class Labeler:
         }
 
     # --- jobs -----------------------------------------------------------------------------------------
-    def enqueue_job(self, eta: float | None = None, preset: str | None = None, arch: str | None = None,
-                    base_model: str | None = None) -> TrainJob:
+    def enqueue_job(
+        self,
+        eta: float | None = None,
+        preset: str | None = None,
+        arch: str | None = None,
+        base_model: str | None = None,
+    ) -> TrainJob:
         s = self.settings
         eta = s.eta if eta is None else float(eta)
         if not 0.0 <= eta <= 1.0:
@@ -264,13 +381,97 @@ class Labeler:
         arch = arch or s.arch
         if arch not in ("paper", "lite"):
             raise LabelerError(f"arch: expected 'paper' or 'lite', got {arch!r}")
-        samples = [TrainSample(proposal_id=r["proposal_id"], label=r["label"], source=r["source"],
-                               confidence=r["confidence"]) for r in self.store.current_labels()]
+        samples = [
+            TrainSample(
+                proposal_id=r["proposal_id"], label=r["label"], source=r["source"], confidence=r["confidence"]
+            )
+            for r in self.store.current_labels()
+        ]
         if not samples:
             raise LabelerError("enqueue: nothing is labelled yet")
-        job = TrainJob(classes=self.classes, samples=samples, eta=eta, preset=preset or s.preset, arch=arch,
-                       base_model=base_model or self.features.current_version)
-        return self.queue.enqueue(job)
+        job = TrainJob(
+            classes=self.classes,
+            samples=samples,
+            eta=eta,
+            preset=preset or s.preset,
+            arch=arch,
+            base_model=base_model or self.features.current_version,
+        )
+        job = self.queue.enqueue(job)
+        self._emit(job)
+        return job
+
+    # --- browsing (web page and bus 'list') -------------------------------------------------------------
+    FILTERS = ("all", "unlabelled", "labelled", "manual", "gp", "uncertain")
+
+    def list_items(
+        self,
+        video: str | None = None,
+        filter: str = "all",
+        label: str | None = None,
+        order: str = "ingest",
+        offset: int = 0,
+        limit: int = 100,
+    ) -> dict[str, Any]:
+        """Proposal summaries with their label and the last GP decision.
+
+        filter: all | unlabelled (no label at all) | labelled | manual (manual/import) | gp | uncertain (the last
+        propagation left it unassigned, or more than one category passed tau). label: current label class.
+        order: ingest | suggest (most informative first, see `suggest`)."""
+        if filter not in self.FILTERS:
+            raise LabelerError(f"filter: expected one of {', '.join(self.FILTERS)}, got {filter!r}")
+        if order not in ("ingest", "suggest"):
+            raise LabelerError(f"order: expected 'ingest' or 'suggest', got {order!r}")
+        if limit < 1 or offset < 0:
+            raise LabelerError(f"limit/offset: need limit >= 1 and offset >= 0, got {limit}/{offset}")
+        recs = self.store.query(video=video or None, label=label or None)
+        dec = self.store.gp_decisions()
+        if filter == "unlabelled":
+            recs = [r for r in recs if r.label is None]
+        elif filter == "labelled":
+            recs = [r for r in recs if r.label is not None]
+        elif filter == "manual":
+            recs = [r for r in recs if r.label_source in TRAIN_SOURCES]
+        elif filter == "gp":
+            recs = [r for r in recs if r.label_source == "gp"]
+        elif filter == "uncertain":
+            recs = [
+                r
+                for r in recs
+                if r.proposal_id in dec
+                and (dec[r.proposal_id]["reason"] != "assigned" or dec[r.proposal_id]["n_passing"] > 1)
+            ]
+        if order == "suggest":
+            rank = {
+                d["proposal_id"]: i
+                for i, d in enumerate(self.suggest(max(1, len(recs)), video=video or None))
+            }
+            recs.sort(key=lambda r: (rank.get(r.proposal_id, len(rank)), r.id))
+        total = len(recs)
+        items = []
+        for r in recs[offset : offset + limit]:
+            d = r.to_dict()
+            g = dec.get(r.proposal_id)
+            d["gp"] = (
+                None
+                if g is None
+                else {
+                    k: g[k]
+                    for k in (
+                        "label",
+                        "confidence",
+                        "top",
+                        "runner_up",
+                        "runner_up_confidence",
+                        "reason",
+                        "entropy",
+                        "gp_model_id",
+                        "n_passing",
+                    )
+                }
+            )
+            items.append(d)
+        return {"total": total, "offset": offset, "items": items}
 
     # --- active learning --------------------------------------------------------------------------------
     def suggest(self, n: int = 20, video: str | None = None) -> list[dict[str, Any]]:
@@ -289,12 +490,21 @@ class Labeler:
         dec = self.store.gp_decisions()
         out: list[dict[str, Any]] = []
         if dec:
-            scored = sorted((r for r in recs if r.proposal_id in dec),
-                            key=lambda r: -dec[r.proposal_id]["entropy"])
+            scored = sorted(
+                (r for r in recs if r.proposal_id in dec), key=lambda r: -dec[r.proposal_id]["entropy"]
+            )
             for r in scored[:n]:
                 d = dec[r.proposal_id]
-                out.append({"proposal_id": r.proposal_id, "id": r.id, "score": d["entropy"], "method": "entropy",
-                            "top": d["top"], "confidence": d["confidence"]})
+                out.append(
+                    {
+                        "proposal_id": r.proposal_id,
+                        "id": r.id,
+                        "score": d["entropy"],
+                        "method": "entropy",
+                        "top": d["top"],
+                        "confidence": d["confidence"],
+                    }
+                )
             recs = [r for r in recs if r.proposal_id not in dec]
         if len(out) < n and recs:
             out += self._kcenter(recs, n - len(out))
@@ -324,15 +534,26 @@ class Labeler:
                     d = np.minimum(d, (sqn[:, None] + (c * c).sum(1)[None] - 2 * X @ c.T).min(1))
             else:  # nothing labelled: start from the most typical proposal (nearest the mean)
                 i = int(np.argmin(((X - X.mean(0)) ** 2).sum(1)))
-                out.append({"proposal_id": with_f[i].proposal_id, "id": with_f[i].id, "score": None,
-                            "method": "k-center"})
+                out.append(
+                    {
+                        "proposal_id": with_f[i].proposal_id,
+                        "id": with_f[i].id,
+                        "score": None,
+                        "method": "k-center",
+                    }
+                )
                 d = np.maximum(sqn + sqn[i] - 2 * X @ X[i], 0.0)
                 d[i] = -1.0
             for _ in range(min(n, len(X)) - len(out)):
                 i = int(np.argmax(d))
-                out.append({"proposal_id": with_f[i].proposal_id, "id": with_f[i].id,
-                            "score": float(np.sqrt(max(d[i], 0.0))) if np.isfinite(d[i]) else None,
-                            "method": "k-center"})
+                out.append(
+                    {
+                        "proposal_id": with_f[i].proposal_id,
+                        "id": with_f[i].id,
+                        "score": float(np.sqrt(max(d[i], 0.0))) if np.isfinite(d[i]) else None,
+                        "method": "k-center",
+                    }
+                )
                 dd = np.maximum(sqn + sqn[i] - 2 * X @ X[i], 0.0)
                 d = np.minimum(d, dd)
                 d[i] = -1.0

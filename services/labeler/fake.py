@@ -19,8 +19,13 @@ IMAGE = (48, 64)
 
 
 def fake_proposal_set(
-    seq: int, n: int = 4, camera: str = "cam0", video: str = "vid0", seed: int = 0,
-    classes: tuple[str, ...] = CATEGORIES, crop: int = CROP,
+    seq: int,
+    n: int = 4,
+    camera: str = "cam0",
+    video: str = "vid0",
+    seed: int = 0,
+    classes: tuple[str, ...] = CATEGORIES,
+    crop: int = CROP,
 ) -> tuple[ProposalSet, list[str]]:
     """A ProposalSet of n proposals and each one's true category."""
     rng = np.random.default_rng(seed * 100_003 + seq)
@@ -34,13 +39,24 @@ def fake_proposal_set(
         x0, y0 = int(rng.integers(0, w - 10)), int(rng.integers(0, h - 10))
         mask = np.zeros(IMAGE, bool)
         mask[y0 : y0 + 8, x0 : x0 + 8] = True
-        props.append(Proposal(
-            proposal_id=f"{camera}/{video}/{seq}/{i}", index=i, box=(x0, y0, x0 + 8, y0 + 8), mask=rle_encode(mask),
-            centroid=(0.0, 0.0, 0.5 + 0.06 * c), extent=(0.05, 0.05, 0.05), num_points=64,
-            rgb_crop=rgb, depth_crop=depth, score=float(rng.uniform(0.5, 1.0)),
-        ))
+        props.append(
+            Proposal(
+                proposal_id=f"{camera}/{video}/{seq}/{i}",
+                index=i,
+                box=(x0, y0, x0 + 8, y0 + 8),
+                mask=rle_encode(mask),
+                centroid=(0.0, 0.0, 0.5 + 0.06 * c),
+                extent=(0.05, 0.05, 0.05),
+                num_points=64,
+                rgb_crop=rgb,
+                depth_crop=depth,
+                score=float(rng.uniform(0.5, 1.0)),
+            )
+        )
         truth.append(classes[c])
-    pset = ProposalSet(camera_id=camera, seq=seq, video=video, frame_index=seq, image_size=IMAGE, proposals=props)
+    pset = ProposalSet(
+        camera_id=camera, seq=seq, video=video, frame_index=seq, image_size=IMAGE, proposals=props
+    )
     return pset, truth
 
 

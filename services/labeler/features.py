@@ -207,11 +207,14 @@ class FeatureStore:
 # --- feature functions ------------------------------------------------------------------------------
 
 
-def static_feature_fn(fn: Callable[[np.ndarray, np.ndarray, float], np.ndarray], version: str,
-                      block_dims: Sequence[int]) -> FeatureFn:
+def static_feature_fn(
+    fn: Callable[[np.ndarray, np.ndarray, float], np.ndarray], version: str, block_dims: Sequence[int]
+) -> FeatureFn:
     dims = (int(block_dims[0]), int(block_dims[1]))
 
-    def call(rgb: np.ndarray, depth: np.ndarray, depth_scale: float) -> tuple[np.ndarray, str, tuple[int, int]]:
+    def call(
+        rgb: np.ndarray, depth: np.ndarray, depth_scale: float
+    ) -> tuple[np.ndarray, str, tuple[int, int]]:
         return np.asarray(fn(rgb, depth, depth_scale)), version, dims
 
     return call
@@ -220,7 +223,9 @@ def static_feature_fn(fn: Callable[[np.ndarray, np.ndarray, float], np.ndarray],
 def recognizer_feature_fn(recognizer: Any) -> FeatureFn:
     """In-process: a services.recognizer.core.Recognizer (its features_with_version)."""
 
-    def call(rgb: np.ndarray, depth: np.ndarray, depth_scale: float) -> tuple[np.ndarray, str, tuple[int, int]]:
+    def call(
+        rgb: np.ndarray, depth: np.ndarray, depth_scale: float
+    ) -> tuple[np.ndarray, str, tuple[int, int]]:
         f, v, dims = recognizer.features_with_version(rgb, depth, depth_scale)
         return f, v, (int(dims[0]), int(dims[1]))
 
@@ -234,7 +239,9 @@ def bus_feature_fn(bus: Bus, instance: str = "*", timeout: float | None = None) 
 
     key = bus.keys.features(instance)
 
-    def call(rgb: np.ndarray, depth: np.ndarray, depth_scale: float) -> tuple[np.ndarray, str, tuple[int, int]]:
+    def call(
+        rgb: np.ndarray, depth: np.ndarray, depth_scale: float
+    ) -> tuple[np.ndarray, str, tuple[int, int]]:
         req = FeatureRequest(rgb_crops=rgb, depth_crops=depth, depth_scale=depth_scale)
         replies = bus.request(key, req, FeatureReply, timeout)
         errors = []
@@ -256,6 +263,11 @@ def bus_feature_fn(bus: Bus, instance: str = "*", timeout: float | None = None) 
 # --- batch (re)computation ---------------------------------------------------------------------------
 
 
+class _Restart(Exception):
+    def __init__(self, version: str):
+        self.version = version
+
+
 def compute_features(
     store: ProposalStore,
     fstore: FeatureStore,
@@ -264,25 +276,44 @@ def compute_features(
     batch_size: int = DEFAULT_BATCH,
     progress: bool = True,
     ids: Sequence[str] | None = None,
+    expected_version: str | None = None,
 ) -> dict[str, Any]:
     """Run stored proposals' crops through `feature_fn` in batches; write them under the model version it
     reports and make that version current when every stored proposal has features.
 
-    ``only_missing`` skips rows that already have features of that version (resume after a crash).
-    Returns counts and the model version. Raises FeatureError if the model changes during the run.
+    ``only_missing`` skips rows that already have features of the model version (resume after a crash or a
+    kill). Which version that is we learn from the recognizer: ``expected_version`` if given (the announced
+    one), else a one-crop probe; if a reply names another version the pass restarts once against that one. Returns counts and the model version. Raises FeatureError if the model changes
+    during the run.
     """
     if batch_size < 1:
         raise FeatureError(f"batch_size: need >= 1, got {batch_size}")
+    guess = expected_version
+    if guess is None and only_missing:  # ask with one crop which model the recognizer runs now
+        first = store.query(ids=list(ids)[:1]) if ids is not None else store.query(limit=1)
+        if first:
+            rgb, dep = store.crops(first[0])
+            guess = feature_fn(rgb[None], dep[None], first[0].depth_scale)[1]
+    try:
+        return _compute(store, fstore, feature_fn, only_missing, batch_size, progress, ids, guess)
+    except _Restart as r:
+        return _compute(store, fstore, feature_fn, only_missing, batch_size, progress, ids, r.version)
+
+
+def _compute(store, fstore, feature_fn, only_missing, batch_size, progress, ids, guess) -> dict[str, Any]:
     recs = store.query(ids=list(ids)) if ids is not None else store.query()
     version: str | None = None
     matrix: FeatureMatrix | None = None
+    if guess is not None and (fstore.folder(guess) / "meta.json").exists():
+        version, matrix = guess, fstore.matrix_for(guess)
     done = skipped = 0
     bar = task = None
     if progress and recs:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-        bar = Progress(TextColumn("features"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                       transient=False)
+        bar = Progress(
+            TextColumn("features"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), transient=False
+        )
         bar.start()
         task = bar.add_task("features", total=len(recs))
     try:
@@ -306,11 +337,14 @@ def compute_features(
                 feats, v, dims = feature_fn(rgb, dep, depth_scale)
                 if version is None:
                     version, matrix = v, fstore.matrix_for(v, dims)
-                    if only_missing:  # the first batch ran before we knew the version: keep it anyway
-                        pass
                 elif v != version:
-                    raise FeatureError(f"features: the recognizer's model changed from {version} to {v} mid-run; "
-                                       "run the recompute again")
+                    if done == 0 and version == guess:  # we guessed the version wrong: keep this batch, redo
+                        fstore.matrix_for(v, dims).put([r.id - 1 for r in batch], feats)
+                        raise _Restart(v)
+                    raise FeatureError(
+                        f"features: the recognizer's model changed from {version} to {v} mid-run; "
+                        "run the recompute again"
+                    )
                 matrix.put([r.id - 1 for r in batch], feats)
                 done += len(batch)
                 if bar is not None:
@@ -324,13 +358,23 @@ def compute_features(
         complete = bool(matrix.has(rows).all())
         if complete and ids is None:
             fstore.set_current(version)
-    return {"model_version": version, "computed": done, "skipped": skipped, "complete": complete,
-            "n_proposals": len(recs)}
+    return {
+        "model_version": version,
+        "computed": done,
+        "skipped": skipped,
+        "complete": complete,
+        "n_proposals": len(recs),
+    }
 
 
 def features_for_sets(
-    store: ProposalStore, fstore: FeatureStore, feature_fn: FeatureFn, proposal_ids: Sequence[str],
-    rgb: np.ndarray, depth: np.ndarray, depth_scale: float,
+    store: ProposalStore,
+    fstore: FeatureStore,
+    feature_fn: FeatureFn,
+    proposal_ids: Sequence[str],
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    depth_scale: float,
 ) -> str:
     """Features of freshly ingested proposals straight from the message's crops (no blob read)."""
     feats, v, dims = feature_fn(rgb, depth, depth_scale)

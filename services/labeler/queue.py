@@ -68,8 +68,12 @@ class JobQueue:
             raise QueueError("enqueue: the job has no samples (label something first)")
         for s in job.samples:
             if s.label not in job.classes:
-                raise QueueError(f"enqueue: sample {s.proposal_id!r} has label {s.label!r} not in the job's classes")
-        job = job.model_copy(update={"state": "queued", "claimed_by": None, "lease_until": None, "result_model": None})
+                raise QueueError(
+                    f"enqueue: sample {s.proposal_id!r} has label {s.label!r} not in the job's classes"
+                )
+        job = job.model_copy(
+            update={"state": "queued", "claimed_by": None, "lease_until": None, "result_model": None}
+        )
         if not job.snapshot_id:
             job.snapshot_id = snapshot_id(job.samples, job.classes, job.eta)
         now = self.clock()
@@ -88,14 +92,18 @@ class JobQueue:
 
     def list(self, state: str | None = None, limit: int = 100) -> list[dict[str, Any]]:
         """Job summaries (without the samples), newest first."""
-        q = ("SELECT job_id, created, snapshot_id, state, claimed_by, lease_until, attempts, result_model, error, "
-             "json_array_length(job, '$.samples') AS n_samples, json_extract(job, '$.eta') AS eta, "
-             "json_extract(job, '$.preset') AS preset, json_extract(job, '$.arch') AS arch FROM train_jobs")
+        q = (
+            "SELECT job_id, created, snapshot_id, state, claimed_by, lease_until, attempts, result_model, error, "
+            "json_array_length(job, '$.samples') AS n_samples, json_extract(job, '$.eta') AS eta, "
+            "json_extract(job, '$.preset') AS preset, json_extract(job, '$.arch') AS arch FROM train_jobs"
+        )
         args: list[Any] = []
         if state is not None:
             q += " WHERE state=?"
             args.append(state)
-        return [dict(r) for r in self.store.db.execute(q + " ORDER BY created DESC LIMIT ?", (*args, int(limit)))]
+        return [
+            dict(r) for r in self.store.db.execute(q + " ORDER BY created DESC LIMIT ?", (*args, int(limit)))
+        ]
 
     def claim(self, trainer: str, lease_s: float | None = None) -> TrainJob | None:
         """The oldest queued job, or one whose lease expired; None when there is nothing to do."""
@@ -112,8 +120,10 @@ class JobQueue:
             if r is None:
                 return None
             if r["attempts"] >= MAX_ATTEMPTS:
-                db.execute("UPDATE train_jobs SET state='failed', error=?, updated=? WHERE job_id=?",
-                           (f"gave up after {r['attempts']} claims whose leases expired", now, r["job_id"]))
+                db.execute(
+                    "UPDATE train_jobs SET state='failed', error=?, updated=? WHERE job_id=?",
+                    (f"gave up after {r['attempts']} claims whose leases expired", now, r["job_id"]),
+                )
                 return None
             db.execute(
                 "UPDATE train_jobs SET state='claimed', claimed_by=?, lease_until=?, attempts=attempts+1, updated=? "
@@ -129,7 +139,9 @@ class JobQueue:
         if r["state"] != "claimed":
             raise QueueError(f"job {job_id}: is {r['state']}, not claimed")
         if r["claimed_by"] != trainer:
-            raise QueueError(f"job {job_id}: claimed by {r['claimed_by']!r}, not {trainer!r} (your lease expired)")
+            raise QueueError(
+                f"job {job_id}: claimed by {r['claimed_by']!r}, not {trainer!r} (your lease expired)"
+            )
         return r
 
     def heartbeat(self, job_id: str, trainer: str, lease_s: float | None = None) -> TrainJob:
@@ -139,8 +151,10 @@ class JobQueue:
             if r["lease_until"] < now:
                 # expired but nobody took it yet: the trainer is alive after all, let it keep the job
                 pass
-            db.execute("UPDATE train_jobs SET lease_until=?, updated=? WHERE job_id=?",
-                       (now + float(lease_s or self.lease_s), now, job_id))
+            db.execute(
+                "UPDATE train_jobs SET lease_until=?, updated=? WHERE job_id=?",
+                (now + float(lease_s or self.lease_s), now, job_id),
+            )
         return self.get(job_id)
 
     def complete(self, job_id: str, trainer: str, result_model: str) -> TrainJob:
@@ -149,8 +163,10 @@ class JobQueue:
         now = self.clock()
         with self.store.write() as db:
             self._owned(db, job_id, trainer)
-            db.execute("UPDATE train_jobs SET state='done', result_model=?, lease_until=NULL, updated=? WHERE job_id=?",
-                       (result_model, now, job_id))
+            db.execute(
+                "UPDATE train_jobs SET state='done', result_model=?, lease_until=NULL, updated=? WHERE job_id=?",
+                (result_model, now, job_id),
+            )
         return self.get(job_id)
 
     def fail(self, job_id: str, trainer: str, error: str, requeue: bool = False) -> TrainJob:
@@ -159,6 +175,12 @@ class JobQueue:
             self._owned(db, job_id, trainer)
             db.execute(
                 "UPDATE train_jobs SET state=?, error=?, claimed_by=?, lease_until=NULL, updated=? WHERE job_id=?",
-                ("queued" if requeue else "failed", str(error)[:2000], None if requeue else trainer, now, job_id),
+                (
+                    "queued" if requeue else "failed",
+                    str(error)[:2000],
+                    None if requeue else trainer,
+                    now,
+                    job_id,
+                ),
             )
         return self.get(job_id)

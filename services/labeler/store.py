@@ -280,7 +280,9 @@ class ProposalStore:
             self.set_meta("classes", json.dumps(list(classes or CATEGORIES)))
             self.set_meta("schema", str(SCHEMA))
         elif classes is not None and list(classes) != json.loads(stored):
-            raise LabelerError(f"classes: store {self.root} was created with {json.loads(stored)}, not {list(classes)}")
+            raise LabelerError(
+                f"classes: store {self.root} was created with {json.loads(stored)}, not {list(classes)}"
+            )
         self.classes: list[str] = json.loads(self.get_meta("classes"))
 
     # --- connections --------------------------------------------------------------------------------
@@ -288,8 +290,12 @@ class ProposalStore:
     def db(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
         if conn is None:
-            conn = sqlite3.connect(self.root / DB_NAME, timeout=BUSY_TIMEOUT_MS / 1000, isolation_level=None,
-                                   check_same_thread=False)
+            conn = sqlite3.connect(
+                self.root / DB_NAME,
+                timeout=BUSY_TIMEOUT_MS / 1000,
+                isolation_level=None,
+                check_same_thread=False,
+            )
             conn.row_factory = sqlite3.Row
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute(f"PRAGMA synchronous={'FULL' if self.durability == 'full' else 'NORMAL'}")
@@ -328,8 +334,10 @@ class ProposalStore:
 
     def set_meta(self, key: str, value: str) -> None:
         with self.write() as db:
-            db.execute("INSERT INTO meta(key, value) VALUES(?, ?) ON CONFLICT(key) DO UPDATE SET value=excluded.value",
-                       (key, value))
+            db.execute(
+                "INSERT INTO meta(key, value) VALUES(?, ?) ON CONFLICT(key) DO UPDATE SET value=excluded.value",
+                (key, value),
+            )
 
     # --- ingest -------------------------------------------------------------------------------------
     def ingest(self, pset: ProposalSet) -> IngestResult:
@@ -356,13 +364,34 @@ class ProposalStore:
         for p, enc in zip(todo, encoded, strict=True):
             rgb, dep, msk = next(digests), next(digests), next(digests)
             pts = next(digests) if enc[3] is not None else None
-            rows.append((
-                p.proposal_id, pset.camera_id, pset.video, pset.seq, pset.frame_index, p.index, pset.stamp,
-                pset.frame_stamp, pset.image_size[0], pset.image_size[1], pset.depth_scale, pset.method,
-                json.dumps(list(p.box)), json.dumps(list(p.centroid)), json.dumps(list(p.extent)), p.num_points,
-                float(p.score), int(np.asarray(p.mask.counts, np.int64)[1::2].sum()), int(p.rgb_crop.shape[0]),
-                rgb, dep, msk, pts, now,
-            ))
+            rows.append(
+                (
+                    p.proposal_id,
+                    pset.camera_id,
+                    pset.video,
+                    pset.seq,
+                    pset.frame_index,
+                    p.index,
+                    pset.stamp,
+                    pset.frame_stamp,
+                    pset.image_size[0],
+                    pset.image_size[1],
+                    pset.depth_scale,
+                    pset.method,
+                    json.dumps(list(p.box)),
+                    json.dumps(list(p.centroid)),
+                    json.dumps(list(p.extent)),
+                    p.num_points,
+                    float(p.score),
+                    int(np.asarray(p.mask.counts, np.int64)[1::2].sum()),
+                    int(p.rgb_crop.shape[0]),
+                    rgb,
+                    dep,
+                    msk,
+                    pts,
+                    now,
+                )
+            )
         with self.write() as db:
             cur = db.executemany(
                 "INSERT OR IGNORE INTO proposals(proposal_id, camera_id, video, seq, frame_index, idx, stamp, "
@@ -388,7 +417,9 @@ class ProposalStore:
     def _encode(p: Proposal) -> tuple[bytes, bytes, bytes, bytes | None]:
         rgb, dep = np.asarray(p.rgb_crop), np.asarray(p.depth_crop)
         if rgb.shape[:2] != dep.shape[:2]:
-            raise LabelerError(f"proposal {p.proposal_id}: rgb_crop {rgb.shape} and depth_crop {dep.shape} differ")
+            raise LabelerError(
+                f"proposal {p.proposal_id}: rgb_crop {rgb.shape} and depth_crop {dep.shape} differ"
+            )
         pts = None if p.points is None else encode_points(np.asarray(p.points))
         return encode_rgb(rgb), encode_depth(dep), encode_mask(p.mask), pts
 
@@ -407,14 +438,32 @@ class ProposalStore:
     @staticmethod
     def _record(r: sqlite3.Row) -> ProposalRecord:
         return ProposalRecord(
-            id=r["id"], proposal_id=r["proposal_id"], camera_id=r["camera_id"], video=r["video"], seq=r["seq"],
-            frame_index=r["frame_index"], index=r["idx"], stamp=r["stamp"], image_size=(r["image_h"], r["image_w"]),
-            depth_scale=r["depth_scale"], method=r["method"], box=tuple(json.loads(r["box"])),
-            centroid=tuple(json.loads(r["centroid"])), extent=tuple(json.loads(r["extent"])),
-            num_points=r["num_points"], score=r["score"], area=r["area"], crop_size=r["crop_size"],
-            rgb_blob=r["rgb_blob"], depth_blob=r["depth_blob"], mask_blob=r["mask_blob"],
-            points_blob=r["points_blob"], label=r["label"], label_source=r["label_source"],
-            label_confidence=r["label_confidence"], gp_model_id=r["gp_model_id"],
+            id=r["id"],
+            proposal_id=r["proposal_id"],
+            camera_id=r["camera_id"],
+            video=r["video"],
+            seq=r["seq"],
+            frame_index=r["frame_index"],
+            index=r["idx"],
+            stamp=r["stamp"],
+            image_size=(r["image_h"], r["image_w"]),
+            depth_scale=r["depth_scale"],
+            method=r["method"],
+            box=tuple(json.loads(r["box"])),
+            centroid=tuple(json.loads(r["centroid"])),
+            extent=tuple(json.loads(r["extent"])),
+            num_points=r["num_points"],
+            score=r["score"],
+            area=r["area"],
+            crop_size=r["crop_size"],
+            rgb_blob=r["rgb_blob"],
+            depth_blob=r["depth_blob"],
+            mask_blob=r["mask_blob"],
+            points_blob=r["points_blob"],
+            label=r["label"],
+            label_source=r["label_source"],
+            label_confidence=r["label_confidence"],
+            gp_model_id=r["gp_model_id"],
         )
 
     def get(self, proposal_id: str) -> ProposalRecord:
@@ -530,7 +579,9 @@ class ProposalStore:
         """One event giving ``label`` (None = remove) to every id; returns the event id. Durable on return.
 
         Re-sending an event with the same ``event_id`` is a no-op (idempotent over the bus)."""
-        return self.label_many([(i, label) for i in ids], source, confidence, gp_model_id, user, event_id, note)
+        return self.label_many(
+            [(i, label) for i in ids], source, confidence, gp_model_id, user, event_id, note
+        )
 
     def label_many(
         self,
@@ -584,23 +635,34 @@ class ProposalStore:
                 "VALUES(?,?,?,?,?,?,?) ON CONFLICT(proposal_id) DO UPDATE SET label=excluded.label, "
                 "source=excluded.source, confidence=excluded.confidence, gp_model_id=excluded.gp_model_id, "
                 "event_id=excluded.event_id, stamp=excluded.stamp",
-                [(i, lab, source, c, gp_model_id, event_id, now)
-                 for (i, lab), c in zip(items, confs, strict=True) if lab is not None],
+                [
+                    (i, lab, source, c, gp_model_id, event_id, now)
+                    for (i, lab), c in zip(items, confs, strict=True)
+                    if lab is not None
+                ],
             )
         return event_id
 
     def events(self, limit: int = 50, include_undone: bool = True) -> list[dict[str, Any]]:
-        q = ("SELECT e.*, (SELECT COUNT(*) FROM label_history h WHERE h.event_id=e.event_id) AS n "
-             "FROM label_events e" + ("" if include_undone else " WHERE e.undone IS NULL") + " ORDER BY seq DESC LIMIT ?")
+        q = (
+            "SELECT e.*, (SELECT COUNT(*) FROM label_history h WHERE h.event_id=e.event_id) AS n "
+            "FROM label_events e"
+            + ("" if include_undone else " WHERE e.undone IS NULL")
+            + " ORDER BY seq DESC LIMIT ?"
+        )
         return [dict(r) for r in self.db.execute(q, (int(limit),))]
 
     def history(self, proposal_id: str) -> list[dict[str, Any]]:
         self.check_ids([proposal_id])
-        q = ("SELECT h.hid, h.label, h.confidence, e.event_id, e.source, e.user, e.stamp, e.gp_model_id, e.undone "
-             "FROM label_history h JOIN label_events e ON e.event_id=h.event_id WHERE h.proposal_id=? ORDER BY h.hid")
+        q = (
+            "SELECT h.hid, h.label, h.confidence, e.event_id, e.source, e.user, e.stamp, e.gp_model_id, e.undone "
+            "FROM label_history h JOIN label_events e ON e.event_id=h.event_id WHERE h.proposal_id=? ORDER BY h.hid"
+        )
         return [dict(r) for r in self.db.execute(q, (proposal_id,))]
 
-    def undo(self, event_id: str | None = None, source: str | None = None, user: str | None = None) -> dict[str, Any]:
+    def undo(
+        self, event_id: str | None = None, source: str | None = None, user: str | None = None
+    ) -> dict[str, Any]:
         """Undo one label event (default: the latest one not undone, optionally of a source/user).
 
         The proposals it touched fall back to their previous non-undone label (or none)."""
@@ -625,8 +687,12 @@ class ProposalStore:
                 if ev["undone"] is not None:
                     raise LabelerError(f"event_id: label event {event_id!r} is already undone")
             db.execute("UPDATE label_events SET undone=? WHERE event_id=?", (time.time(), ev["event_id"]))
-            pids = [r[0] for r in db.execute("SELECT proposal_id FROM label_history WHERE event_id=?",
-                                             (ev["event_id"],))]
+            pids = [
+                r[0]
+                for r in db.execute(
+                    "SELECT proposal_id FROM label_history WHERE event_id=?", (ev["event_id"],)
+                )
+            ]
             for pid in pids:
                 self._recompute_current(db, pid)
         return {"event_id": ev["event_id"], "source": ev["source"], "proposal_ids": pids}
@@ -648,7 +714,7 @@ class ProposalStore:
             )
 
     def current_labels(self, sources: Sequence[str] | None = None) -> list[dict[str, Any]]:
-        q = ("SELECT c.*, p.id AS row FROM current_labels c JOIN proposals p ON p.proposal_id=c.proposal_id")
+        q = "SELECT c.*, p.id AS row FROM current_labels c JOIN proposals p ON p.proposal_id=c.proposal_id"
         args: list[Any] = []
         if sources:
             q += f" WHERE c.source IN ({','.join('?' * len(sources))})"
@@ -697,15 +763,28 @@ class ProposalStore:
             db.execute(
                 "INSERT INTO gp_runs(run_id, stamp, gp_model_id, feature_model, tau, policy, n_train, event_id, report) "
                 "VALUES(?,?,?,?,?,?,?,?,?)",
-                (run_id, time.time(), gp_model_id, feature_model, tau, policy, n_train, event_id, json.dumps(report)),
+                (
+                    run_id,
+                    time.time(),
+                    gp_model_id,
+                    feature_model,
+                    tau,
+                    policy,
+                    n_train,
+                    event_id,
+                    json.dumps(report),
+                ),
             )
             db.executemany(
                 "INSERT INTO gp_decisions(run_id, proposal_id, label, confidence, top, runner_up, runner_up_confidence, "
                 "n_passing, reason, entropy, gp_model_id) VALUES(?,?,?,?,?,?,?,?,?,?,?)",
                 [(run_id, *d, gp_model_id) for d in decisions],
             )
-            db.execute("INSERT INTO meta(key, value) VALUES('last_gp_run', ?) "
-                       "ON CONFLICT(key) DO UPDATE SET value=excluded.value", (run_id,))
+            db.execute(
+                "INSERT INTO meta(key, value) VALUES('last_gp_run', ?) "
+                "ON CONFLICT(key) DO UPDATE SET value=excluded.value",
+                (run_id,),
+            )
 
     def last_gp_run(self) -> dict[str, Any] | None:
         run_id = self.get_meta("last_gp_run")
@@ -720,5 +799,7 @@ class ProposalStore:
         run_id = run_id or self.get_meta("last_gp_run")
         if run_id is None:
             return {}
-        return {r["proposal_id"]: dict(r) for r in self.db.execute("SELECT * FROM gp_decisions WHERE run_id=?",
-                                                                   (run_id,))}
+        return {
+            r["proposal_id"]: dict(r)
+            for r in self.db.execute("SELECT * FROM gp_decisions WHERE run_id=?", (run_id,))
+        }

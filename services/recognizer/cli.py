@@ -21,7 +21,9 @@ out = Console()
 
 
 def _make_node(cfg: RecognizerNodeConfig) -> RecognizerNode:
-    return RecognizerNode(ZenohBus(cfg.bus), cfg)
+    node = RecognizerNode(ZenohBus(cfg.bus), cfg)
+    node.owns_bus = True
+    return node
 
 
 add_run_command(
@@ -114,7 +116,7 @@ def status_cmd(
             console.print("[yellow]no recognizer answered[/yellow]")
             raise typer.Exit(1)
         for a in acks:
-            out.print(json.dumps(a.data, default=str))
+            typer.echo(json.dumps(a.data, default=str))
     finally:
         bus.close()
 

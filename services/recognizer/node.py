@@ -12,10 +12,11 @@ Inputs / outputs (keys from common/keys.py):
 - ``<prefix>/recognizer/<instance>/control`` queryable (reply: Ack): ``?action=rollback[;version=V]``,
   ``?action=status``, ``?action=deploy;version=V[;fetch_key=K]``.
 
-Weights fetch protocol (served by the trainer's registry queryable at `fetch_key`):
-``<fetch_key>?describe`` -> Ack(data={"num_chunks", "chunk_bytes", "record": {"sha256", "size_bytes", ...}}),
-``<fetch_key>?chunk=<i>`` -> the raw bytes of chunk i. A server that answers the plain key with the whole file
-as raw bytes also works. The sha256 of the announcement (or of the record) is checked before loading.
+Weights fetch protocol (the trainer's registry queryable at `fetch_key`, services/trainer/node.py):
+``<fetch_key>?op=describe`` -> Ack(data={"num_chunks", "chunk_bytes", "record": {"version", "sha256", "size_bytes",
+...}}), ``<fetch_key>?op=chunk;index=<i>`` -> the raw bytes of chunk i. A server that answers the describe query
+with the whole file as raw bytes also works. Size and sha256 (announced, else the record's) are checked before
+loading; ``keys.model_fetch("deployed")`` gives the registry's deployed version (asked once at start).
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ def fetch_weights(
     """Fetch a checkpoint's bytes (and the registry's record, {} if none) from the queryable at `fetch_key`."""
     if not fetch_key:
         raise FetchError("fetch_key: empty; the announcement does not say where the weights are")
-    replies = bus.request_raw(f"{fetch_key}?describe", None, timeout)
+    replies = bus.request_raw(f"{fetch_key}?op=describe", None, timeout)
     if not replies:
         raise FetchError(f"{fetch_key}: no reply (is the trainer's registry reachable?)")
     key, data, err = replies[0]
@@ -91,7 +92,7 @@ def fetch_weights(
             raise FetchError(f"{fetch_key}: describe reply has num_chunks={n}")
         parts = []
         for i in range(n):
-            rep = bus.request_raw(f"{fetch_key}?chunk={i}", None, timeout)
+            rep = bus.request_raw(f"{fetch_key}?op=chunk;index={i}", None, timeout)
             if not rep or rep[0][2] or rep[0][1] is None:
                 why = rep[0][2] if rep else "no reply"
                 raise FetchError(f"{fetch_key}: chunk {i}/{n}: {why}")
@@ -124,6 +125,7 @@ class RecognizerNode(Service):
         ] = {}  # loaded versions kept for instant rollback (active + previous)
         self.swap_log: list[dict[str, Any]] = []
         self.max_frame_ms = 0.0
+        self.owns_bus = False  # the CLI sets it: close the bus on shutdown
 
     # --- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -144,6 +146,15 @@ class RecognizerNode(Service):
 
     def teardown(self) -> None:
         self._jobs.put(None)
+        if self._loader is not None:
+            self._loader.join(timeout=5.0)
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        if self.owns_bus:
+            # a zenoh session left open at interpreter exit aborts the process ("exception not rethrown")
+            self.bus.close()
+            time.sleep(0.2)
 
     def _publisher(self, camera: str) -> Publisher[SemanticResult]:
         pub = self._semantic.get(camera)

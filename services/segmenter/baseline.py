@@ -77,11 +77,12 @@ def segment_dbscan(
         on = plab >= 0
         sizes = np.bincount(plab[on], minlength=n)
         ext = np.zeros(n)
+        lv = np.flatnonzero(vlab >= 0)  # DBSCAN noise (-1) belongs to no cluster
         for i in range(3):
             lo = np.full(n, np.inf)
             hi = np.full(n, -np.inf)
-            np.minimum.at(lo, vlab[idx], vox[idx, i])
-            np.maximum.at(hi, vlab[idx], vox[idx, i])
+            np.minimum.at(lo, vlab[lv], vox[lv, i])
+            np.maximum.at(hi, vlab[lv], vox[lv, i])
             ext = np.maximum(ext, np.where(np.isfinite(hi - lo), hi - lo, 0))
         ok = (sizes >= cfg.min_cluster_points) & (sizes <= cfg.max_cluster_points)
         ok &= (ext + cfg.dbscan_voxel_m >= cfg.min_extent_m) & (ext <= cfg.max_extent_m)

@@ -202,29 +202,86 @@ def _components(active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> tuple[np.
     return lab[::2, ::2].copy(), int(n)
 
 
-def _edge_tests(pts: tuple, nrm: tuple, inten: np.ndarray, a: tuple, b: tuple, cfg: SegmenterConfig) -> tuple:
-    """Connectability of block pairs a-b (slices); returns (connected, distance-ok)."""
+def _shifted(arr: np.ndarray, axis: int, offset: int, n: int) -> np.ndarray:
+    """arr[k + offset] for the n edges k along `axis`, NaN where k + offset leaves the grid."""
+    pad = [(0, 0), (0, 0)]
+    pad[axis] = (2, 2)
+    padded = np.pad(arr, pad, constant_values=np.nan)
+    sl = [slice(None), slice(None)]
+    sl[axis] = slice(offset + 2, offset + 2 + n)
+    return padded[tuple(sl)]
+
+
+def flat_cells(pts: tuple, nrm: tuple, cfg: SegmenterConfig) -> np.ndarray:
+    """Cells whose normal agrees (within sigma_s) with all of their distance-connected 4-neighbours.
+
+    A cell on a crease or a tight curve gets a blend of two directions that may happen to match a touching
+    object's face; such cells must not link by the shape cue alone.
+    """
+    cos_s = np.float32(np.cos(np.deg2rad(cfg.normal_angle_deg)))
+    lim2 = np.float32(cfg.distance_threshold_m**2)
+    flat = np.isfinite(nrm[0])
+    with np.errstate(invalid="ignore"):
+        for axis in (0, 1):
+            a = (slice(None), slice(None, -1)) if axis == 1 else (slice(None, -1), slice(None))
+            b = (slice(None), slice(1, None)) if axis == 1 else (slice(1, None), slice(None))
+            near = sum((c[b] - c[a]) ** 2 for c in pts) < lim2
+            bent = near & ~(sum(c[a] * c[b] for c in nrm) > cos_s)
+            flat[a] &= ~bent
+            flat[b] &= ~bent
+    return flat
+
+
+def _edge_tests(
+    pts: tuple, nrm: tuple, inten: np.ndarray, axis: int, cfg: SegmenterConfig, flat: np.ndarray | None = None
+) -> tuple:
+    """Connectability of every pair of neighbouring cells along `axis`; returns (connected, distance-ok)."""
+    n = pts[0].shape[axis] - 1
+    a = (slice(None), slice(None, -1)) if axis == 1 else (slice(None, -1), slice(None))
+    b = (slice(None), slice(1, None)) if axis == 1 else (slice(1, None), slice(None))
     dx, dy, dz = (c[b] - c[a] for c in pts)
     dist2 = dx * dx + dy * dy + dz * dz
     c_d = dist2 < np.float32(cfg.distance_threshold_m**2)
-    nax, nay, naz = (c[a] for c in nrm)
-    nbx, nby, nbz = (c[b] for c in nrm)
+    cos_s = np.float32(np.cos(np.deg2rad(cfg.normal_angle_deg)))
     with np.errstate(invalid="ignore"):
-        cos = nax * nbx + nay * nby + naz * nbz
-        c_s = cos > np.float32(np.cos(np.deg2rad(cfg.normal_angle_deg)))
+        cos = sum(c[a] * c[b] for c in nrm)
+        c_s = cos > cos_s
         di = np.abs(inten[b] - inten[a])
         c_c = di < cfg.intensity_threshold
         if cfg.method == "paper":
             return c_d & (c_s | c_c), c_d
-        # refined: a convex crease (box top to side, the curve of a can) connects up to a larger angle;
-        # colour alone connects only nearly aligned surfaces; a concave crease needs shape agreement.
-        conv = dx * (nbx - nax) + dy * (nby - nay) + dz * (nbz - naz)
-        convex = conv >= -np.float32(cfg.convexity_tolerance) * np.sqrt(dist2)
-        c_convex = convex & (cos > np.float32(np.cos(np.deg2rad(cfg.convex_max_angle_deg))))
-        c_colour = c_c & (cos > np.float32(np.cos(np.deg2rad(cfg.colour_max_angle_deg))))
+        # refined. Normals blur a crease over a cell or two, so that a chain of small steps can bridge two
+        # touching objects; every cue is also tested between the cells one further out on either side
+        # (k-1 and k+2), where the crease is seen whole, and must hold on both spans.
+        fa = [_shifted(c, axis, -1, n) for c in nrm]
+        fb = [_shifted(c, axis, 2, n) for c in nrm]
+        pa = [_shifted(c, axis, -1, n) for c in pts]
+        pb = [_shifted(c, axis, 2, n) for c in pts]
+        far_ok = np.isfinite(fa[0]) & np.isfinite(fb[0])
+        far_ok &= (pb[2] - pa[2]) ** 2 < np.float32((3 * cfg.distance_threshold_m) ** 2)
+        cos_f = sum(x * y for x, y in zip(fa, fb))
+        cos_f = np.where(far_ok, cos_f, cos)
+        c_s &= cos_f > cos_s
+        if flat is not None:
+            c_s &= flat[a] & flat[b]
+        ia, ib_ = _shifted(inten, axis, -1, n), _shifted(inten, axis, 2, n)
+        di_f = np.where(far_ok, np.abs(ib_ - ia), di)
+        c_c &= di_f < cfg.intensity_threshold
+        # convex when (p_b - p_a) . (n_b - n_a) > 0, and clearly so: the step must cross the crease, not run
+        # along it (a "twist" between two touching objects gives ~0), as in LCCP's sanity criterion
+        ddx, ddy, ddz = (np.where(far_ok, y - x, d) for x, y, d in zip(pa, pb, (dx, dy, dz)))
+        nax, nay, naz = (np.where(far_ok, x, c[a]) for x, c in zip(fa, nrm))
+        nbx, nby, nbz = (np.where(far_ok, y, c[b]) for y, c in zip(fb, nrm))
+        conv = ddx * (nbx - nax) + ddy * (nby - nay) + ddz * (nbz - naz)
+        dn = np.sqrt(np.maximum(2 - 2 * np.minimum(cos, cos_f), 0))
+        step = np.sqrt(ddx * ddx + ddy * ddy + ddz * ddz)
+        convex = conv > np.float32(cfg.convexity_sanity) * step * dn
+        cos_min = np.minimum(cos, cos_f)
+        c_convex = convex & (cos_min > np.float32(np.cos(np.deg2rad(cfg.convex_max_angle_deg))))
+        c_colour = c_c & (cos_min > np.float32(np.cos(np.deg2rad(cfg.colour_max_angle_deg))))
         conn = c_d & (c_s | c_convex | c_colour)
         if cfg.colour_cut_threshold > 0:
-            conn &= di < cfg.colour_cut_threshold
+            conn &= np.maximum(di, di_f) < cfg.colour_cut_threshold
         return conn, c_d
 
 
@@ -316,11 +373,19 @@ def segment_blocks(
     active[idx_ok[~on_plane]] = True
     active = active.reshape(h, w)
     timings["planes"] = clock.lap()
+    if cfg.method != "paper":
+        # normals again without the removed planes, so that an object's base cells are not bent towards the
+        # table; removed cells drop out of every later test (their NaNs also switch off the far tests)
+        nrm = block_normals(pts, active, cfg.distance_threshold_m, step=cfg.normal_step_blocks)
+        nrm = smooth_normals(nrm, cfg.normal_smoothing_blocks)
+        ib = np.where(active, ib, np.nan).astype(np.float32)
+        timings["normals"] += clock.lap()
 
     ah, bh = (slice(None), slice(None, -1)), (slice(None), slice(1, None))
     av, bv = (slice(None, -1), slice(None)), (slice(1, None), slice(None))
-    eh, dh = _edge_tests(pts, nrm, ib, ah, bh, cfg)
-    ev, dv = _edge_tests(pts, nrm, ib, av, bv, cfg)
+    flat = flat_cells(pts, nrm, cfg) if cfg.method != "paper" and cfg.flat_links_only else None
+    eh, dh = _edge_tests(pts, nrm, ib, 1, cfg, flat)
+    ev, dv = _edge_tests(pts, nrm, ib, 0, cfg, flat)
     both_h = active[ah] & active[bh]
     both_v = active[av] & active[bv]
     lab, n = _components(active, eh & both_h, ev & both_v)
@@ -335,7 +400,7 @@ def segment_blocks(
         pairs = np.concatenate(
             [np.stack([flat[ah][mh], flat[bh][mh]], 1), np.stack([flat[av][mv], flat[bv][mv]], 1)]
         )
-        mapping = _merge_fragments(lab, sizes, lab.ravel()[pairs], cfg.min_cluster_points)
+        mapping = _merge_fragments(lab, sizes, lab.ravel()[pairs], cfg.fragment_points)
         lab = mapping[lab]
         sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
         sizes[0] = 0

@@ -61,10 +61,14 @@ class SegmenterConfig(BaseModel):
     normal_step_blocks: int = Field(1, ge=1, le=4, description="baseline of the normal differences")
     normal_smoothing_blocks: int = Field(1, ge=0, le=5, description="box-filter radius on normals")
     convex_max_angle_deg: float = Field(90.0, ge=0, le=180, description="convex creases connect up to this")
-    convexity_tolerance: float = Field(0.02, description="slack on (p1-p2).(n1-n2) >= 0, per metre")
+    convexity_sanity: float = Field(
+        0.5, ge=0, le=1, description="convex if (p2-p1).(n2-n1) > this x |p2-p1| |n2-n1| (crossing the crease)"
+    )
     colour_max_angle_deg: float = Field(30.0, ge=0, le=180, description="colour-only links up to this angle")
     colour_cut_threshold: float = Field(0.0, ge=0, description="cut any edge with a larger intensity step; 0=off")
     merge_fragments: bool = True
+    fragment_points: int = Field(400, ge=0, description="clusters below this merge into a touching neighbour")
+    flat_links_only: bool = Field(True, description="the shape cue links only cells that are not on a crease")
 
     # RANSAC plane removal
     plane_distance_m: float = Field(0.01, gt=0, description="inlier distance")

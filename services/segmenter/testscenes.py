@@ -21,6 +21,7 @@ class Shape:
     color: tuple[int, int, int]  # RGB 0-255
     yaw_deg: float = 0.0
     tilt_deg: float = 0.0  # rotation about the box's local x axis (boxes only)
+    roll_deg: float = 0.0  # rotation about the box's local y axis (boxes only)
 
 
 @dataclass
@@ -49,6 +50,12 @@ def _rot_z(deg: float) -> np.ndarray:
     a = np.deg2rad(deg)
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _rot_y(deg: float) -> np.ndarray:
+    a = np.deg2rad(deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
 
 
 def _rot_x(deg: float) -> np.ndarray:
@@ -102,7 +109,7 @@ def render(
         c = np.asarray(sh.center, float)
         col = np.asarray(sh.color, float)
         if sh.kind == "box":
-            r = _rot_z(sh.yaw_deg) @ _rot_x(sh.tilt_deg)
+            r = _rot_z(sh.yaw_deg) @ _rot_x(sh.tilt_deg) @ _rot_y(sh.roll_deg)
             o = r.T @ (eye - c)
             d = rays @ r  # local directions (R^T d for every row)
             half = np.asarray(sh.size, float) / 2
@@ -209,3 +216,12 @@ def tabletop_scene(num_objects: int = 6, seed: int = 0) -> Scene:
         color = tuple(int(c) for c in rng.integers(30, 230, 3))
         shapes.append(Shape(kind, center, size, color, yaw_deg=float(rng.uniform(0, 90))))
     return Scene(shapes=shapes)
+
+
+def touching_boxes(color_a: tuple[int, int, int], color_b: tuple[int, int, int], roll_deg: float = 0.0) -> Scene:
+    """Two 10 cm cubes side by side, in contact along their shared face; the second one may be rolled about
+    the contact normal, so that every face meeting across the contact turns by `roll_deg`."""
+    a = Shape("box", (0.0, -0.05, 0.05), (0.1, 0.1, 0.1), color_a)
+    b = Shape("box", (0.0, 0.05, 0.05 + 0.05 * abs(np.sin(np.deg2rad(roll_deg)))), (0.1, 0.1, 0.1), color_b,
+              roll_deg=roll_deg)
+    return Scene(shapes=[a, b])

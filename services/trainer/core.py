@@ -47,7 +47,9 @@ class TrainerSettings:
     rgb_pretrained: Path | None = None  # checkpoint from `weaksight trainer pretrain-rgb`
     depth_pretrained: Path | None = None  # checkpoint from `weaksight trainer pretrain --views`
     iterations_scale: float = 1.0  # multiply every step's iterations (quick demos, tests)
-    overrides: dict[str, Any] = field(default_factory=dict)  # per-step field overrides, {"depth": {"lr": 0.01}}
+    # per-step field overrides, e.g. {"depth": {"lr": 0.01}}
+    overrides: dict[str, Any] = field(default_factory=dict)
+    device: str = "auto"  # auto (cuda when available) | cpu | cuda | cuda:N
 
     def __post_init__(self) -> None:
         if self.rgb_init not in RGB_INITS:
@@ -74,7 +76,12 @@ def _load_streams(model: nn.Module, state: dict[str, torch.Tensor], prefixes: tu
     ours = model.state_dict()
     taken = {}
     for k, v in state.items():
-        if k.startswith(prefixes) and k in ours and ours[k].shape == v.shape and not k.startswith("depth.fc8"):
+        if (
+            k.startswith(prefixes)
+            and k in ours
+            and ours[k].shape == v.shape
+            and not k.startswith("depth.fc8")
+        ):
             taken[k] = v
     model.load_state_dict(taken, strict=False)
     return sorted(taken)
@@ -102,9 +109,15 @@ def init_model(
         base, meta = load_checkpoint(registry.path(base_model))
         if base.arch != arch:
             raise TrainError(f"base_model {base_model}: arch {base.arch!r} differs from the job's {arch!r}")
-        prefixes = ("rgb.", "depth.") + (("rgb_head.", "depth_head.", "fusion.") if base.classes == list(classes) else ())
+        prefixes = ("rgb.", "depth.") + (
+            ("rgb_head.", "depth_head.", "fusion.") if base.classes == list(classes) else ()
+        )
         _load_streams(model, base.state_dict(), prefixes)
-        info.update(rgb_init=meta.get("rgb_init", ""), depth_init=meta.get("depth_init", ""), base_model=registry.resolve(base_model))
+        info.update(
+            rgb_init=meta.get("rgb_init", ""),
+            depth_init=meta.get("depth_init", ""),
+            base_model=registry.resolve(base_model),
+        )
         return model, info
     if settings.depth_pretrained:
         dm, _ = load_checkpoint(settings.depth_pretrained)
@@ -117,7 +130,9 @@ def init_model(
         import_torchvision_vgg16(model, settings.imagenet_vgg16_path)
         info["rgb_init"] = "imagenet"
     elif mode == "imagenet":
-        raise TrainError("rgb_init: 'imagenet' needs imagenet_vgg16_path (torchvision's vgg16 file) and arch 'paper'")
+        raise TrainError(
+            "rgb_init: 'imagenet' needs imagenet_vgg16_path (torchvision's vgg16 file) and arch 'paper'"
+        )
     elif mode in ("auto", "synthetic"):
         path = settings.rgb_pretrained
         if path is None or not Path(path).exists():
@@ -168,7 +183,9 @@ class TrainerCore:
         cfg = job_config(job.preset, self.settings, seed)
         data = CropData.from_samples(job.samples, crops, job.classes, job.eta)
         train_idx, val_idx = split_validation(data, cfg)
-        model, info = init_model(job.arch, job.classes, self.settings, self.registry, job.base_model, seed, progress)
+        model, info = init_model(
+            job.arch, job.classes, self.settings, self.registry, job.base_model, seed, progress
+        )
 
         def hook(stage: str, it: int, total: int, loss: float) -> None:
             if should_stop is not None and should_stop():
@@ -176,8 +193,16 @@ class TrainerCore:
             if progress is not None:
                 progress(stage, it, total, loss)
 
+        dev = torch.device(
+            ("cuda" if torch.cuda.is_available() else "cpu")
+            if self.settings.device == "auto"
+            else self.settings.device
+        )
+        model.to(dev)
         jd = self.job_dir(job.job_id)
-        tuner = Finetuner(model, data.subset(train_idx), cfg, jd / "finetune.pt", run_id=job.job_id, progress=hook)
+        tuner = Finetuner(
+            model, data.subset(train_idx), cfg, jd / "finetune.pt", run_id=job.job_id, progress=hook
+        )
         res = tuner.run()
         metrics = {f"val_{k}": v for k, v in evaluate(model, data.subset(val_idx)).items()}
         metrics.update({f"train_{k}": v for k, v in evaluate(model, data.subset(train_idx)).items()})
@@ -210,7 +235,45 @@ class TrainerCore:
                 parent=info.get("base_model"),
                 metrics=metrics,
                 rgb_init=info["rgb_init"],
-                extra={"depth_init": info["depth_init"], "preset": job.preset, "eta": job.eta, "config": cfg.fingerprint()},
+                extra={
+                    "depth_init": info["depth_init"],
+                    "preset": job.preset,
+                    "eta": job.eta,
+                    "config": cfg.fingerprint(),
+                },
             ),
         )
         return JobResult(rec, model_path, metrics, time.perf_counter() - t0, res.resumed_from)
+
+
+# --------------------------------------------------------------------------------------------------------
+# job bundles: a job and its crops in a folder (offline fine-tuning, torchrun, the benchmark)
+
+BUNDLE_JOB = "job.json"
+BUNDLE_CROPS = "crops.npz"
+
+
+def save_bundle(folder: str | Path, job: Any, crops: dict[str, tuple[np.ndarray, np.ndarray, float]]) -> Path:
+    """Write `job.json` (the TrainJob) and `crops.npz` (ids, rgb, depth, depth_scale per proposal)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / BUNDLE_JOB).write_text(job.model_dump_json(indent=1))
+    ids = list(crops)
+    arrays: dict[str, np.ndarray] = {"ids": np.asarray(ids), "scales": np.asarray([crops[i][2] for i in ids])}
+    for n, i in enumerate(ids):
+        arrays[f"rgb_{n}"], arrays[f"depth_{n}"] = crops[i][0], crops[i][1]
+    np.savez(folder / BUNDLE_CROPS, **arrays)
+    return folder
+
+
+def load_bundle(folder: str | Path) -> tuple[Any, dict[str, tuple[np.ndarray, np.ndarray, float]]]:
+    from common.messages import TrainJob
+
+    folder = Path(folder)
+    for name in (BUNDLE_JOB, BUNDLE_CROPS):
+        if not (folder / name).exists():
+            raise ValueError(f"bundle: {folder} has no {name}")
+    job = TrainJob.model_validate_json((folder / BUNDLE_JOB).read_text())
+    z = np.load(folder / BUNDLE_CROPS)
+    ids, scales = [str(x) for x in z["ids"]], z["scales"]
+    return job, {i: (z[f"rgb_{n}"], z[f"depth_{n}"], float(scales[n])) for n, i in enumerate(ids)}

@@ -43,7 +43,7 @@ SOURCE_WEIGHT_MANUAL = 1.0  # manual and import labels; GP-labelled ones weigh e
 CANONICAL_DEPTH_SCALE = 0.001  # crops of a job are brought to millimetres so one batch has one scale
 
 
-class TrainError(RuntimeError):
+class TrainError(ValueError):
     """A training job that cannot run (bad data, bad config); the text says which field and value."""
 
 
@@ -185,9 +185,13 @@ class CropData:
             rgb, depth, scale = crops[s.proposal_id]
             rgb, depth = np.asarray(rgb), np.asarray(depth)
             if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-                raise TrainError(f"crop {s.proposal_id}.rgb_crop: expected (S, S, 3) uint8, got {rgb.shape} {rgb.dtype}")
+                raise TrainError(
+                    f"crop {s.proposal_id}.rgb_crop: expected (S, S, 3) uint8, got {rgb.shape} {rgb.dtype}"
+                )
             if depth.shape != rgb.shape[:2]:
-                raise TrainError(f"crop {s.proposal_id}.depth_crop: shape {depth.shape} != rgb {rgb.shape[:2]}")
+                raise TrainError(
+                    f"crop {s.proposal_id}.depth_crop: shape {depth.shape} != rgb {rgb.shape[:2]}"
+                )
             if not scale or scale <= 0:
                 raise TrainError(f"crop {s.proposal_id}.depth_scale: {scale} must be > 0")
             side = side or rgb.shape[0]
@@ -283,7 +287,9 @@ class StepLoss(nn.Module):
         super().__init__()
         self.model, self.step = model, step
 
-    def forward(self, rgb: torch.Tensor, depth: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, rgb: torch.Tensor, depth: torch.Tensor, y: torch.Tensor, w: torch.Tensor
+    ) -> torch.Tensor:
         m = self.model
         if self.step == "depth":
             return weighted_nll(m.depth_head(m.depth(depth)), y, w)
@@ -294,7 +300,11 @@ class StepLoss(nn.Module):
 
 
 def to_tensors(
-    data: CropData, idx: np.ndarray, input_size: int, rng: np.random.Generator | None, augment: AugmentConfig | None
+    data: CropData,
+    idx: np.ndarray,
+    input_size: int,
+    rng: np.random.Generator | None,
+    augment: AugmentConfig | None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     from services.recognizer.preprocess import prepare_batch
 
@@ -311,12 +321,13 @@ def evaluate(model: nn.Module, data: CropData, batch_size: int = 32) -> dict[str
     if len(data) == 0:
         return {}
     was = model.training
+    dev = next(model.parameters()).device
     model.eval()
     correct = {"fused": 0, "rgb": 0, "depth": 0}
     loss = 0.0
     for start in range(0, len(data), batch_size):
         idx = np.arange(start, min(start + batch_size, len(data)))
-        rgb, d, y, w = to_tensors(data, idx, model.input_size, None, None)
+        rgb, d, y, w = (t.to(dev) for t in to_tensors(data, idx, model.input_size, None, None))
         f_rgb, f_d = model.features(rgb, d)
         fused = model(rgb, d)
         loss += float(weighted_nll(fused, y, w)) * len(idx)
@@ -325,7 +336,12 @@ def evaluate(model: nn.Module, data: CropData, batch_size: int = 32) -> dict[str
         correct["depth"] += int((model.depth_head(f_d).argmax(1) == y).sum())
     model.train(was)
     n = len(data)
-    return {"acc": correct["fused"] / n, "acc_rgb": correct["rgb"] / n, "acc_depth": correct["depth"] / n, "loss": loss / n}
+    return {
+        "acc": correct["fused"] / n,
+        "acc_rgb": correct["rgb"] / n,
+        "acc_depth": correct["depth"] / n,
+        "loss": loss / n,
+    }
 
 
 @torch.no_grad()
@@ -352,7 +368,8 @@ def recalibrate_batchnorm(
     for b in range(min(max_batches, -(-n // batch_size))):
         idx = np.arange(b * batch_size, min((b + 1) * batch_size, n))
         rgb, d, _, _ = to_tensors(data, idx, model.input_size, None, None)
-        model(rgb, d)
+        dev = next(model.parameters()).device
+        model(rgb.to(dev), d.to(dev))
     for bn, mom in zip(bns, saved, strict=True):
         bn.momentum = mom
     model.train(was)
@@ -413,9 +430,12 @@ class Finetuner:
         self.checkpoint = Path(checkpoint) if checkpoint else None
         self.run_id, self.progress = run_id, progress
         self.rank, self.world, self.wrap = rank, world, wrap
+        self.device = next(model.parameters()).device  # the caller moves the model (cuda for the gpu preset)
         for s in cfg.steps:
             if s.batch_size % world:
-                raise TrainError(f"step {s.name}.batch_size: {s.batch_size} is not divisible by world size {world}")
+                raise TrainError(
+                    f"step {s.name}.batch_size: {s.batch_size} is not divisible by world size {world}"
+                )
 
     def _state(self, step_i: int, it: int, opt: torch.optim.Optimizer, losses: dict) -> dict:
         return {
@@ -431,7 +451,7 @@ class Finetuner:
     def _load(self) -> dict | None:
         if self.checkpoint is None or not self.checkpoint.exists():
             return None
-        st = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
+        st = torch.load(self.checkpoint, map_location=self.device, weights_only=False)
         if st.get("run_id") != self.run_id or st.get("fingerprint") != self.cfg.fingerprint():
             return None  # a checkpoint of another job or config: start afresh
         return st
@@ -446,7 +466,10 @@ class Finetuner:
         if st is not None:
             self.model.load_state_dict(st["model"])
             start_step, start_it, losses = st["step_index"], st["iteration"], st["losses"]
-            resumed = (self.cfg.steps[start_step].name if start_step < len(self.cfg.steps) else "done", start_it)
+            resumed = (
+                self.cfg.steps[start_step].name if start_step < len(self.cfg.steps) else "done",
+                start_it,
+            )
         n = len(self.data)
         done_total = sum(s.iterations for s in self.cfg.steps[:start_step]) + start_it
         seen = 0
@@ -467,7 +490,10 @@ class Finetuner:
                 idx = idx[self.rank * local_b : (self.rank + 1) * local_b]
                 rng = np.random.default_rng([self.cfg.seed, step_i, it, self.rank, 1])
                 torch.manual_seed(_torch_seed(self.cfg.seed, step_i, it, self.rank))
-                rgb, d, y, w = to_tensors(self.data, idx, self.model.input_size, rng, self.cfg.augment)
+                rgb, d, y, w = (
+                    t.to(self.device, non_blocking=True)
+                    for t in to_tensors(self.data, idx, self.model.input_size, rng, self.cfg.augment)
+                )
                 loss = loss_mod(rgb, d, y, w)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -480,9 +506,18 @@ class Finetuner:
                     self.progress(sc.name, it + 1, sc.iterations, lv)
                 last = it + 1 == sc.iterations
                 if last:
-                    recalibrate_batchnorm(self.model, self.data, step_modules(self.model, sc.name), sc.batch_size,
-                                          self.cfg.bn_recalibration_batches)
-                if self.checkpoint is not None and self.rank == 0 and ((it + 1) % self.cfg.checkpoint_every == 0 or last):
+                    recalibrate_batchnorm(
+                        self.model,
+                        self.data,
+                        step_modules(self.model, sc.name),
+                        sc.batch_size,
+                        self.cfg.bn_recalibration_batches,
+                    )
+                if (
+                    self.checkpoint is not None
+                    and self.rank == 0
+                    and ((it + 1) % self.cfg.checkpoint_every == 0 or last)
+                ):
                     nxt = (step_i + 1, 0) if last else (step_i, it + 1)
                     _atomic_torch_save(self._state(nxt[0], nxt[1], opt, losses), self.checkpoint)
                 if stop_after is not None and done_total >= stop_after:

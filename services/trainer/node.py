@@ -86,11 +86,15 @@ class JobQueueClient:
         return self._ack("heartbeat", {"job": job_id, "trainer": self.trainer_id, "lease_s": lease_s}).ok
 
     def complete(self, job: TrainJob, version: str) -> bool:
-        done = job.model_copy(update={"state": "done", "claimed_by": self.trainer_id, "result_model": version})
+        done = job.model_copy(
+            update={"state": "done", "claimed_by": self.trainer_id, "result_model": version}
+        )
         return self._ack("complete", {"job": job.job_id, "trainer": self.trainer_id}, done).ok
 
     def fail(self, job: TrainJob, error: str) -> bool:
-        failed = job.model_copy(update={"state": "failed", "claimed_by": self.trainer_id, "error": error[:2000]})
+        failed = job.model_copy(
+            update={"state": "failed", "claimed_by": self.trainer_id, "error": error[:2000]}
+        )
         return self._ack("fail", {"job": job.job_id, "trainer": self.trainer_id}, failed).ok
 
 
@@ -116,7 +120,9 @@ class JobQueueServer:
                 job = self.queue.heartbeat(p.get("job", ""), p.get("trainer", ""), lease)
             elif verb == "complete":
                 msg = req.msg
-                job = self.queue.complete(p.get("job", ""), p.get("trainer", ""), msg.result_model if msg else "")
+                job = self.queue.complete(
+                    p.get("job", ""), p.get("trainer", ""), msg.result_model if msg else ""
+                )
             elif verb == "fail":
                 msg = req.msg
                 job = self.queue.fail(p.get("job", ""), p.get("trainer", ""), msg.error if msg else "")
@@ -140,8 +146,11 @@ class CropServer:
     def handle(self, req: Request) -> Ack:
         ids = list((req.msg.data if req.msg else {}).get("proposal_ids", []))
         found = self.get(ids)
-        crops = [{"proposal_id": i, "rgb_crop": found[i][0], "depth_crop": found[i][1], "depth_scale": found[i][2]}
-                 for i in ids if i in found]
+        crops = [
+            {"proposal_id": i, "rgb_crop": found[i][0], "depth_crop": found[i][1], "depth_scale": found[i][2]}
+            for i in ids
+            if i in found
+        ]
         return Ack(ok=True, data={"crops": crops, "missing": [i for i in ids if i not in found]})
 
     def close(self) -> None:
@@ -198,8 +207,10 @@ def fetch_model(bus: Bus, fetch_key: str, dest: str | Path, timeout: float | Non
             f.write(data)
     if size != rec["size_bytes"] or h.hexdigest() != rec["sha256"]:
         tmp.unlink(missing_ok=True)
-        raise BusError(f"{fetch_key}: fetched {size} bytes with sha256 {h.hexdigest()[:12]}, expected "
-                       f"{rec['size_bytes']} / {rec['sha256'][:12]}")
+        raise BusError(
+            f"{fetch_key}: fetched {size} bytes with sha256 {h.hexdigest()[:12]}, expected "
+            f"{rec['size_bytes']} / {rec['sha256'][:12]}"
+        )
     os.replace(tmp, dest)
     return rec
 
@@ -227,7 +238,9 @@ def announcement(rec: ModelRecord, keys: Keys, action: str = "deploy") -> ModelA
 class RegistryServer:
     """Serves a registry's weights (chunked) and its list/show/promote/rollback API on the bus."""
 
-    def __init__(self, bus: Bus, registry: ModelRegistry, chunk_bytes: int = DEFAULT_CHUNK_BYTES, announce=None):
+    def __init__(
+        self, bus: Bus, registry: ModelRegistry, chunk_bytes: int = DEFAULT_CHUNK_BYTES, announce=None
+    ):
         self.bus, self.registry, self.chunk_bytes = bus, registry, chunk_bytes
         self.announce = announce or bus.publisher(bus.keys.model_announce(), ModelAnnouncement)
         self._stops = [
@@ -252,13 +265,20 @@ class RegistryServer:
         v = req.params.get("version") or None
         try:
             if verb == "list":
-                return Ack(ok=True, data={"models": [asdict(r) for r in self.registry.list()],
-                                          "deployed": self.registry.deployed()})
+                return Ack(
+                    ok=True,
+                    data={
+                        "models": [asdict(r) for r in self.registry.list()],
+                        "deployed": self.registry.deployed(),
+                    },
+                )
             if verb == "show":
                 return Ack(ok=True, data={"record": asdict(self.registry.show(v or "latest"))})
             if verb in ("promote", "rollback"):
                 rec = self.registry.promote(v or "latest") if verb == "promote" else self.registry.rollback(v)
-                self.announce.put(announcement(rec, self.bus.keys, "deploy" if verb == "promote" else "rollback"))
+                self.announce.put(
+                    announcement(rec, self.bus.keys, "deploy" if verb == "promote" else "rollback")
+                )
                 return Ack(ok=True, data={"record": asdict(rec)})
         except RegistryError as e:
             return Ack(ok=False, detail=str(e))
@@ -295,8 +315,11 @@ class TrainerNode(Service):
         self.core = TrainerCore(self.registry, settings)
         self.queue = JobQueueClient(self.bus, self.instance)
         self.announce = self.output(self.keys.model_announce(), ModelAnnouncement)
-        self.server = RegistryServer(self.bus, self.registry, self.config.chunk_bytes, self.announce) \
-            if self.config.serve_registry else None
+        self.server = (
+            RegistryServer(self.bus, self.registry, self.config.chunk_bytes, self.announce)
+            if self.config.serve_registry
+            else None
+        )
         self.current_job: str | None = None
         self.lost_lease = threading.Event()
 
@@ -333,23 +356,53 @@ class TrainerNode(Service):
             now = time.time()
             if now - last[0] >= self.config.progress_interval_s or it == total:
                 last[0] = now
-                prog.put(TrainProgress(job_id=job.job_id, trainer=self.instance, stage=stage, step=it,
-                                       total=total, loss=loss))
+                prog.put(
+                    TrainProgress(
+                        job_id=job.job_id, trainer=self.instance, stage=stage, step=it, total=total, loss=loss
+                    )
+                )
 
         try:
-            prog.put(TrainProgress(job_id=job.job_id, trainer=self.instance, stage="fetch", step=0,
-                                   total=len(job.samples), message="fetching crops"))
+            prog.put(
+                TrainProgress(
+                    job_id=job.job_id,
+                    trainer=self.instance,
+                    stage="fetch",
+                    step=0,
+                    total=len(job.samples),
+                    message="fetching crops",
+                )
+            )
             ids = list(dict.fromkeys(s.proposal_id for s in job.samples))
-            crops = fetch_crops(self.bus, ids, self.config.crop_batch,
-                                progress=lambda i, n: bar.update("fetch", i, n, float("nan")))
-            res = self.core.run_job(job, crops, progress, lambda: self.lost_lease.is_set() or not self.running,
-                                    seed=self.config.seed)
+            crops = fetch_crops(
+                self.bus,
+                ids,
+                self.config.crop_batch,
+                progress=lambda i, n: bar.update("fetch", i, n, float("nan")),
+            )
+            res = self.core.run_job(
+                job,
+                crops,
+                progress,
+                lambda: self.lost_lease.is_set() or not self.running,
+                seed=self.config.seed,
+            )
             rec = res.record
             if self.config.auto_deploy:
                 rec = self.registry.promote(rec.version)
-            self.announce.put(announcement(rec, self.keys, "deploy" if self.config.auto_deploy else "registered"))
-            prog.put(TrainProgress(job_id=job.job_id, trainer=self.instance, stage="done", step=1, total=1,
-                                   message=f"registered {rec.version}"))
+            self.announce.put(
+                announcement(rec, self.keys, "deploy" if self.config.auto_deploy else "registered")
+            )
+            prog.put(
+                TrainProgress(
+                    job_id=job.job_id,
+                    trainer=self.instance,
+                    stage="done",
+                    step=1,
+                    total=1,
+                    message=f"registered {rec.version}",
+                )
+            )
             self.queue.complete(job, rec.version)
             self.count("jobs_done")
             return rec.version
@@ -394,8 +447,13 @@ class _Bar:
         if self.enabled:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-            self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                     TextColumn("loss {task.fields[loss]:.3f}"), TimeRemainingColumn())
+            self.progress = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("loss {task.fields[loss]:.3f}"),
+                TimeRemainingColumn(),
+            )
             self.progress.start()
 
     def update(self, stage: str, it: int, total: int, loss: float) -> None:

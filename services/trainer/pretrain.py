@@ -6,12 +6,15 @@ mesh's label), and at test time a mesh's class is the argmax of the average of i
 
 Views folder format (what ``weaksight synth views --meshes DIR --out DIR`` writes)::
 
-    views/<class>/<mesh_name>.npy        (V, H, W) float32 depth in metres, 0 = no reading (V = 30)
-    views/train/<class>/<mesh>.npy       optional: an explicit split (ModelNet40 ships train / test)
-    views/test/<class>/<mesh>.npy
+    views/<class>/<mesh_name>.npz        key "depth": (V, H, W) float32 metres, 0 = no reading (V = 30)
+    views/<class>/<mesh_name>.npy        the same array uncompressed (memory-mapped when read)
+    views/train/<class>/...              optional: an explicit split (ModelNet40 ships train / test)
+    views/test/<class>/...
 
 Without train/ and test/ subfolders, `held_out_fraction` of each class's meshes (by a seeded shuffle) are
-held out. Arrays are memory-mapped, so ModelNet40's ~290K views never have to fit in memory.
+held out. Nothing is loaded up front: a mini-batch draws `batch_size / views_per_draw` meshes and
+`views_per_draw` of their views (a compressed file is decompressed once per draw, not once per view), so
+ModelNet40's ~290K views never have to fit in memory.
 
 RGB-Net: ImageNet weights cannot be downloaded here. When the user has torchvision's VGG16 file the
 recognizer's importer loads it (`rgb_init = "imagenet"`); otherwise `pretrain_rgb_synthetic` trains the RGB
@@ -21,6 +24,7 @@ modest stand-in that teaches edges, colours and textures, not ImageNet semantics
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -52,6 +56,7 @@ class PretrainConfig:
     momentum: float = 0.9
     weight_decay: float = PAPER_WEIGHT_DECAY
     held_out_fraction: float = 0.2
+    views_per_draw: int = 8  # views taken from each mesh drawn into a mini-batch (see the module docstring)
     flip_prob: float = 0.5
     seed: int = 0
 
@@ -81,7 +86,17 @@ class MeshViews:
     path: Path
 
     def load(self) -> np.ndarray:
-        return np.load(self.path, mmap_mode="r")
+        return _load_views_file(str(self.path))
+
+
+@functools.lru_cache(maxsize=32)
+def _load_views_file(path: str) -> np.ndarray:
+    if path.endswith(".npz"):
+        with np.load(path) as z:
+            if "depth" not in z:
+                raise ValueError(f"views file {path}: no 'depth' array (keys: {list(z.keys())})")
+            return z["depth"]
+    return np.load(path, mmap_mode="r")
 
 
 @dataclass
@@ -94,7 +109,7 @@ class ViewSet:
 def _scan(folder: Path) -> dict[str, list[Path]]:
     out: dict[str, list[Path]] = {}
     for cdir in sorted(p for p in folder.iterdir() if p.is_dir()):
-        files = sorted(cdir.glob("*.npy"))
+        files = sorted([*cdir.glob("*.npy"), *cdir.glob("*.npz")])
         if files:
             out[cdir.name] = files
     return out
@@ -122,13 +137,19 @@ def load_views(folder: str | Path, held_out_fraction: float = 0.2, seed: int = 0
                 n_test = max(1, n_test)
             order = rng.permutation(len(files))
             for rank, i in enumerate(order):
-                (test if rank < n_test else train).append(MeshViews(classes.index(c), files[i].stem, files[i]))
+                (test if rank < n_test else train).append(
+                    MeshViews(classes.index(c), files[i].stem, files[i])
+                )
     if len(classes) < 2:
-        raise ValueError(f"views: {str(root)!r} has {len(classes)} class folder(s) with .npy files; need >= 2")
+        raise ValueError(
+            f"views: {str(root)!r} has {len(classes)} class folder(s) with .npy files; need >= 2"
+        )
     for m in train[:1] + test[:1]:
         a = m.load()
         if a.ndim != 3 or a.dtype != np.float32:
-            raise ValueError(f"views file {m.path}: expected (V, H, W) float32 metres, got {a.shape} {a.dtype}")
+            raise ValueError(
+                f"views file {m.path}: expected (V, H, W) float32 metres, got {a.shape} {a.dtype}"
+            )
     return ViewSet(classes, train, test)
 
 
@@ -143,7 +164,9 @@ def views_to_input(views: np.ndarray, input_size: int, flip: np.ndarray | None =
 
 
 @torch.no_grad()
-def evaluate_views(depth_net: nn.Module, meshes: list[MeshViews], input_size: int, batch: int = 60) -> dict[str, float]:
+def evaluate_views(
+    depth_net: nn.Module, meshes: list[MeshViews], input_size: int, batch: int = 60
+) -> dict[str, float]:
     """Per-view accuracy and per-model accuracy (argmax of the mean softmax over a mesh's views)."""
     if not meshes:
         return {}
@@ -160,12 +183,17 @@ def evaluate_views(depth_net: nn.Module, meshes: list[MeshViews], input_size: in
         views += len(p)
         model_ok += int(int(p.mean(0).argmax()) == m.label)
     depth_net.train(was)
-    return {"view_acc": view_ok / views, "model_acc": model_ok / len(meshes), "test_meshes": float(len(meshes))}
+    return {
+        "view_acc": view_ok / views,
+        "model_acc": model_ok / len(meshes),
+        "test_meshes": float(len(meshes)),
+    }
 
 
 @torch.no_grad()
-def _recalibrate_bn(net: nn.Module, views: ViewSet, pairs: np.ndarray, cfg: PretrainConfig, size: int,
-                    max_batches: int = 50) -> None:
+def _recalibrate_bn(
+    net: nn.Module, views: ViewSet, pairs: np.ndarray, cfg: PretrainConfig, size: int, max_batches: int = 50
+) -> None:
     """Cumulative BatchNorm statistics over training views (see finetune.recalibrate_batchnorm)."""
     bns = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     if not bns:
@@ -176,6 +204,7 @@ def _recalibrate_bn(net: nn.Module, views: ViewSet, pairs: np.ndarray, cfg: Pret
         bn.momentum = None
     net.train()
     order = np.random.default_rng([cfg.seed, 99]).permutation(len(pairs))[: max_batches * cfg.batch_size]
+    order.sort()  # grouped by mesh: each compressed file is read once
     for s in range(0, len(order), cfg.batch_size):
         sel = pairs[order[s : s + cfg.batch_size]]
         net(views_to_input(np.stack([np.asarray(views.train[i].load()[v]) for i, v in sel]), size))
@@ -206,17 +235,25 @@ def pretrain_depth(
     opt = torch.optim.SGD(net.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
     # every (mesh, view) pair is one example: the mean over a batch of views is the paper's average NLL
-    pairs = np.array([(i, v) for i, m in enumerate(views.train) for v in range(m.load().shape[0])], np.int64)
-    if len(pairs) == 0:
+    if not views.train:
         raise ValueError("views: no training meshes")
+    n_views = views.train[0].load().shape[0]
+    pairs = np.array([(i, v) for i in range(len(views.train)) for v in range(n_views)], np.int64)
     rng = np.random.default_rng(cfg.seed)
     losses: list[float] = []
     t0 = time.perf_counter()
+    per = max(1, min(cfg.views_per_draw, n_views, cfg.batch_size))
     for it in range(cfg.iterations):
-        sel = pairs[rng.integers(0, len(pairs), size=cfg.batch_size)]
-        arr = np.stack([np.asarray(views.train[i].load()[v]) for i, v in sel])
-        y = torch.tensor([views.train[i].label for i, _ in sel], dtype=torch.long)
-        x = views_to_input(arr, model.input_size, rng.random(len(sel)) < cfg.flip_prob)
+        meshes = rng.integers(0, len(views.train), size=-(-cfg.batch_size // per))
+        arr_list, labels = [], []
+        for i in meshes:
+            a = views.train[i].load()
+            for v in rng.choice(a.shape[0], size=min(per, a.shape[0]), replace=False):
+                arr_list.append(np.asarray(a[v]))
+                labels.append(views.train[i].label)
+        arr = np.stack(arr_list[: cfg.batch_size])
+        y = torch.tensor(labels[: cfg.batch_size], dtype=torch.long)
+        x = views_to_input(arr, model.input_size, rng.random(len(arr)) < cfg.flip_prob)
         loss = F.cross_entropy(net.classify(x), y)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -273,7 +310,22 @@ def render_synthetic_rgb(category: tuple[str, int, str], side: int, rng: np.rand
             pts = pts @ rot.T + c
         if shape == "cross":
             a, b = r, r * 0.3
-            pts = np.array([[-b, -a], [b, -a], [b, -b], [a, -b], [a, b], [b, b], [b, a], [-b, a], [-b, b], [-a, b], [-a, -b], [-b, -b]])
+            pts = np.array(
+                [
+                    [-b, -a],
+                    [b, -a],
+                    [b, -b],
+                    [a, -b],
+                    [a, b],
+                    [b, b],
+                    [b, a],
+                    [-b, a],
+                    [-b, b],
+                    [-a, b],
+                    [-a, -b],
+                    [-b, -b],
+                ]
+            )
             rot = np.array([[np.cos(t[0]), -np.sin(t[0])], [np.sin(t[0]), np.cos(t[0])]])
             pts = pts @ rot.T + c
         cv2.fillPoly(mask, [np.rint(pts).astype(np.int32)], 255)
@@ -337,4 +389,8 @@ def pretrain_rgb_synthetic(
         y = rng.integers(0, len(cats), 128)
         x = prepare_rgb(np.stack([render_synthetic_rgb(cats[k], side, rng) for k in y]), side)
         acc = float((head(net(x)).argmax(1).numpy() == y).mean())
-    return {"rgb_synthetic_acc": acc, "rgb_synthetic_categories": float(len(cats)), "rgb_synthetic_loss_last": float(np.mean(losses[-10:]))}
+    return {
+        "rgb_synthetic_acc": acc,
+        "rgb_synthetic_categories": float(len(cats)),
+        "rgb_synthetic_loss_last": float(np.mean(losses[-10:])),
+    }

@@ -88,7 +88,9 @@ class ModelRegistry:
         if not self._index.exists():
             with self._locked():
                 if not self._index.exists():
-                    _write_json_atomic(self._index, {"format": FORMAT, "deployed": None, "stack": [], "history": []})
+                    _write_json_atomic(
+                        self._index, {"format": FORMAT, "deployed": None, "stack": [], "history": []}
+                    )
 
     # --- locking and index ----------------------------------------------------------------------------
     @contextmanager

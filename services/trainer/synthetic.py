@@ -44,8 +44,18 @@ def make_synthetic_job(
             crops[pid] = (rgb, depth, DEPTH_SCALE)
             gp = i >= per_class * (1 - gp_fraction)
             samples.append(
-                TrainSample(proposal_id=pid, label=c, source="gp" if gp else "manual", confidence=0.8 if gp else None)
+                TrainSample(
+                    proposal_id=pid, label=c, source="gp" if gp else "manual", confidence=0.8 if gp else None
+                )
             )
     kw = {"job_id": job_id} if job_id else {}
-    job = TrainJob(classes=list(classes), samples=samples, eta=eta, preset=preset, arch="lite", snapshot_id="synthetic", **kw)
+    job = TrainJob(
+        classes=list(classes),
+        samples=samples,
+        eta=eta,
+        preset=preset,
+        arch="lite",
+        snapshot_id="synthetic",
+        **kw,
+    )
     return job, crops

@@ -46,6 +46,7 @@ class EPState:
     var: torch.Tensor  # (C, n) posterior marginal variances
     log_Z: torch.Tensor  # (C,) log Z_EP
     n_iter: int
+    task_iters: int  # posterior recomputations summed over tasks (the cost)
     max_change: torch.Tensor  # (C,) last relative site change
     converged: torch.Tensor  # (C,) bool
 
@@ -104,11 +105,12 @@ def run_ep(
     L_out = torch.empty_like(K)
     change = torch.full((C,), float("inf"), dtype=K.dtype, device=K.device)
     active = torch.arange(C, device=K.device)
-    it = 0
+    it = work = 0
     while True:
         Ka, ya = (K, y) if active.numel() == C else (K[active], y[active])
         ta, na = tau[active], nu[active]
         L, mu, var = posterior(Ka, ta, na)
+        work += int(active.numel())
         tau_cav = (1.0 / var - ta).clamp_min(MIN_SITE_PRECISION)
         nu_cav = mu / var - na
         log_Zh, mu_hat, var_hat = lik.moments(ya, nu_cav / tau_cav, 1.0 / tau_cav)
@@ -138,7 +140,7 @@ def run_ep(
         it += 1
     log_Z = log_marginal(tau, nu, out["tau_cav"], out["nu_cav"], L_out, out["mu"], out["log_Zh"])
     return EPState(
-        tau, nu, out["tau_cav"], out["nu_cav"], L_out, out["mu"], out["var"], log_Z, it, change, change < tol
+        tau, nu, out["tau_cav"], out["nu_cav"], L_out, out["mu"], out["var"], log_Z, it, work, change, change < tol
     )
 
 

@@ -28,6 +28,7 @@ from .kernels import ProductRBF
 from .likelihoods import Probit
 
 STATE_VERSION = 1
+WARM_FROM_LAST_WITHIN = 1.0  # nats: warm-start EP from the last point unless it was this much worse than the best
 
 
 @dataclass
@@ -36,7 +37,9 @@ class GPCConfig:
     ep_tol_final: float = 1e-9  # EP convergence of the model that is kept
     ep_max_iter: int = 300
     max_iter: int = 60  # L-BFGS iterations of ML-II
-    lbfgs_pgtol: float = 1e-4  # stop when every |d log Z / d theta| is below this
+    lbfgs_pgtol: float = 1e-4  # stop when every |d log Z / d theta| is below this...
+    lbfgs_ftol: float = 1e-7  # ...or when sum log Z improves by less than this fraction in an iteration
+    ep_max_iter_ml2: int = 40  # far line-search points need not converge fully
     log_alpha_init: float = 0.0  # alpha_b = 1, prior variance 1
     log_alpha_bound: float = 4.6  # each alpha_b within [1/100, 100]
     log_beta_span: float = 4.6  # each beta_b within the median-distance init x/÷ 100
@@ -157,6 +160,7 @@ class BinaryGPC:
             "n_objective_evals": n_evals,
             "n_lbfgs_iter": n_lbfgs,
             "ep_iterations": ep_iters,
+            "ep_task_iterations": getattr(self, "_work", 0) if optimize else 0,
             "ep_converged": state.converged.cpu().numpy().tolist(),
             "time_optimize_s": t_opt,
             "trace": list(getattr(self, "_trace", [])) if optimize else [],  # (seconds, sum log Z) per eval
@@ -178,7 +182,7 @@ class BinaryGPC:
         lo[:, B:] -= cfg.log_beta_span
         hi[:, B:] += cfg.log_beta_span
         bounds = list(zip(lo.flatten().tolist(), hi.flatten().tolist(), strict=True))
-        cache = {"warm": warm, "best": (-np.inf, theta0, warm), "evals": 0, "ep_iters": [], "trace": []}
+        cache = {"warm": warm, "best": (-np.inf, theta0, warm), "evals": 0, "work": 0, "ep_iters": [], "trace": []}
         t_start = time.perf_counter()
 
         def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
@@ -186,17 +190,19 @@ class BinaryGPC:
             theta = torch.from_numpy(x.reshape(T, P)).to(self.device, torch.float64)
             K = self.kernel.K(theta, D)
             try:
-                st = run_ep(K, Yt, self.likelihood, *cache["warm"], tol=cfg.ep_tol, max_iter=cfg.ep_max_iter)
+                st = run_ep(K, Yt, self.likelihood, *cache["warm"], tol=cfg.ep_tol, max_iter=cfg.ep_max_iter_ml2)
             except EPError:  # a bad warm start at a far line-search point: start cold and damped
                 try:
                     st = run_ep(K, Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter, damping=0.5)
                 except EPError:
                     return 1e300, np.zeros_like(x)
             cache["ep_iters"].append(st.n_iter)
+            cache["work"] += st.task_iters
             total = float(st.log_Z.sum())
             if not np.isfinite(total):
                 return 1e300, np.zeros_like(x)
-            cache["warm"] = (st.tau, st.nu)
+            if total > cache["best"][0] - WARM_FROM_LAST_WITHIN:
+                cache["warm"] = (st.tau, st.nu)  # else keep the sites of a better point (a rejected step)
             cache["trace"].append((time.perf_counter() - t_start, total))
             if total > cache["best"][0]:
                 cache["best"] = (total, theta, cache["warm"])
@@ -209,10 +215,11 @@ class BinaryGPC:
             jac=True,
             method="L-BFGS-B",
             bounds=bounds,
-            options={"maxiter": int(max_iter), "gtol": cfg.lbfgs_pgtol},
+            options={"maxiter": int(max_iter), "gtol": cfg.lbfgs_pgtol, "ftol": cfg.lbfgs_ftol},
         )
         _, theta, warm = cache["best"]
         self._trace = cache["trace"]
+        self._work = cache["work"]
         return theta, cache["evals"], int(res.nit), cache["ep_iters"], warm
 
     def _set_posterior(self, X32: np.ndarray, Y: np.ndarray, theta: torch.Tensor, K: torch.Tensor, st: EPState):
@@ -336,7 +343,7 @@ class BinaryGPC:
         nu = torch.as_tensor(np.asarray(d["site_nu"], dtype=np.float64), device=dev)
         L, mu, var = posterior(K, tau, nu)
         nan = torch.full_like(tau[:, 0], float("nan"))
-        st = EPState(tau, nu, tau, nu, L, mu, var, nan, 0, nan, torch.ones_like(nan, dtype=torch.bool))
+        st = EPState(tau, nu, tau, nu, L, mu, var, nan, 0, 0, nan, torch.ones_like(nan, dtype=torch.bool))
         self._set_posterior(X32, np.asarray(d["Y_train"]), theta, K, st)
         if d.get("model_id") and d["model_id"] != self.model_id:
             raise ValueError(f"state_dict model_id: {d['model_id']} does not match its contents ({self.model_id})")

@@ -1,0 +1,137 @@
+"""`weaksight synth`: generate synthetic videos, virtual depth views of CAD models, and previews."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from common.categories import CATEGORIES
+
+app = typer.Typer(help="Synthetic industrial RGB-D world: videos with ground truth, CAD virtual depth views.", no_args_is_help=True)
+
+MESH_SUFFIXES = (".off", ".ply", ".obj", ".stl")
+
+
+@app.command()
+def scenes(
+    out: Path = typer.Option(..., "--out", help="dataset folder to write (train/<category>_k/, test/mixed_k/)"),
+    videos: int = typer.Option(1, "--videos", help="training videos per category (one category each)"),
+    test_videos: int = typer.Option(2, "--test-videos", help="mixed test videos with unseen instances"),
+    seed: int = typer.Option(0, "--seed", help="world seed (instances, split, scenes, noise)"),
+    frames: int = typer.Option(20, "--frames", help="frames per video (5 fps)"),
+    objects: int = typer.Option(6, "--objects", help="objects per video"),
+    width: int = typer.Option(960, "--width"),
+    height: int = typer.Option(540, "--height"),
+) -> None:
+    """Render a dataset of table-top videos (colour, depth, instance/category ground truth, poses)."""
+    from common.synth.video import generate_dataset
+
+    summary = generate_dataset(
+        out, train_videos_per_category=videos, test_videos=test_videos, frames_per_video=frames,
+        objects_per_video=objects, seed=seed, width=width, height=height,
+    )
+    typer.echo(f"wrote {summary['num_videos']} videos, {summary['num_frames']} frames to {out} in {summary['seconds']} s")
+
+
+@app.command()
+def meshes(
+    out: Path = typer.Option(..., "--out", help="folder to write <category>/<instance>.ply into"),
+    seed: int = typer.Option(0, "--seed", help="world seed"),
+    split: str = typer.Option("all", "--split", help="train, test or all"),
+    per_category: int = typer.Option(0, "--per-category", help="at most this many per category (0 = all)"),
+) -> None:
+    """Export the procedural meshes as .ply, one subfolder per category (input for `synth views`)."""
+    import open3d as o3d
+
+    from common.synth.meshes import to_open3d
+    from common.synth.objects import World
+
+    world = World(seed=seed)
+    count = 0
+    for cat in CATEGORIES:
+        specs = world.instances(cat, split)
+        specs = specs[:per_category] if per_category > 0 else specs
+        (out / cat).mkdir(parents=True, exist_ok=True)
+        for spec in specs:
+            o3d.io.write_triangle_mesh(str(out / cat / f"{spec.id}.ply"), to_open3d(world.mesh(spec)))
+            count += 1
+    typer.echo(f"wrote {count} meshes under {out}")
+
+
+@app.command()
+def views(
+    meshes: Path = typer.Option(..., "--meshes", help="folder whose subfolders are classes holding .off/.ply/.obj/.stl"),
+    out: Path = typer.Option(..., "--out", help="folder to write <class>/<model>.npz (depth: 30x224x224 float32 m)"),
+    num_points: int = typer.Option(40000, "--num-points", help="surface samples per model (the paper: 40,000)"),
+    noise_std: float = typer.Option(0.002, "--noise-std", help="white noise on the points, metres"),
+    seed: int = typer.Option(0, "--seed"),
+    preview: bool = typer.Option(True, "--preview/--no-preview", help="also write one PNG strip per class"),
+) -> None:
+    """The paper's Depth-Net pretraining data: 30 virtual depth maps per CAD model (e.g. ModelNet40)."""
+    import numpy as np
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from common.synth.views import virtual_depth_views
+
+    if not meshes.is_dir():
+        raise typer.BadParameter(f"--meshes: {meshes} is not a folder")
+    files = sorted(p for p in meshes.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
+    if not files:
+        raise typer.BadParameter(f"--meshes: no {'/'.join(MESH_SUFFIXES)} files under {meshes}")
+    index: dict[str, list[str]] = {}
+    first: dict[str, np.ndarray] = {}
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()) as prog:
+        task = prog.add_task("virtual views", total=len(files))
+        for i, f in enumerate(files):
+            rel = f.relative_to(meshes)
+            cls = rel.parts[0] if len(rel.parts) > 1 else "unlabelled"
+            prog.update(task, description=f"{cls}/{f.stem}")
+            depth = virtual_depth_views(f, num_points=num_points, noise_std=noise_std, seed=seed + i)
+            dst = out / cls / (f.stem + ".npz")
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(dst, depth=depth)
+            index.setdefault(cls, []).append(str(dst.relative_to(out)))
+            first.setdefault(cls, depth)
+            prog.advance(task)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "index.json").write_text(json.dumps({"classes": sorted(index), "files": index, "shape": [30, 224, 224], "unit": "m"}, indent=1))
+    if preview:
+        import cv2
+
+        from common.synth.preview import colorize_depth
+
+        for cls, depth in first.items():
+            strip = np.concatenate([colorize_depth(d) for d in depth[::3]], 1)
+            cv2.imwrite(str(out / f"{cls}_views.png"), strip[..., ::-1])
+    typer.echo(f"wrote {len(files)} models x 30 views for {len(index)} classes to {out}")
+
+
+@app.command()
+def preview(
+    video_dir: Path | None = typer.Argument(None, help="a video folder (written by `synth scenes` or the bridge)"),
+    out: Path = typer.Option(Path("synth_preview.png"), "--out", help="contact sheet PNG (colour, depth, instance, category)"),
+    rows: int = typer.Option(4, "--rows", help="frames on the sheet"),
+    objects: Path | None = typer.Option(None, "--objects", help="also write a sheet of objects per category here"),
+    seed: int = typer.Option(0, "--seed", help="world seed for the objects sheet"),
+    per_category: int = typer.Option(6, "--per-category", help="objects per category on the objects sheet"),
+) -> None:
+    """Write a contact sheet of a video and/or a sheet of objects per category."""
+    from common.synth.objects import World
+    from common.synth.preview import category_sheet, video_contact_sheet
+
+    if video_dir is None and objects is None:
+        raise typer.BadParameter("give a VIDEO_DIR, --objects PNG, or both")
+    if video_dir is not None:
+        typer.echo(f"wrote {video_contact_sheet(video_dir, out, rows=rows)}")
+    if objects is not None:
+        typer.echo(f"wrote {category_sheet(objects, world=World(seed), per_category=per_category)}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,441 @@
+"""`weaksight labeler ...`: run the node, serve the page, and work on the labels.
+
+Commands that read or change labels work either directly on a store folder (``--store DIR``: no bus, e.g.
+on a copy of the data or while no labeler runs) or over the bus against a running labeler (``--connect EP``
+or multicast discovery; the node then also publishes the LabelEvents). A running node and a CLI may share a
+store folder (SQLite WAL allows it), but only changes made through the node are published.
+
+    weaksight labeler run [--config F] [--set store=DIR] ...      the node (ingest, API, queue, page)
+    weaksight labeler serve-web --store DIR [--port 8765]         the page on a store, without a bus
+    weaksight labeler list   [--store DIR] [--filter unlabelled] [--video V] [--label C] [--order suggest]
+    weaksight labeler show   ID --store DIR
+    weaksight labeler label  ID [ID ...] --class C [--store DIR]   (--remove takes the label away)
+    weaksight labeler import FILE.csv|FILE.json [--store DIR] [--ground-truth]
+    weaksight labeler undo   [--event E] [--source manual] [--store DIR]
+    weaksight labeler export-coco OUT.json --store DIR [--include-unlabelled]
+    weaksight labeler propagate [--tau 0.7] [--store DIR] [--enqueue]
+    weaksight labeler jobs   [--state queued] [--store DIR]
+    weaksight labeler report [--store DIR] [--json]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from common.cli import add_run_command, setup_logging
+from services.labeler.node import LabelerConfig, LabelerNode
+
+app = typer.Typer(
+    help="Labeler: proposal store, labelling, GPC propagation, train jobs.", no_args_is_help=True
+)
+out = Console()
+err = Console(stderr=True)
+
+
+def _make_node(cfg: LabelerConfig) -> LabelerNode:
+    from common.bus import open_bus
+
+    return LabelerNode(open_bus(cfg.bus), cfg)
+
+
+add_run_command(app, "labeler", LabelerConfig, _make_node, help="Run the labeler node.")
+
+StoreOpt = Annotated[Path | None, typer.Option("--store", help="work directly on this store folder (no bus)")]
+ConnectOpt = Annotated[
+    list[str] | None, typer.Option("--connect", "-e", help="zenoh endpoint of the network")
+]
+NoMcastOpt = Annotated[bool, typer.Option("--no-multicast", help="switch multicast scouting off")]
+PrefixOpt = Annotated[str, typer.Option("--prefix", help="key prefix")]
+TimeoutOpt = Annotated[float, typer.Option("--timeout", help="seconds to wait for the labeler's reply")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="print JSON instead of a table")]
+
+
+class _Target:
+    """Either a Labeler on a store folder or a client of a running labeler."""
+
+    def __init__(
+        self, store: Path | None, connect: list[str] | None, no_multicast: bool, prefix: str, timeout: float
+    ):
+        self.core = self.client = self.bus = None
+        if store is not None:
+            from services.labeler.core import Labeler
+            from services.labeler.store import DB_NAME
+
+            if not (store / DB_NAME).exists():
+                _fail(f"--store {store}: no labeler store there (missing {DB_NAME})")
+            self.core = Labeler(store)
+        else:
+            from common.bus import BusConfig, BusError, open_bus
+            from services.labeler.node import LabelerClient
+
+            try:
+                self.bus = open_bus(
+                    BusConfig(connect=list(connect or []), multicast_scouting=not no_multicast, prefix=prefix)
+                )
+            except (BusError, ValueError) as e:
+                _fail(str(e))
+            self.client = LabelerClient(self.bus, timeout)
+
+    def __enter__(self) -> _Target:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.core is not None:
+            self.core.close()
+        if self.bus is not None:
+            self.bus.close()
+
+
+def _fail(text: str) -> None:
+    err.print(f"[red]labeler: {text}[/red]")
+    raise typer.Exit(2)
+
+
+def _guard(fn):
+    """Bad input and an unreachable labeler end with a clear message and exit code 2, not a traceback."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*a: Any, **kw: Any) -> Any:
+        from common.bus import BusError
+        from services.labeler.features import FeatureError
+        from services.labeler.queue import QueueError
+        from services.labeler.store import LabelerError
+
+        try:
+            return fn(*a, **kw)
+        except (LabelerError, QueueError, FeatureError, BusError) as e:
+            _fail(str(e))
+
+    return wrapper
+
+
+def _target(store, connect, no_multicast, prefix, timeout) -> _Target:
+    return _Target(store, connect, no_multicast, prefix, timeout)
+
+
+@app.command("serve-web")
+@_guard
+def serve_web(
+    store: Annotated[Path, typer.Option("--store", help="store folder")],
+    host: Annotated[str, typer.Option(help="address to listen on")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="port (0 = any free port)")] = 8765,
+) -> None:
+    """Serve the labelling page on a store folder (no bus)."""
+    import threading
+
+    from services.labeler.core import Labeler
+    from services.labeler.web import LabelerWeb
+
+    setup_logging()
+    core = Labeler(store)
+    web = LabelerWeb(core, host, port).start()
+    err.print(f"labelling page at {web.url} (Ctrl-C to stop)")
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        web.stop()
+        core.close()
+
+
+@app.command("list")
+@_guard
+def list_(
+    store: StoreOpt = None,
+    video: Annotated[str | None, typer.Option(help="only this video")] = None,
+    filter: Annotated[str, typer.Option(help="all|unlabelled|labelled|manual|gp|uncertain")] = "all",
+    label: Annotated[str | None, typer.Option("--label", help="only this current class")] = None,
+    order: Annotated[str, typer.Option(help="ingest|suggest")] = "ingest",
+    limit: Annotated[int, typer.Option(help="rows to show")] = 50,
+    offset: Annotated[int, typer.Option(help="rows to skip")] = 0,
+    as_json: JsonOpt = False,
+    connect: ConnectOpt = None,
+    no_multicast: NoMcastOpt = False,
+    prefix: PrefixOpt = "weaksight",
+    timeout: TimeoutOpt = 10.0,
+) -> None:
+    """List stored proposals with their labels and GP decisions."""
+    with _target(store, connect, no_multicast, prefix, timeout) as t:
+        if t.core is not None:
+            res = t.core.list_items(video, filter, label, order, offset, limit)
+        else:
+            res = t.client.api(
+                "list", video=video, filter=filter, label=label, order=order, offset=offset, limit=limit
+            )
+    if as_json:
+        json.dump(res, sys.stdout, default=str)
+        sys.stdout.write("\n")
+        return
+    tab = Table(title=f"{res['total']} proposals (showing {len(res['items'])} from {res['offset']})")
+    for col in ("proposal_id", "video", "label", "source", "conf", "GP top", "GP p", "reason"):
+        tab.add_column(col)
+    for it in res["items"]:
+        g = it.get("gp") or {}
+        conf = it.get("label_confidence")
+        tab.add_row(
+            it["proposal_id"],
+            it["video"],
+            it.get("label") or "-",
+            it.get("label_source") or "-",
+            "" if conf is None else f"{conf:.2f}",
+            g.get("top", ""),
+            "" if not g else f"{g['confidence']:.2f}",
+            g.get("reason", ""),
+        )
+    out.print(tab)
+
+
+@app.command()
+@_guard
+def show(
+    proposal_id: Annotated[str, typer.Argument(help="proposal id")],
+    store: StoreOpt = None,
+    connect: ConnectOpt = None,
+    no_multicast: NoMcastOpt = False,
+    prefix: PrefixOpt = "weaksight",
+    timeout: TimeoutOpt = 10.0,
+) -> None:
+    """One proposal: provenance, box, label and its full label history."""
+    with _target(store, connect, no_multicast, prefix, timeout) as t:
+        if t.core is not None:
+            d = {
+                "item": t.core.store.get(proposal_id).to_dict(),
+                "history": t.core.store.history(proposal_id),
+            }
+        else:
+            d = t.client.api("show", id=proposal_id)
+    json.dump(d, sys.stdout, indent=1, default=str)
+    sys.stdout.write("\n")
+
+
+@app.command()
+@_guard
+def label(
+    proposal_ids: Annotated[list[str], typer.Argument(help="one or more proposal ids")],
+    cls: Annotated[str | None, typer.Option("--class", "-c", help="category name")] = None,
+    remove: Annotated[bool, typer.Option("--remove", help="take the label away instead")] = False,
+    user: Annotated[str, typer.Option(help="who labels")] = "cli",
+    store: StoreOpt = None,
+    connect: ConnectOpt = None,
+    no_multicast: NoMcastOpt = False,
+    prefix: PrefixOpt = "weaksight",
+    timeout: TimeoutOpt = 10.0,
+) -> None:
+    """Label one or many proposals (a manual label)."""
+    if (cls is None) == (not remove):
+        _fail("label: give --class NAME, or --remove")
+    with _target(store, connect, no_multicast, prefix, timeout) as t:
+        if t.core is not None:
+            ev = t.core.label(proposal_ids, cls, "manual", user=user).event_id
+        else:
+            ev = t.client.label(proposal_ids, cls, "manual", user)["event_id"]
+    out.print(f"labelled {len(proposal_ids)} as {cls or '(none)'} (event {ev})")
+
+
+@app.command("import")
+@_guard
+def import_(
+    path: Annotated[Path, typer.Argument(help="labels CSV (proposal_id,label[,confidence]) or COCO JSON")],
+    ground_truth: Annotated[bool, typer.Option("--ground-truth", help="store as known true classes")] = False,
+    user: Annotated[str, typer.Option(help="who imports")] = "import",
+    store: StoreOpt = None,
+    connect: ConnectOpt = None,
+    no_multicast: NoMcastOpt = False,
+    prefix: PrefixOpt = "weaksight",
+    timeout: TimeoutOpt = 30.0,
+) -> None:
+    """Import labels from a CSV or a COCO file (source 'import'), or ground truth for the precision report."""
+    from services.labeler.coco import import_file, read_label_csv
+
+    with _target(store, connect, no_multicast, prefix, timeout) as t:
+        if t.core is not None:
+            res = import_file(t.core.store, path, user=user, as_ground_truth=ground_truth)
+        else:
+            if ground_truth or path.suffix.lower() != ".csv":
+                _fail(
+                    "import: over the bus only label CSVs are supported; use --store for COCO or ground truth"
+                )
+            from common.categories import CATEGORIES
+
+            items = read_label_csv(path, CATEGORIES)
+            groups: dict[str | None, list[str]] = {}
+            for pid, lab, _ in items:
+                groups.setdefault(lab, []).append(pid)
+            for lab, ids in groups.items():
+                t.client.api("label", _label_event(ids, lab, user))
+            res = {"labelled": len(items), "events": len(groups)}
+    out.print(json.dumps(res))
+
+
+def _label_event(ids: list[str], lab: str | None, user: str):
+    from common.messages import LabelEvent
+
+    return LabelEvent(proposal_ids=ids, label=lab, source="import", user=user)
+
+
+@app.command()
+@_guard
+def undo(
+    event: Annotated[str | None, typer.Option("--event", help="this event (default: the latest)")] = None,
+    source: Annotated[
+        str | None, typer.Option(help="the latest event of this source: manual|gp|import")
+    ] = None,
+    store: StoreOpt = None,
+    connect: ConnectOpt = None,
+    no_multicast: NoMcastOpt = False,
+    prefix: PrefixOpt = "weaksight",
+    timeout: TimeoutOpt = 10.0,
+) -> None:
+    """Undo a label event: its proposals fall back to their previous labels."""
+    with _target(store, connect, no_multicast, prefix, timeout) as t:
+        info = (
+            t.core.undo(event, source)
+            if t.core is not None
+            else t.client.api("undo", event_id=event, source=source)
+        )
+    out.print(f"undid {info['source']} event {info['event_id']} ({len(info['proposal_ids'])} proposals)")
+
+
+@app.command("export-coco")
+@_guard
+def export_coco(
+    path: Annotated[Path, typer.Argument(help="output JSON")],
+    store: Annotated[Path, typer.Option("--store", help="store folder")],
+    include_unlabelled: Annotated[
+        bool, typer.Option(help="also proposals without a label (category 0)")
+    ] = False,
+    video: Annotated[str | None, typer.Option(help="only this video")] = None,
+) -> None:
+    """Export proposals and labels as COCO instances JSON (RLE masks, our extra fields)."""
+    from services.labeler.coco import write_coco
+    from services.labeler.core import Labeler
+
+    core = Labeler(store)
+    try:
+        n = write_coco(core.store, path, include_unlabelled=include_unlabelled, video=video)
+    finally:
+        core.close()
+    out.print(f"wrote {path}: {n['images']} images, {n['annotations']} annotations")
+
+
+@app.command()
+@_guard
+def propagate(
+    tau: Annotated[float | None, typer.Option(help="assign where p >= tau (default 0.7)")] = None,
+    enqueue: Annotated[bool, typer.Option(help="queue a train job afterwards")] = False,
+    store: StoreOpt = None,
+    as_json: JsonOpt = False,
+    connect: ConnectOpt = None,
+    no_multicast: NoMcastOpt = False,
+    prefix: PrefixOpt = "weaksight",
+    timeout: TimeoutOpt = 600.0,
+) -> None:
+    """Fit the GPCs on the manual labels and propagate to every other proposal; prints the report."""
+    from services.labeler.propagation import format_report
+
+    with _target(store, connect, no_multicast, prefix, timeout) as t:
+        if t.core is not None:
+            rep = t.core.propagate(tau, progress=True)
+            if enqueue:
+                rep["job_id"] = t.core.enqueue_job().job_id
+        else:
+            rep = t.client.api("propagate", tau=tau, enqueue=int(enqueue))
+    if as_json:
+        json.dump(rep, sys.stdout, default=str)
+        sys.stdout.write("\n")
+        return
+    out.print(format_report(rep))
+    out.print(
+        f"assigned {rep['n_assigned']} of {rep['n_proposals']} at tau {rep['tau']}; GP {rep['gp_model_id']}; "
+        f"fit {rep['time_fit_s']} s, predict {rep['time_predict_s']} s"
+        + (f"; queued job {rep['job_id']}" if rep.get("job_id") else "")
+    )
+
+
+@app.command()
+@_guard
+def jobs(
+    state: Annotated[str | None, typer.Option(help="queued|claimed|done|failed")] = None,
+    enqueue: Annotated[bool, typer.Option(help="queue a new job from the current labels first")] = False,
+    eta: Annotated[float | None, typer.Option(help="weight of GP labels in the new job")] = None,
+    store: StoreOpt = None,
+    as_json: JsonOpt = False,
+    connect: ConnectOpt = None,
+    no_multicast: NoMcastOpt = False,
+    prefix: PrefixOpt = "weaksight",
+    timeout: TimeoutOpt = 10.0,
+) -> None:
+    """List the train jobs (optionally queue one)."""
+    with _target(store, connect, no_multicast, prefix, timeout) as t:
+        if t.core is not None:
+            if enqueue:
+                t.core.enqueue_job(eta)
+            rows = t.core.queue.list(state)
+        else:
+            if enqueue:
+                t.client.api("enqueue", eta=eta)
+            rows = t.client.api("jobs", state=state)["jobs"]
+    if as_json:
+        json.dump(rows, sys.stdout, default=str)
+        sys.stdout.write("\n")
+        return
+    tab = Table(title=f"{len(rows)} train jobs")
+    for col in ("job_id", "state", "samples", "eta", "claimed_by", "attempts", "result_model", "error"):
+        tab.add_column(col)
+    for r in rows:
+        tab.add_row(
+            r["job_id"],
+            r["state"],
+            str(r["n_samples"]),
+            str(r["eta"]),
+            r["claimed_by"] or "",
+            str(r["attempts"]),
+            r["result_model"] or "",
+            (r["error"] or "")[:40],
+        )
+    out.print(tab)
+
+
+@app.command()
+@_guard
+def report(
+    store: StoreOpt = None,
+    as_json: JsonOpt = False,
+    connect: ConnectOpt = None,
+    no_multicast: NoMcastOpt = False,
+    prefix: PrefixOpt = "weaksight",
+    timeout: TimeoutOpt = 10.0,
+) -> None:
+    """Label counts per category and source, and the last propagation's report."""
+    from services.labeler.propagation import format_report
+
+    with _target(store, connect, no_multicast, prefix, timeout) as t:
+        rep = t.core.report() if t.core is not None else t.client.api("report")
+    if as_json:
+        json.dump(rep, sys.stdout, default=str)
+        sys.stdout.write("\n")
+        return
+    counts = rep["labels"]
+    classes = list(counts["manual"])
+    tab = Table(title=f"{rep['n_proposals']} proposals; features from {rep['feature_model'] or '(none)'}")
+    tab.add_column("source")
+    for c in classes:
+        tab.add_column(c, justify="right")
+    for src, row in counts.items():
+        tab.add_row(src, *[str(row[c]) for c in classes])
+    out.print(tab)
+    if rep.get("last_propagation"):
+        out.print(format_report(rep["last_propagation"]))
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,259 @@
+"""The labelling web page: stdlib http.server in a thread, static files in web/, a small JSON API.
+
+Pages and endpoints (all JSON unless noted; errors are ``{"error": text}`` with status 400 or 404):
+
+    GET  /                               the page (web/index.html, app.js, app.css under /static/)
+    GET  /api/meta                       {classes, tau, videos, n_proposals, feature_model, last_gp_model}
+    GET  /api/items?video=&filter=&label=&order=&offset=&limit=
+                                         proposal summaries (core.Labeler.list_items): filter all | unlabelled
+                                         | labelled | manual | gp | uncertain, order ingest | suggest
+    GET  /api/thumb/<row id>/rgb.png     RGB crop (PNG);  /depth.png: depth crop, colour-mapped (PNG)
+    GET  /api/suggest?n=&video=          what to label next (GP entropy, else k-center on features)
+    GET  /api/report                     label counts, last propagation report, jobs
+    GET  /api/history?id=<proposal id>   label history of one proposal
+    POST /api/label    {ids: [proposal ids], label: class | null, user?}
+    POST /api/undo     {event_id?, source?}
+    POST /api/propagate {tau?}
+    POST /api/enqueue  {eta?}
+
+No extra dependencies: the server is ``http.server.ThreadingHTTPServer``; the page is plain JS.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+from urllib.parse import parse_qs, urlparse
+
+import cv2
+import numpy as np
+
+from services.labeler.core import Labeler
+from services.labeler.features import FeatureError
+from services.labeler.queue import QueueError
+from services.labeler.store import LabelerError, decode_depth
+
+log = logging.getLogger("weaksight.labeler.web")
+STATIC = Path(__file__).parent / "web"
+STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript", ".css": "text/css"}
+MAX_BODY = 4 * 1024 * 1024
+THUMB_FIELDS = ("rgb_blob", "depth_blob", "mask_blob", "points_blob")
+
+
+def depth_png(depth: np.ndarray) -> bytes:
+    """A depth crop as a colour image: near = warm, far = cool, no reading = black."""
+    valid = depth > 0
+    img = np.zeros((*depth.shape, 3), np.uint8)
+    if valid.any():
+        d = depth[valid].astype(np.float32)
+        lo, hi = float(d.min()), float(d.max())
+        norm = np.zeros(depth.shape, np.uint8)
+        norm[valid] = (255 * (1.0 - (d - lo) / max(hi - lo, 1.0))).astype(np.uint8)
+        img = cv2.applyColorMap(norm, cv2.COLORMAP_TURBO)
+        img[~valid] = 0
+    ok, buf = cv2.imencode(".png", img)
+    return buf.tobytes()
+
+
+def _json_safe(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+class _Handler(BaseHTTPRequestHandler):
+    core: Labeler  # set on the subclass made per server
+    server_version = "weaksight-labeler/1"
+
+    def log_message(self, fmt: str, *args: Any) -> None:
+        log.debug("%s " + fmt, self.address_string(), *args)
+
+    # --- plumbing -------------------------------------------------------------------------------------
+    def _send(self, status: int, body: bytes, ctype: str) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _json(self, obj: Any, status: int = 200) -> None:
+        self._send(status, json.dumps(_json_safe(obj)).encode(), "application/json")
+
+    def _error(self, status: int, text: str) -> None:
+        self._json({"error": text}, status)
+
+    def _body(self) -> dict[str, Any]:
+        n = int(self.headers.get("Content-Length") or 0)
+        if n > MAX_BODY:
+            raise LabelerError(f"request body: {n} bytes is over the {MAX_BODY}-byte limit")
+        raw = self.rfile.read(n) if n else b"{}"
+        try:
+            body = json.loads(raw or b"{}")
+        except json.JSONDecodeError as e:
+            raise LabelerError(f"request body: not valid JSON ({e})") from None
+        if not isinstance(body, dict):
+            raise LabelerError("request body: expected a JSON object")
+        return body
+
+    def _dispatch(self, method: str) -> None:
+        url = urlparse(self.path)
+        q = {k: v[-1] for k, v in parse_qs(url.query).items()}
+        try:
+            handled = self._route(method, url.path, q)
+            if not handled:
+                self._error(HTTPStatus.NOT_FOUND, f"{method} {url.path}: no such page or endpoint")
+        except (LabelerError, QueueError, FeatureError) as e:
+            self._error(HTTPStatus.BAD_REQUEST, str(e))
+        except BrokenPipeError:
+            pass
+        except Exception as e:  # keep serving; the page shows the text
+            log.exception("web %s %s failed", method, url.path)
+            self._error(HTTPStatus.INTERNAL_SERVER_ERROR, f"{type(e).__name__}: {e}")
+
+    def do_GET(self) -> None:  # noqa: N802 - http.server's name
+        self._dispatch("GET")
+
+    def do_POST(self) -> None:  # noqa: N802
+        self._dispatch("POST")
+
+    # --- routes ---------------------------------------------------------------------------------------
+    def _route(self, method: str, path: str, q: dict[str, str]) -> bool:
+        core = self.core
+        if method == "GET":
+            if path in ("/", "/index.html"):
+                return self._static("index.html")
+            if path.startswith("/static/"):
+                return self._static(path[len("/static/") :])
+            if path == "/api/meta":
+                last = core.store.last_gp_run()
+                self._json(
+                    {
+                        "classes": core.classes,
+                        "tau": core.settings.tau,
+                        "videos": core.store.videos(),
+                        "n_proposals": core.store.count(),
+                        "feature_model": core.features.current_version,
+                        "last_gp_model": None if last is None else last["gp_model_id"],
+                    }
+                )
+                return True
+            if path == "/api/items":
+                res = core.list_items(
+                    q.get("video") or None,
+                    q.get("filter", "all"),
+                    q.get("label") or None,
+                    q.get("order", "ingest"),
+                    _qint(q, "offset", 0),
+                    _qint(q, "limit", 60),
+                )
+                for it in res["items"]:
+                    for f in THUMB_FIELDS:
+                        it.pop(f, None)
+                self._json(res)
+                return True
+            if path.startswith("/api/thumb/"):
+                parts = path.split("/")  # ['', 'api', 'thumb', '<id>', 'rgb.png']
+                if len(parts) != 5 or parts[4] not in ("rgb.png", "depth.png"):
+                    return False
+                try:
+                    rec = core.store.get_by_row(int(parts[3]))
+                except ValueError:
+                    raise LabelerError(f"thumb: {parts[3]!r} is not a proposal row id") from None
+                if parts[4] == "rgb.png":
+                    body = core.store.blobs.get(rec.rgb_blob)  # stored as an RGB PNG already
+                else:
+                    body = depth_png(decode_depth(core.store.blobs.get(rec.depth_blob)))
+                self._send(200, body, "image/png")
+                return True
+            if path == "/api/suggest":
+                self._json({"items": core.suggest(_qint(q, "n", 20), q.get("video") or None)})
+                return True
+            if path == "/api/report":
+                self._json(core.report())
+                return True
+            if path == "/api/history":
+                self._json({"history": core.store.history(q.get("id", ""))})
+                return True
+            return False
+        if method == "POST":
+            body = self._body()
+            if path == "/api/label":
+                ids = body.get("ids")
+                if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+                    raise LabelerError("ids: expected a list of proposal ids")
+                lab = body.get("label")
+                if lab is not None and not isinstance(lab, str):
+                    raise LabelerError(f"label: expected a class name or null, got {lab!r}")
+                ev = core.label(ids, lab, "manual", user=str(body.get("user", "web")))
+                self._json({"ok": True, "event_id": ev.event_id, "n": len(ids), "label": lab})
+                return True
+            if path == "/api/undo":
+                self._json(core.undo(body.get("event_id"), body.get("source")))
+                return True
+            if path == "/api/propagate":
+                tau = body.get("tau")
+                self._json(core.propagate(None if tau in (None, "") else float(tau)))
+                return True
+            if path == "/api/enqueue":
+                eta = body.get("eta")
+                job = core.enqueue_job(None if eta in (None, "") else float(eta))
+                self._json({"job_id": job.job_id, "n_samples": len(job.samples), "eta": job.eta})
+                return True
+        return False
+
+    def _static(self, name: str) -> bool:
+        p = (STATIC / name).resolve()
+        if STATIC.resolve() not in p.parents or not p.is_file():
+            return False
+        self._send(200, p.read_bytes(), STATIC_TYPES.get(p.suffix, "application/octet-stream"))
+        return True
+
+
+def _qint(q: dict[str, str], name: str, default: int) -> int:
+    v = q.get(name)
+    if v in (None, ""):
+        return default
+    try:
+        return int(v)
+    except ValueError:
+        raise LabelerError(f"{name}: expected an integer, got {v!r}") from None
+
+
+class LabelerWeb:
+    """The page's server; ``port=0`` picks a free port (see ``.url``)."""
+
+    def __init__(self, core: Labeler, host: str = "127.0.0.1", port: int = 8765):
+        handler = type("LabelerHandler", (_Handler,), {"core": core})
+        self.httpd = ThreadingHTTPServer((host, port), handler)
+        self.httpd.daemon_threads = True
+        self.thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        host, port = self.httpd.server_address[:2]
+        return f"http://{host}:{port}/"
+
+    def start(self) -> LabelerWeb:
+        self.thread = threading.Thread(
+            target=self.httpd.serve_forever, kwargs={"poll_interval": 0.2}, name="labeler-web", daemon=True
+        )
+        self.thread.start()
+        return self
+
+    def stop(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+        if self.thread is not None:
+            self.thread.join(timeout=5)

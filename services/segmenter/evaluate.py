@@ -1,0 +1,178 @@
+"""`weaksight eval segmentation DIR`: score segmenter proposals against ground-truth instance maps.
+
+Every video folder under DIR (common.dataset.find_videos) that has instance/ ground truth is run through the
+segmenter frame by frame; per video and overall it reports the paper's instance-wise P/R/F (IoU > 0.5) and
+pixel-wise P/R/F, and the UOIS overlap / boundary P/R/F with %75. Writes ``segmentation_eval.json`` and
+overlay PNGs of a few frames (ground truth contours in white, proposals filled in colour) into out_dir.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from common.dataset import VideoReader, find_videos
+from common.messages import CameraIntrinsics, Frame, ProposalSet
+from common.metrics import SegmentationAccumulator
+from services.segmenter.core import Segmenter, SegmenterConfig, labels_from_proposals
+
+
+def frame_from_video(reader: VideoReader, i: int, video_id: str) -> tuple[Frame, np.ndarray | None]:
+    vf = reader[i]
+    k = reader.intrinsics
+    frame = Frame(
+        camera_id=reader.manifest.camera_id or "cam0",
+        seq=i,
+        intrinsics=CameraIntrinsics(width=k.width, height=k.height, fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy),
+        depth_scale=reader.manifest.depth_scale,
+        pose=vf.pose.tolist() if vf.pose is not None else None,
+        color=vf.color,
+        depth=vf.depth,
+        video=video_id,
+        frame_index=i,
+        source=str(reader.root),
+    )
+    return frame, vf.instance
+
+
+def _palette(n: int) -> np.ndarray:
+    rng = np.random.default_rng(1)
+    return rng.integers(60, 255, (max(n, 1) + 1, 3)).astype(np.uint8)
+
+
+def overlay_image(color: np.ndarray, pred: np.ndarray, gt: np.ndarray | None = None, alpha: float = 0.55) -> np.ndarray:
+    """RGB image with proposals filled in colour, their contours, and ground-truth contours in white."""
+    out = color.copy()
+    pal = _palette(int(pred.max()))
+    sel = pred > 0
+    out[sel] = ((1 - alpha) * color[sel] + alpha * pal[pred[sel]]).astype(np.uint8)
+    for k in range(1, int(pred.max()) + 1):
+        m = (pred == k).astype(np.uint8)
+        if m.any():
+            cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            cv2.drawContours(out, cs, -1, tuple(int(c) for c in pal[k] // 2), 1)
+    if gt is not None:
+        for k in np.unique(gt):
+            if k == 0:
+                continue
+            cs, _ = cv2.findContours((gt == k).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            cv2.drawContours(out, cs, -1, (255, 255, 255), 1)
+    return out
+
+
+def proposals_overlay(frame: Frame, pset: ProposalSet, gt: np.ndarray | None = None) -> np.ndarray:
+    img = overlay_image(frame.color, labels_from_proposals(pset), gt)
+    for p in pset.proposals:
+        x0, y0, x1, y1 = p.box
+        cv2.rectangle(img, (x0, y0), (x1 - 1, y1 - 1), (255, 255, 0), 1)
+    return img
+
+
+def evaluate_segmentation(
+    dataset_dir: str | Path,
+    config: SegmenterConfig | None = None,
+    out_dir: str | Path | None = None,
+    max_frames: int | None = None,
+    overlays_per_video: int = 2,
+    show_progress: bool = True,
+) -> dict:
+    """Run the segmenter over every ground-truth video under dataset_dir; returns (and writes) the scores."""
+    config = config or SegmenterConfig()
+    videos = [v for v in find_videos(dataset_dir) if (v / "instance").is_dir()]
+    if not videos:
+        raise FileNotFoundError(f"{dataset_dir}: no video folder with instance/ ground truth found")
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    seg = Segmenter(config)
+    overall = SegmentationAccumulator()
+    per_video: dict[str, dict] = {}
+    times: list[float] = []
+    statuses: dict[str, int] = {}
+    with Progress(disable=not show_progress, transient=True) as progress:
+        for vdir in videos:
+            reader = VideoReader(vdir)
+            vid = str(vdir.relative_to(dataset_dir)) if vdir != Path(dataset_dir) else vdir.name
+            n = len(reader) if max_frames is None else min(len(reader), max_frames)
+            acc = SegmentationAccumulator()
+            task = progress.add_task(f"{config.method} {vid}", total=n)
+            shots = set(np.linspace(0, n - 1, overlays_per_video).round().astype(int).tolist()) if n else set()
+            for i in range(n):
+                frame, gt = frame_from_video(reader, i, vid)
+                if gt is None:
+                    progress.advance(task)
+                    continue
+                pset = seg.process(frame)
+                statuses[pset.status] = statuses.get(pset.status, 0) + 1
+                times.append(pset.timings_ms.get("total", 0.0))
+                pred = labels_from_proposals(pset)
+                acc.add(gt, pred)
+                if out is not None and i in shots:
+                    img = proposals_overlay(frame, pset, gt)
+                    name = vid.replace("/", "_")
+                    cv2.imwrite(str(out / f"overlay_{config.method}_{name}_{i:06d}.png"), img[..., ::-1])
+                progress.advance(task)
+            per_video[vid] = acc.summary()
+            overall.merge(acc)
+    result = {
+        "dataset": str(dataset_dir),
+        "method": config.method,
+        "config": config.model_dump(),
+        "videos": per_video,
+        "overall": overall.summary(),
+        "status_counts": statuses,
+        "time_ms": {
+            "median": float(np.median(times)) if times else 0.0,
+            "p90": float(np.percentile(times, 90)) if times else 0.0,
+        },
+        "created": time.time(),
+    }
+    if out is not None:
+        (out / f"segmentation_eval_{config.method}.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
+def _row(name: str, s: dict) -> list[str]:
+    i, p, u = s["instance"], s["pixel"], s["uois"]
+    pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
+    return [
+        name,
+        str(s["frames"]),
+        pct(i["precision"]),
+        pct(i["recall"]),
+        pct(i["f"]),
+        pct(p["precision"]),
+        pct(p["recall"]),
+        pct(p["f"]),
+        pct(u["overlap_f"]),
+        pct(u["boundary_f"]),
+        pct(u["confident_share"]),
+    ]
+
+
+HEADERS = ["video", "frames", "inst P", "inst R", "inst F", "pix P", "pix R", "pix F", "ovl F", "bnd F", "%75"]
+
+
+def results_table(results: list[dict], per_video: bool = True) -> Table:
+    """One table for one or several methods' results (x100)."""
+    table = Table(title="segmentation: instance (IoU>0.5), pixel, UOIS overlap/boundary F and %75 (x100)")
+    table.add_column("method")
+    for h in HEADERS:
+        table.add_column(h, justify="right" if h != "video" else "left")
+    for r in results:
+        if per_video:
+            for vid, s in r["videos"].items():
+                table.add_row(r["method"], *_row(vid, s))
+        table.add_row(f"[bold]{r['method']}[/bold]", *_row("[bold]overall[/bold]", r["overall"]))
+    return table
+
+
+def print_results(results: list[dict], per_video: bool = True, console: Console | None = None) -> None:
+    (console or Console()).print(results_table(results, per_video))

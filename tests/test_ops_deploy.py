@@ -1,0 +1,139 @@
+"""deploy/: every example config, launch file, Zenoh JSON5 file and unit file is valid, and the three-host
+topology of deploy/multi-host (spoke routers dialling a hub router, services as clients of their local router)
+carries data and liveliness end to end (three routers on loopback in one process)."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import json
+import subprocess
+import tomllib
+
+import pytest
+import zenoh
+from ops_helpers import ROOT, free_port, wait_for
+
+from common.bus import BusConfig, ZenohBus
+from common.config import ServiceConfig, load_config
+from common.messages import Ack
+from common.service import Service
+from weaksight.launcher import Launcher
+from weaksight.ops import collect_status
+
+DEPLOY = ROOT / "deploy"
+
+
+def _generator():
+    spec = importlib.util.spec_from_file_location("deploy_generate", DEPLOY / "config" / "generate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("service", ["bridge", "segmenter", "recognizer", "labeler", "trainer"])
+def test_example_config_loads(service: str) -> None:
+    path = DEPLOY / "config" / f"{service}.toml"
+    assert path.is_file(), f"{path} is missing (python deploy/config/generate.py {service})"
+    module, attr = _generator().CLASSES[service]
+    try:
+        cls = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as e:
+        pytest.skip(f"{module}.{attr} is not importable yet: {e}")
+    cfg = load_config(cls, service, path, environ={})  # extra=forbid: a renamed/removed field fails here
+    assert cfg.bus.prefix == "weaksight"
+
+
+def test_launch_files_build() -> None:
+    local = Launcher.from_file(DEPLOY / "local.toml", python="PY")
+    names = [c.spec.name for c in local.children]
+    assert names == ["router", "bridge", "segmenter", "recognizer", "labeler", "trainer"]
+    assert local.child("router").spec.ready == "tcp/127.0.0.1:7447"
+    hosts = {
+        "camera-pc": ["router", "bridge", "segmenter"],
+        "gpu-box": ["router", "recognizer", "trainer"],
+        "workstation": ["router", "labeler"],
+    }
+    for host, expected in hosts.items():
+        la = Launcher.from_file(DEPLOY / "multi-host" / f"{host}.toml", python="PY")
+        assert [c.spec.name for c in la.children] == expected
+        for c in la.children[1:]:
+            cmd = c.spec.command
+            assert cmd[cmd.index("--connect") + 1] == "tcp/127.0.0.1:7447" and "--no-multicast" in cmd
+        router_cmd = la.child("router").spec.command
+        if host != "gpu-box":
+            assert router_cmd[router_cmd.index("--connect") + 1] == "tcp/10.0.0.20:7447"
+
+
+def test_zenoh_json5_files_parse() -> None:
+    files = sorted(DEPLOY.rglob("*.json5"))
+    assert len(files) >= 6
+    for f in files:
+        cfg = zenoh.Config.from_file(str(f))  # raises on a key zenoh does not know
+        if f.name.startswith("router"):
+            assert json.loads(cfg.get_json("mode")) == "router", f
+    hub = zenoh.Config.from_file(str(DEPLOY / "multi-host" / "router-gpu-box.json5"))
+    assert "tcp/10.0.0.20:7447" in json.loads(hub.get_json("listen/endpoints"))
+
+
+def test_unit_files_and_scripts() -> None:
+    for unit in ("weaksight-router.service", "weaksight@.service"):
+        text = (DEPLOY / "systemd" / unit).read_text()
+        for section in ("[Unit]", "[Service]", "[Install]"):
+            assert section in text, f"{unit}: no {section}"
+        assert "ExecStart=/opt/weaksight/.venv/bin/" in text and "Restart=" in text
+    assert "%i run --config /etc/weaksight/%i.toml" in (DEPLOY / "systemd" / "weaksight@.service").read_text()
+    subprocess.run(["bash", "-n", str(DEPLOY / "tls" / "make-certs.sh")], check=True)
+    for env in (DEPLOY / "multi-host").glob("*.env"):
+        assert "WEAKSIGHT_ARGS=--connect tcp/127.0.0.1:7447" in env.read_text()
+    for lf in (DEPLOY / "multi-host").glob("*.toml"):
+        tomllib.loads(lf.read_text())
+
+
+class _Publisher(Service):
+    name = "segmenter-sim"
+
+    def setup(self) -> None:
+        self.out = self.output("weaksight/cam/cam0/proposals-sim", Ack)
+
+
+class _Receiver(Service):
+    name = "labeler-sim"
+
+    def setup(self) -> None:
+        self.inbox = self.input("weaksight/cam/*/proposals-sim", Ack)
+
+
+def test_three_host_topology_on_loopback() -> None:
+    hub_ep, cam_ep, ws_ep = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))
+    open_ = []
+
+    def bus(**kw) -> ZenohBus:
+        b = ZenohBus(BusConfig(multicast_scouting=False, **kw))
+        open_.append(b)
+        return b
+
+    try:
+        bus(mode="router", listen=[hub_ep])  # GPU box
+        bus(mode="router", listen=[cam_ep], connect=[hub_ep])  # camera PC
+        bus(mode="router", listen=[ws_ep], connect=[hub_ep])  # workstation
+        cam_bus, ws_bus = bus(mode="client", connect=[cam_ep]), bus(mode="client", connect=[ws_ep])
+        pub = _Publisher(cam_bus, ServiceConfig(instance="camera-pc"))
+        rec = _Receiver(ws_bus, ServiceConfig(instance="workstation"))
+        for s in (pub, rec):
+            s.run_in_thread()
+        wait_for(
+            lambda: pub.out.matching(), timeout=20, what="the workstation subscriber seen from the camera PC"
+        )
+        for i in range(3):
+            pub.out.put(Ack(ok=True, detail=str(i)))
+        assert [rec.inbox.recv(10).detail for _ in range(3)] == ["0", "1", "2"]
+        tool = bus(mode="client", connect=[ws_ep])  # `weaksight status` on the workstation
+        rows = wait_for(lambda: (r := collect_status(tool, 3.0)) and len(r) >= 2 and r, what="both services")
+        by = {r["service"]: r for r in rows}
+        assert by["segmenter-sim"]["messages_out"] == 3 and by["labeler-sim"]["messages_in"] == 3
+        for s in (pub, rec):
+            s.stop()
+    finally:
+        for b in reversed(open_):
+            b.close()
