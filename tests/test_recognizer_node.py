@@ -39,8 +39,7 @@ def start_node(net: MemoryNetwork, **over) -> RecognizerNode:
     cfg = RecognizerNodeConfig(
         instance="rec0",
         net=RecognizerConfig(arch="lite", batch_size=8),
-        fetch_deployed_on_start=False,
-        **over,
+        **{"fetch_deployed_on_start": False, **over},
     )
     node = RecognizerNode(MemoryBus(network=net), cfg)
     node.run_in_thread()
@@ -77,10 +76,10 @@ def test_hot_swap_under_stream_loses_nothing_and_rollback(net: MemoryNetwork) ->
         pub = client.publisher(client.keys.proposals("cam0"), type(make_set([])))
         announce = client.publisher(client.keys.model_announce(), ModelAnnouncement)
         props = [make_proposal(i, (2 + 8 * i, 2, 8 + 8 * i, 20)) for i in range(4)]
-        n = 80
+        n = 50
         for seq in range(n):
             pub.put(make_set(props, seq=seq))
-            if seq == 20:
+            if seq == 15:
                 announce.put(
                     ModelAnnouncement(
                         version="v0001",

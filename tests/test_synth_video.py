@@ -24,7 +24,9 @@ def world():
 @pytest.fixture(scope="module")
 def video(tmp_path_factory, world):
     out = tmp_path_factory.mktemp("synth") / "test_video"
-    return generate_video(out, split="test", num_objects=6, num_frames=6, seed=5, width=W, height=H, world=world)
+    return generate_video(
+        out, split="test", num_objects=6, num_frames=6, seed=5, width=W, height=H, world=world
+    )
 
 
 def test_kinect_v2_intrinsics_scaled_to_qhd():
@@ -33,7 +35,11 @@ def test_kinect_v2_intrinsics_scaled_to_qhd():
     assert K.fx == pytest.approx(1081.372 / 2, abs=0.01) and K.fy == pytest.approx(K.fx)
     assert K.cx == pytest.approx(479.5) and K.cy == pytest.approx(269.5)
     k = kinect_intrinsics(W, H)  # another aspect ratio: square pixels, centred
-    assert k.fx == pytest.approx(k.fy) and k.cx == pytest.approx((W - 1) / 2) and k.cy == pytest.approx((H - 1) / 2)
+    assert (
+        k.fx == pytest.approx(k.fy)
+        and k.cx == pytest.approx((W - 1) / 2)
+        and k.cy == pytest.approx((H - 1) / 2)
+    )
 
 
 def test_video_folder_ids_match_manifest(video):
@@ -66,7 +72,17 @@ def test_test_videos_use_unseen_instances(video, world):
 
 
 def test_train_video_holds_one_category(tmp_path, world):
-    p = generate_video(tmp_path / "v", split="train", categories=["gloves"], num_objects=4, num_frames=1, seed=2, width=160, height=120, world=world)
+    p = generate_video(
+        tmp_path / "v",
+        split="train",
+        categories=["gloves"],
+        num_objects=4,
+        num_frames=1,
+        seed=2,
+        width=160,
+        height=120,
+        world=world,
+    )
     m = VideoReader(p).manifest
     assert {i["category"] for i in m.instances} == {"gloves"}
     test_ids = {s.id for s in world.instances("gloves", "test")}
@@ -76,12 +92,15 @@ def test_train_video_holds_one_category(tmp_path, world):
 def test_instance_pixels_have_depth_unless_the_sensor_dropped_them(world):
     scene, _ = make_scene(split="test", categories=list(CATEGORIES), num_objects=6, seed=11, world=world)
     K = kinect_intrinsics(W, H)
-    K_, _, frames = iter_video_frames(split="test", num_objects=6, num_frames=3, seed=11, width=W, height=H, world=world)
+    K_, _, frames = iter_video_frames(
+        split="test", num_objects=6, num_frames=3, seed=11, width=W, height=H, world=world
+    )
     ren = SceneRenderer(scene, K, light_seed=11)
     total_dropped = 0
     for f in frames:
         clean = ren.render(f.pose, noise=False)
-        assert np.all(clean.depth[clean.instance > 0] > 0)  # without the sensor model every object pixel has depth
+        # without the sensor model every object pixel has depth
+        assert np.all(clean.depth[clean.instance > 0] > 0)
         noisy = ren.render(f.pose, np.random.default_rng(f.index))
         np.testing.assert_array_equal(noisy.instance, clean.instance)  # ground truth does not depend on noise
         missing = (noisy.instance > 0) & (noisy.depth == 0)
@@ -101,7 +120,9 @@ def test_ground_truth_depth_and_pose_put_pixels_on_their_object(world):
     on that instance's mesh, so masks, depth, intrinsics and poses agree."""
     scene, _ = make_scene(split="test", categories=list(CATEGORIES), num_objects=5, seed=3, world=world)
     K = kinect_intrinsics(W, H)
-    _, _, frames = iter_video_frames(split="test", num_objects=5, num_frames=2, seed=3, width=W, height=H, world=world)
+    _, _, frames = iter_video_frames(
+        split="test", num_objects=5, num_frames=2, seed=3, width=W, height=H, world=world
+    )
     ren = SceneRenderer(scene, K, light_seed=3)
     for f in frames:
         r = ren.render(f.pose, noise=False)
@@ -114,7 +135,10 @@ def test_ground_truth_depth_and_pose_put_pixels_on_their_object(world):
             if not sel.any():
                 continue
             rc = o3d.t.geometry.RaycastingScene()
-            rc.add_triangles(o3d.core.Tensor(obj.mesh.vertices.astype(np.float32)), o3d.core.Tensor(obj.mesh.triangles.astype(np.uint32)))
+            rc.add_triangles(
+                o3d.core.Tensor(obj.mesh.vertices.astype(np.float32)),
+                o3d.core.Tensor(obj.mesh.triangles.astype(np.uint32)),
+            )
             dist = rc.compute_distance(o3d.core.Tensor(pw[sel].astype(np.float32))).numpy()
             assert dist.max() < 2e-3, (obj.spec.id, dist.max())
 

@@ -21,7 +21,8 @@ CAD_SUFFIXES = {".off", ".ply", ".obj", ".stl"}
 
 def test_hidden_point_removal_removes_a_box_hidden_behind_another():
     rng = np.random.default_rng(0)
-    front = box([0.4, 0.4, 0.1]).translated([0, 0, 1.0])  # a wall in front of the camera (camera at origin, +z)
+    # a wall in front of the camera (camera at the origin, looking along +z)
+    front = box([0.4, 0.4, 0.1]).translated([0, 0, 1.0])
     back = box([0.1, 0.1, 0.1]).translated([0, 0, 1.5])  # a small box right behind it
     pf, pb = sample_surface(front, 20000, rng), sample_surface(back, 3000, rng)
     pts = np.concatenate([pf, pb])
@@ -53,7 +54,8 @@ def test_thirty_cameras_on_the_papers_euler_grid():
 
 
 def test_projection_has_the_stated_intrinsics():
-    pts = np.array([[0.0, 0.0, 1.0], [0.1, -0.2, 2.0], [-0.3, 0.1, 1.5], [0.15, -0.3, 3.0]])  # the last one is behind the second, on its ray
+    # the last point is behind the second, on its ray
+    pts = np.array([[0.0, 0.0, 1.0], [0.1, -0.2, 2.0], [-0.3, 0.1, 1.5], [0.15, -0.3, 3.0]])
     d = project_to_depth(pts)  # f = 500, centre (250, 250), 500x500
     assert d.shape == (500, 500)
     assert d[250, 250] == pytest.approx(1.0)

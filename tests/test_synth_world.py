@@ -49,7 +49,9 @@ def test_no_single_cue_separates_pipes_from_bottles(world):
     # size ranges overlap
     assert min(pipes) < max(bottles) and min(bottles) < max(pipes)
     # colour names are shared by several categories
-    colours = {c: {s.params["material"]["color_names"][0] for s in world.instances(c, "all")} for c in CATEGORIES}
+    colours = {
+        c: {s.params["material"]["color_names"][0] for s in world.instances(c, "all")} for c in CATEGORIES
+    }
     for name in ("blue", "yellow", "white"):
         assert sum(name in v for v in colours.values()) >= 4, name
 
@@ -81,7 +83,10 @@ def test_scenes_have_no_overlap_and_some_touching(world):
             for k in o.touching:
                 rc = o3d.t.geometry.RaycastingScene()
                 other = objs[k - 1].mesh
-                rc.add_triangles(o3d.core.Tensor(other.vertices.astype(np.float32)), o3d.core.Tensor(other.triangles.astype(np.uint32)))
+                rc.add_triangles(
+                    o3d.core.Tensor(other.vertices.astype(np.float32)),
+                    o3d.core.Tensor(other.triangles.astype(np.uint32)),
+                )
                 pts = sample_surface(o.mesh, 4000, np.random.default_rng(0)).astype(np.float32)
                 if rc.compute_distance(o3d.core.Tensor(pts)).numpy().min() < 0.006:
                     touching_close += 1

@@ -17,7 +17,12 @@ RENDER_TARGET_MS = 150.0  # the issue's target for one 540x960 frame with ground
 
 def _stats(xs: list[float]) -> dict:
     a = np.asarray(xs, dtype=float)
-    return {"mean": round(float(a.mean()), 2), "median": round(float(np.median(a)), 2), "p90": round(float(np.percentile(a, 90)), 2), "min": round(float(a.min()), 2)}
+    return {
+        "mean": round(float(a.mean()), 2),
+        "median": round(float(np.median(a)), 2),
+        "p90": round(float(np.percentile(a, 90)), 2),
+        "min": round(float(a.min()), 2),
+    }
 
 
 def run_synth_bench(
@@ -41,7 +46,9 @@ def run_synth_bench(
     world = World(seed=seed)
     load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
-    scene, rng = make_scene(split="test", categories=list(CATEGORIES), num_objects=num_objects, seed=seed, world=world)
+    scene, rng = make_scene(
+        split="test", categories=list(CATEGORIES), num_objects=num_objects, seed=seed, world=world
+    )
     K = kinect_intrinsics(width, height)
     renderer = SceneRenderer(scene, K, light_seed=seed)
     setup_ms = 1000 * (time.perf_counter() - t0)
@@ -61,14 +68,30 @@ def run_synth_bench(
         out_dir = tmp.name
     vdir = Path(out_dir) / "bench_video"
     w0 = time.perf_counter()
-    generate_video(vdir, split="test", num_objects=num_objects, num_frames=video_frames, seed=seed, width=width, height=height, world=world)
+    generate_video(
+        vdir,
+        split="test",
+        num_objects=num_objects,
+        num_frames=video_frames,
+        seed=seed,
+        width=width,
+        height=height,
+        world=world,
+    )
     video_s = time.perf_counter() - w0
     size_mb = sum(p.stat().st_size for p in vdir.rglob("*") if p.is_file()) / 1e6
     if tmp is not None:
         tmp.cleanup()
     median = float(np.median(wall))
     return {
-        "settings": {"width": width, "height": height, "render_frames": render_frames, "video_frames": video_frames, "num_objects": num_objects, "seed": seed},
+        "settings": {
+            "width": width,
+            "height": height,
+            "render_frames": render_frames,
+            "video_frames": video_frames,
+            "num_objects": num_objects,
+            "seed": seed,
+        },
         "scene_setup_ms": round(setup_ms, 1),
         "render_ms": _stats(wall),
         "render_cpu_ms": _stats(cpu),

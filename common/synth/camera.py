@@ -71,7 +71,9 @@ class ArcConfig:
     hand_shake_m: float = 0.004  # a hand-held / arm-held camera is not on a perfect curve
 
 
-def arc_poses(num_frames: int, target, rng: np.random.Generator, config: ArcConfig | None = None) -> list[np.ndarray]:
+def arc_poses(
+    num_frames: int, target, rng: np.random.Generator, config: ArcConfig | None = None
+) -> list[np.ndarray]:
     """Camera-to-world poses along an arc around `target` (world z up)."""
     c = config or ArcConfig()
     if num_frames < 1:
@@ -88,7 +90,9 @@ def arc_poses(num_frames: int, target, rng: np.random.Generator, config: ArcConf
     ph = rng.uniform(0, 2 * np.pi)
     el = e_lo + (e_hi - e_lo) * (e_a + (e_b - e_a) * (0.5 + 0.5 * np.sin(2 * np.pi * s + ph)))
     d_a, d_b = np.sort(rng.uniform(0, 1, 2))
-    dist = c.distance_min_m + (c.distance_max_m - c.distance_min_m) * (d_a + (d_b - d_a) * (0.5 + 0.5 * np.cos(np.pi * s + ph)))
+    dist = c.distance_min_m + (c.distance_max_m - c.distance_min_m) * (
+        d_a + (d_b - d_a) * (0.5 + 0.5 * np.cos(np.pi * s + ph))
+    )
     poses = []
     for i in range(num_frames):
         tgt = target + rng.normal(0, c.target_jitter_m, 3) * np.array([1, 1, 0.3])

@@ -9,14 +9,19 @@ import typer
 
 from common.categories import CATEGORIES
 
-app = typer.Typer(help="Synthetic industrial RGB-D world: videos with ground truth, CAD virtual depth views.", no_args_is_help=True)
+app = typer.Typer(
+    help="Synthetic industrial RGB-D world: videos with ground truth, CAD virtual depth views.",
+    no_args_is_help=True,
+)
 
 MESH_SUFFIXES = (".off", ".ply", ".obj", ".stl")
 
 
 @app.command()
 def scenes(
-    out: Path = typer.Option(..., "--out", help="dataset folder to write (train/<category>_k/, test/mixed_k/)"),
+    out: Path = typer.Option(
+        ..., "--out", help="dataset folder to write (train/<category>_k/, test/mixed_k/)"
+    ),
     videos: int = typer.Option(1, "--videos", help="training videos per category (one category each)"),
     test_videos: int = typer.Option(2, "--test-videos", help="mixed test videos with unseen instances"),
     seed: int = typer.Option(0, "--seed", help="world seed (instances, split, scenes, noise)"),
@@ -29,10 +34,18 @@ def scenes(
     from common.synth.video import generate_dataset
 
     summary = generate_dataset(
-        out, train_videos_per_category=videos, test_videos=test_videos, frames_per_video=frames,
-        objects_per_video=objects, seed=seed, width=width, height=height,
+        out,
+        train_videos_per_category=videos,
+        test_videos=test_videos,
+        frames_per_video=frames,
+        objects_per_video=objects,
+        seed=seed,
+        width=width,
+        height=height,
     )
-    typer.echo(f"wrote {summary['num_videos']} videos, {summary['num_frames']} frames to {out} in {summary['seconds']} s")
+    typer.echo(
+        f"wrote {summary['num_videos']} videos, {summary['num_frames']} frames to {out} in {summary['seconds']} s"
+    )
 
 
 @app.command()
@@ -62,9 +75,15 @@ def meshes(
 
 @app.command()
 def views(
-    meshes: Path = typer.Option(..., "--meshes", help="folder whose subfolders are classes holding .off/.ply/.obj/.stl"),
-    out: Path = typer.Option(..., "--out", help="folder to write <class>/<model>.npz (depth: 30x224x224 float32 m)"),
-    num_points: int = typer.Option(40000, "--num-points", help="surface samples per model (the paper: 40,000)"),
+    meshes: Path = typer.Option(
+        ..., "--meshes", help="folder whose subfolders are classes holding .off/.ply/.obj/.stl"
+    ),
+    out: Path = typer.Option(
+        ..., "--out", help="folder to write <class>/<model>.npz (depth: 30x224x224 float32 m)"
+    ),
+    num_points: int = typer.Option(
+        40000, "--num-points", help="surface samples per model (the paper: 40,000)"
+    ),
     noise_std: float = typer.Option(0.002, "--noise-std", help="white noise on the points, metres"),
     seed: int = typer.Option(0, "--seed"),
     preview: bool = typer.Option(True, "--preview/--no-preview", help="also write one PNG strip per class"),
@@ -82,7 +101,9 @@ def views(
         raise typer.BadParameter(f"--meshes: no {'/'.join(MESH_SUFFIXES)} files under {meshes}")
     index: dict[str, list[str]] = {}
     first: dict[str, np.ndarray] = {}
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()) as prog:
+    with Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()
+    ) as prog:
         task = prog.add_task("virtual views", total=len(files))
         for i, f in enumerate(files):
             rel = f.relative_to(meshes)
@@ -96,7 +117,9 @@ def views(
             first.setdefault(cls, depth)
             prog.advance(task)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "index.json").write_text(json.dumps({"classes": sorted(index), "files": index, "shape": [30, 224, 224], "unit": "m"}, indent=1))
+    (out / "index.json").write_text(
+        json.dumps({"classes": sorted(index), "files": index, "shape": [30, 224, 224], "unit": "m"}, indent=1)
+    )
     if preview:
         import cv2
 
@@ -110,10 +133,16 @@ def views(
 
 @app.command()
 def preview(
-    video_dir: Path | None = typer.Argument(None, help="a video folder (written by `synth scenes` or the bridge)"),
-    out: Path = typer.Option(Path("synth_preview.png"), "--out", help="contact sheet PNG (colour, depth, instance, category)"),
+    video_dir: Path | None = typer.Argument(
+        None, help="a video folder (written by `synth scenes` or the bridge)"
+    ),
+    out: Path = typer.Option(
+        Path("synth_preview.png"), "--out", help="contact sheet PNG (colour, depth, instance, category)"
+    ),
     rows: int = typer.Option(4, "--rows", help="frames on the sheet"),
-    objects: Path | None = typer.Option(None, "--objects", help="also write a sheet of objects per category here"),
+    objects: Path | None = typer.Option(
+        None, "--objects", help="also write a sheet of objects per category here"
+    ),
     seed: int = typer.Option(0, "--seed", help="world seed for the objects sheet"),
     per_category: int = typer.Option(6, "--per-category", help="objects per category on the objects sheet"),
 ) -> None:

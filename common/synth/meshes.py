@@ -47,7 +47,9 @@ class Mesh:
 
     def area(self) -> float:
         v, f = self.vertices, self.triangles
-        return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+        return float(
+            0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum()
+        )
 
 
 def merge(meshes: list[Mesh]) -> Mesh:
@@ -119,14 +121,20 @@ def sweep_tube(path, r_out: float, r_in: float = 0.0, segments: int = 24) -> Mes
         inner = (path[:, None] + r_in * circle).reshape(-1, 3)
         parts.append(Mesh(inner, _grid_triangles(len(path), segments, wrap_cols=True)[:, ::-1].copy()))
         for end in (0, -1):
-            ring = np.concatenate([inner.reshape(len(path), segments, 3)[end], outer.reshape(len(path), segments, 3)[end]])
+            ring = np.concatenate(
+                [inner.reshape(len(path), segments, 3)[end], outer.reshape(len(path), segments, 3)[end]]
+            )
             parts.append(Mesh(ring, _grid_triangles(2, segments, wrap_cols=True)))
     else:
         for end in (0, -1):
             ring = outer.reshape(len(path), segments, 3)[end]
             v = np.concatenate([path[end][None], ring])
             i = np.arange(segments)
-            parts.append(Mesh(v, np.stack([np.zeros(segments, int), 1 + i, 1 + (i + 1) % segments], 1).astype(np.int32)))
+            parts.append(
+                Mesh(
+                    v, np.stack([np.zeros(segments, int), 1 + i, 1 + (i + 1) % segments], 1).astype(np.int32)
+                )
+            )
     return merge(parts)
 
 

@@ -116,7 +116,12 @@ def _material(rng: np.random.Generator, category: str) -> dict:
     names = CATEGORY_COLOURS[category]
     c1 = names[rng.integers(len(names))]
     c2 = names[rng.integers(len(names))]
-    jitter = lambda c: [_f(np.clip(v * rng.uniform(0.85, 1.15) + rng.normal(0, 0.03), 0.02, 0.98)) for v in PALETTE[c]]  # noqa: E731
+
+    def jitter(c: str) -> list[float]:
+        return [
+            _f(np.clip(v * rng.uniform(0.85, 1.15) + rng.normal(0, 0.03), 0.02, 0.98)) for v in PALETTE[c]
+        ]
+
     lo, hi = CATEGORY_SHINE[category]
     tex = CATEGORY_TEXTURES[category]
     axis = rng.normal(size=3)
@@ -139,60 +144,105 @@ def _material(rng: np.random.Generator, category: str) -> dict:
 
 def _p_bottles(rng):
     h = rng.uniform(0.12, 0.32)
-    return {"height": _f(h), "radius": _f(h * rng.uniform(0.14, 0.26)), "neck": _f(rng.uniform(0.25, 0.45)),
-            "lying": bool(rng.random() < 0.55), "squash": _f(rng.uniform(0.7, 1.0))}
+    return {
+        "height": _f(h),
+        "radius": _f(h * rng.uniform(0.14, 0.26)),
+        "neck": _f(rng.uniform(0.25, 0.45)),
+        "lying": bool(rng.random() < 0.55),
+        "squash": _f(rng.uniform(0.7, 1.0)),
+    }
 
 
 def _p_cans(rng):
     h = rng.uniform(0.07, 0.19)
-    return {"height": _f(h), "radius": _f(rng.uniform(0.028, 0.06)), "lying": bool(rng.random() < 0.4),
-            "crush": _f(rng.uniform(0.0, 0.35) if rng.random() < 0.5 else 0.0), "dent_seed": int(rng.integers(1 << 30))}
+    return {
+        "height": _f(h),
+        "radius": _f(rng.uniform(0.028, 0.06)),
+        "lying": bool(rng.random() < 0.4),
+        "crush": _f(rng.uniform(0.0, 0.35) if rng.random() < 0.5 else 0.0),
+        "dent_seed": int(rng.integers(1 << 30)),
+    }
 
 
 def _p_chains(rng):
-    return {"links": int(rng.integers(5, 14)), "link_length": _f(rng.uniform(0.025, 0.055)),
-            "wire": _f(rng.uniform(0.003, 0.007)), "curve": _f(rng.uniform(-2.5, 2.5)), "wiggle_seed": int(rng.integers(1 << 30))}
+    return {
+        "links": int(rng.integers(5, 14)),
+        "link_length": _f(rng.uniform(0.025, 0.055)),
+        "wire": _f(rng.uniform(0.003, 0.007)),
+        "curve": _f(rng.uniform(-2.5, 2.5)),
+        "wiggle_seed": int(rng.integers(1 << 30)),
+    }
 
 
 def _p_cloth(rng):
-    return {"width": _f(rng.uniform(0.14, 0.34)), "depth": _f(rng.uniform(0.12, 0.30)),
-            "crumple": _f(rng.uniform(0.01, 0.05)), "folds": int(rng.integers(2, 7)), "shape_seed": int(rng.integers(1 << 30))}
+    return {
+        "width": _f(rng.uniform(0.14, 0.34)),
+        "depth": _f(rng.uniform(0.12, 0.30)),
+        "crumple": _f(rng.uniform(0.01, 0.05)),
+        "folds": int(rng.integers(2, 7)),
+        "shape_seed": int(rng.integers(1 << 30)),
+    }
 
 
 def _p_gloves(rng):
-    return {"length": _f(rng.uniform(0.18, 0.30)), "width": _f(rng.uniform(0.07, 0.11)),
-            "thickness": _f(rng.uniform(0.015, 0.03)), "spread": _f(rng.uniform(0.0, 0.35)),
-            "curl": _f(rng.uniform(0.0, 0.5)), "cuff": _f(rng.uniform(0.2, 0.45))}
+    return {
+        "length": _f(rng.uniform(0.18, 0.30)),
+        "width": _f(rng.uniform(0.07, 0.11)),
+        "thickness": _f(rng.uniform(0.015, 0.03)),
+        "spread": _f(rng.uniform(0.0, 0.35)),
+        "curl": _f(rng.uniform(0.0, 0.5)),
+        "cuff": _f(rng.uniform(0.2, 0.45)),
+    }
 
 
 def _p_metal(rng):
     kind = ("bracket", "plate", "nut", "angle")[rng.integers(4)]
-    return {"kind": kind, "length": _f(rng.uniform(0.05, 0.25)), "width": _f(rng.uniform(0.03, 0.10)),
-            "thickness": _f(rng.uniform(0.003, 0.012)), "nut_size": _f(rng.uniform(0.025, 0.07))}
+    return {
+        "kind": kind,
+        "length": _f(rng.uniform(0.05, 0.25)),
+        "width": _f(rng.uniform(0.03, 0.10)),
+        "thickness": _f(rng.uniform(0.003, 0.012)),
+        "nut_size": _f(rng.uniform(0.025, 0.07)),
+    }
 
 
 def _p_joints(rng):
     kind = ("elbow", "tee", "flange")[rng.integers(3)]
     r = rng.uniform(0.018, 0.05)
-    return {"kind": kind, "radius": _f(r), "wall": _f(r * rng.uniform(0.12, 0.25)),
-            "arm": _f(rng.uniform(1.5, 3.5) * r), "bend": _f(rng.uniform(0.9, 1.3) * r * 1.5),
-            "angle": _f(rng.choice([np.pi / 2, np.pi / 4, 2 * np.pi / 3]))}
+    return {
+        "kind": kind,
+        "radius": _f(r),
+        "wall": _f(r * rng.uniform(0.12, 0.25)),
+        "arm": _f(rng.uniform(1.5, 3.5) * r),
+        "bend": _f(rng.uniform(0.9, 1.3) * r * 1.5),
+        "angle": _f(rng.choice([np.pi / 2, np.pi / 4, 2 * np.pi / 3])),
+    }
 
 
 def _p_pipe(rng):
-    return {"length": _f(rng.uniform(0.10, 0.36)), "radius": _f(rng.uniform(0.012, 0.05)),
-            "wall": _f(rng.uniform(0.002, 0.006))}
+    return {
+        "length": _f(rng.uniform(0.10, 0.36)),
+        "radius": _f(rng.uniform(0.012, 0.05)),
+        "wall": _f(rng.uniform(0.002, 0.006)),
+    }
 
 
 def _p_sponges(rng):
-    return {"size": [_f(rng.uniform(0.06, 0.15)), _f(rng.uniform(0.05, 0.10)), _f(rng.uniform(0.02, 0.05))],
-            "bumpiness": _f(rng.uniform(0.001, 0.004)), "scourer": bool(rng.random() < 0.4), "shape_seed": int(rng.integers(1 << 30))}
+    return {
+        "size": [_f(rng.uniform(0.06, 0.15)), _f(rng.uniform(0.05, 0.10)), _f(rng.uniform(0.02, 0.05))],
+        "bumpiness": _f(rng.uniform(0.001, 0.004)),
+        "scourer": bool(rng.random() < 0.4),
+        "shape_seed": int(rng.integers(1 << 30)),
+    }
 
 
 def _p_wood(rng):
     kind = "dowel" if rng.random() < 0.25 else "block"
-    return {"kind": kind, "size": [_f(rng.uniform(0.05, 0.26)), _f(rng.uniform(0.03, 0.10)), _f(rng.uniform(0.02, 0.08))],
-            "sides": int(rng.choice([6, 8, 24]))}
+    return {
+        "kind": kind,
+        "size": [_f(rng.uniform(0.05, 0.26)), _f(rng.uniform(0.03, 0.10)), _f(rng.uniform(0.02, 0.08))],
+        "sides": int(rng.choice([6, 8, 24])),
+    }
 
 
 # --- mesh builders -----------------------------------------------------------------------------------
@@ -206,8 +256,19 @@ def _lay_down(m: Mesh) -> Mesh:
 def _m_bottles(p):
     h, r, nk = p["height"], p["radius"], p["neck"]
     rn = r * nk
-    prof = [(0, 0), (0.85 * r, 0), (r, 0.03 * h), (r, 0.62 * h), (0.8 * r, 0.72 * h), (rn * 1.1, 0.82 * h),
-            (rn, 0.86 * h), (rn, 0.9 * h), (rn * 1.25, 0.9 * h), (rn * 1.25, h), (0, h)]
+    prof = [
+        (0, 0),
+        (0.85 * r, 0),
+        (r, 0.03 * h),
+        (r, 0.62 * h),
+        (0.8 * r, 0.72 * h),
+        (rn * 1.1, 0.82 * h),
+        (rn, 0.86 * h),
+        (rn, 0.9 * h),
+        (rn * 1.25, 0.9 * h),
+        (rn * 1.25, h),
+        (0, h),
+    ]
     m = lathe(prof, 40).scaled([1.0, p["squash"], 1.0])
     return _lay_down(m) if p["lying"] else m
 
@@ -277,17 +338,26 @@ def _m_gloves(p):
     parts = [ellipsoid([palm_l / 2, W / 2, T / 2], 24, 12).translated([0, 0, T / 2])]
     # cuff behind the palm
     cuff_l = L * p["cuff"]
-    parts.append(ellipsoid([cuff_l / 2 + 0.01, W * 0.45, T * 0.45], 20, 10).translated([-palm_l / 2 - cuff_l / 2 + 0.01, 0, T * 0.45]))
+    parts.append(
+        ellipsoid([cuff_l / 2 + 0.01, W * 0.45, T * 0.45], 20, 10).translated(
+            [-palm_l / 2 - cuff_l / 2 + 0.01, 0, T * 0.45]
+        )
+    )
     finger_l = L * 0.35
     for i, off in enumerate(np.linspace(-0.36, 0.36, 4)):
         ang = off * p["spread"]
         fl = finger_l * (0.8 if i in (0, 3) else 1.0)
         f = ellipsoid([fl / 2, W * 0.11, T * 0.32], 16, 8)
-        f = f.transformed(rotation_z(ang), [palm_l / 2 * 0.8 + np.cos(ang) * fl / 2, off * W + np.sin(ang) * fl / 2, T * 0.32])
+        f = f.transformed(
+            rotation_z(ang),
+            [palm_l / 2 * 0.8 + np.cos(ang) * fl / 2, off * W + np.sin(ang) * fl / 2, T * 0.32],
+        )
         parts.append(f)
     thumb = ellipsoid([finger_l * 0.4, W * 0.13, T * 0.33], 16, 8)
     ta = 0.9 + p["spread"]
-    parts.append(thumb.transformed(rotation_z(ta), [0.1 * palm_l, W * 0.5 + np.sin(ta) * finger_l * 0.25, T * 0.33]))
+    parts.append(
+        thumb.transformed(rotation_z(ta), [0.1 * palm_l, W * 0.5 + np.sin(ta) * finger_l * 0.25, T * 0.33])
+    )
     m = merge(parts)
     if p["curl"] > 0:  # lift the finger tips a little: a glove that was dropped, not laid flat
         v = m.vertices.copy()
@@ -304,11 +374,25 @@ def _m_metal(p):
     if k == "nut":
         s = p["nut_size"]
         h = s * 0.8
-        prof = [(s * 0.28, 0), (s / 2, 0), (s / 2, 0), (s / 2, h), (s / 2, h), (s * 0.28, h), (s * 0.28, h), (s * 0.28, 0)]
+        prof = [
+            (s * 0.28, 0),
+            (s / 2, 0),
+            (s / 2, 0),
+            (s / 2, h),
+            (s / 2, h),
+            (s * 0.28, h),
+            (s * 0.28, h),
+            (s * 0.28, 0),
+        ]
         return lathe(prof, 6)
     if k == "angle":  # L-profile section: one flange on the table, one standing up
         t2 = max(t, 0.004)
-        return merge([box([L, W, t2]).translated([0, 0, t2 / 2]), box([L, t2, W]).translated([0, W / 2 - t2 / 2, W / 2])])
+        return merge(
+            [
+                box([L, W, t2]).translated([0, 0, t2 / 2]),
+                box([L, t2, W]).translated([0, W / 2 - t2 / 2, W / 2]),
+            ]
+        )
     # bracket: short L with a hole-less second leg at an angle
     leg = W * 0.9
     base = box([L * 0.5, W, t]).translated([0, 0, t / 2])
@@ -321,11 +405,27 @@ def _m_joints(p):
     if k == "flange":
         disc_r = r * 1.9
         h = r * 0.35
-        prof = [(r - w, 0), (disc_r, 0), (disc_r, 0), (disc_r, h), (disc_r, h), (r, h), (r, h), (r, h + p["arm"]),
-                (r, h + p["arm"]), (r - w, h + p["arm"]), (r - w, h + p["arm"]), (r - w, 0)]
+        prof = [
+            (r - w, 0),
+            (disc_r, 0),
+            (disc_r, 0),
+            (disc_r, h),
+            (disc_r, h),
+            (r, h),
+            (r, h),
+            (r, h + p["arm"]),
+            (r, h + p["arm"]),
+            (r - w, h + p["arm"]),
+            (r - w, h + p["arm"]),
+            (r - w, 0),
+        ]
         return lathe(prof, 36)
     if k == "tee":
-        main = hollow_cylinder(r, r - w, 2 * p["arm"], 32).translated([0, 0, -p["arm"]]).transformed(rotation_y(np.pi / 2))
+        main = (
+            hollow_cylinder(r, r - w, 2 * p["arm"], 32)
+            .translated([0, 0, -p["arm"]])
+            .transformed(rotation_y(np.pi / 2))
+        )
         branch = hollow_cylinder(r, r - w, p["arm"], 32).transformed(rotation_x(-np.pi / 2))
         return merge([main, branch])
     # elbow: an arc of the given angle with straight stubs
@@ -366,13 +466,27 @@ def _m_wood(p):
 
 
 CATEGORY_PARAMS: dict[str, Callable[[np.random.Generator], dict]] = {
-    "bottles": _p_bottles, "cans": _p_cans, "chains": _p_chains, "cloth": _p_cloth, "gloves": _p_gloves,
-    "metal_objects": _p_metal, "pipe_joints": _p_joints, "plastic_pipe": _p_pipe, "sponges": _p_sponges,
+    "bottles": _p_bottles,
+    "cans": _p_cans,
+    "chains": _p_chains,
+    "cloth": _p_cloth,
+    "gloves": _p_gloves,
+    "metal_objects": _p_metal,
+    "pipe_joints": _p_joints,
+    "plastic_pipe": _p_pipe,
+    "sponges": _p_sponges,
     "wood_blocks": _p_wood,
 }
 CATEGORY_MESHES: dict[str, Callable[[dict], Mesh]] = {
-    "bottles": _m_bottles, "cans": _m_cans, "chains": _m_chains, "cloth": _m_cloth, "gloves": _m_gloves,
-    "metal_objects": _m_metal, "pipe_joints": _m_joints, "plastic_pipe": _m_pipe, "sponges": _m_sponges,
+    "bottles": _m_bottles,
+    "cans": _m_cans,
+    "chains": _m_chains,
+    "cloth": _m_cloth,
+    "gloves": _m_gloves,
+    "metal_objects": _m_metal,
+    "pipe_joints": _m_joints,
+    "plastic_pipe": _m_pipe,
+    "sponges": _m_sponges,
     "wood_blocks": _m_wood,
 }
 assert set(CATEGORY_PARAMS) == set(CATEGORIES)
@@ -409,7 +523,9 @@ class World:
         self.seed = int(seed)
         self.config = config or WorldConfig()
         if self.config.instances_per_category < 2:
-            raise ValueError(f"instances_per_category: need at least 2 (one train, one test), got {self.config.instances_per_category}")
+            raise ValueError(
+                f"instances_per_category: need at least 2 (one train, one test), got {self.config.instances_per_category}"
+            )
         if not 0.0 < self.config.test_fraction < 1.0:
             raise ValueError(f"test_fraction: must be in (0, 1), got {self.config.test_fraction}")
         self._split: dict[str, dict[str, list[InstanceSpec]]] = {}

@@ -42,7 +42,9 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return img
 
 
-def video_contact_sheet(video_dir: str | Path, out_png: str | Path, *, rows: int = 4, tile_width: int = 320) -> Path:
+def video_contact_sheet(
+    video_dir: str | Path, out_png: str | Path, *, rows: int = 4, tile_width: int = 320
+) -> Path:
     """One row per sampled frame: colour | depth | instance ids | category ids."""
     r = VideoReader(video_dir)
     if len(r) == 0:
@@ -58,10 +60,23 @@ def video_contact_sheet(video_dir: str | Path, out_png: str | Path, *, rows: int
         if f.category is not None:
             tiles.append(_label(colorize_ids(f.category), "category"))
         h = int(round(f.color.shape[0] * tile_width / f.color.shape[1]))
-        lines.append(np.concatenate([cv2.resize(t, (tile_width, h), interpolation=cv2.INTER_NEAREST) for t in tiles], 1))
+        lines.append(
+            np.concatenate(
+                [cv2.resize(t, (tile_width, h), interpolation=cv2.INTER_NEAREST) for t in tiles], 1
+            )
+        )
     sheet = np.concatenate(lines, 0)
     legend = np.full((22, sheet.shape[1], 3), 255, np.uint8)
-    cv2.putText(legend, "  ".join(names.values())[:200], (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        legend,
+        "  ".join(names.values())[:200],
+        (4, 15),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.4,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
     sheet = np.concatenate([sheet, legend], 0)
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -69,7 +84,9 @@ def video_contact_sheet(video_dir: str | Path, out_png: str | Path, *, rows: int
     return out
 
 
-def category_sheet(out_png: str | Path, *, world=None, per_category: int = 6, tile: int = 160, split: str = "all") -> Path:
+def category_sheet(
+    out_png: str | Path, *, world=None, per_category: int = 6, tile: int = 160, split: str = "all"
+) -> Path:
     """A grid: one row per category, one tile per instance, each object alone on the table seen from 45 deg."""
     from common.synth.camera import kinect_intrinsics, look_at
     from common.synth.objects import World

@@ -49,6 +49,7 @@ class LightConfig:
     headlight: float = 0.14
     specular: float = 0.55
     specular_power: float = 40.0
+    shadows: bool = True  # objects cast shadows on the table (one occlusion ray per table pixel near them)
 
 
 @dataclass
@@ -183,7 +184,8 @@ class SceneRenderer:
         self._tris, self._vnormals, self._verts = [], [], []
         for obj in scene.objects:
             gid = self.rc.add_triangles(
-                o3d.core.Tensor(obj.mesh.vertices.astype(np.float32)), o3d.core.Tensor(obj.mesh.triangles.astype(np.uint32))
+                o3d.core.Tensor(obj.mesh.vertices.astype(np.float32)),
+                o3d.core.Tensor(obj.mesh.triangles.astype(np.uint32)),
             )
             assert gid == len(self._tris)
             self._tris.append(obj.mesh.triangles)
@@ -199,14 +201,28 @@ class SceneRenderer:
         for i, part in enumerate(scene.static):
             if part.name == "table":
                 lo, hi = part.boxes[0]
-                self._tex.append((lo, _texture_image(part.color, part.texture, light_seed + i, (hi - lo)[:2], self.texture_res_m)))
+                self._tex.append(
+                    (
+                        lo,
+                        _texture_image(
+                            part.color, part.texture, light_seed + i, (hi - lo)[:2], self.texture_res_m
+                        ),
+                    )
+                )
             elif part.texture == "room":
                 t = self.floor_tile_m
-                self._tex.append((None, _texture_image(part.color, part.texture, light_seed + i, (t, t), self.texture_res_m)))
+                self._tex.append(
+                    (
+                        None,
+                        _texture_image(part.color, part.texture, light_seed + i, (t, t), self.texture_res_m),
+                    )
+                )
             else:
                 self._tex.append((None, None))
         # Pixel rays in the camera frame with z = 1, so the ray parameter t is the z-depth.
-        u, v = np.meshgrid(np.arange(intrinsics.width, dtype=np.float32), np.arange(intrinsics.height, dtype=np.float32))
+        u, v = np.meshgrid(
+            np.arange(intrinsics.width, dtype=np.float32), np.arange(intrinsics.height, dtype=np.float32)
+        )
         self._dirs_cam = np.stack(
             [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], -1
         ).reshape(-1, 3)
@@ -220,7 +236,9 @@ class SceneRenderer:
         self._unif_bank = br.random(n + self._bank_slack, dtype=np.float32)
         lr = np.random.default_rng([light_seed, 99])
         az, el = lr.uniform(0, 2 * np.pi), np.deg2rad(lr.uniform(45, 80))
-        self.light_dir = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], dtype=np.float32)
+        self.light_dir = np.array(
+            [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], dtype=np.float32
+        )
 
     # -- geometry --
 
@@ -256,6 +274,31 @@ class SceneRenderer:
         if u0 >= u1 or v0 >= v1:
             return np.zeros(0, dtype=np.int64)
         return (np.arange(v0, v1)[:, None] * W + np.arange(u0, u1)[None]).ravel()
+
+    def _shadow_test(self, hit: dict, pose: np.ndarray):
+        """(pixel indices, blocked) for table pixels that may lie in an object's shadow, else None."""
+        if not self.n_obj or self.light_dir[2] <= 0.05:
+            return None
+        table = [self.n_obj + i for i, sp in enumerate(self.scene.static) if sp.name == "table"]
+        if not table:
+            return None
+        verts = np.concatenate(self._verts)
+        # where the objects' shadows fall on the table plane (z = 0), plus the objects themselves
+        ground = verts - (verts[:, 2:3] / self.light_dir[2]) * self.light_dir[None]
+        roi = self._project_roi(np.asarray(pose, dtype=float), np.concatenate([verts, ground]))
+        if roi is None:
+            roi = np.arange(len(hit["t"]))
+        idx = roi[hit["part"][roi] == table[0]]
+        if len(idx) == 0:
+            return None
+        o, dp, t = hit["origin"], hit["dirs_planar"], hit["t"][idx]
+        rays = np.empty((len(idx), 6), dtype=np.float32)
+        for k in range(3):
+            rays[:, k] = o[k] + dp[k, idx] * t
+        rays[:, 2] += 1e-4  # off the table surface
+        rays[:, 3:] = self.light_dir
+        blocked = self.rc.test_occlusions(o3d.core.Tensor(rays)).numpy().astype(bool)
+        return idx, blocked
 
     # face codes for axis-aligned scenery: 2 * axis + (normal points to +axis); 6 = not scenery
     _FACE_NORMALS = np.array(
@@ -315,15 +358,31 @@ class SceneRenderer:
                         # the top face as a plane over all rays; sides only for rays that pass its edges
                         t0 = (np.float32(hi[2]) - o[2]) * inv[2]
                         x0, y0 = o[0] + t0 * dx, o[1] + t0 * dy
-                        top = (t0 > 0) & (x0 >= lo[0]) & (x0 <= hi[0]) & (y0 >= lo[1]) & (y0 <= hi[1]) & (t0 < t)
+                        top = (
+                            (t0 > 0)
+                            & (x0 >= lo[0])
+                            & (x0 <= hi[0])
+                            & (y0 >= lo[1])
+                            & (y0 <= hi[1])
+                            & (t0 < t)
+                        )
                         np.copyto(t, t0, where=top)
                         face[top] = 5
                         part[top] = k
                         t1 = (np.float32(lo[2]) - o[2]) * inv[2]
                         x1, y1 = o[0] + t1 * dx, o[1] + t1 * dy
-                        sub = np.flatnonzero(~top & (dz < 0) & (x1 >= lo[0]) & (x1 <= hi[0]) & (y1 >= lo[1]) & (y1 <= hi[1]))
+                        sub = np.flatnonzero(
+                            ~top & (dz < 0) & (x1 >= lo[0]) & (x1 <= hi[0]) & (y1 >= lo[1]) & (y1 <= hi[1])
+                        )
                     else:
-                        corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+                        corners = np.array(
+                            [
+                                [a, b, c]
+                                for a in (lo[0], hi[0])
+                                for b in (lo[1], hi[1])
+                                for c in (lo[2], hi[2])
+                            ]
+                        )
                         sub = self._project_roi(pose, corners)
                         sub = np.arange(n) if sub is None else sub
                     if len(sub) == 0:
@@ -363,7 +422,7 @@ class SceneRenderer:
         """Albedo and shininess per pixel. Scenery textures are looked up with cv2.remap over the whole image
         (one vectorised pass each) and selected by mask; objects get their procedural texture in the ROI."""
         H, W = self.K.height, self.K.width
-        t, part, d, o = hit["t"], hit["part"], hit["dirs"], hit["origin"]
+        t, part, o = hit["t"], hit["part"], hit["origin"]
         n = len(t)
         tf = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
         dp = hit["dirs_planar"]
@@ -383,7 +442,10 @@ class SceneRenderer:
                 np.copyto(albedo, tex.reshape(n, 3), where=mask[:, None])
             else:  # room: tiled floor, plain walls darkening towards the floor
                 z0, z1 = sp.boxes[0][0][2], sp.boxes[0][1][2]
-                wall = np.asarray(sp.color2, dtype=np.float32)[None] * (0.8 + (0.2 / (z1 - z0)) * (pz - z0))[:, None]
+                wall = (
+                    np.asarray(sp.color2, dtype=np.float32)[None]
+                    * (0.8 + (0.2 / (z1 - z0)) * (pz - z0))[:, None]
+                )
                 np.copyto(albedo, wall, where=mask[:, None])
                 floor = mask & (hit["normal"][:, 2] > 0.5)
                 mx = (px * inv_res).astype(np.float32).reshape(H, W)
@@ -402,7 +464,9 @@ class SceneRenderer:
                 shine[idx] = mat["shine"]
         return albedo, shine
 
-    def render(self, pose: np.ndarray, rng: np.random.Generator | None = None, noise: bool = True) -> RenderResult:
+    def render(
+        self, pose: np.ndarray, rng: np.random.Generator | None = None, noise: bool = True
+    ) -> RenderResult:
         H, W = self.K.height, self.K.width
         clock = time.perf_counter
         t_start = clock()
@@ -423,6 +487,11 @@ class SceneRenderer:
         ndv = np.abs(ndv)
         L = self.light
         ndl = np.maximum(nrm @ self.light_dir, 0)
+        if L.shadows:
+            lit = self._shadow_test(hit, pose)
+            if lit is not None:
+                idx, blocked = lit
+                ndl[idx[blocked]] = 0.0
         shade = (L.ambient * 255.0) + (L.diffuse * 255.0) * ndl + (L.headlight * 255.0) * ndv
         color = albedo * shade[:, None]
         shiny = np.flatnonzero(shine > 0)

@@ -109,7 +109,13 @@ def _box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
 
 def _static_parts(rng: np.random.Generator, c: SceneConfig) -> list[StaticPart]:
     tw, td = c.table_size_m
-    table_colours = [(0.55, 0.40, 0.25), (0.62, 0.62, 0.60), (0.80, 0.80, 0.78), (0.20, 0.32, 0.25), (0.35, 0.35, 0.38)]
+    table_colours = [
+        (0.55, 0.40, 0.25),
+        (0.62, 0.62, 0.60),
+        (0.80, 0.80, 0.78),
+        (0.20, 0.32, 0.25),
+        (0.35, 0.35, 0.38),
+    ]
     tc = table_colours[rng.integers(len(table_colours))]
     th, hh = c.table_thickness_m, c.table_height_m
     top = _box([-tw / 2, -td / 2, -th], [tw / 2, td / 2, 0.0])
@@ -127,14 +133,18 @@ def _static_parts(rng: np.random.Generator, c: SceneConfig) -> list[StaticPart]:
     ]
 
 
-def build_scene(specs: list[InstanceSpec], rng: np.random.Generator, config: SceneConfig | None = None) -> Scene:
+def build_scene(
+    specs: list[InstanceSpec], rng: np.random.Generator, config: SceneConfig | None = None
+) -> Scene:
     """Place the given instances on the table (ids 1..N in the given order)."""
     c = config or SceneConfig()
     hx, hy = c.placement_half_extent_m
     meshes = [build_mesh(s) for s in specs]
     # Big objects first: they are the hardest to fit.
     order = sorted(range(len(specs)), key=lambda i: -np.ptp(meshes[i].vertices[:, :2], axis=0).prod())
-    placed: dict[int, tuple[np.ndarray, np.ndarray, float, list[int]]] = {}  # idx -> (hull, xy, yaw, touching)
+    placed: dict[
+        int, tuple[np.ndarray, np.ndarray, float, list[int]]
+    ] = {}  # idx -> (hull, xy, yaw, touching)
     for i in order:
         local_xy = meshes[i].vertices[:, :2]
         ok = False
@@ -182,7 +192,9 @@ def build_scene(specs: list[InstanceSpec], rng: np.random.Generator, config: Sce
         _, xy, yaw, touching = placed[i]
         R = rotation_z(yaw)
         t = np.array([xy[0], xy[1], 0.0])
-        objects.append(PlacedObject(i + 1, spec, meshes[i].transformed(R, t), R, t, [k + 1 for k in touching]))
+        objects.append(
+            PlacedObject(i + 1, spec, meshes[i].transformed(R, t), R, t, [k + 1 for k in touching])
+        )
     for o in objects:  # make "touching" symmetric for the manifest
         for k in o.touching:
             if o.instance_id not in objects[k - 1].touching:

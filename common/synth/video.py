@@ -19,7 +19,9 @@ VIDEO_FPS = 5.0  # the paper's Kinect v2 videos: 5-6 fps
 SOURCE = "weaksight.synth"
 
 
-def _check_args(split: str, categories, num_objects: int, num_frames: int, width: int, height: int) -> list[str]:
+def _check_args(
+    split: str, categories, num_objects: int, num_frames: int, width: int, height: int
+) -> list[str]:
     if split not in ("train", "test"):
         raise ValueError(f"split: must be 'train' or 'test', got {split!r}")
     if num_objects < 1:
@@ -36,14 +38,19 @@ def _check_args(split: str, categories, num_objects: int, num_frames: int, width
     return cats
 
 
-def choose_instances(world: World, split: str, categories: list[str], num_objects: int, rng: np.random.Generator):
+def choose_instances(
+    world: World, split: str, categories: list[str], num_objects: int, rng: np.random.Generator
+):
     """One category: that category's instances; several: spread over them. Without repeats while possible."""
     pool = [s for c in categories for s in world.instances(c, split)]
     if len(categories) > 1:
         # round-robin over a shuffled category order so a mixed scene really is mixed
         order = [categories[i] for i in rng.permutation(len(categories))]
         picks = []
-        per_cat = {c: [world.instances(c, split)[i] for i in rng.permutation(len(world.instances(c, split)))] for c in order}
+        per_cat = {
+            c: [world.instances(c, split)[i] for i in rng.permutation(len(world.instances(c, split)))]
+            for c in order
+        }
         k = 0
         while len(picks) < num_objects:
             c = order[k % len(order)]
@@ -116,7 +123,14 @@ def iter_video_frames(
     def frames() -> Iterator[VideoFrame]:
         for i, pose in enumerate(poses):
             r = renderer.render(pose, np.random.default_rng([int(seed), i, 4321]), noise=noise)
-            yield VideoFrame(index=i, color=r.color, depth=r.depth_mm(), pose=pose, instance=r.instance, category=r.category)
+            yield VideoFrame(
+                index=i,
+                color=r.color,
+                depth=r.depth_mm(),
+                pose=pose,
+                instance=r.instance,
+                category=r.category,
+            )
 
     return K, manifest, frames()
 
@@ -137,8 +151,15 @@ def generate_video(
 ) -> Path:
     """Render one video folder (colour, depth, instance and category PNGs, poses, manifest) to out_dir."""
     K, manifest, frames = iter_video_frames(
-        split=split, categories=categories, num_objects=num_objects, num_frames=num_frames, seed=seed,
-        width=width, height=height, world=world, noise=noise,
+        split=split,
+        categories=categories,
+        num_objects=num_objects,
+        num_frames=num_frames,
+        seed=seed,
+        width=width,
+        height=height,
+        world=world,
+        noise=noise,
     )
     out = Path(out_dir)
     with VideoWriter(out, K, manifest) as w:
@@ -164,7 +185,9 @@ def generate_dataset(
     """Train videos of one category each (the paper's controlled capture) and mixed test videos of unseen
     instances, under out_dir/train/<category>_<k>/ and out_dir/test/mixed_<k>/."""
     if train_videos_per_category < 0 or test_videos < 0:
-        raise ValueError(f"train_videos_per_category/test_videos: must be >= 0, got {train_videos_per_category}/{test_videos}")
+        raise ValueError(
+            f"train_videos_per_category/test_videos: must be >= 0, got {train_videos_per_category}/{test_videos}"
+        )
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     out = Path(out_dir)
@@ -178,17 +201,35 @@ def generate_dataset(
     t0 = time.perf_counter()
     videos = []
     with Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
         disable=not show_progress,
     ) as prog:
         task = prog.add_task("synth frames", total=len(jobs) * frames_per_video)
         for split, cats, path, vseed in jobs:
             prog.update(task, description=f"{split} {path.name}")
             generate_video(
-                path, split=split, categories=cats, num_objects=objects_per_video, num_frames=frames_per_video,
-                seed=vseed, width=width, height=height, world=world, progress=lambda: prog.advance(task),
+                path,
+                split=split,
+                categories=cats,
+                num_objects=objects_per_video,
+                num_frames=frames_per_video,
+                seed=vseed,
+                width=width,
+                height=height,
+                world=world,
+                progress=lambda: prog.advance(task),
             )
-            videos.append({"path": str(path.relative_to(out)), "split": split, "categories": cats or list(CATEGORIES), "seed": vseed})
+            videos.append(
+                {
+                    "path": str(path.relative_to(out)),
+                    "split": split,
+                    "categories": cats or list(CATEGORIES),
+                    "seed": vseed,
+                }
+            )
     summary = {
         "out_dir": str(out),
         "world_seed": seed,

@@ -34,7 +34,7 @@ class VirtualCameraConfig:
     # this distance, so the object fills most of the 500x500 map (half field of view atan(250/500) = 26.6 deg).
     object_radius_m: float = 0.5
     camera_distance_m: float = 1.25
-    hpr_radius_factor: float = 100.0  # open3d's suggested spherical-flip radius: this times the cloud's extent
+    hpr_radius_factor: float = 100.0  # spherical-flip radius / cloud extent (open3d's advice)
     rotation_order: str = field(default="zyx")
 
 
@@ -44,7 +44,11 @@ def camera_rotations(config: VirtualCameraConfig | None = None) -> list[np.ndarr
     out = []
     for roll in c.rolls_deg:
         for yaw in np.arange(0.0, 360.0 - 1e-9, c.yaw_step_deg):
-            out.append(rotation_z(np.deg2rad(yaw)) @ rotation_y(np.deg2rad(c.pitch_deg)) @ rotation_x(np.deg2rad(roll)))
+            out.append(
+                rotation_z(np.deg2rad(yaw))
+                @ rotation_y(np.deg2rad(c.pitch_deg))
+                @ rotation_x(np.deg2rad(roll))
+            )
     return out
 
 
@@ -84,7 +88,9 @@ def hidden_point_removal(points: np.ndarray, camera: np.ndarray, radius_factor: 
     return np.sort(np.asarray(idx, dtype=np.int64))
 
 
-def project_to_depth(points_cam: np.ndarray, focal: float = 500.0, centre=(250.0, 250.0), size: int = 500) -> np.ndarray:
+def project_to_depth(
+    points_cam: np.ndarray, focal: float = 500.0, centre=(250.0, 250.0), size: int = 500
+) -> np.ndarray:
     """Z-buffer projection of camera-frame points: d [u v 1]^T = K p (the paper's eq. 2); 0 = empty."""
     p = np.asarray(points_cam, dtype=np.float64)
     p = p[p[:, 2] > 1e-6]

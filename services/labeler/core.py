@@ -219,6 +219,7 @@ class Labeler:
         t0 = time.perf_counter()
         if self.feature_fn is not None and update_features:
             self.update_features(only_missing=True, progress=progress)
+        t_feat = time.perf_counter() - t0
         fm = self.features.current()
         if fm is None:
             raise LabelerError(
@@ -236,8 +237,9 @@ class Labeler:
             device=s.device,
             config=GPCConfig(max_iter=s.gpc_max_iter, chunk_size=s.predict_chunk),
         )
+        t1 = time.perf_counter()
         fit = gpc.fit(fm.get(rows_tr), y, optimize=s.optimize)
-        t_fit = time.perf_counter() - t0
+        t_fit = time.perf_counter() - t1
         gp_id = gpc.model_id
         self._save_gp(gpc, fit)
 
@@ -299,6 +301,7 @@ class Labeler:
                 "event_id": event_id,
                 "labels_changed": len(items),
                 "log_marginal_likelihood": fit["log_marginal_likelihood_after"],
+                "time_features_s": round(t_feat, 3),
                 "time_fit_s": round(t_fit, 3),
                 "time_predict_s": round(t_pred, 3),
                 "time_total_s": round(time.perf_counter() - t0, 3),

@@ -19,14 +19,14 @@ class DemoConfig(BaseModel):
     width: int = 960
     height: int = 540
     train_videos_per_category: int = Field(1, ge=1)
-    train_frames_per_video: int = Field(16, ge=1)
-    train_objects_per_video: int = Field(5, ge=1)
     test_videos: int = Field(2, ge=1)
-    test_frames_per_video: int = Field(24, ge=1)
-    test_objects_per_video: int = Field(8, ge=1)
+    frames_per_video: int = Field(16, ge=1)
+    objects_per_video: int = Field(6, ge=1)
     # --- pretraining (the paper: ModelNet40 views for the Depth-Net, ImageNet for the RGB-Net) --------
-    pretrain_meshes_per_category: int = Field(4, ge=1)
-    pretrain_epochs: int = Field(4, ge=0)
+    pretrain_meshes_per_category: int = Field(4, ge=1, description="meshes per generic CAD family")
+    pretrain_points: int = Field(10000, ge=1000, description="surface points per mesh (the paper: 40,000)")
+    pretrain_depth_iterations: int = Field(200, ge=1)
+    pretrain_rgb_iterations: int = Field(150, ge=1)
     # --- the human and the GP (the paper: 524 of 163K = 0.3%, about 50 per category, tau = 0.7) -------
     label_fraction: float = Field(0.01, gt=0, le=1)
     min_labels_per_category: int = Field(5, ge=1)

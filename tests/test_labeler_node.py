@@ -1,0 +1,197 @@
+"""The labeler node over the bus: reliable ingest, acknowledged API, LabelEvents/TrainJobs, the job queue,
+crops for trainers, feature requests to a recognizer and recompute on a model deploy."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+
+from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus
+from common.messages import FeatureReply, FeatureRequest, LabelEvent, ModelAnnouncement, ProposalSet, TrainJob
+from services.labeler.core import Labeler, LabelerSettings
+from services.labeler.fake import fake_feature_fn, fake_proposal_set
+from services.labeler.node import LabelerClient, LabelerConfig, LabelerNode, wait_for
+from services.labeler.store import LabelerError
+
+
+class FakeRecognizer:
+    """Answers FeatureRequests like a recognizer, with a model version the test can switch."""
+
+    def __init__(self, bus, version: str = "rec-v1"):
+        self.version, self.requests = version, 0
+        self.fns = {}
+        self.stop = bus.serve(bus.keys.features("fake"), self.answer, FeatureRequest)
+
+    def fn(self):
+        if self.version not in self.fns:
+            self.fns[self.version] = fake_feature_fn(version=self.version, seed=len(self.fns) + 7)
+        return self.fns[self.version]
+
+    def answer(self, req):
+        self.requests += 1
+        m = req.msg
+        f, v, dims = self.fn()(m.rgb_crops, m.depth_crops, m.depth_scale)
+        return FeatureReply(request_id=m.request_id, model_version=v, features=f, block_dims=dims)
+
+
+@pytest.fixture
+def world(tmp_path):
+    net = MemoryNetwork()
+    node_bus, other = MemoryBus(network=net), MemoryBus(network=net)
+    rec = FakeRecognizer(other)
+    cfg = LabelerConfig(store=tmp_path / "store", instance="t", web=False, durability="normal", gpc_max_iter=5,
+                        recognizer="fake", feature_timeout_s=5)
+    node = LabelerNode(node_bus, cfg)
+    thread = node.run_in_thread()
+    yield node, other, rec
+    node.stop()
+    thread.join(10)
+    other.close()
+    node_bus.close()
+
+
+def test_reliable_ingest_stores_every_set_and_features_follow(world):
+    node, bus, rec = world
+    pub = bus.publisher(bus.keys.proposals("cam0"), ProposalSet, Delivery.RELIABLE)
+    ids = []
+    for s in range(40):
+        pset, _ = fake_proposal_set(s, n=3)
+        ids += [p.proposal_id for p in pset.proposals]
+        pub.put(pset)
+    pub.put(fake_proposal_set(5, n=3)[0])  # a re-delivery
+    assert wait_for(lambda: node.core.store.count() == 120, 20)
+    assert wait_for(lambda: node.counters.get("proposals_duplicate", 0) == 3, 5)
+    assert {r.proposal_id for r in node.core.store.query()} == set(ids)
+    # features are computed off the ingest path through the recognizer's queryable
+    assert wait_for(lambda: node.core.features.current() is not None
+                    and node.core.features.current().n_valid() == 120, 20)
+    assert node.core.features.current_version == "rec-v1" and rec.requests > 0
+
+
+def test_api_label_list_undo_and_events(world):
+    node, bus, _ = world
+    client = LabelerClient(bus, timeout=10)
+    events = bus.subscribe(bus.keys.labels(), LabelEvent, Delivery.RELIABLE)
+    ack = client.api("ingest", fake_proposal_set(0, n=4)[0])
+    assert len(ack["new"]) == 4
+    assert client.api("ingest", fake_proposal_set(0, n=4)[0])["duplicate"] == ack["new"]
+    ids = ack["new"]
+    res = client.label(ids[:2], "cans", user="ann")
+    assert res["n"] == 2 and node.core.store.get(ids[0]).label == "cans"  # committed before the ack
+    ev = events.recv(5)
+    assert ev.proposal_ids == ids[:2] and ev.label == "cans" and ev.source == "manual" and ev.user == "ann"
+    listed = client.api("list", filter="unlabelled")
+    assert listed["total"] == 2 and {i["proposal_id"] for i in listed["items"]} == set(ids[2:])
+    shown = client.api("show", id=ids[0])
+    assert shown["item"]["label"] == "cans" and len(shown["history"]) == 1
+    client.api("undo")
+    assert node.core.store.get(ids[0]).label is None
+    ev = events.recv(5)
+    assert ev.label is None and set(ev.proposal_ids) == set(ids[:2])
+    # bad input: a clear error naming the value, nothing stored
+    with pytest.raises(LabelerError, match="unknown proposal 'cam9/x/0/0'"):
+        client.label(["cam9/x/0/0"], "cans")
+    with pytest.raises(LabelerError, match="unknown class 'banana'"):
+        client.label(ids, "banana")
+    with pytest.raises(LabelerError, match="filter: expected one of"):
+        client.api("list", filter="weird")
+    with pytest.raises(LabelerError, match="limit: expected an integer"):
+        client.api("list", limit="ten")
+    assert node.core.store.query(labelled=True) == []
+
+
+def test_propagate_enqueue_claim_fetch_crops_complete(world):
+    node, bus, _ = world
+    client = LabelerClient(bus, timeout=120)
+    jobs = bus.subscribe(bus.keys.train_jobs(), TrainJob, Delivery.RELIABLE)
+    truth = {}
+    for s in range(10):
+        pset, tr = fake_proposal_set(s, n=5)
+        client.api("ingest", pset)
+        truth.update({p.proposal_id: c for p, c in zip(pset.proposals, tr, strict=True)})
+    manual = []
+    for pid in truth:
+        if sum(truth[m] == truth[pid] for m in manual) < 2:
+            manual.append(pid)
+    for pid in manual:
+        client.label([pid], truth[pid])
+    rep = client.api("propagate", tau=0.7)
+    print("TIMES", rep["time_features_s"], rep["time_fit_s"], rep["time_predict_s"], rep["time_total_s"])
+    assert rep["n_train"] == len(manual) and rep["gp_model_id"].startswith("gpc-")
+    assert rep["n_assigned"] > 0 and rep["job_id"]
+    job_msg = jobs.recv(5)
+    assert job_msg.job_id == rep["job_id"] and job_msg.state == "queued"
+    assert len(job_msg.samples) == len(manual) + rep["n_assigned"]
+
+    job = client.claim("trainer-1", lease_s=30)
+    assert job.job_id == rep["job_id"] and job.claimed_by == "trainer-1"
+    assert jobs.recv(5).state == "claimed"
+    items = list(client.crops(job.job_id, page=7))
+    assert [i["proposal_id"] for i in items] == [s.proposal_id for s in job.samples]
+    rgb = items[0]["rgb"]
+    assert isinstance(rgb, np.ndarray) and rgb.shape == (16, 16, 3) and items[0]["depth"].dtype == np.uint16
+    np.testing.assert_array_equal(rgb, node.core.store.crops(node.core.store.get(items[0]["proposal_id"]))[0])
+    assert {i["source"] for i in items} == {"manual", "gp"}
+    hb = client.queue("heartbeat", job=job.job_id, trainer="trainer-1")
+    assert hb["job"]["lease_until"] > job.lease_until - 1
+    with pytest.raises(LabelerError, match="not 'trainer-2'"):
+        client.queue("complete", job=job.job_id, trainer="trainer-2", model="m")
+    done = client.queue("complete", job=job.job_id, trainer="trainer-1", model="model-v2")
+    assert done["job"]["state"] == "done" and done["job"]["result_model"] == "model-v2"
+    assert node.core.queue.get(job.job_id).result_model == "model-v2"
+    assert client.claim("trainer-1") is None
+    with pytest.raises(LabelerError, match="unknown job 'nope'"):
+        client.api("crops", job="nope")
+    rows = client.api("jobs")["jobs"]
+    assert rows[0]["state"] == "done"
+
+
+def test_model_deploy_recomputes_every_stored_feature(world):
+    node, bus, rec = world
+    client = LabelerClient(bus, timeout=10)
+    for s in range(6):
+        client.api("ingest", fake_proposal_set(s, n=4)[0])
+    assert wait_for(lambda: node.core.features.current_version == "rec-v1"
+                    and node.core.features.current().n_valid() == 24, 20)
+    rec.version = "rec-v2"
+    ann = bus.publisher(bus.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
+    ann.put(ModelAnnouncement(version="rec-v2", arch="lite", classes=list(node.core.classes)))
+    assert wait_for(lambda: node.core.features.current_version == "rec-v2", 20)
+    m2 = node.core.features.matrix_for("rec-v2")
+    assert m2.n_valid() == 24
+    assert not np.allclose(m2.get([0]), node.core.features.matrix_for("rec-v1").get([0]))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_over_zenoh_nothing_is_lost(tmp_path):
+    """Two real Zenoh sessions on loopback: a burst of proposal sets all reach the store; label by request."""
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    node_bus = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False, shared_memory=False))
+    other = ZenohBus(BusConfig(connect=[ep], multicast_scouting=False, shared_memory=False))
+    core = Labeler(tmp_path / "s", LabelerSettings(durability="full"))
+    node = LabelerNode(node_bus, LabelerConfig(store=tmp_path / "s", web=False, features=False, ingest_depth=4),
+                       core=core)
+    thread = node.run_in_thread()
+    try:
+        pub = other.publisher(other.keys.proposals("cam0"), ProposalSet, Delivery.RELIABLE)
+        assert wait_for(lambda: pub.matching(), 10)
+        for s in range(60):  # far more than the node's 4-deep inbox: BLOCK slows us down, nothing drops
+            pub.put(fake_proposal_set(s, n=2)[0])
+        assert wait_for(lambda: core.store.count() == 120, 30), core.store.count()
+        client = LabelerClient(other, timeout=10)
+        ids = [r.proposal_id for r in core.store.query(limit=3)]
+        assert client.label(ids, "sponges")["n"] == 3
+        assert core.store.get(ids[2]).label == "sponges"
+        assert node.status().dropped == 0
+    finally:
+        node.stop()
+        thread.join(10)
+        other.close()
+        node_bus.close()

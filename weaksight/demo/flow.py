@@ -1,0 +1,533 @@
+"""`weaksight demo`: the paper's industrial-objects experiment end to end, on the synthetic world.
+
+Steps (each shows progress; a failing step says which and why):
+
+1. generate a small dataset: one training video per category, mixed test videos of unseen instances;
+2. pretrain the two streams (Depth-Net on virtual depth views of CAD meshes, RGB-Net on synthetic renders);
+3. start a router and the services as separate OS processes (the launcher restarts any that crash);
+4. replay the training videos: bridge -> segmenter -> labeler (every proposal stored);
+5. play the human: label about 1% of the stored proposals (at least N per category), picked at random among
+   those a person would recognise as one object, through the labeler's API;
+6. GPC propagation at tau, then the labeler queues a train job;
+7. the trainer claims it (CPU preset), registers the model and announces it; the recognizer hot-swaps;
+8. replay the test videos through the live pipeline and collect the semantic stream;
+9. score weaksight and the R-CNN-style baseline (same proposals, same pretrained features, linear SVM on the
+   manual labels only), print the paper's table, write JSON + Markdown, overlays and a semantic cloud (PLY).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+from rich.console import Console
+
+from common.bus import BusConfig, Delivery, ZenohBus
+from common.categories import CATEGORIES
+from common.config import ConfigError, parse_overrides
+from common.dataset import VideoReader, find_videos
+from common.masks import rle_decode
+from common.messages import ModelAnnouncement, ProposalSet, SemanticResult, ServiceStatus
+from weaksight.demo.config import DemoConfig, load_demo_config
+from weaksight.demo.truth import ProposalTruth, proposal_truth
+
+console = Console()
+SERVICES = ("segmenter", "labeler", "recognizer", "trainer")
+
+
+class StepFailed(RuntimeError):
+    pass
+
+
+class Steps:
+    """Numbered steps with timings; the first failure names its step and its reason."""
+
+    def __init__(self, total: int):
+        self.total, self.n, self.timings = total, 0, {}
+
+    @contextlib.contextmanager
+    def __call__(self, title: str) -> Iterator[None]:
+        self.n += 1
+        console.rule(f"[bold]step {self.n}/{self.total}: {title}")
+        t0 = time.perf_counter()
+        try:
+            yield
+        except StepFailed:
+            raise
+        except BaseException as e:
+            if isinstance(e, KeyboardInterrupt):
+                raise
+            raise StepFailed(f"step {self.n}/{self.total} ({title}) failed: {type(e).__name__}: {e}") from e
+        dt = time.perf_counter() - t0
+        self.timings[title] = round(dt, 1)
+        console.print(f"[green]done[/green] in {dt:.1f} s")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(pred: Callable[[], Any], timeout: float, what: str, poll: float = 0.5) -> Any:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(poll)
+    raise TimeoutError(f"gave up after {timeout:.0f} s waiting for {what}")
+
+
+# ------------------------------------------------------------------------------------------------
+# stream capture
+# ------------------------------------------------------------------------------------------------
+
+
+class Capture:
+    """Collects a stream in a thread of its own (so a RELIABLE publisher is never held up by the demo)."""
+
+    def __init__(self, bus: ZenohBus, key: str, cls: type, keep: Callable[[Any], Any] | None = None):
+        self.sub = bus.subscribe(key, cls, Delivery.RELIABLE, depth=1024)
+        self.items: list[Any] = []
+        self.times: list[float] = []
+        self.keep = keep or (lambda m: m)
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            env = self.sub.recv_envelope(0.2)
+            if env is not None:
+                self.items.append(self.keep(env.msg))
+                self.times.append(env.received_at)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(2)
+        self.sub.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# the demo
+# ------------------------------------------------------------------------------------------------
+
+
+class Demo:
+    def __init__(self, cfg: DemoConfig, out: Path):
+        self.cfg, self.out = cfg, out
+        self.data_dir = out / "data"
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.python = sys.executable
+        self.steps = Steps(9)
+        self.result: dict[str, Any] = {"config": cfg.model_dump(mode="json")}
+        self.truth: dict[str, ProposalTruth] = {}
+        self.gt_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+        self.launcher = None
+        self.bus: ZenohBus | None = None
+
+    # --- helpers ----------------------------------------------------------------------------------
+    def bus_flags(self) -> list[str]:
+        return ["--connect", self.endpoint, "--no-multicast", "--mode", "peer", "--listen", "tcp/127.0.0.1:0"]
+
+    def client(self):
+        from services.labeler.node import LabelerClient
+
+        return LabelerClient(self.bus, timeout=120.0)
+
+    def service_status(self, service: str) -> ServiceStatus | None:
+        replies = self.bus.request(self.bus.keys.status(service, "*"), None, ServiceStatus, timeout=3.0)
+        return replies[0] if replies else None
+
+    def gt(self, video: str, index: int) -> tuple[np.ndarray, np.ndarray]:
+        key = (video, index)
+        if key not in self.gt_cache:
+            fr = VideoReader(self.videos[video])[index]
+            self.gt_cache[key] = (fr.instance, fr.category)
+        return self.gt_cache[key]
+
+    def replay(self, video_dir: Path, camera: str, fps: float, kill: str | None = None) -> dict:
+        """Publish a video folder through a bridge process; optionally SIGKILL a service half way."""
+        n = len(VideoReader(video_dir))
+        cmd = [self.python, "-m", "weaksight.cli", "bridge", "run", "--source", f"folder:{video_dir}",
+               "--camera-id", camera, "--rate", str(fps), "--no-loop", "--delivery", "reliable",
+               "--wait-subscriber", "30", *self.bus_flags(), "--instance", f"bridge-{camera}"]
+        log = open(self.out / "logs" / f"bridge-{camera}.log", "ab")
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=self.child_env())
+        killed = None
+        try:
+            if kill:
+                time.sleep(max(1.0, 0.5 * n / fps))
+                child = self.launcher.child(kill)
+                if child.alive():
+                    os.kill(child.pid, signal.SIGKILL)
+                    killed = {"service": kill, "pid": child.pid, "at_s": round(time.perf_counter() - t0, 1)}
+                    console.print(f"[yellow]killed {kill} (pid {child.pid}) mid-replay; the launcher restarts it")
+            rc = proc.wait(timeout=self.cfg.timeout_s)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            log.close()
+        if rc != 0:
+            raise RuntimeError(f"bridge for {video_dir.name} exited with {rc} (see {log.name})")
+        return {"frames": n, "seconds": time.perf_counter() - t0, "killed": killed}
+
+    def child_env(self) -> dict[str, str]:
+        env = dict(os.environ)
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        env.setdefault("OMP_NUM_THREADS", "1")
+        return env
+
+    # --- steps ------------------------------------------------------------------------------------
+    def run(self) -> dict:
+        c = self.cfg
+        (self.out / "logs").mkdir(parents=True, exist_ok=True)
+        with self.steps("generate the synthetic industrial dataset"):
+            self.step_dataset()
+        with self.steps("pretrain the streams (virtual depth views of CAD meshes, synthetic RGB renders)"):
+            self.step_pretrain()
+        try:
+            with self.steps("start the router and the services as separate processes"):
+                self.step_start()
+            with self.steps("replay the training videos: bridge -> segmenter -> labeler"):
+                self.step_train_replay()
+            with self.steps(f"the human labels {c.label_fraction:.1%} (>= {c.min_labels_per_category} per category)"):
+                self.step_label()
+            with self.steps(f"GPC label propagation (tau = {c.tau})"):
+                self.step_propagate()
+            with self.steps(f"train ({c.arch} nets, {c.preset} preset, eta = {c.eta}) and hot-swap"):
+                self.step_train()
+            with self.steps("replay the test videos through the live pipeline"):
+                self.step_test_replay()
+        finally:
+            self.stop_services()
+        with self.steps("score weaksight and the SVM baseline; write the report"):
+            self.step_score()
+        self.result["step_seconds"] = self.steps.timings
+        return self.result
+
+    def step_dataset(self) -> None:
+        from common.synth import generate_dataset
+
+        c = self.cfg
+        if (self.data_dir / "dataset.json").exists():
+            summary = json.loads((self.data_dir / "dataset.json").read_text())
+            console.print(f"reusing {self.data_dir}")
+        else:
+            summary = generate_dataset(
+                self.data_dir,
+                train_videos_per_category=c.train_videos_per_category,
+                test_videos=c.test_videos,
+                frames_per_video=c.frames_per_video,
+                objects_per_video=c.objects_per_video,
+                seed=c.seed,
+                width=c.width,
+                height=c.height,
+            )
+        self.dataset = summary
+        self.videos = {p.name: p for p in find_videos(self.data_dir)}
+        self.train_videos = sorted(find_videos(self.data_dir / "train"))
+        self.test_videos = sorted(find_videos(self.data_dir / "test"))
+        console.print(f"{len(self.train_videos)} training and {len(self.test_videos)} test videos, "
+                      f"{summary['num_frames']} frames, in {self.data_dir}")
+
+    def step_pretrain(self) -> None:
+        from weaksight.demo.pretrain import pretrain_default_model
+
+        self.pretrained = self.out / "models" / "pretrained.pt"
+        info = pretrain_default_model(self.cfg, self.out / "models", self.pretrained)
+        self.result["pretraining"] = info
+
+    def step_start(self) -> None:
+        from weaksight.launcher import BackoffPolicy, Launcher, ServiceSpec
+
+        c = self.cfg
+        env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+        base = [self.python, "-m", "weaksight.cli"]
+        router = ServiceSpec(
+            "router",
+            [self.python, "-m", "weaksight.ops", "router", "--listen", self.endpoint, "--no-multicast"],
+            env,
+            "on-failure",
+            ready=self.endpoint,
+            router=True,
+        )
+        sets = {
+            "segmenter": [],
+            "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"tau={c.tau}"],
+            "recognizer": ["--set", f"net.checkpoint={self.pretrained}", "--set", f"net.device={c.device}",
+                           "--set", "net.cloud=true"],
+            "trainer": ["--set", f"registry_dir={self.out / 'trainer' / 'registry'}",
+                        "--set", f"work_dir={self.out / 'trainer' / 'work'}",
+                        "--set", f"rgb_pretrained={self.pretrained}", "--set", f"depth_pretrained={self.pretrained}",
+                        "--set", "progress_bar=false", "--set", "lease_s=30", "--set", "heartbeat_s=5"],
+        }
+        specs = [router] + [
+            ServiceSpec(name, [*base, name, "run", *self.bus_flags(), "--instance", f"demo-{name}", *args], env)
+            for name, args in sets.items()
+        ]
+        self.launcher = Launcher(specs, run_dir=self.out / "logs",
+                                 backoff=BackoffPolicy(initial_s=0.5, factor=2.0, max_s=5.0, reset_after_s=20.0))
+        self.launcher.start()
+        self.bus = ZenohBus(BusConfig(connect=[self.endpoint], multicast_scouting=False, listen=["tcp/127.0.0.1:0"]))
+
+        def all_alive() -> bool:
+            alive = self.bus.alive(self.bus.keys.alive("**" if False else "*", "*"))
+            names = {k.split("/")[-2] for k in alive}
+            return all(s in names for s in SERVICES)
+
+        wait_until(all_alive, 180, "every service to declare its liveliness token")
+        console.print(f"router at {self.endpoint}; services alive: {', '.join(SERVICES)}")
+
+    def step_train_replay(self) -> None:
+        c = self.cfg
+        seen: dict[str, tuple[str, int, Any]] = {}
+
+        def keep(ps: ProposalSet) -> None:
+            for p in ps.proposals:
+                seen[p.proposal_id] = (ps.video, ps.frame_index, p.mask)
+
+        cap = Capture(self.bus, self.bus.keys.proposals("cam_train"), ProposalSet, keep)
+        kill = c.kill_service
+        sent = 0
+        try:
+            for i, v in enumerate(self.train_videos):
+                console.print(f"  replaying {v.name}")
+                r = self.replay(v, "cam_train", c.train_replay_fps, kill=kill if i == len(self.train_videos) // 2 else None)
+                sent += r["frames"]
+                if r["killed"]:
+                    self.result["killed"] = r["killed"]
+            client = self.client()
+            last = {"n": -1, "t": time.monotonic()}
+
+            def settled() -> bool:
+                n = client.api("report")["n_proposals"]
+                if n != last["n"]:
+                    last.update(n=n, t=time.monotonic())
+                return n > 0 and time.monotonic() - last["t"] > 3.0
+
+            wait_until(settled, c.timeout_s, "the labeler to store every proposal")
+        finally:
+            cap.stop()
+        self.proposal_meta = seen
+        report = self.client().api("report")
+        stored = report["n_proposals"]
+        seg = self.service_status("segmenter")
+        self.result["train_replay"] = {
+            "frames_sent": sent,
+            "proposal_sets_seen": len(cap.items),
+            "proposals_stored": stored,
+            "segmenter_skipped": seg.skipped if seg else None,
+        }
+        if self.result.get("killed"):
+            child = self.launcher.child(c.kill_service)
+            self.result["killed"]["restarts"] = child.restarts
+            self.result["killed"]["alive_again"] = child.alive()
+        console.print(f"{sent} frames replayed, {stored} proposals stored by the labeler")
+
+    def step_label(self) -> None:
+        c = self.cfg
+        client = self.client()
+        items, offset = [], 0
+        while True:
+            page = client.api("list", offset=offset, limit=500)
+            items.extend(page["items"])
+            offset += len(page["items"])
+            if not page["items"] or offset >= page["total"]:
+                break
+        rng = np.random.default_rng(c.seed)
+        order = rng.permutation(len(items))
+        total = len(items)
+        quota = max(c.min_labels_per_category, int(np.ceil(c.label_fraction * total / len(CATEGORIES))))
+        chosen: dict[str, list[str]] = defaultdict(list)
+        looked = 0
+        for i in order:
+            pid = items[i]["proposal_id"]
+            truth = self.truth_of(pid)
+            looked += 1
+            if truth is None or not truth.is_clean(c.clean_iou):
+                continue  # a person skips fragments and background
+            if len(chosen[truth.category]) < quota:
+                chosen[truth.category].append(pid)
+            if all(len(chosen[k]) >= quota for k in CATEGORIES):
+                break
+        for cat, ids in chosen.items():
+            client.label(ids, cat, source="manual", user="demo-human")
+        n = sum(len(v) for v in chosen.values())
+        self.manual = {pid: cat for cat, ids in chosen.items() for pid in ids}
+        # the baseline trains on exactly these crops (fetched now: the services stop before scoring)
+        ids = list(self.manual)
+        self.manual_crops = []
+        for k in range(0, len(ids), 64):
+            self.manual_crops.extend(client.api("crops", ids=",".join(ids[k : k + 64]), limit=64)["items"])
+        self.result["labelling"] = {
+            "proposals": total,
+            "manual_labels": n,
+            "share": n / max(1, total),
+            "per_category": {k: len(chosen.get(k, [])) for k in CATEGORIES},
+            "proposals_looked_at": looked,
+        }
+        console.print(f"labelled {n} of {total} proposals ({n / max(1, total):.2%}); looked at {looked}")
+
+    def truth_of(self, pid: str) -> ProposalTruth | None:
+        if pid in self.truth:
+            return self.truth[pid]
+        meta = self.proposal_meta.get(pid)
+        if meta is None:
+            return None
+        video, index, rle = meta
+        inst, cat = self.gt(video, index)
+        t = proposal_truth(rle_decode(rle), inst, cat)
+        self.truth[pid] = t
+        return t
+
+    def step_propagate(self) -> None:
+        c = self.cfg
+        client = self.client()
+
+        def features_ready() -> bool:
+            rep = client.api("report")
+            missing = rep.get("features_missing")
+            return missing == 0 if missing is not None else True
+
+        wait_until(features_ready, c.timeout_s, "features of every stored proposal")
+        rep = client.api("propagate", tau=c.tau, enqueue=1, timeout=c.timeout_s)
+        self.job_id = rep.get("job_id")
+        gp_items, offset = [], 0
+        while True:
+            page = client.api("list", filter="gp", offset=offset, limit=1000)
+            gp_items.extend(page["items"])
+            offset += len(page["items"])
+            if not page["items"] or offset >= page["total"]:
+                break
+        per = {k: {"gp_labels": 0, "correct": 0} for k in CATEGORIES}
+        for it in gp_items:
+            lab = it.get("label")
+            if lab not in per:
+                continue
+            per[lab]["gp_labels"] += 1
+            t = self.truth_of(it["proposal_id"])
+            per[lab]["correct"] += int(t is not None and t.category == lab)
+        for v in per.values():
+            v["precision"] = v["correct"] / v["gp_labels"] if v["gp_labels"] else None
+        n = sum(v["gp_labels"] for v in per.values())
+        ok = sum(v["correct"] for v in per.values())
+        self.result["propagation"] = {
+            "labeler_report": {k: rep[k] for k in rep if k not in ("decisions",)},
+            "per_category": per,
+            "gp_labels": n,
+            "gp_precision": ok / n if n else None,
+            "job_id": self.job_id,
+        }
+        console.print(f"{n} GP labels at tau={c.tau}, precision {ok / max(1, n):.1%} against ground truth")
+
+    def step_train(self) -> None:
+        c = self.cfg
+        cap = Capture(self.bus, self.bus.keys.model_announce(), ModelAnnouncement)
+        try:
+            if not self.job_id:
+                self.job_id = self.client().api("enqueue", eta=c.eta, preset=c.preset, arch=c.arch)["job"]["job_id"]
+
+            def deployed() -> ModelAnnouncement | None:
+                for a in cap.items:
+                    if a.action == "deploy" and a.job_id == self.job_id:
+                        return a
+                return None
+
+            ann = wait_until(deployed, c.timeout_s, f"the trainer to finish job {self.job_id}", poll=1.0)
+        finally:
+            cap.stop()
+
+        def swapped() -> bool:
+            st = self.service_status("recognizer")
+            return bool(st and st.counters.get("model_version") == ann.version) or bool(
+                st and ann.version in json.dumps(st.counters)
+            )
+
+        wait_until(swapped, 120, f"the recognizer to hot-swap to {ann.version}")
+        self.model_version = ann.version
+        self.result["training"] = {"model_version": ann.version, "metrics": ann.metrics, "job_id": self.job_id}
+        console.print(f"model {ann.version} deployed; recognizer switched")
+
+    def step_test_replay(self) -> None:
+        c = self.cfg
+        sem = Capture(self.bus, self.bus.keys.semantic("cam_test"), SemanticResult)
+        props = Capture(self.bus, self.bus.keys.proposals("cam_test"), ProposalSet)
+        sent, secs = 0, 0.0
+        try:
+            for v in self.test_videos:
+                r = self.replay(v, "cam_test", c.test_replay_fps)
+                sent += r["frames"]
+                secs += r["seconds"]
+            wait_until(lambda: len(sem.items) >= len(props.items) and time.sleep(2.0) is None, 60,
+                       "the last semantic results")
+        finally:
+            sem.stop()
+            props.stop()
+        self.semantic = sem.items
+        self.test_sets = props.items
+        lat = [t - s.frame_stamp for s, t in zip(sem.items, sem.times, strict=True) if s.frame_stamp]
+        rates = []
+        if len(sem.times) > 1:
+            rates.append((len(sem.times) - 1) / (sem.times[-1] - sem.times[0]))
+        seg, rec = self.service_status("segmenter"), self.service_status("recognizer")
+        self.result["live"] = {
+            "frames_sent": sent,
+            "publish_fps": c.test_replay_fps,
+            "semantic_results": len(sem.items),
+            "proposal_sets": len(props.items),
+            "results_per_s": rates[0] if rates else 0.0,
+            "latency_ms_median": float(np.median(lat) * 1e3) if lat else None,
+            "latency_ms_p90": float(np.percentile(lat, 90) * 1e3) if lat else None,
+            "segmenter_skipped": seg.skipped if seg else None,
+            "recognizer_skipped": rec.skipped if rec else None,
+            "models_seen": sorted({s.model_version for s in sem.items}),
+        }
+        console.print(f"{sent} test frames sent at {c.test_replay_fps} fps; {len(sem.items)} semantic results")
+
+    def stop_services(self) -> None:
+        if self.bus is not None:
+            with contextlib.suppress(Exception):
+                self.bus.close()
+            self.bus = None
+        if self.launcher is not None:
+            self.launcher.stop()
+
+    def step_score(self) -> None:
+        from weaksight.demo.report import score_and_report
+
+        score_and_report(self)
+
+
+def run_demo_cli(config: Path | None, out: Path | None, set_: list[str]) -> None:
+    try:
+        cfg = load_demo_config(config, parse_overrides(set_))
+    except ConfigError as e:
+        console.print(f"[red]demo: {e}[/red]")
+        raise typer.Exit(2) from None
+    out = out or Path("runs/demo")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    try:
+        result = Demo(cfg, out).run()
+    except StepFailed as e:
+        console.print(f"[red bold]demo failed[/red bold]: {e}")
+        raise typer.Exit(1) from None
+    console.print(f"[bold green]demo finished in {time.perf_counter() - t0:.0f} s[/bold green]; report in {out}")
+    return result
