@@ -430,11 +430,14 @@ class ZenohBus(Bus):
         q = self.session.declare_queryable(key, z.handlers.FifoChannel(256))
         self._decls.append(q)
         stop = threading.Event()
+        # receive through the handler object, not `q`: q.recv() holds a borrow of `q` that makes q.undeclare()
+        # from another thread fail ("Already borrowed"), so the worker would never wake up
+        inbox = q.handler
 
         def worker() -> None:
             while not stop.is_set():
                 try:
-                    query = q.recv()
+                    query = inbox.recv()
                 except Exception:
                     return
                 try:
@@ -465,6 +468,10 @@ class ZenohBus(Bus):
                 q.undeclare()
             except Exception:
                 pass
+            # let the worker leave recv() before the interpreter can finalise: a daemon thread still inside
+            # zenoh at exit is torn down mid-Rust-frame and the process aborts ("FATAL: exception not rethrown")
+            if t is not threading.current_thread():
+                t.join(timeout=2.0)
 
         self._stops.append(stopper)
         return stopper

@@ -128,7 +128,9 @@ def test_tum_layout(tmp_path):
     k = f0.intrinsics
     assert (k.fx, k.fy, k.cx, k.cy) == TUM_INTRINSICS["freiburg1"] and (k.width, k.height) == (64, 48)
     assert np.allclose(f0.pose, [[1, 0, 0, 1], [0, 1, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]])
-    assert np.allclose(np.asarray(f1.pose)[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-6)  # 90 deg yaw
+    assert np.allclose(
+        np.asarray(f1.pose)[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-6
+    )  # 90 deg yaw
     assert f2.pose is None  # no ground truth within 20 ms
     assert [f.video for f in frames] == [root.name] * 3
     assert len(list(open_source(str(root)))) == 3  # a bare path is sniffed
@@ -322,7 +324,9 @@ def test_umbrella_mounts_the_bridge_and_prints_config():
          "--stride", "2", "--print-config"],
     )  # fmt: skip
     assert r.exit_code == 0, r.output
-    assert 'source = "synthetic:' in r.output and "rate_hz = 3.0" in r.output and 'camera_id = "c2"' in r.output
+    assert (
+        'source = "synthetic:' in r.output and "rate_hz = 3.0" in r.output and 'camera_id = "c2"' in r.output
+    )
     assert 'color_codec = "jpeg"' in r.output and "stride = 2" in r.output
 
 

@@ -3,10 +3,12 @@ crops for trainers, feature requests to a recognizer and recompute on a model de
 
 from __future__ import annotations
 
+import json
 import socket
 
 import numpy as np
 import pytest
+import torch
 
 from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import FeatureReply, FeatureRequest, LabelEvent, ModelAnnouncement, ProposalSet, TrainJob
@@ -14,6 +16,8 @@ from services.labeler.core import Labeler, LabelerSettings
 from services.labeler.fake import fake_feature_fn, fake_proposal_set
 from services.labeler.node import LabelerClient, LabelerConfig, LabelerNode, wait_for
 from services.labeler.store import LabelerError
+
+torch.set_num_threads(1)  # two shared cores: idle BLAS/torch threads only fight each other
 
 
 class FakeRecognizer:
@@ -41,8 +45,15 @@ def world(tmp_path):
     net = MemoryNetwork()
     node_bus, other = MemoryBus(network=net), MemoryBus(network=net)
     rec = FakeRecognizer(other)
-    cfg = LabelerConfig(store=tmp_path / "store", instance="t", web=False, durability="normal", gpc_max_iter=5,
-                        recognizer="fake", feature_timeout_s=5)
+    cfg = LabelerConfig(
+        store=tmp_path / "store",
+        instance="t",
+        web=False,
+        durability="normal",
+        gpc_max_iter=5,
+        recognizer="fake",
+        feature_timeout_s=5,
+    )
     node = LabelerNode(node_bus, cfg)
     thread = node.run_in_thread()
     yield node, other, rec
@@ -65,8 +76,9 @@ def test_reliable_ingest_stores_every_set_and_features_follow(world):
     assert wait_for(lambda: node.counters.get("proposals_duplicate", 0) == 3, 5)
     assert {r.proposal_id for r in node.core.store.query()} == set(ids)
     # features are computed off the ingest path through the recognizer's queryable
-    assert wait_for(lambda: node.core.features.current() is not None
-                    and node.core.features.current().n_valid() == 120, 20)
+    assert wait_for(
+        lambda: node.core.features.current() is not None and node.core.features.current().n_valid() == 120, 20
+    )
     assert node.core.features.current_version == "rec-v1" and rec.requests > 0
 
 
@@ -118,7 +130,6 @@ def test_propagate_enqueue_claim_fetch_crops_complete(world):
     for pid in manual:
         client.label([pid], truth[pid])
     rep = client.api("propagate", tau=0.7)
-    print("TIMES", rep["time_features_s"], rep["time_fit_s"], rep["time_predict_s"], rep["time_total_s"])
     assert rep["n_train"] == len(manual) and rep["gp_model_id"].startswith("gpc-")
     assert rep["n_assigned"] > 0 and rep["job_id"]
     job_msg = jobs.recv(5)
@@ -153,8 +164,12 @@ def test_model_deploy_recomputes_every_stored_feature(world):
     client = LabelerClient(bus, timeout=10)
     for s in range(6):
         client.api("ingest", fake_proposal_set(s, n=4)[0])
-    assert wait_for(lambda: node.core.features.current_version == "rec-v1"
-                    and node.core.features.current().n_valid() == 24, 20)
+    assert wait_for(
+        lambda: (
+            node.core.features.current_version == "rec-v1" and node.core.features.current().n_valid() == 24
+        ),
+        20,
+    )
     rec.version = "rec-v2"
     ann = bus.publisher(bus.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
     ann.put(ModelAnnouncement(version="rec-v2", arch="lite", classes=list(node.core.classes)))
@@ -176,8 +191,9 @@ def test_over_zenoh_nothing_is_lost(tmp_path):
     node_bus = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False, shared_memory=False))
     other = ZenohBus(BusConfig(connect=[ep], multicast_scouting=False, shared_memory=False))
     core = Labeler(tmp_path / "s", LabelerSettings(durability="full"))
-    node = LabelerNode(node_bus, LabelerConfig(store=tmp_path / "s", web=False, features=False, ingest_depth=4),
-                       core=core)
+    node = LabelerNode(
+        node_bus, LabelerConfig(store=tmp_path / "s", web=False, features=False, ingest_depth=4), core=core
+    )
     thread = node.run_in_thread()
     try:
         pub = other.publisher(other.keys.proposals("cam0"), ProposalSet, Delivery.RELIABLE)
@@ -195,3 +211,32 @@ def test_over_zenoh_nothing_is_lost(tmp_path):
         thread.join(10)
         other.close()
         node_bus.close()
+
+
+def test_cli_on_a_store_folder(tmp_path):
+    from typer.testing import CliRunner
+
+    from services.labeler.cli import app
+
+    lab = Labeler(tmp_path / "s")
+    ids = lab.store.ingest(fake_proposal_set(0, n=3)[0]).new
+    lab.close()
+    run = CliRunner().invoke
+    s = ["--store", str(tmp_path / "s")]
+    r = run(app, ["label", ids[0], ids[1], "--class", "cans", *s])
+    assert r.exit_code == 0, r.output
+    r = run(app, ["list", "--json", "--filter", "labelled", *s])
+    assert r.exit_code == 0 and {i["proposal_id"] for i in json.loads(r.stdout)["items"]} == set(ids[:2])
+    r = run(app, ["label", "no/such/id", "--class", "cans", *s])
+    assert r.exit_code == 2 and "unknown proposal 'no/such/id'" in r.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("proposal_id,label\n" + ids[2] + ",cans,0.5\n")
+    r = run(app, ["import", str(bad), *s])
+    assert r.exit_code == 2 and "line 2: expected 2 fields, got 3" in r.output
+    r = run(app, ["undo", *s])
+    assert r.exit_code == 0 and "2 proposals" in r.output
+    out = tmp_path / "c.json"
+    r = run(app, ["export-coco", str(out), "--include-unlabelled", *s])
+    assert r.exit_code == 0 and len(json.loads(out.read_text())["annotations"]) == 3
+    r = run(app, ["propagate", *s])
+    assert r.exit_code == 2 and "no features stored yet" in r.output

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from services.labeler.coco import export_coco, import_file, read_label_csv, write_coco
 from services.labeler.core import Labeler, LabelerSettings
@@ -39,11 +40,17 @@ INGEST_SCRIPT = textwrap.dedent(
     """
 )
 
+torch.set_num_threads(1)  # two shared cores: idle BLAS/torch threads only fight each other
+
 
 def test_kill9_during_ingest_burst_loses_nothing_acknowledged(tmp_path):
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     proc = subprocess.Popen(
-        [sys.executable, "-c", INGEST_SCRIPT, str(tmp_path)], stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT
+        [sys.executable, "-c", INGEST_SCRIPT, str(tmp_path)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=ROOT,
     )
     acked_ids, acked_events, lines = [], [], 0
     deadline = time.monotonic() + 60
@@ -187,7 +194,9 @@ def test_coco_round_trip(tmp_path):
     data = export_coco(a, include_unlabelled=True)
     assert len(data["images"]) == 3 and len(data["annotations"]) == 9
     ann = next(x for x in data["annotations"] if x["proposal_id"] == ids[4])
-    assert ann["source"] == "gp" and ann["confidence"] == pytest.approx(0.75) and ann["gp_model_id"] == "gpc-abc"
+    assert (
+        ann["source"] == "gp" and ann["confidence"] == pytest.approx(0.75) and ann["gp_model_id"] == "gpc-abc"
+    )
     assert ann["category_id"] == a.classes.index("chains") + 1 and ann["segmentation"]["size"] == [48, 64]
     x, y, w, h = ann["bbox"]
     assert (x, y, x + w, y + h) == a.get(ids[4]).box
@@ -215,7 +224,11 @@ def test_coco_round_trip(tmp_path):
     got = {r.proposal_id: r.label for r in c.query(labelled=True)}
     assert len(got) >= 5
     for pid, lab in got.items():
-        same = [q for q in a.query(labelled=True) if a.mask(q).counts.tolist() == c.mask(c.get(pid)).counts.tolist()]
+        same = [
+            q
+            for q in a.query(labelled=True)
+            if a.mask(q).counts.tolist() == c.mask(c.get(pid)).counts.tolist()
+        ]
         assert lab in {q.label for q in same}
 
 
@@ -271,7 +284,9 @@ def test_feature_recompute_after_new_model(tmp_path):
 
 
 def test_core_propagation_records_every_decision(tmp_path):
-    lab = Labeler(tmp_path, LabelerSettings(gpc_max_iter=5, durability="normal"), feature_fn=fake_feature_fn())
+    lab = Labeler(
+        tmp_path, LabelerSettings(gpc_max_iter=5, durability="normal"), feature_fn=fake_feature_fn()
+    )
     truth = {}
     for s in range(12):
         pset, tr = fake_proposal_set(s, n=5)
@@ -295,7 +310,9 @@ def test_core_propagation_records_every_decision(tmp_path):
         assert d["gp_model_id"] == rep["gp_model_id"]
         if d["label"] is not None:
             assert d["confidence"] >= 0.7 and rec.label == d["label"] and rec.label_source == "gp"
-            assert rec.gp_model_id == rep["gp_model_id"] and rec.label_confidence == pytest.approx(d["confidence"])
+            assert rec.gp_model_id == rep["gp_model_id"] and rec.label_confidence == pytest.approx(
+                d["confidence"]
+            )
         else:
             assert rec.label is None
     assert sum(rep["gp_labelled"]) == rep["n_assigned"] > 0

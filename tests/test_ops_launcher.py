@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import time
 from pathlib import Path
 
 import pytest
-from ops_helpers import PY, pid_alive, wait_for
+from ops_helpers import CHILD_ENV, PY, pid_alive, wait_for
 
 from weaksight.launcher import BackoffPolicy, Launcher, LaunchError, ServiceSpec
 
@@ -174,3 +175,43 @@ def test_bad_launch_file_names_the_field(tmp_path: Path, body: str, needle: str)
     lf.write_text(body)
     with pytest.raises(LaunchError, match=needle.replace(".", r"\.")):
         Launcher.from_file(lf)
+
+
+def test_up_command_stops_everything_on_ctrl_c(tmp_path: Path) -> None:
+    """`weaksight up` as a user runs it: a process that gets SIGINT (Ctrl-C) and must leave nothing behind."""
+    lf = tmp_path / "launch.toml"
+    pid_files = [tmp_path / f"{n}.pid" for n in ("a", "b")]
+    body = "import os, pathlib, sys, time; pathlib.Path(sys.argv[1]).write_text(str(os.getpid())); time.sleep(120)"
+    services = "".join(
+        f'[[service]]\nname = "{p.stem}"\ncommand = ["{PY}", "-c", "{body}", "{p}"]\n\n' for p in pid_files
+    )
+    lf.write_text(f'[launch]\nrun_dir = "{tmp_path / "run"}"\nstop_timeout_s = 3\n\n{services}')
+    up = subprocess.Popen(
+        [PY, "-m", "weaksight.ops", "up", str(lf)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, **CHILD_ENV, "COLUMNS": "160"},
+    )
+    try:
+        wait_for(
+            lambda: all(p.exists() and p.read_text() for p in pid_files), timeout=60, what="both children"
+        )
+        pids = [int(p.read_text()) for p in pid_files]
+        assert all(pid_alive(p) for p in pids)
+        up.send_signal(signal.SIGINT)
+        out, _ = up.communicate(timeout=30)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 0, out.decode()
+    assert not any(pid_alive(p) for p in pids)
+    text = out.decode()
+    assert "stopping..." in text and text.count("stopped") >= 2
+
+
+def test_state_shows_why_a_child_stopped(tmp_path: Path) -> None:
+    crash = [PY, "-c", "import sys; print('cannot start: no camera attached'); sys.exit(2)"]
+    with Launcher([ServiceSpec("cam", crash, restart="never")], run_dir=tmp_path) as la:
+        wait_for(lambda: la.child("cam").state == "failed", what="cam failed")
+        row = la.state()[0]
+    assert row["exit_code"] == 2 and row["last_line"] == "cannot start: no camera attached"

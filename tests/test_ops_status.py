@@ -9,6 +9,7 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
 import typer
 from ops_helpers import CHILD_ENV, DUMMY, PY, ROOT, free_port, wait_for
 from typer.testing import CliRunner
@@ -62,7 +63,9 @@ command = ["{PY}", "{DUMMY}", "--connect", "{ep}", "--instance", "echo-1"]
     try:
         # the router itself is a service in status; wait for the echo service too
         rows = wait_for(
-            lambda: (r := _status(ep)) and {x["service"] for x in r} >= {"router", "dummy"} and r,
+            lambda: (
+                (r := _status(ep)) and {x["service"] for x in r if x.get("pid")} >= {"router", "dummy"} and r
+            ),
             timeout=60,
             what="router and dummy in status",
         )
@@ -83,7 +86,7 @@ command = ["{PY}", "{DUMMY}", "--connect", "{ep}", "--instance", "echo-1"]
 
         def counted():
             e = next((r for r in _status(ep) if r["service"] == "dummy"), None)
-            return e if e and e["errors"] == 1 else None
+            return e if e and e.get("errors") == 1 else None
 
         echo = wait_for(counted, timeout=20, what="the bad message counted")
         assert (echo["messages_in"], echo["messages_out"]) == (6, 5)
@@ -96,7 +99,7 @@ command = ["{PY}", "{DUMMY}", "--connect", "{ep}", "--instance", "echo-1"]
 
         def back():
             e = next((r for r in _status(ep) if r["service"] == "dummy"), None)
-            return e if e and e["pid"] not in (old, None) else None
+            return e if e and e.get("pid") not in (old, None) else None
 
         echo = wait_for(back, timeout=60, what="echo back after kill -9")
         assert echo["pid"] == launcher.child("echo").pid and launcher.child("echo").restarts == 1
@@ -108,3 +111,74 @@ command = ["{PY}", "{DUMMY}", "--connect", "{ep}", "--instance", "echo-1"]
         launcher.stop()
     assert {r["state"] for r in launcher.state()} == {"stopped"}
     assert launcher.child("echo").exit_code == -signal.SIGTERM or launcher.child("echo").exit_code == 0
+
+
+@pytest.mark.slow
+def test_local_launch_file_with_real_services(tmp_path: Path) -> None:
+    """deploy/local.toml's router + bridge (synthetic) + segmenter: frames flow, counters show it, a killed
+    segmenter comes back. Slow: each service process imports the whole stack."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    flags = {"connect": [ep], "listen": [ep]}
+    launcher = Launcher.from_file(
+        ROOT / "deploy" / "local.toml",
+        run_dir=tmp_path / "run",
+        only=["bridge", "segmenter"],
+        bus_flags=flags,
+    )
+    for c in launcher.children:
+        c.spec.env.update(CHILD_ENV)
+    launcher.backoff = launcher.backoff.model_copy(update={"initial_s": 0.2})
+    launcher.start()
+    try:
+
+        def flowing():
+            rows = {r["service"]: r for r in _status(ep)}
+            seg = rows.get("segmenter")
+            return rows if seg and seg.get("messages_out", 0) >= 2 and "bridge" in rows else None
+
+        rows = wait_for(flowing, timeout=240, every=1.0, what="proposals from the segmenter")
+        assert rows["bridge"]["messages_out"] >= rows["segmenter"]["messages_in"] >= 2
+        assert rows["segmenter"]["errors"] == 0
+        old = launcher.child("segmenter").pid
+        os.kill(old, signal.SIGKILL)
+        wait_for(
+            lambda: any(r["service"] == "segmenter" and r.get("pid") not in (old, None) for r in _status(ep)),
+            timeout=240,
+            every=1.0,
+            what="segmenter back after kill -9",
+        )
+        assert launcher.child("segmenter").restarts == 1
+    finally:
+        launcher.stop()
+    assert {r["state"] for r in launcher.state()} == {"stopped"}
+
+
+def test_collect_status_marks_a_silent_service(tmp_path: Path) -> None:
+    """A liveliness token without a status queryable is listed as 'no status', not dropped or fatal."""
+    from rich.console import Console
+
+    from common.config import ServiceConfig
+    from common.service import Service
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    a = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False))
+    b = ZenohBus(BusConfig(mode="client", connect=[ep], multicast_scouting=False))
+    try:
+        svc = Service(a, ServiceConfig(instance="real"))
+        svc.run_in_thread()
+        withdraw = a.token(a.keys.alive("ghost", "g1"))
+        rows = wait_for(lambda: (r := ops.collect_status(b, 1.0)) and len(r) == 2 and r, what="two rows")
+        by = {r["service"]: r for r in rows}
+        assert by["service"]["state"] == "running" and by["service"]["instance"] == "real"
+        assert by["ghost"]["state"] == "no status" and "no reply" in by["ghost"]["last_error"]
+        console = Console(width=200, record=True)
+        console.print(ops.status_table(rows))
+        text = console.export_text()
+        assert "ghost" in text and "no status" in text and "real" in text
+        withdraw()
+        wait_for(lambda: [r["service"] for r in ops.collect_status(b, 1.0)] == ["service"], what="ghost gone")
+        svc.stop()
+    finally:
+        b.close()
+        a.close()

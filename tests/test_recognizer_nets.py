@@ -234,7 +234,8 @@ def _random_torchvision_vgg16_state_dict() -> dict[str, torch.Tensor]:
         sd[f"features.{idx}.bias"] = torch.randn(v, generator=g) * 0.01
         c_in, idx = v, idx + 2
     for i, (o, n) in {0: (4096, 25088), 3: (4096, 4096), 6: (1000, 4096)}.items():
-        sd[f"classifier.{i}.weight"] = torch.randn(o, n, generator=g) * 0.01
+        # random rank-one matrices: random values at a fraction of the cost of 100M normal draws
+        sd[f"classifier.{i}.weight"] = torch.randn(o, 1, generator=g) * torch.randn(1, n, generator=g) * 0.01
         sd[f"classifier.{i}.bias"] = torch.randn(o, generator=g) * 0.01
     return sd
 

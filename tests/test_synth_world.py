@@ -77,6 +77,8 @@ def test_scenes_have_no_overlap_and_some_touching(world):
         hulls = [_hull(o.mesh.vertices[:, :2]) for o in objs]
         for i in range(len(objs)):
             assert abs(objs[i].mesh.vertices[:, 2].min()) < 1e-9  # on the table top
+            half = np.array(scene.config.table_size_m) / 2
+            assert np.all(np.abs(objs[i].mesh.vertices[:, :2]) < half)  # and not over its edge
             for j in range(i + 1, len(objs)):
                 assert not polygons_overlap(hulls[i], hulls[j], 0.0), (seed, i, j)
         for o in objs:

@@ -258,3 +258,18 @@ def test_augmentation_keeps_shapes_holes_and_registration():
     assert 0.05 < (n_d[:, :, 5:] == 0).mean() < 0.15
     with pytest.raises(ValueError, match="flip_prob"):
         AugmentConfig(flip_prob=2)
+
+
+def test_gpu_preset_is_the_paper_schedule():
+    from services.trainer.finetune import preset
+
+    gpu = preset("gpu")
+    assert [s.name for s in gpu.steps] == ["depth", "both", "fusion"]
+    assert [s.batch_size for s in gpu.steps] == [64, 32, 32]
+    assert [s.lr for s in gpu.steps] == [1e-2, 1e-3, 5e-4]
+    assert [s.iterations for s in gpu.steps] == [20_000, 10_000, 5_000]
+    assert all(s.weight_decay == 5e-4 for s in gpu.steps)
+    cpu = preset("cpu")
+    assert sum(s.iterations for s in cpu.steps) < 1000
+    with pytest.raises(ValueError, match="preset"):
+        preset("tpu")

@@ -89,7 +89,11 @@ def world(tmp_path: Path):
     queue.enqueue(job)
     servers = [
         JobQueueServer(labeler_bus, queue),
-        CropServer(labeler_bus, lambda ids: {i: crops[i] for i in ids if i in crops}),
+        CropServer(
+            labeler_bus,
+            lambda job_id: [s.proposal_id for s in queue.get(job_id).samples],
+            lambda ids: {i: crops[i] for i in ids if i in crops},
+        ),
     ]
     yield net, queue, job, crops
     for s in servers:
@@ -228,3 +232,90 @@ def test_initialisation_from_rgb_pretraining_depth_pretraining_and_a_base_model(
         assert torch.equal(m2.state_dict()[k], val), k
     with pytest.raises(ValueError, match="imagenet"):
         init_model("lite", CLASSES, TrainerSettings(work_dir=tmp_path / "w", rgb_init="imagenet"))
+
+
+def test_with_the_real_labeler_node(tmp_path: Path):
+    """Labeler node (store, queue, crops API) + trainer node on one in-memory network, no shared folders."""
+    labeler_node = pytest.importorskip("services.labeler.node")
+    from common.messages import Ack, LabelEvent
+    from services.labeler.fake import fake_proposal_set
+
+    net = MemoryNetwork()
+    lab_cfg = labeler_node.LabelerConfig(
+        instance="lab", store=tmp_path / "store", features=False, web=False, durability="normal", preset="cpu"
+    )
+    lab = labeler_node.make_node(lab_cfg, MemoryBus(network=net))
+    lt = lab.run_in_thread()
+    client = MemoryBus(network=net)
+    watcher = MemoryBus(network=net)
+    anns = watcher.subscribe(watcher.keys.model_announce(), ModelAnnouncement)
+    trainer = TrainerNode(MemoryBus(network=net), node_config(tmp_path, "t-real", iterations_scale=0.03))
+    tt = None
+    try:
+        truth: dict[str, str] = {}
+        for seq in range(6):
+            pset, cats = fake_proposal_set(seq, n=5, classes=("bottles", "cans", "chains"))
+            ack = client.request_one(client.keys.labeler_api("ingest"), pset, Ack, 10)
+            assert ack.ok, ack.detail
+            truth.update({p.proposal_id: c for p, c in zip(pset.proposals, cats, strict=True)})
+        for pid, c in truth.items():
+            ack = client.request_one(
+                client.keys.labeler_api("label"), LabelEvent(proposal_ids=[pid], label=c), Ack, 10
+            )
+            assert ack.ok, ack.detail
+        ack = client.request_one(client.keys.labeler_api("enqueue"), None, Ack, 10)
+        assert ack.ok, ack.detail
+        job_id = ack.data["job"]["job_id"]
+        tt = trainer.run_in_thread()
+        ann = anns.recv(180)
+        assert ann is not None, trainer.last_error
+        assert ann.job_id == job_id
+        deadline = time.time() + 10
+        while lab.core.queue.get(job_id).state != "done" and time.time() < deadline:
+            time.sleep(0.05)
+        assert lab.core.queue.get(job_id).state == "done"
+        assert lab.core.queue.get(job_id).result_model == ann.version
+    finally:
+        trainer.stop()
+        if tt is not None:
+            tt.join(10)
+        lab.stop()
+        lt.join(10)
+        for b in (client, watcher):
+            b.close()
+
+
+def test_a_trainer_that_lost_its_lease_drops_the_job(tmp_path: Path):
+    net = MemoryNetwork()
+    labeler_bus = MemoryBus(network=net)
+    queue = FakeQueue()
+    job, crops = make_synthetic_job(CLASSES, per_class=6, side=24, preset="cpu")
+    queue.enqueue(job)
+    servers = [
+        JobQueueServer(labeler_bus, queue),
+        CropServer(labeler_bus, lambda j: [s.proposal_id for s in queue.get(j).samples], lambda ids: crops),
+    ]
+    watcher = MemoryBus(network=net)
+    progress = watcher.subscribe(watcher.keys.train_progress("*"), TrainProgress, depth=10_000)
+    anns = watcher.subscribe(watcher.keys.model_announce(), ModelAnnouncement)
+    node = TrainerNode(
+        MemoryBus(network=net), node_config(tmp_path, "slow", iterations_scale=1.0, heartbeat_s=0.1)
+    )
+    t = node.run_in_thread()
+    try:
+        deadline = time.time() + 60
+        while (p := progress.recv(1.0)) is None or p.stage != "depth":
+            assert time.time() < deadline, node.last_error
+        with queue.lock:  # the lease "expired" and another trainer took the job
+            queue.jobs[job.job_id].claimed_by = "someone-else"
+        deadline = time.time() + 30
+        while node.current_job is not None and time.time() < deadline:
+            time.sleep(0.05)
+        assert node.current_job is None and node.lost_lease.is_set()
+        assert anns.recv(0.5) is None and queue.get(job.job_id).state == "claimed"
+        assert (tmp_path / "slow-work" / job.job_id).exists()  # its checkpoint stays for a later resume
+    finally:
+        node.stop()
+        t.join(10)
+        for s in servers:
+            s.close()

@@ -118,7 +118,8 @@ def test_example_subscriber_process_decodes_published_results():
         try:
             assert json.loads(proc.stdout.readline()) == {"subscribed": f"{prefix}/cam/*/semantic"}
             pubs = [
-                b.publisher(b.keys.semantic("cam0"), SemanticResult, Delivery.RELIABLE) for b in (raw_bus, png_bus)
+                b.publisher(b.keys.semantic("cam0"), SemanticResult, Delivery.RELIABLE)
+                for b in (raw_bus, png_bus)
             ]
             deadline = time.monotonic() + 20
             while not all(p.matching() for p in pubs) and time.monotonic() < deadline:
@@ -132,7 +133,7 @@ def test_example_subscriber_process_decodes_published_results():
                 proc.kill()
     assert proc.returncode == 0, out
     lines = [json.loads(x) for x in out.strip().splitlines()]
-    assert [x["seq"] for x in lines] == [1, 2]
+    assert sorted(x["seq"] for x in lines) == [1, 2]  # two publishers: no order between them
     ref = load_example().summarise(load_example().decode_semantic(Codec().encode(sent[0])))
     for got in lines:
         assert got["classes"] == ["bottles", "cans", "pipe"] and got["model_version"] == "m-7"

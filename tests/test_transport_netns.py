@@ -59,7 +59,9 @@ def two_hosts():
             if r.returncode != 0:
                 pytest.skip(f"network namespaces: 'ip {' '.join(step)}' failed ({r.stderr.strip()})")
         ping = subprocess.run(
-            ["ip", "netns", "exec", ns_a, "ping", "-c", "1", "-W", "2", addr_b], capture_output=True, timeout=10
+            ["ip", "netns", "exec", ns_a, "ping", "-c", "1", "-W", "2", addr_b],
+            capture_output=True,
+            timeout=10,
         )
         if ping.returncode != 0 and shutil.which("ping"):
             pytest.skip("network namespaces: the veth link does not pass traffic here")
@@ -127,7 +129,10 @@ def test_namespaces_are_isolated_without_the_endpoint(two_hosts):
     """The control: the subscriber's namespace cannot reach the host's loopback, so only the TCP link counts."""
     ns_a, addr_a, ns_b, addr_b = two_hosts
     r = subprocess.run(
-        ["ip", "netns", "exec", ns_b, "ip", "-4", "-o", "addr", "show"], capture_output=True, text=True, timeout=10
+        ["ip", "netns", "exec", ns_b, "ip", "-4", "-o", "addr", "show"],
+        capture_output=True,
+        text=True,
+        timeout=10,
     )
     addrs = r.stdout
     assert addr_b in addrs and addr_a not in addrs

@@ -52,6 +52,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from rich.table import Table
 
 RestartPolicy = Literal["on-failure", "always", "never"]
+MAX_LOG_BYTES = 64 * 1024 * 1024  # per child; the previous log is kept as <name>.log.1
 
 
 class LaunchError(ValueError):
@@ -271,6 +272,7 @@ class Launcher:
                     "next_restart_in_s": max(0.0, c.next_start - now) if c.state == "backoff" else None,
                     "backoff_s": c.delays[-1] if c.delays else 0.0,
                     "log": str(c.log_path),
+                    "last_line": "" if c.alive() else _last_line(c.log_path),
                 }
                 for c in self.children
             ]
@@ -285,6 +287,9 @@ class Launcher:
     def _spawn(self, child: Child) -> None:
         spec = child.spec
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **spec.env}
+        with contextlib.suppress(OSError):
+            if child.log_path.stat().st_size > MAX_LOG_BYTES:  # a crash loop must not fill the disk
+                child.log_path.replace(child.log_path.with_suffix(".log.1"))
         with open(child.log_path, "ab") as log:
             stamp = time.strftime("%Y-%m-%d %H:%M:%S")
             log.write(f"\n=== {stamp} start #{child.restarts}: {' '.join(spec.command)}\n".encode())
@@ -376,6 +381,17 @@ class Launcher:
                 # the leader is gone; take down anything it left in its group
                 _signal_group(c.proc, signal.SIGKILL)
             c.exit_code, c.state = c.proc.returncode, "stopped"
+
+
+def _last_line(path: Path) -> str:
+    """The last line a stopped child wrote, for the table (usually why it stopped)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 4096))
+            lines = [ln.strip() for ln in f.read().decode(errors="replace").splitlines()]
+    except OSError:
+        return ""
+    return next((ln for ln in reversed(lines) if ln and not ln.startswith("===")), "")[:200]
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
@@ -508,10 +524,11 @@ def build_specs(
 _STATE_STYLE = {"running": "green", "backoff": "yellow", "failed": "red", "exited": "dim", "stopped": "dim"}
 
 
-def launcher_table(rows: list[dict[str, Any]]) -> Table:
-    t = Table(title="weaksight up")
+def launcher_table(rows: list[dict[str, Any]], caption: str | None = None) -> Table:
+    t = Table(title="weaksight up", caption=caption)
     for c in ("name", "pid", "state", "restarts", "uptime", "last exit", "log"):
         t.add_column(c, justify="right" if c in ("pid", "restarts", "uptime") else "left")
+    t.add_column("last output (stopped ones)", overflow="fold", max_width=60)
     for r in rows:
         state = r["state"]
         if state == "backoff" and r["next_restart_in_s"] is not None:
@@ -525,5 +542,6 @@ def launcher_table(rows: list[dict[str, Any]]) -> Table:
             f"{up // 3600}:{up // 60 % 60:02d}:{up % 60:02d}" if r["pid"] else "",
             "" if r["exit_code"] is None else str(r["exit_code"]),
             r["log"],
+            r.get("last_line", ""),
         )
     return t

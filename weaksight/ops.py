@@ -118,12 +118,15 @@ def run_router(cfg: BusConfig, instance: str = "") -> None:
     bus = open_bus(cfg)
     svc = RouterService(bus, ServiceConfig(instance=instance, bus=cfg))
     zid = str(bus.session.info.zid())
-    endpoints = cfg.listen or zenoh_listen_from_file(cfg.zenoh_config) or ["tcp/[::]:7447 (zenoh default)"]
+    endpoints = (
+        cfg.listen or _endpoints_in_file(cfg.zenoh_config, "listen") or ["tcp/[::]:7447 (zenoh default)"]
+    )
+    connect = cfg.connect or _endpoints_in_file(cfg.zenoh_config, "connect")
     console.print(f"[bold]weaksight router[/bold] zid={zid}")
     for ep in endpoints:
         console.print(f"  listening on {ep}")
-    if cfg.connect:
-        console.print(f"  connecting to {', '.join(cfg.connect)}")
+    if connect:
+        console.print(f"  connecting to {', '.join(connect)}")
     console.print(f"  multicast scouting {'on' if cfg.multicast_scouting else 'off'}; Ctrl-C to stop")
     try:
         svc.run()
@@ -131,12 +134,12 @@ def run_router(cfg: BusConfig, instance: str = "") -> None:
         bus.close()
 
 
-def zenoh_listen_from_file(path: Path | None) -> list[str]:
+def _endpoints_in_file(path: Path | None, what: str) -> list[str]:
     if path is None:
         return []
     import zenoh
 
-    v = json.loads(zenoh.Config.from_file(str(path)).get_json("listen/endpoints"))
+    v = json.loads(zenoh.Config.from_file(str(path)).get_json(f"{what}/endpoints"))
     if isinstance(v, dict):  # per-mode defaults: {"router": [...], "peer": [...]}
         v = v.get("router", [])
     return list(v or [])
@@ -148,18 +151,38 @@ def zenoh_listen_from_file(path: Path | None) -> list[str]:
 
 
 def collect_status(bus: ZenohBus, timeout: float = 2.0) -> list[dict[str, Any]]:
-    """One row per live service: its liveliness token, and its status reply (or why there is none)."""
-    rows = []
+    """One row per live service: its liveliness token, and its status reply (or why there is none).
+
+    One wildcard query asks every status queryable at once, so the time is one round trip, not one per service.
+    """
     prefix = bus.keys.prefix
-    for key in bus.alive(bus.keys.alive(), timeout=timeout):
+    tokens = bus.alive(bus.keys.alive(), timeout=timeout)
+    replies: dict[tuple[str, str], dict[str, Any]] = {}
+    errors: list[str] = []
+    try:
+        for key, data, err in bus.request_raw(bus.keys.status(), None, timeout):
+            if err or data is None:
+                errors.append(err)
+                continue
+            try:
+                st = bus.codec.decode(data, ServiceStatus)
+            except CodecError as e:
+                errors.append(f"{key}: {e}")
+                continue
+            replies[(st.service, st.instance)] = st.model_dump(mode="json")
+    except Exception as e:  # noqa: BLE001 - the tokens alone are still worth showing
+        errors.append(f"status query failed: {e}")
+    rows = []
+    for key in tokens:
         service, instance = key[len(prefix) + 1 :].split("/")[1:3]
         row: dict[str, Any] = {"service": service, "instance": instance, "key": key}
-        try:
-            st = bus.request_one(bus.keys.status(service, instance), None, ServiceStatus, timeout=timeout)
-            row.update(st.model_dump(mode="json"))
-        except (BusError, CodecError) as e:
-            row.update(state="no status", last_error=str(e))
+        if (service, instance) in replies:
+            row.update(replies.pop((service, instance)))
+        else:
+            row.update(state="no status", last_error="; ".join(errors) or f"no reply within {timeout:g} s")
         rows.append(row)
+    for (service, instance), st in replies.items():  # answered, but its token has not reached us (yet)
+        rows.append({"key": "", **st, "service": service, "instance": instance})
     return sorted(rows, key=lambda r: (r["service"], r["instance"]))
 
 
@@ -171,7 +194,7 @@ def _uptime(s: float | None) -> str:
 
 
 def status_table(rows: list[dict[str, Any]]) -> Table:
-    t = Table(title=f"weaksight services ({len(rows)} live)")
+    t = Table(title=f"weaksight services ({len(rows)} live)", caption=time.strftime("%H:%M:%S"))
     cols = ["service", "instance", "host", "state", "uptime", "in", "out", "errors", "dropped", "skipped"]
     for c in cols:
         t.add_column(
@@ -295,11 +318,10 @@ class KeyRate:
         if not idx:
             return 0.0, 0.0, 0.0
         n = len(idx)
-        size = sum(self.sizes[i] for i in idx)
-        first = self.times[idx[0]]
-        dt = max(now - first, 1e-6) if n > 1 else span
-        rate = (n - 1) / (self.times[idx[-1]] - first) if n > 1 and self.times[idx[-1]] > first else n / span
-        return rate, size / dt / 1e6, size / n
+        mean = sum(self.sizes[i] for i in idx) / n
+        first, last = self.times[idx[0]], self.times[idx[-1]]
+        rate = (n - 1) / (last - first) if n > 1 and last > first else 0.0
+        return rate, rate * mean / 1e6, mean
 
 
 def hz_table(rates: dict[str, KeyRate], now: float, span: float) -> Table:
@@ -331,6 +353,7 @@ def tap_stream(
     stop = stop or threading.Event()
     inbox: deque = deque(maxlen=1 if hz else 64)  # keep-latest: a slow terminal never backs up the stream
     rates: dict[str, KeyRate] = {}
+    skipped = [0]  # samples that arrived faster than we could print them
     cond = threading.Condition()
 
     def on_sample(sample: Any) -> None:  # zenoh thread: stats and copy only
@@ -346,6 +369,8 @@ def tap_stream(
                 t, len(payload), pid, seq, sent, parsed[0] if parsed else enc
             )
             if not hz:
+                if len(inbox) == inbox.maxlen:
+                    skipped[0] += 1
                 inbox.append((key, payload, enc, seq, t, sent))
             cond.notify_all()
 
@@ -384,6 +409,10 @@ def tap_stream(
                     _print_sample(out, info)
     finally:
         sub.undeclare()
+    if skipped[0] and not as_json:
+        out.print(
+            f"[yellow]{printed} shown; {skipped[0]} skipped (arrived faster than they could be printed)[/yellow]"
+        )
     return rates
 
 
@@ -487,9 +516,12 @@ def register(app: typer.Typer) -> None:
         console.print(f"logs in {launcher.run_dir}")
         try:
             launcher.start()
-            with Live(launcher_table(launcher.state()), console=console, refresh_per_second=2) as live:
+            caption = f"logs in {launcher.run_dir}; Ctrl-C stops everything"
+            with Live(
+                launcher_table(launcher.state(), caption), console=console, refresh_per_second=2
+            ) as live:
                 while not stop.wait(0.5):
-                    live.update(launcher_table(launcher.state()))
+                    live.update(launcher_table(launcher.state(), caption))
         except KeyboardInterrupt:
             pass
         except LaunchError as e:
@@ -517,6 +549,13 @@ def register(app: typer.Typer) -> None:
         cfg = bus_config(connect, listen, mode, no_multicast, zenoh_config, prefix)
         bus = open_bus(cfg)
         try:
+            if watch > 0 and not as_json:
+                with Live(
+                    status_table(collect_status(bus, timeout)), console=console, auto_refresh=False
+                ) as live:
+                    while True:
+                        time.sleep(watch)
+                        live.update(status_table(collect_status(bus, timeout)), refresh=True)
             while True:
                 rows = collect_status(bus, timeout)
                 if as_json:

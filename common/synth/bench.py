@@ -98,6 +98,9 @@ def run_synth_bench(
         "render_parts_median_ms": {k: round(float(np.median(v)), 2) for k, v in parts.items()},
         "render_target_ms": RENDER_TARGET_MS,
         "render_meets_target": median < RENDER_TARGET_MS,
+        # CPU time excludes waiting for a core, the better figure on a shared machine (the renderer is
+        # single-threaded but for open3d's ray casts of the objects' pixels)
+        "render_cpu_meets_target": float(np.median(cpu)) < RENDER_TARGET_MS,
         "video_write_s": round(video_s, 2),
         "video_ms_per_frame": round(1000 * video_s / video_frames, 1),
         "video_size_mb": round(size_mb, 1),

@@ -73,59 +73,82 @@ def meshes(
     typer.echo(f"wrote {count} meshes under {out}")
 
 
+def _views_job(job: tuple[str, str, int, float, int]) -> str:
+    """One model -> its .npz (a top-level function so a process pool can run it)."""
+    import numpy as np
+
+    from common.synth.views import virtual_depth_views
+
+    src, dst, num_points, noise_std, seed = job
+    depth = virtual_depth_views(src, num_points=num_points, noise_std=noise_std, seed=seed)
+    Path(dst).parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(dst, depth=depth)
+    return dst
+
+
 @app.command()
 def views(
     meshes: Path = typer.Option(
-        ..., "--meshes", help="folder whose subfolders are classes holding .off/.ply/.obj/.stl"
+        ..., "--meshes", help="folder whose subfolders are classes (.off/.ply/.obj/.stl)"
     ),
     out: Path = typer.Option(
-        ..., "--out", help="folder to write <class>/<model>.npz (depth: 30x224x224 float32 m)"
+        ..., "--out", help="folder for <class>/<model>.npz (depth: 30x224x224 float32 m)"
     ),
     num_points: int = typer.Option(
         40000, "--num-points", help="surface samples per model (the paper: 40,000)"
     ),
     noise_std: float = typer.Option(0.002, "--noise-std", help="white noise on the points, metres"),
     seed: int = typer.Option(0, "--seed"),
+    workers: int = typer.Option(1, "--workers", help="processes (one model each at a time)"),
     preview: bool = typer.Option(True, "--preview/--no-preview", help="also write one PNG strip per class"),
 ) -> None:
     """The paper's Depth-Net pretraining data: 30 virtual depth maps per CAD model (e.g. ModelNet40)."""
+    from concurrent.futures import ProcessPoolExecutor
+
     import numpy as np
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from common.synth.views import virtual_depth_views
-
     if not meshes.is_dir():
         raise typer.BadParameter(f"--meshes: {meshes} is not a folder")
+    if workers < 1:
+        raise typer.BadParameter(f"--workers: must be >= 1, got {workers}")
     files = sorted(p for p in meshes.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
     if not files:
         raise typer.BadParameter(f"--meshes: no {'/'.join(MESH_SUFFIXES)} files under {meshes}")
     index: dict[str, list[str]] = {}
-    first: dict[str, np.ndarray] = {}
-    with Progress(
-        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()
-    ) as prog:
-        task = prog.add_task("virtual views", total=len(files))
-        for i, f in enumerate(files):
-            rel = f.relative_to(meshes)
-            cls = rel.parts[0] if len(rel.parts) > 1 else "unlabelled"
-            prog.update(task, description=f"{cls}/{f.stem}")
-            depth = virtual_depth_views(f, num_points=num_points, noise_std=noise_std, seed=seed + i)
-            dst = out / cls / (f.stem + ".npz")
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            np.savez_compressed(dst, depth=depth)
-            index.setdefault(cls, []).append(str(dst.relative_to(out)))
-            first.setdefault(cls, depth)
-            prog.advance(task)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "index.json").write_text(
-        json.dumps({"classes": sorted(index), "files": index, "shape": [30, 224, 224], "unit": "m"}, indent=1)
+    jobs = []
+    for i, f in enumerate(files):
+        rel = f.relative_to(meshes)
+        cls = rel.parts[0] if len(rel.parts) > 1 else "unlabelled"
+        dst = out / cls / (f.stem + ".npz")
+        index.setdefault(cls, []).append(str(dst.relative_to(out)))
+        jobs.append((str(f), str(dst), num_points, noise_std, seed + i))
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
     )
+    with Progress(*columns) as prog:
+        task = prog.add_task("virtual views", total=len(jobs))
+        if workers == 1:
+            for job in jobs:
+                _views_job(job)
+                prog.advance(task)
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for _ in pool.map(_views_job, jobs):
+                    prog.advance(task)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"classes": sorted(index), "files": index, "shape": [30, 224, 224], "unit": "m"}
+    (out / "index.json").write_text(json.dumps(meta, indent=1))
     if preview:
         import cv2
 
         from common.synth.preview import colorize_depth
 
-        for cls, depth in first.items():
+        for cls, rels in index.items():
+            depth = np.load(out / rels[0])["depth"]
             strip = np.concatenate([colorize_depth(d) for d in depth[::3]], 1)
             cv2.imwrite(str(out / f"{cls}_views.png"), strip[..., ::-1])
     typer.echo(f"wrote {len(files)} models x 30 views for {len(index)} classes to {out}")

@@ -28,7 +28,9 @@ class SceneConfig:
     placement_half_extent_m: tuple[float, float] = (0.30, 0.22)  # where object centres may go
     touch_probability: float = 0.5  # chance each object is pushed against an already placed one
     touch_gap_m: float = 0.0005
-    max_tries: int = 200
+    table_margin_m: float = 0.02  # objects keep this far from the table's edge
+    max_tries: int = 300
+    placement_growth: float = 1.0  # the area may double (up to the table's edges) for crowded tables
 
 
 @dataclass
@@ -138,17 +140,18 @@ def build_scene(
 ) -> Scene:
     """Place the given instances on the table (ids 1..N in the given order)."""
     c = config or SceneConfig()
-    hx, hy = c.placement_half_extent_m
     meshes = [build_mesh(s) for s in specs]
     # Big objects first: they are the hardest to fit.
     order = sorted(range(len(specs)), key=lambda i: -np.ptp(meshes[i].vertices[:, :2], axis=0).prod())
-    placed: dict[
-        int, tuple[np.ndarray, np.ndarray, float, list[int]]
-    ] = {}  # idx -> (hull, xy, yaw, touching)
+    # idx -> (hull, xy, yaw, touching)
+    placed: dict[int, tuple[np.ndarray, np.ndarray, float, list[int]]] = {}
     for i in order:
         local_xy = meshes[i].vertices[:, :2]
         ok = False
-        for _ in range(c.max_tries):
+        for attempt in range(c.max_tries):
+            # a crowded table: let the placement area grow towards the table's edges
+            grow = 1.0 + c.placement_growth * attempt / c.max_tries
+            hx, hy = grow * c.placement_half_extent_m[0], grow * c.placement_half_extent_m[1]
             yaw = rng.uniform(0, 2 * np.pi)
             hull0 = _hull(local_xy @ rotation_z(yaw)[:2, :2].T)
             touching: list[int] = []
@@ -177,6 +180,8 @@ def build_scene(
             if abs(xy[0]) > hx * 1.3 or abs(xy[1]) > hy * 1.3:
                 continue
             hull = hull0 + xy
+            if np.any(np.abs(hull) > np.array(c.table_size_m) / 2 - c.table_margin_m):
+                continue  # every object rests fully on the table top
             if any(polygons_overlap(hull, placed[k][0], c.touch_gap_m * 0.5) for k in placed):
                 continue
             placed[i] = (hull, xy, yaw, touching)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -117,6 +118,8 @@ def iter_video_frames(
             "video_categories": cats,
             "noise": bool(noise),
             "scene_centre": np.round(scene.centre, 6).tolist(),
+            "camera_model": "Kinect v2 colour (1920x1080, f=1081.37) scaled; depth registered to colour",
+            "sensor_model": asdict(renderer.sensor) if noise else None,
         },
     )
 

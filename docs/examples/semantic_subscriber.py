@@ -139,7 +139,10 @@ def summarise(msg: dict) -> dict:
         "model_is_default": msg["model_is_default"],
         "classes": classes,
         "results": [
-            {k: r.get(k) for k in ("proposal_id", "usable", "class_index", "class_name", "probability", "box")}
+            {
+                k: r.get(k)
+                for k in ("proposal_id", "usable", "class_index", "class_name", "probability", "box")
+            }
             for r in msg.get("results", [])
         ],
     }
@@ -147,8 +150,12 @@ def summarise(msg: dict) -> dict:
     if lm is not None:
         counts = np.bincount(lm.ravel(), minlength=len(classes) + 1)
         out["label_map_shape"] = list(lm.shape)
-        out["label_pixels"] = {("background" if k == 0 else classes[k - 1]): int(c) for k, c in enumerate(counts) if c}
-        out["label_map_checksum"] = int((lm.astype(np.int64) * np.arange(lm.size).reshape(lm.shape) % 9973).sum())
+        out["label_pixels"] = {
+            ("background" if k == 0 else classes[k - 1]): int(c) for k, c in enumerate(counts) if c
+        }
+        out["label_map_checksum"] = int(
+            (lm.astype(np.int64) * np.arange(lm.size).reshape(lm.shape) % 9973).sum()
+        )
     cloud = msg.get("cloud")
     if cloud is not None:
         out["cloud_points"] = int(cloud.shape[0])
@@ -212,7 +219,10 @@ def main(argv: list[str] | None = None) -> int:
                 named = ", ".join(
                     f"{r['class_name'] or '?'} {r['probability']:.2f}" for r in s["results"] if r["usable"]
                 )
-                print(f"{s['camera_id']} #{s['seq']} model {s['model_version']}: {named or 'no objects'}", flush=True)
+                print(
+                    f"{s['camera_id']} #{s['seq']} model {s['model_version']}: {named or 'no objects'}",
+                    flush=True,
+                )
     except KeyboardInterrupt:
         pass
     finally:

@@ -10,15 +10,23 @@ and off, a sender process and a receiver process connect over tcp/127.0.0.1 (sco
    from just before encoding on the sender to the end of decoding on the receiver (one host, one clock).
 
 The payload is a realistic image (a synthetic-world frame), not noise, so compression rates are honest.
+
+Each side also reports its process CPU time per frame in the throughput phase (`tx_cpu_ms`, `rx_cpu_ms`,
+all threads, zenoh's included). On a machine shared with other work the wall-clock figures mostly measure
+the neighbours; CPU per frame does not, and `cpu_bound_fps` = 1000 / max(tx, rx) is what a core per process
+would allow (an estimate, labelled as such).
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import json
 import os
 import struct
+import subprocess
+import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -59,9 +67,9 @@ def _bus_config(listen: str | None, connect: str | None, shm: bool):
 # --------------------------------------------------------------------------------------------------
 
 
-def _receiver(transport: str, shm: bool, endpoint: str, ready, results) -> None:
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+def _receiver(transport: str, shm: bool, endpoint: str, ready: Callable[[], None], results: Callable) -> None:
     records: list[tuple[int, float, float, int]] = []  # (phase, stamp, decoded_at, bytes)
+    cpu: list[float] = []  # process CPU time at each throughput-phase frame
     sent_total = -1
     cfg = _bus_config(endpoint, None, shm)
     try:
@@ -72,7 +80,7 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready, results) -> None:
 
             session = zenoh.open(zenoh_config(cfg))
             sub = session.declare_subscriber(KEY, zenoh.handlers.FifoChannel(16))
-            ready.set()
+            ready()
             h, w = QHD
             while True:
                 s = sub.recv()
@@ -86,6 +94,8 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready, results) -> None:
                 depth = np.frombuffer(data, np.uint16, offset=ncol).reshape(-1, w)
                 assert color.shape[0] == depth.shape[0]
                 records.append((phase, stamp, time.time(), len(data)))
+                if phase == 0:
+                    cpu.append(time.process_time())
             session.close()
         else:
             from common.bus import Delivery, ZenohBus
@@ -93,7 +103,7 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready, results) -> None:
 
             bus = ZenohBus(cfg)
             sub = bus.subscribe(KEY, Frame, Delivery.RELIABLE, depth=16)
-            ready.set()
+            ready()
             while True:
                 env = sub.recv_envelope(timeout=60)
                 if env is None:
@@ -103,10 +113,13 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready, results) -> None:
                     sent_total = int(f.video[4:])
                     break
                 records.append((0 if f.video == "tp" else 1, f.stamp, time.time(), env.size))
+                if f.video == "tp":
+                    cpu.append(time.process_time())
             bus.close()
-        results.put({"records": records, "sent": sent_total})
+        cpu_ms = (cpu[-1] - cpu[0]) / (len(cpu) - 1) * 1000 if len(cpu) > 1 else float("nan")
+        results({"records": records, "sent": sent_total, "cpu_ms_per_frame": cpu_ms})
     except Exception as e:  # report instead of hanging the parent
-        results.put({"error": f"{type(e).__name__}: {e}"})
+        results({"error": f"{type(e).__name__}: {e}"})
 
 
 # --------------------------------------------------------------------------------------------------
@@ -123,8 +136,7 @@ def _sender(
     seconds: float,
     lat_frames: int,
     lat_hz: float,
-) -> None:
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+) -> dict[str, float]:
     z = np.load(payload)
     color, depth, k = z["color"], z["depth"], z["k"]
     cfg = _bus_config(None, endpoint, shm)
@@ -178,10 +190,11 @@ def _sender(
 
         closer = bus.close
     seq = 0
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     while seq < frames and time.monotonic() - t0 < seconds:
         send(0, seq)
         seq += 1
+    cpu_ms = (time.process_time() - c0) / max(1, seq) * 1000
     period = 1.0 / lat_hz
     next_t = time.monotonic() + 0.2  # let the throughput backlog drain first
     for _ in range(lat_frames):
@@ -192,6 +205,33 @@ def _sender(
     end(seq)
     time.sleep(0.3)
     closer()
+    return {"cpu_ms_per_frame": cpu_ms}
+
+
+def _child_main(argv: list[str]) -> None:
+    """`python -m services.bridge.bench rx|tx ...`: one side of a run, in a fresh interpreter (no re-import of
+    the parent's __main__, which for the `weaksight` script would load every service)."""
+    role, transport, shm, endpoint = argv[0], argv[1], argv[2] == "1", argv[3]
+    if role == "rx":
+        _receiver(
+            transport,
+            shm,
+            endpoint,
+            lambda: print("READY", flush=True),
+            lambda d: print(json.dumps(d), flush=True),
+        )
+    else:
+        payload, frames, seconds, lat_frames, lat_hz = (
+            argv[4],
+            int(argv[5]),
+            float(argv[6]),
+            int(argv[7]),
+            float(argv[8]),
+        )
+        print(
+            json.dumps(_sender(transport, shm, endpoint, payload, frames, seconds, lat_frames, lat_hz)),
+            flush=True,
+        )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -214,31 +254,33 @@ def _percentile(x: list[float], q: float) -> float:
 def run_one(
     transport: str, shm: bool, payload: Path, frames: int, seconds: float, lat_frames: int, lat_hz: float
 ) -> dict[str, Any]:
-    ctx = mp.get_context("spawn")
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    ready, results = ctx.Event(), ctx.Queue()
-    rx = ctx.Process(target=_receiver, args=(transport, shm, endpoint, ready, results), daemon=True)
-    rx.start()
-    if not ready.wait(60):
-        rx.kill()
-        raise RuntimeError(f"{transport}: receiver did not start")
-    tx = ctx.Process(
-        target=_sender,
-        args=(transport, shm, endpoint, str(payload), frames, seconds, lat_frames, lat_hz),
-        daemon=True,
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    base = [sys.executable, "-m", "services.bridge.bench"]
+    flag = "1" if shm else "0"
+    rx = subprocess.Popen(
+        [*base, "rx", transport, flag, endpoint], stdout=subprocess.PIPE, text=True, env=env
     )
-    tx.start()
+    tx = None
     timeout = 60 + seconds + lat_frames / lat_hz
     try:
-        res = results.get(timeout=timeout)
-    except Exception:
-        res = {"error": f"no result within {timeout:.0f} s"}
+        if rx.stdout.readline().strip() != "READY":
+            raise RuntimeError(f"{transport}: the receiver did not start")
+        args = [str(payload), str(frames), str(seconds), str(lat_frames), str(lat_hz)]
+        tx = subprocess.Popen(
+            [*base, "tx", transport, flag, endpoint, *args], stdout=subprocess.PIPE, text=True, env=env
+        )
+        out_rx, _ = rx.communicate(timeout=timeout)
+        out_tx, _ = tx.communicate(timeout=30)
+        res = json.loads(out_rx.strip().splitlines()[-1])
+        res["tx_cpu_ms_per_frame"] = json.loads(out_tx.strip().splitlines()[-1])["cpu_ms_per_frame"]
+    except (subprocess.TimeoutExpired, RuntimeError, ValueError, IndexError) as e:
+        res = {"error": f"{type(e).__name__}: {e}"}
     finally:
-        tx.join(10)
-        rx.join(10)
         for p in (tx, rx):
-            if p.is_alive():
+            if p is not None and p.poll() is None:
                 p.kill()
+                p.wait(10)
     row: dict[str, Any] = {"transport": transport, "shm": shm}
     if "error" in res:
         row["error"] = res["error"]
@@ -258,6 +300,10 @@ def run_one(
         lat_p99_ms=round(_percentile(lat, 99), 2),
         saturated_lat_median_ms=round(_percentile([(r[2] - r[1]) * 1000 for r in tp], 50), 2),
         lost=res["sent"] - len(rec),
+        tx_cpu_ms=round(res["tx_cpu_ms_per_frame"], 2),
+        rx_cpu_ms=round(res["cpu_ms_per_frame"], 2),
+        # what frames/s would be with a core per process: robust to a busy machine, an estimate not a measurement
+        cpu_bound_fps=round(1000.0 / max(res["tx_cpu_ms_per_frame"], res["cpu_ms_per_frame"]), 1),
     )
     return row
 
@@ -360,3 +406,7 @@ def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 )
             )
     return out
+
+
+if __name__ == "__main__":
+    _child_main(sys.argv[1:])

@@ -30,6 +30,8 @@ PAPER_N_LABELLED = 524
 PAPER_N_UNLABELLED = 163_000
 PAPER_DIM_PER_BLOCK = 4096  # fc7
 PAPER_CLASSES = 10
+GPY_LBFGS_FTOL = 1e7 * np.finfo(float).eps  # scipy's factr=1e7 default, which GPy's lbfgsb optimiser uses
+GPY_LBFGS_PGTOL = 1e-5  # scipy fmin_l_bfgs_b default pgtol, also GPy's
 
 
 @dataclass
@@ -125,7 +127,9 @@ class PeakRSS:
         return max(self.sampled_peak, self.hwm or 0)
 
 
-def _gpy_fit(X: np.ndarray, Y01: np.ndarray, theta0: np.ndarray, block_dims, max_iters: int) -> tuple[float, float]:
+def _gpy_fit(
+    X: np.ndarray, Y01: np.ndarray, theta0: np.ndarray, block_dims, max_iters: int
+) -> tuple[float, float]:
     import GPy
     from GPy.inference.latent_function_inference.expectation_propagation import EP
 
@@ -166,8 +170,8 @@ def run_gpc_bench(
     n_unlabelled: int = PAPER_N_UNLABELLED,
     dim_per_block: int = PAPER_DIM_PER_BLOCK,
     classes: int = PAPER_CLASSES,
-    gpy_dim: int = 256,
-    gpy_classes: int | None = None,
+    gpy_dim: int = 64,
+    gpy_classes: int | None = 2,
     quick: bool = False,
     tau: float = 0.7,
     chunk_size: int = 4096,
@@ -184,7 +188,7 @@ def run_gpc_bench(
     """
     import torch
 
-    from .gpc import BinaryGPC, OneVsRestGPC
+    from .gpc import BinaryGPC, GPCConfig, OneVsRestGPC
     from .propagation import propagate, propagation_report
 
     if quick:
@@ -267,7 +271,9 @@ def run_gpc_bench(
         cols = np.r_[0:gpy_dim, dim_per_block : dim_per_block + gpy_dim]
         Xs = np.ascontiguousarray(X_lab[:, cols], dtype=np.float64)
         Y = np.where(y_lab[None, :] == np.arange(gpy_classes)[:, None], 1, -1)
-        ours = BinaryGPC((gpy_dim, gpy_dim), num_tasks=gpy_classes, device=device)
+        # same stopping rule as GPy's L-BFGS-B (factr 1e7, i.e. ftol 1e7 * eps), so both end converged alike
+        cfg = GPCConfig(lbfgs_ftol=GPY_LBFGS_FTOL, lbfgs_pgtol=GPY_LBFGS_PGTOL, max_iter=1000)
+        ours = BinaryGPC((gpy_dim, gpy_dim), num_tasks=gpy_classes, device=device, config=cfg)
         t0 = time.perf_counter()
         ofit = ours.fit(Xs, Y, optimize=True)
         t_ours = time.perf_counter() - t0
@@ -278,6 +284,9 @@ def run_gpc_bench(
             gpy_t.append(t)
             gpy_lml.append(lml)
         ours_lml = ofit["log_marginal_likelihood_after"]
+        # ours' first objective evaluation at or above GPy's final sum log Z (the equal-likelihood time)
+        target = float(np.sum(gpy_lml))
+        reach = next((t for t, v in ofit["trace"] if v >= target), None)
         res["gpy"] = {
             "dim_per_block": gpy_dim,
             "classes": gpy_classes,
@@ -285,6 +294,9 @@ def run_gpc_bench(
             "gpy_time_s": float(sum(gpy_t)),
             "gpy_time_per_class_s": gpy_t,
             "speedup": float(sum(gpy_t)) / t_ours,
+            "ours_time_to_reach_gpy_lml_s": reach,
+            "speedup_at_equal_lml": None if reach is None else float(sum(gpy_t)) / reach,
+            "lbfgs_ftol_both": GPY_LBFGS_FTOL,
             "ours_log_marginal_likelihood": ours_lml,
             "gpy_log_marginal_likelihood": gpy_lml,
             "ours_sum_lml": float(np.sum(ours_lml)),
@@ -314,11 +326,13 @@ def main() -> None:  # python -m services.labeler.bench [--quick]
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--workdir", default=None)
-    ap.add_argument("--gpy-dim", type=int, default=256)
-    ap.add_argument("--gpy-classes", type=int, default=None)
+    ap.add_argument("--gpy-dim", type=int, default=64)
+    ap.add_argument("--gpy-classes", type=int, default=2)
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
-    r = run_gpc_bench(quick=a.quick, workdir=a.workdir, gpy_dim=a.gpy_dim, gpy_classes=a.gpy_classes, progress=True)
+    r = run_gpc_bench(
+        quick=a.quick, workdir=a.workdir, gpy_dim=a.gpy_dim, gpy_classes=a.gpy_classes, progress=True
+    )
     text = json.dumps(r, indent=1, default=str)
     if a.json:
         Path(a.json).write_text(text)

@@ -94,7 +94,8 @@ class _Target:
 
 
 def _fail(text: str) -> None:
-    err.print(f"[red]labeler: {text}[/red]")
+    # no markup (an error may quote "annotations[3]"), no wrapping (scripts grep it)
+    err.print(f"labeler: {text}", style="red", markup=False, highlight=False, soft_wrap=True)
     raise typer.Exit(2)
 
 
@@ -176,7 +177,8 @@ def list_(
         sys.stdout.write("\n")
         return
     tab = Table(title=f"{res['total']} proposals (showing {len(res['items'])} from {res['offset']})")
-    for col in ("proposal_id", "video", "label", "source", "conf", "GP top", "GP p", "reason"):
+    tab.add_column("proposal_id", no_wrap=True)
+    for col in ("video", "label", "source", "conf", "GP top", "GP p", "reason"):
         tab.add_column(col)
     for it in res["items"]:
         g = it.get("gp") or {}
@@ -389,7 +391,8 @@ def jobs(
         sys.stdout.write("\n")
         return
     tab = Table(title=f"{len(rows)} train jobs")
-    for col in ("job_id", "state", "samples", "eta", "claimed_by", "attempts", "result_model", "error"):
+    tab.add_column("job_id", no_wrap=True)
+    for col in ("state", "samples", "eta", "claimed_by", "attempts", "result_model", "error"):
         tab.add_column(col)
     for r in rows:
         tab.add_row(

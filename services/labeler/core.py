@@ -427,32 +427,27 @@ class Labeler:
             raise LabelerError(f"order: expected 'ingest' or 'suggest', got {order!r}")
         if limit < 1 or offset < 0:
             raise LabelerError(f"limit/offset: need limit >= 1 and offset >= 0, got {limit}/{offset}")
-        recs = self.store.query(video=video or None, label=label or None)
-        dec = self.store.gp_decisions()
-        if filter == "unlabelled":
-            recs = [r for r in recs if r.label is None]
-        elif filter == "labelled":
-            recs = [r for r in recs if r.label is not None]
-        elif filter == "manual":
-            recs = [r for r in recs if r.label_source in TRAIN_SOURCES]
-        elif filter == "gp":
-            recs = [r for r in recs if r.label_source == "gp"]
-        elif filter == "uncertain":
-            recs = [
-                r
-                for r in recs
-                if r.proposal_id in dec
-                and (dec[r.proposal_id]["reason"] != "assigned" or dec[r.proposal_id]["n_passing"] > 1)
-            ]
-        if order == "suggest":
-            rank = {
-                d["proposal_id"]: i
-                for i, d in enumerate(self.suggest(max(1, len(recs)), video=video or None))
-            }
+        where = {
+            "all": {},
+            "unlabelled": {"labelled": False},
+            "labelled": {"labelled": True},
+            "manual": {"sources": TRAIN_SOURCES},
+            "gp": {"source": "gp"},
+            "uncertain": {"uncertain": True},
+        }[filter]
+        video, label = video or None, label or None
+        if order == "ingest":  # paged in SQL: cheap at any store size
+            total = self.store.count_where(video=video, label=label, **where)
+            page = self.store.query(video=video, label=label, limit=limit, offset=offset, **where)
+        else:
+            recs = self.store.query(video=video, label=label, **where)
+            ranked = self.suggest(offset + limit, video=video)  # only as deep as the page needs
+            rank = {d["proposal_id"]: i for i, d in enumerate(ranked)}
             recs.sort(key=lambda r: (rank.get(r.proposal_id, len(rank)), r.id))
-        total = len(recs)
+            total, page = len(recs), recs[offset : offset + limit]
+        dec = self.store.gp_decisions(ids=[r.proposal_id for r in page])
         items = []
-        for r in recs[offset : offset + limit]:
+        for r in page:
             d = r.to_dict()
             g = dec.get(r.proposal_id)
             d["gp"] = (

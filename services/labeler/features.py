@@ -18,7 +18,7 @@ depth_scale) -> (features (B, d), model_version, block_dims)``):
 * `recognizer_feature_fn`: an in-process `services.recognizer.core.Recognizer` (demo, single process).
 * `static_feature_fn`: any plain function plus a version name (tests, fake features).
 
-When a new recognizer model is deployed (`ModelAnnouncement`), `recompute_features` runs every stored
+When a new recognizer model is deployed (`ModelAnnouncement`), `compute_features` runs every stored
 proposal through the feature function in batches, with a progress bar, into a new version folder; the
 store's current feature version switches only once every row is done, so a half-finished recompute never
 mixes two models' features.

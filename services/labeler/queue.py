@@ -147,10 +147,8 @@ class JobQueue:
     def heartbeat(self, job_id: str, trainer: str, lease_s: float | None = None) -> TrainJob:
         now = self.clock()
         with self.store.write() as db:
-            r = self._owned(db, job_id, trainer)
-            if r["lease_until"] < now:
-                # expired but nobody took it yet: the trainer is alive after all, let it keep the job
-                pass
+            # a lease that ran out while nobody else claimed the job is simply renewed: its trainer is alive
+            self._owned(db, job_id, trainer)
             db.execute(
                 "UPDATE train_jobs SET lease_until=?, updated=? WHERE job_id=?",
                 (now + float(lease_s or self.lease_s), now, job_id),

@@ -360,49 +360,29 @@ class ProposalStore:
         flat = [b for e in encoded for b in e if b is not None]
         digests = iter(self.blobs.put_many(flat))  # durable before the rows that point at them commit
         now = time.time()
-        rows = []
+        rows = {}
         for p, enc in zip(todo, encoded, strict=True):
             rgb, dep, msk = next(digests), next(digests), next(digests)
             pts = next(digests) if enc[3] is not None else None
-            rows.append(
-                (
-                    p.proposal_id,
-                    pset.camera_id,
-                    pset.video,
-                    pset.seq,
-                    pset.frame_index,
-                    p.index,
-                    pset.stamp,
-                    pset.frame_stamp,
-                    pset.image_size[0],
-                    pset.image_size[1],
-                    pset.depth_scale,
-                    pset.method,
-                    json.dumps(list(p.box)),
-                    json.dumps(list(p.centroid)),
-                    json.dumps(list(p.extent)),
-                    p.num_points,
-                    float(p.score),
-                    int(np.asarray(p.mask.counts, np.int64)[1::2].sum()),
-                    int(p.rgb_crop.shape[0]),
-                    rgb,
-                    dep,
-                    msk,
-                    pts,
-                    now,
-                )
-            )
+            rows[p.proposal_id] = (
+                p.proposal_id, pset.camera_id, pset.video, pset.seq, pset.frame_index, p.index, pset.stamp,
+                pset.frame_stamp, pset.image_size[0], pset.image_size[1], pset.depth_scale, pset.method,
+                json.dumps(list(p.box)), json.dumps(list(p.centroid)), json.dumps(list(p.extent)), p.num_points,
+                float(p.score), int(np.asarray(p.mask.counts, np.int64)[1::2].sum()), int(p.rgb_crop.shape[0]),
+                rgb, dep, msk, pts, now,
+            )  # fmt: skip
         with self.write() as db:
-            cur = db.executemany(
-                "INSERT OR IGNORE INTO proposals(proposal_id, camera_id, video, seq, frame_index, idx, stamp, "
+            # another process may have stored some since the first check: decide inside the transaction
+            raced = self._known(list(rows))
+            db.executemany(
+                "INSERT INTO proposals(proposal_id, camera_id, video, seq, frame_index, idx, stamp, "
                 "frame_stamp, image_h, image_w, depth_scale, method, box, centroid, extent, num_points, score, area, "
                 "crop_size, rgb_blob, depth_blob, mask_blob, points_blob, ingested) "
                 "VALUES(?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                rows,
+                [row for pid, row in rows.items() if pid not in raced],
             )
-            del cur
-        # another writer may have raced us between _known and the insert: INSERT OR IGNORE kept the first copy
-        res.new = [p.proposal_id for p in todo]
+        res.new = [pid for pid in rows if pid not in raced]
+        res.duplicate += [pid for pid in rows if pid in raced]
         return res
 
     def _known(self, ids: Sequence[str]) -> set[str]:
@@ -478,17 +458,7 @@ class ProposalStore:
             raise LabelerError(f"id: no proposal with row id {row_id}")
         return self._record(r)
 
-    def query(
-        self,
-        video: str | None = None,
-        labelled: bool | None = None,
-        label: str | None = None,
-        source: str | None = None,
-        ids: Sequence[str] | None = None,
-        limit: int | None = None,
-        offset: int = 0,
-    ) -> list[ProposalRecord]:
-        """Proposals in ingest order, filtered: video, labelled yes/no, current label, label source."""
+    def _where(self, video, labelled, label, source, ids, sources=None, uncertain=False) -> tuple[str, list]:
         where, args = [], []
         if video:
             where.append("p.video = ?")
@@ -501,19 +471,60 @@ class ProposalStore:
             self.check_class(label)
             where.append("c.label = ?")
             args.append(label)
+        for src in [source] if source is not None else list(sources or []):
+            if src not in SOURCES:
+                raise LabelerError(f"source: expected one of {SOURCES}, got {src!r}")
         if source is not None:
-            if source not in SOURCES:
-                raise LabelerError(f"source: expected one of {SOURCES}, got {source!r}")
             where.append("c.source = ?")
             args.append(source)
+        if sources:
+            where.append(f"c.source IN ({','.join('?' * len(sources))})")
+            args.extend(sources)
+        if uncertain:  # the last propagation left it unassigned, or more than one category passed tau
+            where.append(
+                "EXISTS (SELECT 1 FROM gp_decisions d WHERE d.proposal_id = p.proposal_id AND d.run_id = "
+                "(SELECT value FROM meta WHERE key = 'last_gp_run') AND (d.reason != 'assigned' OR d.n_passing > 1))"
+            )
         if ids is not None:
             where.append(f"p.proposal_id IN ({','.join('?' * len(ids))})")
             args.extend(ids)
-        q = self._SELECT + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY p.id"
+        return (" WHERE " + " AND ".join(where) if where else ""), args
+
+    def query(
+        self,
+        video: str | None = None,
+        labelled: bool | None = None,
+        label: str | None = None,
+        source: str | None = None,
+        ids: Sequence[str] | None = None,
+        limit: int | None = None,
+        offset: int = 0,
+        sources: Sequence[str] | None = None,
+        uncertain: bool = False,
+    ) -> list[ProposalRecord]:
+        """Proposals in ingest order, filtered: video, labelled yes/no, current label, label source(s), GP-uncertain."""
+        where, args = self._where(video, labelled, label, source, ids, sources, uncertain)
+        q = self._SELECT + where + " ORDER BY p.id"
         if limit is not None:
             q += " LIMIT ? OFFSET ?"
             args += [int(limit), int(offset)]
         return [self._record(r) for r in self.db.execute(q, args)]
+
+    def count_where(
+        self,
+        video: str | None = None,
+        labelled: bool | None = None,
+        label: str | None = None,
+        source: str | None = None,
+        sources: Sequence[str] | None = None,
+        uncertain: bool = False,
+    ) -> int:
+        where, args = self._where(video, labelled, label, source, None, sources, uncertain)
+        q = (
+            "SELECT COUNT(*) FROM proposals p LEFT JOIN current_labels c ON c.proposal_id = p.proposal_id"
+            + where
+        )
+        return int(self.db.execute(q, args).fetchone()[0])
 
     def rows_for(self, ids: Sequence[str]) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -795,11 +806,19 @@ class ProposalStore:
         d["report"] = json.loads(d["report"])
         return d
 
-    def gp_decisions(self, run_id: str | None = None) -> dict[str, dict[str, Any]]:
+    def gp_decisions(
+        self, run_id: str | None = None, ids: Sequence[str] | None = None
+    ) -> dict[str, dict[str, Any]]:
+        """Decisions of a propagation run (default: the last), optionally only of some proposals."""
         run_id = run_id or self.get_meta("last_gp_run")
         if run_id is None:
             return {}
-        return {
-            r["proposal_id"]: dict(r)
-            for r in self.db.execute("SELECT * FROM gp_decisions WHERE run_id=?", (run_id,))
-        }
+        if ids is None:
+            rows = self.db.execute("SELECT * FROM gp_decisions WHERE run_id=?", (run_id,))
+            return {r["proposal_id"]: dict(r) for r in rows}
+        out: dict[str, dict[str, Any]] = {}
+        for i in range(0, len(ids), 500):
+            part = list(ids[i : i + 500])
+            q = f"SELECT * FROM gp_decisions WHERE run_id=? AND proposal_id IN ({','.join('?' * len(part))})"
+            out.update({r["proposal_id"]: dict(r) for r in self.db.execute(q, [run_id, *part])})
+        return out

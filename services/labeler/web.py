@@ -167,10 +167,9 @@ class _Handler(BaseHTTPRequestHandler):
                 parts = path.split("/")  # ['', 'api', 'thumb', '<id>', 'rgb.png']
                 if len(parts) != 5 or parts[4] not in ("rgb.png", "depth.png"):
                     return False
-                try:
-                    rec = core.store.get_by_row(int(parts[3]))
-                except ValueError:
-                    raise LabelerError(f"thumb: {parts[3]!r} is not a proposal row id") from None
+                if not parts[3].isdigit():
+                    raise LabelerError(f"thumb: {parts[3]!r} is not a proposal row id")
+                rec = core.store.get_by_row(int(parts[3]))
                 if parts[4] == "rgb.png":
                     body = core.store.blobs.get(rec.rgb_blob)  # stored as an RGB PNG already
                 else:

@@ -101,11 +101,22 @@ def lite_accuracy_vs_input_size(
     epochs: int = 25,
     seed: int = 0,
 ) -> dict[str, Any]:
-    t0 = time.perf_counter()
-    train = synthetic_crops("train", [[c] for c in CATEGORIES], train_frames, train_objects, seed)
-    test = synthetic_crops("test", [None] * test_videos, test_frames, test_objects, seed + 100)
-    data_s = time.perf_counter() - t0
-    rows = [train_and_test(s, train, test, epochs, seed=seed) for s in sizes]
+    from rich.progress import Progress
+
+    with Progress(transient=True) as prog:
+        task = prog.add_task("synthetic crops", total=2)
+        t0 = time.perf_counter()
+        train = synthetic_crops("train", [[c] for c in CATEGORIES], train_frames, train_objects, seed)
+        prog.advance(task)
+        test = synthetic_crops("test", [None] * test_videos, test_frames, test_objects, seed + 100)
+        prog.advance(task)
+        data_s = time.perf_counter() - t0
+        task = prog.add_task("train lite nets", total=len(sizes))
+        rows = []
+        for s in sizes:
+            prog.update(task, description=f"train lite net at {s}x{s}")
+            rows.append(train_and_test(s, train, test, epochs, seed=seed))
+            prog.advance(task)
     return {
         "rows": rows,
         "train_crops": int(len(train[2])),

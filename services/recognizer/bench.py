@@ -22,6 +22,7 @@ from services.recognizer.preprocess import prepare_batch
 
 CROP = 224  # the segmenter's crop size
 FRAME_SIZE = (540, 960)
+LITE_TARGET_PER_S = 200.0  # the issue's target for the lite two-stream net on a 2-core CPU
 
 
 def _peak_rss_mb() -> float:
@@ -67,6 +68,65 @@ def bench_frame(rec: Recognizer, num_proposals: int, iters: int) -> dict[str, fl
     return {"frame_ms": t * 1e3, "frames_per_s": 1 / t, "maps_ms": float(np.median(maps))}
 
 
+def bench_swap(
+    arch: str = "lite", frames: int = 30, num_proposals: int = 10, threads: int = 1
+) -> dict[str, Any]:
+    """Hot swap under a stream: frame times while a new checkpoint loads in a background thread and is staged.
+
+    Reports the median frame time with no load running, the slowest frame while loading, the frame on which
+    the switch happened, and that every frame was answered by exactly one version (no frame lost)."""
+    import threading
+
+    from services.recognizer.checkpoint import checkpoint_to_bytes
+    from services.recognizer.nets import build_model
+
+    rec = Recognizer(RecognizerConfig(arch=arch, num_threads=threads))  # type: ignore[arg-type]
+    blob = checkpoint_to_bytes(build_model(arch, list(rec.config.classes)), {"version": "bench-new"})  # type: ignore[arg-type]
+    pset = grid_set(num_proposals, FRAME_SIZE, CROP)
+    rec.recognize(pset)
+    loading = threading.Event()
+    load_s: list[float] = []
+
+    def loader() -> None:
+        loading.set()
+        t0 = time.perf_counter()
+        rec.stage(rec.load_slot(blob))
+        load_s.append(time.perf_counter() - t0)
+        loading.clear()
+
+    times, versions, during = [], [], []
+    th = None
+    for i in range(frames):
+        if i == frames // 3:
+            th = threading.Thread(target=loader)
+            th.start()
+            loading.wait()
+        busy = loading.is_set()
+        t0 = time.perf_counter()
+        res = rec.recognize(pset)
+        times.append((time.perf_counter() - t0) * 1e3)
+        versions.append(res.model_version)
+        during.append(busy)
+    if th is not None:
+        th.join()
+    k = versions.index("bench-new") if "bench-new" in versions else -1
+    before = [t for t, b in zip(times[: frames // 3], during[: frames // 3], strict=True) if not b]
+    return {
+        "arch": arch,
+        "frames": frames,
+        "answered": len(versions),
+        "switch_frame": k,
+        "versions_in_order": k > 0
+        and set(versions[:k]) == {versions[0]}
+        and set(versions[k:]) == {"bench-new"},
+        "median_frame_ms": float(np.median(before)) if before else float("nan"),
+        "max_frame_ms_while_loading": max((t for t, b in zip(times, during, strict=True) if b), default=0.0),
+        "switch_frame_ms": times[k] if k >= 0 else float("nan"),
+        "load_s": load_s[0] if load_s else float("nan"),
+        "checkpoint_mb": len(blob) / 2**20,
+    }
+
+
 def run_recognizer_bench(
     archs: tuple[str, ...] = ("lite", "paper"),
     batch_sizes: tuple[int, ...] = (1, 8, 32),
@@ -79,8 +139,15 @@ def run_recognizer_bench(
     accuracy: bool = False,
     accuracy_sizes: tuple[int, ...] = (32, 64, 96),
     accuracy_kwargs: dict[str, Any] | None = None,
+    quick: bool = False,
 ) -> dict[str, Any]:
-    """Figures for every arch x batch size; a dict with "rows" (one per arch/batch), "frame", "memory"."""
+    """Figures for every arch x batch size; a dict with "rows" (one per arch/batch), "frame", "memory".
+
+    `quick`: a smoke run (3 lite iterations, the paper nets at batch 1 only), not the target figures.
+    `accuracy`: also train the lite net at `accuracy_sizes` on synthetic crops (minutes; see accuracy.py).
+    """
+    if quick:
+        lite_iters = min(lite_iters, 3)
     if threads:
         torch.set_num_threads(threads)
     rows: list[dict[str, Any]] = []
@@ -100,7 +167,7 @@ def run_recognizer_bench(
         model = rec.active.model
         n_params = sum(p.numel() for p in model.parameters())
         iters = lite_iters if arch == "lite" else paper_iters
-        for b in batch_sizes:
+        for b in batch_sizes if not (quick and arch == "paper") else batch_sizes[:1]:
             r = bench_throughput(rec, b, iters)
             rows.append({"arch": arch, "input": model.input_size, "batch": b, **r})
         fr = bench_frame(rec, frame_proposals, max(1, iters // 4) if arch == "lite" else 1)
@@ -114,7 +181,11 @@ def run_recognizer_bench(
         if rec.device.type == "cuda":
             memory[arch]["cuda_peak_mb"] = torch.cuda.max_memory_allocated(rec.device) / 2**20
         del rec, model
+    lite_best = max((r["proposals_per_s"] for r in rows if r["arch"] == "lite"), default=0.0)
     out: dict[str, Any] = {
+        "lite_target_proposals_per_s": LITE_TARGET_PER_S,
+        "lite_best_proposals_per_s": lite_best,
+        "lite_meets_target": bool(lite_best >= LITE_TARGET_PER_S),
         "rows": rows,
         "frame": frames,
         "memory": memory,
@@ -125,8 +196,11 @@ def run_recognizer_bench(
             "frame_size": FRAME_SIZE,
             "lite_iters": lite_iters,
             "paper_iters": paper_iters,
+            "quick": quick,
         },
     }
+    if "lite" in archs:
+        out["swap"] = [bench_swap("lite", frames=12 if quick else 30, threads=threads or 1)]
     if accuracy:
         from services.recognizer.accuracy import lite_accuracy_vs_input_size
 

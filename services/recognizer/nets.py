@@ -69,12 +69,15 @@ class CaffeMaxPool2d(nn.Module):
 
 
 def xavier_init(module: nn.Module) -> None:
-    """Xavier (Glorot) uniform weights and zero biases for every conv / linear layer, as the paper."""
+    """Xavier (Glorot) uniform weights and zero biases for every conv / linear layer, as the paper;
+    norm layers get their defaults (weight 1, bias 0, fresh running statistics)."""
     for m in module.modules():
         if isinstance(m, nn.Conv2d | nn.Linear):
             nn.init.xavier_uniform_(m.weight)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.BatchNorm2d):
+            m.reset_parameters()
 
 
 # --------------------------------------------------------------------------------------------------- paper
@@ -302,20 +305,27 @@ def build_model(
     `input_size` defaults to 224 (paper) / 64 (lite); the lite streams end in a global pool and take any size.
     `init_weights=False` skips Xavier init (use under `torch.device("meta")` before loading a state_dict).
     """
-    if arch == "paper":
-        size = input_size or PAPER_INPUT_SIZE
-        rgb: nn.Module = VGG16RGBNet()
-        depth: nn.Module = DepthNet(num_classes=depth_pretrain_classes, input_size=size)
-    elif arch == "lite":
-        size = input_size or LITE_INPUT_SIZE
-        rgb = LiteRGBNet()
-        depth = LiteDepthNet(num_classes=depth_pretrain_classes)
-    else:
+    if arch not in ("paper", "lite"):
         raise ValueError(f"arch: expected 'paper' or 'lite', got {arch!r}")
+    size = input_size or (PAPER_INPUT_SIZE if arch == "paper" else LITE_INPUT_SIZE)
     if size < 32:
         raise ValueError(f"input_size: must be at least 32 pixels, got {size}")
-    rgb.input_size = depth.input_size = size
-    model = TwoStreamNet(arch, classes, rgb, depth, size)
-    if init_weights:
-        xavier_init(model)
+    if not init_weights:
+        return _construct(arch, classes, size, depth_pretrain_classes)
+    # construct without torch's default init (the 330M-parameter paper nets would be initialised twice)
+    with torch.device("meta"):
+        model = _construct(arch, classes, size, depth_pretrain_classes)
+    model = model.to_empty(device="cpu")
+    xavier_init(model)
     return model
+
+
+def _construct(arch: Arch, classes: list[str], size: int, depth_pretrain_classes: int) -> TwoStreamNet:
+    if arch == "paper":
+        rgb: nn.Module = VGG16RGBNet()
+        depth: nn.Module = DepthNet(num_classes=depth_pretrain_classes, input_size=size)
+    else:
+        rgb = LiteRGBNet()
+        depth = LiteDepthNet(num_classes=depth_pretrain_classes)
+    rgb.input_size = depth.input_size = size
+    return TwoStreamNet(arch, classes, rgb, depth, size)

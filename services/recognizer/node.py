@@ -120,9 +120,8 @@ class RecognizerNode(Service):
         self._semantic: dict[str, Publisher[SemanticResult]] = {}
         self._jobs: queue.Queue[ModelAnnouncement | None] = queue.Queue()
         self._loader: threading.Thread | None = None
-        self._slots: dict[
-            str, ModelSlot
-        ] = {}  # loaded versions kept for instant rollback (active + previous)
+        # loaded versions kept for an instant rollback (active + previous)
+        self._slots: dict[str, ModelSlot] = {}
         self.swap_log: list[dict[str, Any]] = []
         self.max_frame_ms = 0.0
         self.owns_bus = False  # the CLI sets it: close the bus on shutdown

@@ -46,6 +46,7 @@ class BlockResult:
     num_dropped: int
     num_truncated: int
     timings_ms: dict[str, float]
+    cells: dict[str, np.ndarray] | None = None  # per-cell arrays for inspection (labels before filtering, ...)
 
 
 def choose_block_px(z: np.ndarray, fx: float, cfg: SegmenterConfig) -> int:
@@ -420,7 +421,19 @@ def segment_blocks(
         np.minimum.at(lo, ls, v)
         np.maximum.at(hi, ls, v)
         ext = np.maximum(ext, np.where(keep, hi - lo, 0))
+    zmean = np.bincount(ls, weights=pts[2].ravel()[sel], minlength=n) / np.maximum(np.bincount(ls, minlength=n), 1)
+    ext = ext + s * zmean / fx  # cell centres span one cell less than the object
     keep &= (ext >= cfg.min_extent_m) & (ext <= cfg.max_extent_m)
+    if cfg.method != "paper" and cfg.support_filter and planes:
+        # objects stand on the largest plane: drop clusters mostly below it (the table's edge and legs, the
+        # floor around it) and clusters that never come near it (a wall far behind)
+        sup = max(planes, key=lambda p: p.inliers)
+        height = (pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset).ravel()
+        hs = height[sel]
+        mean_h = np.bincount(ls, weights=hs, minlength=n) / np.maximum(np.bincount(ls, minlength=n), 1)
+        low = np.full(n, np.inf, np.float32)
+        np.minimum.at(low, ls, hs.astype(np.float32))
+        keep &= (mean_h > 0) & (low < cfg.support_max_gap_m)
     cand = np.flatnonzero(keep)
     order = cand[np.argsort(-sizes[cand], kind="stable")]
     truncated = max(0, len(order) - cfg.max_proposals)
@@ -433,7 +446,8 @@ def segment_blocks(
 
     labels = _pixel_labels(z, lb, zb, s, planes, pts, fx, fy, cx, cy, cfg)
     timings["pixels"] = clock.lap()
-    return BlockResult(labels, s, planes, num_raw, max(num_dropped, 0), truncated, timings)
+    cells = {"clusters": lab, "sizes": sizes, "active": active, "kept": lb} if cfg.keep_cells else None
+    return BlockResult(labels, s, planes, num_raw, max(num_dropped, 0), truncated, timings, cells)
 
 
 def _pixel_labels(

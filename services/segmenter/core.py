@@ -67,6 +67,8 @@ class SegmenterConfig(BaseModel):
     colour_max_angle_deg: float = Field(30.0, ge=0, le=180, description="colour-only links up to this angle")
     colour_cut_threshold: float = Field(0.0, ge=0, description="cut any edge with a larger intensity step; 0=off")
     merge_fragments: bool = True
+    support_filter: bool = Field(True, description="keep clusters standing on the largest plane (refined)")
+    support_max_gap_m: float = Field(0.25, gt=0, description="a cluster's lowest point at most this above it")
     fragment_points: int = Field(400, ge=0, description="clusters below this merge into a touching neighbour")
     flat_links_only: bool = Field(True, description="the shape cue links only cells that are not on a crease")
 
@@ -95,6 +97,7 @@ class SegmenterConfig(BaseModel):
     dbscan_voxel_m: float = Field(0.01, gt=0)
     dbscan_min_points: int = Field(5, ge=1)
 
+    keep_cells: bool = Field(False, description="keep per-cell arrays in the block result (inspection)")
     time_budget_ms: float = Field(1000.0, gt=0, description="per frame; past it the frame is a timeout")
     seed: int = 0
 
@@ -231,12 +234,21 @@ def build_proposals(
         y0, y1 = max(sl[0].start - pad, 0), min(sl[0].stop + pad, H)
         x0, x1 = max(sl[1].start - pad, 0), min(sl[1].stop + pad, W)
         lc = labels[y0:y1, x0:x1]
-        m = lc == lab
-        if kernel is not None:
-            closed = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, kernel).astype(bool)
-            m = closed & ((lc == 0) | m)  # never take another cluster's pixels
+        m0 = lc == lab
         zc = z[y0:y1, x0:x1]
-        pv, pu = np.nonzero(m & (zc > 0))
+        m = m0
+        if kernel is not None:
+            # close small holes: a gap pixel joins when it has no depth or a depth within sigma_d of the
+            # cluster's depths around it, and belongs to no other cluster (the background stays out)
+            closed = cv2.morphologyEx(m0.astype(np.uint8), cv2.MORPH_CLOSE, kernel).astype(bool)
+            gap = closed & ~m0 & (lc == 0)
+            if gap.any():
+                zmax = cv2.dilate(np.where(m0, zc, 0).astype(np.float32), kernel)
+                zmin = -cv2.dilate(np.where(m0, -zc, -np.inf).astype(np.float32), kernel)
+                tol = cfg.distance_threshold_m
+                fits = (zc == 0) | ((zc >= zmin - tol) & (zc <= zmax + tol))
+                m = m0 | (gap & fits)
+        pv, pu = np.nonzero(m0 & (zc > 0))  # 3D statistics from the clustered pixels only
         if len(pv) < cfg.min_cluster_points:
             continue
         zz = zc[pv, pu]

@@ -2,17 +2,18 @@
 
 Protocols (all over `Bus.request`, so they work across machines with no shared file system):
 
-Job queue (served by the labeler on ``keys.job_queue(verb)``; reply: one `Ack`, ``data["job"]`` a TrainJob dict)
-    claim       selector params ``trainer=<id>;lease_s=<s>``; no payload. ``ok=False`` when no job is queued.
-                A job whose lease ran out (trainer killed, network gone) is queued again and can be claimed.
-    heartbeat   params ``job=<id>;trainer=<id>;lease_s=<s>``; ``ok=False`` when the lease was lost (the
-                trainer then stops that job: someone else owns it now).
-    complete    payload: the TrainJob with state "done", claimed_by, result_model = registry version.
-    fail        payload: the TrainJob with state "failed", claimed_by, error.
+Job queue (served by the labeler on ``keys.job_queue(verb)``; parameters in the selector, ``key?a=1;b=x`` with
+URL-quoted values; reply: one `Ack`, ``data["job"]`` a TrainJob dict) -- services/labeler/node.py's table:
+    claim       ``trainer, lease_s`` -> job (None, or ``ok=False``, when nothing is queued). A job whose lease
+                ran out (trainer killed, network gone) is queued again and can be claimed by anyone.
+    heartbeat   ``job, trainer, lease_s``; ``ok=False`` when the lease was lost (the trainer then drops the
+                job at the next iteration: someone else owns it now).
+    complete    ``job, trainer, model`` (the registry version).
+    fail        ``job, trainer, error, requeue``.
 
-Crops (served by the labeler on ``keys.labeler_api("crops")``), batched: payload an `Ack` with
-    ``data={"proposal_ids": [...]}``; reply an `Ack` with ``data={"crops": [{"proposal_id", "rgb_crop" (S,S,3)
-    uint8, "depth_crop" (S,S) uint16, "depth_scale"}...], "missing": [ids]}``.
+Crops (served by the labeler on ``keys.labeler_api("crops")``), paged: ``job, offset, limit`` -> ``{total,
+    offset, next_offset (None at the end), items: [{proposal_id, depth_scale, rgb (S,S,3) uint8, depth (S,S)
+    uint16, ...}]}``.
 
 Registry (served here): ``keys.model_fetch(version)`` with params ``op=describe`` -> `Ack` whose data is
     {"record", "chunk_bytes", "num_chunks"}; ``op=chunk;index=i`` -> the raw bytes of chunk i. `fetch_model`
@@ -30,6 +31,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote, unquote
 
 import numpy as np
 from pydantic import Field
@@ -48,7 +50,7 @@ class TrainerConfig(ServiceConfig):
     lease_s: float = Field(60.0, gt=0, description="job lease; a silent trainer loses its job after this")
     heartbeat_s: float = Field(10.0, gt=0, description="lease renewal period (well under lease_s)")
     poll_s: float = Field(2.0, gt=0, description="wait between claims when the queue is empty")
-    crop_batch: int = Field(256, ge=1, description="proposals per crop query to the labeler")
+    crop_batch: int = Field(64, ge=1, le=512, description="proposals per crop query (page) to the labeler")
     chunk_bytes: int = Field(DEFAULT_CHUNK_BYTES, ge=1024, description="registry fetch chunk size")
     auto_deploy: bool = Field(True, description="promote each trained model and announce action=deploy")
     serve_registry: bool = True
@@ -66,120 +68,129 @@ class TrainerConfig(ServiceConfig):
 # ------------------------------------------------------------------------------------------------ clients
 
 
+def selector(key: str, **kw: Any) -> str:
+    """``key?k=v;...`` with URL-quoted values (the labeler's parameter convention)."""
+    parts = [f"{k}={quote(str(v), safe='')}" for k, v in kw.items() if v is not None]
+    return key + ("?" + ";".join(parts) if parts else "")
+
+
+def _params(req: Request) -> dict[str, str]:
+    return {k: unquote(v) for k, v in req.params.items()}
+
+
 class JobQueueClient:
     """The trainer's side of the labeler's durable job queue."""
 
     def __init__(self, bus: Bus, trainer_id: str, timeout: float | None = None):
         self.bus, self.keys, self.trainer_id, self.timeout = bus, bus.keys, trainer_id, timeout
 
-    def _ack(self, verb: str, params: dict[str, Any], payload: TrainJob | None = None) -> Ack:
-        sel = self.keys.job_queue(verb) + "?" + ";".join(f"{k}={v}" for k, v in params.items())
-        return self.bus.request_one(sel, payload, Ack, self.timeout)
+    def _ack(self, verb: str, **params: Any) -> Ack:
+        return self.bus.request_one(selector(self.keys.job_queue(verb), **params), None, Ack, self.timeout)
 
     def claim(self, lease_s: float) -> TrainJob | None:
-        ack = self._ack("claim", {"trainer": self.trainer_id, "lease_s": lease_s})
+        ack = self._ack("claim", trainer=self.trainer_id, lease_s=lease_s)
         if not ack.ok or not ack.data.get("job"):
             return None
         return TrainJob.model_validate(ack.data["job"])
 
     def heartbeat(self, job_id: str, lease_s: float) -> bool:
-        return self._ack("heartbeat", {"job": job_id, "trainer": self.trainer_id, "lease_s": lease_s}).ok
+        return self._ack("heartbeat", job=job_id, trainer=self.trainer_id, lease_s=lease_s).ok
 
     def complete(self, job: TrainJob, version: str) -> bool:
-        done = job.model_copy(
-            update={"state": "done", "claimed_by": self.trainer_id, "result_model": version}
-        )
-        return self._ack("complete", {"job": job.job_id, "trainer": self.trainer_id}, done).ok
+        return self._ack("complete", job=job.job_id, trainer=self.trainer_id, model=version).ok
 
-    def fail(self, job: TrainJob, error: str) -> bool:
-        failed = job.model_copy(
-            update={"state": "failed", "claimed_by": self.trainer_id, "error": error[:2000]}
-        )
-        return self._ack("fail", {"job": job.job_id, "trainer": self.trainer_id}, failed).ok
+    def fail(self, job: TrainJob, error: str, requeue: bool = False) -> bool:
+        return self._ack(
+            "fail", job=job.job_id, trainer=self.trainer_id, error=error[:1000], requeue=int(requeue)
+        ).ok
 
 
 class JobQueueServer:
-    """Serves the queue protocol above for any queue with the labeler's `JobQueue` methods
-    (claim / heartbeat / complete / fail raising ValueError when the trainer lost the job). The labeler's node
-    can use it as is; tests use it with the labeler's queue or an in-memory one."""
+    """Serves the queue protocol above for any queue with the labeler's `JobQueue` methods (claim / heartbeat /
+    complete / fail, raising ValueError when the trainer lost the job): tests, and single-process setups."""
 
     def __init__(self, bus: Bus, queue: Any):
         self.bus, self.queue = bus, queue
-        self._stop = bus.serve(bus.keys.job_queue("*"), self.handle, TrainJob)
+        self._stop = bus.serve(bus.keys.job_queue("*"), self.handle)
 
     def handle(self, req: Request) -> Ack:
         verb = req.key.rsplit("/", 1)[-1]
-        p = req.params
+        p = _params(req)
         lease = float(p["lease_s"]) if p.get("lease_s") else None
         try:
             if verb == "claim":
                 job = self.queue.claim(p.get("trainer", ""), lease)
-                if job is None:
-                    return Ack(ok=False, detail="no job queued")
             elif verb == "heartbeat":
                 job = self.queue.heartbeat(p.get("job", ""), p.get("trainer", ""), lease)
             elif verb == "complete":
-                msg = req.msg
-                job = self.queue.complete(
-                    p.get("job", ""), p.get("trainer", ""), msg.result_model if msg else ""
-                )
+                job = self.queue.complete(p.get("job", ""), p.get("trainer", ""), p.get("model", ""))
             elif verb == "fail":
-                msg = req.msg
-                job = self.queue.fail(p.get("job", ""), p.get("trainer", ""), msg.error if msg else "")
+                job = self.queue.fail(
+                    p.get("job", ""),
+                    p.get("trainer", ""),
+                    p.get("error", ""),
+                    bool(int(p.get("requeue") or 0)),
+                )
             else:
                 return Ack(ok=False, detail=f"verb: {verb!r} is not claim, heartbeat, complete or fail")
         except ValueError as e:
             return Ack(ok=False, detail=str(e))
-        return Ack(ok=True, data={"job": job.model_dump(mode="json")})
+        return Ack(ok=True, data={"job": None if job is None else job.model_dump(mode="json")})
 
     def close(self) -> None:
         self._stop()
 
 
 class CropServer:
-    """Serves the crop protocol above from `get(proposal_ids) -> {id: (rgb, depth, depth_scale)}`."""
+    """Serves the labeler's paged crop protocol from `job_samples(job_id) -> [proposal ids]` and
+    `get(proposal_ids) -> {id: (rgb, depth, depth_scale)}` (tests, single-process setups)."""
 
-    def __init__(self, bus: Bus, get: Any):
-        self.get = get
-        self._stop = bus.serve(bus.keys.labeler_api("crops"), self.handle, Ack)
+    def __init__(self, bus: Bus, job_samples: Any, get: Any):
+        self.job_samples, self.get = job_samples, get
+        self._stop = bus.serve(bus.keys.labeler_api("crops"), self.handle)
 
     def handle(self, req: Request) -> Ack:
-        ids = list((req.msg.data if req.msg else {}).get("proposal_ids", []))
-        found = self.get(ids)
-        crops = [
-            {"proposal_id": i, "rgb_crop": found[i][0], "depth_crop": found[i][1], "depth_scale": found[i][2]}
-            for i in ids
-            if i in found
+        p = _params(req)
+        ids = list(self.job_samples(p.get("job", "")))
+        offset, limit = int(p.get("offset") or 0), int(p.get("limit") or 64)
+        page = ids[offset : offset + limit]
+        found = self.get(page)
+        if any(i not in found for i in page):
+            return Ack(
+                ok=False, detail=f"crops: unknown proposal(s) {[i for i in page if i not in found][:3]}"
+            )
+        items = [
+            {"proposal_id": i, "rgb": found[i][0], "depth": found[i][1], "depth_scale": found[i][2]}
+            for i in page
         ]
-        return Ack(ok=True, data={"crops": crops, "missing": [i for i in ids if i not in found]})
+        nxt = offset + len(page) if offset + len(page) < len(ids) else None
+        return Ack(ok=True, data={"total": len(ids), "offset": offset, "next_offset": nxt, "items": items})
 
     def close(self) -> None:
         self._stop()
 
 
 def fetch_crops(
-    bus: Bus, proposal_ids: list[str], batch: int = 256, timeout: float | None = None, progress: Any = None
+    bus: Bus, job_id: str, page: int = 64, timeout: float | None = None, progress: Any = None
 ) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
-    """{proposal_id: (rgb_crop, depth_crop, depth_scale)} from the labeler, `batch` proposals per query."""
+    """{proposal_id: (rgb_crop, depth_crop, depth_scale)} of a job's samples from the labeler, page by page."""
     out: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
-    missing: list[str] = []
     key = bus.keys.labeler_api("crops")
-    for s in range(0, len(proposal_ids), batch):
-        ids = proposal_ids[s : s + batch]
-        ack = bus.request_one(key, Ack(ok=True, detail="crops", data={"proposal_ids": ids}), Ack, timeout)
+    offset: int | None = 0
+    while offset is not None:
+        ack = bus.request_one(selector(key, job=job_id, offset=offset, limit=page), None, Ack, timeout)
         if not ack.ok:
-            raise BusError(f"{key}: labeler refused the crop request: {ack.detail}")
-        for c in ack.data.get("crops", []):
+            raise BusError(f"{key}: the labeler refused the crop request: {ack.detail}")
+        for c in ack.data.get("items", []):
             out[str(c["proposal_id"])] = (
-                np.asarray(c["rgb_crop"]),
-                np.asarray(c["depth_crop"]),
+                np.asarray(c["rgb"]),
+                np.asarray(c["depth"]),
                 float(c["depth_scale"]),
             )
-        missing += list(ack.data.get("missing", []))
+        nxt = ack.data.get("next_offset")
+        offset = None if nxt is None else int(nxt)
         if progress is not None:
-            progress(min(s + batch, len(proposal_ids)), len(proposal_ids))
-    if missing:
-        raise BusError(f"{key}: the labeler has no crops for {len(missing)} proposal(s), e.g. {missing[:3]}")
+            progress(len(out), int(ack.data.get("total", len(out))))
     return out
 
 
@@ -373,10 +384,9 @@ class TrainerNode(Service):
                     message="fetching crops",
                 )
             )
-            ids = list(dict.fromkeys(s.proposal_id for s in job.samples))
             crops = fetch_crops(
                 self.bus,
-                ids,
+                job.job_id,
                 self.config.crop_batch,
                 progress=lambda i, n: bar.update("fetch", i, n, float("nan")),
             )

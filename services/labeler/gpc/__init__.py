@@ -5,4 +5,14 @@ from .kernels import RBF, ProductRBF
 from .likelihoods import Probit
 from .model import BinaryGPC, GPCConfig, OneVsRestGPC
 
-__all__ = ["RBF", "BinaryGPC", "EPError", "EPState", "GPCConfig", "OneVsRestGPC", "Probit", "ProductRBF", "run_ep"]
+__all__ = [
+    "RBF",
+    "BinaryGPC",
+    "EPError",
+    "EPState",
+    "GPCConfig",
+    "OneVsRestGPC",
+    "Probit",
+    "ProductRBF",
+    "run_ep",
+]

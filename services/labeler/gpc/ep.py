@@ -60,7 +60,9 @@ def _cholesky(B: torch.Tensor) -> torch.Tensor:
         L, info = torch.linalg.cholesky_ex(B + jitter * eye)
         if bool((info == 0).all()):
             return L
-    raise EPError(f"Cholesky of B = I + S^1/2 K S^1/2 failed for tasks {torch.nonzero(info).flatten().tolist()}")
+    raise EPError(
+        f"Cholesky of B = I + S^1/2 K S^1/2 failed for tasks {torch.nonzero(info).flatten().tolist()}"
+    )
 
 
 def posterior(K: torch.Tensor, tau: torch.Tensor, nu: torch.Tensor):
@@ -117,7 +119,8 @@ def run_ep(
         tau_new = (1.0 / var_hat - tau_cav).clamp_min(MIN_SITE_PRECISION)
         nu_new = mu_hat / var_hat - nu_cav
         ch = torch.maximum(
-            ((tau_new - ta).abs() / (1.0 + ta.abs())).amax(-1), ((nu_new - na).abs() / (1.0 + na.abs())).amax(-1)
+            ((tau_new - ta).abs() / (1.0 + ta.abs())).amax(-1),
+            ((nu_new - na).abs() / (1.0 + na.abs())).amax(-1),
         )
         if not bool(torch.isfinite(ch).all()):
             raise EPError("EP produced non-finite site parameters")
@@ -131,7 +134,7 @@ def run_ep(
         keep = ~done
         a = active[keep]
         # a growing change means the parallel update overshoots: damp that task
-        grow = (ch[keep] > prev_change[a])
+        grow = ch[keep] > prev_change[a]
         step[a[grow]] = (step[a[grow]] * DAMPING_SHRINK).clamp_min(MIN_DAMPING)
         prev_change[a] = ch[keep]
         tau[a] = ta[keep] + step[a] * (tau_new[keep] - ta[keep])
@@ -140,7 +143,18 @@ def run_ep(
         it += 1
     log_Z = log_marginal(tau, nu, out["tau_cav"], out["nu_cav"], L_out, out["mu"], out["log_Zh"])
     return EPState(
-        tau, nu, out["tau_cav"], out["nu_cav"], L_out, out["mu"], out["var"], log_Z, it, work, change, change < tol
+        tau,
+        nu,
+        out["tau_cav"],
+        out["nu_cav"],
+        L_out,
+        out["mu"],
+        out["var"],
+        log_Z,
+        it,
+        work,
+        change,
+        change < tol,
     )
 
 

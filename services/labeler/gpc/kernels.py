@@ -99,7 +99,9 @@ class ProductRBF:
         log_alpha, _ = self.split(theta)
         return torch.exp(2.0 * log_alpha.sum(-1))
 
-    def grad_contract(self, theta: torch.Tensor, sqdists: torch.Tensor, K: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+    def grad_contract(
+        self, theta: torch.Tensor, sqdists: torch.Tensor, K: torch.Tensor, A: torch.Tensor
+    ) -> torch.Tensor:
         """sum_ij A_ij dK_ij/dtheta_p for every task and hyper-parameter, (C, 2B).
 
         dK/dlog alpha_b = 2 K and dK/dlog beta_b = K * D_b / beta_b^2, so only elementwise products are needed.
@@ -109,7 +111,10 @@ class ProductRBF:
         s = AK.sum((-1, -2))
         g_alpha = (2.0 * s)[:, None].expand(-1, self.num_blocks)
         g_beta = torch.stack(
-            [(AK * sqdists[b]).sum((-1, -2)) * torch.exp(-2.0 * log_beta[:, b]) for b in range(self.num_blocks)],
+            [
+                (AK * sqdists[b]).sum((-1, -2)) * torch.exp(-2.0 * log_beta[:, b])
+                for b in range(self.num_blocks)
+            ],
             dim=-1,
         )
         return torch.cat([g_alpha, g_beta], dim=-1)

@@ -17,33 +17,62 @@ import io
 import mmap
 import time
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from .ep import EPError, EPState, log_marginal_grad_matrix, posterior, predict_latent, predictive_factors, run_ep
+from .ep import (
+    EPError,
+    EPState,
+    log_marginal_grad_matrix,
+    posterior,
+    predict_latent,
+    predictive_factors,
+    run_ep,
+)
 from .kernels import ProductRBF
 from .likelihoods import Probit
 
 STATE_VERSION = 1
-WARM_FROM_LAST_WITHIN = 1.0  # nats: warm-start EP from the last point unless it was this much worse than the best
+
+
+@contextmanager
+def _torch_threads(n: int | None):
+    old = torch.get_num_threads()
+    if n is not None and n != old:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != old:
+            torch.set_num_threads(old)
+
+
+WARM_FROM_LAST_WITHIN = (
+    1.0  # nats: warm-start EP from the last point unless it was this much worse than the best
+)
 
 
 @dataclass
 class GPCConfig:
-    ep_tol: float = 1e-6  # EP convergence during ML-II (relative site change)
+    ep_tol: float = 1e-4  # EP convergence during ML-II (relative site change)
     ep_tol_final: float = 1e-9  # EP convergence of the model that is kept
     ep_max_iter: int = 300
     max_iter: int = 60  # L-BFGS iterations of ML-II
     lbfgs_pgtol: float = 1e-4  # stop when every |d log Z / d theta| is below this...
-    lbfgs_ftol: float = 1e-7  # ...or when sum log Z improves by less than this fraction in an iteration
+    lbfgs_ftol: float = 2e-5  # ...or when sum log Z improves by less than this fraction in an iteration
     ep_max_iter_ml2: int = 40  # far line-search points need not converge fully
     log_alpha_init: float = 0.0  # alpha_b = 1, prior variance 1
     log_alpha_bound: float = 4.6  # each alpha_b within [1/100, 100]
     log_beta_span: float = 4.6  # each beta_b within the median-distance init x/÷ 100
     chunk_size: int = 4096  # test points per prediction chunk
+    num_threads: int | None = None  # torch CPU threads while fitting; None: 1 for small problems, else as is
+    small_problem: int = (
+        1_000_000  # tasks * n^2 below which one thread wins (thread sync costs more than it saves)
+    )
 
 
 def _as_features(X: Any, name: str, dim: int) -> np.ndarray:
@@ -133,13 +162,27 @@ class BinaryGPC:
         if not np.isfinite(X).all():
             raise ValueError("X: contains NaN or infinite values")
         cfg = self.config
+        threads = cfg.num_threads
+        if (
+            threads is None
+            and self.device.type == "cpu"
+            and self.num_tasks * X.shape[0] ** 2 < cfg.small_problem
+        ):
+            threads = 1
+        with _torch_threads(threads):
+            return self._fit(X, Y, optimize, max_iter)
+
+    def _fit(self, X: np.ndarray, Y: np.ndarray, optimize: bool, max_iter: int | None) -> dict[str, Any]:
+        cfg = self.config
         t0 = time.perf_counter()
         X32 = np.ascontiguousarray(X, dtype=np.float32)
         Xd = torch.from_numpy(X32).to(self.device, torch.float64)
         Yt = torch.from_numpy(Y).to(self.device, torch.float64)
         D = self.kernel.sqdists(Xd)
         theta0 = self.init_theta(D)
-        state0 = run_ep(self.kernel.K(theta0, D), Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter)
+        state0 = run_ep(
+            self.kernel.K(theta0, D), Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter
+        )
         log_Z_before = state0.log_Z.cpu().numpy().copy()
         theta, n_evals, n_lbfgs, ep_iters = theta0, 0, 0, [state0.n_iter]
         warm = (state0.tau, state0.nu)
@@ -182,7 +225,14 @@ class BinaryGPC:
         lo[:, B:] -= cfg.log_beta_span
         hi[:, B:] += cfg.log_beta_span
         bounds = list(zip(lo.flatten().tolist(), hi.flatten().tolist(), strict=True))
-        cache = {"warm": warm, "best": (-np.inf, theta0, warm), "evals": 0, "work": 0, "ep_iters": [], "trace": []}
+        cache = {
+            "warm": warm,
+            "best": (-np.inf, theta0, warm),
+            "evals": 0,
+            "work": 0,
+            "ep_iters": [],
+            "trace": [],
+        }
         t_start = time.perf_counter()
 
         def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
@@ -190,7 +240,9 @@ class BinaryGPC:
             theta = torch.from_numpy(x.reshape(T, P)).to(self.device, torch.float64)
             K = self.kernel.K(theta, D)
             try:
-                st = run_ep(K, Yt, self.likelihood, *cache["warm"], tol=cfg.ep_tol, max_iter=cfg.ep_max_iter_ml2)
+                st = run_ep(
+                    K, Yt, self.likelihood, *cache["warm"], tol=cfg.ep_tol, max_iter=cfg.ep_max_iter_ml2
+                )
             except EPError:  # a bad warm start at a far line-search point: start cold and damped
                 try:
                     st = run_ep(K, Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter, damping=0.5)
@@ -222,7 +274,9 @@ class BinaryGPC:
         self._work = cache["work"]
         return theta, cache["evals"], int(res.nit), cache["ep_iters"], warm
 
-    def _set_posterior(self, X32: np.ndarray, Y: np.ndarray, theta: torch.Tensor, K: torch.Tensor, st: EPState):
+    def _set_posterior(
+        self, X32: np.ndarray, Y: np.ndarray, theta: torch.Tensor, K: torch.Tensor, st: EPState
+    ):
         self._X32 = X32
         self._Y = Y.astype(np.int8)
         self.theta = theta
@@ -346,7 +400,9 @@ class BinaryGPC:
         st = EPState(tau, nu, tau, nu, L, mu, var, nan, 0, 0, nan, torch.ones_like(nan, dtype=torch.bool))
         self._set_posterior(X32, np.asarray(d["Y_train"]), theta, K, st)
         if d.get("model_id") and d["model_id"] != self.model_id:
-            raise ValueError(f"state_dict model_id: {d['model_id']} does not match its contents ({self.model_id})")
+            raise ValueError(
+                f"state_dict model_id: {d['model_id']} does not match its contents ({self.model_id})"
+            )
         return self
 
     @classmethod
@@ -359,7 +415,9 @@ class BinaryGPC:
         self._check_fitted()
         if self._model_id is None:
             h = hashlib.sha256()
-            h.update(f"{type(self).__name__}:{STATE_VERSION}:{self.kernel.block_dims}:{self.num_tasks}".encode())
+            h.update(
+                f"{type(self).__name__}:{STATE_VERSION}:{self.kernel.block_dims}:{self.num_tasks}".encode()
+            )
             for a in (self.theta, self._X32, self._Y, self.state.tau, self.state.nu):
                 buf = io.BytesIO()
                 np.save(buf, a.cpu().numpy() if torch.is_tensor(a) else a, allow_pickle=False)

@@ -1,0 +1,132 @@
+"""Propagation decisions at tau, the multi-class rule, the report, and the linear SVM baseline."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from services.labeler.baseline import LinearSVMBaseline
+from services.labeler.propagation import (
+    UNASSIGNED,
+    PropagationDecision,
+    format_report,
+    predictive_entropy,
+    propagate,
+    propagation_report,
+)
+
+probs = arrays(
+    np.float32,
+    st.tuples(st.integers(1, 30), st.integers(1, 6)),
+    elements=st.sampled_from([0.0, 0.1, 0.5, 0.69, 0.7, 0.71, 0.8, 0.95, 1.0]),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(P=probs, policy=st.sampled_from(["argmax", "reject"]))
+def test_assigns_only_at_or_above_tau(P, policy):
+    r = propagate(P, tau=0.7, policy=policy)
+    assert len(r) == P.shape[0]
+    for d in r:
+        row = P[d.index]
+        assert d.confidence == pytest.approx(row.max())
+        if d.assigned:
+            assert row[d.label] >= 0.7 and row[d.label] == row.max()
+            assert (row == row.max()).sum() == 1  # never on a tie
+            if policy == "reject":
+                assert d.n_passing == 1
+        else:
+            assert row.max() < 0.7 or d.reason in ("tie", "ambiguous_rejected")
+        assert d.n_passing == int((row >= 0.7).sum())
+
+
+def test_tau_is_inclusive_and_below_is_recorded():
+    r = propagate(np.array([[0.7, 0.1], [0.69, 0.2]]), tau=0.7)
+    assert r[0].label == 0 and r[0].reason == "assigned"
+    assert r[1].label is None and r[1].reason == "below_tau" and r[1].confidence == pytest.approx(0.69)
+
+
+def test_several_passing_categories_take_the_argmax_and_are_flagged():
+    P = np.array([[0.75, 0.9, 0.1], [0.8, 0.1, 0.2], [0.85, 0.85, 0.1]])
+    r = propagate(P)
+    d = r[0]
+    assert isinstance(d, PropagationDecision)
+    assert d.label == 1 and d.ambiguous and d.n_passing == 2
+    assert d.runner_up == 0 and d.runner_up_confidence == pytest.approx(0.75)
+    assert r[1].label == 0 and not r[1].ambiguous and r[1].runner_up == 2
+    assert r[2].label is None and r[2].reason == "tie" and r[2].ambiguous
+    rej = propagate(P, policy="reject")
+    assert rej.labels.tolist() == [UNASSIGNED, 0, UNASSIGNED]
+    assert rej[0].reason == "ambiguous_rejected"
+
+
+def test_single_category_and_bad_input():
+    r = propagate(np.array([[0.9], [0.3]]))
+    assert r.labels.tolist() == [0, UNASSIGNED] and r[0].runner_up is None
+    with pytest.raises(ValueError, match="probs"):
+        propagate(np.array([0.9, 0.1]))
+    with pytest.raises(ValueError, match="probs"):
+        propagate(np.array([[1.2, 0.1]]))
+    with pytest.raises(ValueError, match="tau"):
+        propagate(np.array([[0.9]]), tau=0.0)
+    with pytest.raises(ValueError, match="policy"):
+        propagate(np.array([[0.9]]), policy="first")
+
+
+def test_report_counts_and_precision():
+    P = np.array(
+        [
+            [0.9, 0.1, 0.0],
+            [0.8, 0.2, 0.0],
+            [0.75, 0.1, 0.0],
+            [0.1, 0.95, 0.0],
+            [0.3, 0.3, 0.2],
+            [0.8, 0.72, 0.0],
+        ]
+    )
+    y_true = np.array([0, 0, 1, 1, 2, -1])  # -1: background proposal
+    r = propagate(P)
+    rep = propagation_report(r, 3, y_true=y_true, class_names=["a", "b", "c"], manual_counts=[5, 5, 5])
+    assert rep["gp_labelled"] == [4, 1, 0]  # the paper's "GP Labelled T.E." row
+    assert rep["gp_labelled_ambiguous"] == [1, 0, 0]
+    assert rep["gp_correct"] == [2, 1, 0]
+    assert rep["precision"][0] == pytest.approx(0.5) and rep["precision"][1] == 1.0
+    assert rep["precision"][2] is None  # nothing GP-labelled: undefined, not zero
+    assert rep["overall_precision"] == pytest.approx(3 / 5)
+    assert rep["total_labelled"] == [9, 6, 5] and rep["n_assigned"] == 5
+    text = format_report(rep)
+    assert "GP labelled" in text and "0.500" in text
+    with pytest.raises(ValueError, match="y_true"):
+        propagation_report(r, 3, y_true=y_true[:-1])
+    with pytest.raises(ValueError, match="num_classes"):
+        propagation_report(r, 1)
+
+
+def test_predictive_entropy_ranks_uncertain_first():
+    H = predictive_entropy(np.array([[0.99, 0.01], [0.5, 0.5], [0.8, 0.1]]))
+    assert H.argmax() == 1 and H.argmin() == 0
+
+
+def _blobs(n, d=(20, 10), classes=4, seed=0):
+    centres = np.random.default_rng(123).normal(size=(classes, sum(d))) * 3  # same classes in every split
+    rng = np.random.default_rng(seed)
+    y = np.arange(n) % classes
+    return np.abs(centres[y] + rng.normal(size=(n, sum(d)))).astype(np.float32), y
+
+
+def test_linear_svm_baseline_learns_and_scores():
+    X, y = _blobs(200)
+    Xt, yt = _blobs(400, seed=1)
+    svm = LinearSVMBaseline(num_classes=5, block_dims=(20, 10)).fit(X, y)  # class 4 never labelled
+    lab, score = svm.predict(Xt)
+    S = svm.decision_function(Xt)
+    assert S.shape == (400, 5) and np.isneginf(S[:, 4]).all()
+    assert (lab == yt).mean() > 0.9
+    np.testing.assert_allclose(score, S.max(1))
+    with pytest.raises(ValueError, match="at least 2 classes"):
+        LinearSVMBaseline(num_classes=3).fit(X[y == 0], y[y == 0])
+    with pytest.raises(ValueError, match="columns"):
+        svm.predict(Xt[:, :5])

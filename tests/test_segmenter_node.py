@@ -1,0 +1,112 @@
+"""Segmenter node on the in-memory bus: one ProposalSet per processed frame, keep-newest with skip counting,
+bad frames answered with an error set, the status queryable; plus the CLI's `once` command."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from common.bus import Delivery, MemoryBus, MemoryNetwork
+from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
+from common.messages import ProposalSet, ServiceStatus
+from services.segmenter.cli import app
+from services.segmenter.node import SegmenterNode, SegmenterNodeConfig
+from services.segmenter.testscenes import render, tabletop_scene
+
+W, H = 480, 270
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return render(tabletop_scene(4, seed=3), width=W, height=H, noise_m=0.001)
+
+
+def start(net: MemoryNetwork, **over) -> SegmenterNode:
+    node = SegmenterNode(MemoryBus(network=net), SegmenterNodeConfig(instance="seg0", camera="test", **over))
+    node.run_in_thread()
+    return node
+
+
+def collect(sub, n: int, timeout: float = 30.0) -> list[ProposalSet]:
+    out: list[ProposalSet] = []
+    deadline = time.time() + timeout
+    while len(out) < n and time.time() < deadline:
+        m = sub.recv(0.2)
+        if m is not None:
+            out.append(m)
+    return out
+
+
+def test_node_publishes_one_set_per_frame(scene):
+    frame, inst = scene
+    net = MemoryNetwork()
+    node = start(net)
+    try:
+        bus = MemoryBus(network=net)
+        sub = bus.subscribe(bus.keys.proposals("test"), ProposalSet, Delivery.RELIABLE)
+        pub = bus.publisher(bus.keys.frame("test"), type(frame), Delivery.LATEST)
+        for seq in range(3):
+            pub.put(frame.model_copy(update={"seq": seq}))
+            got = collect(sub, 1)
+            assert len(got) == 1 and got[0].seq == seq
+            assert got[0].status == "ok" and len(got[0].proposals) == inst.max()
+            assert got[0].timings_ms["total"] > 0
+        # a bad frame is answered with an error set, and the node keeps going
+        bad = frame.model_copy(update={"seq": 9, "depth": frame.depth[:100]})
+        pub.put(bad)
+        err = collect(sub, 1)
+        assert err and err[0].status == "error" and "depth" in err[0].error
+        pub.put(frame.model_copy(update={"seq": 10}))
+        assert collect(sub, 1)[0].status == "ok"
+        status = bus.request_one(bus.keys.status("segmenter", "seg0"), None, ServiceStatus, timeout=5)
+        assert status.counters["frames"] == 5 and status.counters["error"] == 1 and status.errors >= 1
+    finally:
+        node.stop()
+
+
+def test_node_keeps_newest_and_counts_skipped(scene):
+    frame, _ = scene
+    net = MemoryNetwork()
+    node = start(net)
+    try:
+        bus = MemoryBus(network=net)
+        sub = bus.subscribe(bus.keys.proposals("test"), ProposalSet, Delivery.RELIABLE)
+        pub = bus.publisher(bus.keys.frame("test"), type(frame), Delivery.LATEST)
+        n = 30
+        for seq in range(n):  # far faster than the node can work
+            pub.put(frame.model_copy(update={"seq": seq}))
+        got = collect(sub, n, timeout=10)
+        while (m := sub.recv(1.0)) is not None:
+            got.append(m)
+        seqs = [g.seq for g in got]
+        assert seqs == sorted(seqs) and seqs[-1] == n - 1  # the newest frame is always processed
+        assert len(got) < n
+        deadline = time.time() + 5
+        while node.skipped + len(got) < n and time.time() < deadline:
+            time.sleep(0.1)
+        assert node.skipped + len(got) == n  # every frame is either processed or counted as skipped
+    finally:
+        node.stop()
+
+
+def test_cli_once_writes_an_overlay(tmp_path, scene):
+    frame, inst = scene
+    k = frame.intrinsics
+    vdir = tmp_path / "video"
+    with VideoWriter(vdir, Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy), Manifest(camera_id="test")) as w:
+        w.write(VideoFrame(0, frame.color, frame.depth, instance=inst))
+    out = tmp_path / "o.png"
+    res = CliRunner().invoke(app, ["once", str(vdir), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    info = json.loads(res.output.strip().splitlines()[-1])
+    assert info["status"] == "ok" and info["proposals"] == inst.max()
+    import cv2
+
+    img = cv2.imread(str(out))
+    assert img.shape == (H, W, 3) and not np.array_equal(img[..., ::-1], frame.color)
+    bad = CliRunner().invoke(app, ["once", str(vdir), "--frame", "5"])
+    assert bad.exit_code == 2 and "--frame" in bad.output

@@ -1,0 +1,89 @@
+"""`weaksight eval ...`: score recorded video folders with ground truth (synthetic or your own recordings).
+
+* `segmentation DIR`: the segmenter's proposals vs instance ground truth (instance-wise, pixel-wise, UOIS
+  overlap/boundary P/R/F), per video and overall.
+* `semantic DIR --model CKPT`: segmenter + recognizer on every frame, scored per category exactly as the demo
+  scores the live semantic stream (the paper's instance-wise and pixel-wise P/R/F).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.segmenter.cli import eval_cmd
+
+app = typer.Typer(help="Score recorded videos against ground truth.", no_args_is_help=True)
+app.command("segmentation")(eval_cmd)
+
+
+def evaluate_semantic(
+    dataset: Path, checkpoint: Path | None, max_frames: int | None = None, device: str = "cpu"
+) -> dict:
+    from rich.progress import track
+
+    from common.categories import CATEGORIES
+    from common.dataset import VideoReader, find_videos
+    from common.messages import CameraIntrinsics, Frame
+    from common.metrics import SemanticAccumulator
+    from services.recognizer.core import Recognizer, RecognizerConfig
+    from services.segmenter.core import Segmenter, SegmenterConfig
+    from weaksight.demo.report import paint
+
+    seg = Segmenter(SegmenterConfig())
+    rec = Recognizer(RecognizerConfig(checkpoint=str(checkpoint) if checkpoint else "", device=device))
+    classes = rec.active.classes
+    acc = SemanticAccumulator(len(CATEGORIES), list(CATEGORIES))
+    videos = [v for v in find_videos(dataset) if (v / "category").is_dir()]
+    if not videos:
+        raise FileNotFoundError(f"{dataset}: no video folder with category/ ground truth")
+    for v in videos:
+        rd = VideoReader(v)
+        intr = CameraIntrinsics(**rd.intrinsics.to_dict())
+        n = len(rd) if max_frames is None else min(len(rd), max_frames)
+        for i in track(range(n), description=v.name):
+            fr = rd[i]
+            frame = Frame(camera_id="eval", seq=i, intrinsics=intr, depth_scale=rd.manifest.depth_scale,
+                          color=fr.color, depth=fr.depth, video=v.name, frame_index=i,
+                          pose=None if fr.pose is None else fr.pose.tolist())
+            ps = seg.process(frame)
+            res = rec.recognize(ps)
+            cls = {r.index: r.class_name for r in res.results if r.usable and r.class_name in CATEGORIES}
+            sc = {r.index: r.probability for r in res.results if r.usable}
+            cat, inst, pcls = paint(ps, cls, sc)
+            acc.add(fr.instance, fr.category, cat, inst, pcls)
+    out = acc.summary()
+    out["model_version"] = rec.model_version
+    out["videos"] = [v.name for v in videos]
+    out["classes"] = classes
+    return out
+
+
+@app.command("semantic")
+def semantic(
+    dataset: Annotated[Path, typer.Argument(help="folder of video folders with category/ ground truth")],
+    model: Annotated[Path | None, typer.Option("--model", help="weaksight checkpoint (default: untrained)")] = None,
+    max_frames: Annotated[int | None, typer.Option("--max-frames", help="per video")] = None,
+    device: Annotated[str, typer.Option(help="cpu | cuda | auto")] = "cpu",
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
+) -> None:
+    """Per-category instance-wise and pixel-wise P/R/F of segmenter + recognizer on recorded videos."""
+    from weaksight.benchutil import print_table, write_report
+
+    res = evaluate_semantic(dataset, model, max_frames, device)
+    rows = []
+    for name, d in res["per_category"].items():
+        i, p = d["instance"], d["pixel"]
+        rows.append({"category": name, "inst P": i["precision"], "inst R": i["recall"], "inst F": i["f"],
+                     "pix P": p["precision"], "pix R": p["recall"], "pix F": p["f"]})
+    m = res["mean"]
+    rows.append({"category": "mean", "inst P": m["instance"]["precision"], "inst R": m["instance"]["recall"],
+                 "inst F": m["instance"]["f"], "pix P": m["pixel"]["precision"], "pix R": m["pixel"]["recall"],
+                 "pix F": m["pixel"]["f"]})
+    print_table(f"semantic eval of {res['model_version']} on {dataset}", rows)
+    write_report(json_path, "eval-semantic", res, {"dataset": str(dataset), "model": str(model), "max_frames": max_frames})
+    if json_path is None:
+        typer.echo(json.dumps(res["mean"]))
