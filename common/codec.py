@@ -106,7 +106,9 @@ class Codec:
             data = memoryview(a).cast("B") if a.size else b""
             return {"$nd": "raw", "dtype": a.dtype.str, "shape": shape, "data": data}
         # cvtColor is ~2x faster than handing OpenCV a reversed-channel view (which it copies slowly)
-        src = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2BGR) if a.ndim == 3 else np.ascontiguousarray(a)
+        src = np.ascontiguousarray(a)
+        if src.ndim == 3:
+            src = cv2.cvtColor(src, cv2.COLOR_RGB2BGR)
         if kind == "jpeg":
             ok, buf = cv2.imencode(".jpg", src, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         else:

@@ -78,7 +78,9 @@ class PRF:
 
 def _check_pair(gt: np.ndarray, pred: np.ndarray, what: str = "labels") -> None:
     if gt.shape != pred.shape or gt.ndim != 2:
-        raise ValueError(f"{what}: ground truth {gt.shape} and prediction {pred.shape} must be equal 2-D shapes")
+        raise ValueError(
+            f"{what}: ground truth {gt.shape} and prediction {pred.shape} must be equal 2-D shapes"
+        )
 
 
 def _compact(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +105,9 @@ def _compact(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return inv.reshape(lab.shape) + 1, ids
 
 
-def overlap_table(gt: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def overlap_table(
+    gt: np.ndarray, pred: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pixel intersections of every (gt object, pred object) pair in one bincount.
 
     Returns (inter (G, P), gt_area (G,), pred_area (P,), gt_ids, pred_ids).
@@ -117,7 +121,9 @@ def overlap_table(gt: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndar
     return inter, joint[1:, :].sum(1), joint[:, 1:].sum(0), gids, pids
 
 
-def match_instances(gt: np.ndarray, pred: np.ndarray, iou_threshold: float = INSTANCE_IOU) -> list[tuple[int, int, float]]:
+def match_instances(
+    gt: np.ndarray, pred: np.ndarray, iou_threshold: float = INSTANCE_IOU
+) -> list[tuple[int, int, float]]:
     """One-to-one matches (gt id, pred id, IoU) with IoU > threshold (Hungarian on IoU)."""
     inter, ga, pa, gids, pids = overlap_table(gt, pred)
     if inter.size == 0:
@@ -125,7 +131,11 @@ def match_instances(gt: np.ndarray, pred: np.ndarray, iou_threshold: float = INS
     union = ga[:, None] + pa[None, :] - inter
     iou = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
     rows, cols = linear_sum_assignment(iou, maximize=True)
-    return [(int(gids[r]), int(pids[c]), float(iou[r, c])) for r, c in zip(rows, cols) if iou[r, c] > iou_threshold]
+    return [
+        (int(gids[r]), int(pids[c]), float(iou[r, c]))
+        for r, c in zip(rows, cols, strict=False)
+        if iou[r, c] > iou_threshold
+    ]
 
 
 def instance_prf(gt: np.ndarray, pred: np.ndarray, iou_threshold: float = INSTANCE_IOU) -> PRF:
@@ -231,7 +241,7 @@ def uois_metrics(gt: np.ndarray, pred: np.ndarray, confident_f: float = UOIS_CON
         gm = gt_arr == gid
         win = _window([gm], pad, gm.shape)
         br_den += int(np.count_nonzero(seg2bmap(gm[win])))
-    for r, c in zip(rows, cols):
+    for r, c in zip(rows, cols, strict=False):
         gm, pm = gt_arr == gids[r], pred_arr == pids[c]
         win = _window([gm, pm], pad, gm.shape)
         a, b = boundary_overlap(pm[win], gm[win], radius)
@@ -320,7 +330,7 @@ def instance_categories(instances: np.ndarray, categories: np.ndarray) -> dict[i
     ncat = int(cat.max()) + 1
     table = np.bincount(inv * ncat + cat[sel], minlength=len(ids) * ncat).reshape(len(ids), ncat)
     table[:, 0] = np.where(table[:, 1:].sum(1) > 0, 0, table[:, 0])
-    return {int(i): int(c) for i, c in zip(ids, table.argmax(1))}
+    return {int(i): int(c) for i, c in zip(ids, table.argmax(1), strict=False)}
 
 
 def semantic_pixel_counts(gt_cat: np.ndarray, pred_cat: np.ndarray, num_classes: int) -> dict[int, PRF]:
@@ -332,7 +342,9 @@ def semantic_pixel_counts(gt_cat: np.ndarray, pred_cat: np.ndarray, num_classes:
         raise ValueError(f"category maps: ids above num_classes={num_classes}")
     k = num_classes + 1
     joint = np.bincount(g * k + p, minlength=k * k).reshape(k, k)
-    return {c: PRF(float(joint[c, c]), float(joint[:, c].sum()), float(joint[c, :].sum())) for c in range(1, k)}
+    return {
+        c: PRF(float(joint[c, c]), float(joint[:, c].sum()), float(joint[c, :].sum())) for c in range(1, k)
+    }
 
 
 def semantic_instance_counts(
@@ -348,7 +360,7 @@ def semantic_instance_counts(
     the prediction is not counted for any category)."""
     gt_classes = instance_categories(gt_inst, gt_cat)
     out = {c: PRF() for c in range(1, num_classes + 1)}
-    for gid, c in gt_classes.items():
+    for c in gt_classes.values():
         if c in out:
             out[c].num_gt += 1
     pred_ids = np.unique(np.asarray(pred_inst))
@@ -432,7 +444,10 @@ class SemanticAccumulator:
             per[self.name(c)] = {"instance": self.instance[c].as_dict(), "pixel": self.pixel[c].as_dict()}
         present = [c for c in per.values() if c["instance"]["num_gt"] or c["instance"]["num_pred"]]
         mean = {
-            kind: {m: float(np.mean([c[kind][m] for c in present])) if present else 0.0 for m in ("precision", "recall", "f")}
+            kind: {
+                m: float(np.mean([c[kind][m] for c in present])) if present else 0.0
+                for m in ("precision", "recall", "f")
+            }
             for kind in ("instance", "pixel")
         }
         tot_i, tot_p = PRF(), PRF()

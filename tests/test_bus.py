@@ -124,7 +124,7 @@ def run_overloaded(
     try:
         out, _ = proc.communicate(timeout=120)
         assert proc.returncode == 0, out
-        wait_until(lambda: node.frames.pending() == 0 and (not node.seqs or node.seqs[-1] == frames - 1), 30)
+        wait_until(lambda: node.frames.pending() == 0 and (not node.seqs or node.seqs[-1] == frames - 1), 10)
         time.sleep(delay_s * 2)  # the last one is being handled
         status = bus.request_one(bus.keys.status("consumer", "c1"), None, ServiceStatus, timeout=5)
     finally:
@@ -144,7 +144,9 @@ def test_zenoh_latest_drops_old_frames_and_counts_them():
     assert stats.dropped > 0, "keep-latest must have overwritten frames"
     # every frame up to the newest seen is accounted for: handled, overwritten here, or lost on the way
     assert stats.received + stats.dropped + stats.lost == node.seqs[-1] + 1, stats
-    assert node.seqs[-1] == frames - 1, "the newest frame was kept"
+    # the newest frames are the ones kept (DROP congestion control may lose the very tail on the way, which
+    # no subscriber can count until a later sample arrives)
+    assert node.seqs[-1] >= frames - 5, node.seqs
     assert st.dropped == stats.dropped + stats.lost > 0 and st.messages_in == stats.received
     assert st.counters[f"in.{node.key}.dropped"] == stats.dropped
 

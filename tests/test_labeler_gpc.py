@@ -141,6 +141,10 @@ def test_state_dict_round_trip_and_model_id(tmp_path):
         OneVsRestGPC.from_state_dict(d_bad)
     with pytest.raises(ValueError, match="kind"):
         BinaryGPC.from_state_dict(d)
+    gpc.save(tmp_path / "gpc.npz")
+    g3 = OneVsRestGPC.load(tmp_path / "gpc.npz")
+    assert g3.model_id == gpc.model_id
+    np.testing.assert_array_equal(g3.predict_proba(Xs), g2.predict_proba(Xs))
 
 
 def test_feature_scale_does_not_change_the_answer():

@@ -240,3 +240,34 @@ def test_cli_on_a_store_folder(tmp_path):
     assert r.exit_code == 0 and len(json.loads(out.read_text())["annotations"]) == 3
     r = run(app, ["propagate", *s])
     assert r.exit_code == 2 and "no features stored yet" in r.output
+
+
+def test_features_from_the_real_recognizer_node(tmp_path):
+    """The labeler's FeatureRequests against services.recognizer's node (default lite model), in memory."""
+    from services.recognizer.node import RecognizerNode, RecognizerNodeConfig
+
+    net = MemoryNetwork()
+    rbus, lbus = MemoryBus(network=net), MemoryBus(network=net)
+    rnode = RecognizerNode(rbus, RecognizerNodeConfig(instance="r0", fetch_deployed_on_start=False))
+    rthread = rnode.run_in_thread()
+    cfg = LabelerConfig(store=tmp_path / "s", instance="l0", web=False, durability="normal", recognizer="r0")
+    node = LabelerNode(lbus, cfg)
+    thread = node.run_in_thread()
+    try:
+        client = LabelerClient(rbus, timeout=10)
+        for s in range(3):
+            client.api("ingest", fake_proposal_set(s, n=4, crop=32)[0])
+        assert wait_for(
+            lambda: node.core.features.current() is not None and node.core.features.current().n_valid() == 12,
+            30,
+        ), node.last_error
+        fm = node.core.features.current()
+        assert fm.model_version == rnode.core.model_version and sum(fm.block_dims) == fm.dim
+        assert np.isfinite(fm.get(list(range(12))).astype(np.float32)).all()
+    finally:
+        node.stop()
+        rnode.stop()
+        thread.join(10)
+        rthread.join(10)
+        lbus.close()
+        rbus.close()

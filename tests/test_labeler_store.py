@@ -103,6 +103,9 @@ def test_idempotent_redelivery(tmp_path):
     pset2, _ = fake_proposal_set(1, n=6)
     res = store.ingest(pset2)
     assert len(res.new) == 2 and len(res.duplicate) == 4 and store.count() == 6
+    # a group commit with the same set twice and an overlapping one: each id stored once
+    a, b = store.ingest_many([fake_proposal_set(2, n=3)[0], fake_proposal_set(2, n=4)[0]])
+    assert len(a.new) == 3 and len(b.new) == 1 and len(b.duplicate) == 3 and store.count() == 10
     # a re-sent label event (same event id) is applied once
     ev = store.label([first.new[0]], "cans", event_id="e1")
     assert store.label([first.new[0]], "cans", event_id=ev) == ev
@@ -339,3 +342,40 @@ def test_suggest_before_any_gp_is_kcenter(tmp_path):
     dists = [s["score"] for s in sug[1:]]
     assert dists == sorted(dists, reverse=True)  # farthest-first: each pick no farther than the last
     lab.close()
+
+
+def test_ground_truth_from_a_video_folder(tmp_path):
+    """Proposals take the category of the GT instance they overlap (IoU >= 0.5), else None (background)."""
+    from common.categories import CATEGORIES
+    from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
+    from common.masks import rle_encode
+    from services.labeler.groundtruth import ground_truth_from_videos
+
+    h, w = 48, 64
+    inst = np.zeros((h, w), np.uint16)
+    cat = np.zeros((h, w), np.uint8)
+    inst[5:20, 5:20], cat[5:20, 5:20] = 1, CATEGORIES.index("cans") + 1
+    inst[25:40, 30:50], cat[25:40, 30:50] = 2, CATEGORIES.index("sponges") + 1
+    vw = VideoWriter(
+        tmp_path / "data" / "vidA",
+        Intrinsics(w, h, 50.0, 50.0, 32.0, 24.0),
+        Manifest(categories=list(CATEGORIES)),
+    )
+    vw.write(
+        VideoFrame(0, np.zeros((h, w, 3), np.uint8), np.ones((h, w), np.uint16), instance=inst, category=cat)
+    )
+    vw.close()
+
+    pset, _ = fake_proposal_set(0, n=3, video="vidA")
+    masks = [np.zeros((h, w), bool) for _ in range(3)]
+    masks[0][6:20, 5:19] = True  # most of the can
+    masks[1][25:40, 30:42] = True  # 60% of the sponge: IoU 0.6
+    masks[2][0:4, 50:60] = True  # background
+    for p, m in zip(pset.proposals, masks, strict=True):
+        p.mask = rle_encode(m)
+    store = ProposalStore(tmp_path / "s")
+    store.ingest(pset)
+    gt = ground_truth_from_videos(store, tmp_path / "data")
+    ids = [p.proposal_id for p in pset.proposals]
+    assert gt == {ids[0]: "cans", ids[1]: "sponges", ids[2]: None}
+    assert store.set_ground_truth(gt) == 3 and store.ground_truth()[ids[1]] == "sponges"

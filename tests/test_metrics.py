@@ -65,7 +65,7 @@ def naive_uois(gt: np.ndarray, pred: np.ndarray) -> dict:
         for cols in itertools.permutations(range(len(pids)), k):
             tot = F[list(rows), list(cols)].sum()
             if tot > best + 1e-12:
-                best, best_pairs = tot, list(zip(rows, cols))
+                best, best_pairs = tot, list(zip(rows, cols, strict=False))
     idx = tuple(np.array(best_pairs).T)
     p = TP[idx].sum() / (pred > 0).sum()
     rr = TP[idx].sum() / (gt > 0).sum()
@@ -201,7 +201,11 @@ def test_semantic_per_category():
     acc = SemanticAccumulator(num_classes=5, class_names=["a", "b", "c", "d", "e"])
     acc.add(gt_inst, gt_cat, pred_cat)
     s = acc.summary()["per_category"]
-    assert s["b"]["instance"]["tp"] == 1 and s["b"]["instance"]["num_gt"] == 2 and s["b"]["instance"]["num_pred"] == 1
+    assert (
+        s["b"]["instance"]["tp"] == 1
+        and s["b"]["instance"]["num_gt"] == 2
+        and s["b"]["instance"]["num_pred"] == 1
+    )
     assert s["e"]["instance"]["tp"] == 1 and s["e"]["instance"]["num_pred"] == 2
     assert s["b"]["pixel"]["recall"] == 0.5 and s["b"]["pixel"]["precision"] == 1.0
     assert s["e"]["pixel"]["precision"] == 0.5

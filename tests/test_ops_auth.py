@@ -121,3 +121,50 @@ def test_tls_with_generated_certs(etc: Path, tmp_path: Path) -> None:
                 _client(bad, f"tls/localhost:{port}")
     finally:
         router.close()
+
+
+@pytest.mark.skipif(
+    shutil.which("openssl") is None, reason="openssl is not installed: cannot make test certificates"
+)
+def test_status_through_a_tls_password_router(etc: Path, tmp_path: Path) -> None:
+    """The operator's path: `weaksight status --zenoh-config client.json5 --connect tls/...` against a secured
+    router sees a service that joined with the same snippet; a wrong password exits with a clear error."""
+    import json
+
+    import typer
+    from typer.testing import CliRunner
+
+    from common.config import ServiceConfig
+    from common.service import Service
+    from weaksight import ops
+
+    subprocess.run(
+        ["bash", str(TLS / "make-certs.sh"), str(etc / "tls")], check=True, capture_output=True, timeout=60
+    )
+    ep = f"tls/localhost:{free_port()}"
+    router = _router(
+        _snippet("router.json5", etc, tmp_path / "router.json5"), ep.replace("localhost", "127.0.0.1")
+    )
+    client_cfg = _snippet("client.json5", etc, tmp_path / "client.json5")
+    bad_cfg = _snippet("client.json5", etc, tmp_path / "bad.json5", **{'"change-me"': '"guess"'})
+    svc_bus = _client(client_cfg, ep)
+    try:
+        svc = Service(svc_bus, ServiceConfig(instance="secured"))
+        svc.run_in_thread()
+        app = typer.Typer()
+        ops.register(app)
+        args = ["status", "--connect", ep, "--mode", "client", "--json", "--timeout", "2"]
+
+        def seen():
+            res = CliRunner().invoke(app, [*args, "--zenoh-config", str(client_cfg)])
+            assert res.exit_code == 0, res.output
+            return [r for r in json.loads(res.stdout) if r["instance"] == "secured" and r.get("pid")]
+
+        rows = wait_for(seen, what="the secured service in status")
+        assert rows[0]["state"] == "running"
+        res = CliRunner().invoke(app, [*args, "--zenoh-config", str(bad_cfg)])
+        assert res.exit_code == 2 and "could not open a zenoh session" in res.output
+        svc.stop()
+    finally:
+        svc_bus.close()
+        router.close()

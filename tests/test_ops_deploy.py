@@ -7,8 +7,10 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import json
+import shutil
 import subprocess
 import tomllib
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -137,3 +139,42 @@ def test_three_host_topology_on_loopback() -> None:
     finally:
         for b in reversed(open_):
             b.close()
+
+
+@pytest.mark.parametrize(
+    "launch",
+    ["local.toml", "multi-host/camera-pc.toml", "multi-host/gpu-box.toml", "multi-host/workstation.toml"],
+)
+def test_launch_file_service_commands_are_valid(launch: str) -> None:
+    """Each `service = ...` command of a launch file, run with --print-config: flags and --set values accepted."""
+    from typer.testing import CliRunner
+
+    from weaksight.cli import app
+
+    la = Launcher.from_file(DEPLOY / launch, python="PY")
+    for c in la.children:
+        cmd = c.spec.command
+        if c.spec.router or cmd[1:3] != ["-m", "weaksight.cli"]:
+            continue
+        res = CliRunner().invoke(app, [*cmd[3:], "--print-config"])
+        if "could not load" in res.output:
+            pytest.skip(f"{cmd[3]} CLI not loadable yet: {res.output.strip()[:200]}")
+        assert res.exit_code == 0, f"{launch} {c.spec.name}: {res.output}"
+        assert f"[{cmd[3]}]" in res.stdout
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
+def test_unit_files_pass_systemd_analyze(tmp_path: Path) -> None:
+    units = {
+        "weaksight-router.service": "weaksight-router.service",
+        "weaksight@.service": "weaksight@segmenter.service",
+    }
+    paths = []
+    for src, name in units.items():
+        (tmp_path / name).write_text((DEPLOY / "systemd" / src).read_text())
+        paths.append(str(tmp_path / name))
+    res = subprocess.run(["systemd-analyze", "verify", *paths], capture_output=True, text=True, timeout=60)
+    # expected on a build machine: the venv is not at /opt/weaksight; RestartSteps needs systemd >= 254
+    allowed = ("is not executable", "RestartSteps", "RestartMaxDelaySec")
+    problems = [ln for ln in res.stderr.splitlines() if ln.strip() and not any(a in ln for a in allowed)]
+    assert problems == [], "\n".join(problems)

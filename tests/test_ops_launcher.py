@@ -215,3 +215,15 @@ def test_state_shows_why_a_child_stopped(tmp_path: Path) -> None:
         wait_for(lambda: la.child("cam").state == "failed", what="cam failed")
         row = la.state()[0]
     assert row["exit_code"] == 2 and row["last_line"] == "cannot start: no camera attached"
+
+
+def test_big_log_is_rotated_on_restart(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import weaksight.launcher as launcher_mod
+
+    monkeypatch.setattr(launcher_mod, "MAX_LOG_BYTES", 1000)
+    noisy = [PY, "-c", "print('x' * 2000); raise SystemExit(1)"]
+    b = BackoffPolicy(initial_s=0.05, factor=1.0, reset_after_s=60.0, max_restarts=1)
+    with Launcher([ServiceSpec("noisy", noisy)], run_dir=tmp_path, backoff=b) as la:
+        wait_for(lambda: la.child("noisy").state == "failed", what="noisy given up")
+    assert (tmp_path / "noisy.log.1").stat().st_size > 2000
+    assert (tmp_path / "noisy.log").read_text().count("start #") == 1  # the fresh log holds the last run only

@@ -182,3 +182,10 @@ def test_collect_status_marks_a_silent_service(tmp_path: Path) -> None:
     finally:
         b.close()
         a.close()
+
+
+def test_tools_dial_the_local_router_by_default() -> None:
+    assert ops.tool_connect(None, None, None) == [ops.LOCAL_ROUTER] == ["tcp/127.0.0.1:7447"]
+    assert ops.tool_connect(["tcp/10.0.0.20:7447"], None, None) == ["tcp/10.0.0.20:7447"]
+    assert ops.tool_connect(None, "client", None) is None  # a client scouts for a router instead
+    assert ops.tool_connect(None, None, Path("client.json5")) is None  # the file says where to go

@@ -157,7 +157,16 @@ def test_proposal_fields(boxes_scene):
     cfg = SegmenterConfig(crop_size=96, max_points_per_proposal=500)
     pset = Segmenter(cfg).process(frame)
     assert pset.image_size == (H, W)
-    assert set(pset.timings_ms) >= {"validate", "cells", "normals", "planes", "cluster", "pixels", "proposals", "total"}
+    assert set(pset.timings_ms) >= {
+        "validate",
+        "cells",
+        "normals",
+        "planes",
+        "cluster",
+        "pixels",
+        "proposals",
+        "total",
+    }
     for p in pset.proposals:
         assert p.proposal_id == f"{frame.camera_id}/{frame.video}/{frame.seq}/{p.index}"
         assert p.rgb_crop.shape == (96, 96, 3) and p.rgb_crop.dtype == np.uint8
@@ -224,10 +233,17 @@ def test_mismatched_sizes_are_an_error():
 
 @pytest.mark.parametrize(
     "intr, field",
-    [({"fx": 1e-3}, "fx"), ({"fy": 1e7}, "fy"), ({"cx": 1e6}, "principal point"), ({"width": 999}, "intrinsics")],
+    [
+        ({"fx": 1e-3}, "fx"),
+        ({"fy": 1e7}, "fy"),
+        ({"cx": 1e6}, "principal point"),
+        ({"width": 999}, "intrinsics"),
+    ],
 )
 def test_absurd_intrinsics_are_an_error(intr, field):
-    pset = Segmenter().process(_frame(np.zeros((120, 160, 3), np.uint8), np.full((120, 160), 800, np.uint16), **intr))
+    pset = Segmenter().process(
+        _frame(np.zeros((120, 160, 3), np.uint8), np.full((120, 160), 800, np.uint16), **intr)
+    )
     assert pset.status == "error" and field in pset.error, pset.error
 
 
@@ -259,7 +275,9 @@ def test_300_objects_bounded():
     pset = Segmenter(cfg).process(frame)
     assert pset.status == "ok", pset.error
     assert len(pset.proposals) == 100 and "max_proposals" in pset.error
-    full = Segmenter(SegmenterConfig(max_proposals=1000, min_cluster_points=30, time_budget_ms=20000)).process(frame)
+    full = Segmenter(
+        SegmenterConfig(max_proposals=1000, min_cluster_points=30, time_budget_ms=20000)
+    ).process(frame)
     assert len(full.proposals) == 300
     tight = Segmenter(SegmenterConfig(time_budget_ms=1))
     out = tight.process(frame)
@@ -271,3 +289,19 @@ def test_config_validation_names_the_field():
         SegmenterConfig(min_depth_m=3, max_depth_m=2)
     with pytest.raises(ValueError, match="method"):
         SegmenterConfig(method="kmeans")
+
+
+@pytest.mark.parametrize("method", ["refined", "paper"])
+def test_compiled_edge_kernel_matches_numpy(mixed_scene, method):
+    from services.segmenter import conditional as C
+
+    if not C.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    frame, _ = mixed_scene
+    out = {}
+    for compiled in (False, True):
+        cfg = SegmenterConfig(method=method, compiled=compiled, colour_cut_threshold=25)
+        out[compiled] = Segmenter(cfg).process(frame)
+    a, b = (labels_from_proposals(out[c]) for c in (False, True))
+    assert len(out[False].proposals) == len(out[True].proposals) > 0
+    assert (a == b).mean() > 0.999

@@ -97,7 +97,9 @@ def test_cli_once_writes_an_overlay(tmp_path, scene):
     frame, inst = scene
     k = frame.intrinsics
     vdir = tmp_path / "video"
-    with VideoWriter(vdir, Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy), Manifest(camera_id="test")) as w:
+    with VideoWriter(
+        vdir, Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy), Manifest(camera_id="test")
+    ) as w:
         w.write(VideoFrame(0, frame.color, frame.depth, instance=inst))
     out = tmp_path / "o.png"
     res = CliRunner().invoke(app, ["once", str(vdir), "--out", str(out)])

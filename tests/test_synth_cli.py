@@ -114,5 +114,5 @@ def test_bench_returns_measured_figures(tmp_path):
         width=160, height=120, render_frames=2, video_frames=3, num_objects=3, out_dir=tmp_path
     )
     assert r["render_ms"]["median"] > 0 and r["video_write_s"] > 0
-    assert set(r["render_parts_median_ms"]) == {"cast", "shade", "sensor"}
+    assert set(r["render_parts_wall_median_ms"]) == {"cast", "shade", "sensor"}
     assert len(list((tmp_path / "bench_video" / "color").glob("*.png"))) == 3

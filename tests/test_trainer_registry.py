@@ -159,3 +159,16 @@ def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path):
     finally:
         client.close()
         server.close()
+
+
+def test_the_recognizers_fetch_client_gets_the_same_bytes(tmp_path: Path):
+    rnode = pytest.importorskip("services.recognizer.node")
+    net = MemoryNetwork()
+    server_bus, client_bus = MemoryBus(network=net), MemoryBus(network=net)
+    reg = ModelRegistry(tmp_path / "reg")
+    v = reg.register(lite_file(tmp_path), rec()).version
+    reg.promote(v)
+    srv = RegistryServer(server_bus, reg, chunk_bytes=100_000)
+    blob, record = rnode.fetch_weights(client_bus, client_bus.keys.model_fetch("deployed"))
+    assert blob == reg.path(v).read_bytes() and record["version"] == v
+    srv.close()

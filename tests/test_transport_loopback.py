@@ -43,10 +43,13 @@ def test_bridge_process_to_subscriber(codecs):
         )
         got = []
         deadline = time.monotonic() + 90
-        while len(got) < 7 and time.monotonic() < deadline and (proc.poll() is None or sub.pending()):
+        while len(got) < 7 and time.monotonic() < deadline:
             env = sub.recv_envelope(0.5)
             if env is not None:
                 got.append(env)
+            elif proc.poll() is not None:
+                # the bridge is gone: whatever is still in flight gets a few more seconds
+                deadline = min(deadline, time.monotonic() + 5)
         out, _ = proc.communicate(timeout=30)
         assert proc.returncode == 0, out
     assert [e.msg.seq for e in got] == list(range(7)), out

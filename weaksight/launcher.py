@@ -272,7 +272,7 @@ class Launcher:
                     "next_restart_in_s": max(0.0, c.next_start - now) if c.state == "backoff" else None,
                     "backoff_s": c.delays[-1] if c.delays else 0.0,
                     "log": str(c.log_path),
-                    "last_line": "" if c.alive() else _last_line(c.log_path),
+                    "last_line": _last_line(c.log_path) if c.state in ("backoff", "failed", "exited") else "",
                 }
                 for c in self.children
             ]
@@ -528,7 +528,9 @@ def launcher_table(rows: list[dict[str, Any]], caption: str | None = None) -> Ta
     t = Table(title="weaksight up", caption=caption)
     for c in ("name", "pid", "state", "restarts", "uptime", "last exit", "log"):
         t.add_column(c, justify="right" if c in ("pid", "restarts", "uptime") else "left")
-    t.add_column("last output (stopped ones)", overflow="fold", max_width=60)
+    notes = any(r.get("last_line") for r in rows)
+    if notes:
+        t.add_column("last output", overflow="fold", max_width=60)
     for r in rows:
         state = r["state"]
         if state == "backoff" and r["next_restart_in_s"] is not None:
@@ -542,6 +544,6 @@ def launcher_table(rows: list[dict[str, Any]], caption: str | None = None) -> Ta
             f"{up // 3600}:{up // 60 % 60:02d}:{up % 60:02d}" if r["pid"] else "",
             "" if r["exit_code"] is None else str(r["exit_code"]),
             r["log"],
-            r.get("last_line", ""),
+            *([r.get("last_line", "")] if notes else []),
         )
     return t

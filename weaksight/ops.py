@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
 import signal
 import sys
 import threading
@@ -19,7 +20,7 @@ from typing import Annotated, Any
 
 import numpy as np
 import typer
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
@@ -40,6 +41,16 @@ ZenohCfgOpt = Annotated[
 ]
 PrefixOpt = Annotated[str, typer.Option("--prefix", help="key prefix of the deployment")]
 DEFAULT_ROUTER_LISTEN = ["tcp/0.0.0.0:7447"]
+# where `status` and `tap` look when given no --connect: the router of `weaksight up deploy/local.toml`
+# (a peer keeps retrying an endpoint that is not there, so this costs nothing when no router runs)
+LOCAL_ROUTER = "tcp/127.0.0.1:7447"
+
+
+def tool_connect(connect: list[str] | None, mode: str | None, zenoh_cfg: Path | None) -> list[str] | None:
+    """--connect, or the local router for a peer without endpoints of its own (besides multicast scouting)."""
+    if connect or zenoh_cfg is not None or mode not in (None, "peer"):
+        return connect
+    return [LOCAL_ROUTER]
 
 
 def bus_config(
@@ -78,8 +89,10 @@ def bus_config(
         values["listen"] = list(listen)
     try:
         return BusConfig.model_validate(values)
-    except ValueError as e:
-        raise typer.BadParameter(str(e)) from None
+    except ValidationError as e:
+        err = e.errors()[0]
+        where = ".".join(str(x) for x in err["loc"])
+        raise typer.BadParameter(f"bus.{where}: {err['msg']} (got {err.get('input')!r})") from None
 
 
 def open_bus(cfg: BusConfig) -> ZenohBus:
@@ -363,11 +376,10 @@ def tap_stream(
         pid, seq, sent = _unpack_attachment(att.to_bytes() if att else None)
         enc = str(sample.encoding)
         parsed = parse_encoding(enc)
-        payload = sample.payload.to_bytes()
+        payload = b"" if hz else sample.payload.to_bytes()  # --hz needs sizes only: no copy of 2.6 MB frames
+        size = len(sample.payload) if hz else len(payload)
         with cond:
-            rates.setdefault(key, KeyRate()).add(
-                t, len(payload), pid, seq, sent, parsed[0] if parsed else enc
-            )
+            rates.setdefault(key, KeyRate()).add(t, size, pid, seq, sent, parsed[0] if parsed else enc)
             if not hz:
                 if len(inbox) == inbox.maxlen:
                     skipped[0] += 1
@@ -496,6 +508,7 @@ def register(app: typer.Typer) -> None:
         no_router: Annotated[
             bool, typer.Option("--no-router", help="do not start the launch file's router")
         ] = False,
+        dry_run: Annotated[bool, typer.Option("--dry-run", help="print the commands and exit")] = False,
     ) -> None:
         """Start the services of a launch file as OS processes, show them live, restart crashed ones."""
         from weaksight.launcher import Launcher, LaunchError, launcher_table
@@ -511,6 +524,14 @@ def register(app: typer.Typer) -> None:
         except LaunchError as e:
             err_console.print(f"[red]up: {e}[/red]")
             raise typer.Exit(2) from None
+        if dry_run:
+            for c in launcher.children:
+                env = " ".join(f"{k}={v}" for k, v in c.spec.env.items())
+                console.print(f"[bold]{c.spec.name}[/bold] (restart={c.spec.restart}) {env}", highlight=False)
+                console.print(
+                    "  " + shlex.join(c.spec.command), markup=False, highlight=False, soft_wrap=True
+                )
+            return
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         console.print(f"logs in {launcher.run_dir}")
@@ -546,6 +567,7 @@ def register(app: typer.Typer) -> None:
         watch: Annotated[float, typer.Option("--watch", help="refresh every N seconds (0: once)")] = 0.0,
     ) -> None:
         """List live services (liveliness tokens) and each one's status (uptime, in/out, errors, drops)."""
+        connect = tool_connect(connect, mode, zenoh_config)
         cfg = bus_config(connect, listen, mode, no_multicast, zenoh_config, prefix)
         bus = open_bus(cfg)
         try:
@@ -593,12 +615,16 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"{count} must be positive", param_hint="--count")
         if not math.isfinite(window) or window <= 0:
             raise typer.BadParameter(f"{window} must be a positive number of seconds", param_hint="--window")
+        connect = tool_connect(connect, mode, zenoh_config)
         cfg = bus_config(connect, listen, mode, no_multicast, zenoh_config, prefix)
         bus = open_bus(cfg)
         try:
             tap_stream(bus, keyexpr, count=count, hz=hz, duration=duration, span=window, as_json=as_json)
         except KeyboardInterrupt:
             pass
+        except bus._z.ZError as e:  # e.g. a malformed key expression
+            err_console.print(f"[red]tap {keyexpr!r}: {str(e).split(' at ')[0]}[/red]")
+            raise typer.Exit(2) from None
         finally:
             bus.close()
 

@@ -34,8 +34,13 @@ def run_synth_bench(
     num_objects: int = 6,
     seed: int = 0,
     out_dir: str | Path | None = None,
+    quick: bool = False,
 ) -> dict:
-    """Figures (milliseconds / seconds) for the synthetic world; `out_dir` keeps the 100-frame video."""
+    """Figures (milliseconds / seconds) for the synthetic world; `out_dir` keeps the 100-frame video.
+
+    quick: a smoke test (3 frames rendered, a 5-frame video), not the target figures."""
+    if quick:
+        render_frames, video_frames = min(render_frames, 3), min(video_frames, 5)
     from common.synth.camera import arc_poses, kinect_intrinsics
     from common.synth.objects import World
     from common.synth.render import SceneRenderer
@@ -85,6 +90,7 @@ def run_synth_bench(
     median = float(np.median(wall))
     return {
         "settings": {
+            "quick": quick,
             "width": width,
             "height": height,
             "render_frames": render_frames,
@@ -95,7 +101,7 @@ def run_synth_bench(
         "scene_setup_ms": round(setup_ms, 1),
         "render_ms": _stats(wall),
         "render_cpu_ms": _stats(cpu),
-        "render_parts_median_ms": {k: round(float(np.median(v)), 2) for k, v in parts.items()},
+        "render_parts_wall_median_ms": {k: round(float(np.median(v)), 2) for k, v in parts.items()},
         "render_target_ms": RENDER_TARGET_MS,
         "render_meets_target": median < RENDER_TARGET_MS,
         # CPU time excludes waiting for a core, the better figure on a shared machine (the renderer is

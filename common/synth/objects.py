@@ -344,20 +344,19 @@ def _m_gloves(p):
         )
     )
     finger_l = L * 0.35
-    for i, off in enumerate(np.linspace(-0.36, 0.36, 4)):
+    # Fingers and thumb grow from points inside the palm so the glove is one connected piece.
+    for i, off in enumerate(np.linspace(-0.3, 0.3, 4)):
         ang = off * p["spread"]
         fl = finger_l * (0.8 if i in (0, 3) else 1.0)
+        base = np.array([0.35 * palm_l, off * W])
+        c = base + 0.45 * fl * np.array([np.cos(ang), np.sin(ang)])
         f = ellipsoid([fl / 2, W * 0.11, T * 0.32], 16, 8)
-        f = f.transformed(
-            rotation_z(ang),
-            [palm_l / 2 * 0.8 + np.cos(ang) * fl / 2, off * W + np.sin(ang) * fl / 2, T * 0.32],
-        )
-        parts.append(f)
-    thumb = ellipsoid([finger_l * 0.4, W * 0.13, T * 0.33], 16, 8)
+        parts.append(f.transformed(rotation_z(ang), [c[0], c[1], T * 0.32]))
+    thumb_l = finger_l * 0.8
     ta = 0.9 + p["spread"]
-    parts.append(
-        thumb.transformed(rotation_z(ta), [0.1 * palm_l, W * 0.5 + np.sin(ta) * finger_l * 0.25, T * 0.33])
-    )
+    c = np.array([-0.05 * palm_l, 0.36 * W]) + 0.45 * thumb_l * np.array([np.cos(ta), np.sin(ta)])
+    thumb = ellipsoid([thumb_l / 2, W * 0.13, T * 0.33], 16, 8)
+    parts.append(thumb.transformed(rotation_z(ta), [c[0], c[1], T * 0.33]))
     m = merge(parts)
     if p["curl"] > 0:  # lift the finger tips a little: a glove that was dropped, not laid flat
         v = m.vertices.copy()

@@ -54,7 +54,12 @@ def video_contact_sheet(
     lines = []
     for i in picks:
         f = r[int(i)]
-        tiles = [_label(f.color, f"frame {i}"), _label(colorize_depth(f.depth), "depth")]
+        lo = hi = None
+        if f.instance is not None and np.any((f.instance > 0) & (f.depth > 0)):
+            # colour the depth range around the objects, not the far walls
+            z = f.depth[(f.instance > 0) & (f.depth > 0)].astype(np.float32)
+            lo, hi = float(np.percentile(z, 1)) - 50.0, float(np.percentile(z, 99)) + 150.0
+        tiles = [_label(f.color, f"frame {i}"), _label(colorize_depth(f.depth, lo, hi), "depth")]
         if f.instance is not None:
             tiles.append(_label(colorize_ids(f.instance), "instance"))
         if f.category is not None:

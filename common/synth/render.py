@@ -1,7 +1,9 @@
 """CPU, headless rendering of a scene with open3d's RaycastingScene, and a Kinect-v2-like depth sensor model.
 
-Rays are cast once per frame; colour is shaded from interpolated vertex normals and a per-instance procedural
-texture evaluated in the object's own coordinates (so it moves with the object), all vectorised in numpy.
+Per frame: the objects' rays are cast once with open3d (only inside the objects' projected bounding boxes), the
+scenery (axis-aligned boxes) is intersected analytically, and table pixels near the objects cast one shadow ray.
+Colour is shaded from interpolated vertex normals and a per-instance procedural texture evaluated in the
+object's own coordinates (so it moves with the object); everything else is vectorised numpy.
 """
 
 from __future__ import annotations
@@ -400,7 +402,9 @@ class SceneRenderer:
                         ta = (np.where(pos, np.float32(hi[ax]), np.float32(lo[ax])) - o[ax]) * inv[ax]
                         closer = ta < tr
                         np.copyto(tr, ta, where=closer)
-                        np.copyto(fr, (~pos).view(np.int8) + np.int8(2 * ax), where=closer)  # normal opposes the ray
+                        np.copyto(
+                            fr, (~pos).view(np.int8) + np.int8(2 * ax), where=closer
+                        )  # normal opposes the ray
                     closer = tr < t
                     np.copyto(t, tr, where=closer)
                     np.copyto(face, fr, where=closer)
@@ -513,9 +517,12 @@ class SceneRenderer:
                 np.copyto(my, np.clip((py - np.float32(lo[1])) * inv_res, 0, h - 1) + y0, where=mask)
             elif role == "floor":
                 floor = mask & (face == 5)
-                tile = np.float32(self.floor_tile_m)
-                np.copyto(mx, np.minimum(np.mod(px, tile) * inv_res, w - 1), where=floor)
-                np.copyto(my, np.minimum(np.mod(py, tile) * inv_res, h - 1) + y0, where=floor)
+                # wrap into the tile with floor(), several times faster than np.mod on float32
+                u, v = px * inv_res, py * inv_res
+                u -= np.floor(u * np.float32(1.0 / w)) * np.float32(w)
+                v -= np.floor(v * np.float32(1.0 / h)) * np.float32(h)
+                np.copyto(mx, np.minimum(u, w - 1), where=floor)
+                np.copyto(my, np.minimum(v, h - 1) + y0, where=floor)
             else:  # walls: a vertical gradient
                 z0, z1 = sp.boxes[0][0][2], sp.boxes[0][1][2]
                 wall = mask & (face != 5)
@@ -650,3 +657,40 @@ class SceneRenderer:
         flying &= ~dropped
         depth = np.where(valid & ~dropped, depth, 0.0).astype(np.float32)
         return depth, dropped, flying
+
+
+class BandedRenderer:
+    """Renders horizontal bands of the image with one `SceneRenderer` each, on a pool of threads (numpy,
+    OpenCV and open3d release the GIL in their inner loops). Output is deterministic for a given number of
+    bands whatever the number of threads; flying pixels are not modelled across band borders (one row)."""
+
+    def __init__(self, scene: Scene, intrinsics: Intrinsics, *, bands: int = 2, threads: int = 2, **kwargs):
+        if bands < 1 or threads < 1:
+            raise ValueError(f"bands/threads: must be >= 1, got {bands}/{threads}")
+        from concurrent.futures import ThreadPoolExecutor
+
+        edges = np.linspace(0, intrinsics.height, bands + 1).round().astype(int)
+        K = intrinsics
+        self.K = K
+        self.parts = [
+            SceneRenderer(scene, Intrinsics(K.width, int(r1 - r0), K.fx, K.fy, K.cx, K.cy - r0), **kwargs)
+            for r0, r1 in zip(edges[:-1], edges[1:], strict=True)
+        ]
+        self.sensor = self.parts[0].sensor
+        self._pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 else None
+        self.last_timing_ms: dict[str, float] = {}
+
+    def render(self, pose: np.ndarray, rng: np.random.Generator | None = None, noise: bool = True) -> RenderResult:
+        rng = rng if rng is not None else np.random.default_rng(0)
+        seeds = rng.integers(0, 2**63 - 1, len(self.parts))
+        t0 = time.perf_counter()
+
+        def job(i: int) -> RenderResult:
+            return self.parts[i].render(pose, np.random.default_rng(int(seeds[i])), noise=noise)
+
+        idx = range(len(self.parts))
+        results = list(self._pool.map(job, idx)) if self._pool is not None else [job(i) for i in idx]
+        out = RenderResult(*(np.concatenate([getattr(r, f) for r in results]) for f in RenderResult.__dataclass_fields__))
+        self.last_timing_ms = {k: max(p.last_timing_ms[k] for p in self.parts) for k in ("cast", "shade", "sensor")}
+        self.last_timing_ms["total"] = 1000 * (time.perf_counter() - t0)
+        return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -165,9 +166,17 @@ def generate_video(
         noise=noise,
     )
     out = Path(out_dir)
-    with VideoWriter(out, K, manifest) as w:
+    # PNG encoding (in OpenCV, without the GIL) of frame i overlaps the rendering of frame i + 1.
+    with VideoWriter(out, K, manifest) as w, ThreadPoolExecutor(max_workers=1) as pool:
+        pending = None
         for f in frames:
-            w.write(f)
+            if pending is not None:
+                pending.result()
+                if progress is not None:
+                    progress()
+            pending = pool.submit(w.write, f)
+        if pending is not None:
+            pending.result()
             if progress is not None:
                 progress()
     return out

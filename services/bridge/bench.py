@@ -69,7 +69,14 @@ def _bus_config(listen: str | None, connect: str | None, shm: bool):
 
 def _receiver(transport: str, shm: bool, endpoint: str, ready: Callable[[], None], results: Callable) -> None:
     records: list[tuple[int, float, float, int]] = []  # (phase, stamp, decoded_at, bytes)
-    cpu: list[float] = []  # process CPU time at each throughput-phase frame
+    cpu: list[float] = []  # process CPU time at the first throughput frame and at the first latency frame
+
+    def mark(
+        phase: int,
+    ) -> None:  # process_time() is a costly syscall under load: twice per run, not per frame
+        if (phase == 0 and not cpu) or (phase == 1 and len(cpu) == 1):
+            cpu.append(time.process_time())
+
     sent_total = -1
     cfg = _bus_config(endpoint, None, shm)
     try:
@@ -94,8 +101,7 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready: Callable[[], None
                 depth = np.frombuffer(data, np.uint16, offset=ncol).reshape(-1, w)
                 assert color.shape[0] == depth.shape[0]
                 records.append((phase, stamp, time.time(), len(data)))
-                if phase == 0:
-                    cpu.append(time.process_time())
+                mark(phase)
             session.close()
         else:
             from common.bus import Delivery, ZenohBus
@@ -113,10 +119,10 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready: Callable[[], None
                     sent_total = int(f.video[4:])
                     break
                 records.append((0 if f.video == "tp" else 1, f.stamp, time.time(), env.size))
-                if f.video == "tp":
-                    cpu.append(time.process_time())
+                mark(records[-1][0])
             bus.close()
-        cpu_ms = (cpu[-1] - cpu[0]) / (len(cpu) - 1) * 1000 if len(cpu) > 1 else float("nan")
+        n_tp = sum(1 for r in records if r[0] == 0)
+        cpu_ms = (cpu[1] - cpu[0]) / n_tp * 1000 if len(cpu) == 2 and n_tp else float("nan")
         results({"records": records, "sent": sent_total, "cpu_ms_per_frame": cpu_ms})
     except Exception as e:  # report instead of hanging the parent
         results({"error": f"{type(e).__name__}: {e}"})

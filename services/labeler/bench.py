@@ -271,8 +271,9 @@ def run_gpc_bench(
         cols = np.r_[0:gpy_dim, dim_per_block : dim_per_block + gpy_dim]
         Xs = np.ascontiguousarray(X_lab[:, cols], dtype=np.float64)
         Y = np.where(y_lab[None, :] == np.arange(gpy_classes)[:, None], 1, -1)
-        # same stopping rule as GPy's L-BFGS-B (factr 1e7, i.e. ftol 1e7 * eps), so both end converged alike
-        cfg = GPCConfig(lbfgs_ftol=GPY_LBFGS_FTOL, lbfgs_pgtol=GPY_LBFGS_PGTOL, max_iter=1000)
+        # same stopping rule as GPy's L-BFGS-B (factr 1e7, i.e. ftol 1e7 * eps) and EP run tighter than our
+        # default (GPy's EP stops at a mean squared site change of 1e-6), so both end converged alike
+        cfg = GPCConfig(lbfgs_ftol=GPY_LBFGS_FTOL, lbfgs_pgtol=GPY_LBFGS_PGTOL, max_iter=1000, ep_tol=1e-6)
         ours = BinaryGPC((gpy_dim, gpy_dim), num_tasks=gpy_classes, device=device, config=cfg)
         t0 = time.perf_counter()
         ofit = ours.fit(Xs, Y, optimize=True)

@@ -11,6 +11,7 @@ store folder (SQLite WAL allows it), but only changes made through the node are 
     weaksight labeler show   ID --store DIR
     weaksight labeler label  ID [ID ...] --class C [--store DIR]   (--remove takes the label away)
     weaksight labeler import FILE.csv|FILE.json [--store DIR] [--ground-truth]
+    weaksight labeler ground-truth DATASET --store DIR             true classes from GT maps (synthetic world)
     weaksight labeler undo   [--event E] [--source manual] [--store DIR]
     weaksight labeler export-coco OUT.json --store DIR [--include-unlabelled]
     weaksight labeler propagate [--tau 0.7] [--store DIR] [--enqueue]
@@ -282,6 +283,29 @@ def _label_event(ids: list[str], lab: str | None, user: str):
     from common.messages import LabelEvent
 
     return LabelEvent(proposal_ids=ids, label=lab, source="import", user=user)
+
+
+@app.command("ground-truth")
+@_guard
+def ground_truth(
+    dataset: Annotated[
+        Path, typer.Argument(help="dataset or video folder with instance/ and category/ maps")
+    ],
+    store: Annotated[Path, typer.Option("--store", help="store folder")],
+    min_iou: Annotated[float, typer.Option(help="overlap a proposal needs with an instance")] = 0.5,
+) -> None:
+    """Known true classes of stored proposals from ground-truth maps (for the GP precision report)."""
+    from services.labeler.core import Labeler
+    from services.labeler.groundtruth import ground_truth_from_videos
+
+    core = Labeler(store)
+    try:
+        gt = ground_truth_from_videos(core.store, dataset, min_iou)
+        n = core.store.set_ground_truth(gt) if gt else 0
+    finally:
+        core.close()
+    objects = sum(v is not None for v in gt.values())
+    out.print(f"ground truth for {n} proposals ({objects} on an object, {n - objects} background)")
 
 
 @app.command()

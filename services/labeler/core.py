@@ -115,10 +115,16 @@ class Labeler:
 
     # --- ingest and labels ------------------------------------------------------------------------
     def ingest(self, pset: ProposalSet) -> IngestResult:
-        res = self.store.ingest(pset)
-        if res.new and self.feature_fn is not None and self.settings.features_on_ingest:
-            self.features_for_new(pset, res.new)
-        return res
+        return self.ingest_many([pset])[0]
+
+    def ingest_many(self, psets: Sequence[ProposalSet]) -> list[IngestResult]:
+        """Store sets (one group commit); features of the new proposals when a feature function is set."""
+        results = self.store.ingest_many(psets)
+        if self.feature_fn is not None and self.settings.features_on_ingest:
+            for pset, res in zip(psets, results, strict=True):
+                if res.new:
+                    self.features_for_new(pset, res.new)
+        return results
 
     def features_for_new(self, pset: ProposalSet, new_ids: Sequence[str]) -> str | None:
         """Features of just-ingested proposals from the message's own crops, grouped by crop size."""

@@ -87,6 +87,7 @@ class LabelerConfig(ServiceConfig):
     arch: str = Field("lite", pattern="^(paper|lite)$")
     enqueue_after_propagate: bool = True
     ingest_depth: int = Field(64, ge=1, description="proposal sets buffered before the segmenter is slowed")
+    ingest_batch: int = Field(32, ge=1, description="most proposal sets stored in one transaction")
     web: bool = Field(True, description="serve the labelling web page")
     web_host: str = "127.0.0.1"
     web_port: int = Field(8765, ge=0, le=65535)
@@ -197,9 +198,12 @@ class LabelerNode(Service):
         if cfg.web:
             from services.labeler.web import LabelerWeb
 
-            self.web = LabelerWeb(self.core, cfg.web_host, cfg.web_port)
-            self.web.start()
-            self.log.info("labelling page at %s", self.web.url)
+            try:
+                self.web = LabelerWeb(self.core, cfg.web_host, cfg.web_port).start()
+                self.log.info("labelling page at %s", self.web.url)
+            except OSError as e:  # a busy port must not stop the store from taking proposals
+                self.record_error(f"web: cannot listen on {cfg.web_host}:{cfg.web_port}: {e}")
+                self.log.warning("labelling page not served: %s (set web_port)", e)
 
     def teardown(self) -> None:
         if self.web is not None:
@@ -235,20 +239,33 @@ class LabelerNode(Service):
         while self.running:
             pset = self.proposals.recv(0.1)
             if pset is not None:
-                with self.handling(pset):
-                    self._ingest(pset)
+                batch = [pset]  # group commit: whatever else is already waiting goes in the same transaction
+                while len(batch) < self.cfg.ingest_batch:
+                    more = self.proposals.recv(0.0)
+                    if more is None:
+                        break
+                    batch.append(more)
+                try:
+                    self._ingest_many(batch)
+                except Exception:  # one bad set must not cost the others: store them one by one
+                    for one in batch:
+                        with self.handling(one):
+                            self._ingest_many([one])
             ann = self.models.recv(0.0)
             if ann is not None and ann.action in ("deploy", "rollback"):
                 self.log.info("model %s %s: recomputing stored features", ann.version, ann.action)
                 self._deploy.put(ann.version)
 
-    def _ingest(self, pset: ProposalSet) -> dict[str, Any]:
-        res = self.core.ingest(pset)
-        self.count("proposals_stored", len(res.new))
-        self.count("proposals_duplicate", len(res.duplicate))
-        if res.new and self.core.feature_fn is not None:
-            self._pending.put(res.new)
-        return {"new": res.new, "duplicate": res.duplicate}
+    def _ingest_many(self, psets: list[ProposalSet]) -> list[dict[str, Any]]:
+        out = []
+        for res in self.core.ingest_many(psets):
+            self.count("proposals_stored", len(res.new))
+            self.count("proposals_duplicate", len(res.duplicate))
+            if res.new and self.core.feature_fn is not None:
+                self._pending.put(res.new)
+            out.append({"new": res.new, "duplicate": res.duplicate})
+        self.count("ingest_commits")
+        return out
 
     def _feature_worker(self) -> None:
         """Features of new proposals (batched) and full recomputes after a deploy, off the ingest path."""
@@ -289,6 +306,11 @@ class LabelerNode(Service):
                 self.stop_event.wait(FEATURE_RETRY_S)
 
     def _recompute(self, version: str, attempts: int = 30) -> None:
+        if self.core.feature_fn is None:
+            self.log.warning(
+                "model %s deployed but features are off (features=false): nothing recomputed", version
+            )
+            return
         for _ in range(attempts):
             if not self.running:
                 return
@@ -300,6 +322,7 @@ class LabelerNode(Service):
                     only_missing=True,
                     batch_size=self.cfg.feature_batch,
                     progress=True,
+                    expected_version=version,
                 )
             except Exception as e:
                 self.record_error(f"recompute for {version}: {e}")
@@ -316,7 +339,7 @@ class LabelerNode(Service):
     def _api_ingest(self, req: Request) -> Ack:
         if not isinstance(req.msg, ProposalSet):
             raise LabelerError("ingest: the request body must be a ProposalSet")
-        return Ack(ok=True, data=self._ingest(req.msg))
+        return Ack(ok=True, data=self._ingest_many([req.msg])[0])
 
     def _api_label(self, req: Request) -> Ack:
         ev = req.msg

@@ -20,15 +20,22 @@ from services.labeler.core import Labeler, LabelerSettings
 from services.labeler.fake import fake_feature_fn, fake_proposal_set
 
 
-def _ingest_rate(root: Path, durability: str, n_sets: int, per_set: int, crop: int) -> dict[str, float]:
+def _ingest_rate(
+    root: Path, durability: str, n_sets: int, per_set: int, crop: int, batch: int = 1
+) -> dict[str, float]:
+    """batch > 1: that many sets per transaction (the node's group commit when sets queue up)."""
     lab = Labeler(root, LabelerSettings(durability=durability))
     sets = [fake_proposal_set(s, n=per_set, crop=crop)[0] for s in range(n_sets)]
     t = time.perf_counter()
-    for ps in sets:
-        lab.ingest(ps)
+    for i in range(0, n_sets, batch):
+        lab.ingest_many(sets[i : i + batch])
     dt = time.perf_counter() - t
     lab.close()
-    return {"sets_per_s": n_sets / dt, "proposals_per_s": n_sets * per_set / dt, "ms_per_set": 1e3 * dt / n_sets}
+    return {
+        "sets_per_s": n_sets / dt,
+        "proposals_per_s": n_sets * per_set / dt,
+        "ms_per_set": 1e3 * dt / n_sets,
+    }
 
 
 def run_labeler_store_bench(
@@ -42,15 +49,30 @@ def run_labeler_store_bench(
     root: str | None = None,
 ) -> dict[str, Any]:
     base = Path(root or tempfile.mkdtemp(prefix="labeler-bench-"))
-    out: dict[str, Any] = {"settings": dict(n_sets=n_sets, per_set=per_set, crop=crop, n_proposals=n_proposals,
-                                            n_manual=n_manual, feature_dim=feature_dim, gpc_max_iter=gpc_max_iter)}
+    out: dict[str, Any] = {
+        "settings": dict(
+            n_sets=n_sets,
+            per_set=per_set,
+            crop=crop,
+            n_proposals=n_proposals,
+            n_manual=n_manual,
+            feature_dim=feature_dim,
+            gpc_max_iter=gpc_max_iter,
+        )
+    }
     try:
         for dur in ("full", "normal"):
             out[f"ingest_{dur}"] = _ingest_rate(base / f"ingest-{dur}", dur, n_sets, per_set, crop)
+            out[f"ingest_{dur}_batch16"] = _ingest_rate(
+                base / f"ingest-{dur}-b", dur, n_sets, per_set, crop, 16
+            )
 
         # propagation flow: a store of n_proposals with fake features (small crops to keep the setup short)
-        lab = Labeler(base / "prop", LabelerSettings(durability="normal", gpc_max_iter=gpc_max_iter),
-                      feature_fn=fake_feature_fn(dim=feature_dim))
+        lab = Labeler(
+            base / "prop",
+            LabelerSettings(durability="normal", gpc_max_iter=gpc_max_iter),
+            feature_fn=fake_feature_fn(dim=feature_dim),
+        )
         truth: dict[str, str] = {}
         t = time.perf_counter()
         per = 20

@@ -1,8 +1,9 @@
 """Recognizer core: ProposalSet -> SemanticResult, the labeler's feature API, and model slots for hot swap.
 
 Pure torch / numpy (no bus). The node feeds it ProposalSets and FeatureRequests and stages new models; a staged
-model becomes active at the start of the next `recognize` call, so a swap always falls between two batches and
-every frame is classified by exactly one model version.
+model becomes active at the start of the next `recognize` / `features` call, so a swap always falls between two
+frames (a frame is one batch unless it has more than `batch_size` proposals) and every frame is classified by
+exactly one model version. Loading happens off the caller's thread (`load_slot` in the node's loader thread).
 """
 
 from __future__ import annotations

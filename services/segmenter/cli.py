@@ -13,7 +13,9 @@ from common.cli import add_run_command, console
 from services.segmenter.core import Segmenter, SegmenterConfig
 from services.segmenter.node import SegmenterNode, SegmenterNodeConfig
 
-app = typer.Typer(help="Segmenter: 3D objectness proposals from RGB-D frames.", no_args_is_help=True, add_completion=False)
+app = typer.Typer(
+    help="Segmenter: 3D objectness proposals from RGB-D frames.", no_args_is_help=True, add_completion=False
+)
 
 add_run_command(
     app,
@@ -65,8 +67,12 @@ def once(
 @app.command("eval")
 def eval_cmd(
     dataset: Annotated[Path, typer.Argument(help="folder of ground-truth video folders")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="folder for JSON and overlays")] = Path("runs/eval-seg"),
-    methods: Annotated[str, typer.Option("--methods", help="comma-separated methods")] = "refined,paper,dbscan",
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder for JSON and overlays")] = Path(
+        "runs/eval-seg"
+    ),
+    methods: Annotated[
+        str, typer.Option("--methods", help="comma-separated methods")
+    ] = "refined,paper,dbscan",
     max_frames: Annotated[int | None, typer.Option("--max-frames", help="per video")] = None,
 ) -> None:
     """Score methods against ground truth (the same as `weaksight eval segmentation`)."""

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 if TYPE_CHECKING:
     from services.segmenter.core import SegmenterConfig
@@ -46,7 +47,10 @@ class BlockResult:
     num_dropped: int
     num_truncated: int
     timings_ms: dict[str, float]
-    cells: dict[str, np.ndarray] | None = None  # per-cell arrays for inspection (labels before filtering, ...)
+    cells: dict[str, np.ndarray] | None = (
+        None  # per-cell arrays for inspection (labels before filtering, ...)
+    )
+    slices: list | None = None  # per label: pixel window (slice, slice) that holds its mask
 
 
 def choose_block_px(z: np.ndarray, fx: float, cfg: SegmenterConfig) -> int:
@@ -112,8 +116,13 @@ def smooth_normals(n: tuple, radius: int) -> tuple:
     good = np.isfinite(n[0])
     k = 2 * radius + 1
     acc = [
-        cv2.boxFilter(np.where(good, c, 0).astype(np.float32), -1, (k, k), normalize=False,
-                      borderType=cv2.BORDER_CONSTANT)
+        cv2.boxFilter(
+            np.where(good, c, 0).astype(np.float32),
+            -1,
+            (k, k),
+            normalize=False,
+            borderType=cv2.BORDER_CONSTANT,
+        )
         for c in n
     ]
     norm = np.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2)
@@ -123,8 +132,12 @@ def smooth_normals(n: tuple, radius: int) -> tuple:
 
 
 def ransac_planes(
-    pts: np.ndarray, normals: np.ndarray, grid_shape: tuple[int, int], flat_idx: np.ndarray,
-    cfg: SegmenterConfig, rng: np.random.Generator,
+    pts: np.ndarray,
+    normals: np.ndarray,
+    grid_shape: tuple[int, int],
+    flat_idx: np.ndarray,
+    cfg: SegmenterConfig,
+    rng: np.random.Generator,
 ) -> tuple[list[Plane], np.ndarray]:
     """Remove large planes one after another; returns the planes and the per-point 'on a plane' flags.
 
@@ -168,9 +181,14 @@ def ransac_planes(
         if not np.isfinite(pn).all() or pn @ pn < 0.5:
             break
         fmask = ~on_plane
-        for _refit in range(2):  # least squares on the inliers; the first fit tightens the set
+
+        def inliers(pn: np.ndarray, po: float) -> np.ndarray:
+            n32 = pn.astype(np.float32)
             with np.errstate(invalid="ignore"):
-                sel = fmask & (np.abs(pts @ pn + po) < thr) & (np.abs(normals @ pn) > cos_lim)
+                return fmask & (np.abs(pts @ n32 + np.float32(po)) < thr) & (np.abs(normals @ n32) > cos_lim)
+
+        for _refit in range(2):  # least squares on the inliers; the first fit tightens the set
+            sel = inliers(pn, po)
             if sel.sum() < 3:
                 break
             q = pts[sel]
@@ -182,8 +200,7 @@ def ransac_planes(
             po = float(-pn @ mu)
         if po < 0:
             pn, po = -pn, -po
-        with np.errstate(invalid="ignore"):
-            sel = fmask & (np.abs(pts @ pn + po) < thr) & (np.abs(normals @ pn) > cos_lim)
+        sel = inliers(pn, po)
         count = int(sel.sum())
         if count < need:
             break
@@ -260,7 +277,7 @@ def _edge_tests(
         pb = [_shifted(c, axis, 2, n) for c in pts]
         far_ok = np.isfinite(fa[0]) & np.isfinite(fb[0])
         far_ok &= (pb[2] - pa[2]) ** 2 < np.float32((3 * cfg.distance_threshold_m) ** 2)
-        cos_f = sum(x * y for x, y in zip(fa, fb))
+        cos_f = sum(x * y for x, y in zip(fa, fb, strict=False))
         cos_f = np.where(far_ok, cos_f, cos)
         c_s &= cos_f > cos_s
         if flat is not None:
@@ -270,9 +287,9 @@ def _edge_tests(
         c_c &= di_f < cfg.intensity_threshold
         # convex when (p_b - p_a) . (n_b - n_a) > 0, and clearly so: the step must cross the crease, not run
         # along it (a "twist" between two touching objects gives ~0), as in LCCP's sanity criterion
-        ddx, ddy, ddz = (np.where(far_ok, y - x, d) for x, y, d in zip(pa, pb, (dx, dy, dz)))
-        nax, nay, naz = (np.where(far_ok, x, c[a]) for x, c in zip(fa, nrm))
-        nbx, nby, nbz = (np.where(far_ok, y, c[b]) for y, c in zip(fb, nrm))
+        ddx, ddy, ddz = (np.where(far_ok, y - x, d) for x, y, d in zip(pa, pb, (dx, dy, dz), strict=False))
+        nax, nay, naz = (np.where(far_ok, x, c[a]) for x, c in zip(fa, nrm, strict=False))
+        nbx, nby, nbz = (np.where(far_ok, y, c[b]) for y, c in zip(fb, nrm, strict=False))
         conv = ddx * (nbx - nax) + ddy * (nby - nay) + ddz * (nbz - naz)
         dn = np.sqrt(np.maximum(2 - 2 * np.minimum(cos, cos_f), 0))
         step = np.sqrt(ddx * ddx + ddy * ddy + ddz * ddz)
@@ -286,10 +303,158 @@ def _edge_tests(
         return conn, c_d
 
 
+try:  # the compiled edge test (same results as the numpy one below it, ~20x faster); numpy if absent
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    HAVE_NUMBA = False
+
+
+def _edges_kernel(px, py, pz, nx, ny, nz, inten, paper, flat_only, sd2, cos_s, sig_c, cos_convex, cos_colour,
+                  sanity, colour_cut, far_lim2, eh, dh, ev, dv):  # fmt: skip
+    """Every cue of `_edge_tests` for both axes in one pass (see there for the meaning)."""
+    h, w = px.shape
+    flat = np.ones((h, w), np.bool_)
+    if not paper and flat_only:
+        for i in range(h):
+            for j in range(w):
+                if not np.isfinite(nx[i, j]):
+                    flat[i, j] = False
+        for i in range(h):
+            for j in range(w):
+                for axis in range(2):
+                    i2, j2 = (i, j + 1) if axis == 1 else (i + 1, j)
+                    if i2 >= h or j2 >= w:
+                        continue
+                    d2 = (
+                        (px[i2, j2] - px[i, j]) ** 2
+                        + (py[i2, j2] - py[i, j]) ** 2
+                        + (pz[i2, j2] - pz[i, j]) ** 2
+                    )
+                    if d2 < sd2:
+                        c = nx[i, j] * nx[i2, j2] + ny[i, j] * ny[i2, j2] + nz[i, j] * nz[i2, j2]
+                        if not (c > cos_s):
+                            flat[i, j] = False
+                            flat[i2, j2] = False
+    for i in range(h):
+        for j in range(w):
+            for axis in range(2):
+                if axis == 1:
+                    if j + 1 >= w:
+                        continue
+                    i2, j2, ia, ja, ib, jb = i, j + 1, i, j - 1, i, j + 2
+                else:
+                    if i + 1 >= h:
+                        continue
+                    i2, j2, ia, ja, ib, jb = i + 1, j, i - 1, j, i + 2, j
+                dx = px[i2, j2] - px[i, j]
+                dy = py[i2, j2] - py[i, j]
+                dz = pz[i2, j2] - pz[i, j]
+                d2 = dx * dx + dy * dy + dz * dz
+                c_d = d2 < sd2
+                cos = nx[i, j] * nx[i2, j2] + ny[i, j] * ny[i2, j2] + nz[i, j] * nz[i2, j2]
+                c_s = cos > cos_s
+                di = abs(inten[i2, j2] - inten[i, j])
+                c_c = di < sig_c
+                if paper:
+                    conn = c_d and (c_s or c_c)
+                else:
+                    far = 0 <= ia < h and 0 <= ja < w and 0 <= ib < h and 0 <= jb < w
+                    if far:
+                        far = np.isfinite(nx[ia, ja]) and np.isfinite(nx[ib, jb])
+                        far = far and (pz[ib, jb] - pz[ia, ja]) ** 2 < far_lim2
+                    if far:
+                        cos_f = nx[ia, ja] * nx[ib, jb] + ny[ia, ja] * ny[ib, jb] + nz[ia, ja] * nz[ib, jb]
+                        di_f = abs(inten[ib, jb] - inten[ia, ja])
+                        ex, ey, ez = px[ib, jb] - px[ia, ja], py[ib, jb] - py[ia, ja], pz[ib, jb] - pz[ia, ja]
+                        conv = (ex * (nx[ib, jb] - nx[ia, ja]) + ey * (ny[ib, jb] - ny[ia, ja])
+                                + ez * (nz[ib, jb] - nz[ia, ja]))  # fmt: skip
+                    else:
+                        cos_f, di_f, ex, ey, ez = cos, di, dx, dy, dz
+                        conv = (
+                            dx * (nx[i2, j2] - nx[i, j])
+                            + dy * (ny[i2, j2] - ny[i, j])
+                            + dz * (nz[i2, j2] - nz[i, j])
+                        )
+                    c_s = c_s and cos_f > cos_s and flat[i, j] and flat[i2, j2]
+                    c_c = c_c and di_f < sig_c
+                    if cos != cos:
+                        cos_min = cos
+                    else:
+                        cos_min = min(cos, cos_f)
+                    dn = np.sqrt(max(2 - 2 * cos_min, 0.0)) if cos_min == cos_min else np.nan
+                    step = np.sqrt(ex * ex + ey * ey + ez * ez)
+                    convex = conv > sanity * step * dn
+                    c_convex = convex and cos_min > cos_convex
+                    c_colour = c_c and cos_min > cos_colour
+                    conn = c_d and (c_s or c_convex or c_colour)
+                    if colour_cut > 0:
+                        conn = conn and max(di, di_f) < colour_cut
+                if axis == 1:
+                    eh[i, j] = conn
+                    dh[i, j] = c_d
+                else:
+                    ev[i, j] = conn
+                    dv[i, j] = c_d
+
+
+if HAVE_NUMBA:
+    _edges_kernel = numba.njit(cache=True, nogil=True)(_edges_kernel)
+
+
+def warm_up_kernels() -> None:
+    if HAVE_NUMBA:
+        from services.segmenter.core import SegmenterConfig
+
+        z = np.ones((4, 4), np.float32)
+        for method in ("paper", "refined"):
+            edge_tests_all((z, z, z), (z, z, z), z, SegmenterConfig(method=method))
+
+
+def edge_tests_all(
+    pts: tuple, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig, compiled: bool = True
+) -> tuple:
+    """(eh, dh, ev, dv): connectability and distance-ok of every horizontal and vertical cell pair."""
+    if not (compiled and HAVE_NUMBA):
+        flat = flat_cells(pts, nrm, cfg) if cfg.method != "paper" and cfg.flat_links_only else None
+        eh, dh = _edge_tests(pts, nrm, inten, 1, cfg, flat)
+        ev, dv = _edge_tests(pts, nrm, inten, 0, cfg, flat)
+        return eh, dh, ev, dv
+    h, w = inten.shape
+    eh, dh = np.zeros((h, w - 1), np.bool_), np.zeros((h, w - 1), np.bool_)
+    ev, dv = np.zeros((h - 1, w), np.bool_), np.zeros((h - 1, w), np.bool_)
+    f32 = np.float32
+    _edges_kernel(
+        *(np.ascontiguousarray(c, np.float32) for c in (*pts, *nrm, inten)),
+        cfg.method == "paper",
+        cfg.flat_links_only,
+        f32(cfg.distance_threshold_m**2),
+        f32(np.cos(np.deg2rad(cfg.normal_angle_deg))),
+        f32(cfg.intensity_threshold),
+        f32(np.cos(np.deg2rad(cfg.convex_max_angle_deg))),
+        f32(np.cos(np.deg2rad(cfg.colour_max_angle_deg))),
+        f32(cfg.convexity_sanity),
+        f32(cfg.colour_cut_threshold),
+        f32((3 * cfg.distance_threshold_m) ** 2),
+        eh,
+        dh,
+        ev,
+        dv,
+    )
+    return eh, dh, ev, dv
+
+
 def _merge_fragments(
-    lab: np.ndarray, sizes: np.ndarray, pairs: np.ndarray, min_size: float, passes: int = 3
+    lab: np.ndarray,
+    sizes: np.ndarray,
+    pairs: np.ndarray,
+    min_size: float,
+    tiny: np.ndarray | None = None,
+    passes: int = 3,
 ) -> np.ndarray:
-    """Merge clusters below `min_size` into the largest distance-connected neighbour; returns a label map."""
+    """Merge fragments (below `min_size` pixels, or flagged `tiny` by physical size) into their largest
+    distance-connected neighbour; returns the cluster -> cluster map."""
     n = len(sizes)
     mapping = np.arange(n)
     if len(pairs) == 0:
@@ -304,6 +469,8 @@ def _merge_fragments(
         src = np.concatenate([la, lb])
         dst = np.concatenate([lb, la])
         small = cur[src] < min_size
+        if tiny is not None:
+            small |= tiny[src]
         src, dst = src[small], dst[small]
         if len(src) == 0:
             break
@@ -321,6 +488,20 @@ def _merge_fragments(
             target = target[target]
         mapping = target[mapping]
     return mapping
+
+
+def _extent(lab: np.ndarray, pts: tuple, n: int, sel: np.ndarray) -> np.ndarray:
+    """Largest side of every cluster's axis-aligned box over its cell centres."""
+    ls = lab.ravel()[sel]
+    ext = np.zeros(n, np.float32)
+    for c in pts:
+        v = c.ravel()[sel]
+        lo = np.full(n, np.inf, np.float32)
+        hi = np.full(n, -np.inf, np.float32)
+        np.minimum.at(lo, ls, v)
+        np.maximum.at(hi, ls, v)
+        ext = np.maximum(ext, np.where(np.isfinite(hi - lo), hi - lo, 0))
+    return ext
 
 
 def segment_blocks(
@@ -384,9 +565,7 @@ def segment_blocks(
 
     ah, bh = (slice(None), slice(None, -1)), (slice(None), slice(1, None))
     av, bv = (slice(None, -1), slice(None)), (slice(1, None), slice(None))
-    flat = flat_cells(pts, nrm, cfg) if cfg.method != "paper" and cfg.flat_links_only else None
-    eh, dh = _edge_tests(pts, nrm, ib, 1, cfg, flat)
-    ev, dv = _edge_tests(pts, nrm, ib, 0, cfg, flat)
+    eh, dh, ev, dv = edge_tests_all(pts, nrm, ib, cfg, compiled=cfg.compiled)
     both_h = active[ah] & active[bh]
     both_v = active[av] & active[bv]
     lab, n = _components(active, eh & both_h, ev & both_v)
@@ -401,7 +580,11 @@ def segment_blocks(
         pairs = np.concatenate(
             [np.stack([flat[ah][mh], flat[bh][mh]], 1), np.stack([flat[av][mv], flat[bv][mv]], 1)]
         )
-        mapping = _merge_fragments(lab, sizes, lab.ravel()[pairs], cfg.fragment_points)
+        tiny = None
+        if cfg.fragment_extent_m > 0:
+            tiny = _extent(lab, pts, n, active.ravel()) + s * np.float32(np.median(pts[2][active])) / fx
+            tiny = tiny < cfg.fragment_extent_m
+        mapping = _merge_fragments(lab, sizes, lab.ravel()[pairs], cfg.fragment_points, tiny)
         lab = mapping[lab]
         sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
         sizes[0] = 0
@@ -421,14 +604,18 @@ def segment_blocks(
         np.minimum.at(lo, ls, v)
         np.maximum.at(hi, ls, v)
         ext = np.maximum(ext, np.where(keep, hi - lo, 0))
-    zmean = np.bincount(ls, weights=pts[2].ravel()[sel], minlength=n) / np.maximum(np.bincount(ls, minlength=n), 1)
+    zmean = np.bincount(ls, weights=pts[2].ravel()[sel], minlength=n) / np.maximum(
+        np.bincount(ls, minlength=n), 1
+    )
     ext = ext + s * zmean / fx  # cell centres span one cell less than the object
     keep &= (ext >= cfg.min_extent_m) & (ext <= cfg.max_extent_m)
     if cfg.method != "paper" and cfg.support_filter and planes:
         # objects stand on the largest plane: drop clusters mostly below it (the table's edge and legs, the
         # floor around it) and clusters that never come near it (a wall far behind)
         sup = max(planes, key=lambda p: p.inliers)
-        height = (pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset).ravel()
+        height = (
+            pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset
+        ).ravel()
         hs = height[sel]
         mean_h = np.bincount(ls, weights=hs, minlength=n) / np.maximum(np.bincount(ls, minlength=n), 1)
         low = np.full(n, np.inf, np.float32)
@@ -445,9 +632,17 @@ def segment_blocks(
     timings["filter"] = clock.lap()
 
     labels = _pixel_labels(z, lb, zb, s, planes, pts, fx, fy, cx, cy, cfg)
+    # a label's pixels lie within one cell of its cells
+    slices = []
+    for sl in ndimage.find_objects(lb):
+        if sl is None:
+            slices.append(None)
+            continue
+        slices.append((slice(max(sl[0].start - 1, 0) * s, min(sl[0].stop + 1, h) * s),
+                       slice(max(sl[1].start - 1, 0) * s, min(sl[1].stop + 1, w) * s)))  # fmt: skip
     timings["pixels"] = clock.lap()
     cells = {"clusters": lab, "sizes": sizes, "active": active, "kept": lb} if cfg.keep_cells else None
-    return BlockResult(labels, s, planes, num_raw, max(num_dropped, 0), truncated, timings, cells)
+    return BlockResult(labels, s, planes, num_raw, max(num_dropped, 0), truncated, timings, cells, slices)
 
 
 def _pixel_labels(

@@ -59,17 +59,27 @@ class SegmenterConfig(BaseModel):
 
     # refined mode
     normal_step_blocks: int = Field(1, ge=1, le=4, description="baseline of the normal differences")
-    normal_smoothing_blocks: int = Field(1, ge=0, le=5, description="box-filter radius on normals")
+    normal_smoothing_blocks: int = Field(2, ge=0, le=5, description="box-filter radius on normals")
     convex_max_angle_deg: float = Field(90.0, ge=0, le=180, description="convex creases connect up to this")
     convexity_sanity: float = Field(
-        0.5, ge=0, le=1, description="convex if (p2-p1).(n2-n1) > this x |p2-p1| |n2-n1| (crossing the crease)"
+        0.5,
+        ge=0,
+        le=1,
+        description="convex if (p2-p1).(n2-n1) > this x |p2-p1| |n2-n1| (crossing the crease)",
     )
     colour_max_angle_deg: float = Field(30.0, ge=0, le=180, description="colour-only links up to this angle")
-    colour_cut_threshold: float = Field(0.0, ge=0, description="cut any edge with a larger intensity step; 0=off")
+    colour_cut_threshold: float = Field(
+        0.0, ge=0, description="cut any edge with a larger intensity step; 0=off"
+    )
     merge_fragments: bool = True
     support_filter: bool = Field(True, description="keep clusters standing on the largest plane (refined)")
     support_max_gap_m: float = Field(0.25, gt=0, description="a cluster's lowest point at most this above it")
-    fragment_points: int = Field(400, ge=0, description="clusters below this merge into a touching neighbour")
+    fragment_points: int = Field(
+        400, ge=0, description="clusters below this (pixels) merge into a touching neighbour"
+    )
+    fragment_extent_m: float = Field(
+        0.08, ge=0, description="... and so do clusters whose largest side is below this"
+    )
     flat_links_only: bool = Field(True, description="the shape cue links only cells that are not on a crease")
 
     # RANSAC plane removal
@@ -97,6 +107,7 @@ class SegmenterConfig(BaseModel):
     dbscan_voxel_m: float = Field(0.01, gt=0)
     dbscan_min_points: int = Field(5, ge=1)
 
+    compiled: bool = Field(True, description="use the numba edge kernel when numba is installed")
     keep_cells: bool = Field(False, description="keep per-cell arrays in the block result (inspection)")
     time_budget_ms: float = Field(1000.0, gt=0, description="per frame; past it the frame is a timeout")
     seed: int = 0
@@ -108,7 +119,9 @@ class SegmenterConfig(BaseModel):
         if self.min_depth_m >= self.max_depth_m:
             raise ValueError(f"min_depth_m={self.min_depth_m} must be below max_depth_m={self.max_depth_m}")
         if self.min_extent_m >= self.max_extent_m:
-            raise ValueError(f"min_extent_m={self.min_extent_m} must be below max_extent_m={self.max_extent_m}")
+            raise ValueError(
+                f"min_extent_m={self.min_extent_m} must be below max_extent_m={self.max_extent_m}"
+            )
         return self
 
     @classmethod
@@ -159,12 +172,17 @@ def validate_frame(frame: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise SegmenterError(f"intrinsics: size {intr.width}x{intr.height} does not match the image {w}x{h}")
     # a pinhole with a field of view between about 1 and 170 degrees, principal point near the image
     for name, f, size in (("fx", intr.fx, w), ("fy", intr.fy, h)):
-        if not (np.isfinite(f) and size / (2 * np.tan(np.deg2rad(85))) <= f <= size / (2 * np.tan(np.deg2rad(0.5)))):
+        if not (
+            np.isfinite(f)
+            and size / (2 * np.tan(np.deg2rad(85))) <= f <= size / (2 * np.tan(np.deg2rad(0.5)))
+        ):
             raise SegmenterError(f"intrinsics.{name}: {f} is not a plausible focal length for {size} pixels")
     if not 0.2 <= intr.fx / intr.fy <= 5:
         raise SegmenterError(f"intrinsics: fx/fy = {intr.fx / intr.fy:.3g} is implausible")
     if not (-w <= intr.cx <= 2 * w and -h <= intr.cy <= 2 * h):
-        raise SegmenterError(f"intrinsics: principal point ({intr.cx}, {intr.cy}) is far outside the {w}x{h} image")
+        raise SegmenterError(
+            f"intrinsics: principal point ({intr.cx}, {intr.cy}) is far outside the {w}x{h} image"
+        )
     if not (1e-6 <= frame.depth_scale <= 10):
         raise SegmenterError(f"depth_scale: {frame.depth_scale} m per unit is implausible")
     if depth.dtype == np.uint16:
@@ -215,13 +233,17 @@ def build_proposals(
     cfg: SegmenterConfig,
     clock: Clock,
     rng: np.random.Generator,
+    slices: list | None = None,
 ) -> list[Proposal]:
-    """Proposals from a pixel label image (1..K): closed masks, boxes, 3D stats, crops, RLE, points."""
+    """Proposals from a pixel label image (1..K): closed masks, boxes, 3D stats, crops, RLE, points.
+
+    `slices` (optional): per label a window holding its pixels (else found with ndimage.find_objects)."""
     H, W = labels.shape
     intr = frame.intrinsics
     color = frame.color
     depth = frame.depth if frame.depth.dtype == np.uint16 else _as_u16(z, frame)
-    slices = ndimage.find_objects(labels)
+    if slices is None:
+        slices = ndimage.find_objects(labels)
     k = cfg.hole_close_px
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k >= 2 else None
     pad = k
@@ -274,8 +296,8 @@ def build_proposals(
         depw = _square_crop(depth, ccy, ccx, side) * mwin
         rgb_crop = cv2.resize(rgbw, (S, S), interpolation=cv2.INTER_AREA if side > S else cv2.INTER_LINEAR)
         depth_crop = cv2.resize(depw, (S, S), interpolation=cv2.INTER_NEAREST)
-        if len(pts) > cfg.max_points_per_proposal:
-            pts_s = pts[rng.choice(len(pts), cfg.max_points_per_proposal, replace=False)]
+        if len(pts) > cfg.max_points_per_proposal:  # an even spread over the mask, deterministic
+            pts_s = pts[np.linspace(0, len(pts) - 1, cfg.max_points_per_proposal).astype(np.int64)]
         else:
             pts_s = pts
         idx = len(out)
@@ -326,9 +348,13 @@ def labels_from_proposals(pset: ProposalSet) -> np.ndarray:
 class Segmenter:
     """Stateless per frame apart from counters; safe to call from one thread."""
 
-    def __init__(self, config: SegmenterConfig | None = None):
+    def __init__(self, config: SegmenterConfig | None = None, warm_up: bool = True):
         self.config = config or SegmenterConfig()
         self.counters = {"frames": 0, "ok": 0, "empty": 0, "error": 0, "timeout": 0}
+        if warm_up and self.config.method != "dbscan" and self.config.compiled:
+            from services.segmenter.conditional import warm_up_kernels
+
+            warm_up_kernels()  # compile (or load from numba's cache) before the first frame's budget starts
 
     def process(self, frame: Frame) -> ProposalSet:
         cfg = self.config
@@ -363,15 +389,16 @@ class Segmenter:
                 from services.segmenter.baseline import segment_dbscan
 
                 labels, info = segment_dbscan(z, valid, intr, cfg, clock)
+                slices = None
                 timings.update(info.pop("timings_ms"))
             else:
                 from services.segmenter.conditional import segment_blocks
 
                 res = segment_blocks(z, valid, color, intr.fx, intr.fy, intr.cx, intr.cy, cfg, rng, clock)
-                labels = res.labels
+                labels, slices = res.labels, res.slices
                 timings.update(res.timings_ms)
                 info = {"planes": len(res.planes), "truncated": res.num_truncated, "block_px": res.block}
-            pset.proposals = build_proposals(labels, frame, z, cfg, clock, rng)
+            pset.proposals = build_proposals(labels, frame, z, cfg, clock, rng, slices)
             timings["proposals"] = clock.lap()
             msg = ""
             if info.get("truncated"):

@@ -47,7 +47,9 @@ def _palette(n: int) -> np.ndarray:
     return rng.integers(60, 255, (max(n, 1) + 1, 3)).astype(np.uint8)
 
 
-def overlay_image(color: np.ndarray, pred: np.ndarray, gt: np.ndarray | None = None, alpha: float = 0.55) -> np.ndarray:
+def overlay_image(
+    color: np.ndarray, pred: np.ndarray, gt: np.ndarray | None = None, alpha: float = 0.55
+) -> np.ndarray:
     """RGB image with proposals filled in colour, their contours, and ground-truth contours in white."""
     out = color.copy()
     pal = _palette(int(pred.max()))
@@ -103,7 +105,9 @@ def evaluate_segmentation(
             n = len(reader) if max_frames is None else min(len(reader), max_frames)
             acc = SegmentationAccumulator()
             task = progress.add_task(f"{config.method} {vid}", total=n)
-            shots = set(np.linspace(0, n - 1, overlays_per_video).round().astype(int).tolist()) if n else set()
+            shots = (
+                set(np.linspace(0, n - 1, overlays_per_video).round().astype(int).tolist()) if n else set()
+            )
             for i in range(n):
                 frame, gt = frame_from_video(reader, i, vid)
                 if gt is None:
@@ -157,7 +161,19 @@ def _row(name: str, s: dict) -> list[str]:
     ]
 
 
-HEADERS = ["video", "frames", "inst P", "inst R", "inst F", "pix P", "pix R", "pix F", "ovl F", "bnd F", "%75"]
+HEADERS = [
+    "video",
+    "frames",
+    "inst P",
+    "inst R",
+    "inst F",
+    "pix P",
+    "pix R",
+    "pix F",
+    "ovl F",
+    "bnd F",
+    "%75",
+]
 
 
 def results_table(results: list[dict], per_video: bool = True) -> Table:

@@ -22,7 +22,9 @@ from services.segmenter.core import Segmenter, SegmenterConfig
 
 class SegmenterNodeConfig(ServiceConfig):
     camera: str = Field("*", description="camera id to segment, '*' for every camera")
-    queue_depth: int = Field(1, ge=1, le=64, description="newest frames kept while busy (1 = only the newest)")
+    queue_depth: int = Field(
+        1, ge=1, le=64, description="newest frames kept while busy (1 = only the newest)"
+    )
     segmenter: SegmenterConfig = Field(default_factory=SegmenterConfig)
 
     @field_validator("camera")
@@ -45,7 +47,9 @@ class SegmenterNode(Service):
         return cls(open_bus(config.bus), config)
 
     def setup(self) -> None:
-        self.frames = self.input(self.keys.frame(self.config.camera), Frame, Delivery.LATEST, self.config.queue_depth)
+        self.frames = self.input(
+            self.keys.frame(self.config.camera), Frame, Delivery.LATEST, self.config.queue_depth
+        )
         if self.config.camera != "*":
             self._publisher(self.config.camera)
         self.counters.update({"frames": 0, "proposals": 0, "ok": 0, "empty": 0, "error": 0, "timeout": 0})

@@ -99,7 +99,9 @@ def render(
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -eye[2] / rays[:, 2]
         hit = eye[None, :2] + t[:, None] * rays[:, :2]
-        on_table = (np.abs(hit[:, 0]) <= scene.table_half_size[0]) & (np.abs(hit[:, 1]) <= scene.table_half_size[1])
+        on_table = (np.abs(hit[:, 0]) <= scene.table_half_size[0]) & (
+            np.abs(hit[:, 1]) <= scene.table_half_size[1]
+        )
         up = np.tile([0.0, 0.0, 1.0], (n_pix, 1))
         take(np.where(on_table, t, np.inf), up, 0, np.asarray(scene.table_color, float))
         t = (scene.floor_z - eye[2]) / rays[:, 2]
@@ -218,10 +220,17 @@ def tabletop_scene(num_objects: int = 6, seed: int = 0) -> Scene:
     return Scene(shapes=shapes)
 
 
-def touching_boxes(color_a: tuple[int, int, int], color_b: tuple[int, int, int], roll_deg: float = 0.0) -> Scene:
+def touching_boxes(
+    color_a: tuple[int, int, int], color_b: tuple[int, int, int], roll_deg: float = 0.0
+) -> Scene:
     """Two 10 cm cubes side by side, in contact along their shared face; the second one may be rolled about
     the contact normal, so that every face meeting across the contact turns by `roll_deg`."""
     a = Shape("box", (0.0, -0.05, 0.05), (0.1, 0.1, 0.1), color_a)
-    b = Shape("box", (0.0, 0.05, 0.05 + 0.05 * abs(np.sin(np.deg2rad(roll_deg)))), (0.1, 0.1, 0.1), color_b,
-              roll_deg=roll_deg)
+    b = Shape(
+        "box",
+        (0.0, 0.05, 0.05 + 0.05 * abs(np.sin(np.deg2rad(roll_deg)))),
+        (0.1, 0.1, 0.1),
+        color_b,
+        roll_deg=roll_deg,
+    )
     return Scene(shapes=[a, b])

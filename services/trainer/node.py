@@ -56,7 +56,8 @@ class TrainerConfig(ServiceConfig):
     serve_registry: bool = True
     progress_interval_s: float = Field(1.0, gt=0, description="TrainProgress message period")
     progress_bar: bool = True
-    rgb_init: str = "auto"
+    rgb_init: str = Field("auto", pattern="^(auto|imagenet|synthetic|random)$", description="see core.py")
+    device: str = Field("auto", description="auto (cuda when available) | cpu | cuda | cuda:N")
     imagenet_vgg16_path: Path | None = None
     rgb_pretrained: Path | None = None
     depth_pretrained: Path | None = None
@@ -322,6 +323,7 @@ class TrainerNode(Service):
             rgb_pretrained=self.config.rgb_pretrained,
             depth_pretrained=self.config.depth_pretrained,
             iterations_scale=self.config.iterations_scale,
+            device=self.config.device,
         )
         self.core = TrainerCore(self.registry, settings)
         self.queue = JobQueueClient(self.bus, self.instance)

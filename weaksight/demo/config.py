@@ -36,6 +36,7 @@ class DemoConfig(BaseModel):
     eta: float = Field(1.0, ge=0, le=1)
     preset: str = "cpu"
     arch: Literal["paper", "lite"] = "lite"
+    train_iterations_scale: float = Field(1.0, gt=0, description="scales every fine-tuning step's iterations")
     # --- live replay ----------------------------------------------------------------------------
     train_replay_fps: float = Field(8.0, gt=0)
     test_replay_fps: float = Field(10.0, gt=0)

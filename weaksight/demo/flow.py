@@ -276,7 +276,8 @@ class Demo:
             "trainer": ["--set", f"registry_dir={self.out / 'trainer' / 'registry'}",
                         "--set", f"work_dir={self.out / 'trainer' / 'work'}",
                         "--set", f"rgb_pretrained={self.pretrained}", "--set", f"depth_pretrained={self.pretrained}",
-                        "--set", "progress_bar=false", "--set", "lease_s=30", "--set", "heartbeat_s=5"],
+                        "--set", "progress_bar=false", "--set", "lease_s=30", "--set", "heartbeat_s=5",
+                        "--set", f"iterations_scale={c.train_iterations_scale}"],
         }
         specs = [router] + [
             ServiceSpec(name, [*base, name, "run", *self.bus_flags(), "--instance", f"demo-{name}", *args], env)

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import mmap
+import os
 import time
 from collections.abc import Sequence
 from contextlib import contextmanager
@@ -408,6 +410,20 @@ class BinaryGPC:
     @classmethod
     def _from_state_args(cls, d, device):
         return cls(d["block_dims"], num_tasks=d["num_tasks"], device=device, config=GPCConfig(**d["config"]))
+
+    def save(self, path: str | os.PathLike) -> None:
+        """state_dict() as one .npz file (arrays as arrays, the rest as JSON); no pickle."""
+        d = self.state_dict()
+        arrays = {k: v for k, v in d.items() if isinstance(v, np.ndarray)}
+        meta = {k: v for k, v in d.items() if not isinstance(v, np.ndarray)}
+        np.savez(path, __meta__=np.array(json.dumps(meta)), **arrays)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> BinaryGPC:
+        with np.load(path, allow_pickle=False) as z:
+            d = json.loads(str(z["__meta__"]))
+            d.update({k: z[k] for k in z.files if k != "__meta__"})
+        return cls.from_state_dict(d, device=device)
 
     @property
     def model_id(self) -> str:
