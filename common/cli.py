@@ -113,4 +113,10 @@ def run_node(make_node: Callable[[C], object], cfg: C) -> None:
     except (BusError, ConfigError, ValueError, FileNotFoundError) as e:
         console.print(f"[red]cannot start: {e}[/red]")
         raise typer.Exit(2) from None
-    node.run()  # type: ignore[attr-defined]
+    try:
+        node.run()  # type: ignore[attr-defined]
+    finally:
+        # a zenoh session left open at interpreter exit aborts the process; close it while we still can
+        bus = getattr(node, "bus", None)
+        if bus is not None:
+            bus.close()

@@ -351,3 +351,17 @@ def test_cli_probe(tmp_path):
     r = CliRunner().invoke(app, ["probe", f"folder:{tmp_path / 'v'}", "--frames", "2"])
     assert r.exit_code == 0, r.output
     assert "3 frames per pass at 6 fps" in r.output and r.output.count("seq ") == 2
+
+
+def test_node_records_a_source_failure_and_exits(tmp_path):
+    write_video(tmp_path / "v", 4)
+    (tmp_path / "v" / "color" / "000002.png").write_bytes(b"not a png")
+    net = MemoryNetwork()
+    with MemoryBus(network=net) as listener:
+        sub = listener.subscribe(listener.keys.frame("cam0"), Frame, Delivery.RELIABLE, depth=8)
+        cfg = BridgeConfig(source=f"folder:{tmp_path / 'v'}", rate_hz=0, linger_s=0)
+        node = run_node(cfg, net, sub)
+        got = [sub.recv(0.5) for _ in range(2)]
+    assert [f.frame_index for f in got] == [0, 1] and sub.recv(0.1) is None
+    st = node.status()
+    assert st.errors == 1 and "000002.png" in st.last_error and st.counters["frames"] == 2

@@ -80,6 +80,7 @@ def test_reliable_ingest_stores_every_set_and_features_follow(world):
         lambda: node.core.features.current() is not None and node.core.features.current().n_valid() == 120, 20
     )
     assert node.core.features.current_version == "rec-v1" and rec.requests > 0
+    assert node.core.report()["features_missing"] == 0
 
 
 def test_api_label_list_undo_and_events(world):

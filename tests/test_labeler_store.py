@@ -142,6 +142,11 @@ def test_labels_history_and_undo(tmp_path):
     assert len(hist) == 2 and all(h["undone"] is not None for h in hist)
     with pytest.raises(LabelerError, match="no label event to undo"):
         store.undo()
+    # a GP event never overwrites a person's label (the person labelled while the GP was fitting)
+    store.label([ids[0]], "chains")
+    store.label_many([(ids[0], "cans"), (ids[1], "cans")], "gp", 0.9, "gpc-y", protect=("manual", "import"))
+    assert store.get(ids[0]).label == "chains" and store.get(ids[0]).label_source == "manual"
+    assert store.get(ids[1]).label == "cans" and store.get(ids[1]).label_source == "gp"
 
 
 def test_bad_input_gets_a_clear_error(tmp_path):
@@ -379,3 +384,27 @@ def test_ground_truth_from_a_video_folder(tmp_path):
     ids = [p.proposal_id for p in pset.proposals]
     assert gt == {ids[0]: "cans", ids[1]: "sponges", ids[2]: None}
     assert store.set_ground_truth(gt) == 3 and store.ground_truth()[ids[1]] == "sponges"
+
+
+def test_gc_removes_only_orphan_blobs(tmp_path):
+    store = ProposalStore(tmp_path)
+    store.ingest(fake_proposal_set(0, n=2)[0])
+    orphan = store.blobs.put_many([b"written, then the process died before the commit"])[0]
+    assert store.blobs.path(orphan).exists()
+    assert store.gc_blobs() == 1
+    assert not store.blobs.path(orphan).exists()
+    for r in store.query():
+        store.crops(r)  # every referenced blob is still there
+    assert not list(store.blobs.root.glob("*/.*.tmp"))  # no temporary files left behind
+
+
+def test_two_feature_stores_on_one_folder_never_lose_rows(tmp_path):
+    """The node and a CLI may map the same feature files: a grow by one never truncates the other's rows."""
+    a = FeatureStore(tmp_path).matrix_for("m", (4, 4))
+    b = FeatureStore(tmp_path).matrix_for("m", (4, 4))
+    a.put([0, 1], np.ones((2, 8)))
+    b.put([10_000], np.full((1, 8), 2.0))  # b grows the files past a's mapping
+    a.put([2], np.full((1, 8), 3.0))  # a, still mapping the small files, writes again
+    assert a.has([0, 1, 2, 10_000]).all() and b.has([0, 1, 2, 10_000]).all()
+    np.testing.assert_array_equal(a.get([10_000]), np.full((1, 8), 2.0, np.float16))
+    np.testing.assert_array_equal(b.get([2]), np.full((1, 8), 3.0, np.float16))

@@ -139,6 +139,11 @@ def test_trained_checkpoint_is_not_default(tmp_path) -> None:
     res = rec.recognize(make_set([make_proposal(0, (2, 2, 20, 20))]))
     assert res.model_version == "v0001" and res.model_is_default is False
     assert res.classes == ["x", "y"] and len(res.results[0].probabilities) == 2
+    # a pretrained-only checkpoint is still the default model, and says so
+    save_checkpoint(m, tmp_path / "pre.pt", {"kind": "depth-pretrain"})
+    pre = Recognizer(RecognizerConfig(arch="lite", checkpoint=str(tmp_path / "pre.pt")))
+    res = pre.recognize(make_set([make_proposal(0, (2, 2, 20, 20))]))
+    assert res.model_is_default is True and res.model_version == "pre"
 
 
 def test_stage_and_rollback_switch_between_calls(tmp_path) -> None:

@@ -188,3 +188,16 @@ def test_bad_arguments_raise_clear_errors(tmp_path):
         iter_video_frames(categories=["teapots"])
     with pytest.raises(ValueError, match="num_frames"):
         iter_video_frames(num_frames=0)
+
+
+def test_iter_video_frames_equals_the_written_folder(tmp_path, world):
+    """The bridge's in-memory synthetic source and a replayed folder give the same frames."""
+    kw = dict(split="train", categories=["cans"], num_objects=3, num_frames=2, seed=4, width=160, height=120)
+    path = generate_video(tmp_path / "v", world=world, **kw)
+    K, manifest, frames = iter_video_frames(world=world, **kw)
+    r = VideoReader(path)
+    assert r.intrinsics == K and r.manifest.instances == json.loads(json.dumps(manifest.instances))
+    for f, g in zip(frames, r, strict=True):
+        for name in ("color", "depth", "instance", "category"):
+            np.testing.assert_array_equal(getattr(f, name), getattr(g, name))
+        np.testing.assert_allclose(f.pose, g.pose)

@@ -41,8 +41,16 @@ def test_finetune_from_a_bundle_and_registry_commands(tmp_path: Path):
     assert r.exit_code == 0, r.output
     out = _json(r.output)
     assert out["version"] == "v0001" and out["rgb_init"] == "random" and "val_acc" in out["metrics"]
-    r = runner.invoke(app, args[:5] + ["--work", str(tmp_path / "w2")] + args[7:])  # a second job run
+    # the same job again is idempotent: same version, nothing registered twice
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0 and _json(r.output)["version"] == "v0001", r.output
+    # another job gives the next version
+    r = runner.invoke(
+        app, ["synth-job", "--out", str(tmp_path / "job2"), "--classes", "3", "--per-class", "6"]
+    )
     assert r.exit_code == 0, r.output
+    r = runner.invoke(app, [args[0], "--bundle", str(tmp_path / "job2")] + args[3:])
+    assert r.exit_code == 0 and _json(r.output)["version"] == "v0002", r.output
     r = runner.invoke(app, ["registry", "list", "--registry", str(reg)])
     assert r.exit_code == 0 and "v0001" in r.output and "v0002" in r.output
     r = runner.invoke(app, ["registry", "show", "deployed", "--registry", str(reg)])

@@ -181,6 +181,9 @@ def test_killed_trainer_resumes_the_same_job_from_its_checkpoint(tmp_path: Path)
     assert (tmp_path / "work" / job.job_id / "finetune.pt").exists()
     res = TrainerCore(ModelRegistry(tmp_path / "reg"), settings).run_job(job, crops)
     assert res.resumed_from is not None and res.resumed_from[0] == "both"
+    # killed after registering but before the queue heard "complete": a rerun does not register twice
+    again = TrainerCore(ModelRegistry(tmp_path / "reg"), settings).run_job(job, crops)
+    assert again.record.version == res.record.version and len(ModelRegistry(tmp_path / "reg").list()) == 1
     # the same job without interruption gives the same weights
     ref = TrainerCore(
         ModelRegistry(tmp_path / "reg2"),

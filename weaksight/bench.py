@@ -14,7 +14,9 @@ import typer
 
 from weaksight.benchutil import console, print_table, write_report
 
-app = typer.Typer(help="Benchmarks; each prints a table and writes JSON with --json PATH.", no_args_is_help=True)
+app = typer.Typer(
+    help="Benchmarks; each prints a table and writes JSON with --json PATH.", no_args_is_help=True
+)
 
 # name -> (module, function, what it measures)
 BENCHES: dict[str, tuple[str, str, str]] = {
@@ -27,7 +29,9 @@ BENCHES: dict[str, tuple[str, str, str]] = {
 }
 
 JsonOpt = Annotated[Path | None, typer.Option("--json", help="write the figures as JSON here")]
-QuickOpt = Annotated[bool, typer.Option("--quick", help="a small, fast run (smoke test), not the target figures")]
+QuickOpt = Annotated[
+    bool, typer.Option("--quick", help="a small, fast run (smoke test), not the target figures")
+]
 
 
 def _flatten(prefix: str, obj: Any, out: dict[str, Any]) -> None:

@@ -46,9 +46,17 @@ def evaluate_semantic(
         n = len(rd) if max_frames is None else min(len(rd), max_frames)
         for i in track(range(n), description=v.name):
             fr = rd[i]
-            frame = Frame(camera_id="eval", seq=i, intrinsics=intr, depth_scale=rd.manifest.depth_scale,
-                          color=fr.color, depth=fr.depth, video=v.name, frame_index=i,
-                          pose=None if fr.pose is None else fr.pose.tolist())
+            frame = Frame(
+                camera_id="eval",
+                seq=i,
+                intrinsics=intr,
+                depth_scale=rd.manifest.depth_scale,
+                color=fr.color,
+                depth=fr.depth,
+                video=v.name,
+                frame_index=i,
+                pose=None if fr.pose is None else fr.pose.tolist(),
+            )
             ps = seg.process(frame)
             res = rec.recognize(ps)
             cls = {r.index: r.class_name for r in res.results if r.usable and r.class_name in CATEGORIES}
@@ -65,7 +73,9 @@ def evaluate_semantic(
 @app.command("semantic")
 def semantic(
     dataset: Annotated[Path, typer.Argument(help="folder of video folders with category/ ground truth")],
-    model: Annotated[Path | None, typer.Option("--model", help="weaksight checkpoint (default: untrained)")] = None,
+    model: Annotated[
+        Path | None, typer.Option("--model", help="weaksight checkpoint (default: untrained)")
+    ] = None,
     max_frames: Annotated[int | None, typer.Option("--max-frames", help="per video")] = None,
     device: Annotated[str, typer.Option(help="cpu | cuda | auto")] = "cpu",
     json_path: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
@@ -77,13 +87,35 @@ def semantic(
     rows = []
     for name, d in res["per_category"].items():
         i, p = d["instance"], d["pixel"]
-        rows.append({"category": name, "inst P": i["precision"], "inst R": i["recall"], "inst F": i["f"],
-                     "pix P": p["precision"], "pix R": p["recall"], "pix F": p["f"]})
+        rows.append(
+            {
+                "category": name,
+                "inst P": i["precision"],
+                "inst R": i["recall"],
+                "inst F": i["f"],
+                "pix P": p["precision"],
+                "pix R": p["recall"],
+                "pix F": p["f"],
+            }
+        )
     m = res["mean"]
-    rows.append({"category": "mean", "inst P": m["instance"]["precision"], "inst R": m["instance"]["recall"],
-                 "inst F": m["instance"]["f"], "pix P": m["pixel"]["precision"], "pix R": m["pixel"]["recall"],
-                 "pix F": m["pixel"]["f"]})
+    rows.append(
+        {
+            "category": "mean",
+            "inst P": m["instance"]["precision"],
+            "inst R": m["instance"]["recall"],
+            "inst F": m["instance"]["f"],
+            "pix P": m["pixel"]["precision"],
+            "pix R": m["pixel"]["recall"],
+            "pix F": m["pixel"]["f"],
+        }
+    )
     print_table(f"semantic eval of {res['model_version']} on {dataset}", rows)
-    write_report(json_path, "eval-semantic", res, {"dataset": str(dataset), "model": str(model), "max_frames": max_frames})
+    write_report(
+        json_path,
+        "eval-semantic",
+        res,
+        {"dataset": str(dataset), "model": str(model), "max_frames": max_frames},
+    )
     if json_path is None:
         typer.echo(json.dumps(res["mean"]))

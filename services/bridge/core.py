@@ -424,6 +424,7 @@ class SyntheticReader(Reader):
 
     def __init__(self, options: SynthOptions | None = None):
         self.options = o = options or SynthOptions()
+        self.depth_scale = MM
         try:
             from common.synth import iter_video_frames
         except ImportError:  # the synthetic-world package is optional at this layer
@@ -446,7 +447,6 @@ class SyntheticReader(Reader):
             self.intrinsics, self.fps, self._iter = K, float(manifest.fps), it
             self.depth_scale = float(manifest.depth_scale)
             self.video = manifest.camera_id
-        self.depth_scale = getattr(self, "depth_scale", MM)
         self._cache: list[RawFrame] = []
 
     def __len__(self) -> int:

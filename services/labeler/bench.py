@@ -188,7 +188,7 @@ def run_gpc_bench(
     """
     import torch
 
-    from .gpc import BinaryGPC, GPCConfig, OneVsRestGPC
+    from .gpc import OneVsRestGPC
     from .propagation import propagate, propagation_report
 
     if quick:
@@ -242,9 +242,12 @@ def run_gpc_bench(
         # ---- ours at full size: fit + ML-II, then propagate from the memmap
         gpc = OneVsRestGPC(classes, block_dims, device=device)
         with PeakRSS() as mem_fit:
+            c0 = _cpu_s()
             fit = gpc.fit(X_lab, y_lab, optimize=True)
+            cpu_fit = _cpu_s() - c0
         res["fit"] = {
             "time_s": fit["time_s"],
+            "cpu_s": cpu_fit,  # process CPU time: a load-independent check of the wall time
             "log_marginal_likelihood_before": fit["log_marginal_likelihood_before"],
             "log_marginal_likelihood_after": fit["log_marginal_likelihood_after"],
             "n_objective_evals": fit["n_objective_evals"],
@@ -253,11 +256,12 @@ def run_gpc_bench(
             "peak_rss_bytes": mem_fit.peak_bytes,
         }
         with PeakRSS() as mem_pred:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), _cpu_s()
             P = gpc.predict_proba(X_unl, chunk_size=chunk_size, progress=progress)
-            t_pred = time.perf_counter() - t0
+            t_pred, cpu_pred = time.perf_counter() - t0, _cpu_s() - c0
         res["propagate"] = {
             "time_s": t_pred,
+            "cpu_s": cpu_pred,
             "per_second": n_unlabelled / t_pred,
             "peak_rss_bytes": mem_pred.peak_bytes,
             "peak_rss_sampled_bytes": mem_pred.sampled_peak,
@@ -267,57 +271,79 @@ def run_gpc_bench(
         res["report"] = {k: rep[k] for k in ("gp_labelled", "precision", "overall_precision", "n_assigned")}
         res["report"]["n_ambiguous"] = rep["n_ambiguous"]
 
-        # ---- GPy beside ours on the same labelled data at a smaller feature size
-        cols = np.r_[0:gpy_dim, dim_per_block : dim_per_block + gpy_dim]
-        Xs = np.ascontiguousarray(X_lab[:, cols], dtype=np.float64)
-        Y = np.where(y_lab[None, :] == np.arange(gpy_classes)[:, None], 1, -1)
-        # same stopping rule as GPy's L-BFGS-B (factr 1e7, i.e. ftol 1e7 * eps) and EP run tighter than our
-        # default (GPy's EP stops at a mean squared site change of 1e-6), so both end converged alike
-        cfg = GPCConfig(lbfgs_ftol=GPY_LBFGS_FTOL, lbfgs_pgtol=GPY_LBFGS_PGTOL, max_iter=1000, ep_tol=1e-6)
-        ours = BinaryGPC((gpy_dim, gpy_dim), num_tasks=gpy_classes, device=device, config=cfg)
-        t0 = time.perf_counter()
-        ofit = ours.fit(Xs, Y, optimize=True)
-        t_ours = time.perf_counter() - t0
-        theta0 = ours.init_theta(ours.kernel.sqdists(torch.from_numpy(Xs)))[0].numpy()
-        gpy_t, gpy_lml = [], []
-        for c in range(gpy_classes):
-            t, lml = _gpy_fit(Xs, (Y[c] > 0).astype(int), theta0, (gpy_dim, gpy_dim), max_iters=1000)
-            gpy_t.append(t)
-            gpy_lml.append(lml)
-        ours_lml = ofit["log_marginal_likelihood_after"]
-        # ours' first objective evaluation at or above GPy's final sum log Z (the equal-likelihood time)
-        target = float(np.sum(gpy_lml))
-        reach = next((t for t, v in ofit["trace"] if v >= target), None)
-        res["gpy"] = {
-            "dim_per_block": gpy_dim,
-            "classes": gpy_classes,
-            "ours_time_s": t_ours,
-            "gpy_time_s": float(sum(gpy_t)),
-            "gpy_time_per_class_s": gpy_t,
-            "speedup": float(sum(gpy_t)) / t_ours,
-            "ours_time_to_reach_gpy_lml_s": reach,
-            "speedup_at_equal_lml": None if reach is None else float(sum(gpy_t)) / reach,
-            "lbfgs_ftol_both": GPY_LBFGS_FTOL,
-            "ours_log_marginal_likelihood": ours_lml,
-            "gpy_log_marginal_likelihood": gpy_lml,
-            "ours_sum_lml": float(np.sum(ours_lml)),
-            "gpy_sum_lml": float(np.sum(gpy_lml)),
-            "max_abs_lml_diff": float(np.max(np.abs(np.subtract(ours_lml, gpy_lml)))),
-        }
+        res["gpy"] = None
+        if gpy_classes > 0:
+            res["gpy"] = _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device)
     finally:
         del X_unl
         if tmp is not None:
             tmp.cleanup()
-    f, p, g = res["fit"], res["propagate"], res["gpy"]
+    f, p, g = res["fit"], res["propagate"], res["gpy"] or {}
     res["summary"] = {
         "fit_optimize_all_s": f["time_s"],
         "propagate_s": p["time_s"],
         "peak_rss_gb": max(f["peak_rss_bytes"], p["peak_rss_bytes"]) / 1e9,
-        "speedup_vs_gpy": g["speedup"],
-        "gpy_lml_minus_ours": g["gpy_sum_lml"] - g["ours_sum_lml"],
+        "speedup_vs_gpy": g.get("speedup"),
+        "speedup_vs_gpy_at_equal_lml": g.get("speedup_at_equal_lml"),
+        "gpy_lml_minus_ours": g["gpy_sum_lml"] - g["ours_sum_lml"] if g else None,
         "gp_label_precision": res["report"]["overall_precision"],
     }
     return res
+
+
+def _cpu_s() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device) -> dict[str, Any]:
+    """GPy's EP with ML-II beside ours on the same labelled data (first gpy_dim columns of each block)."""
+    import torch
+
+    from .gpc import BinaryGPC, GPCConfig
+
+    cols = np.r_[0:gpy_dim, dim_per_block : dim_per_block + gpy_dim]
+    Xs = np.ascontiguousarray(X_lab[:, cols], dtype=np.float64)
+    Y = np.where(y_lab[None, :] == np.arange(gpy_classes)[:, None], 1, -1)
+    # same stopping rule as GPy's L-BFGS-B (factr 1e7, i.e. ftol 1e7 * eps) and EP run tighter than our
+    # default (GPy's EP stops at a mean squared site change of 1e-6), so both end converged alike
+    cfg = GPCConfig(lbfgs_ftol=GPY_LBFGS_FTOL, lbfgs_pgtol=GPY_LBFGS_PGTOL, max_iter=1000, ep_tol=1e-6)
+    ours = BinaryGPC((gpy_dim, gpy_dim), num_tasks=gpy_classes, device=device, config=cfg)
+    t0, c0 = time.perf_counter(), _cpu_s()
+    ofit = ours.fit(Xs, Y, optimize=True)
+    t_ours, cpu_ours = time.perf_counter() - t0, _cpu_s() - c0
+    c0 = _cpu_s()
+    theta0 = ours.init_theta(ours.kernel.sqdists(torch.from_numpy(Xs)))[0].numpy()
+    gpy_t, gpy_lml = [], []
+    for c in range(gpy_classes):
+        t, lml = _gpy_fit(Xs, (Y[c] > 0).astype(int), theta0, (gpy_dim, gpy_dim), max_iters=1000)
+        gpy_t.append(t)
+        gpy_lml.append(lml)
+    cpu_gpy = _cpu_s() - c0
+    ours_lml = ofit["log_marginal_likelihood_after"]
+    # ours' first objective evaluation at or above GPy's final sum log Z (the equal-likelihood time)
+    target = float(np.sum(gpy_lml))
+    reach = next((t for t, v in ofit["trace"] if v >= target), None)
+    out = {
+        "dim_per_block": gpy_dim,
+        "classes": gpy_classes,
+        "ours_time_s": t_ours,
+        "gpy_time_s": float(sum(gpy_t)),
+        "gpy_time_per_class_s": gpy_t,
+        "speedup": float(sum(gpy_t)) / t_ours,
+        "ours_cpu_s": cpu_ours,
+        "gpy_cpu_s": cpu_gpy,
+        "speedup_cpu": cpu_gpy / cpu_ours,
+        "ours_time_to_reach_gpy_lml_s": reach,
+        "speedup_at_equal_lml": None if reach is None else float(sum(gpy_t)) / reach,
+        "lbfgs_ftol_both": GPY_LBFGS_FTOL,
+        "ours_log_marginal_likelihood": ours_lml,
+        "gpy_log_marginal_likelihood": gpy_lml,
+        "ours_sum_lml": float(np.sum(ours_lml)),
+        "gpy_sum_lml": float(np.sum(gpy_lml)),
+        "max_abs_lml_diff": float(np.max(np.abs(np.subtract(ours_lml, gpy_lml)))),
+    }
+    return out
 
 
 def main() -> None:  # python -m services.labeler.bench [--quick]
@@ -330,7 +356,10 @@ def main() -> None:  # python -m services.labeler.bench [--quick]
     ap.add_argument("--gpy-dim", type=int, default=64)
     ap.add_argument("--gpy-classes", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--gpy-classes-none", action="store_true", help="skip the GPy comparison")
     a = ap.parse_args()
+    if a.gpy_classes_none:
+        a.gpy_classes = 0
     r = run_gpc_bench(
         quick=a.quick, workdir=a.workdir, gpy_dim=a.gpy_dim, gpy_classes=a.gpy_classes, progress=True
     )

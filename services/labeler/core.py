@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -79,6 +80,7 @@ class Labeler:
         (self.root / "gp").mkdir(exist_ok=True)
         # called with each LabelEvent / TrainJob after it is committed (the node publishes them)
         self.listeners: list[Callable[[Message], None]] = []
+        self._propagate_lock = threading.Lock()
 
     def _emit(self, msg: Message) -> None:
         for fn in list(self.listeners):
@@ -91,9 +93,8 @@ class Labeler:
         self, event_id: str, proposal_ids: Sequence[str], gp_model_id: str | None = None
     ) -> None:
         """LabelEvents describing the new current labels of proposals, grouped by (label, source)."""
-        cur = {
-            r["proposal_id"]: r for r in self.store.current_labels() if r["proposal_id"] in set(proposal_ids)
-        }
+        wanted = set(proposal_ids)
+        cur = {r["proposal_id"]: r for r in self.store.current_labels() if r["proposal_id"] in wanted}
         groups: dict[tuple, list[str]] = {}
         for pid in proposal_ids:
             r = cur.get(pid)
@@ -214,7 +215,13 @@ class Labeler:
     def propagate(
         self, tau: float | None = None, progress: bool = False, update_features: bool = True
     ) -> dict[str, Any]:
-        """Fit the GPCs on the people's labels, decide every other proposal, record it all; returns the report."""
+        """Fit the GPCs on the people's labels, decide every other proposal, record it all; returns the report.
+
+        One propagation at a time (the page and the bus may both ask): a second caller waits for the first."""
+        with self._propagate_lock:
+            return self._propagate(tau, progress, update_features)
+
+    def _propagate(self, tau: float | None, progress: bool, update_features: bool) -> dict[str, Any]:
         from services.labeler.gpc import GPCConfig, OneVsRestGPC
         from services.labeler.propagation import predictive_entropy, propagate, propagation_report
 
@@ -284,6 +291,7 @@ class Labeler:
                 gp_model_id=gp_id,
                 user="propagation",
                 note=f"run {run_id} tau={tau}",
+                protect=TRAIN_SOURCES,  # a person's label given while the GP was fitting stays
             )
             self._emit_current(event_id, [pid for pid, _ in items], gp_id)
         manual = np.bincount(y, minlength=C)
@@ -367,8 +375,13 @@ class Labeler:
     def report(self) -> dict[str, Any]:
         counts = self.store.label_counts()
         last = self.store.last_gp_run()
+        n = self.store.count()
+        fm = self.features.current()
+        rows = [rid - 1 for rid, _ in self.store.all_rows()] if fm is not None else []
+        missing = n - int(fm.has(rows).sum()) if fm is not None else n
         return {
-            "n_proposals": self.store.count(),
+            "n_proposals": n,
+            "features_missing": missing,  # stored proposals without features of the current model
             "feature_model": self.features.current_version,
             "labels": counts,
             "last_propagation": None if last is None else last["report"],

@@ -88,6 +88,7 @@ class FeatureMatrix:
         data_p, valid_p = self.folder / "data.bin", self.folder / "valid.bin"
         row_bytes = self.dim * self.dtype.itemsize
         cap = data_p.stat().st_size // row_bytes if data_p.exists() else 0
+        cap = min(cap, valid_p.stat().st_size if valid_p.exists() else 0)  # a crash between the two grows
         self.capacity = int(cap)
         if cap == 0:
             self.data = np.zeros((0, self.dim), self.dtype)
@@ -99,12 +100,16 @@ class FeatureMatrix:
     def _grow(self, rows_needed: int) -> None:
         if rows_needed <= self.capacity:
             return
+        self.flush()
+        self._open()  # another process (the node beside a CLI) may have grown the files already
+        if rows_needed <= self.capacity:
+            return
         cap = max(rows_needed, self.capacity * 2, GROW_ROWS)
         cap = -(-cap // GROW_ROWS) * GROW_ROWS
         for name, width in (("data.bin", self.dim * self.dtype.itemsize), ("valid.bin", 1)):
             with open(self.folder / name, "ab") as f:
-                f.truncate(cap * width)  # sparse: unwritten rows cost no disk
-        self.flush()
+                if os.fstat(f.fileno()).st_size < cap * width:  # never shrink: that would drop rows
+                    f.truncate(cap * width)  # sparse: unwritten rows cost no disk
         self._open()
 
     def put(self, rows: Sequence[int], feats: np.ndarray) -> None:
@@ -131,6 +136,9 @@ class FeatureMatrix:
 
     def has(self, rows: Sequence[int]) -> np.ndarray:
         rows = np.asarray(rows, dtype=np.int64)
+        if len(rows) and int(rows.max()) >= self.capacity:
+            with self._lock:
+                self._open()  # rows another process added since we mapped the files
         out = np.zeros(len(rows), bool)
         inside = rows < self.capacity
         out[inside] = self.valid[rows[inside]] == 1

@@ -2,7 +2,8 @@
 
 Inputs
     ``keys.proposals(camera)`` ProposalSet, RELIABLE (BLOCK + bounded FIFO: a slow store slows the segmenter
-    down, nothing is dropped). Each set is committed to the store before the next is taken.
+    down, nothing is dropped). Sets already waiting are committed together (group commit, at most
+    ``ingest_batch``); features are computed afterwards in a worker thread, never on the ingest path.
     ``keys.model_announce()`` ModelAnnouncement: on ``deploy``/``rollback`` the features of every stored
     proposal are recomputed in batch with the recognizer's new model (progress bar in the log console).
 
@@ -295,6 +296,7 @@ class LabelerNode(Service):
                     batch_size=self.cfg.feature_batch,
                     progress=False,
                     ids=ids,
+                    expected_version=self.core.features.current_version,  # saves a probe request per batch
                 )
                 if self.core.features.current_version is None and info["model_version"]:
                     self.core.features.set_current(info["model_version"])

@@ -657,8 +657,12 @@ class ProposalStore:
         user: str = "",
         event_id: str | None = None,
         note: str = "",
+        protect: Sequence[str] = (),
     ) -> str:
-        """One event with a (possibly different) label per proposal."""
+        """One event with a (possibly different) label per proposal.
+
+        ``protect``: label sources this event must not overwrite, decided inside the transaction (GP
+        propagation passes ("manual", "import") so a person's label given while the GP was fitting wins)."""
         if source not in SOURCES:
             raise LabelerError(f"source: expected one of {SOURCES}, got {source!r}")
         ids = [i for i, _ in items]
@@ -684,6 +688,18 @@ class ProposalStore:
         with self.write() as db:
             if db.execute("SELECT 1 FROM label_events WHERE event_id=?", (event_id,)).fetchone():
                 return event_id
+            if protect:
+                kept = set()
+                for k in range(0, len(ids), 500):
+                    part = ids[k : k + 500]
+                    q = (
+                        f"SELECT proposal_id FROM current_labels WHERE proposal_id IN ({','.join('?' * len(part))}) "
+                        f"AND source IN ({','.join('?' * len(protect))})"
+                    )
+                    kept.update(r[0] for r in db.execute(q, [*part, *protect]))
+                if kept:
+                    pairs = [(it, c) for it, c in zip(items, confs, strict=True) if it[0] not in kept]
+                    items, confs = [p for p, _ in pairs], [c for _, c in pairs]
             seq = db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM label_events").fetchone()[0]
             db.execute(
                 "INSERT INTO label_events(event_id, seq, source, user, stamp, gp_model_id, note) VALUES(?,?,?,?,?,?,?)",

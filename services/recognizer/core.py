@@ -181,7 +181,9 @@ class Recognizer:
         )
         if not version:
             raise ValueError("model version: the checkpoint has no meta.version and none was given")
-        slot = ModelSlot(self._prepare(model), version, bool(meta.get("is_default", False)), meta)
+        # a pretrained-only checkpoint (no fine-tuning on the user's classes) still counts as the default model
+        is_default = bool(meta.get("is_default", "pretrain" in str(meta.get("kind", ""))))
+        slot = ModelSlot(self._prepare(model), version, is_default, meta)
         if warmup:
             self._warmup(slot.model)
         return slot

@@ -2,7 +2,7 @@
 
 Distance only (no normals or colour in the clustering), as a typical Open3D pipeline would do it: voxelise
 the valid pixels (`dbscan_voxel_m`; no normals: the baseline does not use them), remove planes with
-`segment_plane` while one holds `plane_min_share` of the voxels, run `cluster_dbscan(eps=sigma_d)` on the
+`segment_plane` (fitted on an even sample of the points) while one holds `plane_min_share` of them, run `cluster_dbscan(eps=sigma_d)` on the
 rest, and give every pixel its voxel's cluster (nearest-voxel masks). The pixel label image then goes
 through the same proposal builder as the conditional method, so outputs are identical in form.
 """
@@ -42,21 +42,26 @@ def segment_dbscan(
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(vox))
     timings["cloud"] = clock.lap()
 
+    # planes are fitted on an even sample of the points (voxels would over-weight far surfaces, which hold
+    # many voxels for few pixels); voxels within the inlier distance of a plane go with it
     keep = np.ones(nvox, bool)
-    need = cfg.plane_min_share * len(zz)  # a share of the points (pixels), as in the conditional method
+    step = max(1, len(pts) // cfg.dbscan_plane_sample)
+    sample = pts[::step].astype(np.float64)
+    alive = np.ones(len(sample), bool)
     planes = 0
     for _ in range(cfg.max_planes):
-        idx = np.flatnonzero(keep)
-        if counts[idx].sum() < need or len(idx) < 3:
+        idx = np.flatnonzero(alive)
+        if len(idx) < max(3, cfg.plane_min_share * len(sample)):
             break
-        sub = pcd.select_by_index(idx.tolist())
-        _model, inl = sub.segment_plane(
+        sub = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample[idx]))
+        model, inl = sub.segment_plane(
             distance_threshold=cfg.plane_distance_m, ransac_n=3, num_iterations=cfg.ransac_iterations * 5
         )
-        inl = idx[np.asarray(inl, dtype=np.int64)]
-        if counts[inl].sum() < need:
+        if len(inl) < cfg.plane_min_share * len(sample):
             break
-        keep[inl] = False
+        n, d = np.asarray(model[:3]), float(model[3])
+        alive[idx[np.asarray(inl, dtype=np.int64)]] = False
+        keep &= np.abs(vox @ n + d) >= cfg.plane_distance_m
         planes += 1
     timings["planes"] = clock.lap()
 

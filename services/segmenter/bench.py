@@ -3,7 +3,8 @@
 Frames: synthetic 540x960 table tops with ground truth (common.synth; services/segmenter/testscenes.py if the
 synthetic world cannot render here) and the real frames in ../shared/data (the D435 table tops scaled to
 540x960, the RealSense table tops at their own 480x640). Every method runs on the same frames in the same
-process; the first call of each is a warm-up and not counted. Synthetic frames are also timed at three
+process; the first call of each is a warm-up and not counted. Besides wall time, the CPU time of the calling
+thread is reported: on a shared machine it is the figure least disturbed by other processes. Synthetic frames are also timed at three
 resolutions (scale 0.5, 1, 1.5 of 540x960: cost grows with the number of points). Reported: median and p90
 of the total and of every stage, proposals per frame, and the DBSCAN / default ratio of medians.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -144,10 +146,12 @@ def time_method(frames: list[Frame], cfg: SegmenterConfig, repeats: int = 1) -> 
     seg = Segmenter(cfg)
     seg.process(frames[0])  # warm-up (imports, caches)
     per_stage: dict[str, list[float]] = {}
-    counts, statuses = [], {}
+    counts, statuses, cpu = [], {}, []
     for _ in range(repeats):
         for f in frames:
+            t0 = time.thread_time()
             ps = seg.process(f)
+            cpu.append((time.thread_time() - t0) * 1000.0)
             statuses[ps.status] = statuses.get(ps.status, 0) + 1
             counts.append(len(ps.proposals))
             for k, v in ps.timings_ms.items():
@@ -157,6 +161,7 @@ def time_method(frames: list[Frame], cfg: SegmenterConfig, repeats: int = 1) -> 
         "frames": len(tot),
         "median_ms": float(np.median(tot)),
         "p90_ms": float(np.percentile(tot, 90)),
+        "cpu_median_ms": float(np.median(cpu)),
         "proposals_mean": float(np.mean(counts)) if counts else 0.0,
         "status": statuses,
         "stages": {
@@ -193,6 +198,7 @@ def run_segmenter_bench(quick: bool = False, frames: int | None = None, repeats:
                 "n": r["frames"],
                 "median ms": r["median_ms"],
                 "p90 ms": r["p90_ms"],
+                "cpu median ms": r["cpu_median_ms"],
                 "proposals": r["proposals_mean"],
             }
         )

@@ -28,6 +28,14 @@ if TYPE_CHECKING:
     from services.segmenter.core import SegmenterConfig
 
 
+try:  # compiled kernels for the cell-level loops (same results as the numpy code beside them); numpy if absent
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    HAVE_NUMBA = False
+
+
 @dataclass
 class Plane:
     normal: np.ndarray  # (3,) unit, oriented towards the camera
@@ -74,7 +82,51 @@ def _cross(a: tuple, b: tuple) -> tuple:
     return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
 
 
-def block_normals(pts: tuple, ok: np.ndarray, jump_m: float, step: int = 1) -> tuple:
+def _normals_kernel(px, py, pz, ok, lim, step, nx, ny, nz):
+    """`block_normals` in one compiled pass (same arithmetic order)."""
+    h, w = px.shape
+    t = np.zeros((2, 3), np.float32)
+    for i in range(h):
+        for j in range(w):
+            t[:] = 0
+            for axis in range(2):
+                for side in range(2):  # forward (k -> k+step), then backward (k-step -> k)
+                    if axis == 1:
+                        i0, j0, i1, j1 = (i, j, i, j + step) if side == 0 else (i, j - step, i, j)
+                    else:
+                        i0, j0, i1, j1 = (i, j, i + step, j) if side == 0 else (i - step, j, i, j)
+                    if i0 < 0 or j0 < 0 or i1 >= h or j1 >= w:
+                        continue
+                    dz = pz[i1, j1] - pz[i0, j0]
+                    if ok[i0, j0] and ok[i1, j1] and abs(dz) < lim:
+                        t[axis, 0] += px[i1, j1] - px[i0, j0]
+                        t[axis, 1] += py[i1, j1] - py[i0, j0]
+                        t[axis, 2] += dz
+            ax, ay, az = t[0, 0], t[0, 1], t[0, 2]  # ty (axis 0) x tx (axis 1)
+            bx, by, bz = t[1, 0], t[1, 1], t[1, 2]
+            cx_ = ay * bz - az * by
+            cy_ = az * bx - ax * bz
+            cz_ = ax * by - ay * bx
+            norm = np.sqrt(cx_ * cx_ + cy_ * cy_ + cz_ * cz_)
+            if not ok[i, j] or norm < 1e-12:
+                nx[i, j] = np.nan
+                ny[i, j] = np.nan
+                nz[i, j] = np.nan
+                continue
+            sign = (
+                np.float32(-1.0) if cx_ * px[i, j] + cy_ * py[i, j] + cz_ * pz[i, j] > 0 else np.float32(1.0)
+            )
+            inv = sign / norm
+            nx[i, j] = cx_ * inv
+            ny[i, j] = cy_ * inv
+            nz[i, j] = cz_ * inv
+
+
+if HAVE_NUMBA:
+    _normals_kernel = numba.njit(cache=True, nogil=True)(_normals_kernel)
+
+
+def block_normals(pts: tuple, ok: np.ndarray, jump_m: float, step: int = 1, compiled: bool = True) -> tuple:
     """Normals (nx, ny, nz) from differences to neighbouring blocks `step` away.
 
     Each tangent is the sum of the forward and backward differences that are available; a difference
@@ -82,6 +134,10 @@ def block_normals(pts: tuple, ok: np.ndarray, jump_m: float, step: int = 1) -> t
     """
     px, py, pz = pts
     lim = jump_m * step
+    if compiled and HAVE_NUMBA:
+        out = tuple(np.empty_like(px, dtype=np.float32) for _ in range(3))
+        _normals_kernel(px, py, pz, ok, np.float32(lim), int(step), *out)
+        return out
 
     def tangent(axis: int) -> tuple:
         if axis == 1:
@@ -182,7 +238,7 @@ def ransac_planes(
             break
         fmask = ~on_plane
 
-        def inliers(pn: np.ndarray, po: float) -> np.ndarray:
+        def inliers(pn: np.ndarray, po: float, fmask: np.ndarray = fmask) -> np.ndarray:
             n32 = pn.astype(np.float32)
             with np.errstate(invalid="ignore"):
                 return fmask & (np.abs(pts @ n32 + np.float32(po)) < thr) & (np.abs(normals @ n32) > cos_lim)
@@ -303,14 +359,6 @@ def _edge_tests(
         return conn, c_d
 
 
-try:  # the compiled edge test (same results as the numpy one below it, ~20x faster); numpy if absent
-    import numba
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    HAVE_NUMBA = False
-
-
 def _edges_kernel(px, py, pz, nx, ny, nz, inten, paper, flat_only, sd2, cos_s, sig_c, cos_convex, cos_colour,
                   sanity, colour_cut, far_lim2, eh, dh, ev, dv):  # fmt: skip
     """Every cue of `_edge_tests` for both axes in one pass (see there for the meaning)."""
@@ -410,6 +458,12 @@ def warm_up_kernels() -> None:
         z = np.ones((4, 4), np.float32)
         for method in ("paper", "refined"):
             edge_tests_all((z, z, z), (z, z, z), z, SegmenterConfig(method=method))
+        block_normals((z, z, z), np.ones((4, 4), bool), 0.02)
+        lb = np.ones((2, 2), np.uint16)
+        b = np.ones((2, 2), bool)
+        pl = np.zeros((1, 4))
+        _pixels_kernel(z, lb, np.ones((2, 2), np.float32), b, b, b, 2, np.float32(0.02), np.float32(0.005), pl, 0.01, 1.0, 1.0, 0.0,
+                       0.0, np.zeros((4, 4), np.uint16))  # fmt: skip
 
 
 def edge_tests_all(
@@ -541,9 +595,11 @@ def segment_blocks(
     timings["cells"] = clock.lap()
 
     if cfg.method == "paper":
-        nrm = block_normals(pts, ok, cfg.distance_threshold_m, step=1)
+        nrm = block_normals(pts, ok, cfg.distance_threshold_m, step=1, compiled=cfg.compiled)
     else:
-        nrm = block_normals(pts, ok, cfg.distance_threshold_m, step=cfg.normal_step_blocks)
+        nrm = block_normals(
+            pts, ok, cfg.distance_threshold_m, step=cfg.normal_step_blocks, compiled=cfg.compiled
+        )
         nrm = smooth_normals(nrm, cfg.normal_smoothing_blocks)
     timings["normals"] = clock.lap()
 
@@ -558,7 +614,9 @@ def segment_blocks(
     if cfg.method != "paper":
         # normals again without the removed planes, so that an object's base cells are not bent towards the
         # table; removed cells drop out of every later test (their NaNs also switch off the far tests)
-        nrm = block_normals(pts, active, cfg.distance_threshold_m, step=cfg.normal_step_blocks)
+        nrm = block_normals(
+            pts, active, cfg.distance_threshold_m, step=cfg.normal_step_blocks, compiled=cfg.compiled
+        )
         nrm = smooth_normals(nrm, cfg.normal_smoothing_blocks)
         ib = np.where(active, ib, np.nan).astype(np.float32)
         timings["normals"] += clock.lap()
@@ -581,7 +639,7 @@ def segment_blocks(
             [np.stack([flat[ah][mh], flat[bh][mh]], 1), np.stack([flat[av][mv], flat[bv][mv]], 1)]
         )
         tiny = None
-        if cfg.fragment_extent_m > 0:
+        if cfg.fragment_extent_m > 0 and active.any():
             tiny = _extent(lab, pts, n, active.ravel()) + s * np.float32(np.median(pts[2][active])) / fx
             tiny = tiny < cfg.fragment_extent_m
         mapping = _merge_fragments(lab, sizes, lab.ravel()[pairs], cfg.fragment_points, tiny)
@@ -645,6 +703,56 @@ def segment_blocks(
     return BlockResult(labels, s, planes, num_raw, max(num_dropped, 0), truncated, timings, cells, slices)
 
 
+def _pixels_kernel(
+    z, lb, zb, near, uniform, cell_near, s, tol, own_pref, planes, plane_thr, fx, fy, cx, cy, out
+):
+    """The pixel stage of `_pixel_labels` in one compiled pass over the cells near a cluster."""
+    h, w = lb.shape
+    for bi in range(h):
+        for bj in range(w):
+            if not near[bi, bj]:
+                continue
+            own = lb[bi, bj]
+            for v in range(bi * s, bi * s + s):
+                for u in range(bj * s, bj * s + s):
+                    zz = z[v, u]
+                    if not zz > 0:
+                        continue
+                    lab = 0
+                    best = tol
+                    if own > 0:
+                        d = abs(zz - zb[bi, bj]) - own_pref
+                        if d < tol:
+                            lab = own
+                            best = d
+                    if not (uniform[bi, bj] and lab > 0):
+                        for di in range(-1, 2):
+                            for dj in range(-1, 2):
+                                ni, nj = bi + di, bj + dj
+                                if (di == 0 and dj == 0) or ni < 0 or nj < 0 or ni >= h or nj >= w:
+                                    continue
+                                if lb[ni, nj] > 0:
+                                    d = abs(zz - zb[ni, nj])
+                                    if d < best:
+                                        best = d
+                                        lab = lb[ni, nj]
+                    if lab > 0 and cell_near[bi, bj]:
+                        qx = (u - cx) / fx * zz
+                        qy = (v - cy) / fy * zz
+                        for k in range(planes.shape[0]):
+                            if (
+                                abs(qx * planes[k, 0] + qy * planes[k, 1] + zz * planes[k, 2] + planes[k, 3])
+                                < plane_thr
+                            ):
+                                lab = 0
+                                break
+                    out[v, u] = lab
+
+
+if HAVE_NUMBA:
+    _pixels_kernel = numba.njit(cache=True, nogil=True)(_pixels_kernel)
+
+
 def _pixel_labels(
     z: np.ndarray,
     lb: np.ndarray,
@@ -660,14 +768,39 @@ def _pixel_labels(
 ) -> np.ndarray:
     """Back-project block clusters to pixels: each valid pixel in or next to a cluster's cells joins the
     cell among its own and the 8 around it whose depth it matches best (own cell preferred), so masks follow
-    depth edges at pixel resolution. Only pixels of those cells are touched (no full-image passes)."""
+    depth edges at pixel resolution. Pixels on a removed plane stay background even inside an object's cell
+    (its base). Only pixels of cells near a cluster are touched (no full-image passes)."""
     H, W = z.shape
     h, w = lb.shape
     out = np.zeros((H, W), np.uint16)
     if not lb.any():
         return out
     tol = np.float32(cfg.distance_threshold_m)
+    own_pref = np.float32(0.25) * tol  # a neighbour cell must match clearly better to win
     near = cv2.dilate((lb > 0).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    # cells whose 3x3 neighbourhood is one label: their matching pixels need no neighbour search
+    wp = w + 2
+    lpad = np.pad(lb, 1).ravel()
+    lp2 = lpad.reshape(h + 2, wp)
+    uniform = np.ones((h, w), bool)
+    for di in (0, 1, 2):
+        for dj in (0, 1, 2):
+            uniform &= lp2[di : di + h, dj : dj + w] == lb
+    # only cells close to a removed plane are tested per pixel
+    cell_near = np.zeros((h, w), bool)
+    px, py, pz = pts
+    for pl in planes:
+        d = np.abs(px * pl.normal[0] + py * pl.normal[1] + pz * pl.normal[2] + pl.offset)
+        cell_near |= d < 3 * cfg.plane_distance_m + cfg.max_block_depth_std_m
+    cell_near = cv2.dilate(cell_near.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    if cfg.compiled and HAVE_NUMBA:
+        pl_arr = np.array([[*p.normal, p.offset] for p in planes], np.float64).reshape(-1, 4)
+        zbf = np.where(lb > 0, zb, np.inf).astype(np.float32)
+        _pixels_kernel(
+            np.ascontiguousarray(z, np.float32), lb, zbf, near, uniform, cell_near, int(s), tol, own_pref,
+            pl_arr, float(cfg.plane_distance_m), float(fx), float(fy), float(cx), float(cy), out,
+        )  # fmt: skip
+        return out
     bi, bj = np.nonzero(near)
     dy, dx = np.divmod(np.arange(s * s), s)
     v = (bi[:, None] * s + dy[None, :]).ravel()
@@ -676,20 +809,11 @@ def _pixel_labels(
     has = zz > 0
     v, u, zz = v[has], u[has], zz[has]
     bi, bj = v // s, u // s
-    wp = w + 2
-    lpad = np.pad(lb, 1).ravel()
     zpad = np.pad(np.where(lb > 0, zb, np.inf).astype(np.float32), 1, constant_values=np.inf).ravel()
     base = (bi + 1) * wp + (bj + 1)
-    own_pref = np.float32(0.25) * tol  # a neighbour cell must match clearly better to win
     best = np.abs(zz - zpad[base]) - own_pref
     lab = lpad[base]
     lab[best >= tol] = 0
-    # cells whose 3x3 neighbourhood is one label: their matching pixels need no neighbour search
-    lp2 = lpad.reshape(h + 2, wp)
-    uniform = np.ones((h, w), bool)
-    for di in (0, 1, 2):
-        for dj in (0, 1, 2):
-            uniform &= lp2[di : di + h, dj : dj + w] == lb
     look = np.flatnonzero(~(uniform[bi, bj] & (lab > 0)))
     if len(look):
         zl, bl = zz[look], base[look]
@@ -706,14 +830,6 @@ def _pixel_labels(
                 labl[better] = lpad[nb[better]]
         lab[look] = labl
     if planes:
-        # pixels on a removed plane stay background even inside an object's cell (the object's base);
-        # only cells close to a plane are tested per pixel
-        px, py, pz = pts
-        cell_near = np.zeros((h, w), bool)
-        for pl in planes:
-            d = np.abs(px * pl.normal[0] + py * pl.normal[1] + pz * pl.normal[2] + pl.offset)
-            cell_near |= d < 3 * cfg.plane_distance_m + cfg.max_block_depth_std_m
-        cell_near = cv2.dilate(cell_near.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
         t = np.flatnonzero((lab > 0) & cell_near[bi, bj])
         if len(t):
             zt = zz[t]

@@ -87,8 +87,8 @@ class SegmenterConfig(BaseModel):
     plane_normal_angle_deg: float = Field(25.0, gt=0, le=90, description="inlier normal agreement")
     plane_min_share: float = Field(0.12, gt=0, le=1, description="remove planes while one holds this share")
     max_planes: int = Field(3, ge=0, le=20)
-    ransac_iterations: int = Field(100, ge=1, le=100000)
-    ransac_sample_points: int = Field(1000, ge=10)
+    ransac_iterations: int = Field(64, ge=1, le=100000)
+    ransac_sample_points: int = Field(600, ge=10)
 
     # cluster size limits
     min_cluster_points: int = Field(150, ge=1, description="pixels with depth")
@@ -106,6 +106,7 @@ class SegmenterConfig(BaseModel):
     # dbscan baseline
     dbscan_voxel_m: float = Field(0.01, gt=0)
     dbscan_min_points: int = Field(5, ge=1)
+    dbscan_plane_sample: int = Field(50000, ge=100, description="points the baseline's plane RANSAC sees")
 
     compiled: bool = Field(True, description="use the numba edge kernel when numba is installed")
     keep_cells: bool = Field(False, description="keep per-cell arrays in the block result (inspection)")

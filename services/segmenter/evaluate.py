@@ -191,4 +191,8 @@ def results_table(results: list[dict], per_video: bool = True) -> Table:
 
 
 def print_results(results: list[dict], per_video: bool = True, console: Console | None = None) -> None:
-    (console or Console()).print(results_table(results, per_video))
+    if console is None:
+        console = Console()
+        if not console.is_terminal:
+            console = Console(width=150)  # a log or a pipe: do not squeeze the columns
+    console.print(results_table(results, per_video))

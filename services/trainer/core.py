@@ -223,6 +223,17 @@ class TrainerCore:
             **info,
         }
         model_path = jd / "model.pt"
+        for (
+            earlier
+        ) in self.registry.list():  # killed after registering, before completing: do not register twice
+            if earlier.job_id == job.job_id and earlier.extra.get("config") == cfg.fingerprint():
+                return JobResult(
+                    earlier,
+                    self.registry.path(earlier.version),
+                    earlier.metrics,
+                    time.perf_counter() - t0,
+                    res.resumed_from,
+                )
         save_checkpoint(model, model_path, meta)
         rec = self.registry.register(
             model_path,

@@ -163,10 +163,28 @@ class Demo:
 
     def replay(self, video_dir: Path, camera: str, fps: float, kill: str | None = None) -> dict:
         """Publish a video folder through a bridge process; optionally SIGKILL a service half way."""
-        n = len(VideoReader(video_dir))
-        cmd = [self.python, "-m", "weaksight.cli", "bridge", "run", "--source", f"folder:{video_dir}",
-               "--camera-id", camera, "--rate", str(fps), "--no-loop", "--delivery", "reliable",
-               "--wait-subscriber", "30", *self.bus_flags(), "--instance", f"bridge-{camera}"]
+        n = sum(len(VideoReader(v)) for v in find_videos(video_dir))
+        cmd = [
+            self.python,
+            "-m",
+            "weaksight.cli",
+            "bridge",
+            "run",
+            "--source",
+            f"folder:{video_dir}",
+            "--camera-id",
+            camera,
+            "--rate",
+            str(fps),
+            "--no-loop",
+            "--delivery",
+            "reliable",
+            "--wait-subscriber",
+            "30",
+            *self.bus_flags(),
+            "--instance",
+            f"bridge-{camera}",
+        ]
         log = open(self.out / "logs" / f"bridge-{camera}.log", "ab")
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=self.child_env())
@@ -178,7 +196,9 @@ class Demo:
                 if child.alive():
                     os.kill(child.pid, signal.SIGKILL)
                     killed = {"service": kill, "pid": child.pid, "at_s": round(time.perf_counter() - t0, 1)}
-                    console.print(f"[yellow]killed {kill} (pid {child.pid}) mid-replay; the launcher restarts it")
+                    console.print(
+                        f"[yellow]killed {kill} (pid {child.pid}) mid-replay; the launcher restarts it"
+                    )
             rc = proc.wait(timeout=self.cfg.timeout_s)
         finally:
             if proc.poll() is None:
@@ -207,7 +227,9 @@ class Demo:
                 self.step_start()
             with self.steps("replay the training videos: bridge -> segmenter -> labeler"):
                 self.step_train_replay()
-            with self.steps(f"the human labels {c.label_fraction:.1%} (>= {c.min_labels_per_category} per category)"):
+            with self.steps(
+                f"the human labels {c.label_fraction:.1%} (>= {c.min_labels_per_category} per category)"
+            ):
                 self.step_label()
             with self.steps(f"GPC label propagation (tau = {c.tau})"):
                 self.step_propagate()
@@ -244,8 +266,10 @@ class Demo:
         self.videos = {p.name: p for p in find_videos(self.data_dir)}
         self.train_videos = sorted(find_videos(self.data_dir / "train"))
         self.test_videos = sorted(find_videos(self.data_dir / "test"))
-        console.print(f"{len(self.train_videos)} training and {len(self.test_videos)} test videos, "
-                      f"{summary['num_frames']} frames, in {self.data_dir}")
+        console.print(
+            f"{len(self.train_videos)} training and {len(self.test_videos)} test videos, "
+            f"{summary['num_frames']} frames, in {self.data_dir}"
+        )
 
     def step_pretrain(self) -> None:
         from weaksight.demo.pretrain import pretrain_default_model
@@ -271,22 +295,69 @@ class Demo:
         sets = {
             "segmenter": [],
             "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"tau={c.tau}"],
-            "recognizer": ["--set", f"net.checkpoint={self.pretrained}", "--set", f"net.device={c.device}",
-                           "--set", "net.cloud=true"],
-            "trainer": ["--set", f"registry_dir={self.out / 'trainer' / 'registry'}",
-                        "--set", f"work_dir={self.out / 'trainer' / 'work'}",
-                        "--set", f"rgb_pretrained={self.pretrained}", "--set", f"depth_pretrained={self.pretrained}",
-                        "--set", "progress_bar=false", "--set", "lease_s=30", "--set", "heartbeat_s=5",
-                        "--set", f"iterations_scale={c.train_iterations_scale}"],
+            "recognizer": [
+                "--set",
+                f"net.arch={c.arch}",
+                "--set",
+                f"net.device={c.device}",
+                "--set",
+                "net.cloud=true",
+            ],
+            "trainer": [
+                "--set",
+                f"registry_dir={self.out / 'trainer' / 'registry'}",
+                "--set",
+                f"work_dir={self.out / 'trainer' / 'work'}",
+                "--set",
+                f"rgb_pretrained={self.pretrained}",
+                "--set",
+                f"depth_pretrained={self.pretrained}",
+                "--set",
+                "progress_bar=false",
+                "--set",
+                "lease_s=30",
+                "--set",
+                "heartbeat_s=5",
+                "--set",
+                f"iterations_scale={c.train_iterations_scale}",
+            ],
         }
+        # the pretrained model is the registry's first version: the recognizer fetches the deployed model over
+        # Zenoh at start, the labeler's features name it, and the trained model records it as its parent
+        from services.trainer.registry import ModelRegistry
+
+        registry = ModelRegistry(self.out / "trainer" / "registry")
+        if not registry.versions():
+            rec = registry.register(
+                self.pretrained,
+                {
+                    "version": "",
+                    "arch": c.arch,
+                    "classes": list(CATEGORIES),
+                    "rgb_init": "synthetic",
+                    "extra": {
+                        "kind": "pretrained-default",
+                        "depth_init": "virtual views of generic CAD primitives",
+                    },
+                },
+            )
+            registry.promote(rec.version)
+        self.pretrained_version = registry.deployed()
         specs = [router] + [
-            ServiceSpec(name, [*base, name, "run", *self.bus_flags(), "--instance", f"demo-{name}", *args], env)
+            ServiceSpec(
+                name, [*base, name, "run", *self.bus_flags(), "--instance", f"demo-{name}", *args], env
+            )
             for name, args in sets.items()
         ]
-        self.launcher = Launcher(specs, run_dir=self.out / "logs",
-                                 backoff=BackoffPolicy(initial_s=0.5, factor=2.0, max_s=5.0, reset_after_s=20.0))
+        self.launcher = Launcher(
+            specs,
+            run_dir=self.out / "logs",
+            backoff=BackoffPolicy(initial_s=0.5, factor=2.0, max_s=5.0, reset_after_s=20.0),
+        )
         self.launcher.start()
-        self.bus = ZenohBus(BusConfig(connect=[self.endpoint], multicast_scouting=False, listen=["tcp/127.0.0.1:0"]))
+        self.bus = ZenohBus(
+            BusConfig(connect=[self.endpoint], multicast_scouting=False, listen=["tcp/127.0.0.1:0"])
+        )
 
         def all_alive() -> bool:
             alive = self.bus.alive(self.bus.keys.alive("**" if False else "*", "*"))
@@ -305,15 +376,12 @@ class Demo:
                 seen[p.proposal_id] = (ps.video, ps.frame_index, p.mask)
 
         cap = Capture(self.bus, self.bus.keys.proposals("cam_train"), ProposalSet, keep)
-        kill = c.kill_service
-        sent = 0
         try:
-            for i, v in enumerate(self.train_videos):
-                console.print(f"  replaying {v.name}")
-                r = self.replay(v, "cam_train", c.train_replay_fps, kill=kill if i == len(self.train_videos) // 2 else None)
-                sent += r["frames"]
-                if r["killed"]:
-                    self.result["killed"] = r["killed"]
+            # one bridge over the whole training folder: video after video, as the camera recorded them
+            r = self.replay(self.data_dir / "train", "cam_train", c.train_replay_fps, kill=c.kill_service)
+            sent = r["frames"]
+            if r["killed"]:
+                self.result["killed"] = r["killed"]
             client = self.client()
             last = {"n": -1, "t": time.monotonic()}
 
@@ -366,10 +434,11 @@ class Demo:
                 continue  # a person skips fragments and background
             if len(chosen[truth.category]) < quota:
                 chosen[truth.category].append(pid)
-            if all(len(chosen[k]) >= quota for k in CATEGORIES):
+            if all(len(chosen.get(k, ())) >= quota for k in CATEGORIES):
                 break
         for cat, ids in chosen.items():
-            client.label(ids, cat, source="manual", user="demo-human")
+            if ids:
+                client.label(ids, cat, source="manual", user="demo-human")
         n = sum(len(v) for v in chosen.values())
         self.manual = {pid: cat for cat, ids in chosen.items() for pid in ids}
         # the baseline trains on exactly these crops (fetched now: the services stop before scoring)
@@ -443,7 +512,9 @@ class Demo:
         cap = Capture(self.bus, self.bus.keys.model_announce(), ModelAnnouncement)
         try:
             if not self.job_id:
-                self.job_id = self.client().api("enqueue", eta=c.eta, preset=c.preset, arch=c.arch)["job"]["job_id"]
+                self.job_id = self.client().api("enqueue", eta=c.eta, preset=c.preset, arch=c.arch)["job"][
+                    "job_id"
+                ]
 
             def deployed() -> ModelAnnouncement | None:
                 for a in cap.items:
@@ -463,21 +534,25 @@ class Demo:
 
         wait_until(swapped, 120, f"the recognizer to hot-swap to {ann.version}")
         self.model_version = ann.version
-        self.result["training"] = {"model_version": ann.version, "metrics": ann.metrics, "job_id": self.job_id}
+        self.result["training"] = {
+            "model_version": ann.version,
+            "metrics": ann.metrics,
+            "job_id": self.job_id,
+        }
         console.print(f"model {ann.version} deployed; recognizer switched")
 
     def step_test_replay(self) -> None:
         c = self.cfg
         sem = Capture(self.bus, self.bus.keys.semantic("cam_test"), SemanticResult)
         props = Capture(self.bus, self.bus.keys.proposals("cam_test"), ProposalSet)
-        sent, secs = 0, 0.0
         try:
-            for v in self.test_videos:
-                r = self.replay(v, "cam_test", c.test_replay_fps)
-                sent += r["frames"]
-                secs += r["seconds"]
-            wait_until(lambda: len(sem.items) >= len(props.items) and time.sleep(2.0) is None, 60,
-                       "the last semantic results")
+            r = self.replay(self.data_dir / "test", "cam_test", c.test_replay_fps)
+            sent = r["frames"]
+            wait_until(
+                lambda: len(sem.items) >= len(props.items) and time.sleep(2.0) is None,
+                60,
+                "the last semantic results",
+            )
         finally:
             sem.stop()
             props.stop()
@@ -500,7 +575,9 @@ class Demo:
             "recognizer_skipped": rec.skipped if rec else None,
             "models_seen": sorted({s.model_version for s in sem.items}),
         }
-        console.print(f"{sent} test frames sent at {c.test_replay_fps} fps; {len(sem.items)} semantic results")
+        console.print(
+            f"{sent} test frames sent at {c.test_replay_fps} fps; {len(sem.items)} semantic results"
+        )
 
     def stop_services(self) -> None:
         if self.bus is not None:
@@ -530,5 +607,7 @@ def run_demo_cli(config: Path | None, out: Path | None, set_: list[str]) -> None
     except StepFailed as e:
         console.print(f"[red bold]demo failed[/red bold]: {e}")
         raise typer.Exit(1) from None
-    console.print(f"[bold green]demo finished in {time.perf_counter() - t0:.0f} s[/bold green]; report in {out}")
+    console.print(
+        f"[bold green]demo finished in {time.perf_counter() - t0:.0f} s[/bold green]; report in {out}"
+    )
     return result

@@ -109,10 +109,14 @@ def pretrain_default_model(cfg: Any, work: Path, out_path: Path) -> dict:
     if out_path.exists():
         return {"reused": str(out_path)}
     t0 = time.perf_counter()
-    views_dir = render_generic_views(work / "views", cfg.pretrain_meshes_per_category, cfg.pretrain_points, cfg.seed)
+    views_dir = render_generic_views(
+        work / "views", cfg.pretrain_meshes_per_category, cfg.pretrain_points, cfg.seed
+    )
     t_views = time.perf_counter() - t0
     vs = load_views(views_dir, 0.2, cfg.seed)
-    dcfg = dataclasses.replace(PRETRAIN_PRESETS["cpu"], iterations=cfg.pretrain_depth_iterations, seed=cfg.seed)
+    dcfg = dataclasses.replace(
+        PRETRAIN_PRESETS["cpu"], iterations=cfg.pretrain_depth_iterations, seed=cfg.seed
+    )
     res = pretrain_depth(vs, cfg.arch, dcfg)
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.arch, list(CATEGORIES))

@@ -26,7 +26,9 @@ if TYPE_CHECKING:
     from weaksight.demo.flow import Demo
 
 
-def paint(pset: ProposalSet, classes: dict[int, str], scores: dict[int, float]) -> tuple[np.ndarray, np.ndarray, dict]:
+def paint(
+    pset: ProposalSet, classes: dict[int, str], scores: dict[int, float]
+) -> tuple[np.ndarray, np.ndarray, dict]:
     """Category map, instance map and {instance id: category id} from proposal masks and their classes."""
     h, w = pset.image_size
     cat = np.zeros((h, w), np.uint8)
@@ -51,18 +53,24 @@ def baseline_predictions(demo: Demo) -> dict[tuple[str, int], tuple[dict[int, st
 
     rec = Recognizer(RecognizerConfig(checkpoint=str(demo.pretrained), device=demo.cfg.device))
     man = demo.manual_crops
-    xm = rec.features(np.stack([m["rgb"] for m in man]), np.stack([m["depth"] for m in man]), man[0]["depth_scale"])
+    xm = rec.features(
+        np.stack([m["rgb"] for m in man]), np.stack([m["depth"] for m in man]), man[0]["depth_scale"]
+    )
     ym = np.array([CATEGORIES.index(m["label"]) for m in man])
-    svm = LinearSVMBaseline()
+    net = rec.active.model
+    svm = LinearSVMBaseline(len(CATEGORIES), block_dims=(net.rgb.feature_dim, net.depth.feature_dim))
     svm.fit(xm.astype(np.float32), ym)
     out = {}
     for ps in demo.test_sets:
         if not ps.proposals:
             out[(ps.video, ps.frame_index)] = ({}, {})
             continue
-        x = rec.features(np.stack([p.rgb_crop for p in ps.proposals]), np.stack([p.depth_crop for p in ps.proposals]),
-                         ps.depth_scale)
-        pred, score = svm.predict_with_scores(x.astype(np.float32))
+        x = rec.features(
+            np.stack([p.rgb_crop for p in ps.proposals]),
+            np.stack([p.depth_crop for p in ps.proposals]),
+            ps.depth_scale,
+        )
+        pred, score = svm.predict(x.astype(np.float32))
         out[(ps.video, ps.frame_index)] = (
             {p.index: CATEGORIES[int(k)] for p, k in zip(ps.proposals, pred, strict=True)},
             {p.index: float(s) for p, s in zip(ps.proposals, score, strict=True)},
@@ -70,7 +78,9 @@ def baseline_predictions(demo: Demo) -> dict[tuple[str, int], tuple[dict[int, st
     return out
 
 
-def ours_predictions(sem: list[SemanticResult]) -> dict[tuple[str, int], tuple[dict[int, str], dict[int, float]]]:
+def ours_predictions(
+    sem: list[SemanticResult],
+) -> dict[tuple[str, int], tuple[dict[int, str], dict[int, float]]]:
     out = {}
     for s in sem:
         cls = {r.index: r.class_name for r in s.results if r.usable}
@@ -121,6 +131,13 @@ def write_ply(path: Path, cloud: np.ndarray) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def compact(prf: str) -> str:
+    """'42.9% / 53.6% / 17.1%' -> '43/54/17' for a terminal-width table."""
+    return "/".join(
+        str(round(float(x.strip().rstrip("%")))) if x.strip() != "-" else "-" for x in prf.split("/")
+    )
+
+
 def pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.1f}%"
 
@@ -137,31 +154,35 @@ def table_rows(demo: Demo, ours: dict, base: dict) -> list[dict[str, Any]]:
         prop = r["propagation"]["per_category"][cat]
         oi, op = ours["per_category"][cat]["instance"], ours["per_category"][cat]["pixel"]
         bi, bp = base["per_category"][cat]["instance"], base["per_category"][cat]["pixel"]
-        rows.append({
-            "category": cat,
-            "instances (train/test)": f"{ds['train_instances'][cat]}/{ds['test_instances'][cat]}",
-            "unlabelled T.E.": unl,
-            "labelled T.E.": r["labelling"]["per_category"][cat],
-            "GP labelled T.E.": prop["gp_labels"],
-            "GP label precision": pct(prop["precision"]),
-            "SVM inst P/R/F": f"{pct(bi['precision'])} / {pct(bi['recall'])} / {pct(bi['f'])}",
-            "ours inst P/R/F": f"{pct(oi['precision'])} / {pct(oi['recall'])} / {pct(oi['f'])}",
-            "SVM pix P/R/F": f"{pct(bp['precision'])} / {pct(bp['recall'])} / {pct(bp['f'])}",
-            "ours pix P/R/F": f"{pct(op['precision'])} / {pct(op['recall'])} / {pct(op['f'])}",
-        })
+        rows.append(
+            {
+                "category": cat,
+                "instances (train/test)": f"{ds['train_instances'][cat]}/{ds['test_instances'][cat]}",
+                "unlabelled T.E.": unl,
+                "labelled T.E.": r["labelling"]["per_category"][cat],
+                "GP labelled T.E.": prop["gp_labels"],
+                "GP label precision": pct(prop["precision"]),
+                "SVM inst P/R/F": f"{pct(bi['precision'])} / {pct(bi['recall'])} / {pct(bi['f'])}",
+                "ours inst P/R/F": f"{pct(oi['precision'])} / {pct(oi['recall'])} / {pct(oi['f'])}",
+                "SVM pix P/R/F": f"{pct(bp['precision'])} / {pct(bp['recall'])} / {pct(bp['f'])}",
+                "ours pix P/R/F": f"{pct(op['precision'])} / {pct(op['recall'])} / {pct(op['f'])}",
+            }
+        )
     om, bm = ours["mean"], base["mean"]
-    rows.append({
-        "category": "overall/ave.",
-        "instances (train/test)": f"{sum(ds['train_instances'].values())}/{sum(ds['test_instances'].values())}",
-        "unlabelled T.E.": sum(per_video_props.values()),
-        "labelled T.E.": r["labelling"]["manual_labels"],
-        "GP labelled T.E.": r["propagation"]["gp_labels"],
-        "GP label precision": pct(r["propagation"]["gp_precision"]),
-        "SVM inst P/R/F": " / ".join(pct(bm["instance"][k]) for k in ("precision", "recall", "f")),
-        "ours inst P/R/F": " / ".join(pct(om["instance"][k]) for k in ("precision", "recall", "f")),
-        "SVM pix P/R/F": " / ".join(pct(bm["pixel"][k]) for k in ("precision", "recall", "f")),
-        "ours pix P/R/F": " / ".join(pct(om["pixel"][k]) for k in ("precision", "recall", "f")),
-    })
+    rows.append(
+        {
+            "category": "overall/ave.",
+            "instances (train/test)": f"{sum(ds['train_instances'].values())}/{sum(ds['test_instances'].values())}",
+            "unlabelled T.E.": sum(per_video_props.values()),
+            "labelled T.E.": r["labelling"]["manual_labels"],
+            "GP labelled T.E.": r["propagation"]["gp_labels"],
+            "GP label precision": pct(r["propagation"]["gp_precision"]),
+            "SVM inst P/R/F": " / ".join(pct(bm["instance"][k]) for k in ("precision", "recall", "f")),
+            "ours inst P/R/F": " / ".join(pct(om["instance"][k]) for k in ("precision", "recall", "f")),
+            "SVM pix P/R/F": " / ".join(pct(bm["pixel"][k]) for k in ("precision", "recall", "f")),
+            "ours pix P/R/F": " / ".join(pct(om["pixel"][k]) for k in ("precision", "recall", "f")),
+        }
+    )
     return rows
 
 
@@ -192,7 +213,19 @@ def score_and_report(demo: Demo) -> None:
     demo.result["chance_level"] = chance
     rows = table_rows(demo, ours, base)
     demo.result["table"] = rows
-    print_table("weaksight demo: the paper's table on the synthetic industrial world", rows)
+    stats_cols = [
+        "category",
+        "instances (train/test)",
+        "unlabelled T.E.",
+        "labelled T.E.",
+        "GP labelled T.E.",
+        "GP label precision",
+    ]
+    print_table("weaksight demo: training data (the paper's table, upper half)", rows, stats_cols)
+    short = [{"category": r["category"], **{k: compact(r[k]) for k in r if "P/R/F" in k}} for r in rows]
+    print_table(
+        "detection + recognition on the test videos, P/R/F in % (the paper's table, lower half)", short
+    )
     (out / "results.json").write_text(json.dumps(demo.result, indent=1, default=str))
     (out / "results.md").write_text(markdown(rows, demo.result))
     # pictures: semantic overlays of a few test frames, and one frame's 3D semantic cloud
@@ -208,9 +241,17 @@ def score_and_report(demo: Demo) -> None:
         img = draw_overlay(fr.color, s)
         cv2.imwrite(str(pics / f"{s.video}_{s.frame_index:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     for s in demo.semantic:
-        if s.cloud is not None and len(s.cloud) and (with_cloud is None or len(s.cloud) > len(with_cloud.cloud)):
+        if (
+            s.cloud is not None
+            and len(s.cloud)
+            and (with_cloud is None or len(s.cloud) > len(with_cloud.cloud))
+        ):
             with_cloud = s
     if with_cloud is not None:
         write_ply(out / "semantic_cloud.ply", np.asarray(with_cloud.cloud))
-        demo.result["cloud"] = {"video": with_cloud.video, "frame": with_cloud.frame_index, "points": len(with_cloud.cloud)}
+        demo.result["cloud"] = {
+            "video": with_cloud.video,
+            "frame": with_cloud.frame_index,
+            "points": len(with_cloud.cloud),
+        }
     console.print(f"wrote {out / 'results.json'}, {out / 'results.md'}, {pics}/ and the semantic cloud PLY")

@@ -125,7 +125,7 @@ async function labelSelected(label) {
 
 async function undo() {
   try {
-    const r = await api("/api/undo", {});
+    const r = await api("/api/undo", { source: "manual" });  // a person's own last label, not a propagation
     status(`undid ${r.source} labels of ${r.proposal_ids.length}`);
     await reload(true);
   } catch (e) { status(e.message, true); }
