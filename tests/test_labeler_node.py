@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import socket
+import threading
 
 import numpy as np
 import pytest
@@ -272,3 +273,69 @@ def test_features_from_the_real_recognizer_node(tmp_path):
         rthread.join(10)
         lbus.close()
         rbus.close()
+
+
+NODE_SCRIPT = """
+import sys
+from pathlib import Path
+from common.bus import BusConfig, ZenohBus
+from services.labeler.node import LabelerConfig, LabelerNode
+bus = ZenohBus(BusConfig(listen=[sys.argv[2]], multicast_scouting=False, shared_memory=False))
+cfg = LabelerConfig(store=Path(sys.argv[1]), web=False, features=False, durability="full", instance="k9")
+LabelerNode(bus, cfg).run()
+"""
+
+
+def test_node_killed_mid_burst_keeps_every_acked_set(tmp_path):
+    """Ingest requests over Zenoh, the labeler process SIGKILLed mid-burst: every acknowledged set is stored."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from services.labeler.store import ProposalStore
+
+    root = Path(__file__).resolve().parents[1]
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(root))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", NODE_SCRIPT, str(tmp_path / "s"), ep],
+        env=env,
+        cwd=root,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    bus = ZenohBus(BusConfig(connect=[ep], multicast_scouting=False, shared_memory=False))
+    acked: list[str] = []
+    stop = threading.Event()
+
+    def burst() -> None:  # keeps sending while the node is killed: a request is in flight at the kill
+        client = LabelerClient(bus, timeout=3)
+        seq = 0
+        while not stop.is_set():
+            try:
+                acked.extend(client.api("ingest", fake_proposal_set(seq, n=3)[0])["new"])
+            except Exception:
+                return
+            seq += 1
+
+    sender = threading.Thread(target=burst, daemon=True)
+    try:
+        assert wait_for(lambda: bool(bus.alive(bus.keys.alive("labeler", "k9"))), 60, 0.2)
+        sender.start()
+        assert wait_for(lambda: len(acked) >= 60, 60, 0.01)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        stop.set()
+        sender.join(10)
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.kill()
+        bus.close()
+    store = ProposalStore(tmp_path / "s")
+    assert store.integrity_check() == "ok"
+    stored = {r.proposal_id for r in store.query()}
+    assert set(acked) <= stored
+    store.close()

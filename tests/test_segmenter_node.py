@@ -79,9 +79,12 @@ def test_node_keeps_newest_and_counts_skipped(scene):
         n = 30
         for seq in range(n):  # far faster than the node can work
             pub.put(frame.model_copy(update={"seq": seq}))
-        got = collect(sub, n, timeout=10)
-        while (m := sub.recv(1.0)) is not None:
-            got.append(m)
+        got: list[ProposalSet] = []
+        deadline = time.time() + 20
+        while time.time() < deadline and not (got and got[-1].seq == n - 1):
+            m = sub.recv(0.2)
+            if m is not None:
+                got.append(m)
         seqs = [g.seq for g in got]
         assert seqs == sorted(seqs) and seqs[-1] == n - 1  # the newest frame is always processed
         assert len(got) < n

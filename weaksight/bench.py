@@ -26,6 +26,7 @@ BENCHES: dict[str, tuple[str, str, str]] = {
     "recognizer": ("services.recognizer.bench", "run_recognizer_bench", "proposals/s, paper and lite nets"),
     "gpc": ("services.labeler.bench", "run_gpc_bench", "EP-GPC fit + propagation at the paper's scale"),
     "trainer": ("services.trainer.bench", "run_trainer_bench", "training samples/s and the CPU preset"),
+    "labeler-store": ("services.labeler.storebench", "run_labeler_store_bench", "durable proposal ingest"),
 }
 
 JsonOpt = Annotated[Path | None, typer.Option("--json", help="write the figures as JSON here")]

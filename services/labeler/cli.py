@@ -370,9 +370,7 @@ def propagate(
 
     with _target(store, connect, no_multicast, prefix, timeout) as t:
         if t.core is not None:
-            rep = t.core.propagate(tau, progress=True)
-            if enqueue:
-                rep["job_id"] = t.core.enqueue_job().job_id
+            rep = t.core.propagate(tau, progress=True, enqueue=enqueue)
         else:
             rep = t.client.api("propagate", tau=tau, enqueue=int(enqueue))
     if as_json:

@@ -61,6 +61,7 @@ class LabelerSettings:
     features_on_ingest: bool = True
     lease_s: float = DEFAULT_LEASE_S
     eta: float = 1.0  # loss weight of GP-labelled samples in the jobs we enqueue
+    enqueue_after_propagate: bool = False  # the node turns this on: every propagation queues a TrainJob
     preset: str = "cpu"
     arch: str = "lite"
     classes: list[str] = field(default_factory=lambda: list(CATEGORIES))
@@ -213,13 +214,21 @@ class Labeler:
         return rows, y, [r["proposal_id"] for r in labs]
 
     def propagate(
-        self, tau: float | None = None, progress: bool = False, update_features: bool = True
+        self,
+        tau: float | None = None,
+        progress: bool = False,
+        update_features: bool = True,
+        enqueue: bool | None = None,
     ) -> dict[str, Any]:
         """Fit the GPCs on the people's labels, decide every other proposal, record it all; returns the report.
 
-        One propagation at a time (the page and the bus may both ask): a second caller waits for the first."""
+        One propagation at a time (the page and the bus may both ask): a second caller waits for the first.
+        ``enqueue`` (default: settings.enqueue_after_propagate) then queues a TrainJob of the labelled set."""
         with self._propagate_lock:
-            return self._propagate(tau, progress, update_features)
+            rep = self._propagate(tau, progress, update_features)
+        if enqueue if enqueue is not None else self.settings.enqueue_after_propagate:
+            rep["job_id"] = self.enqueue_job().job_id
+        return rep
 
     def _propagate(self, tau: float | None, progress: bool, update_features: bool) -> dict[str, Any]:
         from services.labeler.gpc import GPCConfig, OneVsRestGPC
@@ -501,30 +510,15 @@ class Labeler:
         """
         if n < 1:
             raise LabelerError(f"n: need >= 1, got {n}")
-        recs = [r for r in self.store.query(video=video) if r.label is None or r.label_source == "gp"]
-        if not recs:
-            return []
-        dec = self.store.gp_decisions()
-        out: list[dict[str, Any]] = []
-        if dec:
-            scored = sorted(
-                (r for r in recs if r.proposal_id in dec), key=lambda r: -dec[r.proposal_id]["entropy"]
-            )
-            for r in scored[:n]:
-                d = dec[r.proposal_id]
-                out.append(
-                    {
-                        "proposal_id": r.proposal_id,
-                        "id": r.id,
-                        "score": d["entropy"],
-                        "method": "entropy",
-                        "top": d["top"],
-                        "confidence": d["confidence"],
-                    }
-                )
-            recs = [r for r in recs if r.proposal_id not in dec]
-        if len(out) < n and recs:
-            out += self._kcenter(recs, n - len(out))
+        out = [
+            {"proposal_id": d["proposal_id"], "id": d["id"], "score": d["entropy"], "method": "entropy",
+             "top": d["top"], "confidence": d["confidence"]}
+            for d in self.store.by_entropy(n, video)
+        ]  # fmt: skip
+        if len(out) < n:
+            recs = self.store.candidates_without_decision(video)
+            if recs:
+                out += self._kcenter(recs, n - len(out))
         return out
 
     def _kcenter(self, recs: list, n: int) -> list[dict[str, Any]]:

@@ -30,7 +30,7 @@ labeler_api("crops")        -                    job (job id) or ids (comma sepa
 labeler_api("propagate")    -                    tau?, enqueue? (1/0) -> the propagation report (+ job_id)
 labeler_api("enqueue")      -                    eta?, preset?, arch? -> {job: TrainJob summary}
 labeler_api("suggest")      -                    n?, video? -> {items: [{proposal_id, score, method}]}
-labeler_api("report")       -                    -> label counts, last propagation report, recent jobs
+labeler_api("report")       -                    -> n_proposals, features_missing, label counts, last propagation, jobs
 labeler_api("jobs")         -                    state? -> {jobs: [summaries]}
 job_queue("claim")          -                    trainer, lease_s? -> {job: TrainJob or None}
 job_queue("heartbeat")      -                    job, trainer, lease_s? -> {job}
@@ -107,6 +107,7 @@ def settings_from(cfg: LabelerConfig) -> LabelerSettings:
         features_on_ingest=False,
         lease_s=cfg.lease_s,
         eta=cfg.eta,
+        enqueue_after_propagate=cfg.enqueue_after_propagate,
         preset=cfg.preset,
         arch=cfg.arch,
     )
@@ -430,9 +431,8 @@ class LabelerNode(Service):
 
     def _api_propagate(self, req: Request) -> Ack:
         p = params(req)
-        rep = self.core.propagate(_float(p, "tau"))
-        if _int(p, "enqueue", int(self.cfg.enqueue_after_propagate)):
-            rep["job_id"] = self.core.enqueue_job().job_id
+        enq = _int(p, "enqueue")
+        rep = self.core.propagate(_float(p, "tau"), enqueue=None if enq is None else bool(enq))
         return Ack(ok=True, detail=f"assigned {rep['n_assigned']} of {rep['n_proposals']}", data=rep)
 
     def _api_enqueue(self, req: Request) -> Ack:

@@ -104,6 +104,7 @@ CREATE TABLE IF NOT EXISTS gp_decisions (
     runner_up TEXT, runner_up_confidence REAL, n_passing INTEGER NOT NULL, reason TEXT NOT NULL,
     entropy REAL NOT NULL, gp_model_id TEXT NOT NULL, PRIMARY KEY (run_id, proposal_id)
 );
+CREATE INDEX IF NOT EXISTS gp_decisions_entropy ON gp_decisions(run_id, entropy);
 """
 
 
@@ -866,6 +867,38 @@ class ProposalStore:
                 "ON CONFLICT(key) DO UPDATE SET value=excluded.value",
                 (run_id,),
             )
+
+    _CANDIDATE = "(c.label IS NULL OR c.source = 'gp')"  # no label from a person
+
+    def by_entropy(self, n: int, video: str | None = None) -> list[dict[str, Any]]:
+        """The n proposals without a person's label with the highest GP entropy in the last run (SQL-sorted)."""
+        run_id = self.get_meta("last_gp_run")
+        if run_id is None:
+            return []
+        q = (
+            "SELECT p.id AS id, p.proposal_id AS proposal_id, d.entropy AS entropy, d.top AS top, "
+            "d.confidence AS confidence FROM gp_decisions d JOIN proposals p ON p.proposal_id = d.proposal_id "
+            "LEFT JOIN current_labels c ON c.proposal_id = p.proposal_id WHERE d.run_id = ? AND "
+            + self._CANDIDATE
+        )
+        args: list[Any] = [run_id]
+        if video:
+            q += " AND p.video = ?"
+            args.append(video)
+        return [dict(r) for r in self.db.execute(q + " ORDER BY d.entropy DESC LIMIT ?", (*args, int(n)))]
+
+    def candidates_without_decision(self, video: str | None = None) -> list[ProposalRecord]:
+        """Proposals without a person's label that the last propagation did not see (newer, or no features)."""
+        run_id = self.get_meta("last_gp_run") or ""
+        q = (
+            self._SELECT + " WHERE " + self._CANDIDATE + " AND NOT EXISTS (SELECT 1 FROM gp_decisions d "
+            "WHERE d.run_id = ? AND d.proposal_id = p.proposal_id)"
+        )
+        args: list[Any] = [run_id]
+        if video:
+            q += " AND p.video = ?"
+            args.append(video)
+        return [self._record(r) for r in self.db.execute(q + " ORDER BY p.id", args)]
 
     def last_gp_run(self) -> dict[str, Any] | None:
         run_id = self.get_meta("last_gp_run")

@@ -203,6 +203,7 @@ class _Handler(BaseHTTPRequestHandler):
                 return True
             if path == "/api/propagate":
                 tau = body.get("tau")
+                # queues a TrainJob afterwards when the labeler is set to (the node is, by default)
                 self._json(core.propagate(None if tau in (None, "") else float(tau)))
                 return True
             if path == "/api/enqueue":

@@ -1,18 +1,24 @@
-"""The paper's conditional clustering on an organised image grid (numpy + OpenCV, no KD-tree, no Zenoh).
+"""The paper's conditional clustering on an organised image grid (numpy + OpenCV + numba; no KD-tree, no Zenoh).
 
-Cells are s x s pixel blocks whose side is about `cell_size_m` at the frame's median depth: a block holds
-the mean 3D point, intensity and normal of its pixels, and its four grid neighbours are the voxel
+Cells are s x s pixel blocks whose side is about `cell_size_m` at the frame's median depth (the "voxels"): a
+cell holds the mean 3D point, intensity and normal of its pixels, and its four grid neighbours are the voxel
 neighbours of the paper. Stages:
 
-1. block statistics by area resizing (means of z, z^2, intensity over valid pixels; blocks that straddle a
+1. cell statistics by area resizing (means of z, z^2, colour over valid pixels; cells that straddle a
    depth edge are marked mixed and left to the pixel stage);
-2. normals from neighbouring-block differences (one-sided across depth jumps), smoothed in "refined" mode;
-3. RANSAC plane removal: hypotheses from random triplets scored in one matrix product on a sample,
-   refitted by least squares, repeated while a plane holds `plane_min_share` of the blocks;
-4. the connectability test on every horizontal and vertical block pair and connected components with
-   OpenCV on a (2h-1, 2w-1) node/edge image (exactly the components of the block graph);
-5. fragments and size limits, then pixel masks: each valid pixel takes the label of the block (its own or
-   one of the 8 around it) whose depth it matches, so masks follow depth edges to the pixel.
+2. normals from neighbouring-cell differences (one-sided across depth jumps), smoothed in "refined" mode;
+3. RANSAC plane removal: hypotheses from nearby random triplets scored in one matrix product on a sample,
+   refitted by least squares, repeated while a plane holds `plane_min_share` of the cells;
+4. the connectability test on every horizontal and vertical cell pair, and connected components with
+   OpenCV on a (2h-1, 2w-1) node/edge image (exactly the components of the cell graph). "refined" adds:
+   normals recomputed without the planes, cues also tested across the pair (k-1 to k+2), shape links only
+   between cells off a crease, convex creases (LCCP-style, with a sanity test) and colour links up to an
+   angle, fragment merging and a support-plane filter;
+5. size limits, then pixel masks: each valid pixel takes the label of the cell (its own or one of the 8
+   around it) whose depth it matches, so masks follow depth edges to the pixel.
+
+The cell loops (normals, edge tests, pixel stage) have numba kernels (`cache=True`) with the same results as
+the numpy code beside them (checked by the tests); without numba the numpy code runs.
 """
 
 from __future__ import annotations
@@ -243,7 +249,7 @@ def ransac_planes(
             with np.errstate(invalid="ignore"):
                 return fmask & (np.abs(pts @ n32 + np.float32(po)) < thr) & (np.abs(normals @ n32) > cos_lim)
 
-        for _refit in range(2):  # least squares on the inliers; the first fit tightens the set
+        for _refit in range(cfg.ransac_refits):  # least squares on the inliers (smallest scatter axis)
             sel = inliers(pn, po)
             if sel.sum() < 3:
                 break
@@ -251,8 +257,9 @@ def ransac_planes(
             if len(q) > 5000:
                 q = q[rng.integers(0, len(q), 5000)]
             mu = q.mean(0, dtype=np.float64)
-            _, _, vt = np.linalg.svd(q - mu, full_matrices=False)
-            pn = vt[2]
+            qc = q - mu
+            _, vecs = np.linalg.eigh(qc.T @ qc)
+            pn = vecs[:, 0]
             po = float(-pn @ mu)
         if po < 0:
             pn, po = -pn, -po
@@ -586,7 +593,7 @@ def segment_blocks(
     # intensity per cell (ITU-R 601 luma of the cell's mean colour)
     ib = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
     std = np.sqrt(np.maximum(z2 - zb * zb, 0))
-    ok = (share >= cfg.min_block_valid_share) & (std <= cfg.max_block_depth_std_m)
+    ok = (share >= cfg.min_block_valid_share) & (std <= cfg.block_depth_std())
     ok &= (zb >= cfg.min_depth_m) & (zb <= cfg.max_depth_m)
     zb = np.where(ok, zb, 0).astype(np.float32)
     uc = ((np.arange(w, dtype=np.float32) * s + (s - 1) / 2 - cx) / fx).astype(np.float32)
@@ -633,16 +640,20 @@ def segment_blocks(
     sizes[0] = 0
     num_raw = n - 1
     if cfg.merge_fragments and cfg.method != "paper":
-        flat = np.arange(h * w).reshape(h, w)
-        mh, mv = dh & both_h, dv & both_v
+        # distance-connected cell pairs that join two different clusters (merging keeps the others inside)
+        mh = dh & both_h & (lab[ah] != lab[bh])
+        mv = dv & both_v & (lab[av] != lab[bv])
         pairs = np.concatenate(
-            [np.stack([flat[ah][mh], flat[bh][mh]], 1), np.stack([flat[av][mv], flat[bv][mv]], 1)]
+            [np.stack([lab[ah][mh], lab[bh][mh]], 1), np.stack([lab[av][mv], lab[bv][mv]], 1)]
         )
         tiny = None
-        if cfg.fragment_extent_m > 0 and active.any():
-            tiny = _extent(lab, pts, n, active.ravel()) + s * np.float32(np.median(pts[2][active])) / fx
-            tiny = tiny < cfg.fragment_extent_m
-        mapping = _merge_fragments(lab, sizes, lab.ravel()[pairs], cfg.fragment_points, tiny)
+        if cfg.fragment_extent_m > 0 and len(pairs):
+            touching = np.zeros(n, bool)
+            touching[pairs.ravel()] = True
+            sel = active & touching[lab]
+            tiny = _extent(lab, pts, n, sel.ravel()) + s * np.float32(np.median(pts[2][sel])) / fx
+            tiny = (tiny < cfg.fragment_extent_m) & touching
+        mapping = _merge_fragments(lab, sizes, pairs, cfg.fragment_points, tiny)
         lab = mapping[lab]
         sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
         sizes[0] = 0
@@ -791,7 +802,7 @@ def _pixel_labels(
     px, py, pz = pts
     for pl in planes:
         d = np.abs(px * pl.normal[0] + py * pl.normal[1] + pz * pl.normal[2] + pl.offset)
-        cell_near |= d < 3 * cfg.plane_distance_m + cfg.max_block_depth_std_m
+        cell_near |= d < 3 * cfg.plane_distance_m + cfg.block_depth_std()
     cell_near = cv2.dilate(cell_near.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     if cfg.compiled and HAVE_NUMBA:
         pl_arr = np.array([[*p.normal, p.offset] for p in planes], np.float64).reshape(-1, 4)

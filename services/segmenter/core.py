@@ -48,7 +48,9 @@ class SegmenterConfig(BaseModel):
     min_block_px: int = Field(2, ge=1, le=64)
     max_block_px: int = Field(12, ge=1, le=64)
     min_block_valid_share: float = Field(0.5, gt=0, le=1, description="share of a cell's pixels with depth")
-    max_block_depth_std_m: float = Field(0.01, gt=0, description="cells with more depth spread are mixed")
+    max_block_depth_std_m: float = Field(
+        0.01, gt=0, description="cells with more depth spread are mixed (paper)"
+    )
     min_depth_m: float = Field(0.1, ge=0)
     max_depth_m: float = Field(5.0, gt=0)
 
@@ -72,6 +74,7 @@ class SegmenterConfig(BaseModel):
         0.0, ge=0, description="cut any edge with a larger intensity step; 0=off"
     )
     merge_fragments: bool = True
+    refined_block_depth_std_m: float = Field(0.02, gt=0, description="the mixed-cell limit in refined mode")
     support_filter: bool = Field(True, description="keep clusters standing on the largest plane (refined)")
     support_max_gap_m: float = Field(0.25, gt=0, description="a cluster's lowest point at most this above it")
     fragment_points: int = Field(
@@ -89,6 +92,7 @@ class SegmenterConfig(BaseModel):
     max_planes: int = Field(3, ge=0, le=20)
     ransac_iterations: int = Field(64, ge=1, le=100000)
     ransac_sample_points: int = Field(600, ge=10)
+    ransac_refits: int = Field(1, ge=0, le=5, description="least-squares refits of the best hypothesis")
 
     # cluster size limits
     min_cluster_points: int = Field(150, ge=1, description="pixels with depth")
@@ -124,6 +128,9 @@ class SegmenterConfig(BaseModel):
                 f"min_extent_m={self.min_extent_m} must be below max_extent_m={self.max_extent_m}"
             )
         return self
+
+    def block_depth_std(self) -> float:
+        return self.refined_block_depth_std_m if self.method == "refined" else self.max_block_depth_std_m
 
     @classmethod
     def paper(cls, **kw) -> SegmenterConfig:
@@ -271,14 +278,17 @@ def build_proposals(
                 tol = cfg.distance_threshold_m
                 fits = (zc == 0) | ((zc >= zmin - tol) & (zc <= zmax + tol))
                 m = m0 | (gap & fits)
-        pv, pu = np.nonzero(m0 & (zc > 0))  # 3D statistics from the clustered pixels only
-        if len(pv) < cfg.min_cluster_points:
+        # 3D statistics from the clustered pixels only (not the closed-in ones), on 1-D float32 arrays
+        sel = m0 & (zc > 0)
+        zz = zc[sel]
+        if len(zz) < cfg.min_cluster_points:
             continue
-        zz = zc[pv, pu]
-        u = pu + x0
-        v = pv + y0
-        pts = np.stack([(u - intr.cx) / intr.fx * zz, (v - intr.cy) / intr.fy * zz, zz], 1).astype(np.float32)
-        lo, hi = pts.min(0), pts.max(0)
+        colf = ((np.arange(x0, x1, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx))[None, :]
+        rowf = ((np.arange(y0, y1, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy))[:, None]
+        xx = np.broadcast_to(colf, sel.shape)[sel] * zz
+        yy = np.broadcast_to(rowf, sel.shape)[sel] * zz
+        lo = np.array([xx.min(), yy.min(), zz.min()], np.float32)
+        hi = np.array([xx.max(), yy.max(), zz.max()], np.float32)
         ext = hi - lo
         if ext.max() < cfg.min_extent_m or ext.max() > cfg.max_extent_m:
             continue
@@ -293,14 +303,18 @@ def build_proposals(
         side = max(int(round(max(box[2] - box[0], box[3] - box[1]) * (1 + 2 * cfg.crop_margin))), 2)
         ccy, ccx = (box[1] + box[3]) / 2, (box[0] + box[2]) / 2
         mwin = _square_crop_mask(mtight, box, ccy, ccx, side)
-        rgbw = _square_crop(color, ccy, ccx, side) * mwin[..., None]
-        depw = _square_crop(depth, ccy, ccx, side) * mwin
+        rgbw = _square_crop(color, ccy, ccx, side)
+        rgbw = cv2.bitwise_and(rgbw, rgbw, mask=mwin)
+        depw = _square_crop(depth, ccy, ccx, side)
+        depw[mwin == 0] = 0
         rgb_crop = cv2.resize(rgbw, (S, S), interpolation=cv2.INTER_AREA if side > S else cv2.INTER_LINEAR)
         depth_crop = cv2.resize(depw, (S, S), interpolation=cv2.INTER_NEAREST)
-        if len(pts) > cfg.max_points_per_proposal:  # an even spread over the mask, deterministic
-            pts_s = pts[np.linspace(0, len(pts) - 1, cfg.max_points_per_proposal).astype(np.int64)]
+        n_pts = len(zz)
+        if n_pts > cfg.max_points_per_proposal:  # an even spread over the mask, deterministic
+            take = np.linspace(0, n_pts - 1, cfg.max_points_per_proposal).astype(np.int64)
+            pts_s = np.stack([xx[take], yy[take], zz[take]], 1)
         else:
-            pts_s = pts
+            pts_s = np.stack([xx, yy, zz], 1)
         idx = len(out)
         out.append(
             Proposal(
@@ -308,12 +322,12 @@ def build_proposals(
                 index=idx,
                 box=box,
                 mask=rle,
-                centroid=tuple(float(c) for c in pts.mean(0)),
+                centroid=(float(xx.mean()), float(yy.mean()), float(zz.mean())),
                 extent=tuple(float(e) for e in ext),
-                num_points=int(len(pts)),
+                num_points=int(n_pts),
                 rgb_crop=np.ascontiguousarray(rgb_crop, dtype=np.uint8),
                 depth_crop=np.ascontiguousarray(depth_crop, dtype=np.uint16),
-                points=pts_s,
+                points=np.ascontiguousarray(pts_s, dtype=np.float32),
             )
         )
     return out

@@ -486,18 +486,29 @@ class Demo:
             offset += len(page["items"])
             if not page["items"] or offset >= page["total"]:
                 break
-        per = {k: {"gp_labels": 0, "correct": 0} for k in CATEGORIES}
+        per = {k: {"gp_labels": 0, "correct": 0, "wrong_category": 0, "background": 0} for k in CATEGORIES}
         for it in gp_items:
             lab = it.get("label")
             if lab not in per:
                 continue
             per[lab]["gp_labels"] += 1
             t = self.truth_of(it["proposal_id"])
-            per[lab]["correct"] += int(t is not None and t.category == lab)
+            if t is None or t.category is None:
+                per[lab]["background"] += 1  # mostly table/floor: no label is right
+            elif t.category == lab:
+                per[lab]["correct"] += 1
+            else:
+                per[lab]["wrong_category"] += 1
         for v in per.values():
             v["precision"] = v["correct"] / v["gp_labels"] if v["gp_labels"] else None
         n = sum(v["gp_labels"] for v in per.values())
         ok = sum(v["correct"] for v in per.values())
+        kinds = [self.truth_of(pid) for pid in self.proposal_meta]
+        self.result["proposal_truth"] = {
+            "clean_objects": sum(1 for t in kinds if t is not None and t.is_clean(c.clean_iou)),
+            "object_fragments": sum(1 for t in kinds if t is not None and t.category and not t.is_clean(c.clean_iou)),
+            "background": sum(1 for t in kinds if t is None or t.category is None),
+        }
         self.result["propagation"] = {
             "labeler_report": {k: rep[k] for k in rep if k not in ("decisions",)},
             "per_category": per,
