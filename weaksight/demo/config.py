@@ -25,8 +25,8 @@ class DemoConfig(BaseModel):
     # --- pretraining (the paper: ModelNet40 views for the Depth-Net, ImageNet for the RGB-Net) --------
     pretrain_meshes_per_category: int = Field(4, ge=1, description="meshes per generic CAD family")
     pretrain_points: int = Field(10000, ge=1000, description="surface points per mesh (the paper: 40,000)")
-    pretrain_depth_iterations: int = Field(200, ge=1)
-    pretrain_rgb_iterations: int = Field(150, ge=1)
+    pretrain_depth_iterations: int = Field(400, ge=1)
+    pretrain_rgb_iterations: int = Field(600, ge=1)
     # --- the human and the GP (the paper: 524 of 163K = 0.3%, about 50 per category, tau = 0.7) -------
     label_fraction: float = Field(0.01, gt=0, le=1)
     min_labels_per_category: int = Field(5, ge=1)

@@ -240,8 +240,8 @@ class Demo:
         finally:
             self.stop_services()
         with self.steps("score weaksight and the SVM baseline; write the report"):
+            self.result["step_seconds"] = self.steps.timings
             self.step_score()
-        self.result["step_seconds"] = self.steps.timings
         return self.result
 
     def step_dataset(self) -> None:

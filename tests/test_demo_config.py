@@ -1,0 +1,33 @@
+"""The demo's scale knobs: the shipped configs load, the default file is the built-in default, bad values fail
+with the field name."""
+
+from pathlib import Path
+
+import pytest
+
+from common.config import ConfigError
+from weaksight.demo.config import DemoConfig, load_demo_config
+
+DEMO = Path(__file__).resolve().parents[1] / "deploy" / "demo"
+
+
+def test_default_file_is_the_builtin_default() -> None:
+    assert load_demo_config(DEMO / "default.toml", {}) == DemoConfig()
+
+
+@pytest.mark.parametrize("name", ["tiny.toml", "paper.toml"])
+def test_shipped_configs_load(name: str) -> None:
+    cfg = load_demo_config(DEMO / name, {})
+    assert cfg.tau == 0.7 and cfg.eta == 1.0
+
+
+def test_paper_config_is_paper_sized() -> None:
+    cfg = load_demo_config(DEMO / "paper.toml", {})
+    assert cfg.arch == "paper" and cfg.min_labels_per_category == 50 and cfg.label_fraction == 0.003
+
+
+def test_bad_value_names_the_field() -> None:
+    with pytest.raises(ConfigError, match="demo.tau"):
+        load_demo_config(None, {"tau": 1.5})
+    with pytest.raises(ConfigError, match="demo.not_a_knob"):
+        load_demo_config(None, {"not_a_knob": 1})
