@@ -22,9 +22,23 @@ def demo_run(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     out = tmp_path_factory.mktemp("demo")
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
     proc = subprocess.run(
-        [sys.executable, "-m", "weaksight.cli", "demo", "--config", str(ROOT / "deploy/demo/tiny.toml"),
-         "--out", str(out), "--set", 'kill_service="segmenter"'],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500,
+        [
+            sys.executable,
+            "-m",
+            "weaksight.cli",
+            "demo",
+            "--config",
+            str(ROOT / "deploy/demo/tiny.toml"),
+            "--out",
+            str(out),
+            "--set",
+            'kill_service="segmenter"',
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1500,
     )
     return out, proc
 

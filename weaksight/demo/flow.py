@@ -506,7 +506,9 @@ class Demo:
         kinds = [self.truth_of(pid) for pid in self.proposal_meta]
         self.result["proposal_truth"] = {
             "clean_objects": sum(1 for t in kinds if t is not None and t.is_clean(c.clean_iou)),
-            "object_fragments": sum(1 for t in kinds if t is not None and t.category and not t.is_clean(c.clean_iou)),
+            "object_fragments": sum(
+                1 for t in kinds if t is not None and t.category and not t.is_clean(c.clean_iou)
+            ),
             "background": sum(1 for t in kinds if t is None or t.category is None),
         }
         self.result["propagation"] = {
