@@ -130,3 +130,15 @@ def test_linear_svm_baseline_learns_and_scores():
         LinearSVMBaseline(num_classes=3).fit(X[y == 0], y[y == 0])
     with pytest.raises(ValueError, match="columns"):
         svm.predict(Xt[:, :5])
+
+
+def test_allowed_mask_restricts_each_row_to_its_categories():
+    from services.labeler.propagation import propagate
+
+    P = np.array([[0.9, 0.8, 0.1], [0.2, 0.95, 0.1], [0.9, 0.1, 0.1]], np.float32)
+    allowed = np.array([[False, True, False], [True, False, False], [True, True, True]])
+    res = propagate(P, tau=0.7, allowed=allowed)
+    # row 0 may only be class 1 (0.8 passes), row 1 only class 0 (0.2 does not), row 2 is free
+    assert res.labels.tolist() == [1, -1, 0]
+    with pytest.raises(ValueError, match="allowed"):
+        propagate(P, tau=0.7, allowed=allowed[:2])

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.categories import CATEGORIES
 from services.labeler.coco import export_coco, import_file, read_label_csv, write_coco
 from services.labeler.core import Labeler, LabelerSettings
 from services.labeler.fake import fake_feature_fn, fake_proposal_set
@@ -408,3 +409,34 @@ def test_two_feature_stores_on_one_folder_never_lose_rows(tmp_path):
     assert a.has([0, 1, 2, 10_000]).all() and b.has([0, 1, 2, 10_000]).all()
     np.testing.assert_array_equal(a.get([10_000]), np.full((1, 8), 2.0, np.float16))
     np.testing.assert_array_equal(b.get([2]), np.full((1, 8), 3.0, np.float16))
+
+
+def test_controlled_capture_restricts_a_video_to_its_category(tmp_path):
+    """A video declared as captured with one category: its proposals can only get that category."""
+    lab = Labeler(
+        tmp_path, LabelerSettings(gpc_max_iter=5, durability="normal"), feature_fn=fake_feature_fn()
+    )
+    truth = {}
+    for s in range(12):
+        pset, tr = fake_proposal_set(s, n=5, video="vidA" if s < 6 else "vidB")
+        lab.ingest(pset)
+        truth.update({p.proposal_id: c for p, c in zip(pset.proposals, tr, strict=True)})
+    manual = []
+    for pid in truth:
+        if sum(truth[m] == truth[pid] for m in manual) < 2:
+            manual.append(pid)
+    for pid in manual:
+        lab.label([pid], truth[pid])
+    free = lab.propagate(tau=0.7)
+    assert free["n_assigned"] > 0
+    captured = CATEGORIES[0]
+    assert lab.capture("vidA", captured)["captures"] == 1
+    with pytest.raises(LabelerError, match="unknown class"):
+        lab.capture("vidA", "not-a-class")
+    lab.propagate(tau=0.7)
+    dec = lab.store.gp_decisions()
+    videos = dict(zip(dec, lab.store.videos_of(list(dec)), strict=True))
+    a_labels = {d["label"] for pid, d in dec.items() if videos[pid] == "vidA" and d["label"] is not None}
+    assert a_labels <= {captured}
+    b_labels = {d["label"] for pid, d in dec.items() if videos[pid] == "vidB" and d["label"] is not None}
+    assert len(b_labels) > 1  # an undeclared video still competes over every category

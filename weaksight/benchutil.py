@@ -37,12 +37,18 @@ def machine_info() -> dict[str, Any]:
         info["memory_gb"] = round(psutil.virtual_memory().total / 2**30, 1)
     except Exception:
         pass
-    for mod in ("torch", "zenoh", "open3d", "cv2"):
+    from importlib.metadata import PackageNotFoundError, version
+
+    for name, dist in (
+        ("torch", "torch"),
+        ("zenoh", "eclipse-zenoh"),
+        ("open3d", "open3d"),
+        ("cv2", "opencv-python-headless"),
+    ):
         try:
-            m = __import__(mod)
-            info[mod] = getattr(m, "__version__", "?")
-        except Exception:
-            info[mod] = None
+            info[name] = version(dist)
+        except PackageNotFoundError:
+            info[name] = None
     try:
         import torch
 

@@ -244,6 +244,29 @@ def label(
     out.print(f"labelled {len(proposal_ids)} as {cls or '(none)'} (event {ev})")
 
 
+@app.command()
+@_guard
+def capture(
+    video: Annotated[str, typer.Argument(help="video name, as proposals record it")],
+    category: Annotated[
+        str | None, typer.Argument(help="the one category the video holds; omit to clear")
+    ] = None,
+    store: StoreOpt = None,
+    connect: ConnectOpt = None,
+    no_multicast: NoMcastOpt = False,
+    prefix: PrefixOpt = "weaksight",
+    timeout: TimeoutOpt = 10.0,
+) -> None:
+    """Declare what a training video was recorded with (the paper's controlled capture): propagation then
+    lets the category's binary GPC alone decide on that video's proposals."""
+    with _target(store, connect, no_multicast, prefix, timeout) as t:
+        if t.core is not None:
+            res = t.core.capture(video, category)
+        else:
+            res = t.client.api("capture", video=video, label=category or "")
+    typer.echo(json.dumps(res))
+
+
 @app.command("import")
 @_guard
 def import_(

@@ -65,6 +65,9 @@ class LabelerSettings:
     preset: str = "cpu"
     arch: str = "lite"
     classes: list[str] = field(default_factory=lambda: list(CATEGORIES))
+    # proposals of a video declared as captured with one category may only get that category (the paper's
+    # controlled capture, binary GPC per category); proposals of other videos compete over every category
+    controlled: bool = True
 
 
 class Labeler:
@@ -277,7 +280,8 @@ class Labeler:
         P_all = gpc.predict_proba(fm.matrix(n), chunk_size=s.predict_chunk, progress=progress)
         P = P_all[t_rows]
         t_pred = time.perf_counter() - t1
-        res = propagate(P, tau=tau, policy=s.policy)  # type: ignore[arg-type]
+        allowed = self._allowed([pid for _, pid in target], C) if s.controlled else None
+        res = propagate(P, tau=tau, policy=s.policy, allowed=allowed)  # type: ignore[arg-type]
         ent = predictive_entropy(P) if len(P) else np.zeros(0)
 
         # labels: assigned -> gp label; no longer assigned but GP-labelled before -> label removed
@@ -311,7 +315,9 @@ class Labeler:
             yt = np.array(
                 [-1 if gt[target[i][1]] is None else self.classes.index(gt[target[i][1]]) for i in gt_idx]
             )
-            sub = propagate(P[gt_idx], tau=tau, policy=s.policy)  # type: ignore[arg-type]
+            sub = propagate(  # type: ignore[arg-type]
+                P[gt_idx], tau=tau, policy=s.policy, allowed=None if allowed is None else allowed[gt_idx]
+            )
             gtrep = propagation_report(sub, C, y_true=yt, class_names=self.classes)
             rep.update({k: gtrep[k] for k in ("precision", "overall_precision", "recall", "gp_correct")})
             rep["precision_over"] = len(gt_idx)
@@ -359,6 +365,23 @@ class Labeler:
             run_id, gp_id, fm.model_version, tau, s.policy, int(len(y)), dec, rep, event_id
         )
         return rep
+
+    def _allowed(self, proposal_ids: list[str], num_classes: int) -> np.ndarray | None:
+        """(N, C) categories each proposal may take: its video's capture category, or all when undeclared."""
+        caps = self.store.captures()
+        if not caps:
+            return None
+        allowed = np.ones((len(proposal_ids), num_classes), dtype=bool)
+        for i, video in enumerate(self.store.videos_of(proposal_ids)):
+            cat = caps.get(video)
+            if cat is not None:
+                allowed[i] = False
+                allowed[i, self.classes.index(cat)] = True
+        return allowed
+
+    def capture(self, video: str, label: str | None) -> dict[str, Any]:
+        self.store.set_capture(video, label)
+        return {"video": video, "label": label, "captures": len(self.store.captures())}
 
     def _save_gp(self, gpc, fit: dict[str, Any]) -> Path:
         sd = gpc.state_dict()

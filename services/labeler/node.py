@@ -32,6 +32,8 @@ labeler_api("enqueue")      -                    eta?, preset?, arch? -> {job: T
 labeler_api("suggest")      -                    n?, video? -> {items: [{proposal_id, score, method}]}
 labeler_api("report")       -                    -> n_proposals, features_missing, label counts, last propagation, jobs
 labeler_api("jobs")         -                    state? -> {jobs: [summaries]}
+labeler_api("capture")      -                    video, label? -> {video, label, captures}: the category a
+                                                 training video was recorded with (controlled capture)
 job_queue("claim")          -                    trainer, lease_s? -> {job: TrainJob or None}
 job_queue("heartbeat")      -                    job, trainer, lease_s? -> {job}
 job_queue("complete")       -                    job, trainer, model -> {job}
@@ -77,6 +79,7 @@ class LabelerConfig(ServiceConfig):
     durability: str = Field("full", pattern="^(full|normal)$")
     tau: float = Field(DEFAULT_TAU, gt=0, le=1)
     policy: str = Field("argmax", pattern="^(argmax|reject)$")
+    controlled: bool = Field(True, description="restrict a captured video's proposals to its category")
     optimize: bool = True
     gpc_max_iter: int = Field(60, ge=0)
     device: str = "cpu"
@@ -110,6 +113,7 @@ def settings_from(cfg: LabelerConfig) -> LabelerSettings:
         enqueue_after_propagate=cfg.enqueue_after_propagate,
         preset=cfg.preset,
         arch=cfg.arch,
+        controlled=cfg.controlled,
     )
 
 
@@ -185,6 +189,7 @@ class LabelerNode(Service):
             "suggest": (self._api_suggest, None),
             "report": (self._api_report, None),
             "jobs": (self._api_jobs, None),
+            "capture": (self._api_capture, None),
         }
         for verb, (fn, typ) in api.items():
             self.serve(k.labeler_api(verb), self._acked(fn), typ)
@@ -210,6 +215,10 @@ class LabelerNode(Service):
     def teardown(self) -> None:
         if self.web is not None:
             self.web.stop()
+        # the feature worker may be inside a zenoh query: let it finish before the store and session close
+        worker = getattr(self, "_worker", None)
+        if worker is not None and worker.is_alive():
+            worker.join(timeout=10.0)
         if self.core is not None:
             self.core.close()
 
@@ -446,6 +455,12 @@ class LabelerNode(Service):
 
     def _api_report(self, req: Request) -> Ack:
         return Ack(ok=True, data=self.core.report())
+
+    def _api_capture(self, req: Request) -> Ack:
+        """video, label (empty clears): what a training video was recorded with (controlled capture)."""
+        p = params(req)
+        (video,) = self._need(p, "video")
+        return Ack(ok=True, data=self.core.capture(video, p.get("label") or None))
 
     def _api_jobs(self, req: Request) -> Ack:
         p = params(req)

@@ -94,9 +94,20 @@ class PropagationResult:
         return (self[i] for i in range(len(self)))
 
 
-def propagate(probs: np.ndarray, tau: float = DEFAULT_TAU, policy: Policy = "argmax") -> PropagationResult:
-    """Decide a category (or none) for every row of ``probs`` (N, C) of one-vs-rest probabilities."""
+def propagate(
+    probs: np.ndarray, tau: float = DEFAULT_TAU, policy: Policy = "argmax", allowed: np.ndarray | None = None
+) -> PropagationResult:
+    """Decide a category (or none) for every row of ``probs`` (N, C) of one-vs-rest probabilities.
+
+    ``allowed`` (N, C) bool restricts each row to some categories (the others count as probability 0). This
+    is the paper's controlled capture: a training video holds objects of one category, so the binary GPC of
+    that category alone decides whether each of its proposals is such an object (see `Labeler.propagate`)."""
     P = np.asarray(probs)
+    if allowed is not None:
+        allowed = np.asarray(allowed, dtype=bool)
+        if allowed.shape != P.shape:
+            raise ValueError(f"allowed: expected shape {P.shape}, got {allowed.shape}")
+        P = np.where(allowed, P, 0.0)
     if P.ndim != 2 or P.shape[1] < 1:
         raise ValueError(f"probs: expected shape (N, C) with C >= 1, got {P.shape}")
     if not (0.0 < float(tau) <= 1.0):

@@ -589,6 +589,26 @@ class ProposalStore:
             out.update({r[0]: r[1] for r in self.db.execute(q, part)})
         return out
 
+    def set_capture(self, video: str, label: str | None) -> None:
+        """Declare what a video was recorded with (one category: the paper's controlled capture); None clears."""
+        if not video:
+            raise LabelerError("video: empty video name")
+        if label is not None and label not in self.classes:
+            raise LabelerError(f"label: unknown class {label!r}; known: {', '.join(self.classes)}")
+        if label is None:
+            with self.db:
+                self.db.execute("DELETE FROM meta WHERE key=?", (f"capture:{video}",))
+        else:
+            self.set_meta(f"capture:{video}", label)
+
+    def captures(self) -> dict[str, str]:
+        rows = self.db.execute("SELECT key, value FROM meta WHERE key LIKE 'capture:%'").fetchall()
+        return {k[len("capture:") :]: v for k, v in rows}
+
+    def videos_of(self, proposal_ids: list[str]) -> list[str]:
+        vids = dict(self.db.execute("SELECT proposal_id, video FROM proposals").fetchall())
+        return [vids.get(pid, "") or "" for pid in proposal_ids]
+
     def all_rows(self) -> list[tuple[int, str]]:
         return [(r[0], r[1]) for r in self.db.execute("SELECT id, proposal_id FROM proposals ORDER BY id")]
 

@@ -19,7 +19,7 @@ class DemoConfig(BaseModel):
     width: int = 960
     height: int = 540
     train_videos_per_category: int = Field(1, ge=1)
-    test_videos: int = Field(2, ge=1)
+    test_videos: int = Field(4, ge=1, description="mixed videos of unseen instances (more = steadier scores)")
     frames_per_video: int = Field(16, ge=1)
     objects_per_video: int = Field(6, ge=1)
     # --- pretraining (the paper: ModelNet40 views for the Depth-Net, ImageNet for the RGB-Net) --------

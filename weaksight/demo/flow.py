@@ -395,7 +395,12 @@ class Demo:
         finally:
             cap.stop()
         self.proposal_meta = seen
-        report = self.client().api("report")
+        # the person who recorded each training video knows which category they put on the table
+        client = self.client()
+        for v in self.dataset["videos"]:
+            if v["split"] == "train" and len(v["categories"]) == 1:
+                client.api("capture", video=Path(v["path"]).name, label=v["categories"][0])
+        report = client.api("report")
         stored = report["n_proposals"]
         seg = self.service_status("segmenter")
         self.result["train_replay"] = {
