@@ -142,9 +142,22 @@ def pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.1f}%"
 
 
+def instances_in_videos(demo: Demo) -> dict[str, dict[str, int]]:
+    """Distinct physical objects per category that appear in the training / test videos."""
+    from common.dataset import VideoReader
+
+    seen: dict[str, dict[str, set]] = {"train": {}, "test": {}}
+    for split, videos in (("train", demo.train_videos), ("test", demo.test_videos)):
+        for v in videos:
+            for inst in VideoReader(v).manifest.instances:
+                seen[split].setdefault(inst["category"], set()).add(inst.get("instance", inst["id"]))
+    return {split: {c: len(seen[split].get(c, ())) for c in CATEGORIES} for split in seen}
+
+
 def table_rows(demo: Demo, ours: dict, base: dict) -> list[dict[str, Any]]:
     r = demo.result
-    ds = demo.dataset
+    inst = instances_in_videos(demo)
+    r["instances_in_videos"] = inst
     per_video_props: dict[str, int] = {}
     for _pid, (video, _idx, _m) in demo.proposal_meta.items():
         per_video_props[video] = per_video_props.get(video, 0) + 1
@@ -157,7 +170,7 @@ def table_rows(demo: Demo, ours: dict, base: dict) -> list[dict[str, Any]]:
         rows.append(
             {
                 "category": cat,
-                "instances (train/test)": f"{ds['train_instances'][cat]}/{ds['test_instances'][cat]}",
+                "instances (train/test)": f"{inst['train'][cat]}/{inst['test'][cat]}",
                 "unlabelled T.E.": unl,
                 "labelled T.E.": r["labelling"]["per_category"][cat],
                 "GP labelled T.E.": prop["gp_labels"],
@@ -172,7 +185,7 @@ def table_rows(demo: Demo, ours: dict, base: dict) -> list[dict[str, Any]]:
     rows.append(
         {
             "category": "overall/ave.",
-            "instances (train/test)": f"{sum(ds['train_instances'].values())}/{sum(ds['test_instances'].values())}",
+            "instances (train/test)": f"{sum(inst['train'].values())}/{sum(inst['test'].values())}",
             "unlabelled T.E.": sum(per_video_props.values()),
             "labelled T.E.": r["labelling"]["manual_labels"],
             "GP labelled T.E.": r["propagation"]["gp_labels"],
