@@ -17,8 +17,8 @@ import torch
 
 from common.categories import CATEGORIES
 from services.labeler.coco import export_coco, import_file, read_label_csv, write_coco
-from services.labeler.core import Labeler, LabelerSettings
-from services.labeler.fake import fake_feature_fn, fake_proposal_set
+from services.labeler.core import Labeler
+from services.labeler.fake import fake_feature_fn, fake_labeler, fake_proposal_set, label_per_class
 from services.labeler.features import FeatureStore, compute_features
 from services.labeler.store import LabelerError, ProposalStore
 
@@ -293,23 +293,9 @@ def test_feature_recompute_after_new_model(tmp_path):
 
 
 def test_core_propagation_records_every_decision(tmp_path):
-    lab = Labeler(
-        tmp_path, LabelerSettings(gpc_max_iter=5, durability="normal"), feature_fn=fake_feature_fn()
-    )
-    truth = {}
-    for s in range(12):
-        pset, tr = fake_proposal_set(s, n=5)
-        lab.ingest(pset)
-        truth.update({p.proposal_id: c for p, c in zip(pset.proposals, tr, strict=True)})
+    lab, truth = fake_labeler(tmp_path)
     pids = list(truth)
-    seen = set()
-    manual = []
-    for pid in pids:  # two of each category a person labels
-        if sum(truth[m] == truth[pid] for m in manual) < 2:
-            manual.append(pid)
-            seen.add(truth[pid])
-    for pid in manual:
-        lab.label([pid], truth[pid])
+    manual = label_per_class(lab, truth, 2)  # two of each category a person labels
     lab.store.set_ground_truth(truth)
     rep = lab.propagate(tau=0.7)
     dec = lab.store.gp_decisions()
@@ -413,20 +399,8 @@ def test_two_feature_stores_on_one_folder_never_lose_rows(tmp_path):
 
 def test_controlled_capture_restricts_a_video_to_its_category(tmp_path):
     """A video declared as captured with one category: its proposals can only get that category."""
-    lab = Labeler(
-        tmp_path, LabelerSettings(gpc_max_iter=5, durability="normal"), feature_fn=fake_feature_fn()
-    )
-    truth = {}
-    for s in range(12):
-        pset, tr = fake_proposal_set(s, n=5, video="vidA" if s < 6 else "vidB")
-        lab.ingest(pset)
-        truth.update({p.proposal_id: c for p, c in zip(pset.proposals, tr, strict=True)})
-    manual = []
-    for pid in truth:
-        if sum(truth[m] == truth[pid] for m in manual) < 2:
-            manual.append(pid)
-    for pid in manual:
-        lab.label([pid], truth[pid])
+    lab, truth = fake_labeler(tmp_path, video_of=lambda s: "vidA" if s < 6 else "vidB")
+    label_per_class(lab, truth, 2)
     free = lab.propagate(tau=0.7)
     assert free["n_assigned"] > 0
     captured = CATEGORIES[0]

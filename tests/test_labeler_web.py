@@ -11,8 +11,7 @@ import urllib.request
 import pytest
 import torch
 
-from services.labeler.core import Labeler, LabelerSettings
-from services.labeler.fake import fake_feature_fn, fake_proposal_set
+from services.labeler.fake import fake_labeler
 from services.labeler.web import LabelerWeb
 
 torch.set_num_threads(1)
@@ -31,14 +30,7 @@ pytestmark = pytest.mark.skipif(shutil.which(CHROMIUM) is None, reason="Debian c
 
 @pytest.fixture
 def served(tmp_path):
-    lab = Labeler(
-        tmp_path, LabelerSettings(gpc_max_iter=5, durability="normal"), feature_fn=fake_feature_fn()
-    )
-    truth = {}
-    for s in range(6):
-        pset, tr = fake_proposal_set(s, n=4, video="vid0" if s < 4 else "vid1")
-        lab.ingest(pset)
-        truth.update({p.proposal_id: c for p, c in zip(pset.proposals, tr, strict=True)})
+    lab, truth = fake_labeler(tmp_path, sets=6, per_set=4, video_of=lambda s: "vid0" if s < 4 else "vid1")
     web = LabelerWeb(lab, "127.0.0.1", 0).start()
     yield lab, web, truth
     web.stop()

@@ -71,3 +71,27 @@ def fake_feature_fn(dim: int = 64, version: str = "fake-v1", seed: int = 7, crop
         return np.concatenate([np.tanh(r @ W_rgb), np.tanh(d @ W_d)], axis=1).astype(np.float16)
 
     return static_feature_fn(fn, version, (dim, dim))
+
+
+def fake_labeler(root, sets: int = 12, per_set: int = 5, video_of=lambda seq: "vid0"):
+    """A Labeler on `root` that ingested `sets` fake proposal sets; returns (labeler, true class per id)."""
+    from services.labeler.core import Labeler, LabelerSettings
+
+    lab = Labeler(root, LabelerSettings(gpc_max_iter=5, durability="normal"), feature_fn=fake_feature_fn())
+    truth: dict[str, str] = {}
+    for s in range(sets):
+        pset, tr = fake_proposal_set(s, n=per_set, video=video_of(s))
+        lab.ingest(pset)
+        truth.update({p.proposal_id: c for p, c in zip(pset.proposals, tr, strict=True)})
+    return lab, truth
+
+
+def label_per_class(lab, truth: dict[str, str], k: int = 2) -> list[str]:
+    """What a person does: label the first k proposals of each category; returns the labelled ids."""
+    manual: list[str] = []
+    for pid in truth:
+        if sum(truth[m] == truth[pid] for m in manual) < k:
+            manual.append(pid)
+    for pid in manual:
+        lab.label([pid], truth[pid])
+    return manual
