@@ -80,12 +80,16 @@ function render() {
   g.dataset.count = state.items.length;
 }
 
+let reloadSeq = 0;  // filters change faster than a loaded server answers: only the newest answer is shown
+
 async function reload(keepOffset = false) {
   if (!keepOffset) state.offset = 0;
   const n = Math.max(PAGE, state.items.length);
   const p = new URLSearchParams({ video: $("video").value, filter: $("filter").value, label: $("label").value,
     order: $("order").value, offset: 0, limit: keepOffset ? n : PAGE });
+  const mine = ++reloadSeq;
   const r = await api("/api/items?" + p.toString());
+  if (mine !== reloadSeq) return;
   state.items = r.items; state.total = r.total;
   const present = new Set(state.items.map((x) => x.proposal_id));
   for (const pid of [...state.selected]) if (!present.has(pid)) state.selected.delete(pid);
