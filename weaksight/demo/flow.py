@@ -82,6 +82,20 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_settled(count: Callable[[], int], quiet_s: float, timeout: float, what: str) -> int:
+    """Wait until `count()` is positive and has not changed for `quiet_s` seconds; returns it."""
+    last = {"n": None, "t": time.monotonic()}
+
+    def settled() -> bool:
+        n = count()
+        if n != last["n"]:
+            last.update(n=n, t=time.monotonic())
+        return n > 0 and time.monotonic() - last["t"] > quiet_s
+
+    wait_until(settled, timeout, what, poll=0.25)
+    return last["n"]
+
+
 def wait_until(pred: Callable[[], Any], timeout: float, what: str, poll: float = 0.5) -> Any:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -360,7 +374,7 @@ class Demo:
         )
 
         def all_alive() -> bool:
-            alive = self.bus.alive(self.bus.keys.alive("**" if False else "*", "*"))
+            alive = self.bus.alive(self.bus.keys.alive("*", "*"))
             names = {k.split("/")[-2] for k in alive}
             return all(s in names for s in SERVICES)
 
@@ -383,15 +397,12 @@ class Demo:
             if r["killed"]:
                 self.result["killed"] = r["killed"]
             client = self.client()
-            last = {"n": -1, "t": time.monotonic()}
-
-            def settled() -> bool:
-                n = client.api("report")["n_proposals"]
-                if n != last["n"]:
-                    last.update(n=n, t=time.monotonic())
-                return n > 0 and time.monotonic() - last["t"] > 3.0
-
-            wait_until(settled, c.timeout_s, "the labeler to store every proposal")
+            wait_settled(
+                lambda: client.api("report")["n_proposals"],
+                3.0,
+                c.timeout_s,
+                "the labeler to store every proposal",
+            )
         finally:
             cap.stop()
         self.proposal_meta = seen
@@ -544,11 +555,9 @@ class Demo:
         finally:
             cap.stop()
 
-        def swapped() -> bool:
+        def swapped() -> bool:  # the recognizer's status names its active model as counter "model:<version>"
             st = self.service_status("recognizer")
-            return bool(st and st.counters.get("model_version") == ann.version) or bool(
-                st and ann.version in json.dumps(st.counters)
-            )
+            return st is not None and f"model:{ann.version}" in st.counters
 
         wait_until(swapped, 120, f"the recognizer to hot-swap to {ann.version}")
         self.model_version = ann.version
@@ -566,8 +575,10 @@ class Demo:
         try:
             r = self.replay(self.data_dir / "test", "cam_test", c.test_replay_fps)
             sent = r["frames"]
-            wait_until(
-                lambda: len(sem.items) >= len(props.items) and time.sleep(2.0) is None,
+            # every proposal set answered (0 until then), and nothing new for 2 s
+            wait_settled(
+                lambda: len(sem.items) if len(sem.items) >= len(props.items) else 0,
+                2.0,
                 60,
                 "the last semantic results",
             )

@@ -89,7 +89,7 @@ def ours_predictions(
     return out
 
 
-def score(demo: Demo, preds: dict, name: str) -> dict:
+def score(demo: Demo, preds: dict) -> dict:
     acc = SemanticAccumulator(len(CATEGORIES), list(CATEGORIES))
     missing = 0
     for ps in demo.test_sets:
@@ -220,7 +220,7 @@ def score_and_report(demo: Demo) -> None:
     out = demo.out
     ours_p = ours_predictions(demo.semantic)
     base_p = baseline_predictions(demo)
-    ours, base = score(demo, ours_p, "ours"), score(demo, base_p, "baseline")
+    ours, base = score(demo, ours_p), score(demo, base_p)
     demo.result["scores"] = {"ours": ours, "baseline": base}
     chance = 1.0 / len(CATEGORIES)
     demo.result["chance_level"] = chance
