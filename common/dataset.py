@@ -25,6 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from common.messages import CameraIntrinsics, Frame
+
 FORMAT = "weaksight-video/1"
 FRAME_NAME = "{:06d}.png"
 
@@ -202,3 +204,21 @@ def _imread(path: Path, flags: int) -> np.ndarray:
     if img is None:
         raise OSError(f"could not read image {path}")
     return img
+
+
+def frame_from_video(reader: VideoReader, i: int, video_id: str) -> tuple[Frame, np.ndarray | None]:
+    vf = reader[i]
+    k = reader.intrinsics
+    frame = Frame(
+        camera_id=reader.manifest.camera_id or "cam0",
+        seq=i,
+        intrinsics=CameraIntrinsics(width=k.width, height=k.height, fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy),
+        depth_scale=reader.manifest.depth_scale,
+        pose=vf.pose.tolist() if vf.pose is not None else None,
+        color=vf.color,
+        depth=vf.depth,
+        video=video_id,
+        frame_index=i,
+        source=str(reader.root),
+    )
+    return frame, vf.instance

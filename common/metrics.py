@@ -24,6 +24,10 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from common.categories import category_id
+from common.masks import rle_decode
+from common.messages import ProposalSet
+
 UOIS_BOUNDARY_TH = 0.003
 UOIS_CONFIDENT_F = 0.75
 INSTANCE_IOU = 0.5
@@ -460,3 +464,23 @@ class SemanticAccumulator:
             "mean": mean,
             "total": {"instance": tot_i.as_dict(), "pixel": tot_p.as_dict()},
         }
+
+
+def paint(
+    pset: ProposalSet, classes: dict[int, str], scores: dict[int, float]
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Category map, instance map and {instance id: category id} from proposal masks and their classes."""
+    h, w = pset.image_size
+    cat = np.zeros((h, w), np.uint8)
+    inst = np.zeros((h, w), np.int32)
+    pred_classes: dict[int, int] = {}
+    for p in sorted(pset.proposals, key=lambda p: scores.get(p.index, 0.0)):
+        name = classes.get(p.index)
+        if name is None:
+            continue
+        m = rle_decode(p.mask)
+        cid = category_id(name)
+        cat[m] = cid
+        inst[m] = p.index + 1
+        pred_classes[p.index + 1] = cid
+    return cat, inst, pred_classes

@@ -192,7 +192,7 @@ def test_synthetic_source_and_loop_replays_the_cache():
 
 
 def test_synthetic_fallback_without_the_synth_package(monkeypatch):
-    monkeypatch.setitem(sys.modules, "common.synth", None)  # import fails as if not installed
+    monkeypatch.setitem(sys.modules, "synth", None)  # import fails as if not installed
     frames = list(open_source("synthetic:frames=3,width=80,height=60", max_frames=3))
     assert len(frames) == 3 and frames[0].video.startswith("tabletop")
     d = frames[0].depth * frames[0].depth_scale

@@ -176,7 +176,7 @@ def test_bad_input_gets_a_clear_error():
 
 
 def test_quick_benchmark_runs(tmp_path):
-    from services.labeler.bench import run_gpc_bench
+    from bench.gpc import run_gpc_bench
 
     r = run_gpc_bench(quick=True, workdir=tmp_path)
     s = r["summary"]

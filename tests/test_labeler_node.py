@@ -10,13 +10,14 @@ import threading
 import numpy as np
 import pytest
 import torch
+from fixtures.labeler import fake_feature_fn
 
 from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import FeatureReply, FeatureRequest, LabelEvent, ModelAnnouncement, ProposalSet, TrainJob
 from services.labeler.core import Labeler, LabelerSettings
-from services.labeler.fake import fake_feature_fn, fake_proposal_set
 from services.labeler.node import LabelerClient, LabelerConfig, LabelerNode, wait_for
 from services.labeler.store import LabelerError
+from synth.proposals import fake_proposal_set
 
 torch.set_num_threads(1)  # two shared cores: idle BLAS/torch threads only fight each other
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 from services.labeler.core import Labeler
-from services.labeler.fake import fake_proposal_set
 from services.labeler.queue import MAX_ATTEMPTS, JobQueue, QueueError
 from services.labeler.store import LabelerError, ProposalStore
+from synth.proposals import fake_proposal_set
 
 
 class Clock:

@@ -14,13 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from fixtures.labeler import fake_feature_fn, fake_labeler, label_per_class
 
 from common.categories import CATEGORIES
 from services.labeler.coco import export_coco, import_file, read_label_csv, write_coco
 from services.labeler.core import Labeler
-from services.labeler.fake import fake_feature_fn, fake_labeler, fake_proposal_set, label_per_class
 from services.labeler.features import FeatureStore, compute_features
 from services.labeler.store import LabelerError, ProposalStore
+from synth.proposals import fake_proposal_set
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,7 +29,7 @@ INGEST_SCRIPT = textwrap.dedent(
     """
     import sys
     from services.labeler.store import ProposalStore
-    from services.labeler.fake import fake_proposal_set
+    from synth.proposals import fake_proposal_set
     store = ProposalStore(sys.argv[1], durability="full")
     seq = 0
     while True:

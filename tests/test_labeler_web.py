@@ -10,8 +10,8 @@ import urllib.request
 
 import pytest
 import torch
+from fixtures.labeler import fake_labeler
 
-from services.labeler.fake import fake_labeler
 from services.labeler.web import LabelerWeb
 
 torch.set_num_threads(1)

@@ -8,11 +8,11 @@ import torch
 
 from common.masks import rle_encode
 from common.messages import Proposal, RLEMask
-from services.recognizer.checkpoint import save_checkpoint
+from common.model.checkpoint import save_checkpoint
+from common.model.nets import build_model
 from services.recognizer.core import DEFAULT_VERSION_UNTRAINED, Recognizer, RecognizerConfig
-from services.recognizer.fixtures import make_proposal as _make_proposal
-from services.recognizer.fixtures import make_set
-from services.recognizer.nets import build_model
+from synth.proposals import make_proposal as _make_proposal
+from synth.proposals import make_set
 
 torch.set_num_threads(1)
 H, W, S = 48, 64, 32

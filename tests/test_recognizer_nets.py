@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from services.recognizer.checkpoint import (
+from common.model.checkpoint import (
     CheckpointError,
     import_torchvision_vgg16,
     load_checkpoint,
     save_checkpoint,
 )
-from services.recognizer.nets import (
+from common.model.nets import (
     DepthNet,
     LiteDepthNet,
     LiteRGBNet,
@@ -24,7 +24,7 @@ from services.recognizer.nets import (
     build_model,
     caffe_pool_out,
 )
-from services.recognizer.preprocess import prepare_batch
+from common.model.preprocess import prepare_batch
 
 torch.set_num_threads(1)
 CLASSES = ["bottles", "cans", "chains"]

@@ -10,11 +10,11 @@ import torch
 
 from common.bus import Delivery, MemoryBus, MemoryNetwork, Request
 from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult
-from services.recognizer.checkpoint import checkpoint_to_bytes, sha256_hex
+from common.model.checkpoint import checkpoint_to_bytes, sha256_hex
+from common.model.nets import build_model
 from services.recognizer.core import DEFAULT_VERSION_UNTRAINED, RecognizerConfig
-from services.recognizer.fixtures import make_proposal, make_set
-from services.recognizer.nets import build_model
 from services.recognizer.node import RecognizerNode, RecognizerNodeConfig, fetch_weights, request_rollback
+from synth.proposals import make_proposal, make_set
 
 torch.set_num_threads(1)
 CHUNK = 100_000  # small chunks so that the chunked fetch path is exercised
@@ -186,7 +186,7 @@ def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -
     """Integration with the trainer's real registry and its queryable (skipped if the trainer is absent)."""
     tnode = pytest.importorskip("services.trainer.node")
     treg = pytest.importorskip("services.trainer.registry")
-    from services.recognizer.checkpoint import save_checkpoint
+    from common.model.checkpoint import save_checkpoint
 
     reg = treg.ModelRegistry(tmp_path / "reg")
     save_checkpoint(build_model("lite", ["x", "y"]), tmp_path / "m.pt", {"kind": "finetune"})

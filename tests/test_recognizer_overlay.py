@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from common.dataset import Intrinsics, VideoFrame
+from common.gtprops import gt_proposal_set
 from common.messages import ProposalResult, SemanticResult
-from services.recognizer.gtprops import gt_proposal_set
 from services.recognizer.overlay import ALPHA, PALETTE, draw_overlay
 
 

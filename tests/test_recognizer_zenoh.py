@@ -10,10 +10,10 @@ import torch
 from typer.testing import CliRunner
 
 from common.bus import BusConfig, ZenohBus
-from services.recognizer.checkpoint import checkpoint_to_bytes
+from common.model.checkpoint import checkpoint_to_bytes
+from common.model.nets import build_model
 from services.recognizer.cli import app
 from services.recognizer.core import DEFAULT_VERSION_UNTRAINED, RecognizerConfig
-from services.recognizer.nets import build_model
 from services.recognizer.node import RecognizerNode, RecognizerNodeConfig
 
 torch.set_num_threads(1)

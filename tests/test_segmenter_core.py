@@ -13,7 +13,7 @@ from services.segmenter.core import (
     _rle_from_crop,
     labels_from_proposals,
 )
-from services.segmenter.testscenes import Scene, Shape, render, tabletop_scene, touching_boxes
+from synth.testscenes import Scene, Shape, render, tabletop_scene, touching_boxes
 
 W, H = 640, 360
 

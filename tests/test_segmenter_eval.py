@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
+from evaluation.segmentation import evaluate_segmentation, results_table
 from services.segmenter.core import SegmenterConfig
-from services.segmenter.evaluate import evaluate_segmentation, results_table
-from services.segmenter.testscenes import render, tabletop_scene
+from synth.testscenes import render, tabletop_scene
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def test_evaluate_refuses_a_folder_without_ground_truth(tmp_path):
 
 @pytest.mark.slow
 def test_bench_smoke():
-    from services.segmenter.bench import run_segmenter_bench
+    from bench.segmenter import run_segmenter_bench
 
     fig = run_segmenter_bench(quick=True, frames=1, repeats=1)
     methods = {(r["frames"], r["size"], r["method"]) for r in fig["rows"]}

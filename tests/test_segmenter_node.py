@@ -15,7 +15,7 @@ from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
 from common.messages import ProposalSet, ServiceStatus
 from services.segmenter.cli import app
 from services.segmenter.node import SegmenterNode, SegmenterNodeConfig
-from services.segmenter.testscenes import render, tabletop_scene
+from synth.testscenes import render, tabletop_scene
 
 W, H = 480, 270
 

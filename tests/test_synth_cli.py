@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 from typer.testing import CliRunner
 
+from bench.synth import run_synth_bench
 from common.categories import CATEGORIES
 from common.dataset import VideoReader, find_videos
-from common.synth.bench import run_synth_bench
-from common.synth.cli import app
+from synth.cli import app
 
 runner = CliRunner()
 
@@ -79,7 +79,7 @@ def test_meshes_then_views_then_preview(tmp_path):
 
 
 def test_preview_contact_sheet_and_objects_sheet(tmp_path):
-    from common.synth import generate_video
+    from synth import generate_video
 
     v = generate_video(
         tmp_path / "v", split="test", num_objects=3, num_frames=3, seed=1, width=160, height=120

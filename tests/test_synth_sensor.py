@@ -6,10 +6,10 @@ import copy
 import numpy as np
 import pytest
 
-from common.synth import World
-from common.synth.camera import kinect_intrinsics, look_at
-from common.synth.render import SceneRenderer
-from common.synth.scene import build_scene
+from synth import World
+from synth.camera import kinect_intrinsics, look_at
+from synth.render import SceneRenderer
+from synth.scene import build_scene
 
 W, H = 160, 120
 

@@ -8,10 +8,10 @@ import pytest
 
 from common.categories import CATEGORIES
 from common.dataset import VideoReader
-from common.synth import World, generate_video, iter_video_frames
-from common.synth.camera import kinect_intrinsics
-from common.synth.render import SceneRenderer
-from common.synth.video import make_scene
+from synth import World, generate_video, iter_video_frames
+from synth.camera import kinect_intrinsics
+from synth.render import SceneRenderer
+from synth.video import make_scene
 
 W, H = 320, 240  # small frames keep the tests quick
 

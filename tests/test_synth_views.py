@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.synth import World, virtual_depth_views
-from common.synth.meshes import box, merge, to_open3d
-from common.synth.views import (
+from synth import World, virtual_depth_views
+from synth.meshes import box, merge, to_open3d
+from synth.views import (
     VirtualCameraConfig,
     camera_poses,
     hidden_point_removal,

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from common.categories import CATEGORIES
-from common.synth import World, build_mesh
-from common.synth.scene import _hull, build_scene, polygons_overlap
+from synth import World, build_mesh
+from synth.scene import _hull, build_scene, polygons_overlap
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_unknown_category_and_split_raise_clear_errors(world):
 def test_scenes_have_no_overlap_and_some_touching(world):
     import open3d as o3d
 
-    from common.synth.views import sample_surface
+    from synth.views import sample_surface
 
     touching_close = 0
     for seed in range(4):

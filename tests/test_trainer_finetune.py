@@ -14,7 +14,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from services.recognizer.nets import build_model
+from common.model.nets import build_model
 from services.trainer.augment import AugmentConfig, augment_crops
 from services.trainer.finetune import (
     CropData,

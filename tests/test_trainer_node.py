@@ -189,7 +189,7 @@ def test_killed_trainer_resumes_the_same_job_from_its_checkpoint(tmp_path: Path)
         ModelRegistry(tmp_path / "reg2"),
         TrainerSettings(work_dir=tmp_path / "work2", rgb_init="random", iterations_scale=0.1),
     ).run_job(job, crops)
-    from services.recognizer.checkpoint import load_checkpoint
+    from common.model.checkpoint import load_checkpoint
 
     a, _ = load_checkpoint(res.model_path)
     b, _ = load_checkpoint(ref.model_path)
@@ -198,8 +198,8 @@ def test_killed_trainer_resumes_the_same_job_from_its_checkpoint(tmp_path: Path)
 
 
 def test_initialisation_from_rgb_pretraining_depth_pretraining_and_a_base_model(tmp_path: Path):
-    from services.recognizer.checkpoint import save_checkpoint
-    from services.recognizer.nets import build_model
+    from common.model.checkpoint import save_checkpoint
+    from common.model.nets import build_model
     from services.trainer.core import init_model
 
     torch.manual_seed(1)
@@ -241,7 +241,7 @@ def test_with_the_real_labeler_node(tmp_path: Path):
     """Labeler node (store, queue, crops API) + trainer node on one in-memory network, no shared folders."""
     labeler_node = pytest.importorskip("services.labeler.node")
     from common.messages import Ack, LabelEvent
-    from services.labeler.fake import fake_proposal_set
+    from synth.proposals import fake_proposal_set
 
     net = MemoryNetwork()
     lab_cfg = labeler_node.LabelerConfig(

@@ -105,9 +105,9 @@ def test_pretraining_lowers_the_loss_and_reports_accuracy(tmp_path: Path):
 
 
 def test_virtual_views_from_the_synthetic_world_feed_pretraining(tmp_path: Path):
-    synth = pytest.importorskip("common.synth.views")
-    from common.synth.meshes import box, ellipsoid
+    synth = pytest.importorskip("synth.views")
     from services.trainer.pretrain import views_to_input
+    from synth.meshes import box, ellipsoid
 
     cfg = synth.VirtualCameraConfig(rolls_deg=(240.0,), yaw_step_deg=120.0, map_size_px=500, out_size_px=64)
     v = synth.virtual_depth_views(box((0.2, 0.1, 0.05)), num_points=2000, config=cfg)
@@ -122,7 +122,7 @@ def test_synthetic_rgb_pretraining_learns_categories():
     assert len(cats) >= 100 and len(set(cats)) == len(cats)
     img = render_synthetic_rgb(cats[0], 64, np.random.default_rng(0))
     assert img.shape == (64, 64, 3) and img.dtype == np.uint8 and (img.sum(2) == 0).any() and img.max() > 0
-    from services.recognizer.nets import build_model
+    from common.model.nets import build_model
 
     m = build_model("lite", ["x"])
     before = {k: v.clone() for k, v in m.rgb.state_dict().items()}

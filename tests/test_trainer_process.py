@@ -125,7 +125,7 @@ def test_sigkill_and_restart_resumes_the_job_over_zenoh(tmp_path: Path):
         bus.close()
 
     # the same job uninterrupted, in this process: identical weights
-    from services.recognizer.checkpoint import load_checkpoint
+    from common.model.checkpoint import load_checkpoint
 
     ref = TrainerCore(
         ModelRegistry(tmp_path / "ref-reg"),

@@ -14,8 +14,8 @@ import torch
 
 from common.bus import BusConfig, MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import ModelAnnouncement
-from services.recognizer.checkpoint import load_checkpoint, save_checkpoint
-from services.recognizer.nets import build_model
+from common.model.checkpoint import load_checkpoint, save_checkpoint
+from common.model.nets import build_model
 from services.trainer.node import RegistryServer, fetch_model
 from services.trainer.registry import ModelRecord, ModelRegistry, RegistryError, sha256_file
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from services.bridge.bench import check_targets, run_transport_bench
+from bench.transport import check_targets, run_transport_bench
 
 
 def test_targets_are_checked_per_shm_setting():

@@ -23,9 +23,9 @@ SUB_APPS = [
     ("recognizer", "services.recognizer.cli", "app", "Recognizer: two-stream DCNN semantic results."),
     ("labeler", "services.labeler.cli", "app", "Labeler: proposal store, labelling, GPC propagation, jobs."),
     ("trainer", "services.trainer.cli", "app", "Trainer: pretraining, fine-tuning, model registry."),
-    ("synth", "common.synth.cli", "app", "Synthetic industrial RGB-D world and virtual depth views."),
-    ("eval", "weaksight.evaluate", "app", "Score recorded videos against ground truth."),
-    ("bench", "weaksight.bench", "app", "Benchmarks: every service, one report."),
+    ("synth", "synth.cli", "app", "Synthetic industrial RGB-D world and virtual depth views."),
+    ("eval", "evaluation.cli", "app", "Score recorded videos against ground truth."),
+    ("bench", "bench.cli", "app", "Benchmarks: every service, one report."),
 ]
 COMMANDS = [
     ("weaksight.ops", "register"),  # router, up, status, tap

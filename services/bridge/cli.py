@@ -118,48 +118,6 @@ def probe(
             )
 
 
-@app.command("bench")
-def bench(
-    seconds: Annotated[float, typer.Option("--seconds", help="throughput phase per run")] = 3.0,
-    frames: Annotated[
-        int, typer.Option("--frames", help="at most this many frames per throughput phase")
-    ] = 2000,
-    shm: Annotated[str, typer.Option("--shm", help="on, off or both")] = "both",
-    latency_frames: Annotated[int, typer.Option("--latency-frames")] = 90,
-    repeats: Annotated[
-        int, typer.Option("--repeats", help="run each configuration N times, keep the best")
-    ] = 1,
-    json_path: Annotated[str | None, typer.Option("--json", help="write the figures as JSON")] = None,
-) -> None:
-    """The transport benchmark (same as `weaksight bench transport`)."""
-    print_transport_bench(seconds, frames, shm, latency_frames, json_path, repeats)
-
-
-def print_transport_bench(
-    seconds: float = 3.0,
-    frames: int = 2000,
-    shm: str = "both",
-    latency_frames: int = 90,
-    json_path: str | None = None,
-    repeats: int = 1,
-) -> dict:
-    """Run the transport bench, print its tables, write --json; the umbrella's `bench transport` calls this."""
-    from services.bridge.bench import run_transport_bench
-    from weaksight.benchutil import print_table, write_report
-
-    modes = {"both": (True, False), "on": (True,), "off": (False,)}
-    if shm not in modes:
-        console.print(f"[red]--shm: {shm!r} is not one of on, off, both[/red]")
-        raise typer.Exit(2)
-    res = run_transport_bench(
-        frames=frames, seconds=seconds, shm=modes[shm], latency_frames=latency_frames, repeats=repeats
-    )
-    print_table("transport: 540x960 RGB + 16-bit depth, two processes, loopback", res["rows"])
-    print_table("targets (issue 2)", res["targets"])
-    write_report(json_path, "transport", res["rows"], {**res["settings"], "targets": res["targets"]})
-    return res
-
-
 def main() -> None:
     app()
 

@@ -9,7 +9,7 @@ A source spec is ``KIND:ARG`` (see `open_source`):
 ``cleargrasp:PATH[#v]``    the d435-transparent sample layout (ID-<v>-rgb.jpg, ID-<v>-depth-mm.png), v =
                            transparent (default), opaque or all
 ``shared:NAME[#v]``        one of the real samples in ../shared/data/ by folder name, with its own reader
-``synthetic[:k=v,...]``    the synthetic world (common.synth), e.g. ``synthetic:frames=20,seed=3,split=test``
+``synthetic[:k=v,...]``    the synthetic world (synth), e.g. ``synthetic:frames=20,seed=3,split=test``
 ``realsense[:SERIAL]``     a live camera through open3d's RealSense support
 ``rsbag:PATH``             a RealSense .bag recording through open3d
 =========================  =================================================================================
@@ -371,7 +371,7 @@ class ClearGraspSampleReader(Reader):
 
 @dataclass
 class SynthOptions:
-    """`synthetic:k=v,...` options (names as common.synth.iter_video_frames, `objects` = num_objects)."""
+    """`synthetic:k=v,...` options (names as synth.iter_video_frames, `objects` = num_objects)."""
 
     frames: int = 20
     seed: int = 0
@@ -415,7 +415,7 @@ def parse_synth_options(text: str) -> SynthOptions:
 
 
 class SyntheticReader(Reader):
-    """The synthetic world's table-top video (common.synth), rendered lazily and cached for loops.
+    """The synthetic world's table-top video (synth), rendered lazily and cached for loops.
 
     Rendering a 540x960 frame costs ~0.3 s, so a replay faster than that only reaches full rate on later
     loops; the cache holds at most `frames` frames (~2.6 MB each)."""
@@ -426,7 +426,7 @@ class SyntheticReader(Reader):
         self.options = o = options or SynthOptions()
         self.depth_scale = MM
         try:
-            from common.synth import iter_video_frames
+            from synth import iter_video_frames
         except ImportError:  # the synthetic-world package is optional at this layer
             self.intrinsics, self.fps, self._iter = _tabletop_fallback(o)
             self.video = f"tabletop-{o.seed}"
@@ -466,7 +466,7 @@ class SyntheticReader(Reader):
 
 
 def _tabletop_fallback(o: SynthOptions) -> tuple[Intrinsics, float, Iterator[Any]]:
-    """A tiny built-in table-top (a tilted plane and a few boxes) for when common.synth is not installed."""
+    """A tiny built-in table-top (a tilted plane and a few boxes) for when synth is not installed."""
     from common.dataset import VideoFrame
 
     w, h = o.width, o.height

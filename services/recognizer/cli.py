@@ -124,106 +124,24 @@ def status_cmd(
 @app.command("overlay")
 def overlay_cmd(
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="folder for the PNGs")],
-    video: Annotated[
-        Path | None, typer.Option("--video", help="a recorded video folder to recognize")
-    ] = None,
-    live: Annotated[
-        bool, typer.Option("--live", help="draw the running system's semantic stream instead")
-    ] = False,
-    proposals: Annotated[
-        str, typer.Option("--proposals", help="segmenter | gt (ground-truth instance masks)")
-    ] = "segmenter",
-    checkpoint: Annotated[
-        Path | None, typer.Option("--checkpoint", help="weaksight checkpoint (default: untrained)")
-    ] = None,
-    arch: Annotated[str, typer.Option("--arch", help="paper | lite (for the default model)")] = "lite",
-    device: Annotated[str, typer.Option("--device")] = "cpu",
-    max_frames: Annotated[int | None, typer.Option("--max-frames")] = None,
-    stride: Annotated[int, typer.Option("--stride", help="every N-th frame")] = 1,
-    camera: Annotated[str, typer.Option("--camera", help="camera id (--live)")] = "*",
-    count: Annotated[int, typer.Option("--count", help="pictures to write (--live)")] = 10,
-    timeout: Annotated[float, typer.Option("--timeout", help="seconds (--live)")] = 30.0,
+    camera: Annotated[str, typer.Option("--camera", help="camera id")] = "*",
+    count: Annotated[int, typer.Option("--count", help="pictures to write")] = 10,
+    timeout: Annotated[float, typer.Option("--timeout", help="seconds")] = 30.0,
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     mode: ModeOpt = None,
     no_multicast: NoMcastOpt = False,
     prefix: PrefixOpt = "weaksight",
 ) -> None:
-    """Write colour frames with the semantic map and class names drawn on."""
+    """Draw the running system's semantic stream on its colour frames (recorded videos: `weaksight eval overlay`)."""
     from services.recognizer import overlay
 
-    if (video is None) == (not live):
-        raise typer.BadParameter("give exactly one of --video DIR or --live")
-    if live:
-        bus = _bus(connect, listen, mode, no_multicast, prefix)
-        try:
-            paths = overlay.overlay_stream(bus, camera, out_dir, count=count, timeout_s=timeout)
-        finally:
-            bus.close()
-    else:
-        from rich.progress import Progress
-
-        from services.recognizer.core import Recognizer, RecognizerConfig
-
-        if proposals not in ("segmenter", "gt"):
-            raise typer.BadParameter(f"{proposals!r}: expected segmenter or gt", param_hint="--proposals")
-        try:
-            rec = Recognizer(RecognizerConfig(arch=arch, device=device, checkpoint=str(checkpoint or "")))
-        except ValueError as e:
-            console.print(f"[red]overlay: {e}[/red]")
-            raise typer.Exit(2) from None
-        with Progress(console=console) as prog:
-            task = prog.add_task("overlay", total=None)
-            paths = overlay.overlay_video(
-                video,
-                out_dir,
-                rec,
-                proposals,
-                max_frames,
-                stride,
-                progress=lambda: prog.advance(task),  # type: ignore[arg-type]
-            )
-    out.print(f"wrote {len(paths)} pictures to {out_dir}")
-
-
-@app.command("bench")
-def bench_cmd(
-    archs: Annotated[str, typer.Option("--archs", help="comma list: lite,paper")] = "lite,paper",
-    batches: Annotated[str, typer.Option("--batches")] = "1,8,32",
-    lite_iters: Annotated[int, typer.Option("--lite-iters")] = 20,
-    paper_iters: Annotated[int, typer.Option("--paper-iters")] = 1,
-    threads: Annotated[int, typer.Option("--threads", help="torch threads (0: torch default)")] = 1,
-    device: Annotated[str, typer.Option("--device")] = "cpu",
-    accuracy: Annotated[
-        bool, typer.Option("--accuracy", help="also train lite nets to measure input size vs accuracy")
-    ] = False,
-    json_path: Annotated[Path | None, typer.Option("--json", help="write the report here")] = None,
-) -> None:
-    """Proposals/s, frame latency and peak memory of the paper and lite nets (same as `weaksight bench recognizer`)."""
-    from services.recognizer.bench import run_recognizer_bench
-
-    res = run_recognizer_bench(
-        archs=tuple(a for a in archs.split(",") if a),
-        batch_sizes=tuple(int(b) for b in batches.split(",") if b),
-        lite_iters=lite_iters,
-        paper_iters=paper_iters,
-        threads=threads,
-        device=device,
-        accuracy=accuracy,
-    )
+    bus = _bus(connect, listen, mode, no_multicast, prefix)
     try:
-        from weaksight.benchutil import print_table, write_report
-
-        print_table("recognizer throughput", res["rows"])
-        print_table("recognizer frame latency", res["frame"])
-        print_table("memory", [{"arch": k, **v} for k, v in res["memory"].items() if isinstance(v, dict)])
-        if "accuracy" in res:
-            print_table("lite input size vs accuracy", res["accuracy"]["rows"])
-        write_report(json_path, "recognizer", res, res["settings"])
-    except ImportError:
-        out.print(json.dumps(res, indent=1, default=str))
-        if json_path:
-            json_path.write_text(json.dumps(res, indent=1, default=str))
+        paths = overlay.overlay_stream(bus, camera, out_dir, count=count, timeout_s=timeout)
+    finally:
+        bus.close()
+    out.print(f"wrote {len(paths)} pictures to {out_dir}")
 
 
 def main() -> None:

@@ -19,9 +19,9 @@ import torch
 
 from common.categories import CATEGORIES
 from common.messages import Proposal, ProposalResult, ProposalSet, RLEMask, SemanticResult
-from services.recognizer.checkpoint import import_torchvision_vgg16, load_checkpoint
-from services.recognizer.nets import TwoStreamNet, build_model
-from services.recognizer.preprocess import check_crops, prepare_batch
+from common.model.checkpoint import import_torchvision_vgg16, load_checkpoint
+from common.model.nets import TwoStreamNet, build_model
+from common.model.preprocess import check_crops, prepare_batch
 
 DEFAULT_VERSION_UNTRAINED = "default-untrained"
 DEFAULT_VERSION_IMAGENET = "default-imagenet"  # paper arch with an imported ImageNet VGG16 RGB-Net

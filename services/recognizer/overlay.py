@@ -1,7 +1,6 @@
 """Pictures for a person: colour frames with the semantic map blended in and class names drawn on.
 
-`draw_overlay` renders one frame; `overlay_video` runs a recognizer over a recorded video folder (proposals from
-the segmenter core, or from the ground-truth instance masks); `overlay_stream` writes the live semantic stream
+`draw_overlay` renders one frame; `overlay_stream` writes the live semantic stream
 of a running system, pairing each SemanticResult with its Frame by (camera, seq).
 """
 
@@ -10,13 +9,12 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import cv2
 import numpy as np
 
-from common.dataset import VideoReader
-from common.messages import CameraIntrinsics, Frame, SemanticResult
+from common.messages import Frame, SemanticResult
 
 # tab10, RGB: one colour per class index (repeats after ten)
 PALETTE = np.array(
@@ -86,60 +84,6 @@ def draw_overlay(color: np.ndarray, result: SemanticResult, alpha: float = ALPHA
         head += "  (DEFAULT, untrained: classes are not meaningful)"
     _text(out, head, (4, int(22 * scale / 0.5)), (255, 255, 255), scale)
     return out
-
-
-def overlay_video(
-    video_dir: str | Path,
-    out_dir: str | Path,
-    recognizer: Any,
-    proposals: Literal["segmenter", "gt"] = "segmenter",
-    max_frames: int | None = None,
-    stride: int = 1,
-    progress: Any = None,
-) -> list[Path]:
-    """Recognize every `stride`-th frame of a video folder and write overlay PNGs; returns their paths."""
-    reader = VideoReader(video_dir)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    intr = reader.intrinsics
-    ds = reader.manifest.depth_scale
-    segmenter = None
-    if proposals == "segmenter":
-        from services.segmenter.core import Segmenter
-
-        segmenter = Segmenter()
-    elif proposals != "gt":
-        raise ValueError(f"proposals: expected 'segmenter' or 'gt', got {proposals!r}")
-    from services.recognizer.gtprops import gt_proposal_set
-
-    indices = list(range(0, len(reader), max(1, stride)))[: max_frames or None]
-    written: list[Path] = []
-    for i in indices:
-        vf = reader[i]
-        if segmenter is not None:
-            frame = Frame(
-                camera_id=reader.manifest.camera_id,
-                seq=i,
-                intrinsics=CameraIntrinsics(**intr.to_dict()),
-                depth_scale=ds,
-                pose=vf.pose.tolist() if vf.pose is not None else None,
-                color=vf.color,
-                depth=vf.depth,
-                video=reader.root.name,
-                frame_index=i,
-            )
-            pset = segmenter.process(frame)
-        else:
-            pset, _ = gt_proposal_set(
-                vf, intr, ds, camera_id=reader.manifest.camera_id, video=reader.root.name
-            )
-        result = recognizer.recognize(pset)
-        path = out / f"{i:06d}.png"
-        cv2.imwrite(str(path), draw_overlay(vf.color, result))
-        written.append(path)
-        if progress is not None:
-            progress()
-    return written
 
 
 def overlay_stream(

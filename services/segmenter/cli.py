@@ -1,4 +1,5 @@
-"""`weaksight segmenter ...`: run the service, or segment one frame of a video folder into an overlay PNG."""
+"""`weaksight segmenter ...`: run the service, or segment one frame of a video folder into an overlay PNG.
+Scoring against ground truth is `weaksight eval segmentation`."""
 
 from __future__ import annotations
 
@@ -36,8 +37,8 @@ def once(
     method: MethodOpt = "refined",
 ) -> None:
     """Segment one frame and write an overlay image (proposals in colour, ground truth contours in white)."""
-    from common.dataset import VideoReader
-    from services.segmenter.evaluate import frame_from_video, proposals_overlay
+    from common.dataset import VideoReader, frame_from_video
+    from services.segmenter.overlay import proposals_overlay
 
     try:
         reader = VideoReader(video_dir)
@@ -62,31 +63,6 @@ def once(
         "overlay": str(out),
     }
     typer.echo(json.dumps(summary))
-
-
-@app.command("eval")
-def eval_cmd(
-    dataset: Annotated[Path, typer.Argument(help="folder of ground-truth video folders")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="folder for JSON and overlays")] = Path(
-        "runs/eval-seg"
-    ),
-    methods: Annotated[
-        str, typer.Option("--methods", help="comma-separated methods")
-    ] = "refined,paper,dbscan",
-    max_frames: Annotated[int | None, typer.Option("--max-frames", help="per video")] = None,
-) -> None:
-    """Score methods against ground truth (the same as `weaksight eval segmentation`)."""
-    from services.segmenter.evaluate import evaluate_segmentation, print_results
-
-    results = []
-    for m in [m.strip() for m in methods.split(",") if m.strip()]:
-        cfg = SegmenterConfig(method=m, time_budget_ms=60000 if m == "dbscan" else 1000)
-        try:
-            results.append(evaluate_segmentation(dataset, cfg, out, max_frames))
-        except FileNotFoundError as e:
-            console.print(f"[red]{e}[/red]")
-            raise typer.Exit(2) from None
-    print_results(results)
 
 
 def main() -> None:

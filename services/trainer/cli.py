@@ -93,7 +93,7 @@ def pretrain(
 
     import torch
 
-    from services.recognizer.checkpoint import save_checkpoint
+    from common.model.checkpoint import save_checkpoint
     from services.trainer.pretrain import PRETRAIN_PRESETS, load_views, pretrain_depth
 
     if threads:
@@ -139,8 +139,8 @@ def pretrain_rgb(
     categories: Annotated[int, typer.Option(help="procedural categories (of 192)")] = 48,
 ) -> None:
     """Pretrain the RGB-Net on procedural renders (shape x colour x texture) when no ImageNet file exists."""
-    from services.recognizer.checkpoint import save_checkpoint
-    from services.recognizer.nets import build_model
+    from common.model.checkpoint import save_checkpoint
+    from common.model.nets import build_model
     from services.trainer.pretrain import RGBPretrainConfig, pretrain_rgb_synthetic
 
     model = build_model(arch, ["synthetic"])
@@ -218,8 +218,8 @@ def finetune(
 
 @registry_app.command("list")
 def reg_list(registry: RegistryOpt = DEFAULT_REGISTRY) -> None:
+    from common.report import print_table
     from services.trainer.registry import ModelRegistry
-    from weaksight.benchutil import print_table
 
     reg = ModelRegistry(registry)
     dep = reg.deployed()

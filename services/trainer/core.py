@@ -97,8 +97,8 @@ def init_model(
     progress: ProgressFn | None = None,
 ) -> tuple[nn.Module, dict[str, Any]]:
     """A two-stream net for a job, initialised as the module docstring says; returns (model, init meta)."""
-    from services.recognizer.checkpoint import import_torchvision_vgg16, load_checkpoint, save_checkpoint
-    from services.recognizer.nets import build_model
+    from common.model.checkpoint import import_torchvision_vgg16, load_checkpoint, save_checkpoint
+    from common.model.nets import build_model
 
     torch.manual_seed(seed)
     model = build_model(arch, list(classes))
@@ -177,7 +177,7 @@ class TrainerCore:
         seed: int = 0,
     ) -> JobResult:
         """Fine-tune on the job's samples, validate, save and register. Resumes from the job's checkpoint."""
-        from services.recognizer.checkpoint import save_checkpoint
+        from common.model.checkpoint import save_checkpoint
 
         t0 = time.perf_counter()
         cfg = job_config(job.preset, self.settings, seed)

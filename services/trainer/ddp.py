@@ -43,8 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
-    from services.recognizer.checkpoint import save_checkpoint
-    from services.recognizer.nets import build_model
+    from common.model.checkpoint import save_checkpoint
+    from common.model.nets import build_model
     from services.trainer.core import TrainerSettings, job_config, load_bundle
     from services.trainer.finetune import CropData, Finetuner, evaluate, split_validation
 

@@ -306,7 +306,7 @@ def to_tensors(
     rng: np.random.Generator | None,
     augment: AugmentConfig | None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    from services.recognizer.preprocess import prepare_batch
+    from common.model.preprocess import prepare_batch
 
     rgb, depth = data.rgb[idx], data.depth[idx]
     if rng is not None and augment is not None:

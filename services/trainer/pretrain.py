@@ -155,7 +155,7 @@ def load_views(folder: str | Path, held_out_fraction: float = 0.2, seed: int = 0
 
 def views_to_input(views: np.ndarray, input_size: int, flip: np.ndarray | None = None) -> torch.Tensor:
     """(B, H, W) float metres -> the Depth-Net input, through the same preprocessing as camera crops."""
-    from services.recognizer.preprocess import prepare_depth
+    from common.model.preprocess import prepare_depth
 
     mm = np.clip(np.rint(np.asarray(views, np.float64) / VIEW_DEPTH_SCALE), 0, 65535).astype(np.uint16)
     if flip is not None and flip.any():
@@ -225,7 +225,7 @@ def pretrain_depth(
     views: ViewSet, arch: str = "lite", cfg: PretrainConfig | None = None, progress: ProgressFn | None = None
 ) -> PretrainResult:
     """Train the Depth-Net (with its fc8D head) on the views; returns a TwoStreamNet over the view classes."""
-    from services.recognizer.nets import build_model
+    from common.model.nets import build_model
 
     cfg = cfg or PRETRAIN_PRESETS["cpu"]
     torch.manual_seed(cfg.seed)
@@ -360,7 +360,7 @@ def pretrain_rgb_synthetic(
     model: nn.Module, cfg: RGBPretrainConfig | None = None, progress: ProgressFn | None = None
 ) -> dict[str, float]:
     """Train `model.rgb` (in place) with a temporary fc head on procedural renders; returns accuracy figures."""
-    from services.recognizer.preprocess import prepare_rgb
+    from common.model.preprocess import prepare_rgb
 
     cfg = cfg or RGBPretrainConfig()
     cats = synthetic_rgb_categories()

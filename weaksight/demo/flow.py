@@ -259,7 +259,7 @@ class Demo:
         return self.result
 
     def step_dataset(self) -> None:
-        from common.synth import generate_dataset
+        from synth import generate_dataset
 
         c = self.cfg
         if (self.data_dir / "dataset.json").exists():

@@ -4,7 +4,7 @@ Neither dataset can be downloaded here, and pretraining on the ten target catego
 weakly-supervised setting does not have. So, like the paper (ModelNet40's classes are not the industrial
 ones), the Depth-Net is pretrained on virtual depth views of *other* CAD shapes: ten generic primitive
 families (boxes, spheres, cylinders, cones, tori, ...) with random proportions, rendered by the paper's
-virtual-camera pipeline (`common.synth.virtual_depth_views`); the RGB-Net on the trainer's procedural 2-D
+virtual-camera pipeline (`synth.virtual_depth_views`); the RGB-Net on the trainer's procedural 2-D
 renders (`rgb_init = "synthetic"`). The result is the recognizer's default model (`is_default`), the features
 the GPC and the SVM baseline use, and the starting point of fine-tuning.
 """
@@ -75,7 +75,7 @@ def render_generic_views(out: Path, meshes_per_class: int, num_points: int, seed
     """views/<family>/<k>.npy in the trainer's views format; reused when already there."""
     from rich.progress import Progress
 
-    from common.synth import virtual_depth_views
+    from synth import virtual_depth_views
 
     rng = np.random.default_rng(seed)
     todo = [(k, i) for k in GENERIC_SHAPES for i in range(meshes_per_class)]
@@ -96,8 +96,8 @@ def pretrain_default_model(cfg: Any, work: Path, out_path: Path) -> dict:
     """Pretrain both streams and save the default model for the ten categories (fusion untrained)."""
     import torch
 
-    from services.recognizer.checkpoint import save_checkpoint
-    from services.recognizer.nets import build_model
+    from common.model.checkpoint import save_checkpoint
+    from common.model.nets import build_model
     from services.trainer.pretrain import (
         PRETRAIN_PRESETS,
         RGBPretrainConfig,

@@ -16,34 +16,13 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from common.categories import CATEGORIES, category_id
-from common.masks import rle_decode
-from common.messages import ProposalSet, SemanticResult
-from common.metrics import SemanticAccumulator
-from weaksight.benchutil import console, print_table
+from common.categories import CATEGORIES
+from common.messages import SemanticResult
+from common.metrics import SemanticAccumulator, paint
+from common.report import console, print_table
 
 if TYPE_CHECKING:
     from weaksight.demo.flow import Demo
-
-
-def paint(
-    pset: ProposalSet, classes: dict[int, str], scores: dict[int, float]
-) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Category map, instance map and {instance id: category id} from proposal masks and their classes."""
-    h, w = pset.image_size
-    cat = np.zeros((h, w), np.uint8)
-    inst = np.zeros((h, w), np.int32)
-    pred_classes: dict[int, int] = {}
-    for p in sorted(pset.proposals, key=lambda p: scores.get(p.index, 0.0)):
-        name = classes.get(p.index)
-        if name is None:
-            continue
-        m = rle_decode(p.mask)
-        cid = category_id(name)
-        cat[m] = cid
-        inst[m] = p.index + 1
-        pred_classes[p.index + 1] = cid
-    return cat, inst, pred_classes
 
 
 def baseline_predictions(demo: Demo) -> dict[tuple[str, int], tuple[dict[int, str], dict[int, float]]]:

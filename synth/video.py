@@ -12,10 +12,10 @@ import numpy as np
 
 from common.categories import CATEGORIES, category_id
 from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
-from common.synth.camera import ArcConfig, arc_poses, kinect_intrinsics
-from common.synth.objects import World
-from common.synth.render import SceneRenderer
-from common.synth.scene import Scene, build_scene
+from synth.camera import ArcConfig, arc_poses, kinect_intrinsics
+from synth.objects import World
+from synth.render import SceneRenderer
+from synth.scene import Scene, build_scene
 
 VIDEO_FPS = 5.0  # the paper's Kinect v2 videos: 5-6 fps
 SOURCE = "weaksight.synth"

@@ -1,7 +1,7 @@
 """Hand-made RGB-D scenes with exact ground truth (boxes, cylinders and spheres on a table), ray-cast in numpy.
 
 Used by the segmenter's tests and benchmark where a known answer matters more than realism (the synthetic
-world in `common.synth` is the realistic one). Every shape is solved analytically per pixel ray.
+world in `synth` is the realistic one). Every shape is solved analytically per pixel ray.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ def scenes(
     height: int = typer.Option(540, "--height"),
 ) -> None:
     """Render a dataset of table-top videos (colour, depth, instance/category ground truth, poses)."""
-    from common.synth.video import generate_dataset
+    from synth.video import generate_dataset
 
     summary = generate_dataset(
         out,
@@ -58,8 +58,8 @@ def meshes(
     """Export the procedural meshes as .ply, one subfolder per category (input for `synth views`)."""
     import open3d as o3d
 
-    from common.synth.meshes import to_open3d
-    from common.synth.objects import World
+    from synth.meshes import to_open3d
+    from synth.objects import World
 
     world = World(seed=seed)
     count = 0
@@ -77,7 +77,7 @@ def _views_job(job: tuple[str, str, int, float, int]) -> str:
     """One model -> its .npz (a top-level function so a process pool can run it)."""
     import numpy as np
 
-    from common.synth.views import virtual_depth_views
+    from synth.views import virtual_depth_views
 
     src, dst, num_points, noise_std, seed = job
     depth = virtual_depth_views(src, num_points=num_points, noise_std=noise_std, seed=seed)
@@ -145,7 +145,7 @@ def views(
     if preview:
         import cv2
 
-        from common.synth.preview import colorize_depth
+        from synth.preview import colorize_depth
 
         for cls, rels in index.items():
             depth = np.load(out / rels[0])["depth"]
@@ -170,8 +170,8 @@ def preview(
     per_category: int = typer.Option(6, "--per-category", help="objects per category on the objects sheet"),
 ) -> None:
     """Write a contact sheet of a video and/or a sheet of objects per category."""
-    from common.synth.objects import World
-    from common.synth.preview import category_sheet, video_contact_sheet
+    from synth.objects import World
+    from synth.preview import category_sheet, video_contact_sheet
 
     if video_dir is None and objects is None:
         raise typer.BadParameter("give a VIDEO_DIR, --objects PNG, or both")

@@ -215,7 +215,7 @@ def _sender(
 
 
 def _child_main(argv: list[str]) -> None:
-    """`python -m services.bridge.bench rx|tx ...`: one side of a run, in a fresh interpreter (no re-import of
+    """`python -m bench.transport rx|tx ...`: one side of a run, in a fresh interpreter (no re-import of
     the parent's __main__, which for the `weaksight` script would load every service)."""
     role, transport, shm, endpoint = argv[0], argv[1], argv[2] == "1", argv[3]
     if role == "rx":
@@ -262,7 +262,7 @@ def run_one(
 ) -> dict[str, Any]:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
-    base = [sys.executable, "-m", "services.bridge.bench"]
+    base = [sys.executable, "-m", "bench.transport"]
     flag = "1" if shm else "0"
     rx = subprocess.Popen(
         [*base, "rx", transport, flag, endpoint], stdout=subprocess.PIPE, text=True, env=env

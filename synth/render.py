@@ -19,7 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from common.dataset import Intrinsics
-from common.synth.scene import Scene
+from synth.scene import Scene
 
 
 @dataclass

@@ -14,8 +14,8 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from common.categories import category_id
-from common.synth.meshes import Mesh, box, rotation_z
-from common.synth.objects import InstanceSpec, build_mesh
+from synth.meshes import Mesh, box, rotation_z
+from synth.objects import InstanceSpec, build_mesh
 
 
 @dataclass
@@ -65,7 +65,7 @@ class StaticPart:
 
     @property
     def mesh(self) -> Mesh:
-        from common.synth.meshes import merge
+        from synth.meshes import merge
 
         return merge([box(hi - lo, 1).translated((lo + hi) / 2) for lo, hi in self.boxes])
 

@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from common.model.preprocess import prepare_batch
 from services.recognizer.core import Recognizer, RecognizerConfig
-from services.recognizer.fixtures import grid_set
-from services.recognizer.preprocess import prepare_batch
+from synth.proposals import grid_set
 
 CROP = 224  # the segmenter's crop size
 FRAME_SIZE = (540, 960)
@@ -77,8 +77,8 @@ def bench_swap(
     the switch happened, and that every frame was answered by exactly one version (no frame lost)."""
     import threading
 
-    from services.recognizer.checkpoint import checkpoint_to_bytes
-    from services.recognizer.nets import build_model
+    from common.model.checkpoint import checkpoint_to_bytes
+    from common.model.nets import build_model
 
     rec = Recognizer(RecognizerConfig(arch=arch, num_threads=threads))  # type: ignore[arg-type]
     blob = checkpoint_to_bytes(build_model(arch, list(rec.config.classes)), {"version": "bench-new"})  # type: ignore[arg-type]
@@ -202,7 +202,7 @@ def run_recognizer_bench(
     if "lite" in archs:
         out["swap"] = [bench_swap("lite", frames=12 if quick else 30, threads=threads or 1)]
     if accuracy:
-        from services.recognizer.accuracy import lite_accuracy_vs_input_size
+        from evaluation.accuracy import lite_accuracy_vs_input_size
 
         out["accuracy"] = lite_accuracy_vs_input_size(sizes=accuracy_sizes, **(accuracy_kwargs or {}))
     return out

@@ -15,7 +15,7 @@ from functools import lru_cache
 import numpy as np
 
 from common.categories import CATEGORIES
-from common.synth.meshes import (
+from synth.meshes import (
     Mesh,
     box,
     ellipsoid,

@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from services.labeler.core import Labeler, LabelerSettings
-from services.labeler.fake import fake_feature_fn, fake_proposal_set
+from services.labeler.features import static_feature_fn
+from synth.proposals import fake_projection, fake_proposal_set
 
 
 def _ingest_rate(
@@ -71,7 +72,7 @@ def run_labeler_store_bench(
         lab = Labeler(
             base / "prop",
             LabelerSettings(durability="normal", gpc_max_iter=gpc_max_iter),
-            feature_fn=fake_feature_fn(dim=feature_dim),
+            feature_fn=static_feature_fn(fake_projection(feature_dim), "fake-v1", (feature_dim, feature_dim)),
         )
         truth: dict[str, str] = {}
         t = time.perf_counter()

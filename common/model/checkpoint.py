@@ -25,7 +25,7 @@ from typing import Any, BinaryIO
 
 import torch
 
-from services.recognizer.nets import TwoStreamNet, VGG16RGBNet, build_model
+from common.model.nets import TwoStreamNet, VGG16RGBNet, build_model
 
 FORMAT = "weaksight-recognizer/1"
 VGG16_CONV_INDICES = (0, 2, 5, 7, 10, 12, 14, 17, 19, 21, 24, 26, 28)  # torchvision features.N of each conv

@@ -1,6 +1,6 @@
 """`weaksight bench segmenter`: per-frame time of the segmenter, per stage, against the DBSCAN baseline.
 
-Frames: synthetic 540x960 table tops with ground truth (common.synth; services/segmenter/testscenes.py if the
+Frames: synthetic 540x960 table tops with ground truth (synth; services/segmenter/testscenes.py if the
 synthetic world cannot render here) and the real frames in ../shared/data (the D435 table tops scaled to
 540x960, the RealSense table tops at their own 480x640). Every method runs on the same frames in the same
 process; the first call of each is a warm-up and not counted. Besides wall time, the CPU time of the calling
@@ -35,8 +35,8 @@ def synthetic_frames(n: int, seed: int = 0) -> tuple[list[Frame], str]:
     """n synthetic 540x960 frames (several videos), and where they came from."""
     try:
         from common.dataset import VideoReader
-        from common.synth import generate_video
-        from services.segmenter.evaluate import frame_from_video
+        from evaluation.segmentation import frame_from_video
+        from synth import generate_video
 
         frames: list[Frame] = []
         with tempfile.TemporaryDirectory() as tmp:
@@ -52,12 +52,12 @@ def synthetic_frames(n: int, seed: int = 0) -> tuple[list[Frame], str]:
                 rd = VideoReader(vdir)
                 frames += [frame_from_video(rd, i, f"v{v}")[0] for i in range(len(rd))]
                 v += 1
-        return frames[:n], "common.synth"
+        return frames[:n], "synth"
     except Exception as e:  # noqa: BLE001 - the bench must run without the synthetic world
-        from services.segmenter.testscenes import render, tabletop_scene
+        from synth.testscenes import render, tabletop_scene
 
         frames = [render(tabletop_scene(6, seed + i), noise_m=0.001, seed=i, seq=i)[0] for i in range(n)]
-        return frames, f"testscenes (common.synth failed: {type(e).__name__}: {e})"
+        return frames, f"testscenes (synth failed: {type(e).__name__}: {e})"
 
 
 def _frame(

@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 import typer
 
-from weaksight.benchutil import console, print_table, write_report
+from common.report import console, print_table, write_report
 
 app = typer.Typer(
     help="Benchmarks; each prints a table and writes JSON with --json PATH.", no_args_is_help=True
@@ -20,13 +20,13 @@ app = typer.Typer(
 
 # name -> (module, function, what it measures)
 BENCHES: dict[str, tuple[str, str, str]] = {
-    "transport": ("services.bridge.bench", "run_transport_bench", "QHD frames between two processes"),
-    "synth": ("common.synth.bench", "run_synth_bench", "rendering a 540x960 frame with ground truth"),
-    "segmenter": ("services.segmenter.bench", "run_segmenter_bench", "per-frame segmentation vs DBSCAN"),
-    "recognizer": ("services.recognizer.bench", "run_recognizer_bench", "proposals/s, paper and lite nets"),
-    "gpc": ("services.labeler.bench", "run_gpc_bench", "EP-GPC fit + propagation at the paper's scale"),
-    "trainer": ("services.trainer.bench", "run_trainer_bench", "training samples/s and the CPU preset"),
-    "labeler-store": ("services.labeler.storebench", "run_labeler_store_bench", "durable proposal ingest"),
+    "transport": ("bench.transport", "run_transport_bench", "QHD frames between two processes"),
+    "synth": ("bench.synth", "run_synth_bench", "rendering a 540x960 frame with ground truth"),
+    "segmenter": ("bench.segmenter", "run_segmenter_bench", "per-frame segmentation vs DBSCAN"),
+    "recognizer": ("bench.recognizer", "run_recognizer_bench", "proposals/s, paper and lite nets"),
+    "gpc": ("bench.gpc", "run_gpc_bench", "EP-GPC fit + propagation at the paper's scale"),
+    "trainer": ("bench.trainer", "run_trainer_bench", "training samples/s and the CPU preset"),
+    "labeler-store": ("bench.labeler_store", "run_labeler_store_bench", "durable proposal ingest"),
 }
 
 JsonOpt = Annotated[Path | None, typer.Option("--json", help="write the figures as JSON here")]

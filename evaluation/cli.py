@@ -14,10 +14,35 @@ from typing import Annotated
 
 import typer
 
-from services.segmenter.cli import eval_cmd
+from common.cli import console
 
 app = typer.Typer(help="Score recorded videos against ground truth.", no_args_is_help=True)
-app.command("segmentation")(eval_cmd)
+
+
+@app.command("segmentation")
+def eval_cmd(
+    dataset: Annotated[Path, typer.Argument(help="folder of ground-truth video folders")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder for JSON and overlays")] = Path(
+        "runs/eval-seg"
+    ),
+    methods: Annotated[
+        str, typer.Option("--methods", help="comma-separated methods")
+    ] = "refined,paper,dbscan",
+    max_frames: Annotated[int | None, typer.Option("--max-frames", help="per video")] = None,
+) -> None:
+    """Score segmentation methods against ground-truth instance maps."""
+    from evaluation.segmentation import evaluate_segmentation, print_results
+    from services.segmenter.core import SegmenterConfig
+
+    results = []
+    for m in [m.strip() for m in methods.split(",") if m.strip()]:
+        cfg = SegmenterConfig(method=m, time_budget_ms=60000 if m == "dbscan" else 1000)
+        try:
+            results.append(evaluate_segmentation(dataset, cfg, out, max_frames))
+        except FileNotFoundError as e:
+            console.print(f"[red]{e}[/red]")
+            raise typer.Exit(2) from None
+    print_results(results)
 
 
 def evaluate_semantic(
@@ -28,10 +53,9 @@ def evaluate_semantic(
     from common.categories import CATEGORIES
     from common.dataset import VideoReader, find_videos
     from common.messages import CameraIntrinsics, Frame
-    from common.metrics import SemanticAccumulator
+    from common.metrics import SemanticAccumulator, paint
     from services.recognizer.core import Recognizer, RecognizerConfig
     from services.segmenter.core import Segmenter, SegmenterConfig
-    from weaksight.demo.report import paint
 
     seg = Segmenter(SegmenterConfig())
     rec = Recognizer(RecognizerConfig(checkpoint=str(checkpoint) if checkpoint else "", device=device))
@@ -81,7 +105,7 @@ def semantic(
     json_path: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
 ) -> None:
     """Per-category instance-wise and pixel-wise P/R/F of segmenter + recognizer on recorded videos."""
-    from weaksight.benchutil import print_table, write_report
+    from common.report import print_table, write_report
 
     res = evaluate_semantic(dataset, model, max_frames, device)
     rows = []
@@ -119,3 +143,39 @@ def semantic(
     )
     if json_path is None:
         typer.echo(json.dumps(res["mean"]))
+
+
+@app.command("overlay")
+def overlay_cmd(
+    video: Annotated[Path, typer.Argument(help="a recorded video folder to recognize")],
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="folder for the PNGs")],
+    proposals: Annotated[
+        str, typer.Option("--proposals", help="segmenter | gt (ground-truth instance masks)")
+    ] = "segmenter",
+    checkpoint: Annotated[
+        Path | None, typer.Option("--checkpoint", help="weaksight checkpoint (default: untrained)")
+    ] = None,
+    arch: Annotated[str, typer.Option("--arch", help="paper | lite (for the default model)")] = "lite",
+    device: Annotated[str, typer.Option("--device")] = "cpu",
+    max_frames: Annotated[int | None, typer.Option("--max-frames")] = None,
+    stride: Annotated[int, typer.Option("--stride", help="every N-th frame")] = 1,
+) -> None:
+    """Segment (or take ground-truth masks) and recognize a video folder; write semantic overlay PNGs."""
+    from rich.progress import Progress
+
+    from evaluation.overlay import overlay_video
+    from services.recognizer.core import Recognizer, RecognizerConfig
+
+    if proposals not in ("segmenter", "gt"):
+        raise typer.BadParameter(f"{proposals!r}: expected segmenter or gt", param_hint="--proposals")
+    try:
+        rec = Recognizer(RecognizerConfig(arch=arch, device=device, checkpoint=str(checkpoint or "")))
+    except ValueError as e:
+        console.print(f"[red]overlay: {e}[/red]")
+        raise typer.Exit(2) from None
+    with Progress(console=console) as prog:
+        task = prog.add_task("overlay", total=None)
+        paths = overlay_video(
+            video, out_dir, rec, proposals, max_frames, stride, progress=lambda: prog.advance(task)
+        )
+    console.print(f"wrote {len(paths)} pictures to {out_dir}")

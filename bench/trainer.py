@@ -20,7 +20,7 @@ CLASSES = ["c0", "c1", "c2", "c3", "c4"]
 def _throughput(
     arch: str, step: str, batch: int, iters: int, device: torch.device, crop_side: int
 ) -> dict[str, Any]:
-    from services.recognizer.nets import build_model
+    from common.model.nets import build_model
 
     job, crops = make_synthetic_job(CLASSES, per_class=max(2, batch // len(CLASSES) + 1), side=crop_side)
     data = CropData.from_samples(job.samples, crops, job.classes, job.eta)
@@ -97,7 +97,7 @@ def run_trainer_bench(quick: bool = False, paper: bool = True) -> dict[str, Any]
 
 
 def _param_counts() -> dict[str, float]:
-    from services.recognizer.nets import build_model
+    from common.model.nets import build_model
 
     out = {}
     for arch in ("lite", "paper"):

@@ -41,10 +41,10 @@ def run_synth_bench(
     quick: a smoke test (3 frames rendered, a 5-frame video), not the target figures."""
     if quick:
         render_frames, video_frames = min(render_frames, 3), min(video_frames, 5)
-    from common.synth.camera import arc_poses, kinect_intrinsics
-    from common.synth.objects import World
-    from common.synth.render import SceneRenderer
-    from common.synth.video import generate_video, make_scene
+    from synth.camera import arc_poses, kinect_intrinsics
+    from synth.objects import World
+    from synth.render import SceneRenderer
+    from synth.video import generate_video, make_scene
 
     if render_frames < 1 or video_frames < 1:
         raise ValueError(f"render_frames/video_frames: must be >= 1, got {render_frames}/{video_frames}")

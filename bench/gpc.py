@@ -188,8 +188,8 @@ def run_gpc_bench(
     """
     import torch
 
-    from .gpc import OneVsRestGPC
-    from .propagation import propagate, propagation_report
+    from services.labeler.gpc import OneVsRestGPC
+    from services.labeler.propagation import propagate, propagation_report
 
     if quick:
         n_labelled, n_unlabelled, dim_per_block, classes = 120, 3000, 64, 4
@@ -300,7 +300,7 @@ def _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device) -> d
     """GPy's EP with ML-II beside ours on the same labelled data (first gpy_dim columns of each block)."""
     import torch
 
-    from .gpc import BinaryGPC, GPCConfig
+    from services.labeler.gpc import BinaryGPC, GPCConfig
 
     cols = np.r_[0:gpy_dim, dim_per_block : dim_per_block + gpy_dim]
     Xs = np.ascontiguousarray(X_lab[:, cols], dtype=np.float64)
@@ -346,7 +346,7 @@ def _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device) -> d
     return out
 
 
-def main() -> None:  # python -m services.labeler.bench [--quick]
+def main() -> None:  # python -m bench.gpc [--quick]
     import argparse
     import json
 

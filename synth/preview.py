@@ -93,10 +93,10 @@ def category_sheet(
     out_png: str | Path, *, world=None, per_category: int = 6, tile: int = 160, split: str = "all"
 ) -> Path:
     """A grid: one row per category, one tile per instance, each object alone on the table seen from 45 deg."""
-    from common.synth.camera import kinect_intrinsics, look_at
-    from common.synth.objects import World
-    from common.synth.render import SceneRenderer
-    from common.synth.scene import build_scene
+    from synth.camera import kinect_intrinsics, look_at
+    from synth.objects import World
+    from synth.render import SceneRenderer
+    from synth.scene import build_scene
 
     world = world or World(0)
     K = kinect_intrinsics(tile, tile)

@@ -13,17 +13,17 @@ import torch
 import torch.nn.functional as F
 
 from common.categories import CATEGORIES
-from services.recognizer.gtprops import gt_proposal_set
-from services.recognizer.nets import build_model
-from services.recognizer.preprocess import prepare_batch
+from common.gtprops import gt_proposal_set
+from common.model.nets import build_model
+from common.model.preprocess import prepare_batch
 
 
 def synthetic_crops(
     split: str, videos: list[list[str] | None], frames: int, objects: int, seed: int, crop: int = 224
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rgb (N,S,S,3), depth (N,S,S), label (N,) 0-based category) from synthetic videos with ground truth."""
-    from common.synth import iter_video_frames
-    from common.synth.objects import World
+    from synth import iter_video_frames
+    from synth.objects import World
 
     world = World(seed=0)
     rgbs, deps, labels = [], [], []

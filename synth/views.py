@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.synth.meshes import Mesh, rotation_x, rotation_y, rotation_z
+from synth.meshes import Mesh, rotation_x, rotation_y, rotation_z
 
 
 @dataclass
