@@ -27,6 +27,7 @@ from scipy import ndimage
 
 from common.masks import rle_decode
 from common.messages import Frame, Proposal, ProposalSet, RLEMask
+from services.segmenter.connect import SIGMA_C, SIGMA_D_M, SIGMA_S_DEG
 
 
 class SegmenterError(ValueError):
@@ -54,10 +55,10 @@ class SegmenterConfig(BaseModel):
     min_depth_m: float = Field(0.1, ge=0)
     max_depth_m: float = Field(5.0, gt=0)
 
-    # the paper's connectability thresholds
-    distance_threshold_m: float = Field(0.02, gt=0, description="sigma_d")
-    normal_angle_deg: float = Field(10.0, gt=0, le=180, description="sigma_s: angle between normals")
-    intensity_threshold: float = Field(8.0, ge=0, description="sigma_c: intensity difference, 0-255")
+    # the paper's connectability thresholds (services/segmenter/connect.py)
+    distance_threshold_m: float = Field(SIGMA_D_M, gt=0, description="sigma_d")
+    normal_angle_deg: float = Field(SIGMA_S_DEG, gt=0, le=180, description="sigma_s: angle between normals")
+    intensity_threshold: float = Field(SIGMA_C, ge=0, description="sigma_c: intensity difference, 0-255")
 
     # refined mode
     normal_step_blocks: int = Field(1, ge=1, le=4, description="baseline of the normal differences")

@@ -1,0 +1,77 @@
+"""Stage 1, cells: the frame as a grid of s x s pixel cells (the paper's "voxels"), about `cell_size_m` wide
+at the frame's median depth. A cell holds the mean 3D point and intensity of its valid pixels; cells that
+straddle a depth edge (depth spread above the mixed-cell limit) or hold too few readings are left out (`ok`)
+and their pixels are settled by the pixel stage."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+if TYPE_CHECKING:
+    from services.segmenter.core import SegmenterConfig
+
+
+@dataclass
+class Cells:
+    s: int  # cell side in pixels
+    share: np.ndarray  # (h, w) share of the cell's pixels with depth
+    zb: np.ndarray  # (h, w) float32 mean depth (0 where not ok)
+    intensity: np.ndarray  # (h, w) float32 ITU-R 601 luma of the mean colour
+    ok: np.ndarray  # (h, w) bool: usable cells
+    pts: tuple[np.ndarray, np.ndarray, np.ndarray]  # (x, y, z) of the cell centres, each (h, w) float32
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.zb.shape
+
+
+def choose_block_px(z: np.ndarray, fx: float, cfg: SegmenterConfig) -> int:
+    if cfg.block_px > 0:
+        return int(cfg.block_px)
+    sub = z[::8, ::8]
+    sub = sub[sub > 0]
+    if sub.size == 0:
+        return int(cfg.min_block_px)
+    s = cfg.cell_size_m * fx / float(np.median(sub))
+    return int(np.clip(round(s), cfg.min_block_px, cfg.max_block_px))
+
+
+def _area_mean(img: np.ndarray, s: int, h: int, w: int) -> np.ndarray:
+    return cv2.resize(img[: h * s, : w * s], (w, h), interpolation=cv2.INTER_AREA)
+
+
+def make_cells(
+    z: np.ndarray,
+    valid: np.ndarray,
+    color: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    cfg: SegmenterConfig,
+) -> Cells:
+    """Cell statistics by area resizing: means of z, z^2 and colour over the valid pixels."""
+    H, W = z.shape
+    s = choose_block_px(z, fx, cfg)
+    h, w = H // s, W // s
+    if h < 3 or w < 3:
+        raise ValueError(f"image: {W}x{H} is too small for {s}-pixel cells (need at least 3x3 cells)")
+    vf = valid.astype(np.float32)
+    share = _area_mean(vf, s, h, w)
+    rgb = _area_mean(color, s, h, w).astype(np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zb = _area_mean(z, s, h, w) / share
+        z2 = _area_mean(z * z, s, h, w) / share
+    ib = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
+    std = np.sqrt(np.maximum(z2 - zb * zb, 0))
+    ok = (share >= cfg.min_block_valid_share) & (std <= cfg.block_depth_std())
+    ok &= (zb >= cfg.min_depth_m) & (zb <= cfg.max_depth_m)
+    zb = np.where(ok, zb, 0).astype(np.float32)
+    uc = ((np.arange(w, dtype=np.float32) * s + (s - 1) / 2 - cx) / fx).astype(np.float32)
+    vc = ((np.arange(h, dtype=np.float32) * s + (s - 1) / 2 - cy) / fy).astype(np.float32)
+    pts = (uc[None, :] * zb, vc[:, None] * zb, zb)
+    return Cells(s, share, zb, ib, ok, pts)

@@ -1,0 +1,205 @@
+"""Stage 5, grow: clusters from the connectable cell pairs, then cluster-level rules.
+
+`grow` takes the connected components of the cell graph (OpenCV on a (2h-1, 2w-1) node/edge image: exactly the
+components of the graph); `merge_fragments` (refined) merges small pieces into a touching neighbour;
+`size_filter` and `support_filter` (refined) decide which clusters stay; `rank` numbers the kept ones by size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+if TYPE_CHECKING:
+    from services.segmenter.cells import Cells
+    from services.segmenter.core import SegmenterConfig
+    from services.segmenter.planes import Plane
+
+_AH, _BH = (slice(None), slice(None, -1)), (slice(None), slice(1, None))  # horizontal pairs (k, k+1)
+_AV, _BV = (slice(None, -1), slice(None)), (slice(1, None), slice(None))  # vertical pairs
+
+
+@dataclass
+class Clusters:
+    lab: np.ndarray  # (h, w) int32 cluster of every cell (0 = none)
+    n: int  # label count including 0
+    sizes: np.ndarray  # (n,) pixels with depth per cluster (sizes[0] = 0)
+    weights: np.ndarray  # (h * w,) pixels with depth per cell
+
+
+def _components(active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> tuple[np.ndarray, int]:
+    """Connected components of the block graph, via a node/edge image and OpenCV's 4-connected labelling."""
+    h, w = active.shape
+    grid = np.zeros((2 * h - 1, 2 * w - 1), np.uint8)
+    grid[::2, ::2] = active
+    grid[::2, 1::2] = eh
+    grid[1::2, ::2] = ev
+    n, lab = cv2.connectedComponents(grid, connectivity=4, ltype=cv2.CV_32S)
+    return lab[::2, ::2].copy(), int(n)
+
+
+def _sizes(lab: np.ndarray, weights: np.ndarray, n: int) -> np.ndarray:
+    sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
+    sizes[0] = 0
+    return sizes
+
+
+def grow(cells: Cells, active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> Clusters:
+    """Connected components of the active cells over the connectable pairs between two active cells."""
+    lab, n = _components(active, eh & active[_AH] & active[_BH], ev & active[_AV] & active[_BV])
+    lab[~active] = 0
+    weights = (cells.share * (cells.s * cells.s)).ravel()
+    return Clusters(lab, n, _sizes(lab, weights, n), weights)
+
+
+def _merge_fragments(
+    lab: np.ndarray,
+    sizes: np.ndarray,
+    pairs: np.ndarray,
+    min_size: float,
+    tiny: np.ndarray | None = None,
+    passes: int = 3,
+) -> np.ndarray:
+    """Merge fragments (below `min_size` pixels, or flagged `tiny` by physical size) into their largest
+    distance-connected neighbour; returns the cluster -> cluster map."""
+    n = len(sizes)
+    mapping = np.arange(n)
+    if len(pairs) == 0:
+        return mapping
+    for _ in range(passes):
+        la, lb = mapping[pairs[:, 0]], mapping[pairs[:, 1]]
+        diff = (la != lb) & (la > 0) & (lb > 0)
+        la, lb = la[diff], lb[diff]
+        if len(la) == 0:
+            break
+        cur = np.bincount(mapping, weights=sizes, minlength=n)
+        src = np.concatenate([la, lb])
+        dst = np.concatenate([lb, la])
+        small = cur[src] < min_size
+        if tiny is not None:
+            small |= tiny[src]
+        src, dst = src[small], dst[small]
+        if len(src) == 0:
+            break
+        # for every small cluster pick its largest neighbour (bigger than itself, so merging never cycles)
+        keep = cur[dst] > cur[src]
+        src, dst = src[keep], dst[keep]
+        if len(src) == 0:
+            break
+        order = np.lexsort((-cur[dst], src))
+        src, dst = src[order], dst[order]
+        first = np.r_[True, src[1:] != src[:-1]]
+        target = np.arange(n)
+        target[src[first]] = dst[first]
+        for _ in range(8):  # resolve chains a -> b -> c
+            target = target[target]
+        mapping = target[mapping]
+    return mapping
+
+
+def _extent(lab: np.ndarray, pts: tuple, n: int, sel: np.ndarray) -> np.ndarray:
+    """Largest side of every cluster's axis-aligned box over its cell centres."""
+    ls = lab.ravel()[sel]
+    ext = np.zeros(n, np.float32)
+    for c in pts:
+        v = c.ravel()[sel]
+        lo = np.full(n, np.inf, np.float32)
+        hi = np.full(n, -np.inf, np.float32)
+        np.minimum.at(lo, ls, v)
+        np.maximum.at(hi, ls, v)
+        ext = np.maximum(ext, np.where(np.isfinite(hi - lo), hi - lo, 0))
+    return ext
+
+
+def merge_fragments(
+    cl: Clusters,
+    cells: Cells,
+    active: np.ndarray,
+    dh: np.ndarray,
+    dv: np.ndarray,
+    fx: float,
+    cfg: SegmenterConfig,
+) -> Clusters:
+    """Fragments below `fragment_points` pixels or `fragment_extent_m` merge into their largest neighbour
+    among the clusters they touch by a distance-connected (C_d) pair of active cells."""
+    lab, n, pts, s = cl.lab, cl.n, cells.pts, cells.s
+    both_h = active[_AH] & active[_BH]
+    both_v = active[_AV] & active[_BV]
+    # distance-connected cell pairs that join two different clusters (merging keeps the others inside)
+    mh = dh & both_h & (lab[_AH] != lab[_BH])
+    mv = dv & both_v & (lab[_AV] != lab[_BV])
+    pairs = np.concatenate(
+        [np.stack([lab[_AH][mh], lab[_BH][mh]], 1), np.stack([lab[_AV][mv], lab[_BV][mv]], 1)]
+    )
+    tiny = None
+    if cfg.fragment_extent_m > 0 and len(pairs):
+        touching = np.zeros(n, bool)
+        touching[pairs.ravel()] = True
+        sel = active & touching[lab]
+        tiny = _extent(lab, pts, n, sel.ravel()) + s * np.float32(np.median(pts[2][sel])) / fx
+        tiny = (tiny < cfg.fragment_extent_m) & touching
+    mapping = _merge_fragments(lab, cl.sizes, pairs, cfg.fragment_points, tiny)
+    lab = mapping[lab]
+    return Clusters(lab, n, _sizes(lab, cl.weights, n), cl.weights)
+
+
+@dataclass
+class Kept:
+    keep: np.ndarray  # (n,) bool: clusters that pass the filters so far
+    sel: np.ndarray  # (h * w,) bool: cells of the clusters within the size limits
+    ls: np.ndarray  # their cluster labels
+
+
+def size_filter(cl: Clusters, cells: Cells, fx: float, cfg: SegmenterConfig) -> Kept:
+    """Size limits: pixel count and physical extent (largest side of the box over the cell centres)."""
+    n, sizes, pts, s = cl.n, cl.sizes, cells.pts, cells.s
+    keep = (sizes >= cfg.min_cluster_points) & (sizes <= cfg.max_cluster_points)
+    keep[0] = False
+    lf = cl.lab.ravel()
+    sel = keep[lf]
+    ls = lf[sel]
+    ext = np.zeros(n, np.float32)
+    for c in pts:
+        v = c.ravel()[sel]
+        lo = np.full(n, np.inf, np.float32)
+        hi = np.full(n, -np.inf, np.float32)
+        np.minimum.at(lo, ls, v)
+        np.maximum.at(hi, ls, v)
+        ext = np.maximum(ext, np.where(keep, hi - lo, 0))
+    zmean = np.bincount(ls, weights=pts[2].ravel()[sel], minlength=n) / np.maximum(
+        np.bincount(ls, minlength=n), 1
+    )
+    ext = ext + s * zmean / fx  # cell centres span one cell less than the object
+    keep &= (ext >= cfg.min_extent_m) & (ext <= cfg.max_extent_m)
+    return Kept(keep, sel, ls)
+
+
+def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> Kept:
+    """Objects stand on the largest plane: drop clusters mostly below it (the table's edge and legs, the floor
+    around it) and clusters that never come near it (a wall far behind)."""
+    if not planes:
+        return kept
+    pts, ls = cells.pts, kept.ls
+    sup = max(planes, key=lambda p: p.inliers)
+    height = (pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset).ravel()
+    hs = height[kept.sel]
+    mean_h = np.bincount(ls, weights=hs, minlength=n) / np.maximum(np.bincount(ls, minlength=n), 1)
+    low = np.full(n, np.inf, np.float32)
+    np.minimum.at(low, ls, hs.astype(np.float32))
+    return Kept(kept.keep & (mean_h > 0) & (low < cfg.support_max_gap_m), kept.sel, ls)
+
+
+def rank(cl: Clusters, keep: np.ndarray, cfg: SegmenterConfig) -> tuple[np.ndarray, int, int]:
+    """(cell labels 1..K of the kept clusters, largest first, at most max_proposals; dropped; truncated)."""
+    sizes, n = cl.sizes, cl.n
+    cand = np.flatnonzero(keep)
+    order = cand[np.argsort(-sizes[cand], kind="stable")]
+    truncated = max(0, len(order) - cfg.max_proposals)
+    order = order[: cfg.max_proposals]
+    lut = np.zeros(n, np.uint16)
+    lut[order] = np.arange(1, len(order) + 1, dtype=np.uint16)
+    num_dropped = int(np.count_nonzero(sizes[1:] > 0)) - len(order) - truncated
+    return lut[cl.lab], max(num_dropped, 0), truncated

@@ -1,0 +1,120 @@
+"""Stage 2, normals: per cell from the differences to the neighbouring cells `step` away (one-sided across a
+depth jump or next to an unusable cell), optionally box-smoothed. A numba kernel and the numpy code give the
+same normals (tests/test_segmenter_core.py)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from services.segmenter.jit import HAVE_NUMBA, njit
+
+
+def _cross(a: tuple, b: tuple) -> tuple:
+    ax, ay, az = a
+    bx, by, bz = b
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+def _normals_kernel(px, py, pz, ok, lim, step, nx, ny, nz):
+    """`block_normals` in one compiled pass (same arithmetic order)."""
+    h, w = px.shape
+    t = np.zeros((2, 3), np.float32)
+    for i in range(h):
+        for j in range(w):
+            t[:] = 0
+            for axis in range(2):
+                for side in range(2):  # forward (k -> k+step), then backward (k-step -> k)
+                    if axis == 1:
+                        i0, j0, i1, j1 = (i, j, i, j + step) if side == 0 else (i, j - step, i, j)
+                    else:
+                        i0, j0, i1, j1 = (i, j, i + step, j) if side == 0 else (i - step, j, i, j)
+                    if i0 < 0 or j0 < 0 or i1 >= h or j1 >= w:
+                        continue
+                    dz = pz[i1, j1] - pz[i0, j0]
+                    if ok[i0, j0] and ok[i1, j1] and abs(dz) < lim:
+                        t[axis, 0] += px[i1, j1] - px[i0, j0]
+                        t[axis, 1] += py[i1, j1] - py[i0, j0]
+                        t[axis, 2] += dz
+            ax, ay, az = t[0, 0], t[0, 1], t[0, 2]  # ty (axis 0) x tx (axis 1)
+            bx, by, bz = t[1, 0], t[1, 1], t[1, 2]
+            cx_ = ay * bz - az * by
+            cy_ = az * bx - ax * bz
+            cz_ = ax * by - ay * bx
+            norm = np.sqrt(cx_ * cx_ + cy_ * cy_ + cz_ * cz_)
+            if not ok[i, j] or norm < 1e-12:
+                nx[i, j] = np.nan
+                ny[i, j] = np.nan
+                nz[i, j] = np.nan
+                continue
+            sign = (
+                np.float32(-1.0) if cx_ * px[i, j] + cy_ * py[i, j] + cz_ * pz[i, j] > 0 else np.float32(1.0)
+            )
+            inv = sign / norm
+            nx[i, j] = cx_ * inv
+            ny[i, j] = cy_ * inv
+            nz[i, j] = cz_ * inv
+
+
+_normals_kernel = njit(_normals_kernel)
+
+
+def block_normals(pts: tuple, ok: np.ndarray, jump_m: float, step: int = 1, compiled: bool = True) -> tuple:
+    """Normals (nx, ny, nz) from differences to neighbouring blocks `step` away.
+
+    Each tangent is the sum of the forward and backward differences that are available; a difference
+    across a depth jump (> jump_m per step) or to an invalid block is left out (one-sided at edges).
+    """
+    px, py, pz = pts
+    lim = jump_m * step
+    if compiled and HAVE_NUMBA:
+        out = tuple(np.empty_like(px, dtype=np.float32) for _ in range(3))
+        _normals_kernel(px, py, pz, ok, np.float32(lim), int(step), *out)
+        return out
+
+    def tangent(axis: int) -> tuple:
+        if axis == 1:
+            a, b = (slice(None), slice(None, -step)), (slice(None), slice(step, None))
+        else:
+            a, b = (slice(None, -step), slice(None)), (slice(step, None), slice(None))
+        dz = pz[b] - pz[a]
+        good = (ok[a] & ok[b] & (np.abs(dz) < lim)).astype(np.float32)
+        out = []
+        for ch, d in ((px, None), (py, None), (pz, dz)):
+            diff = (ch[b] - ch[a] if d is None else d) * good
+            t = np.zeros_like(ch)
+            t[a] += diff
+            t[b] += diff
+            out.append(t)
+        return tuple(out)
+
+    tx, ty = tangent(1), tangent(0)
+    nx, ny, nz = _cross(ty, tx)
+    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+    bad = ~ok | (norm < 1e-12)
+    # orient towards the camera at the origin: n . p < 0
+    sign = np.where(nx * px + ny * py + nz * pz > 0, -1.0, 1.0).astype(np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = np.where(bad, np.nan, sign / norm).astype(np.float32)
+    return nx * inv, ny * inv, nz * inv
+
+
+def smooth_normals(n: tuple, radius: int) -> tuple:
+    if radius <= 0:
+        return n
+    good = np.isfinite(n[0])
+    k = 2 * radius + 1
+    acc = [
+        cv2.boxFilter(
+            np.where(good, c, 0).astype(np.float32),
+            -1,
+            (k, k),
+            normalize=False,
+            borderType=cv2.BORDER_CONSTANT,
+        )
+        for c in n
+    ]
+    norm = np.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = np.where(good & (norm > 1e-12), 1.0 / norm, np.nan).astype(np.float32)
+    return acc[0] * inv, acc[1] * inv, acc[2] * inv

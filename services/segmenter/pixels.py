@@ -1,0 +1,168 @@
+"""Stage 6, pixels: cell clusters back to pixel masks. Each valid pixel in or next to a cluster's cells takes the
+label of the cell (its own or one of the 8 around it) whose depth it matches, so masks follow depth edges to
+the pixel; pixels on a removed plane stay background. A numba kernel and the numpy code give the same labels."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from services.segmenter.jit import HAVE_NUMBA, njit
+from services.segmenter.planes import Plane
+
+if TYPE_CHECKING:
+    from services.segmenter.core import SegmenterConfig
+
+
+def _pixels_kernel(
+    z, lb, zb, near, uniform, cell_near, s, tol, own_pref, planes, plane_thr, fx, fy, cx, cy, out
+):
+    """The pixel stage of `pixel_labels` in one compiled pass over the cells near a cluster."""
+    h, w = lb.shape
+    for bi in range(h):
+        for bj in range(w):
+            if not near[bi, bj]:
+                continue
+            own = lb[bi, bj]
+            for v in range(bi * s, bi * s + s):
+                for u in range(bj * s, bj * s + s):
+                    zz = z[v, u]
+                    if not zz > 0:
+                        continue
+                    lab = 0
+                    best = tol
+                    if own > 0:
+                        d = abs(zz - zb[bi, bj]) - own_pref
+                        if d < tol:
+                            lab = own
+                            best = d
+                    if not (uniform[bi, bj] and lab > 0):
+                        for di in range(-1, 2):
+                            for dj in range(-1, 2):
+                                ni, nj = bi + di, bj + dj
+                                if (di == 0 and dj == 0) or ni < 0 or nj < 0 or ni >= h or nj >= w:
+                                    continue
+                                if lb[ni, nj] > 0:
+                                    d = abs(zz - zb[ni, nj])
+                                    if d < best:
+                                        best = d
+                                        lab = lb[ni, nj]
+                    if lab > 0 and cell_near[bi, bj]:
+                        qx = (u - cx) / fx * zz
+                        qy = (v - cy) / fy * zz
+                        for k in range(planes.shape[0]):
+                            if (
+                                abs(qx * planes[k, 0] + qy * planes[k, 1] + zz * planes[k, 2] + planes[k, 3])
+                                < plane_thr
+                            ):
+                                lab = 0
+                                break
+                    out[v, u] = lab
+
+
+_pixels_kernel = njit(_pixels_kernel)
+
+
+def pixel_labels(
+    z: np.ndarray,
+    lb: np.ndarray,
+    zb: np.ndarray,
+    s: int,
+    planes: list[Plane],
+    pts: tuple,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    cfg: SegmenterConfig,
+) -> np.ndarray:
+    """Back-project block clusters to pixels: each valid pixel in or next to a cluster's cells joins the
+    cell among its own and the 8 around it whose depth it matches best (own cell preferred), so masks follow
+    depth edges at pixel resolution. Pixels on a removed plane stay background even inside an object's cell
+    (its base). Only pixels of cells near a cluster are touched (no full-image passes)."""
+    H, W = z.shape
+    h, w = lb.shape
+    out = np.zeros((H, W), np.uint16)
+    if not lb.any():
+        return out
+    tol = np.float32(cfg.distance_threshold_m)
+    own_pref = np.float32(0.25) * tol  # a neighbour cell must match clearly better to win
+    near = cv2.dilate((lb > 0).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    # cells whose 3x3 neighbourhood is one label: their matching pixels need no neighbour search
+    wp = w + 2
+    lpad = np.pad(lb, 1).ravel()
+    lp2 = lpad.reshape(h + 2, wp)
+    uniform = np.ones((h, w), bool)
+    for di in (0, 1, 2):
+        for dj in (0, 1, 2):
+            uniform &= lp2[di : di + h, dj : dj + w] == lb
+    # only cells close to a removed plane are tested per pixel
+    cell_near = np.zeros((h, w), bool)
+    px, py, pz = pts
+    for pl in planes:
+        d = np.abs(px * pl.normal[0] + py * pl.normal[1] + pz * pl.normal[2] + pl.offset)
+        cell_near |= d < 3 * cfg.plane_distance_m + cfg.block_depth_std()
+    cell_near = cv2.dilate(cell_near.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    if cfg.compiled and HAVE_NUMBA:
+        pl_arr = np.array([[*p.normal, p.offset] for p in planes], np.float64).reshape(-1, 4)
+        zbf = np.where(lb > 0, zb, np.inf).astype(np.float32)
+        _pixels_kernel(
+            np.ascontiguousarray(z, np.float32), lb, zbf, near, uniform, cell_near, int(s), tol, own_pref,
+            pl_arr, float(cfg.plane_distance_m), float(fx), float(fy), float(cx), float(cy), out,
+        )  # fmt: skip
+        return out
+    bi, bj = np.nonzero(near)
+    dy, dx = np.divmod(np.arange(s * s), s)
+    v = (bi[:, None] * s + dy[None, :]).ravel()
+    u = (bj[:, None] * s + dx[None, :]).ravel()
+    zz = z[v, u]
+    has = zz > 0
+    v, u, zz = v[has], u[has], zz[has]
+    bi, bj = v // s, u // s
+    zpad = np.pad(np.where(lb > 0, zb, np.inf).astype(np.float32), 1, constant_values=np.inf).ravel()
+    base = (bi + 1) * wp + (bj + 1)
+    best = np.abs(zz - zpad[base]) - own_pref
+    lab = lpad[base]
+    lab[best >= tol] = 0
+    look = np.flatnonzero(~(uniform[bi, bj] & (lab > 0)))
+    if len(look):
+        zl, bl = zz[look], base[look]
+        bestl = np.minimum(best[look], tol)
+        labl = lab[look]
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                if di == 0 and dj == 0:
+                    continue
+                nb = bl + (di * wp + dj)
+                dz = np.abs(zl - zpad[nb])
+                better = dz < bestl
+                bestl[better] = dz[better]
+                labl[better] = lpad[nb[better]]
+        lab[look] = labl
+    if planes:
+        t = np.flatnonzero((lab > 0) & cell_near[bi, bj])
+        if len(t):
+            zt = zz[t]
+            q = np.stack([(u[t] - cx) / fx * zt, (v[t] - cy) / fy * zt, zt], 1)
+            on = np.zeros(len(t), bool)
+            for pl in planes:
+                on |= pl.distance(q) < cfg.plane_distance_m
+            lab[t[on]] = 0
+    out[v, u] = lab
+    return out
+
+
+def label_windows(lb: np.ndarray, s: int) -> list[tuple[slice, slice] | None]:
+    """Per label of the cell labels `lb`: the pixel window that holds its mask (its cells, one cell around)."""
+    h, w = lb.shape
+    slices: list[tuple[slice, slice] | None] = []
+    for sl in ndimage.find_objects(lb):
+        if sl is None:
+            slices.append(None)
+            continue
+        slices.append((slice(max(sl[0].start - 1, 0) * s, min(sl[0].stop + 1, h) * s),
+                       slice(max(sl[1].start - 1, 0) * s, min(sl[1].stop + 1, w) * s)))  # fmt: skip
+    return slices

@@ -1,0 +1,102 @@
+"""Stage 3, planes: RANSAC removal of large planes (the table, the floor, a wall). Hypotheses come from random
+triplets of nearby cells, scored on a sample in one matrix product and refitted by least squares; planes are
+removed one after another while one holds `plane_min_share` of the cells."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from services.segmenter.core import SegmenterConfig
+
+
+@dataclass
+class Plane:
+    normal: np.ndarray  # (3,) unit, oriented towards the camera
+    offset: float  # n . p + offset = 0 on the plane (offset > 0: camera on the normal's side)
+    inliers: int
+
+    def distance(self, pts: np.ndarray) -> np.ndarray:
+        return np.abs(pts @ self.normal + self.offset)
+
+
+def ransac_planes(
+    pts: np.ndarray,
+    normals: np.ndarray,
+    grid_shape: tuple[int, int],
+    flat_idx: np.ndarray,
+    cfg: SegmenterConfig,
+    rng: np.random.Generator,
+) -> tuple[list[Plane], np.ndarray]:
+    """Remove large planes one after another; returns the planes and the per-point 'on a plane' flags.
+
+    `pts`/`normals` are (N, 3) for the valid cells whose flat grid indices are `flat_idx`. Triplets are
+    drawn near each other on the grid (a plane is locally likely), scored on a sample in one matrix product.
+    """
+    total = len(pts)
+    h, w = grid_shape
+    on_plane = np.zeros(total, bool)
+    planes: list[Plane] = []
+    cos_lim = np.float32(np.cos(np.deg2rad(cfg.plane_normal_angle_deg)))
+    thr = np.float32(cfg.plane_distance_m)
+    need = max(3, int(np.ceil(cfg.plane_min_share * total)))
+    pos = np.full(h * w, -1, np.int64)  # grid index -> row in pts
+    pos[flat_idx] = np.arange(total)
+    radius = max(3, min(h, w) // 6)
+    k = cfg.ransac_iterations
+    for _ in range(cfg.max_planes):
+        free = np.flatnonzero(~on_plane)
+        if len(free) < need:
+            break
+        first = free[rng.integers(0, len(free), k)]
+        fi, fj = np.divmod(flat_idx[first], w)
+        off = rng.integers(-radius, radius + 1, (2, 2, k))
+        second = pos[np.clip(fi + off[0, 0], 0, h - 1) * w + np.clip(fj + off[0, 1], 0, w - 1)]
+        third = pos[np.clip(fi + off[1, 0], 0, h - 1) * w + np.clip(fj + off[1, 1], 0, w - 1)]
+        good = (second >= 0) & (third >= 0)
+        a, b, c = pts[first], pts[np.maximum(second, 0)], pts[np.maximum(third, 0)]
+        hyp = np.cross(b - a, c - a)
+        norm = np.linalg.norm(hyp, axis=1, keepdims=True)
+        norm[(norm[:, 0] < 1e-9) | ~good] = np.inf
+        hyp = (hyp / norm).astype(np.float32)
+        hoff = -(hyp * a).sum(1)
+        sample = free[rng.integers(0, len(free), min(len(free), cfg.ransac_sample_points))]
+        sp, sn = pts[sample], normals[sample]
+        inl = np.abs(sp @ hyp.T + hoff) < thr
+        with np.errstate(invalid="ignore"):
+            inl &= np.abs(sn @ hyp.T) > cos_lim
+        best = int(np.argmax(np.count_nonzero(inl, axis=0)))
+        pn, po = hyp[best].astype(np.float64), float(hoff[best])
+        if not np.isfinite(pn).all() or pn @ pn < 0.5:
+            break
+        fmask = ~on_plane
+
+        def inliers(pn: np.ndarray, po: float, fmask: np.ndarray = fmask) -> np.ndarray:
+            n32 = pn.astype(np.float32)
+            with np.errstate(invalid="ignore"):
+                return fmask & (np.abs(pts @ n32 + np.float32(po)) < thr) & (np.abs(normals @ n32) > cos_lim)
+
+        for _refit in range(cfg.ransac_refits):  # least squares on the inliers (smallest scatter axis)
+            sel = inliers(pn, po)
+            if sel.sum() < 3:
+                break
+            q = pts[sel]
+            if len(q) > 5000:
+                q = q[rng.integers(0, len(q), 5000)]
+            mu = q.mean(0, dtype=np.float64)
+            qc = q - mu
+            _, vecs = np.linalg.eigh(qc.T @ qc)
+            pn = vecs[:, 0]
+            po = float(-pn @ mu)
+        if po < 0:
+            pn, po = -pn, -po
+        sel = inliers(pn, po)
+        count = int(sel.sum())
+        if count < need:
+            break
+        planes.append(Plane(pn.astype(np.float64), po, count))
+        on_plane |= sel
+    return planes, on_plane
