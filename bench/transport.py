@@ -44,7 +44,7 @@ TARGET_COMPRESSED_FPS = 30.0
 
 def make_payload_frame(path: Path, height: int, width: int) -> None:
     """One realistic RGB-D frame (the synthetic world, else the built-in table-top) saved for both processes."""
-    from services.bridge.core import SyntheticReader, SynthOptions
+    from services.bridge.readers.synthetic import SyntheticReader, SynthOptions
 
     raw = next(SyntheticReader(SynthOptions(frames=1, width=width, height=height, seed=3)).frames(0, None, 1))
     k = raw.intrinsics

@@ -15,16 +15,10 @@ from typer.testing import CliRunner
 from common.bus import Delivery, MemoryBus, MemoryNetwork
 from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
 from common.messages import Frame
-from services.bridge.core import (
-    TUM_DEPTH_SCALE,
-    TUM_INTRINSICS,
-    SourceError,
-    open_source,
-    replay,
-    scale_intrinsics,
-    shared_data_dir,
-)
+from services.bridge.core import SourceError, open_source, replay, scale_intrinsics
 from services.bridge.node import BridgeConfig, BridgeNode
+from services.bridge.readers.shared_data import shared_data_dir
+from services.bridge.readers.tum import TUM_DEPTH_SCALE, TUM_INTRINSICS
 
 K = Intrinsics(width=32, height=24, fx=30.0, fy=31.0, cx=15.5, cy=11.5)
 SHARED = shared_data_dir()
