@@ -305,3 +305,30 @@ def test_compiled_edge_kernel_matches_numpy(mixed_scene, method):
     a, b = (labels_from_proposals(out[c]) for c in (False, True))
     assert len(out[False].proposals) == len(out[True].proposals) > 0
     assert (a == b).mean() > 0.999
+
+
+def test_connectability_rules_and_their_named_thresholds():
+    import itertools
+
+    from services.segmenter import connect
+    from services.segmenter.conditional import method_for
+
+    for c_d, c_s, c_c in itertools.product([False, True], repeat=3):
+        got = connect.paper_rule(np.array([c_d]), np.array([c_s]), np.array([c_c]))
+        assert bool(got[0]) == (c_d and (c_s or c_c)), (c_d, c_s, c_c)
+    for cues in itertools.product([False, True], repeat=4):
+        got = connect.refined_rule(*(np.array([c]) for c in cues))
+        assert bool(got[0]) == (cues[0] and any(cues[1:])), cues
+    cfg = SegmenterConfig()
+    assert (
+        (cfg.distance_threshold_m, cfg.normal_angle_deg, cfg.intensity_threshold)
+        == (
+            connect.SIGMA_D_M,
+            connect.SIGMA_S_DEG,
+            connect.SIGMA_C,
+        )
+        == (0.02, 10.0, 8.0)
+    )
+    assert method_for(SegmenterConfig.paper()).name == "paper" and method_for(cfg).name == "refined"
+    with pytest.raises(ValueError, match="method"):
+        method_for(SegmenterConfig(method="dbscan"))
