@@ -1,17 +1,24 @@
 """msgpack codec for the message contract, with numpy arrays and optional image compression.
 
-Wire format of a message: a msgpack map ``{"kind": "Frame", "schema_version": 1, ...fields}``.
-Every numpy array becomes ``{"$nd": "raw"|"png"|"jpeg", "dtype": "<u2", "shape": [H, W], "data": bytes}``:
-raw bytes are C-order in the stated dtype; png/jpeg hold one image that decodes to exactly that
-shape and dtype. Only arrays that look like images are compressed: (H, W, 3) uint8 by the colour codec,
-(H, W) uint16 by the depth codec (PNG only: lossless), (H, W) uint8 label maps by PNG when colour or depth
-compression is on.
+Wire format of a message (schema version 2): a msgpack map, the *header*,
+``{"kind": "Frame", "schema_version": 2, ...fields}``, then, for large raw arrays, a *data section*: their
+bytes laid out one after another, the section and every array starting on a 64-byte boundary.
+Every numpy array in the header is a map ``{"$nd": "raw"|"png"|"jpeg", "dtype": "<u2", "shape": [H, W], ...}``:
+* raw arrays of at least OUT_OF_LINE_BYTES carry ``"offset": int``: their C-order bytes lie at
+  ``data_start + offset``, where ``data_start`` is the header's length rounded up to 64. The reader wraps
+  them with ``np.frombuffer`` on the payload: no copy on either side beyond the one into the payload;
+* smaller raw arrays carry ``"data": bytes`` inline;
+* png/jpeg hold one image in ``"data"`` that decodes to exactly that shape and dtype. Only arrays that look
+  like images are compressed: (H, W, 3) uint8 by the colour codec, (H, W) uint16 by the depth codec (PNG
+  only: lossless), (H, W) uint8 label maps by PNG when colour or depth compression is on.
 
-Decoding never trusts the sender: sizes are checked before anything is allocated.
+Decoding never trusts the sender: sizes and offsets are checked before anything is allocated.
 """
 
 from __future__ import annotations
 
+import io
+import math
 from typing import Any, Literal, TypeVar
 
 import cv2
@@ -29,6 +36,8 @@ DepthCodec = Literal["raw", "png"]
 MAX_MESSAGE_BYTES = 512 * 1024 * 1024
 MAX_ARRAY_BYTES = 256 * 1024 * 1024
 MIN_IMAGE_SIDE = 16  # smaller arrays are not worth compressing
+OUT_OF_LINE_BYTES = 1024  # raw arrays this large go to the data section (smaller: the padding costs more)
+ALIGN = 64  # data section and arrays start on cache-line boundaries, so frombuffer views are aligned
 ALLOWED_DTYPES = {
     np.dtype(t).str
     for t in (
@@ -77,11 +86,32 @@ class Codec:
     def encode(self, msg: Message) -> bytes:
         body = {"kind": msg.kind}
         body.update(_fields(msg))
-        return msgpack.packb(body, default=self._default, use_bin_type=True)
+        section: list[memoryview] = []  # large raw arrays, in the order their offsets were given
+        size = 0
+
+        def default(obj: Any) -> Any:
+            nonlocal size
+            if isinstance(obj, np.ndarray):
+                packed = self._pack_array(obj)
+                data = packed.get("data")
+                if packed["$nd"] == "raw" and len(data) >= OUT_OF_LINE_BYTES:
+                    del packed["data"]
+                    packed["offset"] = size
+                    section.append(data)
+                    size = _aligned(size + len(data))
+                return packed
+            return self._default(obj)
+
+        header = msgpack.packb(body, default=default, use_bin_type=True)
+        if not section:
+            return header
+        # one copy of every array, straight into the payload (packb would copy, grow and copy again)
+        parts: list[bytes | memoryview] = [header, bytes(_aligned(len(header)) - len(header))]
+        for data in section:
+            parts += [data, bytes(_aligned(len(data)) - len(data))]
+        return b"".join(parts)
 
     def _default(self, obj: Any) -> Any:
-        if isinstance(obj, np.ndarray):
-            return self._pack_array(obj)
         if isinstance(obj, BaseModel):
             return _fields(obj)
         if isinstance(obj, np.generic):
@@ -138,18 +168,40 @@ class Codec:
     def decode(self, data: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
         if len(data) > MAX_MESSAGE_BYTES:
             raise CodecError(f"message: {len(data)} bytes exceeds the {MAX_MESSAGE_BYTES}-byte limit")
+        if not isinstance(data, bytes):
+            data = bytes(data)  # the arrays below are views of it: it must not change under them
+        refs: list[dict] = []
+
+        def hook(obj: dict) -> Any:
+            if "$nd" not in obj:
+                return obj
+            if "offset" in obj and "data" not in obj:
+                refs.append(obj)  # resolved once the header's length is known
+                return obj
+            return unpack_array(obj)
+
         try:
-            body = msgpack.unpackb(
-                bytes(data),
+            # BytesIO over bytes shares the buffer; the unpacker reads only the header's chunks of it
+            unpacker = msgpack.Unpacker(
+                io.BytesIO(data),
                 raw=False,
                 strict_map_key=True,
-                object_hook=_unpack_hook,
+                object_hook=hook,
                 max_bin_len=MAX_ARRAY_BYTES,
+                read_size=64 * 1024,
             )
+            body = unpacker.unpack()
+            header_len = unpacker.tell()
         except CodecError:
             raise
         except Exception as e:  # msgpack raises several unrelated types on garbage
             raise CodecError(f"message: not valid msgpack ({type(e).__name__}: {e})") from None
+        if refs:
+            _resolve_refs(body, refs, data, _aligned(header_len))
+        elif header_len != len(data):
+            raise CodecError(
+                f"message: not valid msgpack: {len(data) - header_len} bytes after the header, no array refers to them"
+            )
         if not isinstance(body, dict):
             raise CodecError(f"message: expected a map at top level, got {type(body).__name__}")
         kind = body.pop("kind", None)
@@ -172,19 +224,54 @@ class Codec:
             raise CodecError(f"{kind}.{loc}: {err['msg']} (value {value})") from None
 
 
+def _aligned(n: int) -> int:
+    return -(-n // ALIGN) * ALIGN
+
+
+def _resolve_refs(body: Any, refs: list[dict], data: bytes, start: int) -> None:
+    """Replace every out-of-line array map in the decoded header by a view of its bytes in `data`."""
+    views: dict[int, np.ndarray] = {}
+    for ref in refs:
+        views[id(ref)] = _view_array(ref, data, start)
+
+    def walk(obj: Any) -> Any:
+        if isinstance(obj, dict):
+            if id(obj) in views:
+                return views[id(obj)]
+            for k, v in obj.items():
+                if isinstance(v, dict | list):
+                    obj[k] = walk(v)
+        elif isinstance(obj, list):
+            for i, v in enumerate(obj):
+                if isinstance(v, dict | list):
+                    obj[i] = walk(v)
+        return obj
+
+    walk(body)
+
+
+def _view_array(obj: dict, data: bytes, start: int) -> np.ndarray:
+    dt, shape, nbytes = _check_array_header(obj)
+    if obj.get("$nd") != "raw":
+        raise CodecError(f"array.offset: only raw arrays are stored out of line, not {obj.get('$nd')!r}")
+    off = obj.get("offset")
+    if not isinstance(off, int) or isinstance(off, bool) or off < 0 or off % ALIGN:
+        raise CodecError(f"array.offset: {off!r} is not a non-negative multiple of {ALIGN}")
+    if start + off + nbytes > len(data):
+        raise CodecError(
+            f"array.offset: {off} + {nbytes} bytes runs past the payload ({len(data) - start} data bytes)"
+        )
+    count = nbytes // dt.itemsize
+    return np.frombuffer(data, dtype=dt, count=count, offset=start + off).reshape(shape)
+
+
 def _fields(model: BaseModel) -> dict:
     # model_dump() deep-copies numpy arrays (milliseconds per frame); the codec only needs a shallow walk
     return {name: getattr(model, name) for name in type(model).model_fields}
 
 
-def _unpack_hook(obj: dict) -> Any:
-    if "$nd" not in obj:
-        return obj
-    return unpack_array(obj)
-
-
-def unpack_array(obj: dict) -> np.ndarray:
-    kind, dtype, shape, data = obj.get("$nd"), obj.get("dtype"), obj.get("shape"), obj.get("data")
+def _check_array_header(obj: dict) -> tuple[np.dtype, list[int], int]:
+    kind, dtype, shape = obj.get("$nd"), obj.get("dtype"), obj.get("shape")
     if kind not in ("raw", "png", "jpeg"):
         raise CodecError(f"array.$nd: unknown array codec {kind!r}")
     if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
@@ -195,12 +282,19 @@ def unpack_array(obj: dict) -> np.ndarray:
         or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
     ):
         raise CodecError(f"array.shape: {shape!r} is not a list of non-negative ints")
-    if not isinstance(data, bytes):
-        raise CodecError(f"array.data: expected bytes, got {type(data).__name__}")
     dt = np.dtype(dtype)
-    nbytes = int(np.prod(shape, dtype=np.float64)) * dt.itemsize
+    nbytes = math.prod(shape) * dt.itemsize  # python ints: a huge claimed shape cannot overflow
     if nbytes > MAX_ARRAY_BYTES:
         raise CodecError(f"array.shape: {shape} claims {nbytes} bytes, over the {MAX_ARRAY_BYTES}-byte limit")
+    return dt, shape, nbytes
+
+
+def unpack_array(obj: dict) -> np.ndarray:
+    """An inline array map (``data`` present) as a numpy array."""
+    dt, shape, nbytes = _check_array_header(obj)
+    kind, dtype, data = obj["$nd"], obj["dtype"], obj.get("data")
+    if not isinstance(data, bytes):
+        raise CodecError(f"array.data: expected bytes, got {type(data).__name__}")
     if kind == "raw":
         if len(data) != nbytes:
             raise CodecError(f"array.data: {len(data)} bytes for shape {shape} {dtype} (needs {nbytes})")

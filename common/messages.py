@@ -18,7 +18,7 @@ from typing import Annotated, Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PlainValidator, WithJsonSchema, field_validator
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: large raw arrays travel out of line (common/codec.py)
 
 _ND_JSON_SCHEMA = {
     "type": "object",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+
 import msgpack
 import numpy as np
 import pytest
@@ -9,7 +11,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common.codec import ALLOWED_DTYPES, MAX_ARRAY_BYTES, MIN_IMAGE_SIDE, Codec, CodecError, encoding_for
+from common.codec import (
+    ALIGN,
+    ALLOWED_DTYPES,
+    MAX_ARRAY_BYTES,
+    MIN_IMAGE_SIDE,
+    Codec,
+    CodecError,
+    encoding_for,
+)
 from common.messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,
@@ -32,6 +42,11 @@ def frame(color: np.ndarray, depth: np.ndarray, **kw) -> Frame:
 def arrays_of(dtype: str, max_side: int = 12) -> st.SearchStrategy[np.ndarray]:
     shapes = hnp.array_shapes(min_dims=0, max_dims=4, min_side=0, max_side=max_side)
     return hnp.arrays(np.dtype(dtype), shapes)
+
+
+def header(payload: bytes) -> dict:
+    """The payload's msgpack header alone (large raw arrays follow it out of line)."""
+    return msgpack.Unpacker(io.BytesIO(payload), raw=False).unpack()
 
 
 def same(a: np.ndarray, b: np.ndarray) -> bool:
@@ -119,11 +134,11 @@ def test_png_is_lossless_jpeg_within_tolerance(seed, h, w, depth):
 def test_compression_applies_only_where_it_pays():
     color = smooth_image(0, 64, 64)
     depth = np.full((64, 64), 1000, np.uint16)
-    body = msgpack.unpackb(JPEG.encode(frame(color, depth)))
+    body = header(JPEG.encode(frame(color, depth)))
     assert body["color"]["$nd"] == "jpeg" and body["depth"]["$nd"] == "png"
-    tiny = msgpack.unpackb(JPEG.encode(frame(color[:8, :8], depth[:8, :8])))
+    tiny = header(JPEG.encode(frame(color[:8, :8], depth[:8, :8])))
     assert tiny["color"]["$nd"] == "raw" and tiny["depth"]["$nd"] == "raw"  # smaller than MIN_IMAGE_SIDE
-    floaty = msgpack.unpackb(JPEG.encode(frame(color.astype(np.float32), depth.astype(np.float32))))
+    floaty = header(JPEG.encode(frame(color.astype(np.float32), depth.astype(np.float32))))
     assert floaty["color"]["$nd"] == "raw" and floaty["depth"]["$nd"] == "raw"
     assert len(PNG.encode(frame(color, depth))) < len(RAW.encode(frame(color, depth))) / 2
 
@@ -212,7 +227,7 @@ def mutate(path: list[str], value) -> bytes:
 
 
 BAD = [
-    (["schema_version"], 2, r"schema_version: 2 is not supported"),
+    (["schema_version"], 1, r"schema_version: 1 is not supported"),
     (["schema_version"], "1", r"schema_version: '1' is not supported"),
     (["kind"], "Nope", r"kind: unknown message kind 'Nope'"),
     (["seq"], "abc", r"Frame\.seq: .*\(value 'abc'\)"),
@@ -261,14 +276,14 @@ def test_500_mb_claimed_by_the_array_header_is_refused_before_allocation():
 
 def test_500_mb_claimed_by_a_msgpack_bin_header_is_refused():
     # bin32 header (0xc6) claiming 500 MB followed by 10 bytes: must not try to read/allocate 500 MB
-    body = msgpack.packb({"kind": "Frame", "schema_version": 1, "x": b"abc"})
+    body = msgpack.packb({"kind": "Frame", "schema_version": SCHEMA_VERSION, "x": b"abc"})
     forged = body[: body.index(b"\xc4\x03")] + b"\xc6" + (500_000_000).to_bytes(4, "big") + b"abcdefghij"
     with pytest.raises(CodecError, match="not valid msgpack"):
         RAW.decode(forged, Frame)
 
 
 def test_image_whose_header_lies_about_its_shape():
-    body = msgpack.unpackb(PNG.encode(frame(smooth_image(1, 32, 32), np.ones((32, 32), np.uint16))))
+    body = header(PNG.encode(frame(smooth_image(1, 32, 32), np.ones((32, 32), np.uint16))))
     body["color"]["shape"] = [16, 64, 3]
     with pytest.raises(
         CodecError, match=r"array\.data: png image is \(32, 32, 3\) uint8, header says \[16, 64, 3\]"
@@ -281,3 +296,68 @@ def test_invalid_codec_settings_name_the_setting():
         Codec("gif")
     with pytest.raises(ValueError, match="depth codec: 'jpeg'.*lossless"):
         Codec("raw", "jpeg")
+
+
+# --- zero-copy layout ------------------------------------------------------------------------------
+
+
+def test_large_raw_arrays_are_views_of_the_payload_and_equal_the_inline_path():
+    color = np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    depth = np.arange(48 * 64, dtype=np.uint16).reshape(48, 64)
+    payload = RAW.encode(frame(color, depth))
+    head = header(payload)
+    assert "offset" in head["color"] and "data" not in head["color"]  # out of line
+    assert head["color"]["offset"] % ALIGN == 0 and head["depth"]["offset"] % ALIGN == 0
+    out = RAW.decode(payload, Frame)
+    assert same(out.color, color) and same(out.depth, depth)
+    buf = np.frombuffer(payload, np.uint8)
+    assert np.shares_memory(out.color, buf) and np.shares_memory(out.depth, buf), "decoded without a copy"
+    # the same message with every array inline (the layout small arrays use) decodes to the same arrays
+    inline = dict(head)
+    for name, a in (("color", color), ("depth", depth)):
+        inline[name] = {"$nd": "raw", "dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+    old = RAW.decode(msgpack.packb(inline), Frame)
+    assert same(old.color, out.color) and same(old.depth, out.depth)
+
+
+def test_small_raw_arrays_stay_inline():
+    payload = RAW.encode(frame(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.uint16)))
+    assert "data" in header(payload)["color"] and len(payload) == len(msgpack.packb(header(payload)))
+
+
+def _out_of_line_payload() -> tuple[dict, bytes, int]:
+    payload = RAW.encode(frame(np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.uint16)))
+    u = msgpack.Unpacker(io.BytesIO(payload), raw=False)
+    head = u.unpack()
+    return head, payload, u.tell()
+
+
+@pytest.mark.parametrize(
+    "field,value,pattern",
+    [
+        ("offset", -64, r"array\.offset: -64 is not a non-negative multiple of 64"),
+        ("offset", 3, r"array\.offset: 3 is not"),
+        ("offset", "0", r"array\.offset: '0'"),
+        ("offset", 10**9, r"array\.offset: 1000000000 \+ 9216 bytes runs past the payload"),
+        ("$nd", "png", r"array\.offset: only raw arrays are stored out of line"),
+    ],
+)
+def test_bad_offsets_are_refused_naming_the_field(field, value, pattern):
+    head, payload, n = _out_of_line_payload()
+    head["color"][field] = value
+    forged = msgpack.packb(head)
+    forged += bytes(-(-len(forged) // ALIGN) * ALIGN - len(forged)) + payload[-(-n // ALIGN) * ALIGN :]
+    with pytest.raises(CodecError, match=pattern):
+        RAW.decode(forged, Frame)
+
+
+def test_truncated_data_section_is_refused():
+    _, payload, _ = _out_of_line_payload()
+    with pytest.raises(CodecError, match=r"array\.offset: .* runs past the payload"):
+        RAW.decode(payload[:-100], Frame)
+
+
+def test_trailing_bytes_with_no_array_referring_to_them_are_refused():
+    data = RAW.encode(frame(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.uint16))) + b"junk"
+    with pytest.raises(CodecError, match="not valid msgpack: 4 bytes after the header"):
+        RAW.decode(data, Frame)

@@ -93,12 +93,14 @@ def test_example_png_decoder_handles_every_filter(filt, kind):
 
 
 def test_wrong_schema_version_is_refused():
+    import io
+
     import msgpack
 
     ex = load_example()
-    body = msgpack.unpackb(Codec().encode(semantic(0)))
-    body["schema_version"] = 2
-    with pytest.raises(ValueError, match="schema_version 2"):
+    body = next(iter(msgpack.Unpacker(io.BytesIO(Codec().encode(semantic(0))), raw=False)))  # the header
+    body["schema_version"] = 1
+    with pytest.raises(ValueError, match="schema_version 1"):
         ex.decode_semantic(msgpack.packb(body))
 
 

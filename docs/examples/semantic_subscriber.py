@@ -10,8 +10,10 @@ This file deliberately imports nothing from weaksight: it shows everything a rea
 
 Wire format of one SemanticResult sample on ``<prefix>/cam/<camera>/semantic``:
 
-* Zenoh encoding ``application/msgpack;weaksight/SemanticResult/1`` (kind / schema major version).
-* Payload: one msgpack map ``{"kind": "SemanticResult", "schema_version": 1, "camera_id", "seq", ...}``.
+* Zenoh encoding ``application/msgpack;weaksight/SemanticResult/2`` (kind / schema major version).
+* Payload: a msgpack map, the header ``{"kind": "SemanticResult", "schema_version": 2, "camera_id", "seq", ...}``,
+  then the bytes of large raw arrays (each array map in the header says ``offset`` into that data section,
+  which starts at the header's length rounded up to 64).
 * Every numpy array is a map ``{"$nd": "raw"|"png"|"jpeg", "dtype": "<u2", "shape": [H, W], "data": bytes}``.
   raw: C-order bytes of that dtype; png: one PNG that decodes to exactly that shape and dtype.
 * label_map: (H, W) uint8, 0 = background, k = classes[k - 1]; confidence_map: (H, W) uint8 (p x 255);
@@ -22,6 +24,7 @@ Wire format of one SemanticResult sample on ``<prefix>/cam/<camera>/semantic``:
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import struct
 import sys
@@ -32,7 +35,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-SCHEMA_VERSION = 1  # the major version this reader understands
+SCHEMA_VERSION = 2  # the major version this reader understands
 ENCODING = "application/msgpack;weaksight/SemanticResult/"
 
 
@@ -103,8 +106,12 @@ def _unfilter_sequential(ftype: int, line: np.ndarray, prev: np.ndarray, bpp: in
     return np.frombuffer(bytes(row), np.uint8)
 
 
-def decode_array(obj: dict) -> np.ndarray:
-    codec, dtype, shape, data = obj["$nd"], np.dtype(obj["dtype"]), list(obj["shape"]), obj["data"]
+def decode_array(obj: dict, payload: bytes, data_start: int) -> np.ndarray:
+    codec, dtype, shape = obj["$nd"], np.dtype(obj["dtype"]), list(obj["shape"])
+    if codec == "raw" and "offset" in obj:  # out of line: a view of the payload, no copy
+        count = int(np.prod(shape, dtype=np.int64))
+        return np.frombuffer(payload, dtype, count=count, offset=data_start + obj["offset"]).reshape(shape)
+    data = obj["data"]
     if codec == "raw":
         return np.frombuffer(data, dtype).reshape(shape)
     if codec == "png":
@@ -115,18 +122,27 @@ def decode_array(obj: dict) -> np.ndarray:
     raise ValueError(f"array codec {codec!r} needs an image library (jpeg is only used for colour frames)")
 
 
-def _hook(obj: dict):
-    return decode_array(obj) if "$nd" in obj else obj
+def _arrays(obj, payload: bytes, data_start: int):
+    if isinstance(obj, dict):
+        if "$nd" in obj:
+            return decode_array(obj, payload, data_start)
+        return {k: _arrays(v, payload, data_start) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_arrays(v, payload, data_start) for v in obj]
+    return obj
 
 
 def decode_semantic(payload: bytes) -> dict:
     """One SemanticResult payload -> a dict with numpy arrays. Unknown fields are kept and may be ignored."""
-    msg = msgpack.unpackb(payload, raw=False, object_hook=_hook)
+    # the header is the payload's first msgpack object; large raw arrays follow it, 64-byte aligned
+    unpacker = msgpack.Unpacker(io.BytesIO(payload), raw=False)
+    msg = unpacker.unpack()
     if msg.get("kind") != "SemanticResult":
         raise ValueError(f"not a SemanticResult: kind {msg.get('kind')!r}")
     if msg.get("schema_version") != SCHEMA_VERSION:
         raise ValueError(f"schema_version {msg.get('schema_version')!r}: this reader knows {SCHEMA_VERSION}")
-    return msg
+    data_start = -(-unpacker.tell() // 64) * 64
+    return _arrays(msg, payload, data_start)
 
 
 def summarise(msg: dict) -> dict:
