@@ -13,6 +13,7 @@ from common.keys import check_chunk
 from common.messages import Frame
 from common.service import Service
 from services.bridge.core import FrameSource, SourceOptions, open_source
+from services.bridge.preload import preload
 
 
 class BridgeConfig(ServiceConfig):
@@ -41,6 +42,9 @@ class BridgeConfig(ServiceConfig):
     )
     linger_s: float = Field(
         0.5, ge=0, description="after the last frame, wait this long before closing the session"
+    )
+    preload: bool = Field(
+        False, description="decode one pass of the source into memory first, then publish from there"
     )
 
     @field_validator("camera_id")
@@ -75,6 +79,8 @@ class BridgeNode(Service):
     def from_config(cls, config: BridgeConfig) -> BridgeNode:
         # the source first: a missing camera or folder fails before any network is touched
         source = open_source(config.source, config.source_options())
+        if config.preload:
+            source = preload(source)
         return cls(open_bus(config.bus), config, source)
 
     def setup(self) -> None:

@@ -1,0 +1,237 @@
+"""`weaksight bench pipeline`: the live pipeline's real ceiling, every stage in its own OS process.
+
+A router, one segmenter, one recognizer and one bridge per camera run as separate processes (the way a user
+runs them); each bridge publishes a preloaded synthetic video (frames decoded in memory, so disk and PNG are
+not the limit) as fast as it can, looping. The bench subscribes to the semantic stream and reports, per
+number of cameras: semantic results/s, end-to-end latency (bridge publish -> result received; one host, one
+clock), frames published / segmented / recognised, what each stage skipped by its documented keep-newest rule
+(and whether anything was lost otherwise), and the CPU each process used.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.bus import BusConfig, Delivery, ZenohBus
+from common.messages import SemanticResult, ServiceStatus
+
+WARMUP_TIMEOUT_S = 180.0  # first results need model loading and numba compilation in fresh processes
+SETTLE_S = 3.0  # after the first result, before the measured window: every camera up to speed
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _dataset(root: Path, frames: int, objects: int, seed: int) -> Path:
+    from synth import generate_video
+
+    out = root / f"pipeline-{frames}f-{objects}o-s{seed}"
+    if not (out / "manifest.json").exists():
+        generate_video(out, split="test", num_objects=objects, num_frames=frames, seed=seed)
+    return out
+
+
+class _Collector:
+    """Semantic results from every camera, received in its own thread (never inside zenoh's)."""
+
+    def __init__(self, bus: ZenohBus):
+        self.sub = bus.subscribe(bus.keys.semantic("*"), SemanticResult, Delivery.LATEST, depth=64)
+        self.rows: list[tuple[float, str, float]] = []  # (received, camera, latency s)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            msg = self.sub.recv(timeout=0.2)
+            if msg is not None:
+                now = time.time()
+                self.rows.append(
+                    (now, msg.camera_id, now - msg.frame_stamp if msg.frame_stamp else float("nan"))
+                )
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=2)
+
+
+def _statuses(bus: ZenohBus) -> dict[str, ServiceStatus]:
+    out: dict[str, ServiceStatus] = {}
+    for _key, data, err in bus.request_raw(bus.keys.status(), None, 3.0):
+        if data and not err:
+            st = bus.codec.decode(data, ServiceStatus)
+            out[st.instance] = st
+    return out
+
+
+def _cpu_s(pid: int) -> float:
+    import psutil
+
+    try:
+        t = psutil.Process(pid).cpu_times()
+        return t.user + t.system
+    except psutil.Error:
+        return float("nan")
+
+
+def run_one(
+    cameras: int, video: Path, seconds: float, arch: str, device: str, rate_hz: float = 0.0
+) -> dict[str, Any]:
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    py = [sys.executable, "-m", "weaksight.cli"]
+    bus_flags = ["--connect", endpoint, "--no-multicast", "--mode", "peer", "--listen", "tcp/127.0.0.1:0"]
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    procs: dict[str, subprocess.Popen] = {}
+    log_dir = Path(tempfile.mkdtemp(prefix="ws-bench-pipeline-"))
+
+    def start(name: str, args: list[str]) -> None:
+        log = open(log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process below
+        procs[name] = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+    start("router", [*py, "router", "--listen", endpoint, "--no-multicast"])
+    time.sleep(0.5)  # the router's listen socket first, so no peer waits on its reconnect back-off
+    start("segmenter", [*py, "segmenter", "run", *bus_flags, "--instance", "bench-segmenter"])
+    start(
+        "recognizer",
+        [*py, "recognizer", "run", *bus_flags, "--instance", "bench-recognizer"]
+        + ["--set", f"net.arch={arch}", "--set", f"net.device={device}", "--set", "net.cloud=true"],
+    )
+    bus = ZenohBus(BusConfig(connect=[endpoint], multicast_scouting=False, listen=["tcp/127.0.0.1:0"]))
+    collector = _Collector(bus)
+    try:
+        deadline = time.monotonic() + WARMUP_TIMEOUT_S
+        while len({k.split("/")[-2] for k in bus.alive(bus.keys.alive())} & {"segmenter", "recognizer"}) < 2:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"segmenter and recognizer not alive after {WARMUP_TIMEOUT_S:.0f} s")
+            time.sleep(0.2)
+        for c in range(cameras):
+            start(
+                f"bridge-cam{c}",
+                [*py, "bridge", "run", *bus_flags, "--instance", f"bench-bridge-cam{c}"]
+                + [
+                    "--set",
+                    f"source=folder:{video}",
+                    "--set",
+                    f"camera_id=cam{c}",
+                    "--set",
+                    f"rate_hz={rate_hz}",
+                ]
+                + ["--set", "loop=true", "--set", "preload=true", "--set", "delivery=latest"],
+            )
+        while not collector.rows:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no semantic result within {WARMUP_TIMEOUT_S:.0f} s (logs in {log_dir})")
+            time.sleep(0.1)
+        time.sleep(SETTLE_S)
+        before = _statuses(bus)
+        cpu0 = {n: _cpu_s(p.pid) for n, p in procs.items()}
+        t0 = time.time()
+        time.sleep(seconds)
+        t1 = time.time()
+        cpu1 = {n: _cpu_s(p.pid) for n, p in procs.items()}
+        after = _statuses(bus)
+    finally:
+        collector.close()
+        bus.close()
+        for p in procs.values():
+            p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    window = [r for r in collector.rows if t0 <= r[0] < t1]
+    lat = np.array([r[2] for r in window if np.isfinite(r[2])]) * 1e3
+
+    def delta(instance: str, field: str, counter: str | None = None) -> float:
+        a, b = after.get(instance), before.get(instance)
+        if a is None or b is None:
+            return float("nan")
+        va = a.counters.get(counter, 0.0) if counter else getattr(a, field)
+        vb = b.counters.get(counter, 0.0) if counter else getattr(b, field)
+        return va - vb
+
+    published = sum(delta(f"bench-bridge-cam{c}", "", "frames") for c in range(cameras))
+    segmented = delta("bench-segmenter", "", "frames")
+    recognised = delta("bench-recognizer", "", "frames")
+    return {
+        "cameras": cameras,
+        "results_per_s": round(len(window) / (t1 - t0), 2),
+        "latency_median_ms": round(float(np.median(lat)), 1) if lat.size else None,
+        "latency_p90_ms": round(float(np.percentile(lat, 90)), 1) if lat.size else None,
+        "published": published,
+        "segmented": segmented,
+        "recognised": recognised,
+        "results": len(window),
+        "segmenter_skipped": delta("bench-segmenter", "skipped"),
+        "recognizer_skipped": delta("bench-recognizer", "skipped"),
+        "errors": sum(delta(i, "errors") for i in after),
+        "cpu_percent": {n: round(100 * (cpu1[n] - cpu0[n]) / (t1 - t0), 1) for n in procs},
+        "window_s": round(t1 - t0, 2),
+    }
+
+
+def run_pipeline_bench(
+    cameras: tuple[int, ...] = (1, 2, 4),
+    seconds: float = 20.0,
+    frames: int = 24,
+    objects: int = 6,
+    arch: str = "lite",
+    device: str = "cpu",
+    seed: int = 0,
+    rate_hz: float = 0.0,
+    quick: bool = False,
+    data_dir: str | Path | None = None,
+) -> dict[str, Any]:
+    """rate_hz: each bridge's publish rate (0: as fast as it can). quick=True (CI): one camera, a 4-frame
+    video, a 3 s window: it runs, no figure is meant."""
+    if quick:
+        cameras, seconds, frames = (1,), 3.0, 4
+    root = Path(data_dir) if data_dir else Path(tempfile.gettempdir()) / "weaksight-bench-data"
+    video = _dataset(root, frames, objects, seed)
+    rows = [run_one(n, video, seconds, arch, device, rate_hz) for n in cameras]
+    table = [
+        {
+            k: r[k]
+            for k in (
+                "cameras",
+                "results_per_s",
+                "latency_median_ms",
+                "latency_p90_ms",
+                "published",
+                "segmented",
+                "recognised",
+                "segmenter_skipped",
+                "recognizer_skipped",
+                "errors",
+            )
+        }
+        | {f"cpu_{k}": v for k, v in r["cpu_percent"].items()}
+        for r in rows
+    ]
+    return {
+        "rows": table,
+        "settings": {
+            "frame": "540x960 synthetic, preloaded, keep-newest",
+            "bridge_rate_hz": rate_hz or "unpaced",
+            "objects": objects,
+            "video_frames": frames,
+            "arch": arch,
+            "device": device,
+            "window_s": seconds,
+        },
+    }

@@ -1,0 +1,34 @@
+"""`weaksight bench pipeline --quick`: every stage in its own process, results come out (no figure asserted)."""
+
+from __future__ import annotations
+
+import pytest
+
+from bench.pipeline import run_pipeline_bench
+from services.bridge.core import SourceError, SourceOptions, open_source
+from services.bridge.preload import preload
+
+SHARED = "shared:realsense-tabletop"
+
+
+def test_preloaded_source_gives_the_same_stream_as_the_source() -> None:
+    try:
+        direct = list(open_source(SHARED, SourceOptions(loop=True, max_frames=12, stride=2)))
+    except SourceError as e:
+        pytest.skip(f"no shared data here: {e}")
+    cached = list(preload(open_source(SHARED, SourceOptions(loop=True, max_frames=12, stride=2))))
+    assert [f.seq for f in cached] == [f.seq for f in direct] == list(range(12))
+    assert [f.frame_index for f in cached] == [f.frame_index for f in direct]
+    assert all(
+        (a.depth == b.depth).all() and (a.color == b.color).all() for a, b in zip(cached, direct, strict=True)
+    )
+
+
+def test_quick_pipeline_bench_produces_semantic_results(tmp_path) -> None:
+    res = run_pipeline_bench(quick=True, data_dir=tmp_path)
+    (row,) = res["rows"]
+    assert row["cameras"] == 1 and row["errors"] == 0
+    assert row["published"] > 0 and row["segmented"] > 0 and row["recognised"] > 0
+    assert row["results_per_s"] > 0 and row["latency_median_ms"] > 0
+    # every frame the segmenter took is accounted for: recognised, skipped by keep-newest, or in flight
+    assert row["recognised"] + row["recognizer_skipped"] <= row["segmented"] + 2
