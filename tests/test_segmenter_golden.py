@@ -1,4 +1,5 @@
-"""Golden labels: the segmenter's pixel labels on the hand-made test scenes, per method, as SHA-256 hashes.
+"""Golden labels: the segmenter's pixel labels on the hand-made test scenes and two real RealSense frames (when
+../shared/data is there), per method, as SHA-256 hashes.
 
 They pin the behaviour through refactors of services/segmenter/ (issue 12 split conditional.py into stages
 with these hashes unchanged). A mismatch means the labels changed: if that is intended (a better rule, new
@@ -22,6 +23,14 @@ W, H = 640, 360
 
 @functools.cache
 def scene(name: str):
+    if name.startswith("real-"):  # a RealSense table top from ../shared/data (skipped where it is absent)
+        from services.bridge.core import SourceError, open_source
+
+        try:
+            with open_source("shared:realsense-tabletop", start=int(name[5:]), max_frames=1) as src:
+                return next(iter(src))
+        except SourceError as e:
+            pytest.skip(f"no real samples: {e}")
     if name == "mixed":
         return render(tabletop_scene(6, seed=1), width=W, height=H, noise_m=0.001, seed=2)[0]
     if name == "boxes":
@@ -44,7 +53,7 @@ def labels_hash(name: str, method: str, compiled: bool) -> str:
     return hashlib.sha256(labels_from_proposals(pset).astype(np.uint16).tobytes()).hexdigest()[:16]
 
 
-SCENES = ("mixed", "boxes", "touching-apart", "touching-alike")
+SCENES = ("mixed", "boxes", "touching-apart", "touching-alike", "real-0", "real-4")
 # (scene, method): hash; the numba kernels and the numpy code give the same labels on these scenes
 GOLDEN = {
     ("mixed", "refined"): "62c57ee66ebb1f1e",
@@ -55,6 +64,10 @@ GOLDEN = {
     ("touching-apart", "paper"): "6f44678e4df438ba",
     ("touching-alike", "refined"): "331cb667d9e72cb9",
     ("touching-alike", "paper"): "729afff1e5b5470b",
+    ("real-0", "refined"): "247ea7c725f18786",
+    ("real-0", "paper"): "2dfcd2f52b27a136",
+    ("real-4", "refined"): "a956cbb4234679f5",
+    ("real-4", "paper"): "519f90031c9af59b",
 }
 
 
@@ -74,4 +87,5 @@ if __name__ == "__main__":
     for name in SCENES:
         for method in ("refined", "paper"):
             hashes = {labels_hash(name, method, compiled) for compiled in (True, False)}
-            print(f"    ({name!r}, {method!r}): {' / '.join(sorted(hashes))!r},  # numba / numpy")
+            note = "  # numba and numpy differ" if len(hashes) > 1 else ""
+            print(f"    ({name!r}, {method!r}): {' / '.join(sorted(hashes))!r},{note}")
