@@ -28,9 +28,17 @@ BENCHES: dict[str, tuple[str, str, str]] = {
     "trainer": ("bench.trainer", "run_trainer_bench", "training samples/s and the CPU preset"),
     "labeler-store": ("bench.labeler_store", "run_labeler_store_bench", "durable proposal ingest"),
     "pipeline": ("bench.pipeline", "run_pipeline_bench", "bridge -> segmenter -> recognizer, N cameras"),
+    "gpu": (
+        "bench.gpu",
+        "run_gpu_bench",
+        "paper nets fp32/fp16, paper training, GPC, paper pipeline on --device",
+    ),
 }
 
 JsonOpt = Annotated[Path | None, typer.Option("--json", help="write the figures as JSON here")]
+DeviceOpt = Annotated[
+    str | None, typer.Option("--device", help="torch device where the benchmark takes one (cpu, cuda)")
+]
 QuickOpt = Annotated[
     bool, typer.Option("--quick", help="a small, fast run (smoke test), not the target figures")
 ]
@@ -58,10 +66,15 @@ def show(name: str, figures: dict) -> None:
         print_table(f"bench {name}: summary", [{"figure": k, "value": v} for k, v in scalars.items()])
 
 
-def run_one(name: str, quick: bool) -> dict:
+def run_one(name: str, quick: bool, device: str | None = None) -> dict:
     module, fn_name, _ = BENCHES[name]
     fn = getattr(importlib.import_module(module), fn_name)
-    kwargs = {"quick": quick} if "quick" in inspect.signature(fn).parameters else {}
+    params = inspect.signature(fn).parameters
+    kwargs: dict[str, Any] = {"quick": quick} if "quick" in params else {}
+    if device is not None:
+        if "device" not in params:
+            raise typer.BadParameter(f"bench {name} runs on the CPU only", param_hint="--device")
+        kwargs["device"] = device
     t0 = time.perf_counter()
     figures = fn(**kwargs)
     figures = dict(figures) if isinstance(figures, dict) else {"result": figures}
@@ -70,10 +83,10 @@ def run_one(name: str, quick: bool) -> dict:
 
 
 def _make_command(name: str, doc: str) -> None:
-    def command(json: JsonOpt = None, quick: QuickOpt = False) -> None:
-        figures = run_one(name, quick)
+    def command(json: JsonOpt = None, quick: QuickOpt = False, device: DeviceOpt = None) -> None:
+        figures = run_one(name, quick, device)
         show(name, figures)
-        write_report(json, name, figures, {"quick": quick})
+        write_report(json, name, figures, {"quick": quick, "device": device})
 
     command.__doc__ = f"Benchmark: {doc}."
     app.command(name)(command)
@@ -91,7 +104,11 @@ def bench_all(
 ) -> None:
     """Run every service benchmark in turn and write one report."""
     results: dict[str, Any] = {}
-    for name in only or list(BENCHES):
+    import torch
+
+    # the GPU benchmark belongs to a GPU machine (bench/gpu.sh); elsewhere `bench gpu --device cpu` runs it
+    default = [n for n in BENCHES if n != "gpu" or torch.cuda.is_available()]
+    for name in only or default:
         console.rule(f"bench {name}")
         try:
             results[name] = run_one(name, quick)
@@ -99,4 +116,4 @@ def bench_all(
         except Exception as e:  # one failing benchmark does not hide the others
             console.print(f"[red]bench {name} failed: {type(e).__name__}: {e}[/red]")
             results[name] = {"error": f"{type(e).__name__}: {e}"}
-    write_report(json, "all", results, {"quick": quick, "benches": only or list(BENCHES)})
+    write_report(json, "all", results, {"quick": quick, "benches": only or default})

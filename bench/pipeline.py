@@ -215,6 +215,7 @@ def run_pipeline_bench(
                 "published",
                 "segmented",
                 "recognised",
+                "results",
                 "segmenter_skipped",
                 "recognizer_skipped",
                 "errors",
