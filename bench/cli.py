@@ -27,6 +27,7 @@ BENCHES: dict[str, tuple[str, str, str]] = {
     "gpc": ("bench.gpc", "run_gpc_bench", "EP-GPC fit + propagation at the paper's scale"),
     "trainer": ("bench.trainer", "run_trainer_bench", "training samples/s and the CPU preset"),
     "labeler-store": ("bench.labeler_store", "run_labeler_store_bench", "durable proposal ingest"),
+    "record": ("bench.record", "run_record_bench", "MCAP recorder CPU and drops, one camera at 10 fps"),
 }
 
 JsonOpt = Annotated[Path | None, typer.Option("--json", help="write the figures as JSON here")]

@@ -158,7 +158,8 @@ def iter_messages(
     up to its last complete record: the streaming reader needs no summary section.
     """
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Chunk, Message as McapMessage, Schema
+    from mcap.records import Channel, Chunk, Schema
+    from mcap.records import Message as McapMessage
     from mcap.stream_reader import StreamReader
 
     from common.bus import key_matches
@@ -244,7 +245,8 @@ def read_info(path: str | Path) -> RecordingInfo:
     """Channels, metadata and counts. Uses the summary section when the file has one, else scans it."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
-    from mcap.records import Channel, Message as McapMessage, Metadata
+    from mcap.records import Channel, Metadata
+    from mcap.records import Message as McapMessage
     from mcap.stream_reader import StreamReader
 
     p = Path(path)
@@ -256,7 +258,10 @@ def read_info(path: str | Path) -> RecordingInfo:
             summary = None
         if summary is not None and summary.statistics is not None:
             meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-            chans = {c.topic: {**c.metadata, "message_encoding": c.message_encoding} for c in summary.channels.values()}
+            chans = {
+                c.topic: {**c.metadata, "message_encoding": c.message_encoding}
+                for c in summary.channels.values()
+            }
             counts: dict[str, int] = {}
             for cid, n in summary.statistics.channel_message_counts.items():
                 t = summary.channels[cid].topic
@@ -308,7 +313,9 @@ class FrameLookup:
             for m in iter_messages(p, [self.pattern]):
                 f = peek_fields(m.data, ("camera_id", "seq", "video"))
                 if isinstance(f.get("camera_id"), str) and isinstance(f.get("seq"), int):
-                    idx.setdefault((f["camera_id"], f["seq"]), []).append((p, m.log_time, str(f.get("video", ""))))
+                    idx.setdefault((f["camera_id"], f["seq"]), []).append(
+                        (p, m.log_time, str(f.get("video", "")))
+                    )
         return idx
 
     def __len__(self) -> int:
@@ -329,4 +336,3 @@ class FrameLookup:
                 if getattr(msg, "camera_id", None) == camera_id and getattr(msg, "seq", None) == seq:
                     return msg
         return None
-

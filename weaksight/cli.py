@@ -30,6 +30,10 @@ SUB_APPS = [
 COMMANDS = [
     ("weaksight.ops", "register"),  # router, up, status, tap
     ("weaksight.demo", "register"),  # demo
+    ("weaksight.record", "register"),  # record
+    ("weaksight.replay", "register"),  # replay
+    ("weaksight.view", "register"),  # view
+    ("weaksight.foxglove_export", "register"),  # export foxglove
 ]
 
 

@@ -26,8 +26,10 @@ from typing import Annotated, Any
 import typer
 
 from common.bus import Bus, MemoryBus, ZenohBus, _unpack_attachment, key_matches
+from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
 from common.codec import encoding_for
 from common.config import ServiceConfig
+from common.keys import DEFAULT_PREFIX
 from common.messages import MESSAGE_TYPES, SCHEMA_VERSION, ServiceStatus
 from common.recording import (
     MESSAGE_ENCODING,
@@ -63,7 +65,11 @@ def weaksight_version() -> str:
 
 def default_keys(prefix: str, camera: str) -> list[str]:
     """Every stream of one camera ('*': of every camera)."""
-    return [f"{prefix}/cam/{camera}/frame", f"{prefix}/cam/{camera}/proposals", f"{prefix}/cam/{camera}/semantic"]
+    return [
+        f"{prefix}/cam/{camera}/frame",
+        f"{prefix}/cam/{camera}/proposals",
+        f"{prefix}/cam/{camera}/semantic",
+    ]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -79,7 +85,12 @@ def subscribe_raw(bus: Bus, keyexpr: str, cb: RawCallback) -> Callable[[], None]
 
         def on_sample(sample: Any) -> None:  # zenoh thread: copy out and return
             att = sample.attachment
-            cb(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), att.to_bytes() if att else None)
+            cb(
+                str(sample.key_expr),
+                sample.payload.to_bytes(),
+                str(sample.encoding),
+                att.to_bytes() if att else None,
+            )
 
         sub = bus.session.declare_subscriber(keyexpr, on_sample)
 
@@ -130,7 +141,13 @@ class ChannelStats:
     last_seq: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "messages": self.messages, "bytes": self.bytes, "drops": self.drops, "lost": self.lost}
+        return {
+            "kind": self.kind,
+            "messages": self.messages,
+            "bytes": self.bytes,
+            "drops": self.drops,
+            "lost": self.lost,
+        }
 
 
 class _Queue:
@@ -176,7 +193,9 @@ class _McapFile:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
         self.stream = path.open("wb")
-        comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}[compression]
+        comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}[
+            compression
+        ]
         self.writer = Writer(self.stream, chunk_size=chunk_bytes, compression=comp)
         self.writer.start(profile=PROFILE, library=f"weaksight {weaksight_version()}")
         self.writer.add_metadata(META_RUN, run_meta)
@@ -218,24 +237,34 @@ class _McapFile:
                     {"zenoh_encoding": encoding, "kind": kind, "schema_version": str(ver)},
                 )
             else:
-                cid = self.writer.register_channel(topic, encoding or "application/octet-stream", 0, {"zenoh_encoding": encoding})
+                cid = self.writer.register_channel(
+                    topic, encoding or "application/octet-stream", 0, {"zenoh_encoding": encoding}
+                )
             self.channels[topic] = cid
         return cid
 
     def write(self, topic: str, encoding: str, data: bytes, log_ns: int, pub_ns: int, seq: int) -> None:
         cid = self.channel_id(topic, encoding)
-        self.writer.add_message(cid, log_time=log_ns, data=data, publish_time=pub_ns, sequence=seq & 0xFFFFFFFF)
+        self.writer.add_message(
+            cid, log_time=log_ns, data=data, publish_time=pub_ns, sequence=seq & 0xFFFFFFFF
+        )
         self.first_ns = self.first_ns or log_ns
 
-    def write_derived(self, topic: str, schema: tuple[str, str, bytes], encoding: str, data: bytes, log_ns: int) -> None:
+    def write_derived(
+        self, topic: str, schema: tuple[str, str, bytes], encoding: str, data: bytes, log_ns: int
+    ) -> None:
         cid = self.channels.get(topic)
         if cid is None:
-            cid = self.writer.register_channel(topic, encoding, self.schema_id(None, schema), {"derived": "foxglove"})
+            cid = self.writer.register_channel(
+                topic, encoding, self.schema_id(None, schema), {"derived": "foxglove"}
+            )
             self.channels[topic] = cid
         self.writer.add_message(cid, log_time=log_ns, data=data, publish_time=log_ns)
 
     def close(self, summary: dict[str, Any]) -> None:
-        self.writer.add_metadata(META_SUMMARY, {"channels": json.dumps(summary), "closed": f"{time.time():.6f}"})
+        self.writer.add_metadata(
+            META_SUMMARY, {"channels": json.dumps(summary), "closed": f"{time.time():.6f}"}
+        )
         self.writer.finish()
         self.stream.flush()
         os.fsync(self.stream.fileno())
@@ -326,7 +355,9 @@ class Recorder:
         for k in self.keyexprs:
             self._undeclare.append(subscribe_raw(self.bus, k, self._on_sample))
         if self.status_s:
-            self._status_thread = threading.Thread(target=self._poll_status, name="record-status", daemon=True)
+            self._status_thread = threading.Thread(
+                target=self._poll_status, name="record-status", daemon=True
+            )
             self._status_thread.start()
 
     # --- writer side (the caller's thread) --------------------------------------------------------------
@@ -350,8 +381,9 @@ class Recorder:
 
     def _open(self) -> _McapFile:
         path = self._next_path()
+        meta = self._run_meta()
         self.files.append(path)
-        f = _McapFile(path, self.compression, self.chunk_bytes, self._run_meta())
+        f = _McapFile(path, self.compression, self.chunk_bytes, meta)
         log.info("recording to %s", path)
         return f
 
@@ -410,7 +442,9 @@ class Recorder:
             return True
         return bool(self.split_s and time.monotonic() - f.opened >= self.split_s)
 
-    def run(self, stop: threading.Event | None = None, duration: float | None = None, count: int | None = None) -> None:
+    def run(
+        self, stop: threading.Event | None = None, duration: float | None = None, count: int | None = None
+    ) -> None:
         """Write until `stop` is set (or `duration` s / `count` messages); then drain, close, fsync."""
         stop = stop or threading.Event()
         if not self._undeclare:
@@ -510,28 +544,42 @@ def print_summary(rec: Recorder) -> None:
     for c in ("channel", "kind", "messages", "MB", "drops (recorder)", "lost (upstream)"):
         t.add_column(c, justify="left" if c in ("channel", "kind") else "right")
     for k, v in sorted(rec.totals().items()):
-        t.add_row(k, v["kind"], str(v["messages"]), f"{v['bytes'] / 1e6:.1f}", str(v.get("drops", 0)), str(v.get("lost", 0)))
+        t.add_row(
+            k,
+            v["kind"],
+            str(v["messages"]),
+            f"{v['bytes'] / 1e6:.1f}",
+            str(v.get("drops", 0)),
+            str(v.get("lost", 0)),
+        )
     Console(stderr=True).print(t)
 
 
 def register(app: typer.Typer) -> None:
-    from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
-    from common.keys import DEFAULT_PREFIX
-
     @app.command("record")
     def record_cmd(
         keyexprs: Annotated[
             list[str] | None, typer.Argument(help="key expressions (default: every stream of --camera)")
         ] = None,
-        out: Annotated[Path, typer.Option("--out", "-o", help="MCAP file to write")] = Path("runs/recording.mcap"),
-        camera: Annotated[str, typer.Option("--camera", help="camera whose streams to record ('*': all)")] = "*",
-        split_size: Annotated[float | None, typer.Option("--split-size", help="start a new file every N MB")] = None,
+        out: Annotated[Path, typer.Option("--out", "-o", help="MCAP file to write")] = Path(
+            "runs/recording.mcap"
+        ),
+        camera: Annotated[
+            str, typer.Option("--camera", help="camera whose streams to record ('*': all)")
+        ] = "*",
+        split_size: Annotated[
+            float | None, typer.Option("--split-size", help="start a new file every N MB")
+        ] = None,
         split_duration: Annotated[
             float | None, typer.Option("--split-duration", help="start a new file every N seconds")
         ] = None,
         duration: Annotated[float | None, typer.Option("--duration", help="stop after N seconds")] = None,
-        compression: Annotated[str, typer.Option("--compression", help="none | lz4 | zstd (per chunk)")] = "lz4",
-        chunk_kb: Annotated[int, typer.Option("--chunk-kb", help="MCAP chunk size in KiB")] = DEFAULT_CHUNK_BYTES // 1024,
+        compression: Annotated[
+            str, typer.Option("--compression", help="none | lz4 | zstd (per chunk)")
+        ] = "lz4",
+        chunk_kb: Annotated[
+            int, typer.Option("--chunk-kb", help="MCAP chunk size in KiB")
+        ] = DEFAULT_CHUNK_BYTES // 1024,
         status_every: Annotated[
             float, typer.Option("--status-every", help="record every service's status every N s (0: never)")
         ] = DEFAULT_STATUS_S,
@@ -543,7 +591,9 @@ def register(app: typer.Typer) -> None:
         mode: ModeOpt = None,
         no_multicast: NoMcastOpt = False,
         zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 file")] = None,
-        prefix: Annotated[str, typer.Option("--prefix", help="key prefix of the deployment")] = DEFAULT_PREFIX,
+        prefix: Annotated[
+            str, typer.Option("--prefix", help="key prefix of the deployment")
+        ] = DEFAULT_PREFIX,
         instance: Annotated[str, typer.Option("--instance", help="instance name in `weaksight status`")] = "",
     ) -> None:
         """Record bus traffic into MCAP (exact payloads, one channel per key); Ctrl-C or SIGTERM closes cleanly."""
@@ -551,12 +601,20 @@ def register(app: typer.Typer) -> None:
         from weaksight.ops import bus_config, open_bus, tool_connect
 
         if compression not in COMPRESSIONS:
-            raise typer.BadParameter(f"{compression!r} is not one of {', '.join(COMPRESSIONS)}", param_hint="--compression")
-        for name, v in (("--split-size", split_size), ("--split-duration", split_duration), ("--duration", duration)):
+            raise typer.BadParameter(
+                f"{compression!r} is not one of {', '.join(COMPRESSIONS)}", param_hint="--compression"
+            )
+        for name, v in (
+            ("--split-size", split_size),
+            ("--split-duration", split_duration),
+            ("--duration", duration),
+        ):
             if v is not None and v <= 0:
                 raise typer.BadParameter(f"{v} must be positive", param_hint=name)
         setup_logging("INFO")
-        cfg = bus_config(tool_connect(connect, mode, zenoh_config), listen, mode, no_multicast, zenoh_config, prefix)
+        cfg = bus_config(
+            tool_connect(connect, mode, zenoh_config), listen, mode, no_multicast, zenoh_config, prefix
+        )
         bus = open_bus(cfg)
         try:
             rec = Recorder(
@@ -579,3 +637,14 @@ def register(app: typer.Typer) -> None:
 
 def matches_any(patterns: list[str], key: str) -> bool:
     return any(key_matches(p, key) for p in patterns)
+
+
+def main() -> None:
+    """`python -m weaksight.record ...`: the recorder without importing every service (fast start)."""
+    app = typer.Typer(add_completion=False)
+    register(app)
+    app()
+
+
+if __name__ == "__main__":
+    main()

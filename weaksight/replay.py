@@ -27,6 +27,8 @@ from typing import Annotated, Any
 import typer
 
 from common.bus import Bus, MemoryBus, ZenohBus, _pack_attachment, key_matches
+from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
+from common.keys import DEFAULT_PREFIX
 from common.recording import RecordedMessage, RecordingError, iter_messages, read_info
 
 log = logging.getLogger("weaksight.replay")
@@ -156,7 +158,9 @@ def replay(
             if _selected(fake, opts):
                 pubs.get(remap_key(topic, opts.remap), meta.get("zenoh_encoding", ""))
     if opts.wait_subscribers_s > 0 and not pubs.wait_matching(opts.wait_subscribers_s):
-        log.warning("replay: some keys have no subscriber after %.1f s; publishing anyway", opts.wait_subscribers_s)
+        log.warning(
+            "replay: some keys have no subscriber after %.1f s; publishing anyway", opts.wait_subscribers_s
+        )
     stats: dict[str, dict[str, int]] = {}
     n_loops = itertools.count() if opts.loop == 0 else range(opts.loop)
     for _ in n_loops:
@@ -187,28 +191,36 @@ def replay(
 
 
 def register(app: typer.Typer) -> None:
-    from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
-    from common.keys import DEFAULT_PREFIX
-
     @app.command("replay")
     def replay_cmd(
         files: Annotated[list[Path], typer.Argument(help="MCAP recordings (played one after another)")],
-        speed: Annotated[float, typer.Option("--speed", "-x", help="1 = recorded speed, 0 = as fast as possible")] = 1.0,
+        speed: Annotated[
+            float, typer.Option("--speed", "-x", help="1 = recorded speed, 0 = as fast as possible")
+        ] = 1.0,
         frames_only: Annotated[
-            bool, typer.Option("--frames-only", help="replay only the frames: live services recompute the rest")
+            bool,
+            typer.Option("--frames-only", help="replay only the frames: live services recompute the rest"),
         ] = False,
-        select: Annotated[list[str] | None, typer.Option("--select", help="replay only keys matching this")] = None,
-        remap: Annotated[list[str] | None, typer.Option("--remap", help="FROM=TO key prefix (repeatable)")] = None,
+        select: Annotated[
+            list[str] | None, typer.Option("--select", help="replay only keys matching this")
+        ] = None,
+        remap: Annotated[
+            list[str] | None, typer.Option("--remap", help="FROM=TO key prefix (repeatable)")
+        ] = None,
         loop: Annotated[int, typer.Option("--loop", help="times to play; 0 = forever")] = 1,
         start: Annotated[float | None, typer.Option("--start", help="seconds into the recording")] = None,
         stop: Annotated[float | None, typer.Option("--stop", help="seconds into the recording")] = None,
-        lossy: Annotated[bool, typer.Option("--lossy", help="DROP congestion control instead of BLOCK")] = False,
+        lossy: Annotated[
+            bool, typer.Option("--lossy", help="DROP congestion control instead of BLOCK")
+        ] = False,
         connect: ConnectOpt = None,
         listen: ListenOpt = None,
         mode: ModeOpt = None,
         no_multicast: NoMcastOpt = False,
         zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 file")] = None,
-        prefix: Annotated[str, typer.Option("--prefix", help="key prefix of the deployment")] = DEFAULT_PREFIX,
+        prefix: Annotated[
+            str, typer.Option("--prefix", help="key prefix of the deployment")
+        ] = DEFAULT_PREFIX,
     ) -> None:
         """Publish a recording back onto the bus (recorded speed, a factor, or as fast as possible)."""
         from rich.console import Console
@@ -234,7 +246,9 @@ def register(app: typer.Typer) -> None:
         except (ValueError, RecordingError) as e:
             err.print(f"[red]replay: {e}[/red]")
             raise typer.Exit(2) from None
-        cfg = bus_config(tool_connect(connect, mode, zenoh_config), listen, mode, no_multicast, zenoh_config, prefix)
+        cfg = bus_config(
+            tool_connect(connect, mode, zenoh_config), listen, mode, no_multicast, zenoh_config, prefix
+        )
         bus = open_bus(cfg)
         ev = threading.Event()
         import signal

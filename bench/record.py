@@ -1,0 +1,209 @@
+"""`weaksight bench record`: can the recorder keep up with one 540x960 camera at 10 fps, raw frames?
+
+Two OS processes on loopback Zenoh: a publisher that sends raw (uncompressed) RGB-D frames as the bridge
+does (keep-latest delivery, DROP congestion control) at a fixed rate, and the recorder writing MCAP. The
+recorder process reports its own CPU time (every thread: Zenoh's receive threads, the writer, the status
+poller) over the time it recorded, its drops (queue full: samples the recorder itself lost) and the
+upstream losses it saw (sequence gaps). One run per chunk compression.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+FPS = 10.0  # the target's camera rate
+WIDTH, HEIGHT = 960, 540
+CPU_TARGET_PCT = 15.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _bus(listen: str | None = None, connect: str | None = None) -> Any:
+    from common.bus import BusConfig, ZenohBus
+
+    return ZenohBus(
+        BusConfig(
+            listen=[listen] if listen else [], connect=[connect] if connect else [], multicast_scouting=False
+        )
+    )
+
+
+def publisher_main(endpoint: str, n: int, fps: float) -> None:
+    from common.bus import Delivery
+    from common.messages import Frame
+    from synth.testscenes import render, tabletop_scene
+
+    frame, _ = render(tabletop_scene(5, seed=2), width=WIDTH, height=HEIGHT, noise_m=0.001)
+    bus = _bus(connect=endpoint)
+    pub = bus.publisher(bus.keys.frame("bench"), Frame, Delivery.LATEST)
+    deadline = time.monotonic() + 30
+    while not pub.matching() and time.monotonic() < deadline:  # type: ignore[attr-defined]
+        time.sleep(0.05)
+    t0 = time.monotonic()
+    for i in range(n):
+        due = t0 + i / fps
+        while (left := due - time.monotonic()) > 0:
+            time.sleep(left)
+        pub.put(frame.model_copy(update={"seq": i, "stamp": time.time()}))
+    time.sleep(0.5)
+    bus.close()
+
+
+def recorder_main(endpoint: str, out: str, n: int, compression: str, timeout_s: float) -> None:
+    import threading
+
+    from weaksight.record import Recorder
+
+    bus = _bus(listen=endpoint)
+    rec = Recorder(bus, out, [bus.keys.frame("*")], compression=compression)
+    rec.start()
+    print("READY", flush=True)
+    first = {}
+
+    stop = threading.Event()
+
+    def watch() -> None:  # start the clock at the first frame; stop after n or the timeout
+        while not stop.wait(0.005):
+            try:
+                got = sum(s.messages for s in (rec._file.stats.values() if rec._file else []))
+            except RuntimeError:  # the writer added a channel while we looked
+                continue
+            if got and "t" not in first:
+                first["t"], first["cpu"] = time.monotonic(), _cpu_s()
+            if got >= n:
+                break
+        stop.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    threading.Timer(timeout_s, stop.set).start()
+    rec.run(stop)
+    t1, cpu1 = time.monotonic(), _cpu_s()
+    bus.close()
+    tot = rec.totals()
+    wall = t1 - first.get("t", t1)
+    cpu = cpu1 - first.get("cpu", cpu1)
+    size = sum(os.path.getsize(p) for p in rec.files)
+    key = next(iter(tot), "")
+    v = tot.get(key, {})
+    print(
+        "RESULT "
+        + json.dumps(
+            {
+                "compression": compression,
+                "frames_recorded": v.get("messages", 0),
+                "drops_recorder": v.get("drops", 0),
+                "lost_upstream": v.get("lost", 0),
+                "wall_s": round(wall, 2),
+                "cpu_s": round(cpu, 2),
+                "cpu_pct_of_core": round(100 * cpu / wall, 1) if wall > 0 else None,
+                "file_MB": round(size / 1e6, 1),
+                "payload_MB_s": round(v.get("bytes", 0) / 1e6 / wall, 1) if wall > 0 else None,
+                "queue_high_water_MB": round(rec.queue.high_water / 1e6, 1),
+            }
+        ),
+        flush=True,
+    )
+
+
+def _one(compression: str, n: int, tmp: Path) -> dict[str, Any]:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
+    out = tmp / f"bench_{compression}.mcap"
+    timeout = n / FPS + 60
+    rec = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bench.record",
+            "recorder",
+            endpoint,
+            str(out),
+            str(n),
+            compression,
+            str(timeout),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
+    assert rec.stdout is not None
+    line = rec.stdout.readline()
+    if not line.startswith("READY"):
+        rec.kill()
+        raise RuntimeError(f"recorder did not start: {line!r}")
+    pub = subprocess.Popen(
+        [sys.executable, "-m", "bench.record", "publisher", endpoint, str(n), str(FPS)], env=env, cwd=ROOT
+    )
+    try:
+        pub.wait(timeout=timeout)
+        res = None
+        for line in rec.stdout:
+            if line.startswith("RESULT "):
+                res = json.loads(line[7:])
+        rec.wait(timeout=60)
+    finally:
+        for p in (pub, rec):
+            if p.poll() is None:
+                p.kill()
+    if res is None:
+        raise RuntimeError("recorder gave no result")
+    res["frames_published"] = n
+    res["file_readable"] = _readable(out)
+    out.unlink(missing_ok=True)
+    return res
+
+
+def _readable(path: Path) -> bool:
+    """The file passes the mcap library's own reader: summary present, every message's chunk CRC checked."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        n = sum(1 for _ in r.iter_messages())
+        s = r.get_summary()
+    return s is not None and n == sum(s.statistics.channel_message_counts.values())
+
+
+def run_record_bench(quick: bool = False) -> dict[str, Any]:
+    n = int(FPS * (3 if quick else 30))
+    comps = ["lz4"] if quick else ["none", "lz4", "zstd"]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="weaksight-bench-record-") as d:
+        for c in comps:
+            rows.append(_one(c, n, Path(d)))
+    return {
+        "rows": rows,
+        "camera": f"{HEIGHT}x{WIDTH} RGB + 16-bit depth, raw codec, {FPS:g} fps",
+        "cpu_target_pct_of_core": CPU_TARGET_PCT,
+        "cores": os.cpu_count(),
+    }
+
+
+if __name__ == "__main__":
+    role = sys.argv[1]
+    if role == "publisher":
+        publisher_main(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]))
+    elif role == "recorder":
+        recorder_main(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5], float(sys.argv[6]))
+    else:
+        raise SystemExit(f"unknown role {role!r}")
