@@ -231,8 +231,9 @@ def _iter_seeking(
 
     def gen() -> Iterator[RecordedMessage]:
         try:
-            end = None if end_ns is None else end_ns + 1  # mcap's end_time is exclusive
-            for _, ch, rec in reader.iter_messages(start_time=start_ns, end_time=end, log_time_order=False):
+            for _, ch, rec in reader.iter_messages(
+                starting_at=start_ns, ending_at=end_ns, log_time_order=False
+            ):
                 if pats is None or any(key_matches(p, ch.topic) for p in pats):
                     yield _recorded(ch, rec)
         finally:

@@ -48,7 +48,11 @@ def decoded(path: Path) -> dict[str, list]:
         for ch in summary.channels.values():
             if ch.topic in TOPICS:
                 sch = summary.schemas[ch.schema_id]
-                assert (sch.name, sch.encoding, ch.message_encoding) == (TOPICS[ch.topic], "protobuf", "protobuf")
+                assert (sch.name, sch.encoding, ch.message_encoding) == (
+                    TOPICS[ch.topic],
+                    "protobuf",
+                    "protobuf",
+                )
         for _sch, ch, _msg, dec in r.iter_decoded_messages(topics=list(TOPICS), log_time_order=False):
             assert dec.DESCRIPTOR.full_name == TOPICS[ch.topic]
             out.setdefault(ch.topic, []).append(dec)
@@ -76,7 +80,9 @@ def check(path: Path, source: Path) -> None:
     assert (cal.width, cal.height, len(cal.P)) == (k.width, k.height, 12)
     tf = got["/tf"][-1]
     assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "test")
-    assert (tf.translation.x, tf.translation.y, tf.translation.z) == pytest.approx(np.asarray(frame.pose)[:3, 3])
+    assert (tf.translation.x, tf.translation.y, tf.translation.z) == pytest.approx(
+        np.asarray(frame.pose)[:3, 3]
+    )
     props = got["/test/proposals"][-1]
     assert len(props.points) == len(props.texts) == len(pset.proposals) > 0
     x0, y0, x1, y1 = pset.proposals[0].box
@@ -89,7 +95,9 @@ def check(path: Path, source: Path) -> None:
     assert a[np.asarray(sem.label_map) > 0].any() and img.encoding == "rgb8"
     cloud = got["/test/semantic_cloud"][-1]
     assert cloud.frame_id == "world"  # the frame had a pose
-    assert [f.name for f in cloud.fields][:3] == ["x", "y", "z"] and "confidence" in [f.name for f in cloud.fields]
+    assert [f.name for f in cloud.fields][:3] == ["x", "y", "z"] and "confidence" in [
+        f.name for f in cloud.fields
+    ]
     assert len(cloud.data) == cloud.point_stride * len(sem.cloud)
     xyz = np.frombuffer(cloud.data, np.float32).reshape(len(sem.cloud), cloud.point_stride // 4)[:, :3]
     assert np.allclose(xyz, sem.cloud[:, :3])
@@ -116,7 +124,9 @@ def test_record_with_foxglove_adds_the_channels_live(recording, tmp_path):
     rec.start()
     bus = MemoryBus(network=net)
     pubs = {}
-    for m in iter_messages(recording, ["**/cam/**"]):  # publish the recorded messages again, as the services did
+    for m in iter_messages(
+        recording, ["**/cam/**"]
+    ):  # publish the recorded messages again, as the services did
         msg = m.decode()
         if m.topic not in pubs:
             pubs[m.topic] = bus.publisher(m.topic, type(msg), Delivery.RELIABLE)

@@ -129,16 +129,22 @@ def serve_web(
     store: Annotated[Path, typer.Option("--store", help="store folder")],
     host: Annotated[str, typer.Option(help="address to listen on")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="port (0 = any free port)")] = 8765,
+    recording: Annotated[
+        list[Path] | None,
+        typer.Option("--recording", help="MCAP recording(s) holding the full frames (`weaksight record`)"),
+    ] = None,
 ) -> None:
     """Serve the labelling page on a store folder (no bus)."""
     import threading
 
+    from common.recording import FrameLookup
     from services.labeler.core import Labeler
     from services.labeler.web import LabelerWeb
 
     setup_logging()
+    frames = FrameLookup(recording) if recording else None
     core = Labeler(store)
-    web = LabelerWeb(core, host, port).start()
+    web = LabelerWeb(core, host, port, frames).start()
     err.print(f"labelling page at {web.url} (Ctrl-C to stop)")
     try:
         threading.Event().wait()

@@ -95,6 +95,9 @@ class LabelerConfig(ServiceConfig):
     web: bool = Field(True, description="serve the labelling web page")
     web_host: str = "127.0.0.1"
     web_port: int = Field(8765, ge=0, le=65535)
+    recordings: list[Path] = Field(
+        default_factory=list, description="MCAP recordings whose frames the page shows proposals in"
+    )
 
 
 def settings_from(cfg: LabelerConfig) -> LabelerSettings:
@@ -203,10 +206,17 @@ class LabelerNode(Service):
         self._worker = threading.Thread(target=self._feature_worker, name="labeler-features", daemon=True)
         self._worker.start()
         if cfg.web:
+            from common.recording import FrameLookup, RecordingError
             from services.labeler.web import LabelerWeb
 
+            frames = None
             try:
-                self.web = LabelerWeb(self.core, cfg.web_host, cfg.web_port).start()
+                frames = FrameLookup(cfg.recordings, self.keys.prefix) if cfg.recordings else None
+            except RecordingError as e:  # the page still serves crops
+                self.record_error(f"recordings: {e}")
+                self.log.warning("labelling page without frames: %s", e)
+            try:
+                self.web = LabelerWeb(self.core, cfg.web_host, cfg.web_port, frames).start()
                 self.log.info("labelling page at %s", self.web.url)
             except OSError as e:  # a busy port must not stop the store from taking proposals
                 self.record_error(f"web: cannot listen on {cfg.web_host}:{cfg.web_port}: {e}")

@@ -8,6 +8,10 @@ Pages and endpoints (all JSON unless noted; errors are ``{"error": text}`` with 
                                          proposal summaries (core.Labeler.list_items): filter all | unlabelled
                                          | labelled | manual | gp | uncertain, order ingest | suggest
     GET  /api/thumb/<row id>/rgb.png     RGB crop (PNG);  /depth.png: depth crop, colour-mapped (PNG)
+    GET  /api/frame/<row id>.png         the proposal in context: its full frame with the mask and box drawn
+                                         (PNG). The store keeps crops and full-image masks, not frames: the
+                                         frame comes from the MCAP recordings given to the page
+                                         (`serve-web --recording`, `labeler.recordings`); 404 when none has it
     GET  /api/suggest?n=&video=          what to label next (GP entropy, else k-center on features)
     GET  /api/report                     label counts, last propagation report, jobs
     GET  /api/history?id=<proposal id>   label history of one proposal
@@ -27,7 +31,7 @@ import threading
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlparse
 
 import cv2
@@ -37,6 +41,9 @@ from services.labeler.core import Labeler
 from services.labeler.features import FeatureError
 from services.labeler.queue import QueueError
 from services.labeler.store import LabelerError, decode_depth
+
+if TYPE_CHECKING:
+    from common.recording import FrameLookup
 
 log = logging.getLogger("weaksight.labeler.web")
 STATIC = Path(__file__).parent / "web"
@@ -60,6 +67,26 @@ def depth_png(depth: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+MASK_RGB = (255, 127, 14)  # orange: stands out on the grey/brown synthetic scenes and most real ones
+MASK_ALPHA = 0.5
+
+
+def frame_in_context(color: np.ndarray, mask: np.ndarray, box: tuple[int, int, int, int]) -> bytes:
+    """PNG of the full frame with the proposal's mask blended in, its outline and its box."""
+    if mask.shape != color.shape[:2]:
+        raise LabelerError(f"mask: shape {mask.shape} does not match the frame {color.shape[:2]}")
+    img = color.astype(np.float32)
+    m = mask.astype(bool)
+    img[m] = (1 - MASK_ALPHA) * img[m] + MASK_ALPHA * np.array(MASK_RGB, np.float32)
+    out = cv2.cvtColor(img.clip(0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
+    contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, MASK_RGB[::-1], 2)
+    x0, y0, x1, y1 = box
+    cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), (255, 255, 255), 1)
+    ok, buf = cv2.imencode(".png", out)
+    return buf.tobytes()
+
+
 def _json_safe(x: Any) -> Any:
     if isinstance(x, dict):
         return {k: _json_safe(v) for k, v in x.items()}
@@ -74,6 +101,7 @@ def _json_safe(x: Any) -> Any:
 
 class _Handler(BaseHTTPRequestHandler):
     core: Labeler  # set on the subclass made per server
+    frames: FrameLookup | None = None
     server_version = "weaksight-labeler/1"
 
     def log_message(self, fmt: str, *args: Any) -> None:
@@ -146,6 +174,7 @@ class _Handler(BaseHTTPRequestHandler):
                         "n_proposals": core.store.count(),
                         "feature_model": core.features.current_version,
                         "last_gp_model": None if last is None else last["gp_model_id"],
+                        "frames": "recording" if self.frames is not None else "none",
                     }
                 )
                 return True
@@ -175,6 +204,12 @@ class _Handler(BaseHTTPRequestHandler):
                 else:
                     body = depth_png(decode_depth(core.store.blobs.get(rec.depth_blob)))
                 self._send(200, body, "image/png")
+                return True
+            if path.startswith("/api/frame/"):
+                name = path[len("/api/frame/") :]
+                if not name.endswith(".png") or not name[:-4].isdigit():
+                    raise LabelerError(f"frame: {name!r} is not <proposal row id>.png")
+                self._frame(int(name[:-4]))
                 return True
             if path == "/api/suggest":
                 self._json({"items": core.suggest(_qint(q, "n", 20), q.get("video") or None)})
@@ -213,6 +248,26 @@ class _Handler(BaseHTTPRequestHandler):
                 return True
         return False
 
+    def _frame(self, row: int) -> None:
+        rec = self.core.store.get_by_row(row)
+        if self.frames is None:
+            self._error(
+                HTTPStatus.NOT_FOUND,
+                "frame: the store keeps crops, not full frames; serve the page with a recording "
+                "(labeler serve-web --recording FILE.mcap, or labeler.recordings) to see proposals in their frame",
+            )
+            return
+        frame = self.frames.get(rec.camera_id, rec.seq, rec.video or None)
+        if frame is None:
+            self._error(
+                HTTPStatus.NOT_FOUND, f"frame: {rec.camera_id} seq {rec.seq} is in none of the recordings"
+            )
+            return
+        from common.masks import rle_decode
+
+        mask = rle_decode(self.core.store.mask(rec))
+        self._send(200, frame_in_context(np.asarray(frame.color), mask, rec.box), "image/png")
+
     def _static(self, name: str) -> bool:
         p = (STATIC / name).resolve()
         if STATIC.resolve() not in p.parents or not p.is_file():
@@ -234,8 +289,10 @@ def _qint(q: dict[str, str], name: str, default: int) -> int:
 class LabelerWeb:
     """The page's server; ``port=0`` picks a free port (see ``.url``)."""
 
-    def __init__(self, core: Labeler, host: str = "127.0.0.1", port: int = 8765):
-        handler = type("LabelerHandler", (_Handler,), {"core": core})
+    def __init__(
+        self, core: Labeler, host: str = "127.0.0.1", port: int = 8765, frames: FrameLookup | None = None
+    ):
+        handler = type("LabelerHandler", (_Handler,), {"core": core, "frames": frames})
         self.httpd = ThreadingHTTPServer((host, port), handler)
         self.httpd.daemon_threads = True
         self.thread: threading.Thread | None = None

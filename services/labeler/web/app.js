@@ -1,7 +1,7 @@
 // weaksight labeler page: a grid of proposals, filters, click and keyboard labelling, GP propagation.
 "use strict";
 const PAGE = 60;
-const state = { classes: [], items: [], selected: new Set(), cursor: -1, offset: 0, total: 0 };
+const state = { classes: [], items: [], selected: new Set(), cursor: -1, offset: 0, total: 0, frames: false };
 const $ = (id) => document.getElementById(id);
 
 function status(text, error = false) {
@@ -27,6 +27,7 @@ function query() {
 async function loadMeta() {
   const m = await api("/api/meta");
   state.classes = m.classes;
+  state.frames = m.frames === "recording";  // full frames come from a recording given to the page
   $("tau").value = m.tau;
   const nav = $("classes");
   nav.innerHTML = "";
@@ -68,8 +69,27 @@ function card(it, i) {
   }
   d.innerHTML = `<div class="thumbs"><img alt="rgb" src="/api/thumb/${it.id}/rgb.png"><img alt="depth" src="/api/thumb/${it.id}/depth.png"></div>
     <div class="lab ${src}">${lab}</div><div class="gp">${gp}</div><div class="pid" title="${it.proposal_id}">${it.proposal_id}</div>`;
+  if (state.frames) {
+    const b = document.createElement("button");
+    b.type = "button"; b.className = "ctx"; b.textContent = "in frame"; b.title = "the proposal in its frame (or double-click the picture)";
+    b.addEventListener("click", (ev) => { ev.stopPropagation(); showFrame(it); });
+    d.appendChild(b);
+    d.querySelector(".thumbs").addEventListener("dblclick", (ev) => { ev.stopPropagation(); showFrame(it); });
+  }
   d.addEventListener("click", (ev) => select(i, ev.ctrlKey || ev.metaKey || ev.shiftKey));
   return d;
+}
+
+function showFrame(it) {
+  const dlg = $("ctx"), img = $("ctximg");
+  $("ctxcap").textContent = `${it.proposal_id} (loading...)`;
+  img.onload = () => { $("ctxcap").textContent = `${it.proposal_id}: the mask in its frame; click or Esc to close`; };
+  img.onerror = async () => {
+    const r = await fetch(img.src).then((x) => x.json()).catch(() => ({ error: "could not load the frame" }));
+    $("ctxcap").textContent = r.error || "could not load the frame";
+  };
+  img.src = `/api/frame/${it.id}.png`;
+  if (!dlg.open) dlg.showModal();
 }
 
 function render() {
@@ -150,8 +170,11 @@ async function loadMetaCounts() {
   $("counts").textContent = `${m.n_proposals} proposals; features: ${m.feature_model || "none yet"}; GP: ${m.last_gp_model || "none yet"}`;
 }
 
+$("ctx").addEventListener("click", () => $("ctx").close());
+
 document.addEventListener("keydown", (ev) => {
   if (ev.target.tagName === "INPUT" || ev.target.tagName === "SELECT") return;
+  if ($("ctx").open) return;  // Esc closes the frame dialog; no labelling behind it
   if (/^[0-9]$/.test(ev.key)) {
     const k = ev.key === "0" ? 9 : Number(ev.key) - 1;
     if (k < state.classes.length) { labelSelected(state.classes[k]); ev.preventDefault(); }
