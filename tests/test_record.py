@@ -128,7 +128,9 @@ def test_round_trip_live_run_read_by_mcap_alone_then_replayed(tmp_path):
             assert c.metadata["zenoh_encoding"] == f"application/msgpack;weaksight/{kind}/{SCHEMA_VERSION}"
         seqs, kinds = [], set()
         for _sch, ch, msg in r.iter_messages(log_time_order=False):
-            body = msgpack.unpackb(msg.data, raw=False)
+            u = msgpack.Unpacker(raw=False)  # the header map; large arrays follow it (docs/PROTOCOL.md)
+            u.feed(msg.data)
+            body = u.unpack()
             assert body["schema_version"] == SCHEMA_VERSION and body["kind"] == ch.metadata["kind"]
             assert msg.publish_time <= msg.log_time + 1_000_000_000  # the sender's clock, same host
             kinds.add(body["kind"])
