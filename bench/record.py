@@ -77,30 +77,37 @@ def recorder_main(endpoint: str, out: str, n: int, compression: str, timeout_s: 
     rec = Recorder(bus, out, [bus.keys.frame("*")], compression=compression)
     rec.start()
     print("READY", flush=True)
-    first = {}
+    first: dict[str, float] = {}
+    last: dict[str, float] = {}
 
     stop = threading.Event()
 
-    def watch() -> None:  # start the clock at the first frame; stop after n or the timeout
+    def watch() -> None:
+        """The clock runs from the first frame written to the last one; stop after n, or 3 s without a frame
+        (frames lost upstream never come), or the timeout."""
+        seen = 0
         while not stop.wait(0.005):
             try:
                 got = sum(s.messages for s in (rec._file.stats.values() if rec._file else []))
             except RuntimeError:  # the writer added a channel while we looked
                 continue
+            now = time.monotonic()
             if got and "t" not in first:
-                first["t"], first["cpu"] = time.monotonic(), _cpu_s()
-            if got >= n:
+                first["t"], first["cpu"] = now, _cpu_s()
+            if got > seen:
+                seen = got
+                last["t"], last["cpu"] = now, _cpu_s()
+            if got >= n or (seen and now - last["t"] > 3.0):
                 break
         stop.set()
 
     threading.Thread(target=watch, daemon=True).start()
     threading.Timer(timeout_s, stop.set).start()
     rec.run(stop)
-    t1, cpu1 = time.monotonic(), _cpu_s()
     bus.close()
     tot = rec.totals()
-    wall = t1 - first.get("t", t1)
-    cpu = cpu1 - first.get("cpu", cpu1)
+    wall = last.get("t", 0.0) - first.get("t", 0.0)
+    cpu = last.get("cpu", 0.0) - first.get("cpu", 0.0)
     size = sum(os.path.getsize(p) for p in rec.files)
     key = next(iter(tot), "")
     v = tot.get(key, {})

@@ -171,4 +171,4 @@ def test_view_cli_rejects_a_file_that_is_not_a_recording(tmp_path):
     bad = tmp_path / "x.mcap"
     bad.write_bytes(b"not an mcap")
     res = CliRunner().invoke(app, ["view", str(bad), "--save", str(tmp_path / "x.rrd")])
-    assert res.exit_code == 2 and "not an MCAP file" in res.output
+    assert res.exit_code == 2 and "not an MCAP file" in " ".join(res.output.split())  # rich wraps lines

@@ -52,6 +52,9 @@ DEFAULT_FLUSH_S = 1.0  # and a slow stream's open chunk is written out at least 
 DEFAULT_QUEUE_BYTES = 512 * 1024 * 1024  # ~200 raw 540x960 frames of slack while the disk stalls
 DEFAULT_STATUS_S = 2.0
 COMPRESSIONS = ("none", "lz4", "zstd")
+# raw frames at 10 fps are 26 MB/s: chunk compression is what costs CPU (bench record: none ~7%, lz4 ~18%
+# of a core, zstd could not keep up on the loaded 2-core machine); compress offline or choose it per run
+DEFAULT_COMPRESSION = "none"
 
 
 def weaksight_version() -> str:
@@ -287,7 +290,7 @@ class Recorder:
         *,
         split_bytes: int | None = None,
         split_s: float | None = None,
-        compression: str = "zstd",
+        compression: str = DEFAULT_COMPRESSION,
         chunk_bytes: int = DEFAULT_CHUNK_BYTES,
         flush_s: float = DEFAULT_FLUSH_S,
         queue_bytes: int = DEFAULT_QUEUE_BYTES,
@@ -576,7 +579,7 @@ def register(app: typer.Typer) -> None:
         duration: Annotated[float | None, typer.Option("--duration", help="stop after N seconds")] = None,
         compression: Annotated[
             str, typer.Option("--compression", help="none | lz4 | zstd (per chunk)")
-        ] = "lz4",
+        ] = DEFAULT_COMPRESSION,
         chunk_kb: Annotated[
             int, typer.Option("--chunk-kb", help="MCAP chunk size in KiB")
         ] = DEFAULT_CHUNK_BYTES // 1024,

@@ -180,7 +180,11 @@ def open_recording(
 ) -> tuple[Any, str]:
     """A Rerun recording stream with the sinks asked for; returns (stream, web viewer URL or '')."""
     rr = _rr()
+    import rerun.blueprint as rrb
+
     rec = rr.RecordingStream("weaksight")
+    # every entity is on log_time (status counters only there): show that timeline, views laid out by Rerun
+    blueprint = rrb.Blueprint(rrb.TimePanel(timeline="log_time"), auto_layout=True, auto_views=True)
     sinks: list[Any] = []
     url = ""
     if save is not None:
@@ -192,9 +196,9 @@ def open_recording(
         rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
         url = f"http://127.0.0.1:{web_port}/?url={server.uri}"
     if sinks:
-        rec.set_sinks(*sinks)
+        rec.set_sinks(*sinks, default_blueprint=blueprint)
     elif spawn:
-        rec.spawn()
+        rec.spawn(default_blueprint=blueprint)
     return rec, url
 
 
