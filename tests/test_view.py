@@ -172,3 +172,43 @@ def test_view_cli_rejects_a_file_that_is_not_a_recording(tmp_path):
     bad.write_bytes(b"not an mcap")
     res = CliRunner().invoke(app, ["view", str(bad), "--save", str(tmp_path / "x.rrd")])
     assert res.exit_code == 2 and "not an MCAP file" in " ".join(res.output.split())  # rich wraps lines
+
+
+def test_live_view_from_the_bus_logs_streams_and_status(recording, tmp_path):
+    import threading
+
+    from common.bus import Delivery, MemoryBus, MemoryNetwork
+    from common.messages import ServiceStatus
+    from common.recording import iter_messages
+    from weaksight.view import RerunLogger, open_recording, view_live
+
+    net = MemoryNetwork()
+    bus = MemoryBus(network=net)
+    stop_status = bus.serve(
+        bus.keys.status("segmenter", "seg9"),
+        lambda _r: ServiceStatus(service="segmenter", instance="seg9", messages_in=7),
+    )
+    rrd = tmp_path / "live.rrd"
+    rec, _ = open_recording(rrd, web=False, web_port=0, grpc_port=0, spawn=False)
+    logger = RerunLogger(rec)
+    stop = threading.Event()
+    t = threading.Thread(target=view_live, args=(MemoryBus(network=net), logger, "*", stop, 0.05))
+    t.start()
+    try:
+        wait_for(lambda: len(net.subs) >= 3, 10, what="the viewer's subscriptions")
+        msgs = [m for m in iter_messages(recording, ["**/cam/**"])]
+        pubs = {}
+        for m in msgs[:3]:  # one frame, its proposals and its semantic result, as the services publish them
+            msg = m.decode()
+            pubs.setdefault(m.topic, bus.publisher(m.topic, type(msg), Delivery.RELIABLE)).put(msg)
+        want = ["world/test/image/rgb", "world/test/image/proposals", "world/test/image/semantic/detections"]
+        wait_for(lambda: all(logger.counts.get(w) for w in want), 30, what="the live streams logged")
+        wait_for(lambda: logger.counts.get("status/segmenter/seg9/messages_in"), 10, what="a status logged")
+    finally:
+        stop.set()
+        t.join(10)
+        stop_status()
+    rec.flush()
+    rec.disconnect()
+    cols = _columns(rrd)
+    assert [v[0] for v in cols["/status/segmenter/seg9/messages_in"]["Scalars:scalars"]][0] == 7.0
