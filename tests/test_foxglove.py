@@ -146,3 +146,21 @@ def test_quaternion_of_a_rotation():
     assert rotation_to_quaternion(rz) == pytest.approx((0, 0, np.sin(0.25), np.cos(0.25)))
     flip = np.diag([1.0, -1.0, -1.0])  # 180 degrees about x: the trace is negative
     assert rotation_to_quaternion(flip) == pytest.approx((1, 0, 0, 0))
+
+
+def test_export_cli(recording, tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from weaksight.foxglove_export import register
+
+    app = typer.Typer()
+    register(app)
+    out = tmp_path / "cli_fox.mcap"
+    res = CliRunner().invoke(app, ["export", "foxglove", str(recording), str(out)])
+    assert res.exit_code == 0, res.output
+    assert "/test/semantic_cloud: 2" in res.output and out.exists()
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"nope")
+    res = CliRunner().invoke(app, ["export", "foxglove", str(bad), str(tmp_path / "o.mcap")])
+    assert res.exit_code == 2 and "not an MCAP file" in " ".join(res.output.split())

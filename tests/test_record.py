@@ -341,3 +341,21 @@ def test_replay_paces_at_the_recorded_speed(recording):
     assert got[-1][2] - t0 >= 2 * span * 0.99
     with pytest.raises(ValueError, match="speed"):
         ReplayOptions(speed=-1)
+
+
+def test_replay_cli_refuses_bad_options_before_touching_the_bus(recording, tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from weaksight.replay import register
+
+    app = typer.Typer()
+    register(app)
+    app.command("noop")(lambda: None)
+    run = CliRunner().invoke
+    res = run(app, ["replay", str(recording), "--remap", "nodelimiter"])
+    assert res.exit_code == 2 and "FROM=TO" in " ".join(res.output.split())
+    res = run(app, ["replay", str(tmp_path / "missing.mcap")])
+    assert res.exit_code == 2 and "no such recording" in " ".join(res.output.split())
+    res = run(app, ["replay", str(recording), "--speed", "-2"])
+    assert res.exit_code == 2 and "speed" in res.output
