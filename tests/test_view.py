@@ -94,6 +94,7 @@ def _canvas_has_pixels(page) -> bool:
     return a.std() > 5.0 and len(np.unique(a.reshape(-1, 3)[::97], axis=0)) > 8
 
 
+@pytest.mark.slow  # a software-rendered WebGL viewer: a minute or more on a busy 2-core machine
 @pytest.mark.skipif(
     not Path(CHROMIUM).exists(), reason="Debian chromium is not installed (apt install chromium)"
 )
