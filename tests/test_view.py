@@ -62,6 +62,7 @@ def test_rrd_holds_frames_proposals_semantics_cloud_and_status(recording, tmp_pa
         (f"{img}/semantic", "SegmentationImage:buffer"),
         (f"{img}/semantic", "AnnotationContext:context"),
         (f"{img}/semantic/detections", "Boxes2D:labels"),
+        (f"{img}/confidence", "Image:buffer"),
         ("/world/semantic_cloud/test", "Points3D:positions"),
         ("/status/segmenter/seg0/messages_in", "Scalars:scalars"),
         ("/status/segmenter/seg0/frames", "Scalars:scalars"),

@@ -68,8 +68,8 @@ def schema(
     message: Annotated[str | None, typer.Argument(help="one message kind, e.g. Frame")] = None,
 ) -> None:
     """Print the JSON Schema of every bus message (or one), for tools in other languages."""
-    from common.codec import encoding_for
     from common.messages import MESSAGE_TYPES, SCHEMA_VERSION
+    from common.recording import message_schema  # the same schema recordings carry per channel
 
     kinds = [message] if message else list(MESSAGE_TYPES)
     out = {"schema_version": SCHEMA_VERSION, "messages": {}}
@@ -77,9 +77,7 @@ def schema(
         if k not in MESSAGE_TYPES:
             typer.echo(f"schema: unknown message {k!r}; known: {', '.join(MESSAGE_TYPES)}", err=True)
             raise typer.Exit(2)
-        s = MESSAGE_TYPES[k].model_json_schema()
-        s["x-zenoh-encoding"] = encoding_for(MESSAGE_TYPES[k])
-        out["messages"][k] = s
+        out["messages"][k] = message_schema(MESSAGE_TYPES[k])
     json.dump(out, sys.stdout, indent=1)
     sys.stdout.write("\n")
 

@@ -16,6 +16,7 @@ data):
 | ``world/<cam>/image/proposals/boxes`` | Boxes2D "#index score" | ProposalSet |
 | ``world/<cam>/image/semantic`` | SegmentationImage + AnnotationContext (class names, colours) | SemanticResult |
 | ``world/<cam>/image/semantic/detections`` | Boxes2D "class confidence" | SemanticResult |
+| ``world/<cam>/image/confidence`` | Image (probability x 255) | SemanticResult.confidence_map |
 | ``world/semantic_cloud/<cam>`` | Points3D with class ids (world frame) | SemanticResult.cloud with a pose |
 | ``world/<cam>/cloud`` | Points3D (camera frame) | SemanticResult.cloud without a pose |
 | ``status/<service>/<instance>/<counter>`` | Scalars | every service's status (in, out, errors, ...) |
@@ -146,6 +147,8 @@ class RerunLogger:
         self._context(path, r.classes)
         if r.label_map is not None:
             self._log(path, rr.SegmentationImage(np.asarray(r.label_map)))
+        if r.confidence_map is not None:  # probability x 255 per pixel
+            self._log(f"world/{cam}/image/confidence", rr.Image(np.asarray(r.confidence_map), color_model="L"))
         withbox = [x for x in r.results if x.box is not None]
         self._log(
             f"{path}/detections",
