@@ -148,7 +148,9 @@ class RerunLogger:
         if r.label_map is not None:
             self._log(path, rr.SegmentationImage(np.asarray(r.label_map)))
         if r.confidence_map is not None:  # probability x 255 per pixel
-            self._log(f"world/{cam}/image/confidence", rr.Image(np.asarray(r.confidence_map), color_model="L"))
+            self._log(
+                f"world/{cam}/image/confidence", rr.Image(np.asarray(r.confidence_map), color_model="L")
+            )
         withbox = [x for x in r.results if x.box is not None]
         self._log(
             f"{path}/detections",
