@@ -25,6 +25,7 @@ This module has no Zenoh dependency: services (the labelling page) may read reco
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +37,7 @@ from common.codec import ENCODING_PREFIX, encoding_for
 from common.keys import Keys
 from common.messages import MESSAGE_TYPES, Message
 
+log = logging.getLogger("weaksight.recording")
 PROFILE = "weaksight"
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -157,7 +159,6 @@ def iter_messages(
     `topics`: key expressions (``*``, ``**`` allowed) a topic must match. A file cut short by a crash is read
     up to its last complete record: the streaming reader needs no summary section.
     """
-    from mcap.exceptions import McapError
     from mcap.records import Channel, Chunk, Schema
     from mcap.records import Message as McapMessage
     from mcap.stream_reader import StreamReader
@@ -180,7 +181,10 @@ def iter_messages(
                 rec = next(records)
             except StopIteration:
                 return
-            except (McapError, EOFError, ValueError, OSError, Exception):  # noqa: B014 - truncated tail
+            except Exception as e:  # noqa: BLE001 - the tail of a crashed recording, or damage
+                # a crash cuts the file inside a record; anything else (a bad CRC) is worth a word
+                if type(e).__name__ not in ("EndOfFile", "EOFError", "error"):  # struct.error: cut in a field
+                    log.warning("%s: read up to a damaged record (%s: %s)", path, type(e).__name__, e)
                 return
             if isinstance(rec, Channel):
                 channels[rec.id] = rec

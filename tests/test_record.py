@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -359,3 +360,15 @@ def test_replay_cli_refuses_bad_options_before_touching_the_bus(recording, tmp_p
     assert res.exit_code == 2 and "no such recording" in " ".join(res.output.split())
     res = run(app, ["replay", str(recording), "--speed", "-2"])
     assert res.exit_code == 2 and "speed" in res.output
+
+
+def test_a_recording_cut_anywhere_reads_as_a_prefix(recording, tmp_path):
+    full = [(m.topic, m.data) for m in iter_messages(recording)]
+    data = recording.read_bytes()
+    cut_file = tmp_path / "cut.mcap"
+    for cut in np.linspace(16, len(data) - 1, 23).astype(int):  # inside headers, chunks, the summary
+        cut_file.write_bytes(data[:cut])
+        got = [(m.topic, m.data) for m in iter_messages(cut_file)]
+        assert got == full[: len(got)]
+    assert len(got) == len(full)  # cut in the summary section: every message is still there
+    assert not read_info(cut_file).complete
