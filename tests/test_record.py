@@ -372,3 +372,24 @@ def test_a_recording_cut_anywhere_reads_as_a_prefix(recording, tmp_path):
         assert got == full[: len(got)]
     assert len(got) == len(full)  # cut in the summary section: every message is still there
     assert not read_info(cut_file).complete
+
+
+def test_rotation_by_duration(tmp_path):
+    net = MemoryNetwork()
+    rec = Recorder(MemoryBus(network=net), tmp_path / "t.mcap", ["weaksight/**"], split_s=0.3, status_s=None)
+    rec.start()
+    pub = MemoryBus(network=net).publisher("weaksight/cam/c/frame", Frame, Delivery.LATEST)
+    frame = scene_frame()
+    stop = threading.Event()
+    t = threading.Thread(target=rec.run, args=(stop,))
+    t.start()
+    try:
+        pub.put(frame)
+        wait_for(lambda: len(rec.files) >= 2, 30, what="a second file after 0.3 s")
+        pub.put(frame.model_copy(update={"seq": 1}))
+        wait_for(lambda: not rec.queue.items, 30, what="the queue drained")
+    finally:
+        stop.set()
+        t.join()
+    seqs = [m.decode().seq for p in rec.files for m in iter_messages(p)]
+    assert seqs == [0, 1] and all(read_info(p).complete for p in rec.files)
