@@ -179,22 +179,26 @@ def run_gpc_bench(
     device: str = "cpu",
     seed: int = 0,
     progress: bool = False,
+    repeats: int | None = None,
 ) -> dict[str, Any]:
     """Fit + optimise, propagate and compare with GPy; returns the figures as a flat-ish dict.
 
     quick=True shrinks everything (smoke test): 120 labelled, 3,000 unlabelled, 2 x 64 features, 4 classes,
     GPy on 2 classes at 2 x 16. gpy_classes limits how many one-vs-rest problems GPy solves (None: all);
-    ours is timed on exactly the same problems for the speed-up.
+    ours is timed on exactly the same problems for the speed-up. repeats: how many times fit + propagation run
+    from scratch (None: 3, or 2 with quick); the summary gives the worst repeat and the min/median/max spread.
     """
     import torch
 
-    from services.labeler.gpc import OneVsRestGPC
     from services.labeler.propagation import propagate, propagation_report
 
     if quick:
         n_labelled, n_unlabelled, dim_per_block, classes = 120, 3000, 64, 4
         gpy_dim, gpy_classes = 16, 2 if gpy_classes is None else gpy_classes
     gpy_classes = classes if gpy_classes is None else min(int(gpy_classes), classes)
+    repeats = (2 if quick else 3) if repeats is None else int(repeats)
+    if repeats < 1:
+        raise ValueError(f"run_gpc_bench: repeats must be >= 1, got {repeats}")
     if min(n_labelled, n_unlabelled, dim_per_block, classes) < 1:
         raise ValueError("run_gpc_bench: sizes must be positive")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -214,6 +218,7 @@ def run_gpc_bench(
             "torch_threads": torch.get_num_threads(),
             "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
             "quick": quick,
+            "repeats": repeats,
             "synth": spec.__dict__,
         },
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "load_avg": os.getloadavg()},
@@ -239,32 +244,23 @@ def run_gpc_bench(
     res["unlabelled_file_bytes"] = path.stat().st_size
 
     try:
-        # ---- ours at full size: fit + ML-II, then propagate from the memmap
-        gpc = OneVsRestGPC(classes, block_dims, device=device)
-        with PeakRSS() as mem_fit:
-            c0 = _cpu_s()
-            fit = gpc.fit(X_lab, y_lab, optimize=True)
-            cpu_fit = _cpu_s() - c0
-        res["fit"] = {
-            "time_s": fit["time_s"],
-            "cpu_s": cpu_fit,  # process CPU time: a load-independent check of the wall time
-            "log_marginal_likelihood_before": fit["log_marginal_likelihood_before"],
-            "log_marginal_likelihood_after": fit["log_marginal_likelihood_after"],
-            "n_objective_evals": fit["n_objective_evals"],
-            "n_lbfgs_iter": fit["n_lbfgs_iter"],
-            "mean_ep_iterations": float(np.mean(fit["ep_iterations"])),
-            "peak_rss_bytes": mem_fit.peak_bytes,
-        }
-        with PeakRSS() as mem_pred:
-            t0, c0 = time.perf_counter(), _cpu_s()
-            P = gpc.predict_proba(X_unl, chunk_size=chunk_size, progress=progress)
-            t_pred, cpu_pred = time.perf_counter() - t0, _cpu_s() - c0
-        res["propagate"] = {
-            "time_s": t_pred,
-            "cpu_s": cpu_pred,
-            "per_second": n_unlabelled / t_pred,
-            "peak_rss_bytes": mem_pred.peak_bytes,
-            "peak_rss_sampled_bytes": mem_pred.sampled_peak,
+        # ---- ours at full size: fit + ML-II, then propagate from the memmap, `repeats` times from scratch
+        runs, P = [], None
+        for _ in range(repeats):
+            fit_r, prop_r, P_r = _fit_and_propagate(
+                classes, block_dims, device, X_lab, y_lab, X_unl, chunk_size, progress
+            )
+            if P is None:
+                P, res["fit"], res["propagate"] = P_r, fit_r, prop_r
+            else:  # same data, same code: the answer must not move between repeats
+                prop_r["max_abs_proba_diff_vs_first"] = float(np.max(np.abs(P_r - P)))
+            runs.append({"fit": fit_r, "propagate": prop_r})
+            del P_r
+        res["repeats"] = runs
+        res["spread"] = {
+            f"{phase}_{key}": _spread([r[phase][key] for r in runs])
+            for phase in ("fit", "propagate")
+            for key in ("time_s", "cpu_s", "peak_rss_bytes")
         }
         decisions = propagate(P, tau=tau)
         rep = propagation_report(decisions, classes, y_true=y_unl)
@@ -278,17 +274,62 @@ def run_gpc_bench(
         del X_unl
         if tmp is not None:
             tmp.cleanup()
-    f, p, g = res["fit"], res["propagate"], res["gpy"] or {}
+    sp, g = res["spread"], res["gpy"] or {}
     res["summary"] = {
-        "fit_optimize_all_s": f["time_s"],
-        "propagate_s": p["time_s"],
-        "peak_rss_gb": max(f["peak_rss_bytes"], p["peak_rss_bytes"]) / 1e9,
+        "repeats": repeats,
+        # the worst repeat: the targets hold in every one of them
+        "fit_optimize_all_s": sp["fit_time_s"]["max"],
+        "propagate_s": sp["propagate_time_s"]["max"],
+        "fit_optimize_all_s_spread": sp["fit_time_s"],
+        "propagate_s_spread": sp["propagate_time_s"],
+        "fit_cpu_s_spread": sp["fit_cpu_s"],
+        "propagate_cpu_s_spread": sp["propagate_cpu_s"],
+        "propagate_per_second_worst": n_unlabelled / sp["propagate_time_s"]["max"],
+        "peak_rss_gb": max(sp["fit_peak_rss_bytes"]["max"], sp["propagate_peak_rss_bytes"]["max"]) / 1e9,
         "speedup_vs_gpy": g.get("speedup"),
         "speedup_vs_gpy_at_equal_lml": g.get("speedup_at_equal_lml"),
         "gpy_lml_minus_ours": g["gpy_sum_lml"] - g["ours_sum_lml"] if g else None,
         "gp_label_precision": res["report"]["overall_precision"],
     }
     return res
+
+
+def _fit_and_propagate(classes, block_dims, device, X_lab, y_lab, X_unl, chunk_size, progress):
+    """One repeat from scratch: fit + ML-II on the labelled set, then predict every unlabelled row."""
+    from services.labeler.gpc import OneVsRestGPC
+
+    gpc = OneVsRestGPC(classes, block_dims, device=device)
+    with PeakRSS() as mem_fit:
+        c0 = _cpu_s()
+        fit = gpc.fit(X_lab, y_lab, optimize=True)
+        cpu_fit = _cpu_s() - c0
+    fit_r = {
+        "time_s": fit["time_s"],
+        "cpu_s": cpu_fit,  # process CPU time: a load-independent check of the wall time
+        "log_marginal_likelihood_before": fit["log_marginal_likelihood_before"],
+        "log_marginal_likelihood_after": fit["log_marginal_likelihood_after"],
+        "n_objective_evals": fit["n_objective_evals"],
+        "n_lbfgs_iter": fit["n_lbfgs_iter"],
+        "mean_ep_iterations": float(np.mean(fit["ep_iterations"])),
+        "peak_rss_bytes": mem_fit.peak_bytes,
+    }
+    with PeakRSS() as mem_pred:
+        t0, c0 = time.perf_counter(), _cpu_s()
+        P = gpc.predict_proba(X_unl, chunk_size=chunk_size, progress=progress)
+        t_pred, cpu_pred = time.perf_counter() - t0, _cpu_s() - c0
+    prop_r = {
+        "time_s": t_pred,
+        "cpu_s": cpu_pred,
+        "per_second": X_unl.shape[0] / t_pred,
+        "peak_rss_bytes": mem_pred.peak_bytes,
+        "peak_rss_sampled_bytes": mem_pred.sampled_peak,
+    }
+    return fit_r, prop_r, P
+
+
+def _spread(values) -> dict[str, float]:
+    v = np.asarray(values, dtype=float)
+    return {"min": float(v.min()), "median": float(np.median(v)), "max": float(v.max()), "n": int(v.size)}
 
 
 def _cpu_s() -> float:
@@ -356,12 +397,18 @@ def main() -> None:  # python -m bench.gpc [--quick]
     ap.add_argument("--gpy-dim", type=int, default=64)
     ap.add_argument("--gpy-classes", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--repeats", type=int, default=None, help="fit + propagation runs (default 3; quick 2)")
     ap.add_argument("--gpy-classes-none", action="store_true", help="skip the GPy comparison")
     a = ap.parse_args()
     if a.gpy_classes_none:
         a.gpy_classes = 0
     r = run_gpc_bench(
-        quick=a.quick, workdir=a.workdir, gpy_dim=a.gpy_dim, gpy_classes=a.gpy_classes, progress=True
+        quick=a.quick,
+        workdir=a.workdir,
+        gpy_dim=a.gpy_dim,
+        gpy_classes=a.gpy_classes,
+        progress=True,
+        repeats=a.repeats,
     )
     text = json.dumps(r, indent=1, default=str)
     if a.json:

@@ -127,6 +127,35 @@ def test_predict_from_float16_memmap_in_chunks_equals_in_memory(tmp_path):
     assert ((P_mm >= 0) & (P_mm <= 1)).all()
 
 
+def test_streamed_prediction_equals_dense_algorithm_3_6():
+    # the streamed path (shared distances, reused buffers, triangular-split variance) against the textbook
+    # formulas on the whole test set at once, in float64; chunk 7 leaves a partial last chunk
+    X, y, Xs = _data(n=300, m=50)
+    gpc = OneVsRestGPC(3, (D1, D2))
+    gpc.fit(X, y, optimize=False)
+    Xt = torch.from_numpy(X.astype(np.float32).astype(np.float64))  # the model keeps float32 training inputs
+    Xst = torch.from_numpy(Xs)
+    Ks = gpc.kernel.K(gpc.theta, gpc.kernel.sqdists(Xst, Xt))
+    mean_ref = (Ks @ gpc._b[:, :, None])[..., 0]
+    V = Ks @ gpc._W.transpose(-1, -2)
+    var_ref = gpc.kernel.Kdiag(gpc.theta)[:, None] - (V * V).sum(-1)
+    for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 2e-5)):
+        mean, var = gpc.predict_latent(Xs, chunk_size=7, dtype=dtype)
+        np.testing.assert_allclose(mean, mean_ref.T.numpy(), atol=tol)
+        np.testing.assert_allclose(var, var_ref.T.numpy(), atol=tol)
+
+
+def test_lower_triangular_split_equals_dense_product():
+    from services.labeler.gpc.ep import LowerTriangularRight
+
+    g = torch.Generator().manual_seed(0)
+    W = torch.tril(torch.randn(3, 37, 37, generator=g, dtype=torch.float64))
+    A = torch.randn(3, 11, 37, generator=g, dtype=torch.float64)
+    tri = LowerTriangularRight(W, min_block=5)  # several levels of splitting, odd sizes
+    torch.testing.assert_close(tri.matmul_t(A), A @ W.transpose(-1, -2))
+    torch.testing.assert_close(tri.sq_row_norms(A), (A @ W.transpose(-1, -2)).square().sum(-1))
+
+
 def test_state_dict_round_trip_and_model_id(tmp_path):
     X, y, Xs = _data(n=40, seed=6)
     gpc = OneVsRestGPC(3, (D1, D2))
@@ -178,8 +207,12 @@ def test_bad_input_gets_a_clear_error():
 def test_quick_benchmark_runs(tmp_path):
     from bench.gpc import run_gpc_bench
 
-    r = run_gpc_bench(quick=True, workdir=tmp_path)
+    r = run_gpc_bench(quick=True, workdir=tmp_path, repeats=2)
     s = r["summary"]
     assert s["fit_optimize_all_s"] > 0 and s["propagate_s"] > 0 and s["peak_rss_gb"] > 0
+    assert s["repeats"] == 2 and len(r["repeats"]) == 2
+    sp = s["propagate_s_spread"]
+    assert sp["n"] == 2 and sp["min"] <= sp["median"] <= sp["max"] == s["propagate_s"]
+    assert r["repeats"][1]["propagate"]["max_abs_proba_diff_vs_first"] < 1e-6
     assert abs(s["gpy_lml_minus_ours"]) < 1e-2 * r["settings"]["gpy_classes"]
     assert r["report"]["n_assigned"] > 0 and s["gp_label_precision"] > 0.5

@@ -186,11 +186,49 @@ def log_marginal_grad_matrix(K: torch.Tensor, state: EPState) -> torch.Tensor:
     return b[:, :, None] * b[:, None, :] - W.transpose(-1, -2) @ W
 
 
+class LowerTriangularRight:
+    """Products A @ W^T with W a batch of lower-triangular matrices (C, n, n), skipping W's zero upper half.
+
+    W is split 2 x 2 recursively down to ``min_block``: [[W11, 0], [W21, W22]], so A @ W^T costs 1/2 + 1/2^(d+1)
+    of a full GEMM at depth d (5/8 for n = 524). The blocks are made contiguous once, at construction.
+    """
+
+    def __init__(self, W: torch.Tensor, min_block: int = 192):
+        n = W.shape[-1]
+        self.h = None if n <= min_block else n // 2
+        if self.h is None:
+            self.leaf = W.transpose(-1, -2).contiguous()
+            return
+        h = self.h
+        self.top = LowerTriangularRight(W[..., :h, :h], min_block)
+        self.bottom = LowerTriangularRight(W[..., h:, h:], min_block)
+        self.off = W[..., h:, :h].transpose(-1, -2).contiguous()  # W21^T, (C, h, n - h)
+
+    def _bottom(self, A: torch.Tensor) -> torch.Tensor:
+        h = self.h
+        return self.bottom.matmul_t(A[..., h:]).baddbmm_(A[..., :h], self.off)
+
+    def matmul_t(self, A: torch.Tensor) -> torch.Tensor:
+        """A @ W^T for A (C, m, n)."""
+        if self.h is None:
+            return A @ self.leaf
+        return torch.cat([self.top.matmul_t(A[..., : self.h]), self._bottom(A)], -1)
+
+    def sq_row_norms(self, A: torch.Tensor) -> torch.Tensor:
+        """||W a||^2 for every row a of A (C, m, n) -> (C, m)."""
+        if self.h is None:
+            return (A @ self.leaf).square_().sum(-1)
+        return self.top.sq_row_norms(A[..., : self.h]) + self._bottom(A).square_().sum(-1)
+
+
 def predict_latent(
-    Ks: torch.Tensor, kss: torch.Tensor, b: torch.Tensor, W: torch.Tensor
+    Ks: torch.Tensor, kss: torch.Tensor, b: torch.Tensor, W: torch.Tensor | LowerTriangularRight
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Latent mean and variance at test points (Algorithm 3.6). Ks: (C, m, n) test-train kernel; kss: (C, m)."""
+    """Latent mean and variance at test points (Algorithm 3.6). Ks: (C, m, n) test-train kernel; kss: (C, m).
+
+    W is lower triangular (L^-1 S^1/2); pass it wrapped in LowerTriangularRight to reuse the split blocks.
+    """
     mean = (Ks @ b[:, :, None])[..., 0]
-    V = Ks @ W.transpose(-1, -2)  # (W k*)^T for every test point, one GEMM per task
-    var = (kss - (V * V).sum(-1)).clamp_min(0.0)
+    tri = W if isinstance(W, LowerTriangularRight) else LowerTriangularRight(W)
+    var = (kss - tri.sq_row_norms(Ks)).clamp_min(0.0)
     return mean, var

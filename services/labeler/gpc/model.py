@@ -18,6 +18,7 @@ import json
 import mmap
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -29,6 +30,7 @@ import torch
 from .ep import (
     EPError,
     EPState,
+    LowerTriangularRight,
     log_marginal_grad_matrix,
     posterior,
     predict_latent,
@@ -85,6 +87,16 @@ def _as_features(X: Any, name: str, dim: int) -> np.ndarray:
     if X.dtype.kind != "f":
         raise ValueError(f"{name}: expected a float dtype (float16/32/64), got {X.dtype}")
     return X
+
+
+def _as_tensor(a: np.ndarray) -> torch.Tensor:
+    """A CPU tensor viewing ``a`` (a read-only memmap slice included: it is only read from)."""
+    a = np.ascontiguousarray(a)
+    if not a.flags.writeable:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "not writable": the tensor is only copied from
+            return torch.from_numpy(a)
+    return torch.from_numpy(a)
 
 
 def _release_pages(X: np.ndarray, row_start: int, row_stop: int) -> None:
@@ -287,7 +299,6 @@ class BinaryGPC:
         self._kss = self.kernel.Kdiag(theta)
         xt = torch.from_numpy(X32).to(self.device)
         self._xtrain_blocks = [p.block(xt).contiguous() for p in self.kernel.parts]
-        self._xtrain_sqn = [(xb * xb).sum(-1) for xb in self._xtrain_blocks]
         self._model_id = None
         self._fitted = True
 
@@ -332,12 +343,20 @@ class BinaryGPC:
         if chunk < 1:
             raise ValueError(f"chunk_size: need >= 1, got {chunk_size}")
         N = X.shape[0]
+        n = self._X32.shape[0]
+        T = self.num_tasks
         log_alpha, log_beta = self.kernel.split(self.theta)
-        inv_2b2 = (0.5 * torch.exp(-2.0 * log_beta)).to(dtype)  # (T, B)
-        log_amp = (2.0 * log_alpha.sum(-1)).to(dtype)  # (T,)
-        b, W, kss = self._b.to(dtype), self._W.to(dtype), self._kss.to(dtype)
-        xtr = [x.to(dtype) for x in self._xtrain_blocks]
-        xtr_sqn = [s.to(dtype) for s in self._xtrain_sqn]
+        neg_inv_2b2 = (-0.5 * torch.exp(-2.0 * log_beta)).to(dtype)[:, :, None, None]  # (T, B, 1, 1)
+        log_amp = (2.0 * log_alpha.sum(-1)).to(dtype)[:, None, None]  # (T, 1, 1)
+        b, kss = self._b.to(dtype), self._kss.to(dtype)
+        tri = LowerTriangularRight(self._W.to(dtype))  # split once, reused by every chunk
+        xtr_t = [x.to(dtype).T.contiguous() for x in self._xtrain_blocks]
+        xtr_sqn = [x.square().sum(0, keepdim=True) for x in xtr_t]  # (1, n), in the working dtype
+        # buffers reused by every chunk: fresh 100 MB temporaries per chunk cost page faults, not arithmetic
+        m0 = min(chunk, N)
+        xbuf = torch.empty(m0, X.shape[1], dtype=dtype, device=self.device)
+        dbuf = torch.empty(m0, n, dtype=dtype, device=self.device)
+        kbuf = torch.empty(T, m0, n, dtype=dtype, device=self.device)
         bar = None
         if progress:
             from rich.progress import Progress
@@ -348,19 +367,28 @@ class BinaryGPC:
         try:
             for i in range(0, N, chunk):
                 j = min(i + chunk, N)
-                xc = torch.from_numpy(np.ascontiguousarray(X[i:j], dtype=np.float32)).to(self.device, dtype)
+                m = j - i
+                xc = xbuf[:m]
+                # one sequential read of the rows, converted by torch straight into the reused buffer
+                # (numpy's float16 -> float32 into a fresh array is ~10x slower)
+                xc.copy_(_as_tensor(X[i:j]))
                 _release_pages(X, i, j)
-                log_k = log_amp[:, None, None].expand(-1, j - i, xtr[0].shape[0]).clone()
+                # the squared distances do not depend on the task: one matmul per block, shared by all T
+                log_k = kbuf[:, :m].copy_(log_amp.expand(-1, m, n))
+                d = dbuf[:m]
                 for blk, part in enumerate(self.kernel.parts):
                     xb = part.block(xc)
-                    d = (xb * xb).sum(-1)[:, None] + xtr_sqn[blk][None, :] - 2.0 * (xb @ xtr[blk].T)
-                    log_k -= inv_2b2[:, blk, None, None] * d.clamp_min_(0.0)[None]
-                Ks = torch.exp_(log_k)
-                mean, var = predict_latent(Ks, kss[:, None].expand(-1, j - i), b, W)
+                    torch.mm(xb, xtr_t[blk], out=d)
+                    d.mul_(-2.0).add_(xtr_sqn[blk]).add_(
+                        torch.linalg.vector_norm(xb, dim=-1).square_()[:, None]
+                    ).clamp_min_(0.0)
+                    log_k.addcmul_(neg_inv_2b2[:, blk], d)
+                Ks = log_k.exp_()
+                mean, var = predict_latent(Ks, kss[:, None].expand(-1, m), b, tri)
                 p = self.likelihood.predict(mean, var)
                 yield mean.T.cpu().numpy(), var.T.cpu().numpy(), (i, j, p.T.float().cpu().numpy())
                 if bar is not None:
-                    bar.update(task, advance=j - i)
+                    bar.update(task, advance=m)
         finally:
             if bar is not None:
                 bar.stop()
