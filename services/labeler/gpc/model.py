@@ -5,9 +5,11 @@ Inference is EP (``ep.py``), the kernel the product of per-block RBFs (``kernels
 (scipy) on the analytic gradient; the tasks are independent, so the sum's Hessian is block diagonal and the
 shared line search costs little. Each objective evaluation warm-starts EP from the previous site parameters.
 
-Training runs in float64 (EP needs it). Prediction streams the inputs in chunks and computes the test-train
-distances with float32 matmuls (they dominate the cost at 163K x 8192); a memory-mapped input has the pages
-of finished chunks released so resident memory stays at a few chunks whatever the file size.
+Training runs in float64 (EP needs it). Prediction streams the inputs in sequential chunks and computes the
+test-train distances with float32 matmuls, one per feature block, shared by every task's kernel (they do not
+depend on the hyper-parameters; they dominate the cost at 163K x 8192). Chunks are converted into reused
+buffers and the variance product skips W's zero triangle. A memory-mapped input has the pages of finished
+chunks released so resident memory stays at a few chunks whatever the file size.
 """
 
 from __future__ import annotations
