@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from services.segmenter.jit import HAVE_NUMBA, njit
+
 if TYPE_CHECKING:
     from services.segmenter.core import SegmenterConfig
 
@@ -62,16 +64,55 @@ def make_cells(
         raise ValueError(f"image: {W}x{H} is too small for {s}-pixel cells (need at least 3x3 cells)")
     vf = valid.astype(np.float32)
     share = _area_mean(vf, s, h, w)
-    rgb = _area_mean(color, s, h, w).astype(np.float32)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        zb = _area_mean(z, s, h, w) / share
-        z2 = _area_mean(z * z, s, h, w) / share
-    ib = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
-    std = np.sqrt(np.maximum(z2 - zb * zb, 0))
-    ok = (share >= cfg.min_block_valid_share) & (std <= cfg.block_depth_std())
-    ok &= (zb >= cfg.min_depth_m) & (zb <= cfg.max_depth_m)
-    zb = np.where(ok, zb, 0).astype(np.float32)
+    rgb = _area_mean(color, s, h, w)
+    zs = _area_mean(z, s, h, w)
+    z2s = _area_mean(z * z, s, h, w)
     uc = ((np.arange(w, dtype=np.float32) * s + (s - 1) / 2 - cx) / fx).astype(np.float32)
     vc = ((np.arange(h, dtype=np.float32) * s + (s - 1) / 2 - cy) / fy).astype(np.float32)
+    lims = np.array(
+        [cfg.min_block_valid_share, cfg.block_depth_std(), cfg.min_depth_m, cfg.max_depth_m], np.float32
+    )
+    if cfg.compiled and HAVE_NUMBA:
+        zb, ib, ok = (np.empty((h, w), dt) for dt in (np.float32, np.float32, bool))
+        px, py = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
+        _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py)
+        return Cells(s, share, zb, ib, ok, (px, py, zb))
+    rgb = rgb.astype(np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zb = zs / share
+        z2 = z2s / share
+    ib = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
+    std = np.sqrt(np.maximum(z2 - zb * zb, 0))
+    ok = (share >= lims[0]) & (std <= lims[1])
+    ok &= (zb >= lims[2]) & (zb <= lims[3])
+    zb = np.where(ok, zb, 0).astype(np.float32)
     pts = (uc[None, :] * zb, vc[:, None] * zb, zb)
     return Cells(s, share, zb, ib, ok, pts)
+
+
+def _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py):
+    """The per-cell part of `make_cells` in one pass, in float32 like the numpy code (same results)."""
+    h, w = share.shape
+    c0, c1, c2 = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+    for i in range(h):
+        for j in range(w):
+            sh = share[i, j]
+            ib[i, j] = (
+                c0 * np.float32(rgb[i, j, 0]) + c1 * np.float32(rgb[i, j, 1]) + c2 * np.float32(rgb[i, j, 2])
+            )
+            m = np.float32(0)
+            good = sh > 0 and sh >= lims[0]  # (no depth: NaN in the numpy code, never ok)
+            if good:
+                m = zs[i, j] / sh
+                var = z2s[i, j] / sh - m * m
+                if var < 0:
+                    var = np.float32(0)
+                good = np.sqrt(var) <= lims[1] and m >= lims[2] and m <= lims[3]
+            ok[i, j] = good
+            zz = m if good else np.float32(0)
+            zb[i, j] = zz
+            px[i, j] = uc[j] * zz
+            py[i, j] = vc[i] * zz
+
+
+_cells_kernel = njit(_cells_kernel)

@@ -28,6 +28,7 @@ from scipy import ndimage
 from common.masks import rle_decode
 from common.messages import Frame, Proposal, ProposalSet, RLEMask
 from services.segmenter.connect import SIGMA_C, SIGMA_D_M, SIGMA_S_DEG
+from services.segmenter.jit import HAVE_NUMBA, njit
 
 
 class SegmenterError(ValueError):
@@ -204,8 +205,57 @@ def validate_frame(frame: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return color, z, z > 0
 
 
-def _rle_from_crop(crop: np.ndarray, y0: int, x0: int, h: int, w: int) -> RLEMask:
+def _rle_kernel(crop, y0, x0, h, w, out):
+    """`_rle_from_crop` in one pass over the crop only: the zeros around it are added as whole runs."""
+    ch, cw = crop.shape
+    n = 0
+    cur = False  # value of the run being counted (COCO starts with zeros)
+    run = x0 * h  # the columns left of the crop
+    below = h - y0 - ch
+    for j in range(cw):
+        if y0 > 0:
+            if cur:
+                out[n] = run
+                n += 1
+                run = 0
+                cur = False
+            run += y0
+        for i in range(ch):
+            v = crop[i, j]
+            if v != cur:
+                out[n] = run
+                n += 1
+                run = 0
+                cur = v
+            run += 1
+        if below > 0:
+            if cur:
+                out[n] = run
+                n += 1
+                run = 0
+                cur = False
+            run += below
+    right = (w - x0 - cw) * h
+    if right > 0:
+        if cur:
+            out[n] = run
+            n += 1
+            run = 0
+        run += right
+    out[n] = run
+    return n + 1
+
+
+_rle_kernel = njit(_rle_kernel)
+
+
+def _rle_from_crop(crop: np.ndarray, y0: int, x0: int, h: int, w: int, compiled: bool = True) -> RLEMask:
     """COCO column-major RLE of a full-image mask that is zero outside the crop (cheap for small crops)."""
+    if compiled and HAVE_NUMBA:
+        ch, cw = crop.shape
+        out = np.empty(ch * cw + 2 * cw + 2, np.uint32)  # at most one run per pixel + the gaps around
+        n = _rle_kernel(crop, y0, x0, h, w, out)
+        return RLEMask(size=(h, w), counts=out[:n].copy())
     ch, cw = crop.shape
     cols = np.zeros((cw, h), bool)
     cols[:, y0 : y0 + ch] = crop.T
@@ -271,11 +321,14 @@ def build_proposals(
         if kernel is not None:
             # close small holes: a gap pixel joins when it has no depth or a depth within sigma_d of the
             # cluster's depths around it, and belongs to no other cluster (the background stays out)
-            closed = cv2.morphologyEx(m0.astype(np.uint8), cv2.MORPH_CLOSE, kernel).astype(bool)
-            gap = closed & ~m0 & (lc == 0)
+            # (bool <-> uint8 views, no copies; the min filter is an erosion: equal to -dilate(-z) wherever
+            # `gap` holds, as every gap pixel has a cluster pixel under the kernel)
+            closed = cv2.morphologyEx(m0.view(np.uint8), cv2.MORPH_CLOSE, kernel).view(bool)
+            gap = np.greater(closed, m0)
+            gap &= lc == 0
             if gap.any():
-                zmax = cv2.dilate(np.where(m0, zc, 0).astype(np.float32), kernel)
-                zmin = -cv2.dilate(np.where(m0, -zc, -np.inf).astype(np.float32), kernel)
+                zmax = cv2.dilate(np.where(m0, zc, np.float32(0)), kernel)
+                zmin = cv2.erode(np.where(m0, zc, np.float32(np.inf)), kernel)
                 tol = cfg.distance_threshold_m
                 fits = (zc == 0) | ((zc >= zmin - tol) & (zc <= zmax + tol))
                 m = m0 | (gap & fits)
@@ -299,7 +352,7 @@ def build_proposals(
         bx0, bx1 = int(colsx[0]), int(colsx[-1]) + 1
         mtight = m[by0:by1, bx0:bx1]
         box = (x0 + bx0, y0 + by0, x0 + bx1, y0 + by1)
-        rle = _rle_from_crop(mtight, box[1], box[0], H, W)
+        rle = _rle_from_crop(mtight, box[1], box[0], H, W, cfg.compiled)
         # crops centred on the box, mask applied
         side = max(int(round(max(box[2] - box[0], box[3] - box[1]) * (1 + 2 * cfg.crop_margin))), 2)
         ccy, ccx = (box[1] + box[3]) / 2, (box[0] + box[2]) / 2
@@ -307,7 +360,7 @@ def build_proposals(
         rgbw = _square_crop(color, ccy, ccx, side)
         rgbw = cv2.bitwise_and(rgbw, rgbw, mask=mwin)
         depw = _square_crop(depth, ccy, ccx, side)
-        depw[mwin == 0] = 0
+        depw = cv2.bitwise_and(depw, depw, mask=mwin)
         rgb_crop = cv2.resize(rgbw, (S, S), interpolation=cv2.INTER_AREA if side > S else cv2.INTER_LINEAR)
         depth_crop = cv2.resize(depw, (S, S), interpolation=cv2.INTER_NEAREST)
         n_pts = len(zz)
