@@ -201,7 +201,7 @@ def warm_up_kernels() -> None:
     """Compile (or load from numba's cache) every kernel on a tiny input."""
     if not HAVE_NUMBA:
         return
-    from services.segmenter.core import SegmenterConfig, _rle_kernel
+    from services.segmenter.core import SegmenterConfig, _close_gaps, _rle_kernel
 
     z = np.ones((4, 4), np.float32)
     paper_links((z, z, z), (z, z, z), z, SegmenterConfig(method="paper"))
@@ -212,6 +212,9 @@ def warm_up_kernels() -> None:
     _rle_kernel(np.ones((4, 4), bool)[1:3, 1:3], 1, 1, 4, 4, np.zeros(16, np.uint32))  # a view of a mask
     lb = np.ones((2, 2), np.uint16)
     b = np.ones((2, 2), bool)
+    _close_gaps(
+        b, b, np.ones((2, 2), np.float32), np.ones((3, 3), np.uint8), np.float32(0.02), np.empty_like(b)
+    )
     pl = np.zeros((1, 4))
     _pixels_kernel(z, lb, np.ones((2, 2), np.float32), b, b, b, 2, np.float32(0.02), np.float32(0.005), pl, 0.01,
                    1.0, 1.0, 0.0, 0.0, np.zeros((4, 4), np.uint16))  # fmt: skip

@@ -249,6 +249,41 @@ def _rle_kernel(crop, y0, x0, h, w, out):
 _rle_kernel = njit(_rle_kernel)
 
 
+def _close_gaps(m0, gap, zc, kern, tol, m):
+    """The hole closing's depth test in one pass, visiting the gap pixels only: `m` = m0 | (gap & fits),
+    fits = no depth, or a depth within tol of the min / max cluster depth under the kernel (as the dilate /
+    erode of the numpy path: out-of-window pixels do not count, non-cluster pixels never win)."""
+    h, w = m0.shape
+    kh, kw = kern.shape
+    ay, ax = kh // 2, kw // 2
+    for i in range(h):
+        for j in range(w):
+            m[i, j] = m0[i, j]
+            if not gap[i, j]:
+                continue
+            z = zc[i, j]
+            if z == 0:
+                m[i, j] = True
+                continue
+            hi = np.float32(0)
+            lo = np.float32(np.inf)
+            for a in range(kh):
+                y = i + a - ay
+                if y < 0 or y >= h:
+                    continue
+                for b in range(kw):
+                    x = j + b - ax
+                    if x < 0 or x >= w or not kern[a, b] or not m0[y, x]:
+                        continue
+                    v = zc[y, x]
+                    hi = max(hi, v)
+                    lo = min(lo, v)
+            m[i, j] = z >= lo - tol and z <= hi + tol
+
+
+_close_gaps = njit(_close_gaps)
+
+
 def _rle_from_crop(crop: np.ndarray, y0: int, x0: int, h: int, w: int, compiled: bool = True) -> RLEMask:
     """COCO column-major RLE of a full-image mask that is zero outside the crop (cheap for small crops)."""
     if compiled and HAVE_NUMBA:
@@ -306,6 +341,7 @@ def build_proposals(
     k = cfg.hole_close_px
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k >= 2 else None
     pad = k
+    compiled = cfg.compiled and HAVE_NUMBA
     out: list[Proposal] = []
     S = cfg.crop_size
     for lab, sl in enumerate(slices, start=1):
@@ -326,7 +362,10 @@ def build_proposals(
             closed = cv2.morphologyEx(m0.view(np.uint8), cv2.MORPH_CLOSE, kernel).view(bool)
             gap = np.greater(closed, m0)
             gap &= lc == 0
-            if gap.any():
+            if compiled:
+                m = np.empty_like(m0)
+                _close_gaps(m0, gap, zc, kernel, np.float32(cfg.distance_threshold_m), m)
+            elif gap.any():
                 zmax = cv2.dilate(np.where(m0, zc, np.float32(0)), kernel)
                 zmin = cv2.erode(np.where(m0, zc, np.float32(np.inf)), kernel)
                 tol = cfg.distance_threshold_m
@@ -352,7 +391,7 @@ def build_proposals(
         bx0, bx1 = int(colsx[0]), int(colsx[-1]) + 1
         mtight = m[by0:by1, bx0:bx1]
         box = (x0 + bx0, y0 + by0, x0 + bx1, y0 + by1)
-        rle = _rle_from_crop(mtight, box[1], box[0], H, W, cfg.compiled)
+        rle = _rle_from_crop(mtight, box[1], box[0], H, W, compiled)
         # crops centred on the box, mask applied
         side = max(int(round(max(box[2] - box[0], box[3] - box[1]) * (1 + 2 * cfg.crop_margin))), 2)
         ccy, ccx = (box[1] + box[3]) / 2, (box[0] + box[2]) / 2
