@@ -1,0 +1,92 @@
+"""The segmenter's numba kernels give the numpy path's results bit for bit (RLE, cells, hole closing), and the
+full proposals (masks, boxes, crops, 3D statistics) are pinned by hashes like the labels in
+test_segmenter_golden.py (issue 16 sped the cell and proposal stages up with these hashes unchanged)."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+
+from services.segmenter.cells import make_cells
+from services.segmenter.core import Segmenter, SegmenterConfig, _rle_from_crop
+from services.segmenter.jit import HAVE_NUMBA
+from tests.test_segmenter_golden import scene
+
+needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
+
+
+@needs_numba
+def test_rle_kernel_matches_numpy() -> None:
+    rng = np.random.default_rng(0)
+    for t in range(2000):
+        h, w = (int(v) for v in rng.integers(1, 12, 2))
+        ch, cw = int(rng.integers(1, h + 1)), int(rng.integers(1, w + 1))
+        y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        crop = rng.random((ch, cw)) < rng.random()
+        if t % 7 == 0:
+            crop[:] = True
+        a = _rle_from_crop(crop, y0, x0, h, w, compiled=False).counts
+        b = _rle_from_crop(crop, y0, x0, h, w, compiled=True).counts
+        assert a.dtype == b.dtype == np.uint32
+        assert np.array_equal(a, b), (crop, y0, x0, h, w)
+        assert int(b.sum()) == h * w
+
+
+@needs_numba
+@pytest.mark.parametrize("s", [1, 2, 3, 4, 7, 12])
+def test_cells_kernel_matches_numpy(s: int) -> None:
+    rng = np.random.default_rng(s)
+    H, W = 7 * s + int(rng.integers(0, s)), 9 * s + int(rng.integers(0, s))
+    z = (0.5 + 0.03 * rng.random((H, W))).astype(np.float32)
+    z[rng.random((H, W)) < 0.3] = 0
+    z[: s * 2, : s * 2] = 0  # cells without depth
+    col = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    a, b = (
+        make_cells(z, z > 0, col, 500.0, 500.0, W / 2, H / 2, SegmenterConfig(block_px=s, compiled=c))
+        for c in (False, True)
+    )
+    for name in ("share", "zb", "intensity", "ok"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), name
+    for x, y in zip(a.pts, b.pts, strict=True):
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
+
+
+def proposals_digest(name: str, method: str, compiled: bool = True, **kw) -> str:
+    cfg = SegmenterConfig(method=method, compiled=compiled, time_budget_ms=1e6, **kw)
+    pset = Segmenter(cfg).process(scene(name))
+    assert pset.status == "ok", pset.error
+    h = hashlib.sha256()
+    for p in pset.proposals:
+        h.update(repr((p.proposal_id, p.box, p.mask.size, p.centroid, p.extent, p.num_points)).encode())
+        for arr in (p.mask.counts, p.rgb_crop, p.depth_crop, p.points):
+            h.update(str(arr.dtype).encode() + str(arr.shape).encode() + np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()[:16]
+
+
+@needs_numba
+@pytest.mark.parametrize("close_px", [2, 3, 5, 9])
+def test_compiled_proposals_match_numpy(close_px: int) -> None:
+    a = proposals_digest("mixed", "refined", compiled=False, hole_close_px=close_px)
+    assert proposals_digest("mixed", "refined", compiled=True, hole_close_px=close_px) == a
+
+
+# (scene, method): digest of the whole ProposalSet's proposals, the same before and after issue 16
+PROPOSALS_GOLDEN = {
+    ("mixed", "refined"): "f4cb95b4bcbdba60",
+    ("mixed", "paper"): "b9d269d5688b30c9",
+    ("boxes", "refined"): "845c85a72d520566",
+    ("boxes", "paper"): "585ea1a0eaacfa7b",
+}
+
+
+@pytest.mark.parametrize(("name", "method"), list(PROPOSALS_GOLDEN))
+def test_proposals_golden(name: str, method: str) -> None:
+    assert proposals_digest(name, method) == PROPOSALS_GOLDEN[(name, method)]
+
+
+if __name__ == "__main__":  # print the digests to paste above
+    for name, method in PROPOSALS_GOLDEN:
+        print(f'    ("{name}", "{method}"): "{proposals_digest(name, method)}",')
