@@ -201,7 +201,7 @@ def warm_up_kernels() -> None:
     """Compile (or load from numba's cache) every kernel on a tiny input."""
     if not HAVE_NUMBA:
         return
-    from services.segmenter.core import SegmenterConfig, _close_gaps, _rle_kernel
+    from services.segmenter.core import SegmenterConfig, _close_gaps, _cluster_points, _rle_kernel
 
     z = np.ones((4, 4), np.float32)
     paper_links((z, z, z), (z, z, z), z, SegmenterConfig(method="paper"))
@@ -210,6 +210,7 @@ def warm_up_kernels() -> None:
     make_cells(z, z > 0, np.zeros((4, 4, 3), np.uint8), 1.0, 1.0, 0.0, 0.0, SegmenterConfig(block_px=1))
     _rle_kernel(np.ones((2, 2), bool), 1, 1, 4, 4, np.zeros(16, np.uint32))
     _rle_kernel(np.ones((4, 4), bool)[1:3, 1:3], 1, 1, 4, 4, np.zeros(16, np.uint32))  # a view of a mask
+    _cluster_points(z > 0, z, z[0], z[0], np.empty((3, 16), np.float32), np.empty((2, 3), np.float32))
     lb = np.ones((2, 2), np.uint16)
     b = np.ones((2, 2), bool)
     _close_gaps(

@@ -284,6 +284,37 @@ def _close_gaps(m0, gap, zc, kern, tol, m):
 _close_gaps = njit(_close_gaps)
 
 
+def _cluster_points(m0, zc, colf, rowf, buf, lohi):
+    """The cluster's pixels with depth as 3D points, row-major like boolean indexing, into buf[0..2, :n],
+    with their min (lohi[0]) and max (lohi[1]); returns n."""
+    n = 0
+    for c in range(3):
+        lohi[0, c] = np.inf
+        lohi[1, c] = -np.inf
+    h, w = m0.shape
+    for i in range(h):
+        for j in range(w):
+            z = zc[i, j]
+            if not m0[i, j] or not z > 0:
+                continue
+            p0 = colf[j] * z
+            p1 = rowf[i] * z
+            buf[0, n] = p0
+            buf[1, n] = p1
+            buf[2, n] = z
+            n += 1
+            lohi[0, 0] = min(lohi[0, 0], p0)
+            lohi[1, 0] = max(lohi[1, 0], p0)
+            lohi[0, 1] = min(lohi[0, 1], p1)
+            lohi[1, 1] = max(lohi[1, 1], p1)
+            lohi[0, 2] = min(lohi[0, 2], z)
+            lohi[1, 2] = max(lohi[1, 2], z)
+    return n
+
+
+_cluster_points = njit(_cluster_points)
+
+
 def _rle_from_crop(crop: np.ndarray, y0: int, x0: int, h: int, w: int, compiled: bool = True) -> RLEMask:
     """COCO column-major RLE of a full-image mask that is zero outside the crop (cheap for small crops)."""
     if compiled and HAVE_NUMBA:
@@ -342,6 +373,9 @@ def build_proposals(
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k >= 2 else None
     pad = k
     compiled = cfg.compiled and HAVE_NUMBA
+    # pixel column / row -> x/z, y/z (float32, computed once per frame; slices give the window's values)
+    colf_all = (np.arange(0, W, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
+    rowf_all = (np.arange(0, H, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
     out: list[Proposal] = []
     S = cfg.crop_size
     for lab, sl in enumerate(slices, start=1):
@@ -372,16 +406,24 @@ def build_proposals(
                 fits = (zc == 0) | ((zc >= zmin - tol) & (zc <= zmax + tol))
                 m = m0 | (gap & fits)
         # 3D statistics from the clustered pixels only (not the closed-in ones), on 1-D float32 arrays
-        sel = m0 & (zc > 0)
-        zz = zc[sel]
-        if len(zz) < cfg.min_cluster_points:
-            continue
-        colf = ((np.arange(x0, x1, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx))[None, :]
-        rowf = ((np.arange(y0, y1, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy))[:, None]
-        xx = np.broadcast_to(colf, sel.shape)[sel] * zz
-        yy = np.broadcast_to(rowf, sel.shape)[sel] * zz
-        lo = np.array([xx.min(), yy.min(), zz.min()], np.float32)
-        hi = np.array([xx.max(), yy.max(), zz.max()], np.float32)
+        colf, rowf = colf_all[x0:x1], rowf_all[y0:y1]
+        if compiled:
+            buf = np.empty((3, m0.size), np.float32)
+            lohi = np.empty((2, 3), np.float32)
+            n_sel = _cluster_points(m0, zc, colf, rowf, buf, lohi)
+            if n_sel < cfg.min_cluster_points:
+                continue
+            xx, yy, zz = buf[0, :n_sel], buf[1, :n_sel], buf[2, :n_sel]
+            lo, hi = lohi[0], lohi[1]
+        else:
+            sel = m0 & (zc > 0)
+            zz = zc[sel]
+            if len(zz) < cfg.min_cluster_points:
+                continue
+            xx = np.broadcast_to(colf[None, :], sel.shape)[sel] * zz
+            yy = np.broadcast_to(rowf[:, None], sel.shape)[sel] * zz
+            lo = np.array([xx.min(), yy.min(), zz.min()], np.float32)
+            hi = np.array([xx.max(), yy.max(), zz.max()], np.float32)
         ext = hi - lo
         if ext.max() < cfg.min_extent_m or ext.max() > cfg.max_extent_m:
             continue
