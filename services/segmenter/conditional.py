@@ -214,7 +214,14 @@ def warm_up_kernels() -> None:
     lb = np.ones((2, 2), np.uint16)
     b = np.ones((2, 2), bool)
     _close_gaps(
-        b, b, np.ones((2, 2), np.float32), np.ones((3, 3), np.uint8), np.float32(0.02), np.empty_like(b)
+        b,
+        b,
+        lb,
+        b.astype(np.float32),
+        np.ones((3, 3), np.uint8),
+        np.float32(0.02),
+        b.copy(),
+        np.empty(4, np.int64),
     )
     pl = np.zeros((1, 4))
     _pixels_kernel(z, lb, np.ones((2, 2), np.float32), b, b, b, 2, np.float32(0.02), np.float32(0.005), pl, 0.01,

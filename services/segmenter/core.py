@@ -249,36 +249,43 @@ def _rle_kernel(crop, y0, x0, h, w, out):
 _rle_kernel = njit(_rle_kernel)
 
 
-def _close_gaps(m0, gap, zc, kern, tol, m):
-    """The hole closing's depth test in one pass, visiting the gap pixels only: `m` = m0 | (gap & fits),
-    fits = no depth, or a depth within tol of the min / max cluster depth under the kernel (as the dilate /
-    erode of the numpy path: out-of-window pixels do not count, non-cluster pixels never win)."""
+def _close_gaps(m0, closed, lc, zc, kern, tol, m, bbox):
+    """The hole closing's depth test in one pass: `m` = m0 | (gap & fits), gap = closed, not in the cluster
+    and in no other (lc == 0); fits = no depth, or a depth within tol of the min / max cluster depth under the
+    kernel (as the dilate / erode of the numpy path: out-of-window pixels do not count, non-cluster pixels
+    never win). `bbox` gets m's tight box (y0, y1, x0, x1) in the window."""
     h, w = m0.shape
     kh, kw = kern.shape
     ay, ax = kh // 2, kw // 2
+    y0, y1, x0, x1 = h, -1, w, -1
     for i in range(h):
         for j in range(w):
-            m[i, j] = m0[i, j]
-            if not gap[i, j]:
-                continue
-            z = zc[i, j]
-            if z == 0:
-                m[i, j] = True
-                continue
-            hi = np.float32(0)
-            lo = np.float32(np.inf)
-            for a in range(kh):
-                y = i + a - ay
-                if y < 0 or y >= h:
-                    continue
-                for b in range(kw):
-                    x = j + b - ax
-                    if x < 0 or x >= w or not kern[a, b] or not m0[y, x]:
-                        continue
-                    v = zc[y, x]
-                    hi = max(hi, v)
-                    lo = min(lo, v)
-            m[i, j] = z >= lo - tol and z <= hi + tol
+            v = m0[i, j]
+            if not v and closed[i, j] and lc[i, j] == 0:
+                z = zc[i, j]
+                if z == 0:
+                    v = True
+                else:
+                    hi = np.float32(0)
+                    lo = np.float32(np.inf)
+                    for a in range(kh):
+                        y = i + a - ay
+                        if y < 0 or y >= h:
+                            continue
+                        for b in range(kw):
+                            x = j + b - ax
+                            if x < 0 or x >= w or not kern[a, b] or not m0[y, x]:
+                                continue
+                            hi = max(hi, zc[y, x])
+                            lo = min(lo, zc[y, x])
+                    v = z >= lo - tol and z <= hi + tol
+            m[i, j] = v
+            if v:
+                y0 = min(y0, i)
+                y1 = max(y1, i)
+                x0 = min(x0, j)
+                x1 = max(x1, j)
+    bbox[0], bbox[1], bbox[2], bbox[3] = y0, y1 + 1, x0, x1 + 1
 
 
 _close_gaps = njit(_close_gaps)
@@ -373,6 +380,7 @@ def build_proposals(
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k >= 2 else None
     pad = k
     compiled = cfg.compiled and HAVE_NUMBA
+    bbox = np.empty(4, np.int64)
     # pixel column / row -> x/z, y/z (float32, computed once per frame; slices give the window's values)
     colf_all = (np.arange(0, W, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
     rowf_all = (np.arange(0, H, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
@@ -388,18 +396,18 @@ def build_proposals(
         m0 = lc == lab
         zc = z[y0:y1, x0:x1]
         m = m0
+        have_bbox = False  # the tight box of m from the compiled hole closing
         if kernel is not None:
             # close small holes: a gap pixel joins when it has no depth or a depth within sigma_d of the
             # cluster's depths around it, and belongs to no other cluster (the background stays out)
             # (bool <-> uint8 views, no copies; the min filter is an erosion: equal to -dilate(-z) wherever
             # `gap` holds, as every gap pixel has a cluster pixel under the kernel)
             closed = cv2.morphologyEx(m0.view(np.uint8), cv2.MORPH_CLOSE, kernel).view(bool)
-            gap = np.greater(closed, m0)
-            gap &= lc == 0
             if compiled:
                 m = np.empty_like(m0)
-                _close_gaps(m0, gap, zc, kernel, np.float32(cfg.distance_threshold_m), m)
-            elif gap.any():
+                _close_gaps(m0, closed, lc, zc, kernel, np.float32(cfg.distance_threshold_m), m, bbox)
+                have_bbox = True
+            elif (gap := np.greater(closed, m0) & (lc == 0)).any():
                 zmax = cv2.dilate(np.where(m0, zc, np.float32(0)), kernel)
                 zmin = cv2.erode(np.where(m0, zc, np.float32(np.inf)), kernel)
                 tol = cfg.distance_threshold_m
@@ -427,10 +435,13 @@ def build_proposals(
         ext = hi - lo
         if ext.max() < cfg.min_extent_m or ext.max() > cfg.max_extent_m:
             continue
-        rows = np.flatnonzero(m.any(1))
-        colsx = np.flatnonzero(m.any(0))
-        by0, by1 = int(rows[0]), int(rows[-1]) + 1
-        bx0, bx1 = int(colsx[0]), int(colsx[-1]) + 1
+        if have_bbox:
+            by0, by1, bx0, bx1 = (int(v) for v in bbox)
+        else:
+            rows = np.flatnonzero(m.any(1))
+            colsx = np.flatnonzero(m.any(0))
+            by0, by1 = int(rows[0]), int(rows[-1]) + 1
+            bx0, bx1 = int(colsx[0]), int(colsx[-1]) + 1
         mtight = m[by0:by1, bx0:bx1]
         box = (x0 + bx0, y0 + by0, x0 + bx1, y0 + by1)
         rle = _rle_from_crop(mtight, box[1], box[0], H, W, compiled)
@@ -501,7 +512,7 @@ class Segmenter:
     def __init__(self, config: SegmenterConfig | None = None, warm_up: bool = True):
         self.config = config or SegmenterConfig()
         self.counters = {"frames": 0, "ok": 0, "empty": 0, "error": 0, "timeout": 0}
-        if warm_up and self.config.method != "dbscan" and self.config.compiled:
+        if warm_up and self.config.compiled:  # (the proposal kernels serve the dbscan baseline too)
             from services.segmenter.conditional import warm_up_kernels
 
             warm_up_kernels()  # compile (or load from numba's cache) before the first frame's budget starts
