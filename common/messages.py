@@ -287,6 +287,149 @@ class Ack(Message):
     data: dict[str, Any] = Field(default_factory=dict)
 
 
+# --- typed request/reply protocols (common/protocols/: one client and one server helper each) -------------
+
+CROP_PAGE = 64  # crops per CropPage by default (~1.4 MB of 64x64 crops)
+CROP_PAGE_MAX = 512  # the most crops one page may carry
+
+
+class Reply(Message):
+    """Base of the protocol replies: ``ok=False`` comes with a ``detail`` naming the bad field and value."""
+
+    ok: bool = True
+    detail: str = ""
+
+
+class JobClaim(Message):
+    """Claim the oldest queued job, or one whose lease ran out (trainer -> labeler, ``job_queue('claim')``)."""
+
+    trainer: str = Field(min_length=1, description="the claiming trainer's instance name")
+    lease_s: float | None = Field(None, gt=0, description="lease length; None: the queue's default")
+
+
+class JobHeartbeat(Message):
+    """Renew the lease of a claimed job (``job_queue('heartbeat')``); refused when the lease was lost."""
+
+    job_id: str = Field(min_length=1)
+    trainer: str = Field(min_length=1)
+    lease_s: float | None = Field(None, gt=0)
+
+
+class JobComplete(Message):
+    """A claimed job ended with a registered model (``job_queue('complete')``)."""
+
+    job_id: str = Field(min_length=1)
+    trainer: str = Field(min_length=1)
+    model: str = Field(min_length=1, description="the registry version the job produced")
+
+
+class JobFail(Message):
+    """A claimed job failed (``job_queue('fail')``): ended, or queued again with ``requeue``."""
+
+    job_id: str = Field(min_length=1)
+    trainer: str = Field(min_length=1)
+    error: str = ""
+    requeue: bool = False
+
+
+class JobReply(Reply):
+    """Reply of every job-queue verb: the job after the change (None: nothing to claim)."""
+
+    job: TrainJob | None = Field(
+        None, description="with its samples on claim; heartbeat, complete and fail leave samples empty"
+    )
+
+
+class CropPageRequest(Message):
+    """One page of stored crops (trainer, demo -> labeler, ``labeler_api('crops')``): a job's or given ids'."""
+
+    job_id: str = Field("", description="the job whose samples to page through, or ''")
+    proposal_ids: list[str] = Field(default_factory=list, description="else these proposals, in this order")
+    offset: int = Field(0, ge=0)
+    limit: int = Field(CROP_PAGE, ge=1, le=CROP_PAGE_MAX)
+
+    @field_validator("proposal_ids", mode="before")
+    @classmethod
+    def _split(cls, v: Any) -> Any:
+        return [i for i in v.split(",") if i] if isinstance(v, str) else v  # 'a,b' from a selector
+
+
+class CropItem(BaseModel):
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+    proposal_id: str
+    label: str | None = None
+    source: str | None = Field(None, description="manual | gp | import (the job's, or the current label's)")
+    confidence: float | None = None
+    depth_scale: float = 0.001
+    box: tuple[int, int, int, int] | None = None
+    rgb: NDArray = Field(description="(S, S, 3) uint8, mask applied")
+    depth: NDArray = Field(description="(S, S) uint16 in depth_scale units, mask applied")
+
+
+class CropPage(Reply):
+    job_id: str = ""
+    total: int = Field(0, description="samples (or ids) in the whole request")
+    offset: int = 0
+    next_offset: int | None = Field(None, description="offset of the next page; None after the last")
+    items: list[CropItem] = Field(default_factory=list)
+
+
+class ModelInfo(BaseModel):
+    """A registered model version as the registry records it (services/trainer/registry.py ModelRecord)."""
+
+    version: str
+    arch: str
+    classes: list[str]
+    created: float = 0.0
+    job_id: str | None = None
+    snapshot_id: str = ""
+    parent: str | None = None
+    metrics: dict[str, float] = Field(default_factory=dict)
+    rgb_init: str = ""
+    sha256: str = ""
+    size_bytes: int = 0
+    file: str = ""
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+
+class RegistryList(Message):
+    """List the registered models (operators, tools -> trainer, ``model_registry_api('list')``)."""
+
+
+class RegistryListing(Reply):
+    models: list[ModelInfo] = Field(default_factory=list, description="oldest first")
+    deployed: str | None = None
+
+
+class RegistryVersion(Message):
+    """show | promote | rollback one version (``model_registry_api(verb)``); '' = latest (show, promote) or
+    the one deployed before (rollback)."""
+
+    version: str = ""
+
+
+class RegistryRecord(Reply):
+    record: ModelInfo | None = None
+
+
+class WeightsChunkRequest(Message):
+    """Chunk ``index`` of a model's weights file (recognizer, CLI -> trainer, ``model_fetch(version)``; the
+    key's version may be an alias: ``deployed``, ``latest``)."""
+
+    index: int = Field(0, ge=0)
+
+
+class WeightsChunk(Reply):
+    version: str = Field("", description="the resolved version: fetch the other chunks from its key")
+    index: int = 0
+    num_chunks: int = 0
+    chunk_bytes: int = 0
+    size_bytes: int = 0
+    sha256: str = Field("", description="of the whole file")
+    data: bytes = b""
+    record: ModelInfo | None = Field(None, description="sent with chunk 0")
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (
@@ -302,5 +445,18 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         FeatureRequest,
         FeatureReply,
         Ack,
+        JobClaim,
+        JobHeartbeat,
+        JobComplete,
+        JobFail,
+        JobReply,
+        CropPageRequest,
+        CropPage,
+        RegistryList,
+        RegistryListing,
+        RegistryVersion,
+        RegistryRecord,
+        WeightsChunkRequest,
+        WeightsChunk,
     )
 }

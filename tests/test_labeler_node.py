@@ -14,8 +14,9 @@ from fixtures.labeler import fake_feature_fn
 
 from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import FeatureReply, FeatureRequest, LabelEvent, ModelAnnouncement, ProposalSet, TrainJob
+from services.labeler.api import RemoteLabeler
 from services.labeler.core import Labeler, LabelerSettings
-from services.labeler.node import LabelerClient, LabelerConfig, LabelerNode, wait_for
+from services.labeler.node import LabelerConfig, LabelerNode, wait_for
 from services.labeler.store import LabelerError
 from synth.proposals import fake_proposal_set
 
@@ -87,7 +88,7 @@ def test_reliable_ingest_stores_every_set_and_features_follow(world):
 
 def test_api_label_list_undo_and_events(world):
     node, bus, _ = world
-    client = LabelerClient(bus, timeout=10)
+    client = RemoteLabeler(bus, timeout=10)
     events = bus.subscribe(bus.keys.labels(), LabelEvent, Delivery.RELIABLE)
     ack = client.api("ingest", fake_proposal_set(0, n=4)[0])
     assert len(ack["new"]) == 4
@@ -119,7 +120,7 @@ def test_api_label_list_undo_and_events(world):
 
 def test_propagate_enqueue_claim_fetch_crops_complete(world):
     node, bus, _ = world
-    client = LabelerClient(bus, timeout=120)
+    client = RemoteLabeler(bus, timeout=120)
     jobs = bus.subscribe(bus.keys.train_jobs(), TrainJob, Delivery.RELIABLE)
     truth = {}
     for s in range(10):
@@ -143,28 +144,30 @@ def test_propagate_enqueue_claim_fetch_crops_complete(world):
     assert job.job_id == rep["job_id"] and job.claimed_by == "trainer-1"
     assert jobs.recv(5).state == "claimed"
     items = list(client.crops(job.job_id, page=7))
-    assert [i["proposal_id"] for i in items] == [s.proposal_id for s in job.samples]
-    rgb = items[0]["rgb"]
-    assert isinstance(rgb, np.ndarray) and rgb.shape == (16, 16, 3) and items[0]["depth"].dtype == np.uint16
-    np.testing.assert_array_equal(rgb, node.core.store.crops(node.core.store.get(items[0]["proposal_id"]))[0])
-    assert {i["source"] for i in items} == {"manual", "gp"}
-    hb = client.queue("heartbeat", job=job.job_id, trainer="trainer-1")
-    assert hb["job"]["lease_until"] > job.lease_until - 1
+    assert [i.proposal_id for i in items] == [s.proposal_id for s in job.samples]
+    rgb = items[0].rgb
+    assert isinstance(rgb, np.ndarray) and rgb.shape == (16, 16, 3) and items[0].depth.dtype == np.uint16
+    np.testing.assert_array_equal(rgb, node.core.store.crops(node.core.store.get(items[0].proposal_id))[0])
+    assert {i.source for i in items} == {"manual", "gp"}
+    hb = client.heartbeat(job.job_id, "trainer-1")
+    assert hb.lease_until > job.lease_until - 1
     with pytest.raises(LabelerError, match="not 'trainer-2'"):
-        client.queue("complete", job=job.job_id, trainer="trainer-2", model="m")
-    done = client.queue("complete", job=job.job_id, trainer="trainer-1", model="model-v2")
-    assert done["job"]["state"] == "done" and done["job"]["result_model"] == "model-v2"
+        client.complete(job.job_id, "trainer-2", "m")
+    assert node.counters.get("bad_requests", 0) == 1
+    done = client.complete(job.job_id, "trainer-1", "model-v2")
+    assert done.state == "done" and done.result_model == "model-v2"
     assert node.core.queue.get(job.job_id).result_model == "model-v2"
+    assert jobs.recv(5).state == "done"
     assert client.claim("trainer-1") is None
     with pytest.raises(LabelerError, match="unknown job 'nope'"):
-        client.api("crops", job="nope")
-    rows = client.api("jobs")["jobs"]
+        list(client.crops("nope"))
+    rows = client.jobs()
     assert rows[0]["state"] == "done"
 
 
 def test_model_deploy_recomputes_every_stored_feature(world):
     node, bus, rec = world
-    client = LabelerClient(bus, timeout=10)
+    client = RemoteLabeler(bus, timeout=10)
     for s in range(6):
         client.api("ingest", fake_proposal_set(s, n=4)[0])
     assert wait_for(
@@ -204,7 +207,7 @@ def test_over_zenoh_nothing_is_lost(tmp_path):
         for s in range(60):  # far more than the node's 4-deep inbox: BLOCK slows us down, nothing drops
             pub.put(fake_proposal_set(s, n=2)[0])
         assert wait_for(lambda: core.store.count() == 120, 30), core.store.count()
-        client = LabelerClient(other, timeout=10)
+        client = RemoteLabeler(other, timeout=10)
         ids = [r.proposal_id for r in core.store.query(limit=3)]
         assert client.label(ids, "sponges")["n"] == 3
         assert core.store.get(ids[2]).label == "sponges"
@@ -257,7 +260,7 @@ def test_features_from_the_real_recognizer_node(tmp_path):
     node = LabelerNode(lbus, cfg)
     thread = node.run_in_thread()
     try:
-        client = LabelerClient(rbus, timeout=10)
+        client = RemoteLabeler(rbus, timeout=10)
         for s in range(3):
             client.api("ingest", fake_proposal_set(s, n=4, crop=32)[0])
         assert wait_for(
@@ -312,7 +315,7 @@ def test_node_killed_mid_burst_keeps_every_acked_set(tmp_path):
     stop = threading.Event()
 
     def burst() -> None:  # keeps sending while the node is killed: a request is in flight at the kill
-        client = LabelerClient(bus, timeout=3)
+        client = RemoteLabeler(bus, timeout=3)
         seq = 0
         while not stop.is_set():
             try:

@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from common.bus import Delivery, MemoryBus, MemoryNetwork, Request
-from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult
+from common.bus import Delivery, MemoryBus, MemoryNetwork
+from common.messages import FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult, WeightsChunk
 from common.model.checkpoint import checkpoint_to_bytes, sha256_hex
 from common.model.nets import build_model
+from common.protocols import registry as registry_protocol
+from common.protocols.registry import RegistryClient
 from services.recognizer.core import DEFAULT_VERSION_UNTRAINED, RecognizerConfig
-from services.recognizer.node import RecognizerNode, RecognizerNodeConfig, fetch_weights, request_rollback
+from services.recognizer.node import RecognizerNode, RecognizerNodeConfig, request_rollback
 from synth.proposals import make_proposal, make_set
 
 torch.set_num_threads(1)
@@ -21,18 +23,23 @@ CHUNK = 100_000  # small chunks so that the chunked fetch path is exercised
 
 
 def serve_registry(bus: MemoryBus, version: str, blob: bytes) -> None:
-    """A stand-in for the trainer's registry queryable (the protocol documented in node.py, as the trainer's)."""
+    """A one-model registry on the registry protocol's server helper (the trainer's RegistryServer does the
+    same over its ModelRegistry)."""
     n = -(-len(blob) // CHUNK)
 
-    def handler(req: Request):
-        if req.params.get("op") == "describe":
-            rec = {"version": version, "sha256": sha256_hex(blob), "size_bytes": len(blob)}
-            return Ack(ok=True, data={"num_chunks": n, "chunk_bytes": CHUNK, "record": rec})
-        assert req.params["op"] == "chunk"
-        i = int(req.params["index"])
-        return blob[i * CHUNK : (i + 1) * CHUNK]
+    def on_chunk(_version: str, req) -> WeightsChunk:
+        data = blob[req.index * CHUNK : (req.index + 1) * CHUNK]
+        return WeightsChunk(
+            version=version,
+            index=req.index,
+            num_chunks=n,
+            chunk_bytes=CHUNK,
+            size_bytes=len(blob),
+            sha256=sha256_hex(blob),
+            data=data,
+        )
 
-    bus.serve(bus.keys.model_fetch(version), handler)
+    bus.serve(bus.keys.model_fetch(version), registry_protocol.weights_server(bus.codec, on_chunk))
 
 
 def start_node(net: MemoryNetwork, **over) -> RecognizerNode:
@@ -174,12 +181,13 @@ def test_fetch_rejects_bad_sha(net: MemoryNetwork) -> None:
     client = MemoryBus(network=net)
     blob = checkpoint_to_bytes(build_model("lite", ["x"]), {"version": "v0003"})
     serve_registry(client, "v0003", blob)
-    data, rec = fetch_weights(client, client.keys.model_fetch("v0003"))
-    assert data == blob and rec["version"] == "v0003"
+    fetch = RegistryClient(client)
+    data, rec = fetch.fetch_bytes(client.keys.model_fetch("v0003"))
+    assert data == blob and rec.version == "v0003"
     with pytest.raises(RuntimeError, match="sha256"):
-        fetch_weights(client, client.keys.model_fetch("v0003"), expected_sha256="0" * 64)
+        fetch.fetch_bytes(client.keys.model_fetch("v0003"), expected_sha256="0" * 64)
     with pytest.raises(RuntimeError, match="no reply"):
-        fetch_weights(client, client.keys.model_fetch("v0009"))
+        fetch.fetch_bytes(client.keys.model_fetch("v0009"))
 
 
 def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -> None:

@@ -3,17 +3,19 @@ and announced, progress goes out on the bus, and a killed trainer resumes from i
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 
 import pytest
 import torch
+from fixtures.labeler import labeler_with_synthetic_job, serve_labeler
 
 from common.bus import MemoryBus, MemoryNetwork
-from common.messages import ModelAnnouncement, TrainJob, TrainProgress
+from common.messages import ModelAnnouncement, TrainProgress
+from common.protocols.base import Refused
+from common.protocols.jobs import JobQueueClient
 from services.trainer.core import TrainerCore, TrainerSettings
-from services.trainer.node import CropServer, JobQueueClient, JobQueueServer, TrainerConfig, TrainerNode
+from services.trainer.node import TrainerConfig, TrainerNode
 from services.trainer.registry import ModelRegistry
 from services.trainer.synthetic import make_synthetic_job
 
@@ -21,84 +23,17 @@ torch.set_num_threads(1)
 CLASSES = ["a", "b", "c"]
 
 
-class FakeQueue:
-    """In-memory stand-in with the labeler JobQueue's semantics (used when the labeler's is unavailable)."""
-
-    def __init__(self, lease_s: float = 60.0):
-        self.jobs: dict[str, TrainJob] = {}
-        self.lease_s = lease_s
-        self.lock = threading.Lock()
-
-    def enqueue(self, job: TrainJob) -> TrainJob:
-        self.jobs[job.job_id] = job.model_copy(update={"state": "queued"})
-        return self.jobs[job.job_id]
-
-    def get(self, job_id: str) -> TrainJob:
-        return self.jobs[job_id]
-
-    def claim(self, trainer, lease_s=None):
-        with self.lock:
-            now = time.time()
-            for j in self.jobs.values():
-                if j.state == "queued" or (j.state == "claimed" and j.lease_until < now):
-                    j.state, j.claimed_by, j.lease_until = "claimed", trainer, now + (lease_s or self.lease_s)
-                    return j.model_copy()
-        return None
-
-    def _owned(self, job_id, trainer):
-        j = self.jobs.get(job_id)
-        if j is None or j.state != "claimed" or j.claimed_by != trainer:
-            raise ValueError(f"job {job_id}: not claimed by {trainer!r}")
-        return j
-
-    def heartbeat(self, job_id, trainer, lease_s=None):
-        with self.lock:
-            j = self._owned(job_id, trainer)
-            j.lease_until = time.time() + (lease_s or self.lease_s)
-            return j.model_copy()
-
-    def complete(self, job_id, trainer, result_model):
-        with self.lock:
-            j = self._owned(job_id, trainer)
-            j.state, j.result_model = "done", result_model
-            return j.model_copy()
-
-    def fail(self, job_id, trainer, error, requeue=False):
-        with self.lock:
-            j = self._owned(job_id, trainer)
-            j.state, j.error = "failed", error
-            return j.model_copy()
-
-
-def make_queue(tmp_path: Path):
-    try:
-        from services.labeler.queue import JobQueue
-        from services.labeler.store import ProposalStore
-
-        return JobQueue(ProposalStore(tmp_path / "labeler", durability="normal", classes=CLASSES))
-    except Exception:  # the labeler's queue is not importable here: use the fake of its interface
-        return FakeQueue()
-
-
 @pytest.fixture
 def world(tmp_path: Path):
+    """The labeler's real request handlers (store, queue, crop pages) on an in-memory network, one job queued."""
     net = MemoryNetwork()
     labeler_bus = MemoryBus(network=net)
-    queue = make_queue(tmp_path)
-    job, crops = make_synthetic_job(CLASSES, per_class=6, side=24, preset="cpu")
-    queue.enqueue(job)
-    servers = [
-        JobQueueServer(labeler_bus, queue),
-        CropServer(
-            labeler_bus,
-            lambda job_id: [s.proposal_id for s in queue.get(job_id).samples],
-            lambda ids: {i: crops[i] for i in ids if i in crops},
-        ),
-    ]
-    yield net, queue, job, crops
-    for s in servers:
-        s.close()
+    lab, job, crops = labeler_with_synthetic_job(tmp_path / "labeler", CLASSES)
+    stop = serve_labeler(labeler_bus, lab)
+    yield net, lab, job, crops
+    stop()
     labeler_bus.close()
+    lab.close()
 
 
 def node_config(tmp_path: Path, name: str, **kw) -> TrainerConfig:
@@ -119,21 +54,26 @@ def node_config(tmp_path: Path, name: str, **kw) -> TrainerConfig:
 
 
 def test_lease_expiry_hands_the_job_to_another_trainer(world, tmp_path: Path):
-    net, queue, job, _ = world
+    net, lab, job, _ = world
+    now = [1000.0]
+    lab.queue.clock = lambda: now[0]  # leases run out when the test says so, not after a sleep
     a = JobQueueClient(MemoryBus(network=net), "trainer-a")
     got = a.claim(lease_s=0.3)
     assert got is not None and got.job_id == job.job_id and got.claimed_by == "trainer-a"
+    assert [s.proposal_id for s in got.samples] == [s.proposal_id for s in job.samples]
     b = JobQueueClient(MemoryBus(network=net), "trainer-b")
     assert b.claim(lease_s=0.3) is None  # leased: nobody else gets it
-    time.sleep(0.45)  # trainer-a "died": no heartbeat
+    now[0] += 0.45  # trainer-a "died": no heartbeat
     again = b.claim(lease_s=30)
     assert again is not None and again.job_id == job.job_id and again.claimed_by == "trainer-b"
-    assert a.heartbeat(job.job_id, 30) is False  # a lost the job, and is told so
-    assert b.heartbeat(job.job_id, 30) is True
+    with pytest.raises(Refused, match="not 'trainer-a'"):  # a lost the job, and is told so
+        a.heartbeat(job.job_id, 30)
+    renewed = b.heartbeat(job.job_id, 30)
+    assert renewed.lease_until == now[0] + 30 and renewed.samples == []  # heartbeats stay small
 
 
 def test_node_trains_registers_announces_and_completes(world, tmp_path: Path):
-    net, queue, job, _ = world
+    net, lab, job, _ = world
     bus = MemoryBus(network=net)
     watcher = MemoryBus(network=net)
     anns = watcher.subscribe(watcher.keys.model_announce(), ModelAnnouncement)
@@ -146,9 +86,9 @@ def test_node_trains_registers_announces_and_completes(world, tmp_path: Path):
         assert ann.action == "deploy" and ann.job_id == job.job_id and ann.classes == CLASSES
         assert ann.fetch_key == bus.keys.model_fetch(ann.version) and ann.rgb_init == "random"
         deadline = time.time() + 10
-        while queue.get(job.job_id).state != "done" and time.time() < deadline:
+        while lab.queue.get(job.job_id).state != "done" and time.time() < deadline:
             time.sleep(0.05)
-        done = queue.get(job.job_id)
+        done = lab.queue.get(job.job_id)
         assert done.state == "done" and done.result_model == ann.version
         rec = node.registry.show(ann.version)
         assert rec.job_id == job.job_id and rec.snapshot_id == job.snapshot_id and "val_acc" in rec.metrics
@@ -288,16 +228,8 @@ def test_with_the_real_labeler_node(tmp_path: Path):
             b.close()
 
 
-def test_a_trainer_that_lost_its_lease_drops_the_job(tmp_path: Path):
-    net = MemoryNetwork()
-    labeler_bus = MemoryBus(network=net)
-    queue = FakeQueue()
-    job, crops = make_synthetic_job(CLASSES, per_class=6, side=24, preset="cpu")
-    queue.enqueue(job)
-    servers = [
-        JobQueueServer(labeler_bus, queue),
-        CropServer(labeler_bus, lambda j: [s.proposal_id for s in queue.get(j).samples], lambda ids: crops),
-    ]
+def test_a_trainer_that_lost_its_lease_drops_the_job(world, tmp_path: Path):
+    net, lab, job, _ = world
     watcher = MemoryBus(network=net)
     progress = watcher.subscribe(watcher.keys.train_progress("*"), TrainProgress, depth=10_000)
     anns = watcher.subscribe(watcher.keys.model_announce(), ModelAnnouncement)
@@ -309,16 +241,15 @@ def test_a_trainer_that_lost_its_lease_drops_the_job(tmp_path: Path):
         deadline = time.time() + 60
         while (p := progress.recv(1.0)) is None or p.stage != "depth":
             assert time.time() < deadline, node.last_error
-        with queue.lock:  # the lease "expired" and another trainer took the job
-            queue.jobs[job.job_id].claimed_by = "someone-else"
+        with lab.store.write() as db:  # the lease "expired" and another trainer took the job
+            db.execute("UPDATE train_jobs SET claimed_by='someone-else' WHERE job_id=?", (job.job_id,))
         deadline = time.time() + 30
         while node.current_job is not None and time.time() < deadline:
             time.sleep(0.05)
         assert node.current_job is None and node.lost_lease.is_set()
-        assert anns.recv(0.5) is None and queue.get(job.job_id).state == "claimed"
+        assert anns.recv(0.5) is None and lab.queue.get(job.job_id).state == "claimed"
         assert (tmp_path / "slow-work" / job.job_id).exists()  # its checkpoint stays for a later resume
     finally:
         node.stop()
         t.join(10)
-        for s in servers:
-            s.close()
+        watcher.close()

@@ -16,10 +16,9 @@ import torch
 
 from common.bus import BusConfig, ZenohBus
 from common.messages import ModelAnnouncement, TrainProgress
+from common.protocols.registry import RegistryClient
 from services.trainer.core import TrainerCore, TrainerSettings
-from services.trainer.node import CropServer, JobQueueServer, fetch_model
 from services.trainer.registry import ModelRegistry
-from services.trainer.synthetic import make_synthetic_job
 
 torch.set_num_threads(1)
 CLASSES = ["a", "b", "c"]
@@ -65,18 +64,13 @@ def _trainer(tmp: Path, ep: str) -> subprocess.Popen:
 
 @pytest.mark.slow
 def test_sigkill_and_restart_resumes_the_job_over_zenoh(tmp_path: Path):
-    from services.labeler.queue import JobQueue
-    from services.labeler.store import ProposalStore
+    from fixtures.labeler import labeler_with_synthetic_job, serve_labeler
 
-    job, crops = make_synthetic_job(CLASSES, per_class=6, side=24, preset="cpu")
-    queue = JobQueue(ProposalStore(tmp_path / "labeler", durability="normal", classes=CLASSES))
-    queue.enqueue(job)
+    lab, job, crops = labeler_with_synthetic_job(tmp_path / "labeler", CLASSES)
+    queue = lab.queue
     ep = f"tcp/127.0.0.1:{_free_port()}"
     bus = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False))
-    servers = [
-        JobQueueServer(bus, queue),
-        CropServer(bus, lambda j: [s.proposal_id for s in queue.get(j).samples], lambda ids: crops),
-    ]
+    stop_labeler = serve_labeler(bus, lab)  # the labeler's real handlers, answering over Zenoh
     progress = bus.subscribe(bus.keys.train_progress("*"), TrainProgress, depth=100_000)
     anns = bus.subscribe(bus.keys.model_announce(), ModelAnnouncement)
     procs: list[subprocess.Popen] = []
@@ -107,8 +101,8 @@ def test_sigkill_and_restart_resumes_the_job_over_zenoh(tmp_path: Path):
             time.sleep(0.05)
         assert queue.get(job.job_id).state == "done" and queue.get(job.job_id).result_model == ann.version
         # fetched across processes over Zenoh, byte for byte what the registry holds
-        got = fetch_model(bus, ann.fetch_key, tmp_path / "fetched.pt", timeout=10)
-        assert got["sha256"] == ann.sha256
+        got = RegistryClient(bus, timeout=10).fetch_file(ann.fetch_key, tmp_path / "fetched.pt")
+        assert got.sha256 == ann.sha256
         assert (tmp_path / "fetched.pt").read_bytes() == (
             tmp_path / "registry" / "models" / ann.version / "model.pt"
         ).read_bytes()
@@ -120,9 +114,9 @@ def test_sigkill_and_restart_resumes_the_job_over_zenoh(tmp_path: Path):
                     p.wait(15)
                 except subprocess.TimeoutExpired:
                     p.kill()
-        for s in servers:
-            s.close()
+        stop_labeler()
         bus.close()
+        lab.close()
 
     # the same job uninterrupted, in this process: identical weights
     from common.model.checkpoint import load_checkpoint

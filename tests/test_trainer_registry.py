@@ -16,7 +16,9 @@ from common.bus import BusConfig, MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import ModelAnnouncement
 from common.model.checkpoint import load_checkpoint, save_checkpoint
 from common.model.nets import build_model
-from services.trainer.node import RegistryServer, fetch_model
+from common.protocols.base import Refused
+from common.protocols.registry import RegistryClient
+from services.trainer.node import RegistryServer
 from services.trainer.registry import ModelRecord, ModelRegistry, RegistryError, sha256_file
 
 torch.set_num_threads(1)
@@ -99,12 +101,10 @@ def test_fetch_and_api_over_the_memory_bus(tmp_path: Path):
     v = reg.register(src, rec()).version
     anns = client_bus.subscribe(client_bus.keys.model_announce(), ModelAnnouncement)
     srv = RegistryServer(server_bus, reg, chunk_bytes=64 * 1024)
-    got = fetch_model(client_bus, client_bus.keys.model_fetch(v), tmp_path / "out" / "m.pt")
-    assert (tmp_path / "out" / "m.pt").read_bytes() == src.read_bytes() and got["version"] == v
-    from common.messages import Ack
-
-    ack = client_bus.request_one(client_bus.keys.model_registry_api("promote") + f"?version={v}", None, Ack)
-    assert ack.ok and reg.deployed() == v
+    client = RegistryClient(client_bus)
+    got = client.fetch_file(client_bus.keys.model_fetch(v), tmp_path / "out" / "m.pt")
+    assert (tmp_path / "out" / "m.pt").read_bytes() == src.read_bytes() and got.version == v
+    assert client.promote(v).version == v and reg.deployed() == v
     a = anns.recv(2.0)
     assert (
         a is not None
@@ -112,10 +112,14 @@ def test_fetch_and_api_over_the_memory_bus(tmp_path: Path):
         and a.action == "deploy"
         and a.fetch_key == client_bus.keys.model_fetch(v)
     )
-    listed = client_bus.request_one(client_bus.keys.model_registry_api("list"), None, Ack)
-    assert [m["version"] for m in listed.data["models"]] == [v]
-    bad = client_bus.request_one(client_bus.keys.model_fetch("v0042") + "?op=describe", None, Ack)
-    assert not bad.ok and "v0042" in bad.detail
+    listed = client.list()
+    assert [m.version for m in listed.models] == [v] and listed.deployed == v
+    assert client.show("deployed").sha256 == reg.show(v).sha256
+    with pytest.raises(Refused, match="v0042"):
+        client.fetch_file(client_bus.keys.model_fetch("v0042"), tmp_path / "out" / "bad.pt")
+    assert not (tmp_path / "out" / "bad.pt").exists()
+    with pytest.raises(Refused, match="v0042"):
+        client.rollback("v0042")
     srv.close()
 
 
@@ -141,8 +145,8 @@ def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path):
         deadline = time.time() + 10
         while True:  # wait until the peers have linked
             try:
-                out = fetch_model(
-                    client, client.keys.model_fetch(v_small), tmp_path / "got_small.pt", timeout=5
+                out = RegistryClient(client, timeout=5).fetch_file(
+                    client.keys.model_fetch(v_small), tmp_path / "got_small.pt"
                 )
                 break
             except Exception:
@@ -150,8 +154,8 @@ def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path):
                     raise
                 time.sleep(0.2)
         assert (tmp_path / "got_small.pt").read_bytes() == reg.path(v_small).read_bytes()
-        assert out["sha256"] == reg.show(v_small).sha256
-        fetch_model(client, client.keys.model_fetch(v_big), tmp_path / "got_big.pt", timeout=10)
+        assert out.sha256 == reg.show(v_small).sha256
+        RegistryClient(client, timeout=10).fetch_file(client.keys.model_fetch(v_big), tmp_path / "got_big.pt")
         assert (tmp_path / "got_big.pt").read_bytes() == reg.path(v_big).read_bytes()
         m, _ = load_checkpoint(tmp_path / "got_small.pt")
         assert m.classes == ["a", "b"]
@@ -161,14 +165,13 @@ def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path):
         server.close()
 
 
-def test_the_recognizers_fetch_client_gets_the_same_bytes(tmp_path: Path):
-    rnode = pytest.importorskip("services.recognizer.node")
+def test_the_deployed_alias_fetches_the_deployed_file(tmp_path: Path):
     net = MemoryNetwork()
     server_bus, client_bus = MemoryBus(network=net), MemoryBus(network=net)
     reg = ModelRegistry(tmp_path / "reg")
     v = reg.register(lite_file(tmp_path), rec()).version
     reg.promote(v)
     srv = RegistryServer(server_bus, reg, chunk_bytes=100_000)
-    blob, record = rnode.fetch_weights(client_bus, client_bus.keys.model_fetch("deployed"))
-    assert blob == reg.path(v).read_bytes() and record["version"] == v
+    blob, record = RegistryClient(client_bus).fetch_bytes(client_bus.keys.model_fetch("deployed"))
+    assert blob == reg.path(v).read_bytes() and record.version == v
     srv.close()

@@ -1,8 +1,9 @@
 """`weaksight labeler ...`: run the node, serve the page, and work on the labels.
 
-Commands that read or change labels work either directly on a store folder (``--store DIR``: no bus, e.g.
-on a copy of the data or while no labeler runs) or over the bus against a running labeler (``--connect EP``
-or multicast discovery; the node then also publishes the LabelEvents). A running node and a CLI may share a
+Commands that read or change labels go through one labeler API (services/labeler/api.py): `LocalLabeler`
+directly on a store folder (``--store DIR``: no bus, e.g. on a copy of the data or while no labeler runs)
+or `RemoteLabeler` over the bus against a running labeler (``--connect EP`` or multicast discovery; the
+node then also publishes the LabelEvents). A running node and a CLI may share a
 store folder (SQLite WAL allows it), but only changes made through the node are published.
 
     weaksight labeler run [--config F] [--set store=DIR] ...      the node (ingest, API, queue, page)
@@ -31,6 +32,7 @@ from rich.console import Console
 from rich.table import Table
 
 from common.cli import add_run_command, setup_logging
+from services.labeler.api import LabelerAPI, LocalLabeler
 from services.labeler.node import LabelerConfig, LabelerNode
 
 app = typer.Typer(
@@ -58,40 +60,28 @@ TimeoutOpt = Annotated[float, typer.Option("--timeout", help="seconds to wait fo
 JsonOpt = Annotated[bool, typer.Option("--json", help="print JSON instead of a table")]
 
 
-class _Target:
-    """Either a Labeler on a store folder or a client of a running labeler."""
+def _open(
+    store: Path | None, connect: list[str] | None, no_multicast: bool, prefix: str, timeout: float
+) -> LabelerAPI:
+    """The labeler API: on a store folder (no bus) or against a running labeler over the bus."""
+    if store is not None:
+        from services.labeler.api import LocalLabeler
+        from services.labeler.core import Labeler
+        from services.labeler.store import DB_NAME
 
-    def __init__(
-        self, store: Path | None, connect: list[str] | None, no_multicast: bool, prefix: str, timeout: float
-    ):
-        self.core = self.client = self.bus = None
-        if store is not None:
-            from services.labeler.core import Labeler
-            from services.labeler.store import DB_NAME
+        if not (store / DB_NAME).exists():
+            _fail(f"--store {store}: no labeler store there (missing {DB_NAME})")
+        return LocalLabeler(Labeler(store), owns_core=True, progress=True)
+    from common.bus import BusConfig, BusError, open_bus
+    from services.labeler.api import RemoteLabeler
 
-            if not (store / DB_NAME).exists():
-                _fail(f"--store {store}: no labeler store there (missing {DB_NAME})")
-            self.core = Labeler(store)
-        else:
-            from common.bus import BusConfig, BusError, open_bus
-            from services.labeler.node import LabelerClient
-
-            try:
-                self.bus = open_bus(
-                    BusConfig(connect=list(connect or []), multicast_scouting=not no_multicast, prefix=prefix)
-                )
-            except (BusError, ValueError) as e:
-                _fail(str(e))
-            self.client = LabelerClient(self.bus, timeout)
-
-    def __enter__(self) -> _Target:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        if self.core is not None:
-            self.core.close()
-        if self.bus is not None:
-            self.bus.close()
+    try:
+        bus = open_bus(
+            BusConfig(connect=list(connect or []), multicast_scouting=not no_multicast, prefix=prefix)
+        )
+    except (BusError, ValueError) as e:
+        _fail(str(e))
+    return RemoteLabeler(bus, timeout, owns_bus=True)
 
 
 def _fail(text: str) -> None:
@@ -119,8 +109,8 @@ def _guard(fn):
     return wrapper
 
 
-def _target(store, connect, no_multicast, prefix, timeout) -> _Target:
-    return _Target(store, connect, no_multicast, prefix, timeout)
+def _target(store, connect, no_multicast, prefix, timeout) -> LabelerAPI:
+    return _open(store, connect, no_multicast, prefix, timeout)
 
 
 @app.command("serve-web")
@@ -167,12 +157,7 @@ def list_(
 ) -> None:
     """List stored proposals with their labels and GP decisions."""
     with _target(store, connect, no_multicast, prefix, timeout) as t:
-        if t.core is not None:
-            res = t.core.list_items(video, filter, label, order, offset, limit)
-        else:
-            res = t.client.api(
-                "list", video=video, filter=filter, label=label, order=order, offset=offset, limit=limit
-            )
+        res = t.list_items(video, filter, label, order, offset, limit)
     if as_json:
         json.dump(res, sys.stdout, default=str)
         sys.stdout.write("\n")
@@ -209,13 +194,7 @@ def show(
 ) -> None:
     """One proposal: provenance, box, label and its full label history."""
     with _target(store, connect, no_multicast, prefix, timeout) as t:
-        if t.core is not None:
-            d = {
-                "item": t.core.store.get(proposal_id).to_dict(),
-                "history": t.core.store.history(proposal_id),
-            }
-        else:
-            d = t.client.api("show", id=proposal_id)
+        d = t.show(proposal_id)
     json.dump(d, sys.stdout, indent=1, default=str)
     sys.stdout.write("\n")
 
@@ -237,10 +216,7 @@ def label(
     if (cls is None) == (not remove):
         _fail("label: give --class NAME, or --remove")
     with _target(store, connect, no_multicast, prefix, timeout) as t:
-        if t.core is not None:
-            ev = t.core.label(proposal_ids, cls, "manual", user=user).event_id
-        else:
-            ev = t.client.label(proposal_ids, cls, "manual", user)["event_id"]
+        ev = t.label(proposal_ids, cls, "manual", user)["event_id"]
     out.print(f"labelled {len(proposal_ids)} as {cls or '(none)'} (event {ev})")
 
 
@@ -260,10 +236,7 @@ def capture(
     """Declare what a training video was recorded with (the paper's controlled capture): propagation then
     lets the category's binary GPC alone decide on that video's proposals."""
     with _target(store, connect, no_multicast, prefix, timeout) as t:
-        if t.core is not None:
-            res = t.core.capture(video, category)
-        else:
-            res = t.client.api("capture", video=video, label=category or "")
+        res = t.capture(video, category)
     typer.echo(json.dumps(res))
 
 
@@ -283,7 +256,7 @@ def import_(
     from services.labeler.coco import import_file, read_label_csv
 
     with _target(store, connect, no_multicast, prefix, timeout) as t:
-        if t.core is not None:
+        if isinstance(t, LocalLabeler):
             res = import_file(t.core.store, path, user=user, as_ground_truth=ground_truth)
         else:
             if ground_truth or path.suffix.lower() != ".csv":
@@ -297,15 +270,9 @@ def import_(
             for pid, lab, _ in items:
                 groups.setdefault(lab, []).append(pid)
             for lab, ids in groups.items():
-                t.client.api("label", _label_event(ids, lab, user))
+                t.label(ids, lab, "import", user)
             res = {"labelled": len(items), "events": len(groups)}
     out.print(json.dumps(res))
-
-
-def _label_event(ids: list[str], lab: str | None, user: str):
-    from common.messages import LabelEvent
-
-    return LabelEvent(proposal_ids=ids, label=lab, source="import", user=user)
 
 
 @app.command("ground-truth")
@@ -346,11 +313,7 @@ def undo(
 ) -> None:
     """Undo a label event: its proposals fall back to their previous labels."""
     with _target(store, connect, no_multicast, prefix, timeout) as t:
-        info = (
-            t.core.undo(event, source)
-            if t.core is not None
-            else t.client.api("undo", event_id=event, source=source)
-        )
+        info = t.undo(event, source)
     out.print(f"undid {info['source']} event {info['event_id']} ({len(info['proposal_ids'])} proposals)")
 
 
@@ -392,10 +355,7 @@ def propagate(
     from services.labeler.propagation import format_report
 
     with _target(store, connect, no_multicast, prefix, timeout) as t:
-        if t.core is not None:
-            rep = t.core.propagate(tau, progress=True, enqueue=enqueue)
-        else:
-            rep = t.client.api("propagate", tau=tau, enqueue=int(enqueue))
+        rep = t.propagate(tau, enqueue=enqueue)
     if as_json:
         json.dump(rep, sys.stdout, default=str)
         sys.stdout.write("\n")
@@ -423,14 +383,9 @@ def jobs(
 ) -> None:
     """List the train jobs (optionally queue one)."""
     with _target(store, connect, no_multicast, prefix, timeout) as t:
-        if t.core is not None:
-            if enqueue:
-                t.core.enqueue_job(eta)
-            rows = t.core.queue.list(state)
-        else:
-            if enqueue:
-                t.client.api("enqueue", eta=eta)
-            rows = t.client.api("jobs", state=state)["jobs"]
+        if enqueue:
+            t.enqueue(eta)
+        rows = t.jobs(state)
     if as_json:
         json.dump(rows, sys.stdout, default=str)
         sys.stdout.write("\n")
@@ -467,7 +422,7 @@ def report(
     from services.labeler.propagation import format_report
 
     with _target(store, connect, no_multicast, prefix, timeout) as t:
-        rep = t.core.report() if t.core is not None else t.client.api("report")
+        rep = t.report()
     if as_json:
         json.dump(rep, sys.stdout, default=str)
         sys.stdout.write("\n")

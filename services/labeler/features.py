@@ -241,31 +241,11 @@ def recognizer_feature_fn(recognizer: Any) -> FeatureFn:
 
 
 def bus_feature_fn(bus: Bus, instance: str = "*", timeout: float | None = None) -> FeatureFn:
-    """Over Zenoh: FeatureRequest -> FeatureReply on keys.features(instance); the first good reply wins."""
-    from common.bus import BusError
-    from common.messages import FeatureReply, FeatureRequest
+    """Over Zenoh: FeatureRequest -> FeatureReply on keys.features(instance); the first good reply wins
+    (`common.protocols.features.FeatureClient`)."""
+    from common.protocols.features import FeatureClient
 
-    key = bus.keys.features(instance)
-
-    def call(
-        rgb: np.ndarray, depth: np.ndarray, depth_scale: float
-    ) -> tuple[np.ndarray, str, tuple[int, int]]:
-        req = FeatureRequest(rgb_crops=rgb, depth_crops=depth, depth_scale=depth_scale)
-        replies = bus.request(key, req, FeatureReply, timeout)
-        errors = []
-        for r in replies:
-            if r.error:
-                errors.append(r.error)
-                continue
-            if r.features.shape[0] != len(rgb):
-                errors.append(f"{len(r.features)} features for {len(rgb)} crops")
-                continue
-            return np.asarray(r.features), r.model_version, (int(r.block_dims[0]), int(r.block_dims[1]))
-        if not replies:
-            raise BusError(f"{key}: no recognizer answered the feature request (is one running?)")
-        raise BusError(f"{key}: feature request failed: {'; '.join(errors)}")
-
-    return call
+    return FeatureClient(bus, instance, timeout)
 
 
 # --- batch (re)computation ---------------------------------------------------------------------------

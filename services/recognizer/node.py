@@ -12,16 +12,15 @@ Inputs / outputs (keys from common/keys.py):
 - ``<prefix>/recognizer/<instance>/control`` queryable (reply: Ack): ``?action=rollback[;version=V]``,
   ``?action=status``, ``?action=deploy;version=V[;fetch_key=K]``.
 
-Weights fetch protocol (the trainer's registry queryable at `fetch_key`, services/trainer/node.py):
-``<fetch_key>?op=describe`` -> Ack(data={"num_chunks", "chunk_bytes", "record": {"version", "sha256", "size_bytes",
-...}}), ``<fetch_key>?op=chunk;index=<i>`` -> the raw bytes of chunk i. A server that answers the describe query
-with the whole file as raw bytes also works. Size and sha256 (announced, else the record's) are checked before
-loading; ``keys.model_fetch("deployed")`` gives the registry's deployed version (asked once at start).
+Weights come from the trainer's registry through `common.protocols.registry.RegistryClient` (chunked,
+size and sha256 checked before loading: the announced sha256, else the registry's);
+``keys.model_fetch("deployed")`` gives the registry's deployed version (asked once at start). The feature
+queryable is `common.protocols.features`' server: a request that does not decode gets a FeatureReply whose
+``error`` names the field.
 """
 
 from __future__ import annotations
 
-import hashlib
 import queue
 import threading
 import time
@@ -31,9 +30,10 @@ import numpy as np
 from pydantic import Field
 
 from common.bus import Bus, BusError, Delivery, Publisher, Request
-from common.codec import CodecError
 from common.config import ServiceConfig
 from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, ProposalSet, SemanticResult
+from common.protocols import features as feature_protocol
+from common.protocols.registry import RegistryClient
 from common.service import Service
 from services.recognizer.core import ModelSlot, Recognizer, RecognizerConfig
 
@@ -53,63 +53,6 @@ class RecognizerNodeConfig(ServiceConfig):
     serve_features: bool = True
 
 
-class FetchError(RuntimeError):
-    pass
-
-
-def _decode_ack(bus: Bus, data: bytes | None) -> Ack | None:
-    if not data:
-        return None
-    try:
-        return bus.codec.decode(data, Ack)
-    except (CodecError, ValueError):
-        return None
-
-
-def fetch_weights(
-    bus: Bus, fetch_key: str, expected_sha256: str = "", timeout: float = 30.0
-) -> tuple[bytes, dict[str, Any]]:
-    """Fetch a checkpoint's bytes (and the registry's record, {} if none) from the queryable at `fetch_key`."""
-    if not fetch_key:
-        raise FetchError("fetch_key: empty; the announcement does not say where the weights are")
-    replies = bus.request_raw(f"{fetch_key}?op=describe", None, timeout)
-    if not replies:
-        raise FetchError(f"{fetch_key}: no reply (is the trainer's registry reachable?)")
-    key, data, err = replies[0]
-    if err:
-        raise FetchError(f"{key}: {err}")
-    ack = _decode_ack(bus, data)
-    record: dict[str, Any] = {}
-    if ack is None:  # the server sent the whole file as raw bytes
-        blob = data or b""
-    else:
-        if not ack.ok:
-            raise FetchError(f"{fetch_key}: {ack.detail or 'registry refused'}")
-        n = int(ack.data.get("num_chunks", 0))
-        record = dict(ack.data.get("record") or {})
-        expected_sha256 = expected_sha256 or str(record.get("sha256", ""))
-        if n <= 0:
-            raise FetchError(f"{fetch_key}: describe reply has num_chunks={n}")
-        parts = []
-        for i in range(n):
-            rep = bus.request_raw(f"{fetch_key}?op=chunk;index={i}", None, timeout)
-            if not rep or rep[0][2] or rep[0][1] is None:
-                why = rep[0][2] if rep else "no reply"
-                raise FetchError(f"{fetch_key}: chunk {i}/{n}: {why}")
-            parts.append(rep[0][1])
-        blob = b"".join(parts)
-        size = int(record.get("size_bytes", 0) or 0)
-        if size and len(blob) != size:
-            raise FetchError(f"{fetch_key}: got {len(blob)} bytes, the record says {size}")
-    if expected_sha256:
-        got = hashlib.sha256(blob).hexdigest()
-        if got != expected_sha256:
-            raise FetchError(
-                f"{fetch_key}: sha256 {got[:12]}... does not match the announced {expected_sha256[:12]}..."
-            )
-    return blob, record
-
-
 class RecognizerNode(Service):
     name = "recognizer"
 
@@ -125,6 +68,7 @@ class RecognizerNode(Service):
         self.swap_log: list[dict[str, Any]] = []
         self.max_frame_ms = 0.0
         self.owns_bus = False  # the CLI sets it: close the bus on shutdown
+        self.registry = RegistryClient(bus, config.fetch_timeout_s)  # weights download
 
     # --- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -139,7 +83,13 @@ class RecognizerNode(Service):
             )
             self._loader.start()
         if cfg.serve_features:
-            self.serve(self.keys.features(self.instance), self._on_features, FeatureRequest)
+            serve = feature_protocol.server(
+                self.bus.codec,
+                self._on_features,
+                lambda: self.core.model_version,
+                on_refused=self.record_error,
+            )
+            self.serve(self.keys.features(self.instance), serve)
         self.serve(self.keys.recognizer_control(self.instance), self._on_control)
         self._remember(self.core.active)
 
@@ -199,16 +149,7 @@ class RecognizerNode(Service):
         return st
 
     # --- features ------------------------------------------------------------------------------------
-    def _on_features(self, req: Request) -> FeatureReply:
-        msg = req.msg
-        if not isinstance(msg, FeatureRequest):
-            return FeatureReply(
-                request_id="",
-                model_version=self.core.model_version,
-                features=np.zeros((0, 0), np.float16),
-                block_dims=(0, 0),
-                error="features: the request carries no FeatureRequest",
-            )
+    def _on_features(self, msg: FeatureRequest) -> FeatureReply:
         try:
             feats, version, dims = self.core.features_with_version(
                 msg.rgb_crops, msg.depth_crops, msg.depth_scale
@@ -239,13 +180,11 @@ class RecognizerNode(Service):
     def _fetch_deployed(self) -> None:
         """At start: adopt the registry's deployed model when a registry answers (else keep the default)."""
         try:
-            blob, record = fetch_weights(
-                self.bus, self.keys.model_fetch("deployed"), "", self.config.fetch_timeout_s
-            )
-        except (FetchError, BusError) as e:
+            blob, record = self.registry.fetch_bytes(self.keys.model_fetch("deployed"))
+        except BusError as e:
             self.log.info("no deployed model fetched at start (%s); running %s", e, self.core.active.version)
             return
-        slot = self.core.load_slot(blob, version=str(record.get("version") or "") or None)
+        slot = self.core.load_slot(blob, version=record.version or None)
         self._remember(slot)
         self.core.stage(slot)
         self.log.info("staged the registry's deployed model %s", slot.version)
@@ -282,7 +221,7 @@ class RecognizerNode(Service):
         if slot is None:
             t0 = time.perf_counter()
             key = ann.fetch_key or self.keys.model_fetch(ann.version)
-            blob, _record = fetch_weights(self.bus, key, ann.sha256, self.config.fetch_timeout_s)
+            blob, _record = self.registry.fetch_bytes(key, ann.sha256)
             slot = self.core.load_slot(blob, version=ann.version)
             slot.meta.setdefault("rgb_init", ann.rgb_init)
             self.count("models_loaded")

@@ -330,18 +330,18 @@ def reg_fetch(
 ) -> None:
     """Fetch a model from a running trainer over Zenoh (no shared file system), checking its sha256."""
     from common.bus import BusConfig, BusError, ZenohBus
-    from services.trainer.node import fetch_model
+    from common.protocols.registry import RegistryClient
 
     cfg = BusConfig(
         connect=connect or [], listen=listen or [], mode=mode or "peer", multicast_scouting=not no_multicast
     )
     with ZenohBus(cfg) as bus:
         try:
-            rec = fetch_model(bus, bus.keys.model_fetch(version), out)
+            rec = RegistryClient(bus).fetch_file(bus.keys.model_fetch(version), out)
         except BusError as e:
             console.print(f"[red]{e}[/red]")
             raise typer.Exit(2) from None
-    _print({"out": str(out), "version": rec["version"], "sha256": rec["sha256"], "bytes": rec["size_bytes"]})
+    _print({"out": str(out), "version": rec.version, "sha256": rec.sha256, "bytes": rec.size_bytes})
 
 
 def main() -> None:

@@ -1,45 +1,47 @@
 """The trainer node: claims jobs from the labeler's queue, trains, registers, announces, serves the registry.
 
-Protocols (all over `Bus.request`, so they work across machines with no shared file system):
+Protocols (typed, all over `Bus.request`, so they work across machines with no shared file system; both
+sides live in common/protocols/, docs/PROTOCOL.md has the messages):
 
-Job queue (served by the labeler on ``keys.job_queue(verb)``; parameters in the selector, ``key?a=1;b=x`` with
-URL-quoted values; reply: one `Ack`, ``data["job"]`` a TrainJob dict) -- services/labeler/node.py's table:
-    claim       ``trainer, lease_s`` -> job (None, or ``ok=False``, when nothing is queued). A job whose lease
-                ran out (trainer killed, network gone) is queued again and can be claimed by anyone.
-    heartbeat   ``job, trainer, lease_s``; ``ok=False`` when the lease was lost (the trainer then drops the
-                job at the next iteration: someone else owns it now).
-    complete    ``job, trainer, model`` (the registry version).
-    fail        ``job, trainer, error, requeue``.
-
-Crops (served by the labeler on ``keys.labeler_api("crops")``), paged: ``job, offset, limit`` -> ``{total,
-    offset, next_offset (None at the end), items: [{proposal_id, depth_scale, rgb (S,S,3) uint8, depth (S,S)
-    uint16, ...}]}``.
-
-Registry (served here): ``keys.model_fetch(version)`` with params ``op=describe`` -> `Ack` whose data is
-    {"record", "chunk_bytes", "num_chunks"}; ``op=chunk;index=i`` -> the raw bytes of chunk i. `fetch_model`
-    is the client: it checks the size and sha256 of what it assembled. ``keys.model_registry_api(verb)``:
-    list | show (``version=``) | promote (``version=``) | rollback (``version=`` optional); promote and
-    rollback publish a `ModelAnnouncement` the recognizers hot-swap to.
+* job queue (served by the labeler): `common.protocols.jobs.JobQueueClient` claims a job, renews its lease
+  every ``heartbeat_s`` and completes or fails it. A refused heartbeat means the lease was lost (someone
+  else owns the job now): the trainer drops it at the next iteration.
+* crops (served by the labeler): `common.protocols.crops.CropClient.job_crops` pages through the job's
+  samples.
+* registry (served here by `RegistryServer`): list / show / promote / rollback and the chunked weights
+  download (`common.protocols.registry`); promote and rollback publish a `ModelAnnouncement` the
+  recognizers hot-swap to.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote, unquote
 
-import numpy as np
 from pydantic import Field
 
-from common.bus import Bus, BusError, Request
+from common.bus import Bus, BusError
 from common.config import ServiceConfig
 from common.keys import Keys
-from common.messages import Ack, ModelAnnouncement, TrainJob, TrainProgress
+from common.messages import (
+    ModelAnnouncement,
+    ModelInfo,
+    RegistryList,
+    RegistryListing,
+    RegistryVersion,
+    TrainJob,
+    TrainProgress,
+    WeightsChunk,
+    WeightsChunkRequest,
+)
+from common.protocols import registry as registry_protocol
+from common.protocols.base import Refused
+from common.protocols.crops import CropClient
+from common.protocols.jobs import JobQueueClient
 from common.service import Service
 from services.trainer.registry import DEFAULT_CHUNK_BYTES, ModelRecord, ModelRegistry, RegistryError
 
@@ -66,167 +68,6 @@ class TrainerConfig(ServiceConfig):
     seed: int = 0
 
 
-# ------------------------------------------------------------------------------------------------ clients
-
-
-def selector(key: str, **kw: Any) -> str:
-    """``key?k=v;...`` with URL-quoted values (the labeler's parameter convention)."""
-    parts = [f"{k}={quote(str(v), safe='')}" for k, v in kw.items() if v is not None]
-    return key + ("?" + ";".join(parts) if parts else "")
-
-
-def _params(req: Request) -> dict[str, str]:
-    return {k: unquote(v) for k, v in req.params.items()}
-
-
-class JobQueueClient:
-    """The trainer's side of the labeler's durable job queue."""
-
-    def __init__(self, bus: Bus, trainer_id: str, timeout: float | None = None):
-        self.bus, self.keys, self.trainer_id, self.timeout = bus, bus.keys, trainer_id, timeout
-
-    def _ack(self, verb: str, **params: Any) -> Ack:
-        return self.bus.request_one(selector(self.keys.job_queue(verb), **params), None, Ack, self.timeout)
-
-    def claim(self, lease_s: float) -> TrainJob | None:
-        ack = self._ack("claim", trainer=self.trainer_id, lease_s=lease_s)
-        if not ack.ok or not ack.data.get("job"):
-            return None
-        return TrainJob.model_validate(ack.data["job"])
-
-    def heartbeat(self, job_id: str, lease_s: float) -> bool:
-        return self._ack("heartbeat", job=job_id, trainer=self.trainer_id, lease_s=lease_s).ok
-
-    def complete(self, job: TrainJob, version: str) -> bool:
-        return self._ack("complete", job=job.job_id, trainer=self.trainer_id, model=version).ok
-
-    def fail(self, job: TrainJob, error: str, requeue: bool = False) -> bool:
-        return self._ack(
-            "fail", job=job.job_id, trainer=self.trainer_id, error=error[:1000], requeue=int(requeue)
-        ).ok
-
-
-class JobQueueServer:
-    """Serves the queue protocol above for any queue with the labeler's `JobQueue` methods (claim / heartbeat /
-    complete / fail, raising ValueError when the trainer lost the job): tests, and single-process setups."""
-
-    def __init__(self, bus: Bus, queue: Any):
-        self.bus, self.queue = bus, queue
-        self._stop = bus.serve(bus.keys.job_queue("*"), self.handle)
-
-    def handle(self, req: Request) -> Ack:
-        verb = req.key.rsplit("/", 1)[-1]
-        p = _params(req)
-        lease = float(p["lease_s"]) if p.get("lease_s") else None
-        try:
-            if verb == "claim":
-                job = self.queue.claim(p.get("trainer", ""), lease)
-            elif verb == "heartbeat":
-                job = self.queue.heartbeat(p.get("job", ""), p.get("trainer", ""), lease)
-            elif verb == "complete":
-                job = self.queue.complete(p.get("job", ""), p.get("trainer", ""), p.get("model", ""))
-            elif verb == "fail":
-                job = self.queue.fail(
-                    p.get("job", ""),
-                    p.get("trainer", ""),
-                    p.get("error", ""),
-                    bool(int(p.get("requeue") or 0)),
-                )
-            else:
-                return Ack(ok=False, detail=f"verb: {verb!r} is not claim, heartbeat, complete or fail")
-        except ValueError as e:
-            return Ack(ok=False, detail=str(e))
-        return Ack(ok=True, data={"job": None if job is None else job.model_dump(mode="json")})
-
-    def close(self) -> None:
-        self._stop()
-
-
-class CropServer:
-    """Serves the labeler's paged crop protocol from `job_samples(job_id) -> [proposal ids]` and
-    `get(proposal_ids) -> {id: (rgb, depth, depth_scale)}` (tests, single-process setups)."""
-
-    def __init__(self, bus: Bus, job_samples: Any, get: Any):
-        self.job_samples, self.get = job_samples, get
-        self._stop = bus.serve(bus.keys.labeler_api("crops"), self.handle)
-
-    def handle(self, req: Request) -> Ack:
-        p = _params(req)
-        ids = list(self.job_samples(p.get("job", "")))
-        offset, limit = int(p.get("offset") or 0), int(p.get("limit") or 64)
-        page = ids[offset : offset + limit]
-        found = self.get(page)
-        if any(i not in found for i in page):
-            return Ack(
-                ok=False, detail=f"crops: unknown proposal(s) {[i for i in page if i not in found][:3]}"
-            )
-        items = [
-            {"proposal_id": i, "rgb": found[i][0], "depth": found[i][1], "depth_scale": found[i][2]}
-            for i in page
-        ]
-        nxt = offset + len(page) if offset + len(page) < len(ids) else None
-        return Ack(ok=True, data={"total": len(ids), "offset": offset, "next_offset": nxt, "items": items})
-
-    def close(self) -> None:
-        self._stop()
-
-
-def fetch_crops(
-    bus: Bus, job_id: str, page: int = 64, timeout: float | None = None, progress: Any = None
-) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
-    """{proposal_id: (rgb_crop, depth_crop, depth_scale)} of a job's samples from the labeler, page by page."""
-    out: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
-    key = bus.keys.labeler_api("crops")
-    offset: int | None = 0
-    while offset is not None:
-        ack = bus.request_one(selector(key, job=job_id, offset=offset, limit=page), None, Ack, timeout)
-        if not ack.ok:
-            raise BusError(f"{key}: the labeler refused the crop request: {ack.detail}")
-        for c in ack.data.get("items", []):
-            out[str(c["proposal_id"])] = (
-                np.asarray(c["rgb"]),
-                np.asarray(c["depth"]),
-                float(c["depth_scale"]),
-            )
-        nxt = ack.data.get("next_offset")
-        offset = None if nxt is None else int(nxt)
-        if progress is not None:
-            progress(len(out), int(ack.data.get("total", len(out))))
-    return out
-
-
-def fetch_model(bus: Bus, fetch_key: str, dest: str | Path, timeout: float | None = None) -> dict[str, Any]:
-    """Download a registered model over the bus into `dest`; checks size and sha256. Returns the record."""
-    desc = bus.request_one(fetch_key + "?op=describe", None, Ack, timeout)
-    if not desc.ok:
-        raise BusError(f"{fetch_key}: {desc.detail}")
-    rec, n = desc.data["record"], int(desc.data["num_chunks"])
-    dest = Path(dest)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(dest.name + f".part{os.getpid()}")
-    h = hashlib.sha256()
-    size = 0
-    with open(tmp, "wb") as f:
-        for i in range(n):
-            replies = bus.request_raw(f"{fetch_key}?op=chunk;index={i}", None, timeout)
-            if not replies:
-                raise BusError(f"{fetch_key}: no reply for chunk {i}/{n}")
-            _key, data, err = replies[0]
-            if err or data is None:
-                raise BusError(f"{fetch_key}: chunk {i}: {err}")
-            h.update(data)
-            size += len(data)
-            f.write(data)
-    if size != rec["size_bytes"] or h.hexdigest() != rec["sha256"]:
-        tmp.unlink(missing_ok=True)
-        raise BusError(
-            f"{fetch_key}: fetched {size} bytes with sha256 {h.hexdigest()[:12]}, expected "
-            f"{rec['size_bytes']} / {rec['sha256'][:12]}"
-        )
-    os.replace(tmp, dest)
-    return rec
-
-
 def announcement(rec: ModelRecord, keys: Keys, action: str = "deploy") -> ModelAnnouncement:
     return ModelAnnouncement(
         version=rec.version,
@@ -247,6 +88,10 @@ def announcement(rec: ModelRecord, keys: Keys, action: str = "deploy") -> ModelA
 # --------------------------------------------------------------------------------------------- the node
 
 
+def model_info(rec: ModelRecord) -> ModelInfo:
+    return ModelInfo(**asdict(rec))
+
+
 class RegistryServer:
     """Serves a registry's weights (chunked) and its list/show/promote/rollback API on the bus."""
 
@@ -255,46 +100,49 @@ class RegistryServer:
     ):
         self.bus, self.registry, self.chunk_bytes = bus, registry, chunk_bytes
         self.announce = announce or bus.publisher(bus.keys.model_announce(), ModelAnnouncement)
+        keys, codec = bus.keys, bus.codec
+        api = registry_protocol.api_server(
+            codec,
+            self.on_list,
+            {"show": self.on_show, "promote": self.on_promote, "rollback": self.on_rollback},
+            (RegistryError,),
+        )
         self._stops = [
-            bus.serve(bus.keys.model_fetch("*"), self.on_fetch),
-            bus.serve(bus.keys.model_registry_api("*"), self.on_api),
+            bus.serve(keys.model_fetch("*"), registry_protocol.weights_server(codec, self.on_chunk))
         ]
+        self._stops += [bus.serve(keys.model_registry_api(verb), h) for verb, h in api.items()]
 
-    def on_fetch(self, req: Request) -> Any:
-        version = req.key.rsplit("/", 1)[-1]
-        op = req.params.get("op", "describe")
-        try:
-            if op == "describe":
-                return Ack(ok=True, data=self.registry.describe(version, self.chunk_bytes))
-            if op == "chunk":
-                return self.registry.read_chunk(version, int(req.params.get("index", "-1")), self.chunk_bytes)
-        except RegistryError as e:
-            return Ack(ok=False, detail=str(e))
-        return Ack(ok=False, detail=f"op: {op!r} is not describe or chunk")
+    def on_chunk(self, version: str, req: WeightsChunkRequest) -> WeightsChunk:
+        rec = self.registry.show(version)  # resolves deployed / latest; RegistryError names an unknown one
+        n = max(1, -(-rec.size_bytes // self.chunk_bytes))
+        return WeightsChunk(
+            version=rec.version,
+            index=req.index,
+            num_chunks=n,
+            chunk_bytes=self.chunk_bytes,
+            size_bytes=rec.size_bytes,
+            sha256=rec.sha256,
+            data=self.registry.read_chunk(rec.version, req.index, self.chunk_bytes),
+            record=model_info(rec) if req.index == 0 else None,
+        )
 
-    def on_api(self, req: Request) -> Ack:
-        verb = req.key.rsplit("/", 1)[-1]
-        v = req.params.get("version") or None
-        try:
-            if verb == "list":
-                return Ack(
-                    ok=True,
-                    data={
-                        "models": [asdict(r) for r in self.registry.list()],
-                        "deployed": self.registry.deployed(),
-                    },
-                )
-            if verb == "show":
-                return Ack(ok=True, data={"record": asdict(self.registry.show(v or "latest"))})
-            if verb in ("promote", "rollback"):
-                rec = self.registry.promote(v or "latest") if verb == "promote" else self.registry.rollback(v)
-                self.announce.put(
-                    announcement(rec, self.bus.keys, "deploy" if verb == "promote" else "rollback")
-                )
-                return Ack(ok=True, data={"record": asdict(rec)})
-        except RegistryError as e:
-            return Ack(ok=False, detail=str(e))
-        return Ack(ok=False, detail=f"verb: {verb!r} is not list, show, promote or rollback")
+    def on_list(self, _req: RegistryList) -> RegistryListing:
+        return RegistryListing(
+            models=[model_info(r) for r in self.registry.list()], deployed=self.registry.deployed()
+        )
+
+    def on_show(self, req: RegistryVersion) -> ModelInfo:
+        return model_info(self.registry.show(req.version or "latest"))
+
+    def on_promote(self, req: RegistryVersion) -> ModelInfo:
+        rec = self.registry.promote(req.version or "latest")
+        self.announce.put(announcement(rec, self.bus.keys, "deploy"))
+        return model_info(rec)
+
+    def on_rollback(self, req: RegistryVersion) -> ModelInfo:
+        rec = self.registry.rollback(req.version or None)
+        self.announce.put(announcement(rec, self.bus.keys, "rollback"))
+        return model_info(rec)
 
     def close(self) -> None:
         for s in self._stops:
@@ -327,6 +175,7 @@ class TrainerNode(Service):
         )
         self.core = TrainerCore(self.registry, settings)
         self.queue = JobQueueClient(self.bus, self.instance)
+        self.crops = CropClient(self.bus)
         self.announce = self.output(self.keys.model_announce(), ModelAnnouncement)
         self.server = (
             RegistryServer(self.bus, self.registry, self.config.chunk_bytes, self.announce)
@@ -344,10 +193,11 @@ class TrainerNode(Service):
     def _heartbeat(self, job: TrainJob, done: threading.Event) -> None:
         while not done.wait(self.config.heartbeat_s):
             try:
-                if not self.queue.heartbeat(job.job_id, self.config.lease_s):
-                    self.log.warning("job %s: lease lost; stopping it", job.job_id)
-                    self.lost_lease.set()
-                    return
+                self.queue.heartbeat(job.job_id, self.config.lease_s)
+            except Refused as e:
+                self.log.warning("job %s: lease lost (%s); stopping it", job.job_id, e)
+                self.lost_lease.set()
+                return
             except BusError as e:  # the labeler may be restarting; the lease covers short gaps
                 self.log.warning("job %s: heartbeat failed: %s", job.job_id, e)
 
@@ -386,8 +236,7 @@ class TrainerNode(Service):
                     message="fetching crops",
                 )
             )
-            crops = fetch_crops(
-                self.bus,
+            crops = self.crops.job_crops(
                 job.job_id,
                 self.config.crop_batch,
                 progress=lambda i, n: bar.update("fetch", i, n, float("nan")),
@@ -415,7 +264,7 @@ class TrainerNode(Service):
                     message=f"registered {rec.version}",
                 )
             )
-            self.queue.complete(job, rec.version)
+            self.queue.complete(job.job_id, rec.version)
             self.count("jobs_done")
             return rec.version
         except JobCancelled as e:
@@ -425,7 +274,7 @@ class TrainerNode(Service):
             self.record_error(f"job {job.job_id}: {type(e).__name__}: {e}")
             self.log.exception("job %s failed", job.job_id)
             try:
-                self.queue.fail(job, f"{type(e).__name__}: {e}")
+                self.queue.fail(job.job_id, f"{type(e).__name__}: {e}")
             except BusError:
                 pass
             self.count("jobs_failed")

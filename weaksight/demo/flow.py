@@ -160,9 +160,9 @@ class Demo:
         return ["--connect", self.endpoint, "--no-multicast", "--mode", "peer", "--listen", "tcp/127.0.0.1:0"]
 
     def client(self):
-        from services.labeler.node import LabelerClient
+        from services.labeler.api import RemoteLabeler
 
-        return LabelerClient(self.bus, timeout=120.0)
+        return RemoteLabeler(self.bus, timeout=120.0)
 
     def service_status(self, service: str) -> ServiceStatus | None:
         replies = self.bus.request(self.bus.keys.status(service, "*"), None, ServiceStatus, timeout=3.0)
@@ -460,8 +460,7 @@ class Demo:
         # the baseline trains on exactly these crops (fetched now: the services stop before scoring)
         ids = list(self.manual)
         self.manual_crops = []
-        for k in range(0, len(ids), 64):
-            self.manual_crops.extend(client.api("crops", ids=",".join(ids[k : k + 64]), limit=64)["items"])
+        self.manual_crops.extend(dict(c) for c in client.crops(proposal_ids=ids))
         self.result["labelling"] = {
             "proposals": total,
             "manual_labels": n,

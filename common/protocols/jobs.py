@@ -1,0 +1,90 @@
+"""The labeler's durable job queue: claim, heartbeat, complete, fail (trainer -> labeler).
+
+Keys ``keys.job_queue(verb)``; request `JobClaim` | `JobHeartbeat` | `JobComplete` | `JobFail`, reply
+`JobReply` (the job after the change, with its samples only on claim). A claim whose lease runs out (the
+trainer died) puts the job back in the queue; the old trainer's heartbeat is then refused, which is how it
+learns that it lost the job.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from common.bus import Bus, Request
+from common.codec import Codec
+from common.messages import JobClaim, JobComplete, JobFail, JobHeartbeat, JobReply, Message, TrainJob
+from common.protocols.base import call, handler, refuse_with
+
+VERBS: dict[str, type[Message]] = {
+    "claim": JobClaim,
+    "heartbeat": JobHeartbeat,
+    "complete": JobComplete,
+    "fail": JobFail,
+}
+ERROR_CHARS = 1000  # a failure's error text is cut to this on the wire
+
+
+class JobQueueClient:
+    """A trainer's side of the queue. Raises `Refused` (a `BusError`) when the labeler says no."""
+
+    def __init__(self, bus: Bus, trainer_id: str, timeout: float | None = None):
+        self.bus, self.trainer_id, self.timeout = bus, trainer_id, timeout
+
+    def _call(self, verb: str, msg: Message) -> JobReply:
+        return call(self.bus, self.bus.keys.job_queue(verb), msg, JobReply, self.timeout)
+
+    def claim(self, lease_s: float | None = None) -> TrainJob | None:
+        """The claimed job, None when nothing is queued."""
+        return self._call("claim", JobClaim(trainer=self.trainer_id, lease_s=lease_s)).job
+
+    def heartbeat(self, job_id: str, lease_s: float | None = None) -> TrainJob | None:
+        return self._call(
+            "heartbeat", JobHeartbeat(job_id=job_id, trainer=self.trainer_id, lease_s=lease_s)
+        ).job
+
+    def complete(self, job_id: str, model: str) -> TrainJob | None:
+        return self._call("complete", JobComplete(job_id=job_id, trainer=self.trainer_id, model=model)).job
+
+    def fail(self, job_id: str, error: str, requeue: bool = False) -> TrainJob | None:
+        msg = JobFail(job_id=job_id, trainer=self.trainer_id, error=error[:ERROR_CHARS], requeue=requeue)
+        return self._call("fail", msg).job
+
+
+@dataclass
+class JobQueueHandlers:
+    """What the serving side plugs in: one function per verb, each returning the job after the change."""
+
+    claim: Callable[[JobClaim], TrainJob | None]
+    heartbeat: Callable[[JobHeartbeat], TrainJob]
+    complete: Callable[[JobComplete], TrainJob]
+    fail: Callable[[JobFail], TrainJob]
+
+
+def _reply(job: TrainJob | None, verb: str) -> JobReply:
+    if job is None:
+        return JobReply(detail="no job")
+    if verb != "claim":  # the samples are what the claimant needs once; a heartbeat must stay small
+        job = job.model_copy(update={"samples": []})
+    return JobReply(detail=job.state, job=job)
+
+
+def server(
+    codec: Codec,
+    fns: JobQueueHandlers,
+    errors: tuple[type[BaseException], ...] = (ValueError,),
+    on_refused: Callable[[str], None] | None = None,
+) -> dict[str, Callable[[Request], JobReply]]:
+    """{verb: Bus.serve handler}; serve each on ``keys.job_queue(verb)``."""
+    out = {}
+    for verb, typ in VERBS.items():
+        fn = getattr(fns, verb)
+        out[verb] = handler(
+            codec,
+            typ,
+            lambda m, fn=fn, verb=verb: _reply(fn(m), verb),
+            refuse_with(JobReply),
+            errors,
+            on_refused,
+        )
+    return out

@@ -1,0 +1,204 @@
+"""The labeler node's request handlers: bus requests in, `LocalLabeler` calls, replies out.
+
+Two kinds of requests (docs/PROTOCOL.md and docs/LABELER.md list every key):
+
+* the labeler API, ``keys.labeler_api(verb)``: parameters in the selector (``key?a=1;b=x``, values
+  URL-quoted), a message body where noted; reply `Ack` sent after the fact is committed, ``ok=False`` with a
+  ``detail`` naming the bad field/value.
+
+==========================  ===================  =========================================================
+verb                        body                 parameters -> ``Ack.data``
+==========================  ===================  =========================================================
+ingest                      ProposalSet          -> {new: [ids], duplicate: [ids]}  (acked after commit)
+label                       LabelEvent           (label None removes) -> {event_id, n}
+undo                        -                    event_id?, source?, user? -> {event_id, proposal_ids}
+list                        -                    video?, filter?, label?, order?, offset?, limit? -> {total,
+                                                 offset, items: [proposal summaries with label and gp]}
+show                        -                    id (proposal id) -> {item, history}
+propagate                   -                    tau?, enqueue? (1/0) -> the propagation report (+ job_id)
+enqueue                     -                    eta?, preset?, arch? -> {job: TrainJob summary}
+suggest                     -                    n?, video? -> {items: [{proposal_id, score, method}]}
+report                      -                    -> n_proposals, features_missing, label counts, last
+                                                 propagation, jobs
+jobs                        -                    state? -> {jobs: [summaries]}
+capture                     -                    video, label? -> {video, label, captures}: the category a
+                                                 training video was recorded with (controlled capture)
+==========================  ===================  =========================================================
+
+* typed protocols (common/protocols/): ``labeler_api("crops")`` `CropPageRequest` -> `CropPage`, and the
+  job queue ``job_queue(claim | heartbeat | complete | fail)`` -> `JobReply`.
+
+A trainer's loop: claim -> crop pages of the job until ``next_offset`` is None, heartbeat every lease/3
+seconds while training -> complete (or fail).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+from urllib.parse import unquote
+
+from common.bus import Request
+from common.codec import Codec
+from common.keys import Keys
+from common.messages import Ack, LabelEvent, Message, ProposalSet
+from common.protocols import crops as crop_protocol
+from common.protocols import jobs as job_protocol
+from services.labeler.api import LocalLabeler
+from services.labeler.features import FeatureError
+from services.labeler.queue import QueueError
+from services.labeler.store import LabelerError
+
+EXPECTED = (LabelerError, QueueError, FeatureError)  # bad input: a refusal, not a server error
+Handler = Callable[[Request], Message]
+
+
+def params(req: Request) -> dict[str, str]:
+    return {k: unquote(v) for k, v in req.params.items()}
+
+
+def _int(p: dict[str, str], name: str, default: int | None = None) -> int | None:
+    if name not in p or p[name] == "":
+        return default
+    try:
+        return int(p[name])
+    except ValueError:
+        raise LabelerError(f"{name}: expected an integer, got {p[name]!r}") from None
+
+
+def _float(p: dict[str, str], name: str, default: float | None = None) -> float | None:
+    if name not in p or p[name] == "":
+        return default
+    try:
+        return float(p[name])
+    except ValueError:
+        raise LabelerError(f"{name}: expected a number, got {p[name]!r}") from None
+
+
+def _need(p: dict[str, str], *names: str) -> list[str]:
+    missing = [n for n in names if not p.get(n)]
+    if missing:
+        raise LabelerError(f"{missing[0]}: missing parameter")
+    return [p[n] for n in names]
+
+
+class LabelerHandlers:
+    """Every request the labeler node answers, over one `LocalLabeler`.
+
+    ``ingest`` stores proposal sets the node's way (counted, features queued); ``on_refused`` hears each
+    refused request (the node counts them)."""
+
+    def __init__(
+        self,
+        api: LocalLabeler,
+        ingest: Callable[[ProposalSet], dict[str, Any]] | None = None,
+        on_refused: Callable[[str], None] | None = None,
+    ):
+        self.api = api
+        self.ingest = ingest or api.ingest
+        self.on_refused = on_refused
+
+    def routes(self, keys: Keys, codec: Codec) -> list[tuple[str, Handler, type[Message] | None]]:
+        """(key, Bus.serve handler, request body type) for everything the node serves."""
+        acked: dict[str, tuple[Callable[[Request], Ack], type[Message] | None]] = {
+            "ingest": (self.on_ingest, ProposalSet),
+            "label": (self.on_label, LabelEvent),
+            "undo": (self.on_undo, None),
+            "list": (self.on_list, None),
+            "show": (self.on_show, None),
+            "propagate": (self.on_propagate, None),
+            "enqueue": (self.on_enqueue, None),
+            "suggest": (self.on_suggest, None),
+            "report": (self.on_report, None),
+            "jobs": (self.on_jobs, None),
+            "capture": (self.on_capture, None),
+        }
+        out: list[tuple[str, Handler, type[Message] | None]] = [
+            (keys.labeler_api(verb), self._acked(fn), typ) for verb, (fn, typ) in acked.items()
+        ]
+        out.append(
+            (
+                keys.labeler_api("crops"),
+                crop_protocol.server(codec, self.api.crop_page, EXPECTED, self.on_refused),
+                None,
+            )
+        )
+        a = self.api
+        queue = job_protocol.JobQueueHandlers(a.on_claim, a.on_heartbeat, a.on_complete, a.on_fail)
+        for verb, h in job_protocol.server(codec, queue, EXPECTED, self.on_refused).items():
+            out.append((keys.job_queue(verb), h, None))
+        return out
+
+    def _acked(self, fn: Callable[[Request], Ack]) -> Callable[[Request], Ack]:
+        """Bad input becomes Ack(ok=False, detail=...) instead of a transport error."""
+
+        def handler(req: Request) -> Ack:
+            try:
+                return fn(req)
+            except EXPECTED as e:
+                if self.on_refused is not None:
+                    self.on_refused(str(e))
+                return Ack(ok=False, detail=str(e))
+
+        return handler
+
+    # --- the Ack verbs ----------------------------------------------------------------------------------
+    def on_ingest(self, req: Request) -> Ack:
+        if not isinstance(req.msg, ProposalSet):
+            raise LabelerError("ingest: the request body must be a ProposalSet")
+        return Ack(ok=True, data=self.ingest(req.msg))
+
+    def on_label(self, req: Request) -> Ack:
+        ev = req.msg
+        if not isinstance(ev, LabelEvent):
+            raise LabelerError("label: the request body must be a LabelEvent")
+        out = self.api.label(
+            ev.proposal_ids, ev.label, ev.source, ev.user, ev.confidence, ev.gp_model_id, event_id=ev.event_id
+        )
+        return Ack(ok=True, detail=f"labelled {out['n']}", data=out)
+
+    def on_undo(self, req: Request) -> Ack:
+        p = params(req)
+        info = self.api.undo(p.get("event_id") or None, p.get("source") or None, p.get("user") or None)
+        return Ack(ok=True, detail=f"undid {info['event_id']}", data=info)
+
+    def on_list(self, req: Request) -> Ack:
+        p = params(req)
+        res = self.api.list_items(
+            p.get("video"),
+            p.get("filter", "all"),
+            p.get("label"),
+            p.get("order", "ingest"),
+            _int(p, "offset", 0),
+            _int(p, "limit", 100),
+        )
+        return Ack(ok=True, data=res)
+
+    def on_show(self, req: Request) -> Ack:
+        return Ack(ok=True, data=self.api.show(params(req).get("id", "")))
+
+    def on_propagate(self, req: Request) -> Ack:
+        p = params(req)
+        enq = _int(p, "enqueue")
+        rep = self.api.propagate(_float(p, "tau"), enqueue=None if enq is None else bool(enq))
+        return Ack(ok=True, detail=f"assigned {rep['n_assigned']} of {rep['n_proposals']}", data=rep)
+
+    def on_enqueue(self, req: Request) -> Ack:
+        p = params(req)
+        job = self.api.enqueue(_float(p, "eta"), p.get("preset") or None, p.get("arch") or None)
+        return Ack(ok=True, detail=f"queued {job['job_id']}", data={"job": job})
+
+    def on_suggest(self, req: Request) -> Ack:
+        p = params(req)
+        return Ack(ok=True, data={"items": self.api.suggest(_int(p, "n", 20), p.get("video") or None)})
+
+    def on_report(self, req: Request) -> Ack:
+        return Ack(ok=True, data=self.api.report())
+
+    def on_capture(self, req: Request) -> Ack:
+        p = params(req)
+        (video,) = _need(p, "video")
+        return Ack(ok=True, data=self.api.capture(video, p.get("label") or None))
+
+    def on_jobs(self, req: Request) -> Ack:
+        return Ack(ok=True, data={"jobs": self.api.jobs(params(req).get("state") or None)})
