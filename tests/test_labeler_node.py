@@ -343,3 +343,65 @@ def test_node_killed_mid_burst_keeps_every_acked_set(tmp_path):
     stored = {r.proposal_id for r in store.query()}
     assert set(acked) <= stored
     store.close()
+
+
+def test_local_and_remote_api_give_the_same_answers(world):
+    """One labeler API: the node answers the bus by calling a LocalLabeler, so both sides agree."""
+    from services.labeler.api import LocalLabeler
+
+    node, bus, _ = world
+    remote, local = RemoteLabeler(bus, timeout=10), LocalLabeler(node.core)
+    ids = remote.ingest(fake_proposal_set(0, n=4)[0])["new"]
+    remote.label(ids[:2], "cans", user="ann")
+    local.capture("vid0", "cans")
+
+    def same(a, b):
+        assert json.loads(json.dumps(a, default=str)) == json.loads(json.dumps(b, default=str))
+
+    same(remote.list_items(filter="labelled"), local.list_items(filter="labelled"))
+    same(remote.show(ids[0]), local.show(ids[0]))
+    same(remote.suggest(3), local.suggest(3))
+    same(remote.jobs(), local.jobs())
+    assert remote.capture("vid0", "cans") == local.capture("vid0", "cans")
+    r, l_ = list(remote.crops(proposal_ids=ids)), list(local.crops(proposal_ids=ids))
+    assert [c.proposal_id for c in r] == [c.proposal_id for c in l_] == ids
+    np.testing.assert_array_equal(r[1].depth, l_[1].depth)
+    with pytest.raises(LabelerError, match="unknown class 'banana'"):
+        remote.label(ids, "banana")
+    with pytest.raises(LabelerError, match="unknown class 'banana'"):
+        local.label(ids, "banana")
+
+
+def test_cli_against_a_running_node_over_zenoh(tmp_path):
+    """`weaksight labeler label/list --connect EP`: the CLI's commands through RemoteLabeler."""
+    from typer.testing import CliRunner
+
+    from services.labeler.cli import app
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    node_bus = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False, shared_memory=False))
+    node = LabelerNode(node_bus, LabelerConfig(store=tmp_path / "s", web=False, features=False))
+    thread = node.run_in_thread()
+
+    def cli(*args: str):
+        # each command opens a fresh Zenoh session: a query sent before the node's queryables are known
+        # to it gets no reply, so ask again (label and list are idempotent)
+        for _ in range(50):
+            r = CliRunner().invoke(app, [*args, "--connect", ep, "--no-multicast", "--timeout", "5"])
+            if "no reply" not in r.output:
+                return r
+        return r
+
+    try:
+        ids = node.core.ingest(fake_proposal_set(0, n=3)[0]).new
+        r = cli("label", ids[0], "--class", "cans")
+        assert r.exit_code == 0, r.output
+        assert node.core.store.get(ids[0]).label == "cans"
+        r = cli("list", "--json", "--filter", "labelled")
+        assert r.exit_code == 0 and [i["proposal_id"] for i in json.loads(r.stdout)["items"]] == ids[:1]
+        r = cli("label", "no/such/id", "--class", "cans")
+        assert r.exit_code == 2 and "unknown proposal 'no/such/id'" in r.output
+    finally:
+        node.stop()
+        thread.join(10)
+        node_bus.close()

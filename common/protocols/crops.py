@@ -19,6 +19,22 @@ from common.protocols.base import call, handler, refuse_with
 Progress = Callable[[int, int], None]  # (crops so far, total)
 
 
+def iter_pages(
+    page_fn: Callable[[CropPageRequest], CropPage],
+    job_id: str = "",
+    proposal_ids: Sequence[str] = (),
+    page: int = CROP_PAGE,
+) -> Iterator[CropPage]:
+    """Every page of a crop request, through any page function (a client's, or a local labeler's)."""
+    offset: int | None = 0
+    while offset is not None:
+        rep = page_fn(
+            CropPageRequest(job_id=job_id, proposal_ids=list(proposal_ids), offset=offset, limit=page)
+        )
+        yield rep
+        offset = rep.next_offset
+
+
 class CropClient:
     def __init__(self, bus: Bus, timeout: float | None = None):
         self.bus, self.timeout = bus, timeout
@@ -29,13 +45,7 @@ class CropClient:
     def pages(
         self, job_id: str = "", proposal_ids: Sequence[str] = (), page: int = CROP_PAGE
     ) -> Iterator[CropPage]:
-        offset: int | None = 0
-        while offset is not None:
-            rep = self.page(
-                CropPageRequest(job_id=job_id, proposal_ids=list(proposal_ids), offset=offset, limit=page)
-            )
-            yield rep
-            offset = rep.next_offset
+        return iter_pages(self.page, job_id, proposal_ids, page)
 
     def items(
         self, job_id: str = "", proposal_ids: Sequence[str] = (), page: int = CROP_PAGE

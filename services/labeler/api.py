@@ -31,7 +31,7 @@ from common.messages import (
     TrainJob,
 )
 from common.protocols.base import Refused
-from common.protocols.crops import CropClient
+from common.protocols.crops import CropClient, iter_pages
 from common.protocols.jobs import JobQueueClient
 from services.labeler.core import Labeler
 from services.labeler.store import LabelerError
@@ -120,13 +120,8 @@ class LabelerAPI(ABC):
         self, job_id: str = "", proposal_ids: Sequence[str] = (), page: int = CROP_PAGE
     ) -> Iterator[CropItem]:
         """Every crop of a job's samples (or of the given proposals), page by page."""
-        offset: int | None = 0
-        while offset is not None:
-            rep = self.crop_page(
-                CropPageRequest(job_id=job_id, proposal_ids=list(proposal_ids), offset=offset, limit=page)
-            )
+        for rep in iter_pages(self.crop_page, job_id, proposal_ids, page):
             yield from rep.items
-            offset = rep.next_offset
 
     def close(self) -> None:  # noqa: B027 - optional for implementations
         pass
