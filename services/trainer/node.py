@@ -113,17 +113,18 @@ class RegistryServer:
         self._stops += [bus.serve(keys.model_registry_api(verb), h) for verb, h in api.items()]
 
     def on_chunk(self, version: str, req: WeightsChunkRequest) -> WeightsChunk:
-        rec = self.registry.show(version)  # resolves deployed / latest; RegistryError names an unknown one
-        n = max(1, -(-rec.size_bytes // self.chunk_bytes))
+        # describe resolves deployed / latest; a RegistryError names an unknown version or a bad index
+        d = self.registry.describe(version, self.chunk_bytes)
+        rec = ModelInfo(**d["record"])
         return WeightsChunk(
             version=rec.version,
             index=req.index,
-            num_chunks=n,
+            num_chunks=d["num_chunks"],
             chunk_bytes=self.chunk_bytes,
             size_bytes=rec.size_bytes,
             sha256=rec.sha256,
             data=self.registry.read_chunk(rec.version, req.index, self.chunk_bytes),
-            record=model_info(rec) if req.index == 0 else None,
+            record=rec if req.index == 0 else None,
         )
 
     def on_list(self, _req: RegistryList) -> RegistryListing:
