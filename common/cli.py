@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import logging
 import sys
-from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
@@ -81,10 +80,10 @@ def build_config(
         raise typer.Exit(2) from None
 
 
-def add_run_command(
-    app: typer.Typer, service: str, cls: type[C], make_node: Callable[[C], object], help: str = ""
-) -> None:
-    """Add the standard `run` command: load config, open the bus, run the node until SIGINT/SIGTERM."""
+def add_run_command(app: typer.Typer, node_class: Any, help: str = "") -> None:
+    """Add the standard `run` command: load ``node_class.config_class``, open the bus, run the node until
+    SIGINT/SIGTERM (the service's name in config tables and env vars is ``node_class.name``)."""
+    service, cls = node_class.name, node_class.config_class
 
     @app.command("run", help=help or f"Run the {service} service.")
     def run(
@@ -102,21 +101,20 @@ def add_run_command(
             sys.stdout.write(effective_config_toml(cfg, service))
             return
         setup_logging(cfg.log_level)
-        run_node(make_node, cfg)
+        run_node(node_class, cfg)
 
 
-def run_node(make_node: Callable[[C], object], cfg: C) -> None:
+def run_node(node_class: Any, cfg: ServiceConfig) -> None:
+    """``node_class.from_config(cfg).run()``, then close the bus the node was given (this process owns it)."""
     from common.bus import BusError
 
     try:
-        node = make_node(cfg)
+        node = node_class.from_config(cfg)
     except (BusError, ConfigError, ValueError, FileNotFoundError) as e:
         console.print(f"[red]cannot start: {e}[/red]")
         raise typer.Exit(2) from None
     try:
-        node.run()  # type: ignore[attr-defined]
+        node.run()
     finally:
         # a zenoh session left open at interpreter exit aborts the process; close it while we still can
-        bus = getattr(node, "bus", None)
-        if bus is not None:
-            bus.close()
+        node.bus.close()

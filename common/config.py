@@ -33,7 +33,6 @@ class ServiceConfig(BaseModel):
     instance: str = Field("", description="instance name (default: <host>-<pid>)")
     bus: BusConfig = Field(default_factory=BusConfig)
     log_level: str = "INFO"
-    status_interval_s: float = Field(5.0, gt=0)
 
 
 def _set_path(d: dict, path: list[str], value: Any) -> None:

@@ -1,9 +1,15 @@
 """The Service base class every node builds on (in the spirit of a dora-rs node).
 
-A node declares its inputs and outputs in `setup()`, and its loop is a few lines::
+A node states its name, config class and ports (common/dataflow.py) at the top, opens them in `setup()`,
+and its loop is a few lines::
 
     class SegmenterNode(Service):
         name = "segmenter"
+        config_class = SegmenterNodeConfig
+        ports = (
+            Input("frame", Frame, Delivery.LATEST, camera=cfg("camera")),
+            Output("proposals", ProposalSet, Delivery.RELIABLE, camera=cfg("camera")),
+        )
 
         def setup(self) -> None:
             self.frames = self.input(self.keys.frame(self.config.camera), Frame, Delivery.LATEST, depth=1)
@@ -17,6 +23,11 @@ A node declares its inputs and outputs in `setup()`, and its loop is a few lines
 The base class gives every service a liveliness token (``<prefix>/alive/<name>/<instance>``), a status
 queryable (``<prefix>/status/<name>/<instance>``), counters, and a graceful stop on SIGINT/SIGTERM.
 One bad message never kills a service: `handling` logs it, counts it and moves on.
+
+Construction and bus ownership, the same for every node: ``Node(bus, config, **injected_parts)`` never opens
+or closes a bus (tests hand it a MemoryBus); ``Node.from_config(config)`` opens one from ``config.bus`` for a
+process of its own, and whoever called `from_config` closes ``node.bus`` after the run
+(`common.cli.run_node` does, for ``weaksight <service> run``).
 """
 
 from __future__ import annotations
@@ -31,8 +42,9 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any, ClassVar, TypeVar
 
-from common.bus import Bus, Delivery, Publisher, Request, Subscription
+from common.bus import Bus, Delivery, Publisher, Request, Subscription, open_bus
 from common.config import ServiceConfig
+from common.dataflow import INSTANCE, NAME, Port, Serves, Token
 from common.messages import Message, ServiceStatus
 
 M = TypeVar("M", bound=Message)
@@ -42,8 +54,18 @@ def default_instance() -> str:
     return f"{socket.gethostname().split('.')[0]}-{os.getpid()}".replace("_", "-")
 
 
+S = TypeVar("S", bound="Service")
+
+
 class Service:
     name: ClassVar[str] = "service"
+    config_class: ClassVar[type[ServiceConfig]] = ServiceConfig
+    ports: ClassVar[tuple[Port, ...]] = ()  # the node's own streams and queries (common/dataflow.py)
+    # what every service has, from this base class
+    common_ports: ClassVar[tuple[Port, ...]] = (
+        Serves("status", None, ServiceStatus, service=NAME, instance=INSTANCE, doc="`weaksight status`"),
+        Token("alive", service=NAME, instance=INSTANCE),
+    )
 
     def __init__(self, bus: Bus, config: ServiceConfig):
         self.bus, self.config, self.keys = bus, config, bus.keys
@@ -59,6 +81,11 @@ class Service:
         self.last_error = ""
         self.counters: dict[str, float] = {}
         self._cleanup: list[Callable[[], None]] = []
+
+    @classmethod
+    def from_config(cls: type[S], config: Any) -> S:
+        """The node on a bus of its own, opened from ``config.bus``; the caller closes ``node.bus``."""
+        return cls(open_bus(config.bus), config)
 
     # --- declared by subclasses ---------------------------------------------------------------
     def setup(self) -> None:

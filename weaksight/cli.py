@@ -30,6 +30,7 @@ SUB_APPS = [
 COMMANDS = [
     ("weaksight.ops", "register"),  # router, up, status, tap
     ("weaksight.demo", "register"),  # demo
+    ("weaksight.graph", "register"),  # graph
 ]
 
 

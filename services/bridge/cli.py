@@ -88,7 +88,7 @@ def run(
         sys.stdout.write(effective_config_toml(cfg, "bridge"))
         return
     setup_logging(cfg.log_level)
-    run_node(BridgeNode.from_config, cfg)
+    run_node(BridgeNode, cfg)
 
 
 @app.command("probe")

@@ -9,6 +9,7 @@ from pydantic import Field, field_validator
 
 from common.bus import Bus, Delivery, open_bus
 from common.config import ServiceConfig
+from common.dataflow import Output, cfg
 from common.keys import check_chunk
 from common.messages import Frame
 from common.service import Service
@@ -64,6 +65,8 @@ class BridgeConfig(ServiceConfig):
 
 class BridgeNode(Service):
     name = "bridge"
+    config_class = BridgeConfig
+    ports = (Output("frame", Frame, cfg("delivery"), camera=cfg("camera_id")),)
 
     def __init__(self, bus: Bus, config: BridgeConfig, source: FrameSource | None = None):
         super().__init__(bus, config)
@@ -128,9 +131,3 @@ class BridgeNode(Service):
 
     def teardown(self) -> None:
         self.source.close()
-
-    def run(self, install_signals: bool = True) -> None:
-        try:
-            super().run(install_signals)
-        finally:
-            self.bus.close()

@@ -31,7 +31,7 @@ from rich.console import Console
 from rich.table import Table
 
 from common.cli import add_run_command, setup_logging
-from services.labeler.node import LabelerConfig, LabelerNode
+from services.labeler.node import LabelerNode
 
 app = typer.Typer(
     help="Labeler: proposal store, labelling, GPC propagation, train jobs.", no_args_is_help=True
@@ -40,13 +40,7 @@ out = Console()
 err = Console(stderr=True)
 
 
-def _make_node(cfg: LabelerConfig) -> LabelerNode:
-    from common.bus import open_bus
-
-    return LabelerNode(open_bus(cfg.bus), cfg)
-
-
-add_run_command(app, "labeler", LabelerConfig, _make_node, help="Run the labeler node.")
+add_run_command(app, LabelerNode, help="Run the labeler node.")
 
 StoreOpt = Annotated[Path | None, typer.Option("--store", help="work directly on this store folder (no bus)")]
 ConnectOpt = Annotated[

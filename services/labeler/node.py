@@ -58,7 +58,17 @@ from pydantic import Field
 
 from common.bus import Bus, Delivery, Request
 from common.config import ServiceConfig
-from common.messages import Ack, LabelEvent, Message, ModelAnnouncement, ProposalSet, TrainJob
+from common.dataflow import Input, Output, Queries, Serves, cfg
+from common.messages import (
+    Ack,
+    FeatureReply,
+    FeatureRequest,
+    LabelEvent,
+    Message,
+    ModelAnnouncement,
+    ProposalSet,
+    TrainJob,
+)
 from common.service import Service
 from services.labeler.core import DEFAULT_TAU, Labeler, LabelerSettings
 from services.labeler.features import FeatureError, bus_feature_fn, compute_features
@@ -151,8 +161,25 @@ def _job_summary(job: TrainJob) -> dict[str, Any]:
     return d
 
 
+API_VERBS = ("ingest", "label", "undo", "list", "show", "crops", "propagate", "enqueue", "suggest", "report")
+API_VERBS += ("jobs", "capture")
+QUEUE_VERBS = ("claim", "heartbeat", "complete", "fail")
+
+
 class LabelerNode(Service):
     name = "labeler"
+    config_class = LabelerConfig
+    ports = (
+        Input("proposals", ProposalSet, Delivery.RELIABLE, camera=cfg("camera")),
+        Input(
+            "model_announce", ModelAnnouncement, Delivery.RELIABLE, doc="deploy/rollback: recompute features"
+        ),
+        Output("labels", LabelEvent, Delivery.RELIABLE),
+        Output("train_jobs", TrainJob, Delivery.RELIABLE, doc="on enqueue and every state change"),
+        Serves("labeler_api", None, Ack, verb=API_VERBS, doc="the table above; ingest/label carry a body"),
+        Serves("job_queue", None, Ack, verb=QUEUE_VERBS),
+        Queries("features", FeatureRequest, FeatureReply, instance=cfg("recognizer"), doc="when features"),
+    )
 
     def __init__(self, bus: Bus, config: LabelerConfig, core: Labeler | None = None):
         super().__init__(bus, config)

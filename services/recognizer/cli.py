@@ -11,7 +11,7 @@ from rich.console import Console
 
 from common.bus import BusConfig, BusError, ZenohBus
 from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt, add_run_command
-from services.recognizer.node import RecognizerNode, RecognizerNodeConfig
+from services.recognizer.node import RecognizerNode
 
 app = typer.Typer(
     name="recognizer", help="Recognizer: two-stream DCNN semantic results.", no_args_is_help=True
@@ -20,17 +20,9 @@ console = Console(stderr=True)
 out = Console()
 
 
-def _make_node(cfg: RecognizerNodeConfig) -> RecognizerNode:
-    node = RecognizerNode(ZenohBus(cfg.bus), cfg)
-    node.owns_bus = True
-    return node
-
-
 add_run_command(
     app,
-    "recognizer",
-    RecognizerNodeConfig,
-    _make_node,
+    RecognizerNode,
     help="Run the recognizer: proposals in, semantic results out; serves features; hot-swaps models.",
 )
 

@@ -33,6 +33,7 @@ from pydantic import Field
 from common.bus import Bus, BusError, Delivery, Publisher, Request
 from common.codec import CodecError
 from common.config import ServiceConfig
+from common.dataflow import INSTANCE, Input, Output, Queries, Serves, cfg
 from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, ProposalSet, SemanticResult
 from common.service import Service
 from services.recognizer.core import ModelSlot, Recognizer, RecognizerConfig
@@ -112,6 +113,17 @@ def fetch_weights(
 
 class RecognizerNode(Service):
     name = "recognizer"
+    config_class = RecognizerNodeConfig
+    ports = (
+        Input(
+            "proposals", ProposalSet, "latest", camera=cfg("camera"), doc="reliable when keep_newest is off"
+        ),
+        Output("semantic", SemanticResult, Delivery.LATEST, camera=cfg("camera"), doc="camera of the set"),
+        Input("model_announce", ModelAnnouncement, Delivery.RELIABLE, doc="when follow_announcements"),
+        Serves("features", FeatureRequest, FeatureReply, instance=INSTANCE, doc="when serve_features"),
+        Serves("recognizer_control", None, Ack, instance=INSTANCE, doc="?action=status|rollback|deploy"),
+        Queries("model_fetch", None, (Ack, bytes), doc="the announced fetch_key; 'deployed' at start"),
+    )
 
     def __init__(self, bus: Bus, config: RecognizerNodeConfig, core: Recognizer | None = None):
         super().__init__(bus, config)
@@ -124,7 +136,6 @@ class RecognizerNode(Service):
         self._slots: dict[str, ModelSlot] = {}
         self.swap_log: list[dict[str, Any]] = []
         self.max_frame_ms = 0.0
-        self.owns_bus = False  # the CLI sets it: close the bus on shutdown
 
     # --- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -147,13 +158,6 @@ class RecognizerNode(Service):
         self._jobs.put(None)
         if self._loader is not None:
             self._loader.join(timeout=5.0)
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        if self.owns_bus:
-            # a zenoh session left open at interpreter exit aborts the process ("exception not rethrown")
-            self.bus.close()
-            time.sleep(0.2)
 
     def _publisher(self, camera: str) -> Publisher[SemanticResult]:
         pub = self._semantic.get(camera)

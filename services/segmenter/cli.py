@@ -12,19 +12,13 @@ import typer
 
 from common.cli import add_run_command, console
 from services.segmenter.core import Segmenter, SegmenterConfig
-from services.segmenter.node import SegmenterNode, SegmenterNodeConfig
+from services.segmenter.node import SegmenterNode
 
 app = typer.Typer(
     help="Segmenter: 3D objectness proposals from RGB-D frames.", no_args_is_help=True, add_completion=False
 )
 
-add_run_command(
-    app,
-    "segmenter",
-    SegmenterNodeConfig,
-    SegmenterNode.from_config,
-    help="Run the segmenter service: Frames in, ProposalSets out.",
-)
+add_run_command(app, SegmenterNode, help="Run the segmenter service: Frames in, ProposalSets out.")
 
 MethodOpt = Annotated[str, typer.Option("--method", "-m", help="refined (default) | paper | dbscan")]
 

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 from pydantic import Field, field_validator
 
-from common.bus import Bus, Delivery, Publisher, open_bus
+from common.bus import Bus, Delivery, Publisher
 from common.config import ServiceConfig
+from common.dataflow import Input, Output, cfg
 from common.keys import check_chunk
 from common.messages import Frame, ProposalSet
 from common.service import Service
@@ -35,16 +36,17 @@ class SegmenterNodeConfig(ServiceConfig):
 
 class SegmenterNode(Service):
     name = "segmenter"
+    config_class = SegmenterNodeConfig
+    ports = (
+        Input("frame", Frame, Delivery.LATEST, camera=cfg("camera")),
+        Output("proposals", ProposalSet, Delivery.RELIABLE, camera=cfg("camera"), doc="camera of the frame"),
+    )
 
     def __init__(self, bus: Bus, config: SegmenterNodeConfig):
         super().__init__(bus, config)
         self.config: SegmenterNodeConfig = config
         self.core = Segmenter(config.segmenter)
         self.pubs: dict[str, Publisher[ProposalSet]] = {}
-
-    @classmethod
-    def from_config(cls, config: SegmenterNodeConfig) -> SegmenterNode:
-        return cls(open_bus(config.bus), config)
 
     def setup(self) -> None:
         self.frames = self.input(

@@ -10,7 +10,7 @@ from typing import Annotated, Any
 import typer
 
 from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt, add_run_command, console
-from services.trainer.node import TrainerConfig, TrainerNode
+from services.trainer.node import TrainerNode
 
 app = typer.Typer(
     help="Trainer: Depth-Net pretraining, weakly-supervised fine-tuning, model registry.",
@@ -21,17 +21,9 @@ registry_app = typer.Typer(help="The model registry (local folder).", no_args_is
 app.add_typer(registry_app, name="registry")
 
 
-def make_node(cfg: TrainerConfig) -> TrainerNode:
-    from common.bus import open_bus
-
-    return TrainerNode(open_bus(cfg.bus), cfg)
-
-
 add_run_command(
     app,
-    "trainer",
-    TrainerConfig,
-    make_node,
+    TrainerNode,
     help="Run the trainer: claim TrainJobs, fine-tune, register, announce; serve the registry.",
 )
 

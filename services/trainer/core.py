@@ -4,12 +4,15 @@ Initialisation of a job's net (recorded in the model's metadata and registry rec
   - base_model (a registry version): its streams (and the fusion/heads when the classes are the same).
   - Depth-Net: a `weaksight trainer pretrain` checkpoint (`depth_init = "views"`), else Xavier (`"random"`).
   - RGB-Net: `rgb_init = "imagenet"` from torchvision's VGG16 file (paper arch only), `"synthetic"` from a
-    `weaksight trainer pretrain-rgb` checkpoint (or pretrained here on the fly and cached when
-    `rgb_init = "auto"` finds neither), or `"random"`.
+    `weaksight trainer pretrain-rgb` checkpoint, or `"random"`. When a synthetic init finds no checkpoint,
+    `TrainerCore.run_job` first runs `pretrain_rgb`, an explicit step of its own (logged, stage
+    "pretrain-rgb" in the progress), and caches the result in `work_dir` for the next jobs; `init_model`
+    itself never trains.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -33,6 +36,7 @@ from services.trainer.finetune import (
 from services.trainer.registry import ModelRecord, ModelRegistry
 
 RGB_INITS = ("auto", "imagenet", "synthetic", "random")
+log = logging.getLogger("weaksight.trainer")
 
 
 class JobCancelled(RuntimeError):
@@ -94,10 +98,9 @@ def init_model(
     registry: ModelRegistry | None = None,
     base_model: str | None = None,
     seed: int = 0,
-    progress: ProgressFn | None = None,
 ) -> tuple[nn.Module, dict[str, Any]]:
     """A two-stream net for a job, initialised as the module docstring says; returns (model, init meta)."""
-    from common.model.checkpoint import import_torchvision_vgg16, load_checkpoint, save_checkpoint
+    from common.model.checkpoint import import_torchvision_vgg16, load_checkpoint
     from common.model.nets import build_model
 
     torch.manual_seed(seed)
@@ -125,28 +128,65 @@ def init_model(
             raise TrainError(f"depth_pretrained: arch {dm.arch!r} differs from the job's {arch!r}")
         _load_streams(model, dm.state_dict(), ("depth.",))
         info["depth_init"] = "views"
-    mode = settings.rgb_init
-    if mode in ("auto", "imagenet") and settings.imagenet_vgg16_path and arch == "paper":
+    mode = rgb_source(arch, settings)
+    if mode == "imagenet":
         import_torchvision_vgg16(model, settings.imagenet_vgg16_path)
         info["rgb_init"] = "imagenet"
-    elif mode == "imagenet":
-        raise TrainError(
-            "rgb_init: 'imagenet' needs imagenet_vgg16_path (torchvision's vgg16 file) and arch 'paper'"
-        )
-    elif mode in ("auto", "synthetic"):
-        path = settings.rgb_pretrained
-        if path is None or not Path(path).exists():
-            from services.trainer.pretrain import pretrain_rgb_synthetic
-
-            path = Path(settings.work_dir) / f"rgb_synthetic_{arch}.pt"
-            if not path.exists():  # pretrain once per machine and arch, then reuse
-                tmp = build_model(arch, ["synthetic"])
-                m = pretrain_rgb_synthetic(tmp, progress=progress)
-                save_checkpoint(tmp, path, {"kind": "rgb-pretrain", "rgb_init": "synthetic", **m})
+    elif mode == "synthetic":
+        path = synthetic_rgb_checkpoint(arch, settings)
+        if not path.exists():
+            raise TrainError(
+                f"rgb_init: no RGB-Net checkpoint at {path}; run `weaksight trainer pretrain-rgb` "
+                "(or `pretrain_rgb`) first"
+            )
         rm, _ = load_checkpoint(path)
         _load_streams(model, rm.state_dict(), ("rgb.",))
         info["rgb_init"] = "synthetic"
     return model, info
+
+
+def rgb_source(arch: str, settings: TrainerSettings) -> str:
+    """Where a new net's RGB stream comes from: imagenet | synthetic | random (raises for an impossible
+    'imagenet')."""
+    mode = settings.rgb_init
+    if mode in ("auto", "imagenet") and settings.imagenet_vgg16_path and arch == "paper":
+        return "imagenet"
+    if mode == "imagenet":
+        raise TrainError(
+            "rgb_init: 'imagenet' needs imagenet_vgg16_path (torchvision's vgg16 file) and arch 'paper'"
+        )
+    return "synthetic" if mode in ("auto", "synthetic") else "random"
+
+
+def synthetic_rgb_checkpoint(arch: str, settings: TrainerSettings) -> Path:
+    """The RGB-Net checkpoint a synthetic init loads: `rgb_pretrained` when it exists, else the cache in
+    `work_dir` that `pretrain_rgb` writes (once per machine and arch)."""
+    if settings.rgb_pretrained is not None and Path(settings.rgb_pretrained).exists():
+        return Path(settings.rgb_pretrained)
+    return Path(settings.work_dir) / f"rgb_synthetic_{arch}.pt"
+
+
+def pretrain_rgb(arch: str, settings: TrainerSettings, progress: ProgressFn | None = None) -> Path:
+    """Pretrain the RGB-Net on procedural renders into the `work_dir` cache (what `weaksight trainer
+    pretrain-rgb` does ahead of time); returns the checkpoint."""
+    from common.model.checkpoint import save_checkpoint
+    from common.model.nets import build_model
+    from services.trainer.pretrain import pretrain_rgb_synthetic
+
+    path = synthetic_rgb_checkpoint(arch, settings)
+    log.warning(
+        "rgb_init=%s: no ImageNet weights and no RGB-Net checkpoint for arch %s: pretraining one on procedural "
+        "renders first, cached at %s for later jobs (`weaksight trainer pretrain-rgb` does this ahead of time)",
+        settings.rgb_init,
+        arch,
+        path,
+    )
+    t0 = time.perf_counter()
+    tmp = build_model(arch, ["synthetic"])
+    m = pretrain_rgb_synthetic(tmp, progress=progress)
+    save_checkpoint(tmp, path, {"kind": "rgb-pretrain", "rgb_init": "synthetic", **m})
+    log.info("RGB-Net pretrained in %.0f s: %s", time.perf_counter() - t0, path)
+    return path
 
 
 @dataclass
@@ -183,9 +223,13 @@ class TrainerCore:
         cfg = job_config(job.preset, self.settings, seed)
         data = CropData.from_samples(job.samples, crops, job.classes, job.eta)
         train_idx, val_idx = split_validation(data, cfg)
-        model, info = init_model(
-            job.arch, job.classes, self.settings, self.registry, job.base_model, seed, progress
-        )
+        if (
+            not job.base_model
+            and rgb_source(job.arch, self.settings) == "synthetic"
+            and not synthetic_rgb_checkpoint(job.arch, self.settings).exists()
+        ):
+            pretrain_rgb(job.arch, self.settings, progress)
+        model, info = init_model(job.arch, job.classes, self.settings, self.registry, job.base_model, seed)
 
         def hook(stage: str, it: int, total: int, loss: float) -> None:
             if should_stop is not None and should_stop():

@@ -36,8 +36,9 @@ from urllib.parse import quote, unquote
 import numpy as np
 from pydantic import Field
 
-from common.bus import Bus, BusError, Request
+from common.bus import Bus, BusError, Delivery, Request
 from common.config import ServiceConfig
+from common.dataflow import Output, Queries, Serves
 from common.keys import Keys
 from common.messages import Ack, ModelAnnouncement, TrainJob, TrainProgress
 from common.service import Service
@@ -303,6 +304,15 @@ class RegistryServer:
 
 class TrainerNode(Service):
     name = "trainer"
+    config_class = TrainerConfig
+    ports = (
+        Queries("job_queue", None, Ack, verb=("claim", "heartbeat", "complete", "fail")),
+        Queries("labeler_api", None, Ack, verb=("crops",), doc="a job's crops, page by page"),
+        Output("train_progress", TrainProgress, Delivery.RELIABLE, doc="per job"),
+        Output("model_announce", ModelAnnouncement, Delivery.RELIABLE, doc="deploy / registered / rollback"),
+        Serves("model_fetch", None, (Ack, bytes), doc="?op=describe | op=chunk;index=i (serve_registry)"),
+        Serves("model_registry_api", None, Ack, verb=("list", "show", "promote", "rollback")),
+    )
 
     def __init__(self, bus: Bus, config: TrainerConfig):
         super().__init__(bus, config)
