@@ -12,7 +12,8 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from transport_helpers import bridge_args, free_port, listen_config, spawn, unique_prefix
+from fixtures.net import free_port, unique_prefix, wait_until
+from transport_helpers import bridge_args, listen_config, spawn
 
 from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus, key_matches
 from common.codec import Codec
@@ -52,15 +53,6 @@ class SlowConsumer(Service):
             with self.handling(f):
                 time.sleep(self.delay_s)
                 self.seqs.append(f.seq)
-
-
-def wait_until(cond, timeout: float, step: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 # --- in memory (same inbox code as zenoh) -----------------------------------------------------------

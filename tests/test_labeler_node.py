@@ -4,18 +4,18 @@ crops for trainers, feature requests to a recognizer and recompute on a model de
 from __future__ import annotations
 
 import json
-import socket
 import threading
 
 import numpy as np
 import pytest
 import torch
 from fixtures.labeler import fake_feature_fn
+from fixtures.net import free_port, wait_until
 
 from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import FeatureReply, FeatureRequest, LabelEvent, ModelAnnouncement, ProposalSet, TrainJob
 from services.labeler.core import Labeler, LabelerSettings
-from services.labeler.node import LabelerClient, LabelerConfig, LabelerNode, wait_for
+from services.labeler.node import LabelerClient, LabelerConfig, LabelerNode
 from services.labeler.store import LabelerError
 from synth.proposals import fake_proposal_set
 
@@ -74,11 +74,11 @@ def test_reliable_ingest_stores_every_set_and_features_follow(world):
         ids += [p.proposal_id for p in pset.proposals]
         pub.put(pset)
     pub.put(fake_proposal_set(5, n=3)[0])  # a re-delivery
-    assert wait_for(lambda: node.core.store.count() == 120, 20)
-    assert wait_for(lambda: node.counters.get("proposals_duplicate", 0) == 3, 5)
+    assert wait_until(lambda: node.core.store.count() == 120, 20)
+    assert wait_until(lambda: node.counters.get("proposals_duplicate", 0) == 3, 5)
     assert {r.proposal_id for r in node.core.store.query()} == set(ids)
     # features are computed off the ingest path through the recognizer's queryable
-    assert wait_for(
+    assert wait_until(
         lambda: node.core.features.current() is not None and node.core.features.current().n_valid() == 120, 20
     )
     assert node.core.features.current_version == "rec-v1" and rec.requests > 0
@@ -167,7 +167,7 @@ def test_model_deploy_recomputes_every_stored_feature(world):
     client = LabelerClient(bus, timeout=10)
     for s in range(6):
         client.api("ingest", fake_proposal_set(s, n=4)[0])
-    assert wait_for(
+    assert wait_until(
         lambda: (
             node.core.features.current_version == "rec-v1" and node.core.features.current().n_valid() == 24
         ),
@@ -176,21 +176,15 @@ def test_model_deploy_recomputes_every_stored_feature(world):
     rec.version = "rec-v2"
     ann = bus.publisher(bus.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
     ann.put(ModelAnnouncement(version="rec-v2", arch="lite", classes=list(node.core.classes)))
-    assert wait_for(lambda: node.core.features.current_version == "rec-v2", 20)
+    assert wait_until(lambda: node.core.features.current_version == "rec-v2", 20)
     m2 = node.core.features.matrix_for("rec-v2")
     assert m2.n_valid() == 24
     assert not np.allclose(m2.get([0]), node.core.features.matrix_for("rec-v1").get([0]))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_over_zenoh_nothing_is_lost(tmp_path):
     """Two real Zenoh sessions on loopback: a burst of proposal sets all reach the store; label by request."""
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     node_bus = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False, shared_memory=False))
     other = ZenohBus(BusConfig(connect=[ep], multicast_scouting=False, shared_memory=False))
     core = Labeler(tmp_path / "s", LabelerSettings(durability="full"))
@@ -200,10 +194,10 @@ def test_over_zenoh_nothing_is_lost(tmp_path):
     thread = node.run_in_thread()
     try:
         pub = other.publisher(other.keys.proposals("cam0"), ProposalSet, Delivery.RELIABLE)
-        assert wait_for(lambda: pub.matching(), 10)
+        assert wait_until(lambda: pub.matching(), 10)
         for s in range(60):  # far more than the node's 4-deep inbox: BLOCK slows us down, nothing drops
             pub.put(fake_proposal_set(s, n=2)[0])
-        assert wait_for(lambda: core.store.count() == 120, 30), core.store.count()
+        assert wait_until(lambda: core.store.count() == 120, 30), core.store.count()
         client = LabelerClient(other, timeout=10)
         ids = [r.proposal_id for r in core.store.query(limit=3)]
         assert client.label(ids, "sponges")["n"] == 3
@@ -260,7 +254,7 @@ def test_features_from_the_real_recognizer_node(tmp_path):
         client = LabelerClient(rbus, timeout=10)
         for s in range(3):
             client.api("ingest", fake_proposal_set(s, n=4, crop=32)[0])
-        assert wait_for(
+        assert wait_until(
             lambda: node.core.features.current() is not None and node.core.features.current().n_valid() == 12,
             30,
         ), node.last_error
@@ -298,7 +292,7 @@ def test_node_killed_mid_burst_keeps_every_acked_set(tmp_path):
     from services.labeler.store import ProposalStore
 
     root = Path(__file__).resolve().parents[1]
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(root))
     proc = subprocess.Popen(
         [sys.executable, "-c", NODE_SCRIPT, str(tmp_path / "s"), ep],
@@ -323,9 +317,9 @@ def test_node_killed_mid_burst_keeps_every_acked_set(tmp_path):
 
     sender = threading.Thread(target=burst, daemon=True)
     try:
-        assert wait_for(lambda: bool(bus.alive(bus.keys.alive("labeler", "k9"))), 60, 0.2)
+        assert wait_until(lambda: bool(bus.alive(bus.keys.alive("labeler", "k9"))), 60, 0.2)
         sender.start()
-        assert wait_for(lambda: len(acked) >= 60, 60, 0.01)
+        assert wait_until(lambda: len(acked) >= 60, 60, 0.01)
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         stop.set()

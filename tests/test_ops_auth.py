@@ -14,7 +14,8 @@ import time
 from pathlib import Path
 
 import pytest
-from ops_helpers import ROOT, free_port, wait_for
+from fixtures.net import free_port, wait_until
+from ops_helpers import ROOT
 
 from common.bus import BusError, ZenohBus
 from common.messages import Ack
@@ -72,7 +73,7 @@ def test_user_password_wrong_credentials_refused(etc: Path, tmp_path: Path) -> N
             assert [str(z) for z in a.session.info.routers_zid()] == [str(router.session.info.zid())]
             sub = b.subscribe("weaksight/test/auth", Ack)
             pub = a.publisher("weaksight/test/auth", Ack)
-            wait_for(lambda: pub.matching(), what="subscriber matched")
+            wait_until(lambda: pub.matching(), what="subscriber matched")
             pub.put(Ack(ok=True, detail="through an authenticated router"))
             assert sub.recv(10).detail == "through an authenticated router"
         finally:
@@ -160,7 +161,7 @@ def test_status_through_a_tls_password_router(etc: Path, tmp_path: Path) -> None
             assert res.exit_code == 0, res.output
             return [r for r in json.loads(res.stdout) if r["instance"] == "secured" and r.get("pid")]
 
-        rows = wait_for(seen, what="the secured service in status")
+        rows = wait_until(seen, what="the secured service in status")
         assert rows[0]["state"] == "running"
         res = CliRunner().invoke(app, [*args, "--zenoh-config", str(bad_cfg)])
         assert res.exit_code == 2 and "could not open a zenoh session" in res.output

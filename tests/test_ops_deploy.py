@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from ops_helpers import ROOT, free_port, wait_for
+from fixtures.net import free_port, wait_until
+from ops_helpers import ROOT
 
 from common.bus import BusConfig, ZenohBus
 from common.config import ServiceConfig, load_config
@@ -124,14 +125,16 @@ def test_three_host_topology_on_loopback() -> None:
         rec = _Receiver(ws_bus, ServiceConfig(instance="workstation"))
         for s in (pub, rec):
             s.run_in_thread()
-        wait_for(
+        wait_until(
             lambda: pub.out.matching(), timeout=20, what="the workstation subscriber seen from the camera PC"
         )
         for i in range(3):
             pub.out.put(Ack(ok=True, detail=str(i)))
         assert [rec.inbox.recv(10).detail for _ in range(3)] == ["0", "1", "2"]
         tool = bus(mode="client", connect=[ws_ep])  # `weaksight status` on the workstation
-        rows = wait_for(lambda: (r := collect_status(tool, 3.0)) and len(r) >= 2 and r, what="both services")
+        rows = wait_until(
+            lambda: (r := collect_status(tool, 3.0)) and len(r) >= 2 and r, what="both services"
+        )
         by = {r["service"]: r for r in rows}
         assert by["segmenter-sim"]["messages_out"] == 3 and by["labeler-sim"]["messages_in"] == 3
         for s in (pub, rec):

@@ -9,7 +9,8 @@ import time
 from pathlib import Path
 
 import pytest
-from ops_helpers import CHILD_ENV, PY, pid_alive, wait_for
+from fixtures.net import wait_until
+from ops_helpers import CHILD_ENV, PY, pid_alive
 
 from weaksight.launcher import BackoffPolicy, Launcher, LaunchError, ServiceSpec
 
@@ -21,7 +22,7 @@ def _running_pid(launcher: Launcher, name: str, not_pid: int | None = None) -> i
         row = next(r for r in launcher.state() if r["name"] == name)
         return row["pid"] if row["state"] == "running" and row["pid"] and row["pid"] != not_pid else None
 
-    return wait_for(check, what=f"{name} running")
+    return wait_until(check, what=f"{name} running")
 
 
 def test_killed_child_comes_back_with_growing_backoff(tmp_path: Path) -> None:
@@ -64,9 +65,9 @@ def test_restart_policies(tmp_path: Path) -> None:
         ServiceSpec("fail-never", [PY, "-c", "raise SystemExit(3)"], restart="never"),
     ]
     with Launcher(specs, run_dir=tmp_path, backoff=fast) as launcher:
-        wait_for(lambda: launcher.child("ok-always").restarts >= 2, what="ok-always restarted twice")
-        wait_for(lambda: launcher.child("fail-never").state == "failed", what="fail-never failed")
-        wait_for(lambda: launcher.child("ok-once").state == "exited", what="ok-once exited")
+        wait_until(lambda: launcher.child("ok-always").restarts >= 2, what="ok-always restarted twice")
+        wait_until(lambda: launcher.child("fail-never").state == "failed", what="fail-never failed")
+        wait_until(lambda: launcher.child("ok-once").state == "exited", what="ok-once exited")
     assert launcher.child("ok-once").restarts == 0
     assert launcher.child("fail-never").restarts == 0 and launcher.child("fail-never").exit_code == 3
 
@@ -76,7 +77,7 @@ def test_max_restarts_gives_up(tmp_path: Path) -> None:
     with Launcher(
         [ServiceSpec("crasher", [PY, "-c", "raise SystemExit(1)"])], run_dir=tmp_path, backoff=b
     ) as la:
-        wait_for(lambda: la.child("crasher").state == "failed", what="crasher given up")
+        wait_until(lambda: la.child("crasher").state == "failed", what="crasher given up")
     assert la.child("crasher").restarts == 2
 
 
@@ -97,8 +98,8 @@ def test_stop_escalates_to_sigkill_and_takes_the_process_group(tmp_path: Path) -
         stop_timeout_s=0.5,
     )
     launcher.start()
-    wait_for(lambda: "\nready\n" in (tmp_path / "stubborn.log").read_text(), what="stubborn ready")
-    wait_for(lambda: "\nready\n" in (tmp_path / "polite.log").read_text(), what="polite ready")
+    wait_until(lambda: "\nready\n" in (tmp_path / "stubborn.log").read_text(), what="stubborn ready")
+    wait_until(lambda: "\nready\n" in (tmp_path / "polite.log").read_text(), what="polite ready")
     pids = {n: launcher.child(n).pid for n in ("stubborn", "polite")}
     grandchild = int(grandchild_file.read_text())
     t0 = time.monotonic()
@@ -108,7 +109,7 @@ def test_stop_escalates_to_sigkill_and_takes_the_process_group(tmp_path: Path) -
     assert launcher.child("stubborn").exit_code == -signal.SIGKILL  # ignored it, was killed after the wait
     assert 0.5 <= took < 5
     assert not any(pid_alive(p) for p in pids.values())
-    wait_for(lambda: not pid_alive(grandchild), timeout=5, what="grandchild gone")
+    wait_until(lambda: not pid_alive(grandchild), timeout=5, what="grandchild gone")
 
 
 def test_launch_file_builds_commands(tmp_path: Path) -> None:
@@ -193,7 +194,7 @@ def test_up_command_stops_everything_on_ctrl_c(tmp_path: Path) -> None:
         env={**os.environ, **CHILD_ENV, "COLUMNS": "160"},
     )
     try:
-        wait_for(
+        wait_until(
             lambda: all(p.exists() and p.read_text() for p in pid_files), timeout=60, what="both children"
         )
         pids = [int(p.read_text()) for p in pid_files]
@@ -212,7 +213,7 @@ def test_up_command_stops_everything_on_ctrl_c(tmp_path: Path) -> None:
 def test_state_shows_why_a_child_stopped(tmp_path: Path) -> None:
     crash = [PY, "-c", "import sys; print('cannot start: no camera attached'); sys.exit(2)"]
     with Launcher([ServiceSpec("cam", crash, restart="never")], run_dir=tmp_path) as la:
-        wait_for(lambda: la.child("cam").state == "failed", what="cam failed")
+        wait_until(lambda: la.child("cam").state == "failed", what="cam failed")
         row = la.state()[0]
     assert row["exit_code"] == 2 and row["last_line"] == "cannot start: no camera attached"
 
@@ -224,6 +225,6 @@ def test_big_log_is_rotated_on_restart(tmp_path: Path, monkeypatch: pytest.Monke
     noisy = [PY, "-c", "print('x' * 2000); raise SystemExit(1)"]
     b = BackoffPolicy(initial_s=0.05, factor=1.0, reset_after_s=60.0, max_restarts=1)
     with Launcher([ServiceSpec("noisy", noisy)], run_dir=tmp_path, backoff=b) as la:
-        wait_for(lambda: la.child("noisy").state == "failed", what="noisy given up")
+        wait_until(lambda: la.child("noisy").state == "failed", what="noisy given up")
     assert (tmp_path / "noisy.log.1").stat().st_size > 2000
     assert (tmp_path / "noisy.log").read_text().count("start #") == 1  # the fresh log holds the last run only

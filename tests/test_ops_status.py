@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 import typer
-from ops_helpers import CHILD_ENV, DUMMY, PY, ROOT, free_port, wait_for
+from fixtures.net import free_port, wait_until
+from ops_helpers import CHILD_ENV, DUMMY, PY, ROOT
 from typer.testing import CliRunner
 
 from common.bus import BusConfig, ZenohBus
@@ -62,7 +63,7 @@ command = ["{PY}", "{DUMMY}", "--connect", "{ep}", "--instance", "echo-1"]
     bus = None
     try:
         # the router itself is a service in status; wait for the echo service too
-        rows = wait_for(
+        rows = wait_until(
             lambda: (
                 (r := _status(ep)) and {x["service"] for x in r if x.get("pid")} >= {"router", "dummy"} and r
             ),
@@ -77,7 +78,7 @@ command = ["{PY}", "{DUMMY}", "--connect", "{ep}", "--instance", "echo-1"]
         bus = ZenohBus(BusConfig(mode="client", connect=[ep], multicast_scouting=False))
         pub = bus.publisher("weaksight/test/in", Ack)
         replies = bus.subscribe("weaksight/test/out", Ack)
-        wait_for(lambda: pub.matching(), what="echo subscriber matched")
+        wait_until(lambda: pub.matching(), what="echo subscriber matched")
         for i in range(5):
             pub.put(Ack(ok=True, detail=str(i)))
         pub.put(Ack(ok=False, detail="bad one"))
@@ -88,7 +89,7 @@ command = ["{PY}", "{DUMMY}", "--connect", "{ep}", "--instance", "echo-1"]
             e = next((r for r in _status(ep) if r["service"] == "dummy"), None)
             return e if e and e.get("errors") == 1 else None
 
-        echo = wait_for(counted, timeout=20, what="the bad message counted")
+        echo = wait_until(counted, timeout=20, what="the bad message counted")
         assert (echo["messages_in"], echo["messages_out"]) == (6, 5)
         assert "refusing a not-ok message: bad one" in echo["last_error"]
 
@@ -101,7 +102,7 @@ command = ["{PY}", "{DUMMY}", "--connect", "{ep}", "--instance", "echo-1"]
             e = next((r for r in _status(ep) if r["service"] == "dummy"), None)
             return e if e and e.get("pid") not in (old, None) else None
 
-        echo = wait_for(back, timeout=60, what="echo back after kill -9")
+        echo = wait_until(back, timeout=60, what="echo back after kill -9")
         assert echo["pid"] == launcher.child("echo").pid and launcher.child("echo").restarts == 1
         assert echo["messages_in"] == 0  # a fresh process
         assert time.monotonic() - t0 >= 0.2
@@ -137,12 +138,12 @@ def test_local_launch_file_with_real_services(tmp_path: Path) -> None:
             seg = rows.get("segmenter")
             return rows if seg and seg.get("messages_out", 0) >= 2 and "bridge" in rows else None
 
-        rows = wait_for(flowing, timeout=240, every=1.0, what="proposals from the segmenter")
+        rows = wait_until(flowing, timeout=240, every=1.0, what="proposals from the segmenter")
         assert rows["bridge"]["messages_out"] >= rows["segmenter"]["messages_in"] >= 2
         assert rows["segmenter"]["errors"] == 0
         old = launcher.child("segmenter").pid
         os.kill(old, signal.SIGKILL)
-        wait_for(
+        wait_until(
             lambda: any(r["service"] == "segmenter" and r.get("pid") not in (old, None) for r in _status(ep)),
             timeout=240,
             every=1.0,
@@ -168,7 +169,7 @@ def test_collect_status_marks_a_silent_service(tmp_path: Path) -> None:
         svc = Service(a, ServiceConfig(instance="real"))
         svc.run_in_thread()
         withdraw = a.token(a.keys.alive("ghost", "g1"))
-        rows = wait_for(lambda: (r := ops.collect_status(b, 1.0)) and len(r) == 2 and r, what="two rows")
+        rows = wait_until(lambda: (r := ops.collect_status(b, 1.0)) and len(r) == 2 and r, what="two rows")
         by = {r["service"]: r for r in rows}
         assert by["service"]["state"] == "running" and by["service"]["instance"] == "real"
         assert by["ghost"]["state"] == "no status" and "no reply" in by["ghost"]["last_error"]
@@ -177,7 +178,9 @@ def test_collect_status_marks_a_silent_service(tmp_path: Path) -> None:
         text = console.export_text()
         assert "ghost" in text and "no status" in text and "real" in text
         withdraw()
-        wait_for(lambda: [r["service"] for r in ops.collect_status(b, 1.0)] == ["service"], what="ghost gone")
+        wait_until(
+            lambda: [r["service"] for r in ops.collect_status(b, 1.0)] == ["service"], what="ghost gone"
+        )
         svc.stop()
     finally:
         b.close()

@@ -8,7 +8,7 @@ import threading
 
 import numpy as np
 import typer
-from ops_helpers import free_port, wait_for
+from fixtures.net import free_port, wait_until
 from rich.console import Console
 from typer.testing import CliRunner
 
@@ -76,7 +76,7 @@ def test_tap_stream_prints_and_counts() -> None:
             )
         )
         t.start()
-        wait_for(lambda: frames.matching(), what="tap subscribed")
+        wait_until(lambda: frames.matching(), what="tap subscribed")
         stop = threading.Event()
         while t.is_alive() and not stop.wait(0.05):
             frames.put(_frame())

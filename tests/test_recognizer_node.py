@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from fixtures.net import wait_until
 
 from common.bus import Delivery, MemoryBus, MemoryNetwork, Request
 from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult
@@ -196,11 +197,11 @@ def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -
     tnode.RegistryServer(server_bus, reg, chunk_bytes=50_000)
     node = start_node(net, fetch_deployed_on_start=True)
     try:
-        deadline = time.time() + 10
-        while (
-            node.core._staged is None and node.core.active.version != rec.version and time.time() < deadline
-        ):
-            time.sleep(0.1)
+        wait_until(
+            lambda: node.core._staged is not None or node.core.active.version == rec.version,
+            10,
+            what="the deployed model staged",
+        )
         node.core._current()
         assert node.core.active.version == rec.version and not node.core.active.is_default
         # and an announcement as the trainer publishes it on promote
@@ -210,8 +211,7 @@ def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -
         )
         ann = tnode.announcement(reg.promote(rec2.version), server_bus.keys)
         server_bus.publisher(server_bus.keys.model_announce(), ModelAnnouncement).put(ann)
-        while node.core._staged is None and time.time() < deadline + 10:
-            time.sleep(0.1)
+        wait_until(lambda: node.core._staged is not None, 20, what="the announced model staged")
         node.core._current()
         assert node.core.active.version == rec2.version and node.core.active.classes == ["x", "y", "z"]
     finally:

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-import socket
 import time
 
 import torch
+from fixtures.net import free_port
 from typer.testing import CliRunner
 
 from common.bus import BusConfig, ZenohBus
@@ -19,14 +19,8 @@ from services.recognizer.node import RecognizerNode, RecognizerNodeConfig
 torch.set_num_threads(1)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_rollback_and_status_cli_over_zenoh() -> None:
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     bus_cfg = BusConfig(listen=[ep], multicast_scouting=False)
     cfg = RecognizerNodeConfig(
         instance="zrec", bus=bus_cfg, net=RecognizerConfig(arch="lite"), fetch_deployed_on_start=False

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from fixtures.net import wait_until
 from typer.testing import CliRunner
 
 from common.bus import Delivery, MemoryBus, MemoryNetwork
@@ -88,9 +89,7 @@ def test_node_keeps_newest_and_counts_skipped(scene):
         seqs = [g.seq for g in got]
         assert seqs == sorted(seqs) and seqs[-1] == n - 1  # the newest frame is always processed
         assert len(got) < n
-        deadline = time.time() + 5
-        while node.skipped + len(got) < n and time.time() < deadline:
-            time.sleep(0.1)
+        wait_until(lambda: node.skipped + len(got) >= n, 5, what="every frame processed or skipped")
         assert node.skipped + len(got) == n  # every frame is either processed or counted as skipped
     finally:
         node.stop()

@@ -4,21 +4,15 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+from fixtures.net import free_port
 
 from services.trainer.core import load_bundle, save_bundle
 from services.trainer.synthetic import make_synthetic_job
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_bundle_round_trip(tmp_path: Path):
@@ -40,7 +34,7 @@ def test_two_process_gloo_ddp_trains(tmp_path: Path):
         "--nnodes=1",
         "--nproc_per_node=2",
         "--master_addr=127.0.0.1",
-        f"--master_port={_free_port()}",
+        f"--master_port={free_port()}",
         "-m",
         "services.trainer.ddp",
         "--bundle",

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from fixtures.net import free_port, wait_until
 
 from common.bus import BusConfig, ZenohBus
 from common.messages import ModelAnnouncement, TrainProgress
@@ -24,12 +24,6 @@ from services.trainer.synthetic import make_synthetic_job
 torch.set_num_threads(1)
 CLASSES = ["a", "b", "c"]
 SCALE = 0.1  # cpu preset x 0.1: 12 / 8 / 4 iterations
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _trainer(tmp: Path, ep: str) -> subprocess.Popen:
@@ -71,7 +65,7 @@ def test_sigkill_and_restart_resumes_the_job_over_zenoh(tmp_path: Path):
     job, crops = make_synthetic_job(CLASSES, per_class=6, side=24, preset="cpu")
     queue = JobQueue(ProposalStore(tmp_path / "labeler", durability="normal", classes=CLASSES))
     queue.enqueue(job)
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     bus = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False))
     servers = [
         JobQueueServer(bus, queue),
@@ -102,10 +96,8 @@ def test_sigkill_and_restart_resumes_the_job_over_zenoh(tmp_path: Path):
         while (p := progress.recv(1.0)) is not None:
             stages.add(p.stage)
         assert "depth" not in stages and {"both", "fusion", "done"} <= stages  # resumed, step 1 not redone
-        deadline = time.time() + 10
-        while queue.get(job.job_id).state != "done" and time.time() < deadline:
-            time.sleep(0.05)
-        assert queue.get(job.job_id).state == "done" and queue.get(job.job_id).result_model == ann.version
+        wait_until(lambda: queue.get(job.job_id).state == "done", 10, what="the job done")
+        assert queue.get(job.job_id).result_model == ann.version
         # fetched across processes over Zenoh, byte for byte what the registry holds
         got = fetch_model(bus, ann.fetch_key, tmp_path / "fetched.pt", timeout=10)
         assert got["sha256"] == ann.sha256

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import stat
 import time
 from pathlib import Path
@@ -11,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from fixtures.net import free_port
 
 from common.bus import BusConfig, MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import ModelAnnouncement
@@ -119,12 +119,6 @@ def test_fetch_and_api_over_the_memory_bus(tmp_path: Path):
     srv.close()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path):
     reg = ModelRegistry(tmp_path / "reg")
     src = lite_file(tmp_path)
@@ -133,7 +127,7 @@ def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path):
     big.write_bytes(src.read_bytes() + os.urandom(3 * 1024 * 1024 + 17))
     v_small = reg.register(src, rec()).version
     v_big = reg.register(big, rec()).version
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     server = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False))
     client = ZenohBus(BusConfig(connect=[ep], multicast_scouting=False))
     try:

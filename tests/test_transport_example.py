@@ -6,12 +6,12 @@ import ast
 import importlib.util
 import json
 import sys
-import time
 
 import cv2
 import numpy as np
 import pytest
-from transport_helpers import ROOT, free_port, listen_config, spawn, unique_prefix
+from fixtures.net import free_port, unique_prefix, wait_until
+from transport_helpers import ROOT, listen_config, spawn
 
 from common.bus import BusConfig, Delivery, ZenohBus
 from common.codec import Codec
@@ -121,9 +121,7 @@ def test_example_subscriber_process_decodes_published_results():
                 b.publisher(b.keys.semantic("cam0"), SemanticResult, Delivery.RELIABLE)
                 for b in (raw_bus, png_bus)
             ]
-            deadline = time.monotonic() + 20
-            while not all(p.matching() for p in pubs) and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_until(lambda: all(p.matching() for p in pubs), 20, what="both subscribers matched")
             sent = [semantic(1), semantic(2)]
             for p, m in zip(pubs, sent, strict=True):
                 p.put(m)

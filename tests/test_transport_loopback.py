@@ -6,7 +6,8 @@ import time
 
 import numpy as np
 import pytest
-from transport_helpers import bridge_args, free_port, listen_config, spawn, unique_prefix
+from fixtures.net import free_port, unique_prefix, wait_until
+from transport_helpers import bridge_args, listen_config, spawn
 
 from common.bus import Delivery, ZenohBus
 from common.messages import Frame, ServiceStatus
@@ -100,7 +101,4 @@ def test_bridge_status_and_liveliness_across_processes():
             proc.terminate()  # SIGTERM: graceful stop
             out, _ = proc.communicate(timeout=30)
         assert proc.returncode == 0, out
-        deadline = time.monotonic() + 5
-        while bus.alive(bus.keys.alive("bridge", "*"), timeout=0.5) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert bus.alive(bus.keys.alive("bridge", "*"), timeout=0.5) == []
+        wait_until(lambda: bus.alive(bus.keys.alive("bridge", "*"), timeout=0.5) == [], 5, what="token gone")

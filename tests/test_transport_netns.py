@@ -13,7 +13,8 @@ import sys
 import uuid
 
 import pytest
-from transport_helpers import ROOT, bridge_args, free_port, spawn, unique_prefix
+from fixtures.net import free_port, unique_prefix
+from transport_helpers import ROOT, bridge_args, spawn
 
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(180)]
 

@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 from common.bus import BusConfig
@@ -15,17 +13,6 @@ ROOT = Path(__file__).resolve().parents[1]
 # the same typer app as `weaksight bridge` (the weaksight-bridge console script), without importing every
 # other service's CLI in the child; tests/test_bridge.py checks the umbrella mounts it
 BRIDGE_MODULE = "services.bridge.cli"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def unique_prefix() -> str:
-    """A key prefix of its own, so tests never see each other's (or a developer's) traffic."""
-    return f"wstest-{uuid.uuid4().hex[:8]}"
 
 
 def listen_config(port: int, prefix: str, host: str = "127.0.0.1", **kw) -> BusConfig:
