@@ -15,6 +15,9 @@ request (`Bus.request`) and the receiver replies with an `Ack` after the fact is
 
 No zenoh call is made inside a zenoh callback: callbacks only append to our own queues; decoding,
 handlers and replies run in our threads.
+
+Longer than 500 lines on purpose: the interface, the Zenoh bus and its in-memory twin share the inbox,
+attachment, parameter and reply code, and one file keeps the twin's behaviour next to what it imitates.
 """
 
 from __future__ import annotations
