@@ -9,6 +9,8 @@ served or asked is compared with its declaration, both ways.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 from fixtures.net import wait_until
@@ -19,7 +21,7 @@ from common.dataflow import Port, keys_intersect
 from common.messages import Ack, LabelEvent
 from common.service import Service
 from synth.proposals import fake_proposal_set
-from weaksight.graph import NODES, NodeSpec, edges, node_class
+from weaksight.graph import NODES, NodeSpec, edges, node_class, nodes_of, render_mermaid, render_text
 
 torch.set_num_threads(1)
 
@@ -190,3 +192,52 @@ def test_the_graph_has_the_edges_the_running_system_had(system):
     drawn = {(e.src, e.dst, "request" if e.delivery == "request" else "stream") for e in es}
     assert not any(e.mismatch for e in es)
     assert observed == drawn
+
+
+# --- the graph of the launch files, and docs/ARCHITECTURE.md -------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def local_nodes():
+    return nodes_of([ROOT / "deploy" / "local.toml"])
+
+
+def _doc_block(marker: str) -> str:
+    doc = (ROOT / "docs" / "ARCHITECTURE.md").read_text()
+    after = doc.split(f"<!-- {marker} -->\n", 1)[1]
+    body = after.split("```", 2)[1]
+    return body.split("\n", 1)[1]  # without the fence's language line
+
+
+def test_the_architecture_page_shows_what_weaksight_graph_prints(local_nodes):
+    assert _doc_block("weaksight graph deploy/local.toml --mermaid") == render_mermaid(local_nodes)
+    assert _doc_block("weaksight graph deploy/local.toml") == render_text(local_nodes, "deploy/local.toml")
+
+
+def test_the_multi_host_files_together_wire_the_same_graph_as_the_local_one(local_nodes):
+    hosts = nodes_of(sorted((ROOT / "deploy" / "multi-host").glob("*.toml")))
+    assert sorted(n.service for n in hosts) == sorted(n.service for n in local_nodes)
+    service = {n.name: n.service for n in hosts}
+
+    def wiring(nodes, name_of):
+        es, _ = edges(nodes)
+        assert not any(e.mismatch for e in es), [e for e in es if e.mismatch]
+        return sorted((name_of(e.src), name_of(e.dst), e.message, e.what) for e in es)
+
+    assert wiring(hosts, service.get) == wiring(local_nodes, lambda n: n)
+
+
+def test_weaksight_graph_command(tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from weaksight.cli import app
+
+    res = CliRunner().invoke(app, ["graph", str(ROOT / "deploy" / "local.toml"), "--dot"])
+    assert res.exit_code == 0, res.output
+    assert res.stdout.startswith("digraph") and '"bridge" -> "segmenter"' in res.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[service]]\nname = "x"\nservice = "nosuch"\n')
+    res = CliRunner().invoke(app, ["graph", str(bad)])
+    assert res.exit_code == 2 and "nosuch" in res.output

@@ -78,6 +78,7 @@ class Edge:
     message: str
     delivery: str
     mismatch: str = ""  # the two sides disagree on the message type
+    what: str = ""  # the sender's port: its Keys method and literal chunks, e.g. "job_queue claim/fail"
 
 
 def effective_config(service: str, config: Path | None, args: list[str]) -> Any:
@@ -126,6 +127,13 @@ def _same_type(a: Port, b: Port) -> str:
     return f"{getattr(a.message, '__name__', a.message)} != {getattr(b.message, '__name__', b.message)}"
 
 
+def _what(p: Port) -> str:
+    literal = [
+        v if isinstance(v, str) else "/".join(v) for v in p.params.values() if isinstance(v, str | tuple)
+    ]
+    return " ".join([p.key, *literal])
+
+
 def edges(nodes: list[NodeSpec]) -> tuple[list[Edge], list[tuple[str, Port, str]]]:
     """The edges between the nodes' ports, and the open ends: (node, port, key) nothing here connects to."""
     found: list[Edge] = []
@@ -148,7 +156,15 @@ def edges(nodes: list[NodeSpec]) -> tuple[list[Edge], list[tuple[str, Port, str]
                     if pa.kind == "publish" and pb.delivery_for(b.config) != delivery:
                         delivery = f"{delivery}->{pb.delivery_for(b.config)}"
                     found.append(
-                        Edge(a.name, b.name, a.display(pa), pa.message_name, delivery, _same_type(pa, pb))
+                        Edge(
+                            a.name,
+                            b.name,
+                            a.display(pa),
+                            pa.message_name,
+                            delivery,
+                            _same_type(pa, pb),
+                            _what(pa),
+                        )
                     )
     open_ends = [
         (n.name, p, n.display(p))
@@ -190,9 +206,7 @@ def render_mermaid(nodes: list[NodeSpec]) -> str:
     lines += [f"    {_node_id(n.name)}[{n.name}]" for n in nodes]
     for e in es:
         arrow = "-.->" if e.delivery == "request" else "-->"
-        label = e.message.replace(" -> ", " &rarr; ").replace("|", "/")
-        if e.delivery != "request":
-            label += f" ({e.delivery})"
+        label = e.what if e.delivery == "request" else f"{e.message} ({e.delivery})"
         lines.append(f'    {_node_id(e.src)} {arrow}|"{label}"| {_node_id(e.dst)}')
     return "\n".join(lines) + "\n"
 
