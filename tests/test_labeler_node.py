@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 from fixtures.labeler import fake_feature_fn
-from fixtures.net import free_port, wait_until
+from fixtures.net import free_port, loopback_config, wait_until
 
 from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import FeatureReply, FeatureRequest, LabelEvent, ModelAnnouncement, ProposalSet, TrainJob
@@ -182,11 +182,10 @@ def test_model_deploy_recomputes_every_stored_feature(world):
     assert not np.allclose(m2.get([0]), node.core.features.matrix_for("rec-v1").get([0]))
 
 
-def test_over_zenoh_nothing_is_lost(tmp_path):
+def test_over_zenoh_nothing_is_lost(tmp_path, endpoint):
     """Two real Zenoh sessions on loopback: a burst of proposal sets all reach the store; label by request."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    node_bus = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False, shared_memory=False))
-    other = ZenohBus(BusConfig(connect=[ep], multicast_scouting=False, shared_memory=False))
+    node_bus = ZenohBus(loopback_config(listen=[endpoint], shared_memory=False))
+    other = ZenohBus(loopback_config(connect=[endpoint], shared_memory=False))
     core = Labeler(tmp_path / "s", LabelerSettings(durability="full"))
     node = LabelerNode(
         node_bus, LabelerConfig(store=tmp_path / "s", web=False, features=False, ingest_depth=4), core=core

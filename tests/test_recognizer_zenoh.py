@@ -6,10 +6,10 @@ import json
 import time
 
 import torch
-from fixtures.net import free_port
+from fixtures.net import loopback_config
 from typer.testing import CliRunner
 
-from common.bus import BusConfig, ZenohBus
+from common.bus import ZenohBus
 from common.model.checkpoint import checkpoint_to_bytes
 from common.model.nets import build_model
 from services.recognizer.cli import app
@@ -19,9 +19,9 @@ from services.recognizer.node import RecognizerNode, RecognizerNodeConfig
 torch.set_num_threads(1)
 
 
-def test_rollback_and_status_cli_over_zenoh() -> None:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    bus_cfg = BusConfig(listen=[ep], multicast_scouting=False)
+def test_rollback_and_status_cli_over_zenoh(endpoint: str) -> None:
+    ep = endpoint
+    bus_cfg = loopback_config(listen=[ep])
     cfg = RecognizerNodeConfig(
         instance="zrec", bus=bus_cfg, net=RecognizerConfig(arch="lite"), fetch_deployed_on_start=False
     )

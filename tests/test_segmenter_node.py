@@ -42,12 +42,11 @@ def collect(sub, n: int, timeout: float = 30.0) -> list[ProposalSet]:
     return out
 
 
-def test_node_publishes_one_set_per_frame(scene):
+def test_node_publishes_one_set_per_frame(scene, memory_network, memory_bus):
     frame, inst = scene
-    net = MemoryNetwork()
-    node = start(net)
+    node = start(memory_network)
+    bus = memory_bus
     try:
-        bus = MemoryBus(network=net)
         sub = bus.subscribe(bus.keys.proposals("test"), ProposalSet, Delivery.RELIABLE)
         pub = bus.publisher(bus.keys.frame("test"), type(frame), Delivery.LATEST)
         for seq in range(3):
@@ -69,12 +68,11 @@ def test_node_publishes_one_set_per_frame(scene):
         node.stop()
 
 
-def test_node_keeps_newest_and_counts_skipped(scene):
+def test_node_keeps_newest_and_counts_skipped(scene, memory_network, memory_bus):
     frame, _ = scene
-    net = MemoryNetwork()
-    node = start(net)
+    node = start(memory_network)
+    bus = memory_bus
     try:
-        bus = MemoryBus(network=net)
         sub = bus.subscribe(bus.keys.proposals("test"), ProposalSet, Delivery.RELIABLE)
         pub = bus.publisher(bus.keys.frame("test"), type(frame), Delivery.LATEST)
         n = 30

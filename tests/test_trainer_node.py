@@ -247,7 +247,7 @@ def test_with_the_real_labeler_node(tmp_path: Path):
     lab_cfg = labeler_node.LabelerConfig(
         instance="lab", store=tmp_path / "store", features=False, web=False, durability="normal", preset="cpu"
     )
-    lab = labeler_node.make_node(lab_cfg, MemoryBus(network=net))
+    lab = labeler_node.LabelerNode(MemoryBus(network=net), lab_cfg)
     lt = lab.run_in_thread()
     client = MemoryBus(network=net)
     watcher = MemoryBus(network=net)

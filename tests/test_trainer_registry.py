@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from fixtures.net import free_port
+from fixtures.net import loopback_config
 
-from common.bus import BusConfig, MemoryBus, MemoryNetwork, ZenohBus
+from common.bus import MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import ModelAnnouncement
 from common.model.checkpoint import load_checkpoint, save_checkpoint
 from common.model.nets import build_model
@@ -119,7 +119,7 @@ def test_fetch_and_api_over_the_memory_bus(tmp_path: Path):
     srv.close()
 
 
-def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path):
+def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path, endpoint: str):
     reg = ModelRegistry(tmp_path / "reg")
     src = lite_file(tmp_path)
     # a larger artifact too, so that the transfer takes many chunks
@@ -127,9 +127,8 @@ def test_model_fetched_over_zenoh_equals_the_registered_file(tmp_path: Path):
     big.write_bytes(src.read_bytes() + os.urandom(3 * 1024 * 1024 + 17))
     v_small = reg.register(src, rec()).version
     v_big = reg.register(big, rec()).version
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    server = ZenohBus(BusConfig(listen=[ep], multicast_scouting=False))
-    client = ZenohBus(BusConfig(connect=[ep], multicast_scouting=False))
+    server = ZenohBus(loopback_config(listen=[endpoint]))
+    client = ZenohBus(loopback_config(connect=[endpoint]))
     try:
         srv = RegistryServer(server, reg, chunk_bytes=512 * 1024)
         deadline = time.time() + 10

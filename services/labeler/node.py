@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import queue as queue_mod
 import threading
-import time
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote, unquote
@@ -569,18 +568,3 @@ class LabelerClient:
     def claim(self, trainer: str, lease_s: float | None = None) -> TrainJob | None:
         d = self.queue("claim", trainer=trainer, lease_s=lease_s)
         return None if d["job"] is None else TrainJob.model_validate(d["job"])
-
-
-def make_node(cfg: LabelerConfig, bus: Bus | None = None) -> LabelerNode:
-    from common.bus import open_bus
-
-    return LabelerNode(bus or open_bus(cfg.bus), cfg)
-
-
-def wait_for(pred, timeout: float = 5.0, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())
