@@ -178,6 +178,11 @@ def edges(nodes: list[NodeSpec]) -> tuple[list[Edge], list[tuple[str, Port, str]
 # --- rendering ------------------------------------------------------------------------------------------
 
 
+def _table(rows: list[tuple[str, ...]]) -> list[str]:
+    widths = [max(len(r[c]) for r in rows) for c in range(len(rows[0]) - 1)]
+    return ["  ".join([*(r[c].ljust(w) for c, w in enumerate(widths)), r[-1]]).rstrip() for r in rows]
+
+
 def render_text(nodes: list[NodeSpec], title: str) -> str:
     es, open_ends = edges(nodes)
     rows = [("FROM", "TO", "DELIVERY", "MESSAGE", "KEY")]
@@ -185,15 +190,12 @@ def render_text(nodes: list[NodeSpec], title: str) -> str:
         (e.src, e.dst, e.delivery, e.message + (f"  [MISMATCH {e.mismatch}]" if e.mismatch else ""), e.key)
         for e in es
     ]
-    widths = [max(len(r[c]) for r in rows) for c in range(4)]
-    lines = [f"# {title}: {len(nodes)} services, {len(es)} edges"]
-    lines += ["  ".join(r[c].ljust(widths[c]) for c in range(4)) + "  " + r[4] for r in rows]
+    lines = [f"# {title}: {len(nodes)} services, {len(es)} edges", *_table(rows)]
     if open_ends:
+        kinds = {"subscribe": "in", "publish": "out", "serve": "serves", "query": "asks"}
         lines += ["", "# open ends (other hosts, or tools: CLI, web page, `weaksight status`)"]
-        for name, p, key in open_ends:
-            what = {"subscribe": "in", "publish": "out", "serve": "serves", "query": "asks"}[p.kind]
-            lines.append(f"{name:<{widths[0]}}  {what:<6}  {p.message_name:<{widths[3]}}  {key}")
-    return "\n".join(line.rstrip() for line in lines) + "\n"
+        lines += _table([(name, kinds[p.kind], p.message_name, key) for name, p, key in open_ends])
+    return "\n".join(lines) + "\n"
 
 
 def _node_id(name: str) -> str:

@@ -53,6 +53,10 @@ class RecognizerNodeConfig(ServiceConfig):
     fetch_timeout_s: float = Field(30.0, gt=0, description="per chunk query")
     serve_features: bool = True
 
+    @property
+    def proposals_delivery(self) -> str:
+        return "latest" if self.keep_newest else "reliable"
+
 
 class FetchError(RuntimeError):
     pass
@@ -115,9 +119,7 @@ class RecognizerNode(Service):
     name = "recognizer"
     config_class = RecognizerNodeConfig
     ports = (
-        Input(
-            "proposals", ProposalSet, "latest", camera=cfg("camera"), doc="reliable when keep_newest is off"
-        ),
+        Input("proposals", ProposalSet, cfg("proposals_delivery"), camera=cfg("camera"), doc="keep_newest"),
         Output("semantic", SemanticResult, Delivery.LATEST, camera=cfg("camera"), doc="camera of the set"),
         Input("model_announce", ModelAnnouncement, Delivery.RELIABLE, doc="when follow_announcements"),
         Serves("features", FeatureRequest, FeatureReply, instance=INSTANCE, doc="when serve_features"),
@@ -140,7 +142,7 @@ class RecognizerNode(Service):
     # --- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:
         cfg = self.config
-        delivery = Delivery.LATEST if cfg.keep_newest else Delivery.RELIABLE
+        delivery = Delivery(cfg.proposals_delivery)
         depth = 1 if cfg.keep_newest else cfg.queue_depth
         self.proposals = self.input(self.keys.proposals(cfg.camera), ProposalSet, delivery, depth=depth)
         if cfg.follow_announcements:
