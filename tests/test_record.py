@@ -16,16 +16,16 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from fixtures.net import free_port, wait_until
+from fixtures.recording import make_recording, scene_frame
 from mcap.reader import make_reader
 
 from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus
 from common.messages import MESSAGE_TYPES, SCHEMA_VERSION, Frame, ProposalSet
+from common.recorder import Recorder
 from common.recording import META_RUN, META_SUMMARY, iter_messages, message_schema, read_info
 from services.segmenter.core import SegmenterConfig
 from services.segmenter.node import SegmenterNode, SegmenterNodeConfig
-from tests.fixtures.recording import make_recording, scene_frame
-from tests.ops_helpers import free_port, wait_for
-from weaksight.record import Recorder
 from weaksight.replay import FRAMES, ReplayOptions, parse_remap, remap_key, replay
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -76,7 +76,7 @@ def record_live(path: Path, feed, expect_sets: int, camera: str = "test") -> Rec
     t = threading.Thread(target=rec.run, args=(stop,))
     t.start()
     try:
-        wait_for(lambda: rbus.alive(rbus.keys.alive("segmenter", "*")), 20, what="the segmenter's token")
+        wait_until(lambda: rbus.alive(rbus.keys.alive("segmenter", "*")), 20, what="the segmenter's token")
         feed(pbus)
 
         def n_sets() -> bool:
@@ -84,8 +84,8 @@ def record_live(path: Path, feed, expect_sets: int, camera: str = "test") -> Rec
             st = f.stats.get(f"weaksight/cam/{camera}/proposals") if f is not None else None
             return st is not None and st.messages >= expect_sets
 
-        wait_for(n_sets, 120, what=f"{expect_sets} proposal sets recorded")
-        wait_for(lambda: any("status" in k for k in rec.stats), 20, what="a status reply recorded")
+        wait_until(n_sets, 120, what=f"{expect_sets} proposal sets recorded")
+        wait_until(lambda: any("status" in k for k in rec.stats), 20, what="a status reply recorded")
     finally:
         stop.set()
         t.join(30)
@@ -101,7 +101,7 @@ def test_round_trip_live_run_read_by_mcap_alone_then_replayed(tmp_path):
 
     def feed(bus):
         pub = bus.publisher(bus.keys.frame("test"), Frame, Delivery.RELIABLE)
-        wait_for(pub.matching, 20, what="subscribers of the frames")
+        wait_until(pub.matching, 20, what="subscribers of the frames")
         for i in range(N_FRAMES):
             pub.put(frame.model_copy(update={"seq": i}))
 
@@ -177,7 +177,7 @@ def _publish_until(bus, stop: threading.Event, camera: str = "k9") -> list[int]:
     frame = scene_frame()
     pub = bus.publisher(bus.keys.frame(camera), Frame, Delivery.RELIABLE)
     sent = []
-    wait_for(pub.matching, 60, what="the recorder's subscription")
+    wait_until(pub.matching, 60, what="the recorder's subscription")
     i = 0
     while not stop.is_set():
         pub.put(frame.model_copy(update={"seq": i, "camera_id": camera}))
@@ -200,7 +200,7 @@ def test_recorder_killed_leaves_a_readable_file(tmp_path, how):
     t.start()
     try:
         # at least 5 frames readable in the file while it is still being written (chunks flushed as they fill)
-        wait_for(
+        wait_until(
             lambda: out.exists() and sum(1 for _ in iter_messages(out)) >= 5,
             120,
             every=0.2,
@@ -248,7 +248,7 @@ def test_rotation_by_size_writes_complete_files(tmp_path):
     stop = threading.Event()
     t = threading.Thread(target=rec.run, args=(stop,))
     t.start()
-    wait_for(lambda: not rec.queue.items, 30, what="the queue drained")
+    wait_until(lambda: not rec.queue.items, 30, what="the queue drained")
     stop.set()
     t.join()
     assert len(rec.files) >= 3 and [p.name for p in rec.files][:2] == ["r_0000.mcap", "r_0001.mcap"]
@@ -385,9 +385,9 @@ def test_rotation_by_duration(tmp_path):
     t.start()
     try:
         pub.put(frame)
-        wait_for(lambda: len(rec.files) >= 2, 30, what="a second file after 0.3 s")
+        wait_until(lambda: len(rec.files) >= 2, 30, what="a second file after 0.3 s")
         pub.put(frame.model_copy(update={"seq": 1}))
-        wait_for(lambda: not rec.queue.items, 30, what="the queue drained")
+        wait_until(lambda: not rec.queue.items, 30, what="the queue drained")
     finally:
         stop.set()
         t.join()

@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from tests.fixtures.recording import CLASSES, make_recording
-from tests.ops_helpers import free_port, wait_for
+from fixtures.net import free_port, wait_until
+from fixtures.recording import CLASSES, make_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = "/usr/bin/chromium"
@@ -137,7 +136,7 @@ def test_web_viewer_canvas_renders_in_headless_chromium(recording, tmp_path):
                 page.wait_for_selector("canvas.visible", timeout=240_000)
                 renderer = ""
                 try:
-                    wait_for(
+                    wait_until(
                         lambda: any("wgpu adapter" in x for x in logs), 120, every=0.5, what="a renderer"
                     )
                     renderer = next(x for x in logs if "wgpu adapter" in x)
@@ -148,7 +147,7 @@ def test_web_viewer_canvas_renders_in_headless_chromium(recording, tmp_path):
                         "Rerun's web viewer found no WebGPU/WebGL2 adapter in headless Chromium without a GPU; "
                         "the .rrd contents are checked by test_rrd_holds_frames_proposals_semantics_cloud_and_status"
                     )
-                wait_for(lambda: _canvas_has_pixels(page), 180, every=2.0, what="a non-blank canvas")
+                wait_until(lambda: _canvas_has_pixels(page), 180, every=2.0, what="a non-blank canvas")
                 page.screenshot(path=str(tmp_path / "viewer.png"))
             finally:
                 browser.close()
@@ -197,15 +196,15 @@ def test_live_view_from_the_bus_logs_streams_and_status(recording, tmp_path):
     t = threading.Thread(target=view_live, args=(MemoryBus(network=net), logger, "*", stop, 0.05))
     t.start()
     try:
-        wait_for(lambda: len(net.subs) >= 3, 10, what="the viewer's subscriptions")
+        wait_until(lambda: len(net.subs) >= 3, 10, what="the viewer's subscriptions")
         msgs = [m for m in iter_messages(recording, ["**/cam/**"])]
         pubs = {}
         for m in msgs[:3]:  # one frame, its proposals and its semantic result, as the services publish them
             msg = m.decode()
             pubs.setdefault(m.topic, bus.publisher(m.topic, type(msg), Delivery.RELIABLE)).put(msg)
         want = ["world/test/image/rgb", "world/test/image/proposals", "world/test/image/semantic/detections"]
-        wait_for(lambda: all(logger.counts.get(w) for w in want), 30, what="the live streams logged")
-        wait_for(lambda: logger.counts.get("status/segmenter/seg9/messages_in"), 10, what="a status logged")
+        wait_until(lambda: all(logger.counts.get(w) for w in want), 30, what="the live streams logged")
+        wait_until(lambda: logger.counts.get("status/segmenter/seg9/messages_in"), 10, what="a status logged")
     finally:
         stop.set()
         t.join(10)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import queue as queue_mod
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +26,20 @@ from pydantic import Field
 
 from common.bus import Bus, Delivery
 from common.config import ServiceConfig
-from common.messages import LabelEvent, Message, ModelAnnouncement, ProposalSet, TrainJob
+from common.dataflow import Input, Output, Queries, Serves, cfg
+from common.messages import (
+    Ack,
+    CropPage,
+    CropPageRequest,
+    FeatureReply,
+    FeatureRequest,
+    JobReply,
+    LabelEvent,
+    Message,
+    ModelAnnouncement,
+    ProposalSet,
+    TrainJob,
+)
 from common.service import Service
 from services.labeler.api import LocalLabeler
 from services.labeler.core import DEFAULT_TAU, Labeler, LabelerSettings
@@ -88,8 +100,26 @@ def settings_from(cfg: LabelerConfig) -> LabelerSettings:
     )
 
 
+API_VERBS = ("ingest", "label", "undo", "list", "show", "propagate", "enqueue", "suggest", "report")
+API_VERBS += ("jobs", "capture")
+QUEUE_VERBS = ("claim", "heartbeat", "complete", "fail")
+
+
 class LabelerNode(Service):
     name = "labeler"
+    config_class = LabelerConfig
+    ports = (
+        Input("proposals", ProposalSet, Delivery.RELIABLE, camera=cfg("camera")),
+        Input(
+            "model_announce", ModelAnnouncement, Delivery.RELIABLE, doc="deploy/rollback: recompute features"
+        ),
+        Output("labels", LabelEvent, Delivery.RELIABLE),
+        Output("train_jobs", TrainJob, Delivery.RELIABLE, doc="on enqueue and every state change"),
+        Serves("labeler_api", None, Ack, verb=API_VERBS, doc="handlers.py; ingest/label carry a body"),
+        Serves("labeler_api", CropPageRequest, CropPage, verb=("crops",), doc="a job's crops, page by page"),
+        Serves("job_queue", None, JobReply, verb=QUEUE_VERBS),
+        Queries("features", FeatureRequest, FeatureReply, instance=cfg("recognizer"), doc="when features"),
+    )
 
     def __init__(self, bus: Bus, config: LabelerConfig, core: Labeler | None = None):
         super().__init__(bus, config)
@@ -264,18 +294,3 @@ class LabelerNode(Service):
                 return
             self.stop_event.wait(2.0)  # the recognizer has not switched to the new model yet
         self.record_error(f"recompute: the recognizer never answered with model {version}")
-
-
-def make_node(cfg: LabelerConfig, bus: Bus | None = None) -> LabelerNode:
-    from common.bus import open_bus
-
-    return LabelerNode(bus or open_bus(cfg.bus), cfg)
-
-
-def wait_for(pred, timeout: float = 5.0, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())

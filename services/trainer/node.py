@@ -24,14 +24,19 @@ from typing import Any
 
 from pydantic import Field
 
-from common.bus import Bus, BusError
+from common.bus import Bus, BusError, Delivery
 from common.config import ServiceConfig
+from common.dataflow import Output, Queries, Serves
 from common.keys import Keys
 from common.messages import (
+    CropPage,
+    CropPageRequest,
+    JobReply,
     ModelAnnouncement,
     ModelInfo,
     RegistryList,
     RegistryListing,
+    RegistryRecord,
     RegistryVersion,
     TrainJob,
     TrainProgress,
@@ -152,6 +157,20 @@ class RegistryServer:
 
 class TrainerNode(Service):
     name = "trainer"
+    config_class = TrainerConfig
+    ports = (
+        Queries("job_queue", None, JobReply, verb=("claim", "heartbeat", "complete", "fail")),
+        Queries("labeler_api", CropPageRequest, CropPage, verb=("crops",), doc="a job's crops, page by page"),
+        Output("train_progress", TrainProgress, Delivery.RELIABLE, doc="per job"),
+        Output("model_announce", ModelAnnouncement, Delivery.RELIABLE, doc="deploy / registered / rollback"),
+        Serves("model_fetch", WeightsChunkRequest, WeightsChunk, doc="chunk i of a version (serve_registry)"),
+        Serves(
+            "model_registry_api",
+            (RegistryList, RegistryVersion),
+            (RegistryListing, RegistryRecord),
+            verb=("list", "show", "promote", "rollback"),
+        ),
+    )
 
     def __init__(self, bus: Bus, config: TrainerConfig):
         super().__init__(bus, config)
