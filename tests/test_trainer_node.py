@@ -253,3 +253,28 @@ def test_a_trainer_that_lost_its_lease_drops_the_job(world, tmp_path: Path):
         node.stop()
         t.join(10)
         watcher.close()
+
+
+def test_the_registry_host_announces_its_deployed_model_when_it_starts(tmp_path: Path):
+    """A recognizer that started before the registry (its 'deployed' fetch unanswered) learns it from this."""
+    from fixtures.net import wait_until
+
+    cfg = node_config(tmp_path, "t-start")
+    registry = ModelRegistry(cfg.registry_dir)
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"weights")
+    rec = registry.register(model, {"version": "", "arch": "lite", "classes": CLASSES})
+    registry.promote(rec.version)
+    net = MemoryNetwork()
+    watcher = MemoryBus(network=net)
+    anns = watcher.subscribe(watcher.keys.model_announce(), ModelAnnouncement)
+    node = TrainerNode(MemoryBus(network=net), cfg)
+    t = node.run_in_thread()
+    try:
+        ann = wait_until(lambda: anns.recv(0.2), 30, what="an announcement")
+        assert ann.action == "deploy" and ann.version == rec.version and ann.job_id is None
+        assert ann.fetch_key == watcher.keys.model_fetch(rec.version) and ann.sha256 == rec.sha256
+    finally:
+        node.stop()
+        t.join(10)
+        watcher.close()

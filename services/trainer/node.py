@@ -204,6 +204,16 @@ class TrainerNode(Service):
         )
         self.current_job: str | None = None
         self.lost_lease = threading.Event()
+        if self.server is not None:
+            self._announce_deployed()
+
+    def _announce_deployed(self) -> None:
+        """Say which model is deployed as soon as the registry is served: a recognizer that started first
+        (its fetch of 'deployed' went unanswered) adopts it from this instead of staying on its default."""
+        version = self.registry.deployed()
+        if version:
+            self.announce.put(announcement(self.registry.show(version), self.bus.keys, "deploy"))
+            self.log.info("registry serves %s as deployed", version)
 
     def teardown(self) -> None:
         if self.server is not None:
