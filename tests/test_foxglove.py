@@ -9,13 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures.net import wait_until
+from fixtures.recording import CLASSES, make_recording
 from mcap.reader import make_reader
 
 from common.bus import Delivery, MemoryBus, MemoryNetwork
 from common.messages import Frame, ProposalSet, SemanticResult
 from common.recording import iter_messages
-from tests.fixtures.recording import CLASSES, make_recording
-from tests.ops_helpers import wait_for
 from weaksight.foxglove_export import export_foxglove, rotation_to_quaternion
 
 pytest.importorskip("mcap_protobuf")
@@ -116,11 +116,14 @@ def test_export_foxglove_channels_validate_against_foxglove_schemas(recording, t
 
 
 def test_record_with_foxglove_adds_the_channels_live(recording, tmp_path):
-    from weaksight.record import Recorder
+    from common.recorder import Recorder
+    from weaksight.foxglove_export import FoxgloveConverter
 
     net = MemoryNetwork()
     out = tmp_path / "live_fox.mcap"
-    rec = Recorder(MemoryBus(network=net), out, ["weaksight/cam/*/*"], status_s=None, foxglove=True)
+    rec = Recorder(
+        MemoryBus(network=net), out, ["weaksight/cam/*/*"], status_s=None, converter=FoxgloveConverter()
+    )
     rec.start()
     bus = MemoryBus(network=net)
     pubs = {}
@@ -134,7 +137,7 @@ def test_record_with_foxglove_adds_the_channels_live(recording, tmp_path):
     stop = threading.Event()
     t = threading.Thread(target=rec.run, args=(stop,))
     t.start()
-    wait_for(lambda: not rec.queue.items, 60, what="the queue drained")
+    wait_until(lambda: not rec.queue.items, 60, what="the queue drained")
     stop.set()
     t.join()
     check(out, recording)

@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from fixtures.recording import make_recording
 
 from common.masks import rle_decode
 from common.recording import FrameLookup, RecordingError, iter_messages
@@ -19,7 +20,6 @@ from services.labeler.core import Labeler, LabelerSettings
 from services.labeler.features import static_feature_fn
 from services.labeler.web import MASK_RGB, LabelerWeb
 from synth.proposals import fake_projection
-from tests.fixtures.recording import make_recording
 
 CHROMIUM = "/usr/bin/chromium"
 
