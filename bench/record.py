@@ -71,7 +71,7 @@ def publisher_main(endpoint: str, n: int, fps: float) -> None:
 def recorder_main(endpoint: str, out: str, n: int, compression: str, timeout_s: float) -> None:
     import threading
 
-    from weaksight.record import Recorder
+    from common.recorder import Recorder
 
     bus = _bus(listen=endpoint)
     rec = Recorder(bus, out, [bus.keys.frame("*")], compression=compression)
