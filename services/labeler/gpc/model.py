@@ -5,11 +5,9 @@ Inference is EP (``ep.py``), the kernel the product of per-block RBFs (``kernels
 (scipy) on the analytic gradient; the tasks are independent, so the sum's Hessian is block diagonal and the
 shared line search costs little. Each objective evaluation warm-starts EP from the previous site parameters.
 
-Training runs in float64 (EP needs it). Prediction streams the inputs in sequential chunks and computes the
-test-train distances with float32 matmuls, one per feature block, shared by every task's kernel (they do not
-depend on the hyper-parameters; they dominate the cost at 163K x 8192). Chunks are converted into reused
-buffers and the variance product skips W's zero triangle. A memory-mapped input has the pages of finished
-chunks released so resident memory stays at a few chunks whatever the file size.
+Training runs in float64 (EP needs it). Prediction streams the inputs in sequential chunks into reused buffers;
+the test-train distances (float32 matmuls, the cost at 163K x 8192) are computed once per block and shared by
+every task. A memmap has the pages of finished chunks released, so resident memory stays at a few chunks.
 """
 
 from __future__ import annotations
@@ -57,9 +55,8 @@ def _torch_threads(n: int | None):
             torch.set_num_threads(old)
 
 
-WARM_FROM_LAST_WITHIN = (
-    1.0  # nats: warm-start EP from the last point unless it was this much worse than the best
-)
+# nats: warm-start EP from the last point unless it was this much worse than the best
+WARM_FROM_LAST_WITHIN = 1.0
 
 
 @dataclass
@@ -76,9 +73,8 @@ class GPCConfig:
     log_beta_span: float = 4.6  # each beta_b within the median-distance init x/÷ 100
     chunk_size: int = 4096  # test points per prediction chunk
     num_threads: int | None = None  # torch CPU threads while fitting; None: 1 for small problems, else as is
-    small_problem: int = (
-        1_000_000  # tasks * n^2 below which one thread wins (thread sync costs more than it saves)
-    )
+    # tasks * n^2 below which one thread wins (thread sync costs more than it saves)
+    small_problem: int = 1_000_000
 
 
 def _as_features(X: Any, name: str, dim: int) -> np.ndarray:
@@ -92,13 +88,9 @@ def _as_features(X: Any, name: str, dim: int) -> np.ndarray:
 
 
 def _as_tensor(a: np.ndarray) -> torch.Tensor:
-    """A CPU tensor viewing ``a`` (a read-only memmap slice included: it is only read from)."""
-    a = np.ascontiguousarray(a)
-    if not a.flags.writeable:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "not writable": the tensor is only copied from
-            return torch.from_numpy(a)
-    return torch.from_numpy(a)
+    with warnings.catch_warnings():  # a read-only memmap slice: the tensor is only copied from
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.from_numpy(np.ascontiguousarray(a))
 
 
 def _release_pages(X: np.ndarray, row_start: int, row_stop: int) -> None:
@@ -354,11 +346,10 @@ class BinaryGPC:
         tri = LowerTriangularRight(self._W.to(dtype))  # split once, reused by every chunk
         xtr_t = [x.to(dtype).T.contiguous() for x in self._xtrain_blocks]
         xtr_sqn = [x.square().sum(0, keepdim=True) for x in xtr_t]  # (1, n), in the working dtype
-        # buffers reused by every chunk: fresh 100 MB temporaries per chunk cost page faults, not arithmetic
-        m0 = min(chunk, N)
-        xbuf = torch.empty(m0, X.shape[1], dtype=dtype, device=self.device)
-        dbuf = torch.empty(m0, n, dtype=dtype, device=self.device)
-        kbuf = torch.empty(T, m0, n, dtype=dtype, device=self.device)
+        # reused by every chunk: fresh 100 MB temporaries per chunk cost page faults
+        m0, kw = min(chunk, N), {"dtype": dtype, "device": self.device}
+        xbuf, dbuf = torch.empty(m0, X.shape[1], **kw), torch.empty(m0, n, **kw)
+        kbuf = torch.empty(T, m0, n, **kw)
         bar = None
         if progress:
             from rich.progress import Progress
@@ -371,8 +362,7 @@ class BinaryGPC:
                 j = min(i + chunk, N)
                 m = j - i
                 xc = xbuf[:m]
-                # one sequential read of the rows, converted by torch straight into the reused buffer
-                # (numpy's float16 -> float32 into a fresh array is ~10x slower)
+                # torch converts float16 into the reused buffer ~10x faster than numpy into a fresh array
                 xc.copy_(_as_tensor(X[i:j]))
                 _release_pages(X, i, j)
                 # the squared distances do not depend on the task: one matmul per block, shared by all T
