@@ -7,12 +7,8 @@ import pytest
 
 from common.masks import rle_decode, rle_encode
 from common.messages import CameraIntrinsics, Frame
-from services.segmenter.core import (
-    Segmenter,
-    SegmenterConfig,
-    _rle_from_crop,
-    labels_from_proposals,
-)
+from services.segmenter.core import Segmenter, SegmenterConfig, labels_from_proposals
+from services.segmenter.proposals import _rle_from_crop
 from synth.testscenes import Scene, Shape, render, tabletop_scene, touching_boxes
 
 W, H = 640, 360

@@ -201,7 +201,8 @@ def warm_up_kernels() -> None:
     """Compile (or load from numba's cache) every kernel on a tiny input."""
     if not HAVE_NUMBA:
         return
-    from services.segmenter.core import SegmenterConfig, _close_gaps, _cluster_points, _rle_kernel
+    from services.segmenter.core import SegmenterConfig
+    from services.segmenter.proposals import _close_gaps, _cluster_points, _rle_kernel
 
     z = np.ones((4, 4), np.float32)
     paper_links((z, z, z), (z, z, z), z, SegmenterConfig(method="paper"))
