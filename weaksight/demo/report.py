@@ -195,8 +195,35 @@ def markdown(rows: list[dict[str, Any]], result: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def save_eval_files(demo: Demo) -> None:
+    """Keep what offline evaluation needs (evaluation/runfiles.py): test sets, semantic stream, labels, truth."""
+    from evaluation.runfiles import save_run
+
+    c = demo.cfg
+    truth = {}
+    for pid in demo.proposal_meta:
+        t = demo.truth_of(pid)
+        if t is not None:
+            truth[pid] = [t.category, round(t.iou, 4), t.is_clean(c.clean_iou)]
+    prop = demo.result.get("propagation", {})
+    labels = {
+        "manual": demo.manual,
+        "controlled": prop.get("controlled"),
+        "pretrained": str(demo.pretrained),
+        "pretrained_version": getattr(demo, "pretrained_version", None),
+        "model_version": getattr(demo, "model_version", None),
+        "tau": c.tau,
+        "eta": c.eta,
+        "arch": c.arch,
+        "clean_iou": c.clean_iou,
+        "seed": c.seed,
+    }
+    save_run(demo.out, demo.test_sets, demo.semantic, labels, truth)
+
+
 def score_and_report(demo: Demo) -> None:
     out = demo.out
+    save_eval_files(demo)
     ours_p = ours_predictions(demo.semantic)
     base_p = baseline_predictions(demo)
     ours, base = score(demo, ours_p), score(demo, base_p)

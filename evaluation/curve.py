@@ -1,0 +1,407 @@
+"""The learning curve (`weaksight eval curve`): mean instance-wise F against manual labels per category.
+
+Offline, from what a demo run already has: the training proposals the labeler stored (crops, and features of
+the pretrained model), each proposal's ground truth, the test ProposalSets captured from the live pipeline and
+the pretrained checkpoint. For each budget b (labels per category) it plays the same human as the demo (b
+proposals per category drawn at random among the clean ones; the draws are nested, so budget 10 holds
+budget 5's labels) and scores three systems on the same test proposals with the same scorer as the demo:
+
+* ``weaksight``: the labeler's GPC (services.labeler.gpc, ML-II) on the b x C labels, propagation at tau
+  (services.labeler.propagation; restricted to each video's declared category when the run used controlled
+  capture), then the trainer's fine-tuning (services.trainer.core.TrainerCore.run_job from the pretrained
+  model, as the live trainer) for ``iterations_scale`` x the preset's iterations, then the recognizer core;
+* ``baseline``: the R-CNN-style linear SVM on the b x C labels (services.labeler.baseline);
+* ``gpc``: the GP alone, its predictive argmax on each test proposal's pretrained features.
+
+The fine-tune is shorter than the live one (a config knob) so that the curve costs minutes; its figures are
+the curve's, not the live demo's.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from common.categories import CATEGORIES
+from common.messages import ProposalSet, TrainJob, TrainSample
+from evaluation.scoring import GroundTruthCache, SystemScorer
+
+DEFAULT_BUDGETS = (1, 2, 5, 10, 20)
+SYSTEMS = ("weaksight", "baseline", "gpc")
+
+
+@dataclass
+class CurveConfig:
+    budgets: tuple[int, ...] = DEFAULT_BUDGETS
+    tau: float = 0.7
+    eta: float = 1.0
+    arch: str = "lite"
+    preset: str = "cpu"
+    iterations_scale: float = 0.5  # of the preset's fine-tuning iterations, per budget
+    controlled: bool = False  # restrict propagation to each video's declared capture category
+    seed: int = 0
+    device: str = "cpu"
+    max_crop_side: int = 128  # crops are shrunk to this for fine-tuning (memory); the lite net sees 64
+    n_boot: int = 1000
+
+    def __post_init__(self) -> None:
+        self.budgets = tuple(int(b) for b in self.budgets)
+        if not self.budgets or min(self.budgets) < 1:
+            raise ValueError(f"curve.budgets: need positive labels per category, got {list(self.budgets)}")
+        if self.iterations_scale <= 0:
+            raise ValueError(f"curve.iterations_scale: must be > 0, got {self.iterations_scale}")
+
+
+Log = Callable[[str], None]
+
+
+def test_features(rec: Any, sets: Sequence[ProposalSet]) -> dict[tuple[str, int], np.ndarray]:
+    """[fc7_RGB, fc7_D] of every test proposal, per frame, from one recognizer core (the pretrained model)."""
+    out = {}
+    for ps in sets:
+        if ps.proposals:
+            out[(ps.video, ps.frame_index)] = rec.features(
+                np.stack([p.rgb_crop for p in ps.proposals]),
+                np.stack([p.depth_crop for p in ps.proposals]),
+                ps.depth_scale,
+            ).astype(np.float32)
+    return out
+
+
+def predictions_from_scores(
+    sets: Sequence[ProposalSet], feats: dict[tuple[str, int], np.ndarray], fn: Callable[[np.ndarray], Any]
+) -> dict:
+    """{(video, frame): ({index: class}, {index: score})} from fn(X) -> (labels (N,), scores (N,))."""
+    out = {}
+    for ps in sets:
+        key = (ps.video, ps.frame_index)
+        if key not in feats:
+            out[key] = ({}, {})
+            continue
+        lab, sc = fn(feats[key])
+        out[key] = (
+            {p.index: CATEGORIES[int(k)] for p, k in zip(ps.proposals, lab, strict=True)},
+            {p.index: float(s) for p, s in zip(ps.proposals, sc, strict=True)},
+        )
+    return out
+
+
+def recognizer_predictions(rec: Any, sets: Sequence[ProposalSet]) -> dict:
+    out = {}
+    for ps in sets:
+        s = rec.recognize(ps)
+        out[(ps.video, ps.frame_index)] = (
+            {r.index: r.class_name for r in s.results if r.usable},
+            {r.index: r.probability for r in s.results if r.usable},
+        )
+    return out
+
+
+def choose_manual(
+    truth: dict[str, Sequence[Any]], budgets: Sequence[int], seed: int
+) -> dict[int, dict[str, str]]:
+    """Nested manual label sets {budget: {proposal_id: category}}: a random order per category among the
+    proposals a person would label (clean: one object, IoU with it >= the demo's clean_iou)."""
+    rng = np.random.default_rng([seed, 4242])
+    order: dict[str, list[str]] = {c: [] for c in CATEGORIES}
+    for pid in sorted(truth):
+        cat, _iou, clean = truth[pid]
+        if clean and cat in order:
+            order[cat].append(pid)
+    for c in order:
+        order[c] = [order[c][i] for i in rng.permutation(len(order[c]))]
+    return {b: {pid: c for c in CATEGORIES for pid in order[c][:b]} for b in budgets}
+
+
+def _shrink(a: np.ndarray, side: int, interp: int) -> np.ndarray:
+    return a if a.shape[0] <= side else cv2.resize(a, (side, side), interpolation=interp)
+
+
+class CropCache:
+    """Training crops from the labeler store, decoded once and shrunk to `side`."""
+
+    def __init__(self, store: Any, side: int):
+        self.store, self.side = store, side
+        self._c: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
+
+    def get(self, ids: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+        for pid in ids:
+            if pid not in self._c:
+                rec = self.store.get(pid)
+                rgb, depth = self.store.crops(rec)
+                self._c[pid] = (
+                    _shrink(rgb, self.side, cv2.INTER_AREA),
+                    _shrink(depth, self.side, cv2.INTER_NEAREST),
+                    float(rec.depth_scale),
+                )
+        return {pid: self._c[pid] for pid in ids}
+
+
+def pool_features(store: Any, fstore: Any, version: str | None, pretrained: Path, log: Log) -> tuple:
+    """(proposal ids, features (N, D) float32, block dims) of every stored proposal under the pretrained
+    model: the labeler's stored features when it has them all, else computed here by the recognizer core."""
+    from services.recognizer.core import Recognizer, RecognizerConfig
+
+    rows = store.all_rows()
+    ids = [pid for _, pid in rows]
+    r = np.array([rid - 1 for rid, _ in rows], np.int64)
+    if version is not None and (fstore.folder(version) / "meta.json").exists():
+        fm = fstore.matrix_for(version)
+        if len(r) and fm.has(r).all():
+            return ids, fm.get(r).astype(np.float32), tuple(fm.block_dims)
+    log("computing pretrained features of the stored proposals")
+    rec = Recognizer(RecognizerConfig(checkpoint=str(pretrained), label_map=False))
+    feats = []
+    for k in range(0, len(ids), 64):
+        recs = [store.get(pid) for pid in ids[k : k + 64]]
+        crops = [store.crops(x) for x in recs]
+        by_scale: dict[float, list[int]] = {}
+        for i, x in enumerate(recs):
+            by_scale.setdefault(float(x.depth_scale), []).append(i)
+        part = np.zeros((len(recs), sum(rec.active.model.feature_dims)), np.float32)
+        for scale, idx in by_scale.items():
+            part[idx] = rec.features(
+                np.stack([crops[i][0] for i in idx]), np.stack([crops[i][1] for i in idx]), scale
+            )
+        feats.append(part)
+    dims = tuple(rec.active.model.feature_dims)
+    return ids, np.concatenate(feats) if feats else np.zeros((0, sum(dims)), np.float32), dims
+
+
+def run_curve(
+    store_dir: Path,
+    pretrained: Path,
+    test_sets: Sequence[ProposalSet],
+    gt: GroundTruthCache,
+    truth: dict[str, Sequence[Any]],
+    cfg: CurveConfig,
+    work_dir: Path,
+    pretrained_version: str | None = None,
+    feats_test: dict[tuple[str, int], np.ndarray] | None = None,
+    log: Log = print,
+) -> dict[str, Any]:
+    """The curve as JSON-ready data: per system and budget, mean instance-wise F with its interval."""
+    from services.labeler.baseline import LinearSVMBaseline
+    from services.labeler.features import FeatureStore
+    from services.labeler.gpc import OneVsRestGPC
+    from services.labeler.propagation import propagate
+    from services.labeler.store import ProposalStore
+    from services.recognizer.core import Recognizer, RecognizerConfig
+    from services.trainer.core import TrainerCore, TrainerSettings
+    from services.trainer.registry import ModelRegistry
+
+    t0 = time.perf_counter()
+    C = len(CATEGORIES)
+    work_dir = Path(work_dir)
+    store = ProposalStore(Path(store_dir), durability="normal")
+    try:
+        fstore = FeatureStore(Path(store_dir) / "features")
+        ids, X, dims = pool_features(store, fstore, pretrained_version, pretrained, log)
+        row = {pid: i for i, pid in enumerate(ids)}
+        captures = store.captures() if cfg.controlled else {}
+        videos = store.videos_of(ids) if captures else []
+        if feats_test is None:
+            rec0 = Recognizer(RecognizerConfig(checkpoint=str(pretrained), label_map=False))
+            feats_test = test_features(rec0, test_sets)
+        keys = list(feats_test)
+        X_test = np.concatenate([feats_test[k] for k in keys]) if keys else np.zeros((0, X.shape[1]))
+        splits = np.cumsum([len(feats_test[k]) for k in keys])[:-1]
+
+        def per_frame(values: np.ndarray) -> dict:
+            return dict(zip(keys, np.split(values, splits), strict=True))
+
+        # one registry of our own holding the pretrained model: the curve's fine-tunes start from it as the
+        # live trainer's do (base_model), without touching the run's registry
+        reg = ModelRegistry(work_dir / "registry")
+        if not reg.versions():
+            base = reg.register(
+                pretrained,
+                {"version": "", "arch": cfg.arch, "classes": list(CATEGORIES), "rgb_init": "synthetic"},
+            )
+            reg.promote(base.version)
+        base_version = reg.deployed()
+        crops = CropCache(store, cfg.max_crop_side)
+        manual_sets = choose_manual(truth, cfg.budgets, cfg.seed)
+        points: dict[str, list[dict[str, Any]]] = {s: [] for s in SYSTEMS}
+        propagation: list[dict[str, Any]] = []
+        for b in cfg.budgets:
+            tb = time.perf_counter()
+            manual = {pid: c for pid, c in manual_sets[b].items() if pid in row}
+            m_ids = list(manual)
+            y = np.array([CATEGORIES.index(manual[p]) for p in m_ids], np.int64)
+            Xm = X[[row[p] for p in m_ids]]
+            if len(np.unique(y)) < 2:
+                log(f"budget {b}: labels of fewer than 2 categories, skipped")
+                continue
+            # the GP: fitted on the manual labels, predicts the pool (propagation) and the test proposals
+            gpc = OneVsRestGPC(C, dims)
+            gpc.fit(Xm, y, optimize=True)
+            P_test = gpc.predict_proba(X_test) if len(X_test) else np.zeros((0, C))
+            gpc_pred = per_frame(P_test)
+            pool = [i for i, pid in enumerate(ids) if pid not in manual]
+            P_pool = gpc.predict_proba(X[pool]) if pool else np.zeros((0, C))
+            allowed = None
+            if captures:
+                allowed = np.ones((len(pool), C), bool)
+                for k, i in enumerate(pool):
+                    cat = captures.get(videos[i])
+                    if cat is not None:
+                        allowed[k] = False
+                        allowed[k, CATEGORIES.index(cat)] = True
+            res = propagate(P_pool, tau=cfg.tau, allowed=allowed)
+            gp = {ids[pool[k]]: CATEGORIES[int(lab)] for k, lab in enumerate(res.labels) if lab >= 0}
+            correct = sum(1 for pid, c in gp.items() if truth.get(pid, [None])[0] == c)
+            prop = {
+                "budget": b,
+                "manual_labels": len(m_ids),
+                "pool": len(pool),
+                "gp_labels": len(gp),
+                "gp_precision": correct / len(gp) if gp else None,
+                "gp_labelled_share": len(gp) / len(pool) if pool else None,
+                "controlled": bool(captures),
+            }
+            # the SVM baseline on the same labels and features
+            svm = LinearSVMBaseline(C, block_dims=dims).fit(Xm, y)
+            lab_svm, sc_svm = svm.predict(X_test) if len(X_test) else (np.zeros(0), np.zeros(0))
+            # weaksight: fine-tune on manual + GP labels exactly as the trainer service does
+            samples = [TrainSample(proposal_id=p, label=manual[p], source="manual") for p in m_ids]
+            samples += [TrainSample(proposal_id=p, label=c, source="gp") for p, c in gp.items()]
+            job = TrainJob(
+                classes=list(CATEGORIES),
+                samples=samples,
+                eta=cfg.eta,
+                preset=cfg.preset,
+                arch=cfg.arch,  # type: ignore[arg-type]
+                base_model=base_version,
+                job_id=f"curve-b{b}",
+            )
+            core = TrainerCore(
+                reg,
+                TrainerSettings(
+                    work_dir=work_dir / "work", iterations_scale=cfg.iterations_scale, device=cfg.device
+                ),
+            )
+            jr = core.run_job(job, crops.get([s.proposal_id for s in samples]), seed=cfg.seed)
+            rec = Recognizer(
+                RecognizerConfig(checkpoint=str(jr.model_path), label_map=False, device=cfg.device)
+            )
+            preds = {
+                "weaksight": recognizer_predictions(rec, test_sets),
+                "baseline": predictions_from_scores(
+                    test_sets, per_frame(np.stack([lab_svm, sc_svm], 1)), lambda a: (a[:, 0], a[:, 1])
+                ),
+                "gpc": predictions_from_scores(
+                    test_sets, gpc_pred, lambda P: (P.argmax(1), P.max(1) if P.size else P)
+                ),
+            }
+            scores = score_systems(test_sets, preds, gt, cfg.n_boot, cfg.seed)
+            for s in SYSTEMS:
+                sm = scores[s]
+                points[s].append(
+                    {
+                        "budget": b,
+                        "manual_labels": len(m_ids),
+                        "instance_f": sm["mean"]["instance"]["f"],
+                        "instance_f_ci95": sm.get("ci95", {}).get("instance", {}).get("f"),
+                        "pixel_f": sm["mean"]["pixel"]["f"],
+                        "per_category_instance_f": {
+                            c: v["instance"]["f"] for c, v in sm["per_category"].items()
+                        },
+                    }
+                )
+            prop["finetune"] = {
+                "seconds": round(jr.seconds, 1),
+                "samples": len(samples),
+                **{k: v for k, v in jr.metrics.items() if k.startswith(("loss_", "val_acc"))},
+            }
+            prop["seconds"] = round(time.perf_counter() - tb, 1)
+            propagation.append(prop)
+            log(
+                f"budget {b}/category: weaksight {points['weaksight'][-1]['instance_f']:.1%}, "
+                f"SVM {points['baseline'][-1]['instance_f']:.1%}, GPC {points['gpc'][-1]['instance_f']:.1%} "
+                f"({len(gp)} GP labels; {prop['seconds']:.0f} s)"
+            )
+    finally:
+        store.close()
+    return {
+        "x": "manual labels per category",
+        "y": "mean instance-wise F over categories (test objects), 95% bootstrap interval",
+        "budgets": list(cfg.budgets),
+        "systems": points,
+        "propagation": propagation,
+        "config": asdict(cfg),
+        "test_frames": len(test_sets),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def score_systems(
+    sets: Sequence[ProposalSet], preds: dict[str, dict], gt: GroundTruthCache, n_boot: int, seed: int
+) -> dict[str, dict[str, Any]]:
+    """Several systems scored in one pass over the frames (ground truth read once per frame)."""
+    scorers = {name: SystemScorer() for name in preds}
+    for ps in sets:
+        key = (ps.video, ps.frame_index)
+        gi, gc = gt(ps.video, ps.frame_index)
+        names = gt.instance_names(ps.video)
+        for name, p in preds.items():
+            classes, scores = p.get(key, (None, None))
+            scorers[name].add(ps, classes, scores, gi, gc, names)
+    return {name: s.summary(n_boot, seed=seed) for name, s in scorers.items()}
+
+
+def plot_curve(curve: dict[str, Any], path: Path, live: dict[str, Any] | None = None) -> Path:
+    """PNG of the curve: one line per system with its 95% band; `live` adds the demo's own live points."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    style = {"weaksight": ("tab:blue", "weaksight (GP propagation + fine-tune)"),
+             "baseline": ("tab:orange", "SVM baseline (R-CNN style)"),
+             "gpc": ("tab:green", "GPC alone (predictive argmax)")}  # fmt: skip
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for name, pts in curve["systems"].items():
+        if not pts:
+            continue
+        color, label = style.get(name, (None, name))
+        x = [p["budget"] for p in pts]
+        yv = [100 * p["instance_f"] for p in pts]
+        ax.plot(x, yv, "o-", color=color, label=label)
+        ci = [p["instance_f_ci95"] for p in pts]
+        if all(c is not None for c in ci):
+            ax.fill_between(x, [100 * c[0] for c in ci], [100 * c[1] for c in ci], color=color, alpha=0.15)
+    if live:
+        for name, (b, f) in live.items():
+            color, label = style.get(name, (None, name))
+            ax.plot([b], [100 * f], "*", ms=12, color=color, label=f"{name}, live demo")
+    ax.set_xscale("log")
+    ax.set_xticks(curve["budgets"])
+    ax.set_xticklabels([str(b) for b in curve["budgets"]])
+    ax.set_xlabel("manual labels per category")
+    ax.set_ylabel("mean instance-wise F (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.axhline(10, color="grey", ls=":", lw=1)
+    ax.text(curve["budgets"][0], 11, "chance (10 categories)", color="grey", fontsize=7)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(f"learning curve on {curve['test_frames']} test frames", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_curve(curve: dict[str, Any], out_dir: Path, live: dict[str, Any] | None = None) -> tuple[Path, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    j = out_dir / "curve.json"
+    j.write_text(json.dumps(curve, indent=1))
+    return j, plot_curve(curve, out_dir / "curve.png", live)
