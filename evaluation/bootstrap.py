@@ -23,8 +23,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
-from common.metrics import INSTANCE_IOU, instance_categories, match_instances, overlap_table
+from common.masks import rle_decode
+from common.messages import ProposalSet
+from common.metrics import INSTANCE_IOU, PRF, SemanticAccumulator
 
 N_BOOT = 2000  # bootstrap replicates: the interval's ends move by well under a point between seeds
 LEVEL = 0.95
@@ -117,6 +120,7 @@ class UnitCounts:
     keys: list[str] = field(default_factory=list)
     clusters: dict[str, list[str]] = field(default_factory=dict)  # grouping name -> label per unit
     _index: dict[str, int] = field(default_factory=dict)
+    frames: int = 0
     _inst: list[np.ndarray] = field(default_factory=list)
     _pix: list[np.ndarray] = field(default_factory=list)
 
@@ -139,6 +143,16 @@ class UnitCounts:
     def pixel(self) -> np.ndarray:
         return np.stack(self._pix) if self._pix else np.zeros((0, self.num_classes, 3))
 
+    def accumulator(self, class_names: list[str] | None = None) -> SemanticAccumulator:
+        """The paper's counts (the sums over units) as a SemanticAccumulator, for its summary()."""
+        acc = SemanticAccumulator(self.num_classes, class_names)
+        inst, pix = self.instance.sum(0), self.pixel.sum(0)
+        for c in range(1, self.num_classes + 1):
+            acc.instance[c] = PRF(*(float(v) for v in inst[c - 1]))
+            acc.pixel[c] = PRF(*(float(v) for v in pix[c - 1]))
+        acc.frames = self.frames
+        return acc
+
     @property
     def objects(self) -> int:
         """Units that hold a ground-truth object (not background units)."""
@@ -156,44 +170,185 @@ class UnitCounts:
         instance_names: dict[int, str] | None = None,
         iou_threshold: float = INSTANCE_IOU,
     ) -> None:
-        """One frame: GT instance / category maps and the painted prediction (common.metrics.paint)."""
+        """One frame: GT instance / category maps and the painted prediction (common.metrics.paint).
+
+        Everything comes from two histograms over the pixels ((gt object, predicted object) and (gt object,
+        gt category, predicted category)), so the counts are those of common.metrics' functions (matching:
+        the same Hungarian assignment on the same IoU matrix) at a fraction of their cost."""
+        C = self.num_classes
+        k = C + 1
+        gi, gids_all = _small_ids(gt_inst)
+        pi, pids_all = _small_ids(pred_inst)
+        g = _categories(gt_cat, C)
+        p = _categories(pred_cat, C)
+        G, P = len(gids_all), len(pids_all)
+        inter_full = np.bincount(gi * P + pi, minlength=G * P).reshape(G, P)
+        gpix = np.bincount((gi * k + g) * k + p, minlength=G * k * k).reshape(G, k, k)
+        col_class = [0] + [pred_classes.get(int(x), 0) for x in pids_all[1:]]
+        self._add_counts(video, frame, inter_full, gpix, gids_all, col_class, instance_names, iou_threshold)
+
+    def add_painted(
+        self,
+        geom: FrameGeometry,
+        classes: dict[int, int],
+        scores: dict[int, float],
+        instance_names: dict[int, str] | None = None,
+        iou_threshold: float = INSTANCE_IOU,
+    ) -> None:
+        """One frame from its FrameGeometry and a system's {proposal index: category id} and confidences:
+        the same counts as painting the masks (most confident last) and calling add_frame."""
+        J = len(geom.indices)
+        k = self.num_classes + 1
+        cls = np.array([classes.get(i, 0) for i in geom.indices], np.int64)
+        painted = cls > 0
+        # painting order: ascending confidence, stable, so a later proposal wins a tie
+        order = sorted(range(J), key=lambda j: scores.get(geom.indices[j], 0.0))
+        pos = np.empty(J, np.int64)
+        pos[order] = np.arange(J)
+        cand = np.where(geom.cells & painted[None, :], pos[None, :], -1)  # (K, J)
+        owner = np.where(cand.max(1, initial=-1) >= 0, cand.argmax(1) if J else 0, -1)  # (K,)
+        G = len(geom.gids)
+        inter_full = np.zeros((G, J + 1), np.int64)
+        gpix = np.zeros((G, k, k), np.int64)
+        for cell in range(geom.H.shape[0]):
+            o = int(owner[cell])
+            h = geom.H[cell]
+            inter_full[:, o + 1] += h.sum(1)
+            gpix[:, :, 0 if o < 0 else cls[o]] += h
+        col_class = [0] + cls.tolist()
+        self._add_counts(
+            geom.video, geom.frame, inter_full, gpix, geom.gids, col_class, instance_names, iou_threshold
+        )
+
+    def _add_counts(
+        self,
+        video: str,
+        frame: int,
+        inter_full: np.ndarray,
+        gpix: np.ndarray,
+        gids_all: np.ndarray,
+        col_class: list[int],
+        instance_names: dict[int, str] | None,
+        iou_threshold: float,
+    ) -> None:
+        """inter_full (G, P): pixels of gt object row x predicted object column (row / column 0: none);
+        gpix (G, k, k): pixels per gt object row, gt category, predicted category; col_class: the class of
+        each predicted object column (0: none)."""
         C = self.num_classes
         names = instance_names or {}
-        gt_classes = instance_categories(gt_inst, gt_cat)
+        G, P = inter_full.shape
 
-        def obj_unit(gid: int) -> int:
-            phys = names.get(gid, f"{video}/{gid}")
-            return self.unit(f"{video}/{gid}", {"instance": phys, "video": video})
+        def obj_unit(row: int) -> int:
+            gid = int(gids_all[row])
+            return self.unit(f"{video}/{gid}", {"instance": names.get(gid, f"{video}/{gid}"), "video": video})
 
         bg = self.unit(f"{video}/{frame}/background", {"instance": f"{video}/background", "video": video})
+        # the majority category of each ground-truth object (category 0 only if it has no object pixels)
+        table = gpix.sum(2)
+        table[:, 0] = np.where(table[:, 1:].sum(1) > 0, 0, table[:, 0])
+        gt_class = table.argmax(1)
+        g_rows = [r for r in range(1, G) if table[r].sum() > 0]
+        p_cols = [c for c in range(1, P) if inter_full[:, c].sum() > 0 and col_class[c] > 0]
         inst = self._inst
-        for gid, c in gt_classes.items():
-            if 1 <= c <= C:
-                inst[obj_unit(gid)][c - 1, GT] += 1
-        inter, _, _, gids, pids = overlap_table(gt_inst, pred_inst)
-        matched = {pid: gid for gid, pid, _ in match_instances(gt_inst, pred_inst, iou_threshold)}
-        for j, pid in enumerate(pids.tolist()):
-            c = pred_classes.get(int(pid), 0)
+        for r in g_rows:
+            if 1 <= gt_class[r] <= C:
+                inst[obj_unit(r)][gt_class[r] - 1, GT] += 1
+        matched: dict[int, int] = {}
+        if g_rows and p_cols:
+            inter = inter_full[np.ix_(g_rows, p_cols)]
+            ga, pa = inter_full[g_rows].sum(1), inter_full[:, p_cols].sum(0)
+            union = ga[:, None] + pa[None, :] - inter
+            iou = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+            rows, cols = linear_sum_assignment(iou, maximize=True)
+            matched = {
+                p_cols[c]: g_rows[r] for r, c in zip(rows, cols, strict=False) if iou[r, c] > iou_threshold
+            }
+        for col in p_cols:
+            c = col_class[col]
             if not 1 <= c <= C:
                 continue
-            gid = matched.get(pid)
-            if gid is None and inter.shape[0] and inter[:, j].max() > 0:
-                gid = int(gids[int(np.argmax(inter[:, j]))])
-            u = bg if gid is None else obj_unit(gid)
+            r = matched.get(col)
+            if r is None and G > 1 and inter_full[1:, col].max() > 0:
+                r = 1 + int(np.argmax(inter_full[1:, col]))  # the object it overlaps most
+            u = bg if r is None else obj_unit(r)
             inst[u][c - 1, PRED] += 1
-            if pid in matched and gt_classes.get(gid) == c:
+            if col in matched and gt_class[r] == c:
                 inst[u][c - 1, TP] += 1
-        # pixels: joint histogram over (gt object, gt category, predicted category)
-        gi = np.asarray(gt_inst).astype(np.int64).ravel()
-        ids, comp = np.unique(gi, return_inverse=True)
-        k = C + 1
-        g = np.asarray(gt_cat).astype(np.int64).ravel()
-        p = np.asarray(pred_cat).astype(np.int64).ravel()
-        joint = np.bincount((comp * k + g) * k + p, minlength=len(ids) * k * k).reshape(len(ids), k, k)
-        for row, gid in enumerate(ids.tolist()):
-            u = bg if gid == 0 else obj_unit(int(gid))
-            j = joint[row]
-            cnt = self._pix[u]
+        for r in range(G):
+            j = gpix[r]
+            if r > 0 and not j.any():
+                continue
+            cnt = self._pix[bg if r == 0 else obj_unit(r)]
             cnt[:, TP] += np.diag(j)[1:]
             cnt[:, PRED] += j[:, 1:].sum(0)
             cnt[:, GT] += j[1:, :].sum(1)
+        self.frames += 1
+
+
+MAX_GEOMETRY_PROPOSALS = 62  # proposals per frame the int64 cover mask holds
+
+
+@dataclass
+class FrameGeometry:
+    """What scoring a frame needs that no system's answer changes, computed once: the image split into
+    *cells* (pixels covered by the same set of proposals), each cell's pixels per ground-truth object and
+    category. A system's classes and confidences then decide each cell's owner (the covering proposal painted
+    last) without touching the image again."""
+
+    video: str
+    frame: int
+    indices: list[int]  # proposal.index of column j
+    gids: np.ndarray  # (G,) gt object id per row, row 0 = background
+    cells: np.ndarray  # (K, J) bool: proposal j covers cell k (cell 0: covered by none)
+    H: np.ndarray  # (K, G, C + 1) pixels per cell, gt object row, gt category
+
+    @classmethod
+    def build(
+        cls, pset: ProposalSet, gt_inst: np.ndarray, gt_cat: np.ndarray, num_classes: int
+    ) -> FrameGeometry | None:
+        """None when the frame has more proposals than the cover mask holds (score it by painting)."""
+        J = len(pset.proposals)
+        if J > MAX_GEOMETRY_PROPOSALS:
+            return None
+        k = num_classes + 1
+        gi, gids = _small_ids(gt_inst)
+        g = _categories(gt_cat, num_classes)
+        G = len(gids)
+        cover = np.zeros(gi.shape[0], np.int64)
+        for j, p in enumerate(pset.proposals):
+            m = rle_decode(p.mask)
+            if m.shape != np.asarray(gt_inst).shape:
+                raise ValueError(f"proposal {p.proposal_id}: mask {m.shape} != ground truth {gt_inst.shape}")
+            cover[m.ravel()] |= np.int64(1) << np.int64(j)
+        covered = np.flatnonzero(cover)
+        vals, inv = np.unique(cover[covered], return_inverse=True)
+        K = len(vals) + 1
+        H = np.bincount(((inv + 1) * G + gi[covered]) * k + g[covered], minlength=K * G * k).reshape(K, G, k)
+        H[0] = np.bincount(gi * k + g, minlength=G * k).reshape(G, k) - H[1:].sum(0)
+        cells = np.zeros((K, J), bool)
+        if J:
+            cells[1:] = ((vals[:, None] >> np.arange(J, dtype=np.int64)[None, :]) & 1).astype(bool)
+        return cls(pset.video, pset.frame_index, [p.index for p in pset.proposals], gids, cells, H)
+
+
+def _categories(cat: np.ndarray, num_classes: int) -> np.ndarray:
+    c = np.asarray(cat).astype(np.int64, copy=False).ravel()
+    if c.size and (c.max() > num_classes or c.min() < 0):
+        raise ValueError(f"category maps: ids outside [0, {num_classes}]")
+    return c
+
+
+def _small_ids(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat row index per pixel and the ids they stand for (row 0 = id 0, background): the ids themselves
+    when they are small (synthetic and segmenter ids are), else a compaction by np.unique."""
+    lab = np.asarray(labels)
+    if lab.dtype.kind not in "iub":
+        raise ValueError(f"labels: expected an integer label image, got {lab.dtype}")
+    flat = lab.astype(np.int64, copy=False).ravel()
+    if flat.size and flat.min() < 0:
+        raise ValueError(f"labels: negative id {int(flat.min())}")
+    top = int(flat.max(initial=0))
+    if top < 4096:
+        return flat, np.arange(top + 1)
+    ids, inv = np.unique(np.concatenate([[0], flat]), return_inverse=True)
+    return inv[1:], ids

@@ -46,27 +46,33 @@ def eval_cmd(
 
 
 def evaluate_semantic(
-    dataset: Path, checkpoint: Path | None, max_frames: int | None = None, device: str = "cpu"
+    dataset: Path,
+    checkpoint: Path | None,
+    max_frames: int | None = None,
+    device: str = "cpu",
+    n_boot: int = 2000,
+    seed: int = 0,
 ) -> dict:
     from rich.progress import track
 
     from common.categories import CATEGORIES
     from common.dataset import VideoReader, find_videos
     from common.messages import CameraIntrinsics, Frame
-    from common.metrics import SemanticAccumulator, paint
+    from evaluation.scoring import SystemScorer
     from services.recognizer.core import Recognizer, RecognizerConfig
     from services.segmenter.core import Segmenter, SegmenterConfig
 
     seg = Segmenter(SegmenterConfig())
     rec = Recognizer(RecognizerConfig(checkpoint=str(checkpoint) if checkpoint else "", device=device))
     classes = rec.active.classes
-    acc = SemanticAccumulator(len(CATEGORIES), list(CATEGORIES))
+    acc = SystemScorer(list(CATEGORIES))
     videos = [v for v in find_videos(dataset) if (v / "category").is_dir()]
     if not videos:
         raise FileNotFoundError(f"{dataset}: no video folder with category/ ground truth")
     for v in videos:
         rd = VideoReader(v)
         intr = CameraIntrinsics(**rd.intrinsics.to_dict())
+        names = {int(i["id"]): str(i.get("instance", i["id"])) for i in rd.manifest.instances}
         n = len(rd) if max_frames is None else min(len(rd), max_frames)
         for i in track(range(n), description=v.name):
             fr = rd[i]
@@ -85,29 +91,39 @@ def evaluate_semantic(
             res = rec.recognize(ps)
             cls = {r.index: r.class_name for r in res.results if r.usable and r.class_name in CATEGORIES}
             sc = {r.index: r.probability for r in res.results if r.usable}
-            cat, inst, pcls = paint(ps, cls, sc)
-            acc.add(fr.instance, fr.category, cat, inst, pcls)
-    out = acc.summary()
+            acc.add(ps, cls, sc, fr.instance, fr.category, names)
+    out = acc.summary(n_boot, seed=seed)
     out["model_version"] = rec.model_version
     out["videos"] = [v.name for v in videos]
     out["classes"] = classes
     return out
 
 
-@app.command("semantic")
-def semantic(
-    dataset: Annotated[Path, typer.Argument(help="folder of video folders with category/ ground truth")],
-    model: Annotated[
-        Path | None, typer.Option("--model", help="weaksight checkpoint (default: untrained)")
-    ] = None,
-    max_frames: Annotated[int | None, typer.Option("--max-frames", help="per video")] = None,
-    device: Annotated[str, typer.Option(help="cpu | cuda | auto")] = "cpu",
-    json_path: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
-) -> None:
-    """Per-category instance-wise and pixel-wise P/R/F of segmenter + recognizer on recorded videos."""
-    from common.report import print_table, write_report
+def seed_runs(folder: Path, seeds: int) -> list[tuple[int, Path, Path | None]]:
+    """(seed, test video folder, deployed model or None) of the first `seeds` seed_<k>/ runs in folder
+    (as `weaksight demo --seeds N` writes them); a seed folder may also be a bare dataset."""
+    from services.trainer.registry import ModelRegistry
 
-    res = evaluate_semantic(dataset, model, max_frames, device)
+    subs = sorted(
+        (p for p in folder.glob("seed_*") if p.is_dir() and p.name[5:].isdigit()),
+        key=lambda p: int(p.name[5:]),
+    )
+    if len(subs) < seeds:
+        raise FileNotFoundError(
+            f"{folder}: --seeds {seeds} needs {seeds} seed_<k>/ folders, found {len(subs)}"
+        )
+    out = []
+    for p in subs[:seeds]:
+        data = p / "data" / "test" if (p / "data" / "test").is_dir() else p
+        model = None
+        reg = p / "trainer" / "registry"
+        if reg.is_dir() and ModelRegistry(reg).deployed():
+            model = ModelRegistry(reg).path(ModelRegistry(reg).deployed())
+        out.append((int(p.name[5:]), data, model))
+    return out
+
+
+def semantic_rows(res: dict) -> list[dict]:
     rows = []
     for name, d in res["per_category"].items():
         i, p = d["instance"], d["pixel"]
@@ -123,6 +139,7 @@ def semantic(
             }
         )
     m = res["mean"]
+    ci = res.get("ci95", {})
     rows.append(
         {
             "category": "mean",
@@ -134,15 +151,150 @@ def semantic(
             "pix F": m["pixel"]["f"],
         }
     )
-    print_table(f"semantic eval of {res['model_version']} on {dataset}", rows)
+    if ci:
+        rows.append(
+            {
+                "category": "mean: 95% interval",
+                "inst P": "-",
+                "inst R": "-",
+                "inst F": "[{:.3f}, {:.3f}]".format(*ci["instance"]["f"]),
+                "pix P": "-",
+                "pix R": "-",
+                "pix F": "[{:.3f}, {:.3f}]".format(*ci["pixel"]["f"]),
+            }
+        )
+    return rows
+
+
+@app.command("semantic")
+def semantic(
+    dataset: Annotated[Path, typer.Argument(help="folder of video folders with category/ ground truth")],
+    model: Annotated[
+        Path | None, typer.Option("--model", help="weaksight checkpoint (default: untrained)")
+    ] = None,
+    max_frames: Annotated[int | None, typer.Option("--max-frames", help="per video")] = None,
+    device: Annotated[str, typer.Option(help="cpu | cuda | auto")] = "cpu",
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the figures as JSON")] = None,
+    seeds: Annotated[
+        int,
+        typer.Option(
+            "--seeds",
+            help="score N world seeds: DATASET holds seed_<k>/ runs (`weaksight demo --seeds N`), each scored "
+            "with its own deployed model unless --model is given; prints mean and spread",
+        ),
+    ] = 0,
+    n_boot: Annotated[int, typer.Option("--n-boot", help="bootstrap replicates for the intervals")] = 2000,
+) -> None:
+    """Per-category instance-wise and pixel-wise P/R/F of segmenter + recognizer on recorded videos, with
+    95% bootstrap intervals over test objects."""
+    from common.report import print_table, write_report
+
+    if seeds < 0:
+        raise typer.BadParameter(f"{seeds}: must be >= 0", param_hint="--seeds")
+    try:
+        if seeds:
+            from evaluation.seeds import print_seed_table, seed_summary
+
+            per = {}
+            for s, data, m in seed_runs(dataset, seeds):
+                r = evaluate_semantic(data, model or m, max_frames, device, n_boot)
+                print_table(f"seed {s}: semantic eval of {r['model_version']} on {data}", semantic_rows(r))
+                ci = r.get("ci95", {})
+                per[s] = {
+                    "instance_f": r["mean"]["instance"]["f"],
+                    "instance_f_ci95": ci.get("instance", {}).get("f"),
+                    "pixel_f": r["mean"]["pixel"]["f"],
+                    "test_objects": r["test_objects"],
+                    "model_version": r["model_version"],
+                }
+            res = seed_summary(per)
+            print_seed_table(res, ("instance_f", "pixel_f", "test_objects"))
+        else:
+            res = evaluate_semantic(dataset, model, max_frames, device, n_boot)
+            print_table(f"semantic eval of {res['model_version']} on {dataset}", semantic_rows(res))
+    except FileNotFoundError as e:
+        console.print(f"[red]{e}[/red]")
+        raise typer.Exit(2) from None
     write_report(
         json_path,
         "eval-semantic",
         res,
-        {"dataset": str(dataset), "model": str(model), "max_frames": max_frames},
+        {"dataset": str(dataset), "model": str(model), "max_frames": max_frames, "seeds": seeds},
     )
     if json_path is None:
         typer.echo(json.dumps(res["mean"]))
+
+
+@app.command("curve")
+def curve_cmd(
+    run: Annotated[Path, typer.Argument(help="a `weaksight demo` output folder (default runs/demo)")] = Path(
+        "runs/demo"
+    ),
+    budgets: Annotated[str, typer.Option("--budgets", help="manual labels per category")] = "1,2,5,10,20",
+    iterations_scale: Annotated[
+        float, typer.Option("--iterations-scale", help="fine-tune per budget, x the preset's iterations")
+    ] = 0.5,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="folder for curve.json/png (default RUN)")
+    ] = None,
+    controlled: Annotated[
+        bool | None,
+        typer.Option(
+            "--controlled/--no-controlled", help="propagate within declared captures (default: as RUN)"
+        ),
+    ] = None,
+    n_boot: Annotated[int, typer.Option("--n-boot", help="bootstrap replicates")] = 1000,
+    device: Annotated[str, typer.Option("--device")] = "cpu",
+) -> None:
+    """Learning curve: mean instance-wise F against manual labels per category for weaksight, the SVM baseline
+    and the GPC alone, offline from a demo run's stored proposals, test sets and pretrained model."""
+    from evaluation.curve import CurveConfig, run_curve, write_curve
+    from evaluation.runfiles import LABELS, TRUTH, load_json, load_test_sets
+    from evaluation.scoring import GroundTruthCache
+    from services.labeler.store import ProposalStore
+
+    try:
+        b = tuple(int(x) for x in budgets.split(",") if x.strip())
+        labels, truth = load_json(run, LABELS), load_json(run, TRUTH)
+        sets = load_test_sets(run)
+        if controlled is None:
+            controlled = labels.get("controlled")
+        if controlled is None:  # the run's labeler restricted declared captures to their category
+            st = ProposalStore(run / "labeler", durability="normal")
+            controlled = bool(st.captures())
+            st.close()
+        cfg = CurveConfig(
+            budgets=b,
+            tau=labels["tau"],
+            eta=labels["eta"],
+            arch=labels["arch"],
+            iterations_scale=iterations_scale,
+            controlled=controlled,
+            seed=labels.get("seed", 0),
+            device=device,
+            n_boot=n_boot,
+        )
+    except (FileNotFoundError, ValueError) as e:
+        console.print(f"[red]curve: {e}[/red]")
+        raise typer.Exit(2) from None
+    videos = {p.name: p for p in (run / "data" / "test").iterdir() if p.is_dir()}
+    pretrained = Path(labels["pretrained"])
+    if not pretrained.exists():  # the run recorded a path relative to where it ran
+        pretrained = run / "models" / "pretrained.pt"
+    out = out or run
+    res = run_curve(
+        run / "labeler",
+        pretrained,
+        sets,
+        GroundTruthCache(videos),
+        truth,
+        cfg,
+        out / "curve",
+        labels.get("pretrained_version"),
+        log=console.print,
+    )
+    j, png = write_curve(res, out)
+    console.print(f"wrote {j} and {png} in {res['seconds']:.0f} s")
 
 
 @app.command("overlay")

@@ -175,6 +175,54 @@ def pool_features(store: Any, fstore: Any, version: str | None, pretrained: Path
     return ids, np.concatenate(feats) if feats else np.zeros((0, sum(dims)), np.float32), dims
 
 
+def fit_and_propagate(
+    X: np.ndarray,
+    ids: Sequence[str],
+    manual: dict[str, str],
+    dims: Sequence[int],
+    tau: float,
+    truth: dict[str, Sequence[Any]],
+    captures: dict[str, str] | None = None,
+    videos: Sequence[str] | None = None,
+) -> tuple[Any, dict[str, str], dict[str, Any]]:
+    """The labeler's propagation on arrays: one-vs-rest GPC (ML-II) on the manual labels, then every other
+    proposal gets the argmax category where its probability is >= tau (only its video's declared category
+    under controlled capture). Returns (gpc, {proposal_id: GP label}, precision / share against truth)."""
+    from services.labeler.gpc import OneVsRestGPC
+    from services.labeler.propagation import propagate
+
+    C = len(CATEGORIES)
+    row = {pid: i for i, pid in enumerate(ids)}
+    m_ids = [p for p in manual if p in row]
+    y = np.array([CATEGORIES.index(manual[p]) for p in m_ids], np.int64)
+    gpc = OneVsRestGPC(C, dims)
+    gpc.fit(X[[row[p] for p in m_ids]], y, optimize=True)
+    chosen = set(m_ids)
+    pool = [i for i, pid in enumerate(ids) if pid not in chosen]
+    P_pool = gpc.predict_proba(X[pool]) if pool else np.zeros((0, C))
+    allowed = None
+    if captures:
+        allowed = np.ones((len(pool), C), bool)
+        for k, i in enumerate(pool):
+            cat = captures.get(videos[i]) if videos is not None else None
+            if cat is not None:
+                allowed[k] = False
+                allowed[k, CATEGORIES.index(cat)] = True
+    res = propagate(P_pool, tau=tau, allowed=allowed)
+    gp = {ids[pool[k]]: CATEGORIES[int(lab)] for k, lab in enumerate(res.labels) if lab >= 0}
+    correct = sum(1 for pid, c in gp.items() if (truth.get(pid) or [None])[0] == c)
+    prop = {
+        "manual_labels": len(m_ids),
+        "pool": len(pool),
+        "gp_labels": len(gp),
+        "gp_precision": correct / len(gp) if gp else None,
+        "gp_labelled_share": len(gp) / len(pool) if pool else None,
+        "controlled": bool(captures),
+        "tau": tau,
+    }
+    return gpc, gp, prop
+
+
 def run_curve(
     store_dir: Path,
     pretrained: Path,
@@ -190,8 +238,6 @@ def run_curve(
     """The curve as JSON-ready data: per system and budget, mean instance-wise F with its interval."""
     from services.labeler.baseline import LinearSVMBaseline
     from services.labeler.features import FeatureStore
-    from services.labeler.gpc import OneVsRestGPC
-    from services.labeler.propagation import propagate
     from services.labeler.store import ProposalStore
     from services.recognizer.core import Recognizer, RecognizerConfig
     from services.trainer.core import TrainerCore, TrainerSettings
@@ -228,6 +274,7 @@ def run_curve(
             reg.promote(base.version)
         base_version = reg.deployed()
         crops = CropCache(store, cfg.max_crop_side)
+        geometry: dict[tuple[str, int], Any] = {}  # each test frame's geometry, built in the first budget
         manual_sets = choose_manual(truth, cfg.budgets, cfg.seed)
         points: dict[str, list[dict[str, Any]]] = {s: [] for s in SYSTEMS}
         propagation: list[dict[str, Any]] = []
@@ -240,33 +287,10 @@ def run_curve(
             if len(np.unique(y)) < 2:
                 log(f"budget {b}: labels of fewer than 2 categories, skipped")
                 continue
-            # the GP: fitted on the manual labels, predicts the pool (propagation) and the test proposals
-            gpc = OneVsRestGPC(C, dims)
-            gpc.fit(Xm, y, optimize=True)
+            gpc, gp, prop = fit_and_propagate(X, ids, manual, dims, cfg.tau, truth, captures, videos)
+            prop["budget"] = b
             P_test = gpc.predict_proba(X_test) if len(X_test) else np.zeros((0, C))
             gpc_pred = per_frame(P_test)
-            pool = [i for i, pid in enumerate(ids) if pid not in manual]
-            P_pool = gpc.predict_proba(X[pool]) if pool else np.zeros((0, C))
-            allowed = None
-            if captures:
-                allowed = np.ones((len(pool), C), bool)
-                for k, i in enumerate(pool):
-                    cat = captures.get(videos[i])
-                    if cat is not None:
-                        allowed[k] = False
-                        allowed[k, CATEGORIES.index(cat)] = True
-            res = propagate(P_pool, tau=cfg.tau, allowed=allowed)
-            gp = {ids[pool[k]]: CATEGORIES[int(lab)] for k, lab in enumerate(res.labels) if lab >= 0}
-            correct = sum(1 for pid, c in gp.items() if truth.get(pid, [None])[0] == c)
-            prop = {
-                "budget": b,
-                "manual_labels": len(m_ids),
-                "pool": len(pool),
-                "gp_labels": len(gp),
-                "gp_precision": correct / len(gp) if gp else None,
-                "gp_labelled_share": len(gp) / len(pool) if pool else None,
-                "controlled": bool(captures),
-            }
             # the SVM baseline on the same labels and features
             svm = LinearSVMBaseline(C, block_dims=dims).fit(Xm, y)
             lab_svm, sc_svm = svm.predict(X_test) if len(X_test) else (np.zeros(0), np.zeros(0))
@@ -301,7 +325,7 @@ def run_curve(
                     test_sets, gpc_pred, lambda P: (P.argmax(1), P.max(1) if P.size else P)
                 ),
             }
-            scores = score_systems(test_sets, preds, gt, cfg.n_boot, cfg.seed)
+            scores = score_systems(test_sets, preds, gt, cfg.n_boot, cfg.seed, geometry)
             for s in SYSTEMS:
                 sm = scores[s]
                 points[s].append(
@@ -343,17 +367,32 @@ def run_curve(
 
 
 def score_systems(
-    sets: Sequence[ProposalSet], preds: dict[str, dict], gt: GroundTruthCache, n_boot: int, seed: int
+    sets: Sequence[ProposalSet],
+    preds: dict[str, dict],
+    gt: GroundTruthCache,
+    n_boot: int,
+    seed: int,
+    geometry: dict[tuple[str, int], Any] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Several systems scored in one pass over the frames (ground truth read once per frame)."""
+    """Several systems scored in one pass over the frames: ground truth read and each frame's geometry built
+    once (and kept in `geometry` when given, for the next call on the same sets)."""
+    from evaluation.bootstrap import FrameGeometry
+
+    geometry = {} if geometry is None else geometry
     scorers = {name: SystemScorer() for name in preds}
     for ps in sets:
         key = (ps.video, ps.frame_index)
-        gi, gc = gt(ps.video, ps.frame_index)
+        gi = gc = None
+        if key not in geometry:
+            gi, gc = gt(ps.video, ps.frame_index)
+            geometry[key] = FrameGeometry.build(ps, gi, gc, len(CATEGORIES))
+        geom = geometry[key]
+        if geom is None and gi is None:
+            gi, gc = gt(ps.video, ps.frame_index)
         names = gt.instance_names(ps.video)
         for name, p in preds.items():
             classes, scores = p.get(key, (None, None))
-            scorers[name].add(ps, classes, scores, gi, gc, names)
+            scorers[name].add(ps, classes, scores, gi, gc, names, geom)
     return {name: s.summary(n_boot, seed=seed) for name, s in scorers.items()}
 
 
@@ -400,7 +439,9 @@ def plot_curve(curve: dict[str, Any], path: Path, live: dict[str, Any] | None = 
     return path
 
 
-def write_curve(curve: dict[str, Any], out_dir: Path, live: dict[str, Any] | None = None) -> tuple[Path, Path]:
+def write_curve(
+    curve: dict[str, Any], out_dir: Path, live: dict[str, Any] | None = None
+) -> tuple[Path, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     j = out_dir / "curve.json"
     j.write_text(json.dumps(curve, indent=1))

@@ -8,6 +8,7 @@ The demo, `weaksight eval semantic` and `weaksight eval curve` all score through
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -16,17 +17,17 @@ import numpy as np
 
 from common.categories import CATEGORIES
 from common.messages import ProposalSet
-from common.metrics import SemanticAccumulator, paint
-from evaluation.bootstrap import LEVEL, N_BOOT, UnitCounts, bootstrap_ci
+from common.metrics import paint
+from evaluation.bootstrap import LEVEL, N_BOOT, FrameGeometry, UnitCounts, bootstrap_ci
 
 Predictions = dict[tuple[str, int], tuple[dict[int, str], dict[int, float]]]
+GT_CACHE_FRAMES = 8
 GroundTruth = Callable[[str, int], tuple[np.ndarray, np.ndarray]]
 
 
 class SystemScorer:
     def __init__(self, class_names: list[str] | None = None):
         self.names = list(class_names or CATEGORIES)
-        self.acc = SemanticAccumulator(len(self.names), self.names)
         self.units = UnitCounts(len(self.names))
         self.missing = 0
 
@@ -38,16 +39,30 @@ class SystemScorer:
         gt_inst: np.ndarray,
         gt_cat: np.ndarray,
         instance_names: dict[int, str] | None = None,
+        geom: FrameGeometry | None = None,
     ) -> None:
-        """`classes` None: the system gave no answer for this frame (counted as predicting nothing)."""
+        """`classes` None: the system gave no answer for this frame (counted as predicting nothing).
+        `geom`: the frame's FrameGeometry when several systems score the same frame (built here if not)."""
         if classes is None:
             self.missing += 1
-        cat, inst, pcls = paint(pset, classes or {}, scores or {})
-        self.acc.add(gt_inst, gt_cat, cat, inst, pcls)
-        self.units.add_frame(pset.video, pset.frame_index, gt_inst, gt_cat, inst, cat, pcls, instance_names)
+        C = len(self.names)
+        if geom is None:
+            geom = FrameGeometry.build(pset, gt_inst, gt_cat, C)
+        if geom is None:  # more proposals than the geometry holds: paint the masks
+            cat, inst, pcls = paint(pset, classes or {}, scores or {})
+            self.units.add_frame(
+                pset.video, pset.frame_index, gt_inst, gt_cat, inst, cat, pcls, instance_names
+            )
+            return
+        ids = {}
+        for i, name in (classes or {}).items():
+            if name not in self.names:
+                raise ValueError(f"classes[{i}]: {name!r} is not one of {self.names}")
+            ids[i] = self.names.index(name) + 1
+        self.units.add_painted(geom, ids, scores or {}, instance_names)
 
     def summary(self, n_boot: int = N_BOOT, level: float = LEVEL, seed: int = 0) -> dict[str, Any]:
-        s = self.acc.summary()
+        s = self.units.accumulator(self.names).summary()  # the paper's table: sums over the test objects
         s["frames_without_result"] = self.missing
         u = self.units
         s["test_objects"] = u.objects
@@ -79,7 +94,9 @@ class GroundTruthCache:
 
         self.videos = videos
         self._readers: dict[str, Any] = {}
-        self._maps: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+        # a few frames only: several systems are scored in one pass over the frames, and a whole test set's
+        # maps would hold hundreds of MB
+        self._maps: OrderedDict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._names: dict[str, dict[int, str]] = {}
         self._reader = VideoReader
 
@@ -92,11 +109,15 @@ class GroundTruthCache:
 
     def __call__(self, video: str, index: int) -> tuple[np.ndarray, np.ndarray]:
         key = (video, index)
-        if key not in self._maps:
+        if key in self._maps:
+            self._maps.move_to_end(key)
+        else:
             fr = self.reader(video)[index]
             if fr.instance is None or fr.category is None:
                 raise ValueError(f"{video} frame {index}: no instance/category ground truth")
             self._maps[key] = (fr.instance, fr.category)
+            while len(self._maps) > GT_CACHE_FRAMES:
+                self._maps.popitem(last=False)
         return self._maps[key]
 
     def instance_names(self, video: str) -> dict[int, str]:

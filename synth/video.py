@@ -193,9 +193,12 @@ def generate_dataset(
     width: int = 960,
     height: int = 540,
     show_progress: bool = True,
+    test_frames_per_video: int | None = None,
+    test_objects_per_video: int | None = None,
 ) -> dict:
     """Train videos of one category each (the paper's controlled capture) and mixed test videos of unseen
-    instances, under out_dir/train/<category>_<k>/ and out_dir/test/mixed_<k>/."""
+    instances, under out_dir/train/<category>_<k>/ and out_dir/test/mixed_<k>/. Test videos may have their
+    own length and object count (default: the training videos')."""
     if train_videos_per_category < 0 or test_videos < 0:
         raise ValueError(
             f"train_videos_per_category/test_videos: must be >= 0, got {train_videos_per_category}/{test_videos}"
@@ -210,6 +213,9 @@ def generate_dataset(
             jobs.append(("train", [cat], out / "train" / f"{cat}_{k:02d}", seed * 100003 + ci * 1009 + k))
     for k in range(test_videos):
         jobs.append(("test", None, out / "test" / f"mixed_{k:02d}", seed * 100003 + 50000 + k))
+    t_frames = frames_per_video if test_frames_per_video is None else int(test_frames_per_video)
+    t_objects = objects_per_video if test_objects_per_video is None else int(test_objects_per_video)
+    size = {"train": (frames_per_video, objects_per_video), "test": (t_frames, t_objects)}
     t0 = time.perf_counter()
     videos = []
     with Progress(
@@ -219,15 +225,15 @@ def generate_dataset(
         TimeRemainingColumn(),
         disable=not show_progress,
     ) as prog:
-        task = prog.add_task("synth frames", total=len(jobs) * frames_per_video)
+        task = prog.add_task("synth frames", total=sum(size[j[0]][0] for j in jobs))
         for split, cats, path, vseed in jobs:
             prog.update(task, description=f"{split} {path.name}")
             generate_video(
                 path,
                 split=split,
                 categories=cats,
-                num_objects=objects_per_video,
-                num_frames=frames_per_video,
+                num_objects=size[split][1],
+                num_frames=size[split][0],
                 seed=vseed,
                 width=width,
                 height=height,
@@ -247,7 +253,7 @@ def generate_dataset(
         "world_seed": seed,
         "videos": videos,
         "num_videos": len(videos),
-        "num_frames": len(videos) * frames_per_video,
+        "num_frames": sum(size[j[0]][0] for j in jobs),
         "train_instances": {c: len(world.instances(c, "train")) for c in CATEGORIES},
         "test_instances": {c: len(world.instances(c, "test")) for c in CATEGORIES},
         "seconds": round(time.perf_counter() - t0, 2),

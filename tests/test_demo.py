@@ -77,3 +77,71 @@ def test_table_has_real_numbers(demo_run) -> None:
     assert res["live"]["semantic_results"] == res["live"]["frames_sent"] > 0
     # the test replay ran on the fine-tuned model the trainer announced, not the pretrained default
     assert res["live"]["models_seen"] == [res["training"]["model_version"]]
+
+
+SUMMARY_KEYS = (
+    "ours_instance_f",
+    "ours_instance_f_ci95",
+    "baseline_instance_f",
+    "baseline_instance_f_ci95",
+    "ours_pixel_f",
+    "baseline_pixel_f",
+    "oracle_instance_f",
+    "gp_precision",
+    "gp_labelled_share",
+    "gp_precision_controlled",
+    "unlabelled_proposals",
+    "manual_labels",
+    "test_objects",
+    "wall_s",
+)
+
+
+def test_summary_holds_real_numbers(demo_run) -> None:
+    out, _ = demo_run
+    res = json.loads((out / "results.json").read_text())
+    s = res["summary"]
+    assert tuple(s) == SUMMARY_KEYS
+    for k in ("ours", "baseline"):
+        f, (lo, hi) = s[f"{k}_instance_f"], s[f"{k}_instance_f_ci95"]
+        assert 0.0 <= lo <= f <= hi <= 1.0, (k, lo, f, hi)
+    assert s["ours_instance_f"] > res["chance_level"], s  # weaksight recognises objects above chance
+    for k in ("ours_pixel_f", "baseline_pixel_f", "oracle_instance_f"):
+        assert 0.0 <= s[k] <= 1.0, (k, s[k])
+    # GP figures are measured (live or by the offline check) or None, never a placeholder
+    for k in ("gp_precision", "gp_labelled_share", "gp_precision_controlled"):
+        assert s[k] is None or 0.0 <= s[k] <= 1.0, (k, s[k])
+    assert s["gp_precision_controlled"] is not None or s["gp_precision"] is not None
+    assert s["manual_labels"] == res["labelling"]["manual_labels"]
+    assert s["unlabelled_proposals"] == res["labelling"]["proposals"] - s["manual_labels"]
+    assert s["test_objects"] > 0 and s["wall_s"] > 0
+
+
+def test_learning_curve_and_loss_plot_are_written(demo_run) -> None:
+    out, _ = demo_run
+    curve = json.loads((out / "curve.json").read_text())
+    assert curve["budgets"] == [1, 2]
+    for name in ("weaksight", "baseline", "gpc"):
+        pts = curve["systems"][name]
+        assert [p["budget"] for p in pts] == [1, 2], name
+        for p in pts:
+            lo, hi = p["instance_f_ci95"]
+            assert 0.0 <= lo <= p["instance_f"] <= hi <= 1.0, (name, p)
+    assert (out / "curve.png").stat().st_size > 1000
+    assert (out / "loss.png").stat().st_size > 1000
+    assert "![learning curve](curve.png)" in (out / "results.md").read_text()
+
+
+def test_eval_curve_command_runs_on_the_demo_output(demo_run, tmp_path) -> None:
+    """`weaksight eval curve` offline on the tiny run's stored proposals and test sets (one budget)."""
+    out, _ = demo_run
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-m", "weaksight.cli", "eval", "curve", str(out), "--budgets", "1",
+         "--iterations-scale", "0.05", "--n-boot", "200", "--out", str(tmp_path)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    curve = json.loads((tmp_path / "curve.json").read_text())
+    assert [p["budget"] for p in curve["systems"]["gpc"]] == [1]
+    assert (tmp_path / "curve.png").is_file()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.categories import CATEGORIES
 from common.metrics import SemanticAccumulator
 from evaluation.bootstrap import (
     UnitCounts,
@@ -103,3 +104,47 @@ def test_unit_counts_add_up_to_the_paper_counts() -> None:
     np.testing.assert_array_equal(inst[bg], [[0, 0, 0], [0, 1, 0]])
     assert u.objects == 2
     assert u.clusters["instance"][o2] == "cat2-000"
+
+
+def test_frame_geometry_scores_as_painting_the_masks() -> None:
+    """The once-per-frame geometry (cells of proposal cover) gives exactly the counts of painting the masks,
+    for overlapping proposals and any order of confidences, classes and unclassified proposals."""
+    from common.dataset import Intrinsics, VideoFrame
+    from common.gtprops import gt_proposal_set
+    from common.masks import rle_encode
+    from common.metrics import paint
+    from evaluation.bootstrap import FrameGeometry
+
+    rng = np.random.default_rng(3)
+    h, w, C = 40, 60, 3
+    gi = np.zeros((h, w), np.uint16)
+    gc = np.zeros((h, w), np.uint8)
+    for n, (y, x, c) in enumerate([(2, 2, 1), (5, 25, 2), (22, 8, 3), (20, 40, 1)], start=1):
+        gi[y : y + 14, x : x + 14], gc[y : y + 14, x : x + 14] = n, c
+    fr = VideoFrame(0, np.zeros((h, w, 3), np.uint8), np.full((h, w), 800, np.uint16), None, gi, gc)
+    pset, _ = gt_proposal_set(fr, Intrinsics(w, h, 50.0, 50.0, w / 2, h / 2), crop_size=16, video="v")
+    props = []
+    for p in pset.proposals:  # grow or shift each mask so that proposals overlap and miss objects
+        m = np.zeros((h, w), bool)
+        x0, y0, x1, y1 = p.box
+        dy, dx = rng.integers(-4, 5, 2)
+        m[max(0, y0 + dy) : y1 + dy + 3, max(0, x0 + dx) : x1 + dx + 3] = True
+        props.append(p.model_copy(update={"mask": rle_encode(m)}))
+    extra = np.zeros((h, w), bool)
+    extra[30:38, 50:58] = True  # on the background
+    props.append(props[0].model_copy(update={"mask": rle_encode(extra), "index": len(props)}))
+    pset = pset.model_copy(update={"proposals": props})
+    geom = FrameGeometry.build(pset, gi, gc, C)
+    names = list(CATEGORIES[:C])  # paint() maps names to common.categories ids: 1, 2, 3
+    for trial in range(20):
+        classes = {p.index: names[rng.integers(C)] for p in props if rng.random() < 0.85}
+        scores = {p.index: float(rng.choice([0.2, 0.5, 0.9])) for p in props}
+        ids = {i: names.index(n) + 1 for i, n in classes.items()}
+        ref = UnitCounts(C)
+        cat, inst, pcls = paint(pset, classes, scores)
+        ref.add_frame("v", 0, gi, gc, inst, cat, pcls)
+        fast = UnitCounts(C)
+        fast.add_painted(geom, ids, scores)
+        assert fast.keys == ref.keys, trial
+        np.testing.assert_array_equal(fast.instance, ref.instance, err_msg=str(trial))
+        np.testing.assert_array_equal(fast.pixel, ref.pixel, err_msg=str(trial))

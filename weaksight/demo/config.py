@@ -22,6 +22,9 @@ class DemoConfig(BaseModel):
     test_videos: int = Field(4, ge=1, description="mixed videos of unseen instances (more = steadier scores)")
     frames_per_video: int = Field(16, ge=1)
     objects_per_video: int = Field(6, ge=1)
+    # the test set on its own: many short videos give many independent test objects for few frames
+    test_frames_per_video: int | None = Field(None, ge=1, description="None: frames_per_video")
+    test_objects_per_video: int | None = Field(None, ge=1, description="None: objects_per_video")
     # --- pretraining (the paper: ModelNet40 views for the Depth-Net, ImageNet for the RGB-Net) --------
     pretrain_meshes_per_category: int = Field(4, ge=1, description="meshes per generic CAD family")
     pretrain_points: int = Field(10000, ge=1000, description="surface points per mesh (the paper: 40,000)")
@@ -41,6 +44,16 @@ class DemoConfig(BaseModel):
     train_replay_fps: float = Field(8.0, gt=0)
     test_replay_fps: float = Field(10.0, gt=0)
     device: str = "cpu"
+    # --- evaluation (evaluation/): intervals, oracle proposals, GP without capture, the learning curve -----
+    bootstrap_replicates: int = Field(2000, ge=100, description="resamples of the test objects per interval")
+    oracle: bool = Field(True, description="also score the recognizer on ground-truth masks as proposals")
+    score_uncontrolled_gp: bool = Field(
+        True, description="when the live propagation used controlled capture, measure it without, offline"
+    )
+    curve_budgets: list[int] = Field(default_factory=lambda: [1, 2, 5, 10, 20], description="[] = no curve")
+    curve_iterations_scale: float = Field(
+        0.5, gt=0, description="the curve's fine-tune per budget, x the preset's iterations"
+    )
     # --- robustness check: kill this service once mid-demo (the launcher must restart it) -----------
     kill_service: str | None = None
     timeout_s: float = Field(1800.0, gt=0, description="give up on any one wait after this long")

@@ -40,7 +40,7 @@ from common.categories import CATEGORIES
 from common.config import ConfigError, parse_overrides
 from common.dataset import VideoReader, find_videos
 from common.masks import rle_decode
-from common.messages import ModelAnnouncement, ProposalSet, SemanticResult, ServiceStatus
+from common.messages import ModelAnnouncement, ProposalSet, SemanticResult, ServiceStatus, TrainProgress
 from weaksight.demo.config import DemoConfig, load_demo_config
 from weaksight.demo.truth import ProposalTruth, proposal_truth
 
@@ -154,6 +154,8 @@ class Demo:
         self.gt_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         self.launcher = None
         self.bus: ZenohBus | None = None
+        self.t_start = time.perf_counter()  # the summary's wall_s
+        self.train_progress: list[dict[str, Any]] = []
 
     # --- helpers ----------------------------------------------------------------------------------
     def bus_flags(self) -> list[str]:
@@ -275,6 +277,8 @@ class Demo:
                 seed=c.seed,
                 width=c.width,
                 height=c.height,
+                test_frames_per_video=c.test_frames_per_video,
+                test_objects_per_video=c.test_objects_per_video,
             )
         self.dataset = summary
         self.videos = {p.name: p for p in find_videos(self.data_dir)}
@@ -539,6 +543,8 @@ class Demo:
     def step_train(self) -> None:
         c = self.cfg
         cap = Capture(self.bus, self.bus.keys.model_announce(), ModelAnnouncement)
+        # the trainer's progress messages carry the loss: the report plots the fine-tuning loss curve
+        progress = Capture(self.bus, self.bus.keys.train_progress("*"), TrainProgress)
         try:
             if not self.job_id:
                 self.job_id = self.client().api("enqueue", eta=c.eta, preset=c.preset, arch=c.arch)["job"][
@@ -554,6 +560,12 @@ class Demo:
             ann = wait_until(deployed, c.timeout_s, f"the trainer to finish job {self.job_id}", poll=1.0)
         finally:
             cap.stop()
+            progress.stop()
+        self.train_progress = [
+            {"stage": p.stage, "step": p.step, "total": p.total, "loss": p.loss}
+            for p in progress.items
+            if p.job_id == self.job_id and p.loss is not None and p.loss == p.loss  # NaN: fetching crops
+        ]
 
         def swapped() -> bool:  # the recognizer's status names its active model as counter "model:<version>"
             st = self.service_status("recognizer")
@@ -565,6 +577,7 @@ class Demo:
             "model_version": ann.version,
             "metrics": ann.metrics,
             "job_id": self.job_id,
+            "loss_curve": self.train_progress,
         }
         console.print(f"model {ann.version} deployed; recognizer switched")
 
@@ -616,26 +629,51 @@ class Demo:
         if self.launcher is not None:
             self.launcher.stop()
 
+    def model_path(self) -> Path:
+        """The deployed fine-tuned model's checkpoint in the trainer's registry."""
+        from services.trainer.registry import ModelRegistry
+
+        return ModelRegistry(self.out / "trainer" / "registry").path(self.model_version)
+
     def step_score(self) -> None:
         from weaksight.demo.report import score_and_report
 
         score_and_report(self)
 
 
-def run_demo_cli(config: Path | None, out: Path | None, set_: list[str]) -> None:
+def run_demo_cli(config: Path | None, out: Path | None, set_: list[str], seeds: int = 1) -> dict:
+    """One demo, or with seeds > 1 one per world seed (seed, seed + 1, ...) under <out>/seed_<k>/ and the
+    mean and spread of their summaries in <out>/seeds.json."""
     try:
         cfg = load_demo_config(config, parse_overrides(set_))
     except ConfigError as e:
         console.print(f"[red]demo: {e}[/red]")
         raise typer.Exit(2) from None
+    if seeds < 1:
+        console.print(f"[red]demo: --seeds must be >= 1, got {seeds}[/red]")
+        raise typer.Exit(2)
     out = out or Path("runs/demo")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    try:
-        result = Demo(cfg, out).run()
-    except StepFailed as e:
-        console.print(f"[red bold]demo failed[/red bold]: {e}")
-        raise typer.Exit(1) from None
+    runs: dict[int, dict] = {}
+    for k in range(seeds):
+        c = cfg if seeds == 1 else cfg.model_copy(update={"seed": cfg.seed + k})
+        where = out if seeds == 1 else out / f"seed_{c.seed}"
+        where.mkdir(parents=True, exist_ok=True)
+        if seeds > 1:
+            console.rule(f"[bold]world seed {c.seed} ({k + 1} of {seeds}) -> {where}")
+        try:
+            runs[c.seed] = Demo(c, where).run()
+        except StepFailed as e:
+            console.print(f"[red bold]demo failed[/red bold] (seed {c.seed}): {e}")
+            raise typer.Exit(1) from None
+    result = runs[cfg.seed]
+    if seeds > 1:
+        from evaluation.seeds import print_seed_table, seed_summary
+
+        result = seed_summary({s: r["summary"] for s, r in runs.items()})
+        (out / "seeds.json").write_text(json.dumps(result, indent=1))
+        print_seed_table(result)
     console.print(
         f"[bold green]demo finished in {time.perf_counter() - t0:.0f} s[/bold green]; report in {out}"
     )

@@ -10,6 +10,7 @@ P/R/F counts a detection of class c as true when it overlaps a ground-truth obje
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,19 +19,19 @@ import numpy as np
 
 from common.categories import CATEGORIES
 from common.messages import SemanticResult
-from common.metrics import SemanticAccumulator, paint
 from common.report import console, print_table
 
 if TYPE_CHECKING:
     from weaksight.demo.flow import Demo
 
 
-def baseline_predictions(demo: Demo) -> dict[tuple[str, int], tuple[dict[int, str], dict[int, float]]]:
+def baseline_predictions(
+    demo: Demo, rec: Any, feats_test: dict[tuple[str, int], np.ndarray]
+) -> dict[tuple[str, int], tuple[dict[int, str], dict[int, float]]]:
     """The linear SVM on manual labels, applied to every test proposal (pretrained-net features)."""
+    from evaluation.curve import predictions_from_scores
     from services.labeler.baseline import LinearSVMBaseline
-    from services.recognizer.core import Recognizer, RecognizerConfig
 
-    rec = Recognizer(RecognizerConfig(checkpoint=str(demo.pretrained), device=demo.cfg.device))
     man = demo.manual_crops
     xm = rec.features(
         np.stack([m["rgb"] for m in man]), np.stack([m["depth"] for m in man]), man[0]["depth_scale"]
@@ -39,22 +40,7 @@ def baseline_predictions(demo: Demo) -> dict[tuple[str, int], tuple[dict[int, st
     net = rec.active.model
     svm = LinearSVMBaseline(len(CATEGORIES), block_dims=(net.rgb.feature_dim, net.depth.feature_dim))
     svm.fit(xm.astype(np.float32), ym)
-    out = {}
-    for ps in demo.test_sets:
-        if not ps.proposals:
-            out[(ps.video, ps.frame_index)] = ({}, {})
-            continue
-        x = rec.features(
-            np.stack([p.rgb_crop for p in ps.proposals]),
-            np.stack([p.depth_crop for p in ps.proposals]),
-            ps.depth_scale,
-        )
-        pred, score = svm.predict(x.astype(np.float32))
-        out[(ps.video, ps.frame_index)] = (
-            {p.index: CATEGORIES[int(k)] for p, k in zip(ps.proposals, pred, strict=True)},
-            {p.index: float(s) for p, s in zip(ps.proposals, score, strict=True)},
-        )
-    return out
+    return predictions_from_scores(demo.test_sets, feats_test, svm.predict)
 
 
 def ours_predictions(
@@ -66,24 +52,6 @@ def ours_predictions(
         sc = {r.index: r.probability for r in s.results if r.usable}
         out[(s.video, s.frame_index)] = (cls, sc)
     return out
-
-
-def score(demo: Demo, preds: dict) -> dict:
-    acc = SemanticAccumulator(len(CATEGORIES), list(CATEGORIES))
-    missing = 0
-    for ps in demo.test_sets:
-        key = (ps.video, ps.frame_index)
-        if key not in preds:
-            missing += 1
-            classes, scores = {}, {}
-        else:
-            classes, scores = preds[key]
-        cat, inst, pcls = paint(ps, classes, scores)
-        gi, gc = demo.gt(ps.video, ps.frame_index)
-        acc.add(gi, gc, cat, inst, pcls)
-    s = acc.summary()
-    s["frames_without_result"] = missing
-    return s
 
 
 def write_ply(path: Path, cloud: np.ndarray) -> None:
@@ -112,9 +80,8 @@ def write_ply(path: Path, cloud: np.ndarray) -> None:
 
 def compact(prf: str) -> str:
     """'42.9% / 53.6% / 17.1%' -> '43/54/17' for a terminal-width table."""
-    return "/".join(
-        str(round(float(x.strip().rstrip("%")))) if x.strip() != "-" else "-" for x in prf.split("/")
-    )
+    parts = [x.split("[")[0].strip() for x in prf.split(" / ")]
+    return "/".join(str(round(float(x.rstrip("%")))) if x != "-" else "-" for x in parts)
 
 
 def pct(v: float | None) -> str:
@@ -133,7 +100,12 @@ def instances_in_videos(demo: Demo) -> dict[str, dict[str, int]]:
     return {split: {c: len(seen[split].get(c, ())) for c in CATEGORIES} for split in seen}
 
 
-def table_rows(demo: Demo, ours: dict, base: dict) -> list[dict[str, Any]]:
+def ci_text(s: dict, kind: str = "instance") -> str:
+    ci = s.get("ci95", {}).get(kind, {}).get("f")
+    return "" if not ci else f" [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+
+
+def table_rows(demo: Demo, ours: dict, base: dict, oracle: dict | None = None) -> list[dict[str, Any]]:
     r = demo.result
     inst = instances_in_videos(demo)
     r["instances_in_videos"] = inst
@@ -146,41 +118,81 @@ def table_rows(demo: Demo, ours: dict, base: dict) -> list[dict[str, Any]]:
         prop = r["propagation"]["per_category"][cat]
         oi, op = ours["per_category"][cat]["instance"], ours["per_category"][cat]["pixel"]
         bi, bp = base["per_category"][cat]["instance"], base["per_category"][cat]["pixel"]
-        rows.append(
-            {
-                "category": cat,
-                "instances (train/test)": f"{inst['train'][cat]}/{inst['test'][cat]}",
-                "unlabelled T.E.": unl,
-                "labelled T.E.": r["labelling"]["per_category"][cat],
-                "GP labelled T.E.": prop["gp_labels"],
-                "GP label precision": pct(prop["precision"]),
-                "SVM inst P/R/F": f"{pct(bi['precision'])} / {pct(bi['recall'])} / {pct(bi['f'])}",
-                "ours inst P/R/F": f"{pct(oi['precision'])} / {pct(oi['recall'])} / {pct(oi['f'])}",
-                "SVM pix P/R/F": f"{pct(bp['precision'])} / {pct(bp['recall'])} / {pct(bp['f'])}",
-                "ours pix P/R/F": f"{pct(op['precision'])} / {pct(op['recall'])} / {pct(op['f'])}",
-            }
-        )
-    om, bm = ours["mean"], base["mean"]
-    rows.append(
-        {
-            "category": "overall/ave.",
-            "instances (train/test)": f"{sum(inst['train'].values())}/{sum(inst['test'].values())}",
-            "unlabelled T.E.": sum(per_video_props.values()),
-            "labelled T.E.": r["labelling"]["manual_labels"],
-            "GP labelled T.E.": r["propagation"]["gp_labels"],
-            "GP label precision": pct(r["propagation"]["gp_precision"]),
-            "SVM inst P/R/F": " / ".join(pct(bm["instance"][k]) for k in ("precision", "recall", "f")),
-            "ours inst P/R/F": " / ".join(pct(om["instance"][k]) for k in ("precision", "recall", "f")),
-            "SVM pix P/R/F": " / ".join(pct(bm["pixel"][k]) for k in ("precision", "recall", "f")),
-            "ours pix P/R/F": " / ".join(pct(om["pixel"][k]) for k in ("precision", "recall", "f")),
+        row = {
+            "category": cat,
+            "instances (train/test)": f"{inst['train'][cat]}/{inst['test'][cat]}",
+            "unlabelled T.E.": unl,
+            "labelled T.E.": r["labelling"]["per_category"][cat],
+            "GP labelled T.E.": prop["gp_labels"],
+            "GP label precision": pct(prop["precision"]),
+            "SVM inst P/R/F": f"{pct(bi['precision'])} / {pct(bi['recall'])} / {pct(bi['f'])}",
+            "ours inst P/R/F": f"{pct(oi['precision'])} / {pct(oi['recall'])} / {pct(oi['f'])}",
+            "SVM pix P/R/F": f"{pct(bp['precision'])} / {pct(bp['recall'])} / {pct(bp['f'])}",
+            "ours pix P/R/F": f"{pct(op['precision'])} / {pct(op['recall'])} / {pct(op['f'])}",
         }
-    )
+        if oracle is not None:
+            row["ours on oracle proposals inst F"] = pct(oracle["per_category"][cat]["instance"]["f"])
+        rows.append(row)
+    om, bm = ours["mean"], base["mean"]
+    row = {
+        "category": "overall/ave.",
+        "instances (train/test)": f"{sum(inst['train'].values())}/{sum(inst['test'].values())}",
+        "unlabelled T.E.": sum(per_video_props.values()),
+        "labelled T.E.": r["labelling"]["manual_labels"],
+        "GP labelled T.E.": r["propagation"]["gp_labels"],
+        "GP label precision": pct(r["propagation"]["gp_precision"]),
+        # the mean F carries its 95% bootstrap interval over test objects, in brackets
+        "SVM inst P/R/F": " / ".join(pct(bm["instance"][k]) for k in ("precision", "recall", "f"))
+        + ci_text(base),
+        "ours inst P/R/F": " / ".join(pct(om["instance"][k]) for k in ("precision", "recall", "f"))
+        + ci_text(ours),
+        "SVM pix P/R/F": " / ".join(pct(bm["pixel"][k]) for k in ("precision", "recall", "f"))
+        + ci_text(base, "pixel"),
+        "ours pix P/R/F": " / ".join(pct(om["pixel"][k]) for k in ("precision", "recall", "f"))
+        + ci_text(ours, "pixel"),
+    }
+    if oracle is not None:
+        row["ours on oracle proposals inst F"] = pct(oracle["mean"]["instance"]["f"]) + ci_text(oracle)
+    rows.append(row)
     return rows
+
+
+def _frac(v: Any) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
+def _ci(v: Any) -> str:
+    return "-" if not v else f"[{100 * v[0]:.1f}%, {100 * v[1]:.1f}%]"
 
 
 def markdown(rows: list[dict[str, Any]], result: dict) -> str:
     cols = list(rows[0])
-    out = ["# weaksight demo results", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    sm = result.get("summary", {})
+    out = [
+        "# weaksight demo results",
+        "",
+        f"Mean instance-wise F over categories on {sm.get('test_objects')} unseen test objects "
+        "(95% bootstrap interval over test objects in brackets):",
+        "",
+        "| system | instance F | 95% interval | pixel F |",
+        "|---|---|---|---|",
+        f"| weaksight (live) | {_frac(sm.get('ours_instance_f'))} | {_ci(sm.get('ours_instance_f_ci95'))} | "
+        f"{_frac(sm.get('ours_pixel_f'))} |",
+        f"| SVM baseline (same proposals and labels) | {_frac(sm.get('baseline_instance_f'))} | "
+        f"{_ci(sm.get('baseline_instance_f_ci95'))} | {_frac(sm.get('baseline_pixel_f'))} |",
+        f"| weaksight on oracle proposals (ground-truth masks) | {_frac(sm.get('oracle_instance_f'))} | "
+        f"{_ci(result.get('oracle', {}).get('ci95', {}).get('instance', {}).get('f'))} | "
+        f"{_frac(result.get('oracle', {}).get('mean', {}).get('pixel', {}).get('f'))} |",
+        "",
+        f"GP labels: precision {_frac(sm.get('gp_precision'))} without controlled capture, labelled share "
+        f"{_frac(sm.get('gp_labelled_share'))} of {sm.get('unlabelled_proposals')} unlabelled proposals; "
+        f"precision {_frac(sm.get('gp_precision_controlled'))} with controlled capture. "
+        f"{sm.get('manual_labels')} manual labels. Wall time {sm.get('wall_s') or 0:.0f} s.",
+    ]
+    notes = result.get("summary_notes", {})
+    if notes:
+        out += ["", *[f"- {k}: {v}" for k, v in notes.items()]]
+    out += ["", "## The paper's table", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     out += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
     live = result.get("live", {})
     out += [
@@ -188,11 +200,31 @@ def markdown(rows: list[dict[str, Any]], result: dict) -> str:
         f"Live test replay: {live.get('frames_sent')} frames published at {live.get('publish_fps')} fps, "
         f"{live.get('semantic_results')} semantic results at {live.get('results_per_s', 0):.1f} results/s, "
         f"median latency {live.get('latency_ms_median') or 0:.0f} ms (p90 {live.get('latency_ms_p90') or 0:.0f} ms).",
-        "",
-        f"Instance-wise F (mean over categories): weaksight {pct(result['scores']['ours']['mean']['instance']['f'])}, "
-        f"SVM baseline {pct(result['scores']['baseline']['mean']['instance']['f'])}.",
     ]
+    if result.get("curve"):
+        out += ["", "## Learning curve", "", "![learning curve](curve.png)", "", curve_table(result["curve"])]
+    if result.get("training", {}).get("loss_plot"):
+        out += ["", "## Fine-tuning loss", "", "![fine-tuning loss](loss.png)"]
     return "\n".join(out) + "\n"
+
+
+def curve_table(curve: dict) -> str:
+    sys_names = [s for s in curve["systems"] if curve["systems"][s]]
+    lines = [
+        "| labels per category | " + " | ".join(sys_names) + " | GP labels (precision) |",
+        "|---|" + "---|" * (len(sys_names) + 1),
+    ]
+    props = {p["budget"]: p for p in curve.get("propagation", [])}
+    for i, b in enumerate(p["budget"] for p in curve["systems"][sys_names[0]]):
+        cells = []
+        for s in sys_names:
+            pt = curve["systems"][s][i]
+            cells.append(f"{_frac(pt['instance_f'])} {_ci(pt['instance_f_ci95'])}")
+        pr = props.get(b, {})
+        lines.append(
+            f"| {b} | " + " | ".join(cells) + f" | {pr.get('gp_labels')} ({_frac(pr.get('gp_precision'))}) |"
+        )
+    return "\n".join(lines)
 
 
 def save_eval_files(demo: Demo) -> None:
@@ -221,16 +253,64 @@ def save_eval_files(demo: Demo) -> None:
     save_run(demo.out, demo.test_sets, demo.semantic, labels, truth)
 
 
+def announce(what: str) -> float:
+    console.print(f"[dim]{what}[/dim]")
+    return time.perf_counter()
+
+
 def score_and_report(demo: Demo) -> None:
-    out = demo.out
+    from evaluation.curve import score_systems, test_features
+    from evaluation.scoring import GroundTruthCache
+    from services.recognizer.core import Recognizer, RecognizerConfig
+
+    out, c = demo.out, demo.cfg
+    timings: dict[str, float] = {}
     save_eval_files(demo)
-    ours_p = ours_predictions(demo.semantic)
-    base_p = baseline_predictions(demo)
-    ours, base = score(demo, ours_p), score(demo, base_p)
+    # the live propagation was controlled when training videos were declared with their category
+    demo.result["captures_declared"] = len(live_captures(demo))
+    gt = GroundTruthCache({p.name: p for p in demo.test_videos})
+    t = announce("features of the test proposals (pretrained nets) for the SVM baseline and the curve")
+    rec_pre = Recognizer(RecognizerConfig(checkpoint=str(demo.pretrained), device=c.device, label_map=False))
+    feats_test = test_features(rec_pre, demo.test_sets)
+    preds = {
+        "ours": ours_predictions(demo.semantic),
+        "baseline": baseline_predictions(demo, rec_pre, feats_test),
+    }
+    t = announce("scoring weaksight and the SVM baseline (bootstrap over test objects)")
+    scores = score_systems(demo.test_sets, preds, gt, c.bootstrap_replicates, c.seed)
+    ours, base = scores["ours"], scores["baseline"]
     demo.result["scores"] = {"ours": ours, "baseline": base}
+    timings["score"] = time.perf_counter() - t
     chance = 1.0 / len(CATEGORIES)
     demo.result["chance_level"] = chance
-    rows = table_rows(demo, ours, base)
+    oracle = None
+    if c.oracle:
+        from evaluation.oracle import oracle_scores
+
+        t = announce("the fine-tuned recognizer on oracle proposals (ground-truth masks)")
+        rec_ft = Recognizer(
+            RecognizerConfig(checkpoint=str(demo.model_path()), device=c.device, label_map=False)
+        )
+        side = next((ps.proposals[0].rgb_crop.shape[0] for ps in demo.test_sets if ps.proposals), 224)
+        frames = [(ps.video, ps.frame_index) for ps in demo.test_sets]
+        oracle = oracle_scores(rec_ft, gt, frames, side, c.bootstrap_replicates)
+        demo.result["oracle"] = oracle
+        timings["oracle"] = time.perf_counter() - t
+    if c.score_uncontrolled_gp and not uncontrolled_propagation(demo.result):
+        t = announce("the labeler's GPC without controlled capture (same labels and features, offline)")
+        demo.result["propagation_uncontrolled_offline"] = offline_propagation(demo)
+        timings["gp_uncontrolled"] = time.perf_counter() - t
+    if c.curve_budgets:
+        t = announce(f"learning curve over {list(c.curve_budgets)} manual labels per category")
+        demo.result["curve"] = learning_curve(demo, gt, feats_test)
+        timings["curve"] = time.perf_counter() - t
+    loss = demo.result.get("training", {}).get("loss_curve")
+    if loss:
+        plot_loss(loss, out / "loss.png")
+        demo.result["training"]["loss_plot"] = "loss.png"
+    demo.result["report_seconds"] = {k: round(v, 1) for k, v in timings.items()}
+    demo.result["summary"], demo.result["summary_notes"] = summary(demo)
+    rows = table_rows(demo, ours, base, oracle)
     demo.result["table"] = rows
     stats_cols = [
         "category",
@@ -241,10 +321,14 @@ def score_and_report(demo: Demo) -> None:
         "GP label precision",
     ]
     print_table("weaksight demo: training data (the paper's table, upper half)", rows, stats_cols)
-    short = [{"category": r["category"], **{k: compact(r[k]) for k in r if "P/R/F" in k}} for r in rows]
+    short = [
+        {"category": r["category"], **{k: compact(r[k]) for k in r if "P/R/F" in k or "oracle" in k}}
+        for r in rows
+    ]
     print_table(
         "detection + recognition on the test videos, P/R/F in % (the paper's table, lower half)", short
     )
+    print_summary(demo.result["summary"])
     (out / "results.json").write_text(json.dumps(demo.result, indent=1, default=str))
     (out / "results.md").write_text(markdown(rows, demo.result))
     # pictures: semantic overlays of a few test frames, and one frame's 3D semantic cloud
@@ -274,3 +358,214 @@ def score_and_report(demo: Demo) -> None:
             "points": len(with_cloud.cloud),
         }
     console.print(f"wrote {out / 'results.json'}, {out / 'results.md'}, {pics}/ and the semantic cloud PLY")
+
+
+# ------------------------------------------------------------------------------------------------
+# GP propagation without controlled capture, the learning curve, the loss plot and the flat summary
+
+
+def live_captures(demo: Demo) -> dict[str, str]:
+    """The training videos declared as captured with one category (the labeler store says)."""
+    from services.labeler.store import ProposalStore
+
+    store = ProposalStore(demo.out / "labeler", durability="normal")
+    try:
+        return store.captures()
+    finally:
+        store.close()
+
+
+def propagation_views(result: dict) -> tuple[dict | None, dict | None]:
+    """(without controlled capture, with it): the live propagation dicts that say which they are
+    (`controlled`), the live one inferred from the declared captures, then the offline check."""
+    unc = ctl = None
+    for key in ("propagation", "propagation_uncontrolled", "propagation_controlled"):
+        d = result.get(key)
+        if not isinstance(d, dict) or d.get("gp_precision", "missing") == "missing":
+            continue
+        controlled = d.get("controlled")
+        if controlled is None:
+            controlled = bool(result.get("captures_declared"))
+        if controlled and ctl is None:
+            ctl = d
+        elif not controlled and unc is None:
+            unc = d
+    if unc is None and isinstance(result.get("propagation_uncontrolled_offline"), dict):
+        unc = result["propagation_uncontrolled_offline"]
+    return unc, ctl
+
+
+def uncontrolled_propagation(result: dict) -> dict | None:
+    d = propagation_views(result)[0]
+    return d if d is not None and d is not result.get("propagation_uncontrolled_offline") else None
+
+
+def offline_propagation(demo: Demo) -> dict:
+    """The labeler's GPC on the demo's own manual labels and pretrained features, every proposal competing
+    over all categories: what propagation without controlled capture gives (measured, not the live run)."""
+    from evaluation.curve import fit_and_propagate, pool_features
+    from services.labeler.features import FeatureStore
+    from services.labeler.store import ProposalStore
+
+    c = demo.cfg
+    t0 = time.perf_counter()
+    store = ProposalStore(demo.out / "labeler", durability="normal")
+    try:
+        fstore = FeatureStore(demo.out / "labeler" / "features")
+        ids, X, dims = pool_features(store, fstore, demo.pretrained_version, demo.pretrained, console.print)
+    finally:
+        store.close()
+    truth = {pid: [t.category] for pid in ids if (t := demo.truth_of(pid)) is not None}
+    _, _, prop = fit_and_propagate(X, ids, demo.manual, dims, c.tau, truth)
+    prop["source"] = (
+        "offline: the labeler's GPC, the demo's manual labels and pretrained features, no capture"
+    )
+    prop["seconds"] = round(time.perf_counter() - t0, 1)
+    return prop
+
+
+def learning_curve(demo: Demo, gt: Any, feats_test: dict) -> dict:
+    from evaluation.curve import CurveConfig, run_curve, write_curve
+
+    c = demo.cfg
+    cfg = CurveConfig(
+        budgets=tuple(c.curve_budgets),
+        tau=c.tau,
+        eta=c.eta,
+        arch=c.arch,
+        preset=c.preset,
+        iterations_scale=c.curve_iterations_scale,
+        controlled=bool(propagation_views(demo.result)[1] is demo.result.get("propagation")),
+        seed=c.seed,
+        device=c.device,
+        n_boot=c.bootstrap_replicates,
+    )
+    truth = {}
+    for pid in demo.proposal_meta:
+        t = demo.truth_of(pid)
+        if t is not None:
+            truth[pid] = [t.category, t.iou, t.is_clean(c.clean_iou)]
+    curve = run_curve(
+        demo.out / "labeler",
+        demo.pretrained,
+        demo.test_sets,
+        gt,
+        truth,
+        cfg,
+        demo.out / "curve",
+        demo.pretrained_version,
+        feats_test,
+        log=console.print,
+    )
+    quota = demo.result["labelling"]["manual_labels"] / len(CATEGORIES)
+    sc = demo.result["scores"]
+    live = {
+        "weaksight": (quota, sc["ours"]["mean"]["instance"]["f"]),
+        "baseline": (quota, sc["baseline"]["mean"]["instance"]["f"]),
+    }
+    write_curve(curve, demo.out, live)
+    curve["png"] = "curve.png"
+    return curve
+
+
+def plot_loss(points: list[dict], path: Path) -> Path:
+    """The fine-tuning loss the trainer reported (TrainProgress), stage after stage."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=120)
+    offset = 0
+    for stage in dict.fromkeys(p["stage"] for p in points):
+        pts = [p for p in points if p["stage"] == stage and p.get("loss") is not None]
+        if not pts:
+            continue
+        ax.plot([offset + p["step"] for p in pts], [p["loss"] for p in pts], ".-", label=stage)
+        offset += max(p["total"] for p in pts)
+    ax.set_xlabel("iteration (steps depth, both, fusion one after another)")
+    ax.set_ylabel("weighted training loss")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+SUMMARY_KEYS = (
+    "ours_instance_f",
+    "ours_instance_f_ci95",
+    "baseline_instance_f",
+    "baseline_instance_f_ci95",
+    "ours_pixel_f",
+    "baseline_pixel_f",
+    "oracle_instance_f",
+    "gp_precision",
+    "gp_labelled_share",
+    "gp_precision_controlled",
+    "unlabelled_proposals",
+    "manual_labels",
+    "test_objects",
+    "wall_s",
+)
+
+
+def summary(demo: Demo) -> tuple[dict[str, Any], dict[str, str]]:
+    """The flat summary of the issue's report contract (fractions in [0, 1]; None = not measured) and a
+    note per figure that needs one (where it comes from)."""
+    r = demo.result
+    ours, base = r["scores"]["ours"], r["scores"]["baseline"]
+    unc, ctl = propagation_views(r)
+    lab = r["labelling"]
+    notes: dict[str, str] = {}
+
+    def share(d: dict | None) -> float | None:
+        if d is None:
+            return None
+        if d.get("gp_labelled_share") is not None:
+            return d["gp_labelled_share"]
+        pool = lab["proposals"] - lab["manual_labels"]
+        return d["gp_labels"] / pool if pool and d.get("gp_labels") is not None else None
+
+    if unc is not None and unc is r.get("propagation_uncontrolled_offline"):
+        notes["gp_precision"] = unc["source"]
+    elif unc is None:
+        notes["gp_precision"] = (
+            "not measured: the live run used controlled capture and the offline check is off"
+        )
+    if ctl is None:
+        notes["gp_precision_controlled"] = "not measured: no propagation with controlled capture in this run"
+    notes["ci95"] = (
+        f"percentile bootstrap, {ours['bootstrap']['replicates']} replicates over "
+        f"{ours['bootstrap']['units']} units (test objects, plus one background unit per frame)"
+    )
+    s = {
+        "ours_instance_f": ours["mean"]["instance"]["f"],
+        "ours_instance_f_ci95": ours.get("ci95", {}).get("instance", {}).get("f"),
+        "baseline_instance_f": base["mean"]["instance"]["f"],
+        "baseline_instance_f_ci95": base.get("ci95", {}).get("instance", {}).get("f"),
+        "ours_pixel_f": ours["mean"]["pixel"]["f"],
+        "baseline_pixel_f": base["mean"]["pixel"]["f"],
+        "oracle_instance_f": r["oracle"]["mean"]["instance"]["f"] if r.get("oracle") else None,
+        "gp_precision": None if unc is None else unc.get("gp_precision"),
+        "gp_labelled_share": share(unc),
+        "gp_precision_controlled": None if ctl is None else ctl.get("gp_precision"),
+        "unlabelled_proposals": lab["proposals"] - lab["manual_labels"],
+        "manual_labels": lab["manual_labels"],
+        "test_objects": ours["test_objects"],
+        "wall_s": round(time.perf_counter() - demo.t_start, 1),
+    }
+    assert tuple(s) == SUMMARY_KEYS
+    return s, notes
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    def f(v: Any) -> str:
+        if v is None:
+            return "-"
+        if isinstance(v, list):
+            return f"[{100 * v[0]:.1f}%, {100 * v[1]:.1f}%]"
+        return f"{100 * v:.1f}%" if isinstance(v, float) and v <= 1 else str(v)
+
+    print_table("summary", [{"figure": k, "value": f(v)} for k, v in s.items()])
