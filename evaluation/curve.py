@@ -20,6 +20,7 @@ the curve's, not the live demo's.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -246,6 +247,8 @@ def run_curve(
     t0 = time.perf_counter()
     C = len(CATEGORIES)
     work_dir = Path(work_dir)
+    # a fresh registry and work folder: a fine-tune checkpoint of an earlier curve must never be resumed
+    shutil.rmtree(work_dir, ignore_errors=True)
     store = ProposalStore(Path(store_dir), durability="normal")
     try:
         fstore = FeatureStore(Path(store_dir) / "features")

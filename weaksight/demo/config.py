@@ -19,12 +19,14 @@ class DemoConfig(BaseModel):
     width: int = 960
     height: int = 540
     train_videos_per_category: int = Field(1, ge=1)
-    test_videos: int = Field(4, ge=1, description="mixed videos of unseen instances (more = steadier scores)")
+    # 30 short test videos of 8 objects: ~240 test objects, enough for a 95% interval of about +-5 points on
+    # the mean instance-wise F (the bootstrap reports the interval actually reached)
+    test_videos: int = Field(30, ge=1, description="mixed videos of unseen instances (more = steadier scores)")
     frames_per_video: int = Field(16, ge=1)
     objects_per_video: int = Field(6, ge=1)
     # the test set on its own: many short videos give many independent test objects for few frames
-    test_frames_per_video: int | None = Field(None, ge=1, description="None: frames_per_video")
-    test_objects_per_video: int | None = Field(None, ge=1, description="None: objects_per_video")
+    test_frames_per_video: int | None = Field(6, ge=1, description="None: frames_per_video")
+    test_objects_per_video: int | None = Field(8, ge=1, description="None: objects_per_video")
     # --- pretraining (the paper: ModelNet40 views for the Depth-Net, ImageNet for the RGB-Net) --------
     pretrain_meshes_per_category: int = Field(4, ge=1, description="meshes per generic CAD family")
     pretrain_points: int = Field(10000, ge=1000, description="surface points per mesh (the paper: 40,000)")
