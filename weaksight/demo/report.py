@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -210,6 +211,8 @@ def markdown(rows: list[dict[str, Any]], result: dict) -> str:
 
 def curve_table(curve: dict) -> str:
     sys_names = [s for s in curve["systems"] if curve["systems"][s]]
+    if not sys_names:
+        return "(no budget could be run)"
     lines = [
         "| labels per category | " + " | ".join(sys_names) + " | GP labels (precision) |",
         "|---|" + "---|" * (len(sys_names) + 1),
@@ -253,6 +256,17 @@ def save_eval_files(demo: Demo) -> None:
     save_run(demo.out, demo.test_sets, demo.semantic, labels, truth)
 
 
+def oracle_run(demo: Demo, gt: Any) -> dict:
+    from evaluation.oracle import oracle_scores
+    from services.recognizer.core import Recognizer, RecognizerConfig
+
+    c = demo.cfg
+    rec = Recognizer(RecognizerConfig(checkpoint=str(demo.model_path()), device=c.device, label_map=False))
+    side = next((ps.proposals[0].rgb_crop.shape[0] for ps in demo.test_sets if ps.proposals), 224)
+    frames = [(ps.video, ps.frame_index) for ps in demo.test_sets]
+    return oracle_scores(rec, gt, frames, side, c.bootstrap_replicates)
+
+
 def announce(what: str) -> float:
     console.print(f"[dim]{what}[/dim]")
     return time.perf_counter()
@@ -284,30 +298,41 @@ def score_and_report(demo: Demo) -> None:
     chance = 1.0 / len(CATEGORIES)
     demo.result["chance_level"] = chance
     oracle = None
-    if c.oracle:
-        from evaluation.oracle import oracle_scores
+    errors: dict[str, str] = {}
 
-        t = announce("the fine-tuned recognizer on oracle proposals (ground-truth masks)")
-        rec_ft = Recognizer(
-            RecognizerConfig(checkpoint=str(demo.model_path()), device=c.device, label_map=False)
-        )
-        side = next((ps.proposals[0].rgb_crop.shape[0] for ps in demo.test_sets if ps.proposals), 224)
-        frames = [(ps.video, ps.frame_index) for ps in demo.test_sets]
-        oracle = oracle_scores(rec_ft, gt, frames, side, c.bootstrap_replicates)
-        demo.result["oracle"] = oracle
-        timings["oracle"] = time.perf_counter() - t
+    def optional(name: str, fn: Callable[[], Any]) -> Any:
+        """An extra figure that fails says so in the report (and the summary leaves it None); the paper's
+        table and the scores above still get written."""
+        t = time.perf_counter()
+        try:
+            return fn()
+        except Exception as e:  # noqa: BLE001 - reported, not swallowed
+            errors[name] = f"{type(e).__name__}: {e}"
+            console.print(f"[red]{name} failed: {errors[name]}[/red]")
+            return None
+        finally:
+            timings[name] = time.perf_counter() - t
+
+    if c.oracle:
+        announce("the fine-tuned recognizer on oracle proposals (ground-truth masks)")
+        oracle = optional("oracle", lambda: oracle_run(demo, gt))
+        if oracle is not None:
+            demo.result["oracle"] = oracle
     if c.score_uncontrolled_gp and not uncontrolled_propagation(demo.result):
-        t = announce("the labeler's GPC without controlled capture (same labels and features, offline)")
-        demo.result["propagation_uncontrolled_offline"] = offline_propagation(demo)
-        timings["gp_uncontrolled"] = time.perf_counter() - t
+        announce("the labeler's GPC without controlled capture (same labels and features, offline)")
+        unc = optional("gp_uncontrolled", lambda: offline_propagation(demo))
+        if unc is not None:
+            demo.result["propagation_uncontrolled_offline"] = unc
     if c.curve_budgets:
-        t = announce(f"learning curve over {list(c.curve_budgets)} manual labels per category")
-        demo.result["curve"] = learning_curve(demo, gt, feats_test)
-        timings["curve"] = time.perf_counter() - t
+        announce(f"learning curve over {list(c.curve_budgets)} manual labels per category")
+        curve = optional("curve", lambda: learning_curve(demo, gt, feats_test))
+        if curve is not None:
+            demo.result["curve"] = curve
     loss = demo.result.get("training", {}).get("loss_curve")
-    if loss:
-        plot_loss(loss, out / "loss.png")
+    if loss and optional("loss_plot", lambda: plot_loss(loss, out / "loss.png")) is not None:
         demo.result["training"]["loss_plot"] = "loss.png"
+    if errors:
+        demo.result["report_errors"] = errors
     demo.result["report_seconds"] = {k: round(v, 1) for k, v in timings.items()}
     demo.result["summary"], demo.result["summary_notes"] = summary(demo)
     rows = table_rows(demo, ours, base, oracle)
@@ -536,6 +561,8 @@ def summary(demo: Demo) -> tuple[dict[str, Any], dict[str, str]]:
         )
     if ctl is None:
         notes["gp_precision_controlled"] = "not measured: no propagation with controlled capture in this run"
+    for k, v in r.get("report_errors", {}).items():
+        notes[f"{k} not measured"] = v
     notes["ci95"] = (
         f"percentile bootstrap, {ours['bootstrap']['replicates']} replicates over "
         f"{ours['bootstrap']['units']} units (test objects, plus one background unit per frame)"
