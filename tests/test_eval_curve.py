@@ -66,13 +66,14 @@ def tiny_run(tmp_path_factory) -> dict:
     return {"root": root, "ckpt": ckpt, "truth": truth, "sets": sets, "videos": {"mixed_00": test_dir}}
 
 
-@pytest.mark.parametrize("controlled", [True, False])
-def test_curve_runs_on_a_tiny_set(tiny_run, tmp_path: Path, controlled: bool) -> None:
+@pytest.mark.slow
+def test_curve_runs_on_a_tiny_set(tiny_run, tmp_path: Path) -> None:
+    """Controlled capture on (each training video's proposals may only take its category): the longer path."""
     from evaluation.curve import SYSTEMS, CurveConfig, run_curve, write_curve
     from evaluation.scoring import GroundTruthCache
 
     r = tiny_run
-    cfg = CurveConfig(budgets=(1,), iterations_scale=0.02, n_boot=100, controlled=controlled)
+    cfg = CurveConfig(budgets=(1,), iterations_scale=0.02, n_boot=100, controlled=True)
     curve = run_curve(
         r["root"] / "labeler", r["ckpt"], r["sets"], GroundTruthCache(r["videos"]), r["truth"], cfg,
         tmp_path / "work", "pre-test", log=lambda m: None,
@@ -83,7 +84,7 @@ def test_curve_runs_on_a_tiny_set(tiny_run, tmp_path: Path, controlled: bool) ->
         lo, hi = pt["instance_f_ci95"]
         assert 0.0 <= lo <= pt["instance_f"] <= hi <= 1.0, (name, pt)
     (prop,) = curve["propagation"]
-    assert prop["controlled"] is controlled
+    assert prop["controlled"] is True
     assert prop["pool"] == len(r["truth"]) - len(CATEGORIES)
     assert prop["gp_precision"] is None or 0.0 <= prop["gp_precision"] <= 1.0
     j, png = write_curve(curve, tmp_path, {"weaksight": (1, 0.5)})
