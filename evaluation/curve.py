@@ -424,9 +424,13 @@ def plot_curve(curve: dict[str, Any], path: Path, live: dict[str, Any] | None = 
         for name, (b, f) in live.items():
             color, label = style.get(name, (None, name))
             ax.plot([b], [100 * f], "*", ms=12, color=color, label=f"{name}, live demo")
+    from matplotlib.ticker import NullFormatter
+
     ax.set_xscale("log")
-    ax.set_xticks(curve["budgets"])
-    ax.set_xticklabels([str(b) for b in curve["budgets"]])
+    ticks = sorted(set(curve["budgets"]) | {round(b, 1) for b, _ in (live or {}).values()})
+    ax.set_xticks(ticks)
+    ax.set_xticklabels([f"{b:g}" for b in ticks])
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("manual labels per category")
     ax.set_ylabel("mean instance-wise F (%)")
     ax.set_ylim(0, 100)
