@@ -21,7 +21,9 @@ class DemoConfig(BaseModel):
     train_videos_per_category: int = Field(1, ge=1)
     # 30 short test videos of 8 objects: ~240 test objects, enough for a 95% interval of about +-5 points on
     # the mean instance-wise F (the bootstrap reports the interval actually reached)
-    test_videos: int = Field(30, ge=1, description="mixed videos of unseen instances (more = steadier scores)")
+    test_videos: int = Field(
+        30, ge=1, description="mixed videos of unseen instances (more = steadier scores)"
+    )
     frames_per_video: int = Field(16, ge=1)
     objects_per_video: int = Field(6, ge=1)
     # the test set on its own: many short videos give many independent test objects for few frames
