@@ -38,7 +38,11 @@ def print_seed_table(res: dict[str, Any], keys: tuple[str, ...] | None = None) -
         if k not in res["mean"]:
             continue
         frac = all(abs(v) <= 1 for v in (res["min"][k], res["max"][k]))
-        fmt = (lambda v: "-" if v is None else f"{100 * v:.1f}%") if frac else (lambda v: f"{v:.1f}")
+        fmt = (
+            (lambda v: "-" if v is None else f"{100 * v:.1f}%")
+            if frac
+            else (lambda v: "-" if v is None else f"{v:.1f}")
+        )  # noqa: E501
         row = {"figure": k}
         for s in res["seeds"]:
             row[f"seed {s}"] = fmt(res["per_seed"][str(s)][k])

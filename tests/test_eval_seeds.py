@@ -19,3 +19,11 @@ def test_seed_summary_by_hand() -> None:
     # intervals and unmeasured figures are not averaged
     assert "ours_instance_f_ci95" not in res["mean"] and "gp_precision" not in res["mean"]
     assert res["per_seed"]["1"] == per[1]
+
+
+def test_one_seed_has_no_spread_and_prints() -> None:
+    from evaluation.seeds import print_seed_table
+
+    res = seed_summary({3: {"instance_f": 0.4, "test_objects": 12}})
+    assert res["std"]["instance_f"] is None and res["mean"]["test_objects"] == 12
+    print_seed_table(res)  # a single seed prints "-" for its spread
