@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from fixtures.net import wait_until
 from typer.testing import CliRunner
 
 from common.bus import Delivery, MemoryBus, MemoryNetwork
@@ -41,12 +42,11 @@ def collect(sub, n: int, timeout: float = 30.0) -> list[ProposalSet]:
     return out
 
 
-def test_node_publishes_one_set_per_frame(scene):
+def test_node_publishes_one_set_per_frame(scene, memory_network, memory_bus):
     frame, inst = scene
-    net = MemoryNetwork()
-    node = start(net)
+    node = start(memory_network)
+    bus = memory_bus
     try:
-        bus = MemoryBus(network=net)
         sub = bus.subscribe(bus.keys.proposals("test"), ProposalSet, Delivery.RELIABLE)
         pub = bus.publisher(bus.keys.frame("test"), type(frame), Delivery.LATEST)
         for seq in range(3):
@@ -68,12 +68,11 @@ def test_node_publishes_one_set_per_frame(scene):
         node.stop()
 
 
-def test_node_keeps_newest_and_counts_skipped(scene):
+def test_node_keeps_newest_and_counts_skipped(scene, memory_network, memory_bus):
     frame, _ = scene
-    net = MemoryNetwork()
-    node = start(net)
+    node = start(memory_network)
+    bus = memory_bus
     try:
-        bus = MemoryBus(network=net)
         sub = bus.subscribe(bus.keys.proposals("test"), ProposalSet, Delivery.RELIABLE)
         pub = bus.publisher(bus.keys.frame("test"), type(frame), Delivery.LATEST)
         n = 30
@@ -88,9 +87,7 @@ def test_node_keeps_newest_and_counts_skipped(scene):
         seqs = [g.seq for g in got]
         assert seqs == sorted(seqs) and seqs[-1] == n - 1  # the newest frame is always processed
         assert len(got) < n
-        deadline = time.time() + 5
-        while node.skipped + len(got) < n and time.time() < deadline:
-            time.sleep(0.1)
+        wait_until(lambda: node.skipped + len(got) >= n, 5, what="every frame processed or skipped")
         assert node.skipped + len(got) == n  # every frame is either processed or counted as skipped
     finally:
         node.stop()

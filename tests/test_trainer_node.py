@@ -187,7 +187,7 @@ def test_with_the_real_labeler_node(tmp_path: Path):
     lab_cfg = labeler_node.LabelerConfig(
         instance="lab", store=tmp_path / "store", features=False, web=False, durability="normal", preset="cpu"
     )
-    lab = labeler_node.make_node(lab_cfg, MemoryBus(network=net))
+    lab = labeler_node.LabelerNode(MemoryBus(network=net), lab_cfg)
     lt = lab.run_in_thread()
     client = MemoryBus(network=net)
     watcher = MemoryBus(network=net)
@@ -249,6 +249,31 @@ def test_a_trainer_that_lost_its_lease_drops_the_job(world, tmp_path: Path):
         assert node.current_job is None and node.lost_lease.is_set()
         assert anns.recv(0.5) is None and lab.queue.get(job.job_id).state == "claimed"
         assert (tmp_path / "slow-work" / job.job_id).exists()  # its checkpoint stays for a later resume
+    finally:
+        node.stop()
+        t.join(10)
+        watcher.close()
+
+
+def test_the_registry_host_announces_its_deployed_model_when_it_starts(tmp_path: Path):
+    """A recognizer that started before the registry (its 'deployed' fetch unanswered) learns it from this."""
+    from fixtures.net import wait_until
+
+    cfg = node_config(tmp_path, "t-start")
+    registry = ModelRegistry(cfg.registry_dir)
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"weights")
+    rec = registry.register(model, {"version": "", "arch": "lite", "classes": CLASSES})
+    registry.promote(rec.version)
+    net = MemoryNetwork()
+    watcher = MemoryBus(network=net)
+    anns = watcher.subscribe(watcher.keys.model_announce(), ModelAnnouncement)
+    node = TrainerNode(MemoryBus(network=net), cfg)
+    t = node.run_in_thread()
+    try:
+        ann = wait_until(lambda: anns.recv(0.2), 30, what="an announcement")
+        assert ann.action == "deploy" and ann.version == rec.version and ann.job_id is None
+        assert ann.fetch_key == watcher.keys.model_fetch(rec.version) and ann.sha256 == rec.sha256
     finally:
         node.stop()
         t.join(10)

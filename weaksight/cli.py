@@ -34,6 +34,7 @@ COMMANDS = [
     ("weaksight.replay", "register"),  # replay
     ("weaksight.view", "register"),  # view
     ("weaksight.foxglove_export", "register"),  # export foxglove
+    ("weaksight.graph", "register"),  # graph
 ]
 
 

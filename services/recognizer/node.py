@@ -31,7 +31,17 @@ from pydantic import Field
 
 from common.bus import Bus, BusError, Delivery, Publisher, Request
 from common.config import ServiceConfig
-from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, ProposalSet, SemanticResult
+from common.dataflow import INSTANCE, Input, Output, Queries, Serves, cfg
+from common.messages import (
+    Ack,
+    FeatureReply,
+    FeatureRequest,
+    ModelAnnouncement,
+    ProposalSet,
+    SemanticResult,
+    WeightsChunk,
+    WeightsChunkRequest,
+)
 from common.protocols import features as feature_protocol
 from common.protocols.registry import RegistryClient
 from common.service import Service
@@ -52,9 +62,27 @@ class RecognizerNodeConfig(ServiceConfig):
     fetch_timeout_s: float = Field(30.0, gt=0, description="per chunk query")
     serve_features: bool = True
 
+    @property
+    def proposals_delivery(self) -> str:
+        return "latest" if self.keep_newest else "reliable"
+
 
 class RecognizerNode(Service):
     name = "recognizer"
+    config_class = RecognizerNodeConfig
+    ports = (
+        Input("proposals", ProposalSet, cfg("proposals_delivery"), camera=cfg("camera"), doc="keep_newest"),
+        Output("semantic", SemanticResult, Delivery.LATEST, camera=cfg("camera"), doc="camera of the set"),
+        Input("model_announce", ModelAnnouncement, Delivery.RELIABLE, doc="when follow_announcements"),
+        Serves("features", FeatureRequest, FeatureReply, instance=INSTANCE, doc="when serve_features"),
+        Serves("recognizer_control", None, Ack, instance=INSTANCE, doc="?action=status|rollback|deploy"),
+        Queries(
+            "model_fetch",
+            WeightsChunkRequest,
+            WeightsChunk,
+            doc="the announced fetch_key; 'deployed' at start",
+        ),
+    )
 
     def __init__(self, bus: Bus, config: RecognizerNodeConfig, core: Recognizer | None = None):
         super().__init__(bus, config)
@@ -67,13 +95,12 @@ class RecognizerNode(Service):
         self._slots: dict[str, ModelSlot] = {}
         self.swap_log: list[dict[str, Any]] = []
         self.max_frame_ms = 0.0
-        self.owns_bus = False  # the CLI sets it: close the bus on shutdown
         self.registry = RegistryClient(bus, config.fetch_timeout_s)  # weights download
 
     # --- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:
         cfg = self.config
-        delivery = Delivery.LATEST if cfg.keep_newest else Delivery.RELIABLE
+        delivery = Delivery(cfg.proposals_delivery)
         depth = 1 if cfg.keep_newest else cfg.queue_depth
         self.proposals = self.input(self.keys.proposals(cfg.camera), ProposalSet, delivery, depth=depth)
         if cfg.follow_announcements:
@@ -97,13 +124,6 @@ class RecognizerNode(Service):
         self._jobs.put(None)
         if self._loader is not None:
             self._loader.join(timeout=5.0)
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        if self.owns_bus:
-            # a zenoh session left open at interpreter exit aborts the process ("exception not rethrown")
-            self.bus.close()
-            time.sleep(0.2)
 
     def _publisher(self, camera: str) -> Publisher[SemanticResult]:
         pub = self._semantic.get(camera)
