@@ -3,22 +3,23 @@ together. Pure Python/numpy/torch: no bus (node.py wires this to Zenoh).
 
 Flow (the paper's weak supervision loop):
 
-1. ``ingest(ProposalSet)``: every proposal is stored (store.py), features computed when a feature function is
+1. ``ingest(ProposalSet)``: every proposal is stored (store/), features computed when a feature function is
    set (features.py).
 2. ``label(ids, class)``: a person labels a very small subset (CLI, web page, or a CSV/COCO import).
 3. ``propagate(tau)``: one-vs-rest GPCs (gpc/) are fitted with ML-II on the manual/imported labels and the
    current recognizer model's features; every other proposal is predicted, a category assigned where its
    probability is >= tau (propagation.py documents the rule when several pass). *Every* decision, assigned or
    not, is recorded with its confidence, entropy and the GP model id; assigned ones become labels of source
-   ``gp`` (one undoable event), and proposals whose earlier GP label no longer passes lose it.
+   ``gp`` (one undoable event), and proposals whose earlier GP label no longer passes lose it. The steps
+   (fit, predict, decide, record, evaluate) are propagation_run.py's.
 4. ``enqueue_job(eta)``: an immutable snapshot of the labelled set goes into the durable queue (queue.py).
 5. ``suggest(n)``: what to label next: highest GP predictive entropy first once a GP exists; before that, a
-   k-center (farthest-first) order on the features, which covers the feature space with few labels.
+   k-center (farthest-first) order on the features (active.py), which covers the feature space with few
+   labels.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -32,19 +33,21 @@ import numpy as np
 
 from common.categories import CATEGORIES
 from common.messages import LabelEvent, Message, ProposalSet, TrainJob, TrainSample
+from services.labeler import propagation_run as run
+from services.labeler.active import kcenter
 from services.labeler.features import (
     FeatureFn,
     FeatureStore,
     compute_features,
     features_for_sets,
 )
+from services.labeler.propagation import REASONS
+from services.labeler.propagation_run import TRAIN_SOURCES
 from services.labeler.queue import DEFAULT_LEASE_S, JobQueue
 from services.labeler.store import IngestResult, LabelerError, ProposalStore
 
 log = logging.getLogger("weaksight.labeler")
 DEFAULT_TAU = 0.7  # tau: the paper's propagation threshold
-TRAIN_SOURCES = ("manual", "import")  # the GP learns from people's labels, never from its own
-KCENTER_POOL = 5000  # k-center runs on at most this many candidates (random subset beyond)
 
 
 @dataclass
@@ -55,7 +58,7 @@ class LabelerSettings:
     gpc_max_iter: int = 60  # L-BFGS iterations
     predict_chunk: int = 4096  # rows per GPC prediction chunk
     device: str = "cpu"  # "cuda" runs the GPC on a GPU
-    durability: str = "full"  # store.py: fsync policy
+    durability: str = "full"  # store/: fsync policy
     feature_dtype: str = "float16"
     feature_batch: int = 64  # crops per feature request
     features_on_ingest: bool = True
@@ -207,15 +210,6 @@ class Labeler:
         return info
 
     # --- propagation ----------------------------------------------------------------------------------
-    def _training_set(self, fm) -> tuple[np.ndarray, np.ndarray, list[str]]:
-        labs = self.store.current_labels(TRAIN_SOURCES)
-        rows = np.array([r["row"] - 1 for r in labs], dtype=np.int64)
-        have = fm.has(rows) if len(rows) else np.zeros(0, bool)
-        labs = [r for r, h in zip(labs, have, strict=True) if h]
-        rows = rows[have]
-        y = np.array([self.classes.index(r["label"]) for r in labs], dtype=np.int64)
-        return rows, y, [r["proposal_id"] for r in labs]
-
     def propagate(
         self,
         tau: float | None = None,
@@ -234,9 +228,7 @@ class Labeler:
         return rep
 
     def _propagate(self, tau: float | None, progress: bool, update_features: bool) -> dict[str, Any]:
-        from services.labeler.gpc import GPCConfig, OneVsRestGPC
-        from services.labeler.propagation import predictive_entropy, propagate, propagation_report
-
+        """The steps of propagation_run.py in order; this adds the features refresh, emitting, timing."""
         s = self.settings
         tau = s.tau if tau is None else float(tau)
         if not 0.0 < tau <= 1.0:
@@ -250,159 +242,39 @@ class Labeler:
             raise LabelerError(
                 "propagate: no features stored yet (connect a recognizer or compute features first)"
             )
-        rows_tr, y, train_ids = self._training_set(fm)
-        if len(rows_tr) < 2:
-            raise LabelerError(
-                f"propagate: need at least 2 labelled proposals with features, have {len(rows_tr)}"
-            )
-        C = len(self.classes)
-        gpc = OneVsRestGPC(
-            C,
-            fm.block_dims,
-            device=s.device,
-            config=GPCConfig(max_iter=s.gpc_max_iter, chunk_size=s.predict_chunk),
-        )
-        t1 = time.perf_counter()
-        fit = gpc.fit(fm.get(rows_tr), y, optimize=s.optimize)
-        t_fit = time.perf_counter() - t1
-        gp_id = gpc.model_id
-        self._save_gp(gpc, fit)
-
-        all_rows = self.store.all_rows()
-        n = self.store.max_row()
-        train_set = set(train_ids)
-        target = [(rid, pid) for rid, pid in all_rows if pid not in train_set]
-        t_rows = np.array([rid - 1 for rid, _ in target], dtype=np.int64)
-        has = fm.has(t_rows) if len(t_rows) else np.zeros(0, bool)
-        target = [t for t, h in zip(target, has, strict=True) if h]
-        t_rows = t_rows[has]
-        t1 = time.perf_counter()
-        P_all = gpc.predict_proba(fm.matrix(n), chunk_size=s.predict_chunk, progress=progress)
-        P = P_all[t_rows]
-        t_pred = time.perf_counter() - t1
-        allowed = self._allowed([pid for _, pid in target], C) if s.controlled else None
-        res = propagate(P, tau=tau, policy=s.policy, allowed=allowed)  # type: ignore[arg-type]
-        ent = predictive_entropy(P) if len(P) else np.zeros(0)
-
-        # labels: assigned -> gp label; no longer assigned but GP-labelled before -> label removed
-        current = {r["proposal_id"]: r["source"] for r in self.store.current_labels(["gp"])}
-        items, confs = [], []
-        for (_, pid), lab, conf in zip(target, res.labels, res.confidence, strict=True):
-            if lab >= 0:
-                items.append((pid, self.classes[int(lab)]))
-                confs.append(float(conf))
-            elif pid in current:
-                items.append((pid, None))
-                confs.append(float(conf))
+        fitted = run.fit(self.store, fm, s)
+        run.save_gp(self.root / "gp", fitted)
+        pred = run.predict(self.store, fm, fitted, s, progress)
+        result = run.decide(self.store, pred, tau, s.policy, s.controlled)
         run_id = uuid.uuid4().hex
-        event_id = None
-        if items:
-            event_id = self.store.label_many(
-                items,
-                source="gp",
-                confidence=confs,
-                gp_model_id=gp_id,
-                user="propagation",
-                note=f"run {run_id} tau={tau}",
-                protect=TRAIN_SOURCES,  # a person's label given while the GP was fitting stays
-            )
-            self._emit_current(event_id, [pid for pid, _ in items], gp_id)
-        manual = np.bincount(y, minlength=C)
-        rep = propagation_report(res, C, class_names=self.classes, manual_counts=manual)
-        gt = self.store.ground_truth()
-        gt_idx = [i for i, (_, pid) in enumerate(target) if pid in gt]
-        if gt_idx:
-            yt = np.array(
-                [-1 if gt[target[i][1]] is None else self.classes.index(gt[target[i][1]]) for i in gt_idx]
-            )
-            sub = propagate(  # type: ignore[arg-type]
-                P[gt_idx], tau=tau, policy=s.policy, allowed=None if allowed is None else allowed[gt_idx]
-            )
-            gtrep = propagation_report(sub, C, y_true=yt, class_names=self.classes)
-            rep.update({k: gtrep[k] for k in ("precision", "overall_precision", "recall", "gp_correct")})
-            rep["precision_over"] = len(gt_idx)
+        changes = run.record_labels(self.store, pred.ids, result, fitted.gp_model_id, run_id)
+        if changes.event_id is not None:
+            self._emit_current(changes.event_id, changes.ids, fitted.gp_model_id)
+        rep = run.evaluate(result, pred.ids, self.classes, fitted.train.y, self.store.ground_truth())
         rep.update(
             {
                 "run_id": run_id,
-                "gp_model_id": gp_id,
+                "gp_model_id": fitted.gp_model_id,
                 "feature_model": fm.model_version,
-                "n_train": int(len(y)),
-                "event_id": event_id,
-                "labels_changed": len(items),
-                "log_marginal_likelihood": fit["log_marginal_likelihood_after"],
+                "n_train": int(len(fitted.train.y)),
+                "event_id": changes.event_id,
+                "labels_changed": len(changes.items),
+                "log_marginal_likelihood": fitted.fit["log_marginal_likelihood_after"],
                 "time_features_s": round(t_feat, 3),
-                "time_fit_s": round(t_fit, 3),
-                "time_predict_s": round(t_pred, 3),
+                "time_fit_s": round(fitted.time_s, 3),
+                "time_predict_s": round(pred.time_s, 3),
                 "time_total_s": round(time.perf_counter() - t0, 3),
             }
         )
-        dec = [
-            (
-                pid,
-                None if lab < 0 else self.classes[int(lab)],
-                float(c),
-                self.classes[int(tp)],
-                None if ru < 0 else self.classes[int(ru)],
-                float(rc),
-                int(npass),
-                reason_name(int(rs)),
-                float(e),
-            )
-            for (_, pid), lab, c, tp, ru, rc, npass, rs, e in zip(
-                target,
-                res.labels,
-                res.confidence,
-                res.top,
-                res.runner_up,
-                res.runner_up_confidence,
-                res.n_passing,
-                res.reason,
-                ent,
-                strict=True,
-            )
-        ]
-        self.store.record_gp_run(
-            run_id, gp_id, fm.model_version, tau, s.policy, int(len(y)), dec, rep, event_id
-        )
+        run.record_run(self.store, run_id, fitted, fm.model_version, pred, result, rep, changes.event_id)
         return rep
-
-    def _allowed(self, proposal_ids: list[str], num_classes: int) -> np.ndarray | None:
-        """(N, C) categories each proposal may take: its video's capture category, or all when undeclared."""
-        caps = self.store.captures()
-        if not caps:
-            return None
-        allowed = np.ones((len(proposal_ids), num_classes), dtype=bool)
-        for i, video in enumerate(self.store.videos_of(proposal_ids)):
-            cat = caps.get(video)
-            if cat is not None:
-                allowed[i] = False
-                allowed[i, self.classes.index(cat)] = True
-        return allowed
 
     def capture(self, video: str, label: str | None) -> dict[str, Any]:
         self.store.set_capture(video, label)
         return {"video": video, "label": label, "captures": len(self.store.captures())}
 
-    def _save_gp(self, gpc, fit: dict[str, Any]) -> Path:
-        sd = gpc.state_dict()
-        arrays = {k: np.asarray(v) for k, v in sd.items() if isinstance(v, np.ndarray)}
-        meta = {k: v for k, v in sd.items() if not isinstance(v, np.ndarray)}
-        meta["fit"] = {k: v for k, v in fit.items() if k != "ep_iterations"}
-        p = self.root / "gp" / f"{gpc.model_id}.npz"
-        np.savez(p, __meta__=np.array(json.dumps(meta)), **arrays)
-        return p
-
     def load_gp(self, gp_model_id: str):
-        from services.labeler.gpc import OneVsRestGPC
-
-        p = self.root / "gp" / f"{gp_model_id}.npz"
-        if not p.exists():
-            raise LabelerError(f"gp_model_id: no saved GP model {gp_model_id!r}")
-        with np.load(p) as z:
-            meta = json.loads(str(z["__meta__"]))
-            meta.pop("fit", None)
-            meta.update({k: z[k] for k in z.files if k != "__meta__"})
-        return OneVsRestGPC.from_state_dict(meta, device=self.settings.device)
+        return run.load_gp(self.root / "gp", gp_model_id, device=self.settings.device)
 
     def report(self) -> dict[str, Any]:
         counts = self.store.label_counts()
@@ -541,64 +413,11 @@ class Labeler:
         if len(out) < n:
             recs = self.store.candidates_without_decision(video)
             if recs:
-                out += self._kcenter(recs, n - len(out))
-        return out
-
-    def _kcenter(self, recs: list, n: int) -> list[dict[str, Any]]:
-        fm = self.features.current()
-        rows = np.array([r.id - 1 for r in recs], dtype=np.int64)
-        ok = fm.has(rows) if fm is not None else np.zeros(len(recs), bool)
-        with_f = [r for r, h in zip(recs, ok, strict=True) if h]
-        rest = sorted((r for r, h in zip(recs, ok, strict=True) if not h), key=lambda r: -r.score)
-        out: list[dict[str, Any]] = []
-        if with_f:
-            rng = np.random.default_rng(0)
-            if len(with_f) > KCENTER_POOL:
-                with_f = [with_f[i] for i in sorted(rng.choice(len(with_f), KCENTER_POOL, replace=False))]
-            X = fm.get([r.id - 1 for r in with_f]).astype(np.float32)
-            lab = self.store.current_labels(TRAIN_SOURCES)
-            lab_rows = [r["row"] - 1 for r in lab]
-            lab_rows = [r for r, h in zip(lab_rows, fm.has(lab_rows), strict=True) if h] if lab_rows else []
-            sqn = (X * X).sum(1)
-            d = np.full(len(X), np.inf, np.float32)
-            if lab_rows:
-                C0 = fm.get(lab_rows).astype(np.float32)
-                for i in range(0, len(C0), 256):
-                    c = C0[i : i + 256]
-                    d = np.minimum(d, (sqn[:, None] + (c * c).sum(1)[None] - 2 * X @ c.T).min(1))
-            else:  # nothing labelled: start from the most typical proposal (nearest the mean)
-                i = int(np.argmin(((X - X.mean(0)) ** 2).sum(1)))
-                out.append(
-                    {
-                        "proposal_id": with_f[i].proposal_id,
-                        "id": with_f[i].id,
-                        "score": None,
-                        "method": "k-center",
-                    }
-                )
-                d = np.maximum(sqn + sqn[i] - 2 * X @ X[i], 0.0)
-                d[i] = -1.0
-            for _ in range(min(n, len(X)) - len(out)):
-                i = int(np.argmax(d))
-                out.append(
-                    {
-                        "proposal_id": with_f[i].proposal_id,
-                        "id": with_f[i].id,
-                        "score": float(np.sqrt(max(d[i], 0.0))) if np.isfinite(d[i]) else None,
-                        "method": "k-center",
-                    }
-                )
-                dd = np.maximum(sqn + sqn[i] - 2 * X @ X[i], 0.0)
-                d = np.minimum(d, dd)
-                d[i] = -1.0
-        for r in rest[: n - len(out)]:
-            out.append({"proposal_id": r.proposal_id, "id": r.id, "score": r.score, "method": "objectness"})
+                out += kcenter(self.store, self.features.current(), recs, n - len(out))
         return out
 
 
 def reason_name(i: int) -> str:
-    from services.labeler.propagation import REASONS
-
     return REASONS[i]
 
 

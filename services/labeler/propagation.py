@@ -93,6 +93,21 @@ class PropagationResult:
     def __iter__(self) -> Iterator[PropagationDecision]:
         return (self[i] for i in range(len(self)))
 
+    def take(self, rows: Sequence[int] | np.ndarray) -> PropagationResult:
+        """The decisions of some rows only (same tau and policy), e.g. those with ground truth to score."""
+        idx = np.asarray(rows, dtype=np.int64)
+        return PropagationResult(
+            labels=self.labels[idx],
+            confidence=self.confidence[idx],
+            top=self.top[idx],
+            runner_up=self.runner_up[idx],
+            runner_up_confidence=self.runner_up_confidence[idx],
+            n_passing=self.n_passing[idx],
+            reason=self.reason[idx],
+            tau=self.tau,
+            policy=self.policy,
+        )
+
 
 def propagate(
     probs: np.ndarray, tau: float = DEFAULT_TAU, policy: Policy = "argmax", allowed: np.ndarray | None = None
