@@ -229,6 +229,7 @@ class Labeler:
 
     def _propagate(self, tau: float | None, progress: bool, update_features: bool) -> dict[str, Any]:
         """The steps of propagation_run.py in order; this adds the features refresh, emitting, timing."""
+        run.load_gpc()  # torch's first import stays out of the timings
         s = self.settings
         tau = s.tau if tau is None else float(tau)
         if not 0.0 < tau <= 1.0:

@@ -73,19 +73,25 @@ def training_set(store: ProposalStore, fm: FeatureMatrix) -> TrainingSet:
     return TrainingSet(rows[have], y, [r["proposal_id"] for r in labs])
 
 
-def fit(store: ProposalStore, fm: FeatureMatrix, settings: LabelerSettings) -> Fitted:
-    from services.labeler.gpc import GPCConfig, OneVsRestGPC
+def load_gpc():
+    """The gpc package. It imports torch (seconds, once per process), so a caller timing a run loads it first."""
+    from services.labeler import gpc
 
+    return gpc
+
+
+def fit(store: ProposalStore, fm: FeatureMatrix, settings: LabelerSettings) -> Fitted:
+    gpc_mod = load_gpc()
     train = training_set(store, fm)
     if len(train.rows) < 2:
         raise LabelerError(
             f"propagate: need at least 2 labelled proposals with features, have {len(train.rows)}"
         )
-    gpc = OneVsRestGPC(
+    gpc = gpc_mod.OneVsRestGPC(
         len(store.classes),
         fm.block_dims,
         device=settings.device,
-        config=GPCConfig(max_iter=settings.gpc_max_iter, chunk_size=settings.predict_chunk),
+        config=gpc_mod.GPCConfig(max_iter=settings.gpc_max_iter, chunk_size=settings.predict_chunk),
     )
     t = time.perf_counter()
     info = gpc.fit(fm.get(train.rows), train.y, optimize=settings.optimize)
@@ -104,8 +110,6 @@ def save_gp(folder: Path, fitted: Fitted) -> Path:
 
 
 def load_gp(folder: Path, gp_model_id: str, device: str = "cpu"):
-    from services.labeler.gpc import OneVsRestGPC
-
     p = Path(folder) / f"{gp_model_id}.npz"
     if not p.exists():
         raise LabelerError(f"gp_model_id: no saved GP model {gp_model_id!r}")
@@ -113,7 +117,7 @@ def load_gp(folder: Path, gp_model_id: str, device: str = "cpu"):
         meta = json.loads(str(z["__meta__"]))
         meta.pop("fit", None)
         meta.update({k: z[k] for k in z.files if k != "__meta__"})
-    return OneVsRestGPC.from_state_dict(meta, device=device)
+    return load_gpc().OneVsRestGPC.from_state_dict(meta, device=device)
 
 
 # --- 2. predict -----------------------------------------------------------------------------------------
