@@ -19,8 +19,6 @@ MAX_LINES = 500
 REASON = "500 lines"  # a longer file says why in its module docstring ("Longer than 500 lines because ...")
 # longer today without a reason; each is being split (issue 12). Remove an entry once its file is short.
 TOO_LONG_TODAY = {
-    "services/labeler/store.py": "split into a store package (schema, blobs, proposals, labels, GP runs)",
-    "services/labeler/core.py": "propagation as named steps (fit, predict, decide, record, evaluate)",
     "services/trainer/finetune.py": "not planned yet",
 }
 
