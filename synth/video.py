@@ -193,9 +193,13 @@ def generate_dataset(
     width: int = 960,
     height: int = 540,
     show_progress: bool = True,
+    workers: int = 1,
 ) -> dict:
     """Train videos of one category each (the paper's controlled capture) and mixed test videos of unseen
-    instances, under out_dir/train/<category>_<k>/ and out_dir/test/mixed_<k>/."""
+    instances, under out_dir/train/<category>_<k>/ and out_dir/test/mixed_<k>/.
+
+    `workers` > 1 renders that many videos at once in separate processes (each video is a pure function of
+    its seed and the world, so the output is the same as with one worker)."""
     if train_videos_per_category < 0 or test_videos < 0:
         raise ValueError(
             f"train_videos_per_category/test_videos: must be >= 0, got {train_videos_per_category}/{test_videos}"
@@ -211,7 +215,15 @@ def generate_dataset(
     for k in range(test_videos):
         jobs.append(("test", None, out / "test" / f"mixed_{k:02d}", seed * 100003 + 50000 + k))
     t0 = time.perf_counter()
-    videos = []
+    videos = [
+        {
+            "path": str(path.relative_to(out)),
+            "split": split,
+            "categories": cats or list(CATEGORIES),
+            "seed": vseed,
+        }
+        for split, cats, path, vseed in jobs
+    ]
     with Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -220,28 +232,30 @@ def generate_dataset(
         disable=not show_progress,
     ) as prog:
         task = prog.add_task("synth frames", total=len(jobs) * frames_per_video)
-        for split, cats, path, vseed in jobs:
-            prog.update(task, description=f"{split} {path.name}")
-            generate_video(
-                path,
-                split=split,
-                categories=cats,
-                num_objects=objects_per_video,
-                num_frames=frames_per_video,
-                seed=vseed,
-                width=width,
-                height=height,
-                world=world,
-                progress=lambda: prog.advance(task),
-            )
-            videos.append(
-                {
-                    "path": str(path.relative_to(out)),
-                    "split": split,
-                    "categories": cats or list(CATEGORIES),
-                    "seed": vseed,
-                }
-            )
+        kw = dict(num_objects=objects_per_video, num_frames=frames_per_video, width=width, height=height)
+        if workers > 1:
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futs = [
+                    pool.submit(_render_job, path, split, cats, vseed, seed, kw)
+                    for split, cats, path, vseed in jobs
+                ]
+                for f in as_completed(futs):
+                    f.result()
+                    prog.advance(task, frames_per_video)
+        else:
+            for split, cats, path, vseed in jobs:
+                prog.update(task, description=f"{split} {path.name}")
+                generate_video(
+                    path,
+                    split=split,
+                    categories=cats,
+                    seed=vseed,
+                    world=world,
+                    progress=lambda: prog.advance(task),
+                    **kw,
+                )
     summary = {
         "out_dir": str(out),
         "world_seed": seed,
@@ -256,3 +270,8 @@ def generate_dataset(
 
     (out / "dataset.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _render_job(path: Path, split: str, cats, vseed: int, world_seed: int, kw: dict) -> Path:
+    """One video of `generate_dataset` in a worker process (the world is rebuilt there from its seed)."""
+    return generate_video(path, split=split, categories=cats, seed=vseed, world=World(seed=world_seed), **kw)

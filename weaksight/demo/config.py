@@ -18,17 +18,22 @@ class DemoConfig(BaseModel):
     # --- the synthetic dataset (the paper: 23 training videos, 3 test videos, 540x960 at 5-6 fps) ----
     width: int = 960
     height: int = 540
-    train_videos_per_category: int = Field(1, ge=1)
+    train_videos_per_category: int = Field(3, ge=1)
     test_videos: int = Field(4, ge=1, description="mixed videos of unseen instances (more = steadier scores)")
-    frames_per_video: int = Field(16, ge=1)
+    frames_per_video: int = Field(56, ge=1)
     objects_per_video: int = Field(6, ge=1)
+    render_workers: int = Field(2, ge=1, description="videos rendered at once, one process each")
     # --- pretraining (the paper: ModelNet40 views for the Depth-Net, ImageNet for the RGB-Net) --------
     pretrain_meshes_per_category: int = Field(4, ge=1, description="meshes per generic CAD family")
     pretrain_points: int = Field(10000, ge=1000, description="surface points per mesh (the paper: 40,000)")
     pretrain_depth_iterations: int = Field(400, ge=1)
     pretrain_rgb_iterations: int = Field(600, ge=1)
+    pretrain_selfsup_iterations: int = Field(
+        0, ge=0, description="self-supervised iterations on the unlabelled training proposals (0 = off)"
+    )
+    selfsup_frame_stride: int = Field(1, ge=1, description="segment every n-th training frame for it")
     # --- the human and the GP (the paper: 524 of 163K = 0.3%, about 50 per category, tau = 0.7) -------
-    label_fraction: float = Field(0.01, gt=0, le=1)
+    label_fraction: float = Field(0.005, gt=0, le=1)
     min_labels_per_category: int = Field(5, ge=1)
     clean_iou: float = Field(0.5, description="a person labels proposals that are clearly one object")
     tau: float = Field(0.7, gt=0, le=1)
@@ -36,9 +41,9 @@ class DemoConfig(BaseModel):
     eta: float = Field(1.0, ge=0, le=1)
     preset: str = "cpu"
     arch: Literal["paper", "lite"] = "lite"
-    train_iterations_scale: float = Field(1.0, gt=0, description="scales every fine-tuning step's iterations")
+    train_iterations_scale: float = Field(5.0, gt=0, description="scales every fine-tuning step's iterations")
     # --- live replay ----------------------------------------------------------------------------
-    train_replay_fps: float = Field(8.0, gt=0)
+    train_replay_fps: float = Field(16.0, gt=0)
     test_replay_fps: float = Field(10.0, gt=0)
     device: str = "cpu"
     # --- robustness check: kill this service once mid-demo (the launcher must restart it) -----------

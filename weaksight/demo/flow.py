@@ -275,6 +275,7 @@ class Demo:
                 seed=c.seed,
                 width=c.width,
                 height=c.height,
+                workers=c.render_workers,
             )
         self.dataset = summary
         self.videos = {p.name: p for p in find_videos(self.data_dir)}
@@ -289,7 +290,7 @@ class Demo:
         from weaksight.demo.pretrain import pretrain_default_model
 
         self.pretrained = self.out / "models" / "pretrained.pt"
-        info = pretrain_default_model(self.cfg, self.out / "models", self.pretrained)
+        info = pretrain_default_model(self.cfg, self.out / "models", self.pretrained, self.data_dir)
         self.result["pretraining"] = info
 
     def step_start(self) -> None:
@@ -565,8 +566,23 @@ class Demo:
             "model_version": ann.version,
             "metrics": ann.metrics,
             "job_id": self.job_id,
+            "loss_curve": self.loss_curve(),
         }
         console.print(f"model {ann.version} deployed; recognizer switched")
+
+    def loss_curve(self, window: int = 20) -> dict[str, list[float]]:
+        """Each fine-tuning step's loss, averaged over windows of `window` iterations, from the trainer's
+        resumable checkpoint of the job (it holds every iteration's loss)."""
+        import torch
+
+        path = self.out / "trainer" / "work" / str(self.job_id) / "finetune.pt"
+        if not path.exists():
+            return {}
+        losses = torch.load(path, map_location="cpu", weights_only=False).get("losses", {})
+        return {
+            step: [round(float(np.mean(v[i : i + window])), 4) for i in range(0, len(v), window)]
+            for step, v in losses.items()
+        }
 
     def step_test_replay(self) -> None:
         c = self.cfg

@@ -92,8 +92,68 @@ def render_generic_views(out: Path, meshes_per_class: int, num_points: int, seed
     return out
 
 
-def pretrain_default_model(cfg: Any, work: Path, out_path: Path) -> dict:
-    """Pretrain both streams and save the default model for the ten categories (fusion untrained)."""
+def unlabelled_training_crops(data_dir: Path, frame_stride: int = 1) -> dict[str, np.ndarray]:
+    """Segment the training videos as the live segmenter does (no labels, no ground truth): crops, and
+    track ids linking each video's proposals by world-frame centroid (`common.tracks`)."""
+    from common.dataset import VideoReader, find_videos, frame_from_video
+    from common.tracks import link_videos, world_centroid
+    from services.segmenter.core import Segmenter
+
+    seg = Segmenter()
+    rgb, depth, videos, frames, cents = [], [], [], [], []
+    scale = 0.001
+    for vdir in find_videos(Path(data_dir) / "train"):
+        reader = VideoReader(vdir)
+        for i in range(0, len(reader), frame_stride):
+            frame, _ = frame_from_video(reader, i, vdir.name)
+            ps = seg.process(frame)
+            scale = ps.depth_scale
+            for p in ps.proposals:
+                rgb.append(p.rgb_crop)
+                depth.append(p.depth_crop)
+                videos.append(vdir.name)
+                frames.append(i)
+                cents.append(world_centroid(p.centroid, ps.pose))
+    if not rgb:
+        raise ValueError(f"selfsup: no proposals in the training videos under {data_dir}")
+    cents_a = np.asarray(cents)
+    return {
+        "rgb": np.stack(rgb),
+        "depth": np.stack(depth),
+        "depth_scale": np.float64(scale),
+        "frames": np.asarray(frames),
+        "tracks": link_videos(videos, frames, cents_a),
+    }
+
+
+def selfsup_stage(model: Any, cfg: Any, data_dir: Path) -> dict:
+    """Self-supervised training of both streams on the user's unlabelled training proposals (track
+    positives, `services.trainer.selfsup`); returns its figures."""
+    import dataclasses as dc
+
+    from services.trainer.selfsup import SelfSupConfig, train_selfsup
+
+    t0 = time.perf_counter()
+    d = unlabelled_training_crops(data_dir, cfg.selfsup_frame_stride)
+    t_seg = time.perf_counter() - t0
+    sc = dc.replace(SelfSupConfig(), iterations=cfg.pretrain_selfsup_iterations, seed=cfg.seed)
+    res = train_selfsup(model, d["rgb"], d["depth"], float(d["depth_scale"]), d["tracks"], d["frames"], sc)
+    return {
+        "iterations": sc.iterations,
+        "crops": res.crops,
+        "tracks": res.tracks,
+        "segment_seconds": round(t_seg, 1),
+        "seconds": round(res.seconds, 1),
+        "loss_first": float(np.mean(res.losses[:10])) if res.losses else None,
+        "loss_last": float(np.mean(res.losses[-10:])) if res.losses else None,
+    }
+
+
+def pretrain_default_model(cfg: Any, work: Path, out_path: Path, data_dir: Path | None = None) -> dict:
+    """Pretrain both streams and save the default model for the ten categories (fusion untrained).
+
+    With `cfg.pretrain_selfsup_iterations` > 0 and `data_dir` (the demo's dataset), the generic pretraining
+    is followed by self-supervised training on the unlabelled proposals of the training videos."""
     import torch
 
     from common.model.checkpoint import save_checkpoint
@@ -125,6 +185,9 @@ def pretrain_default_model(cfg: Any, work: Path, out_path: Path) -> dict:
     rgb = pretrain_rgb_synthetic(
         model, RGBPretrainConfig(iterations=cfg.pretrain_rgb_iterations, seed=cfg.seed)
     )
+    selfsup = None
+    if getattr(cfg, "pretrain_selfsup_iterations", 0) > 0 and data_dir is not None:
+        selfsup = selfsup_stage(model, cfg, data_dir)
     digest = hashlib.sha256(repr(sorted(dataclasses.asdict(dcfg).items())).encode()).hexdigest()[:8]
     meta = {
         "version": f"pretrained-{cfg.arch}-{digest}",
@@ -134,6 +197,7 @@ def pretrain_default_model(cfg: Any, work: Path, out_path: Path) -> dict:
         "depth_init": "virtual views of generic CAD primitives",
         "depth_pretrain": res.metrics,
         "rgb_pretrain": rgb,
+        "selfsup": selfsup,
     }
     out_path.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(model, out_path, meta)
@@ -144,5 +208,6 @@ def pretrain_default_model(cfg: Any, work: Path, out_path: Path) -> dict:
         "depth_families": list(GENERIC_SHAPES),
         "depth_metrics": res.metrics,
         "rgb_metrics": rgb,
+        "selfsup": selfsup,
         "depth_keys_not_loaded": list(missing) + list(unexpected),
     }
