@@ -71,8 +71,21 @@ class ProposalPool:
         )
 
 
-def segment_pool(data_dir: str | Path, progress: bool = True) -> ProposalPool:
-    """Segment every frame of a generated dataset (train/ and test/ videos) into a ProposalPool."""
+def shrink_crops(rgb: np.ndarray, depth: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+    """One crop pair at `side` px (area-averaged colour, nearest depth: no invented depth at edges)."""
+    import cv2
+
+    if rgb.shape[0] <= side:
+        return rgb, depth
+    return (
+        cv2.resize(rgb, (side, side), interpolation=cv2.INTER_AREA),
+        cv2.resize(depth, (side, side), interpolation=cv2.INTER_NEAREST),
+    )
+
+
+def segment_pool(data_dir: str | Path, progress: bool = True, crop_side: int = 112) -> ProposalPool:
+    """Segment every frame of a generated dataset (train/ and test/ videos) into a ProposalPool; crops are
+    kept at `crop_side` px (the lite nets read 64) so a 10K-proposal pool fits in memory."""
     from common.dataset import VideoReader, find_videos, frame_from_video
     from common.masks import rle_decode
     from services.segmenter.core import Segmenter
@@ -97,8 +110,9 @@ def segment_pool(data_dir: str | Path, progress: bool = True) -> ProposalPool:
                 for p in ps.proposals:
                     t = proposal_truth(rle_decode(p.mask), vf.instance, vf.category)
                     c = np.asarray(p.centroid, np.float64)
-                    cols["rgb"].append(p.rgb_crop)
-                    cols["depth"].append(p.depth_crop)
+                    r, d = shrink_crops(p.rgb_crop, p.depth_crop, crop_side)
+                    cols["rgb"].append(r)
+                    cols["depth"].append(d)
                     cols["category"].append(-1 if t.category is None else CATEGORIES.index(t.category))
                     cols["clean"].append(t.is_clean(CLEAN_IOU))
                     cols["instance"].append(t.instance_id)

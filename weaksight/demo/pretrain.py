@@ -92,9 +92,14 @@ def render_generic_views(out: Path, meshes_per_class: int, num_points: int, seed
     return out
 
 
+SELFSUP_CROP_SIDE = 96  # crops are kept this small (the lite nets read 64): 10K proposals in < 300 MB
+
+
 def unlabelled_training_crops(data_dir: Path, frame_stride: int = 1) -> dict[str, np.ndarray]:
     """Segment the training videos as the live segmenter does (no labels, no ground truth): crops, and
     track ids linking each video's proposals by world-frame centroid (`common.tracks`)."""
+    import cv2
+
     from common.dataset import VideoReader, find_videos, frame_from_video
     from common.tracks import link_videos, world_centroid
     from services.segmenter.core import Segmenter
@@ -109,8 +114,9 @@ def unlabelled_training_crops(data_dir: Path, frame_stride: int = 1) -> dict[str
             ps = seg.process(frame)
             scale = ps.depth_scale
             for p in ps.proposals:
-                rgb.append(p.rgb_crop)
-                depth.append(p.depth_crop)
+                side = SELFSUP_CROP_SIDE
+                rgb.append(cv2.resize(p.rgb_crop, (side, side), interpolation=cv2.INTER_AREA))
+                depth.append(cv2.resize(p.depth_crop, (side, side), interpolation=cv2.INTER_NEAREST))
                 videos.append(vdir.name)
                 frames.append(i)
                 cents.append(world_centroid(p.centroid, ps.pose))
