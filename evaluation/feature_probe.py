@@ -66,9 +66,7 @@ class ProposalPool:
         return cls(**d)
 
     def subset(self, idx: np.ndarray) -> ProposalPool:
-        return ProposalPool(
-            **{k: (v if k == "depth_scale" else v[idx]) for k, v in self.__dict__.items()}
-        )
+        return ProposalPool(**{k: (v if k == "depth_scale" else v[idx]) for k, v in self.__dict__.items()})
 
 
 def shrink_crops(rgb: np.ndarray, depth: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
@@ -124,7 +122,9 @@ def segment_pool(data_dir: str | Path, progress: bool = True, crop_side: int = 1
                     cols["video_category"].append(vcat)
             if progress:
                 n = len(cols["category"])
-                print(f"segmented {split}/{vdir.name}: {n} proposals so far, {time.perf_counter() - t0:.0f} s")
+                print(
+                    f"segmented {split}/{vdir.name}: {n} proposals so far, {time.perf_counter() - t0:.0f} s"
+                )
     arr = {k: np.asarray(v) for k, v in cols.items()}
     return ProposalPool(depth_scale=scale, **arr)
 

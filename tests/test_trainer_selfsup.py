@@ -107,3 +107,31 @@ def test_train_selfsup_lowers_the_loss_and_keeps_heads():
     assert not model.training
     with pytest.raises(ValueError, match="lengths differ"):
         train_selfsup(model, rgb, depth, 0.001, kind[:3], np.arange(24), cfg)
+
+
+def test_demo_selfsup_stage_links_tracks_on_a_tiny_video(tmp_path):
+    """The demo's wiring: segment a generated training video, link tracks, train a few iterations."""
+    from types import SimpleNamespace
+
+    from synth import generate_video
+    from weaksight.demo.pretrain import selfsup_stage, unlabelled_training_crops
+
+    generate_video(
+        tmp_path / "train" / "cans_00",
+        split="train",
+        categories=["cans"],
+        num_objects=3,
+        num_frames=3,
+        seed=3,
+        width=320,
+        height=180,
+    )
+    d = unlabelled_training_crops(tmp_path)
+    n = len(d["rgb"])
+    assert n >= 3 and d["rgb"].shape[1:] == (96, 96, 3) and d["depth"].shape == (n, 96, 96)
+    assert len(np.unique(d["tracks"])) < n  # still objects seen in several frames share a track
+    torch.manual_seed(0)
+    model = build_model("lite", ["a", "b"])
+    cfg = SimpleNamespace(pretrain_selfsup_iterations=3, selfsup_frame_stride=1, seed=0)
+    info = selfsup_stage(model, cfg, tmp_path)
+    assert info["iterations"] == 3 and info["crops"] == n and info["loss_last"] is not None

@@ -133,7 +133,12 @@ def train_selfsup(
     rng = np.random.default_rng([cfg.seed, 2024])
     d_rgb, d_d = model.feature_dims
     proj_rgb, proj_d = _Projector(d_rgb, cfg.projection_dim), _Projector(d_d, cfg.projection_dim)
-    params = [*model.rgb.parameters(), *model.depth.parameters(), *proj_rgb.parameters(), *proj_d.parameters()]
+    params = [
+        *model.rgb.parameters(),
+        *model.depth.parameters(),
+        *proj_rgb.parameters(),
+        *proj_d.parameters(),
+    ]
     params = [p for p in params if p is not None]
     skip = {id(p) for p in getattr(model.depth, "fc8", nn.Identity()).parameters()}
     params = [p for p in params if id(p) not in skip]
