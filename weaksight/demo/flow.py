@@ -591,13 +591,18 @@ class Demo:
         try:
             r = self.replay(self.data_dir / "test", "cam_test", c.test_replay_fps)
             sent = r["frames"]
-            # every proposal set answered (0 until then), and nothing new for 2 s
-            wait_settled(
-                lambda: len(sem.items) if len(sem.items) >= len(props.items) else 0,
-                2.0,
-                60,
-                "the last semantic results",
-            )
+            # every proposal set answered and nothing new for 2 s; a recognizer that fell behind on a loaded
+            # machine drops frames (keep-newest, counted in `live`): then nothing new for 15 s ends the wait
+            last = {"n": -1, "t": time.monotonic()}
+
+            def settled() -> bool:
+                n = len(sem.items)
+                if n != last["n"]:
+                    last.update(n=n, t=time.monotonic())
+                quiet = time.monotonic() - last["t"]
+                return n > 0 and (quiet > 2.0 if n >= len(props.items) else quiet > 15.0)
+
+            wait_until(settled, c.timeout_s, "the last semantic results", poll=0.25)
         finally:
             sem.stop()
             props.stop()
