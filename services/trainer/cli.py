@@ -10,7 +10,7 @@ from typing import Annotated, Any
 import typer
 
 from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt, add_run_command, console
-from services.trainer.node import TrainerConfig, TrainerNode
+from services.trainer.node import TrainerNode
 
 app = typer.Typer(
     help="Trainer: Depth-Net pretraining, weakly-supervised fine-tuning, model registry.",
@@ -21,17 +21,9 @@ registry_app = typer.Typer(help="The model registry (local folder).", no_args_is
 app.add_typer(registry_app, name="registry")
 
 
-def make_node(cfg: TrainerConfig) -> TrainerNode:
-    from common.bus import open_bus
-
-    return TrainerNode(open_bus(cfg.bus), cfg)
-
-
 add_run_command(
     app,
-    "trainer",
-    TrainerConfig,
-    make_node,
+    TrainerNode,
     help="Run the trainer: claim TrainJobs, fine-tune, register, announce; serve the registry.",
 )
 
@@ -330,18 +322,18 @@ def reg_fetch(
 ) -> None:
     """Fetch a model from a running trainer over Zenoh (no shared file system), checking its sha256."""
     from common.bus import BusConfig, BusError, ZenohBus
-    from services.trainer.node import fetch_model
+    from common.protocols.registry import RegistryClient
 
     cfg = BusConfig(
         connect=connect or [], listen=listen or [], mode=mode or "peer", multicast_scouting=not no_multicast
     )
     with ZenohBus(cfg) as bus:
         try:
-            rec = fetch_model(bus, bus.keys.model_fetch(version), out)
+            rec = RegistryClient(bus).fetch_file(bus.keys.model_fetch(version), out)
         except BusError as e:
             console.print(f"[red]{e}[/red]")
             raise typer.Exit(2) from None
-    _print({"out": str(out), "version": rec["version"], "sha256": rec["sha256"], "bytes": rec["size_bytes"]})
+    _print({"out": str(out), "version": rec.version, "sha256": rec.sha256, "bytes": rec.size_bytes})
 
 
 def main() -> None:

@@ -1,0 +1,118 @@
+"""Stage 1, cells: the frame as a grid of s x s pixel cells (the paper's "voxels"), about `cell_size_m` wide
+at the frame's median depth. A cell holds the mean 3D point and intensity of its valid pixels; cells that
+straddle a depth edge (depth spread above the mixed-cell limit) or hold too few readings are left out (`ok`)
+and their pixels are settled by the pixel stage."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from services.segmenter.jit import HAVE_NUMBA, njit
+
+if TYPE_CHECKING:
+    from services.segmenter.core import SegmenterConfig
+
+
+@dataclass
+class Cells:
+    s: int  # cell side in pixels
+    share: np.ndarray  # (h, w) share of the cell's pixels with depth
+    zb: np.ndarray  # (h, w) float32 mean depth (0 where not ok)
+    intensity: np.ndarray  # (h, w) float32 ITU-R 601 luma of the mean colour
+    ok: np.ndarray  # (h, w) bool: usable cells
+    pts: tuple[np.ndarray, np.ndarray, np.ndarray]  # (x, y, z) of the cell centres, each (h, w) float32
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.zb.shape
+
+
+def choose_block_px(z: np.ndarray, fx: float, cfg: SegmenterConfig) -> int:
+    if cfg.block_px > 0:
+        return int(cfg.block_px)
+    sub = z[::8, ::8]
+    sub = sub[sub > 0]
+    if sub.size == 0:
+        return int(cfg.min_block_px)
+    s = cfg.cell_size_m * fx / float(np.median(sub))
+    return int(np.clip(round(s), cfg.min_block_px, cfg.max_block_px))
+
+
+def _area_mean(img: np.ndarray, s: int, h: int, w: int) -> np.ndarray:
+    return cv2.resize(img[: h * s, : w * s], (w, h), interpolation=cv2.INTER_AREA)
+
+
+def make_cells(
+    z: np.ndarray,
+    valid: np.ndarray,
+    color: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    cfg: SegmenterConfig,
+) -> Cells:
+    """Cell statistics by area resizing: means of z, z^2 and colour over the valid pixels."""
+    H, W = z.shape
+    s = choose_block_px(z, fx, cfg)
+    h, w = H // s, W // s
+    if h < 3 or w < 3:
+        raise ValueError(f"image: {W}x{H} is too small for {s}-pixel cells (need at least 3x3 cells)")
+    vf = valid.astype(np.float32)
+    share = _area_mean(vf, s, h, w)
+    rgb = _area_mean(color, s, h, w)
+    zs = _area_mean(z, s, h, w)
+    z2s = _area_mean(z * z, s, h, w)
+    uc = ((np.arange(w, dtype=np.float32) * s + (s - 1) / 2 - cx) / fx).astype(np.float32)
+    vc = ((np.arange(h, dtype=np.float32) * s + (s - 1) / 2 - cy) / fy).astype(np.float32)
+    lims = np.array(
+        [cfg.min_block_valid_share, cfg.block_depth_std(), cfg.min_depth_m, cfg.max_depth_m], np.float32
+    )
+    if cfg.compiled and HAVE_NUMBA:
+        zb, ib, ok = (np.empty((h, w), dt) for dt in (np.float32, np.float32, bool))
+        px, py = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
+        _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py)
+        return Cells(s, share, zb, ib, ok, (px, py, zb))
+    rgb = rgb.astype(np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zb = zs / share
+        z2 = z2s / share
+    ib = 0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2]
+    std = np.sqrt(np.maximum(z2 - zb * zb, 0))
+    ok = (share >= lims[0]) & (std <= lims[1])
+    ok &= (zb >= lims[2]) & (zb <= lims[3])
+    zb = np.where(ok, zb, 0).astype(np.float32)
+    pts = (uc[None, :] * zb, vc[:, None] * zb, zb)
+    return Cells(s, share, zb, ib, ok, pts)
+
+
+def _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py):
+    """The per-cell part of `make_cells` in one pass, in float32 like the numpy code (same results)."""
+    h, w = share.shape
+    c0, c1, c2 = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+    for i in range(h):
+        for j in range(w):
+            sh = share[i, j]
+            ib[i, j] = (
+                c0 * np.float32(rgb[i, j, 0]) + c1 * np.float32(rgb[i, j, 1]) + c2 * np.float32(rgb[i, j, 2])
+            )
+            m = np.float32(0)
+            good = sh > 0 and sh >= lims[0]  # (no depth: NaN in the numpy code, never ok)
+            if good:
+                m = zs[i, j] / sh
+                var = z2s[i, j] / sh - m * m
+                if var < 0:
+                    var = np.float32(0)
+                good = np.sqrt(var) <= lims[1] and m >= lims[2] and m <= lims[3]
+            ok[i, j] = good
+            zz = m if good else np.float32(0)
+            zb[i, j] = zz
+            px[i, j] = uc[j] * zz
+            py[i, j] = vc[i] * zz
+
+
+_cells_kernel = njit(_cells_kernel)
