@@ -32,6 +32,7 @@ import numpy as np
 
 from common.categories import CATEGORIES
 
+OFFLINE_BUDGET_MS = 60_000.0  # offline: a frame on a loaded machine must not time out
 CLEAN_IOU = 0.5  # the demo's human labels proposals that are clearly one object
 
 
@@ -86,11 +87,11 @@ def segment_pool(data_dir: str | Path, progress: bool = True, crop_side: int = 1
     kept at `crop_side` px (the lite nets read 64) so a 10K-proposal pool fits in memory."""
     from common.dataset import VideoReader, find_videos, frame_from_video
     from common.masks import rle_decode
-    from services.segmenter.core import Segmenter
+    from services.segmenter.core import Segmenter, SegmenterConfig
     from weaksight.demo.truth import proposal_truth
 
     root = Path(data_dir)
-    seg = Segmenter()
+    seg = Segmenter(SegmenterConfig(time_budget_ms=OFFLINE_BUDGET_MS))  # offline: no frame may time out
     cols: dict[str, list] = {k: [] for k in ProposalPool.__dataclass_fields__ if k != "depth_scale"}
     scale = 0.001
     t0 = time.perf_counter()

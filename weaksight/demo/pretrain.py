@@ -92,6 +92,7 @@ def render_generic_views(out: Path, meshes_per_class: int, num_points: int, seed
     return out
 
 
+OFFLINE_BUDGET_MS = 60_000.0  # an offline pass over recorded frames has no real-time budget
 SELFSUP_CROP_SIDE = 96  # crops are kept this small (the lite nets read 64): 10K proposals in < 300 MB
 
 
@@ -102,9 +103,9 @@ def unlabelled_training_crops(data_dir: Path, frame_stride: int = 1) -> dict[str
 
     from common.dataset import VideoReader, find_videos, frame_from_video
     from common.tracks import link_videos, world_centroid
-    from services.segmenter.core import Segmenter
+    from services.segmenter.core import Segmenter, SegmenterConfig
 
-    seg = Segmenter()
+    seg = Segmenter(SegmenterConfig(time_budget_ms=OFFLINE_BUDGET_MS))  # offline: no frame may time out
     rgb, depth, videos, frames, cents = [], [], [], [], []
     scale = 0.001
     for vdir in find_videos(Path(data_dir) / "train"):
