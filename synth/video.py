@@ -195,10 +195,14 @@ def generate_dataset(
     show_progress: bool = True,
     test_frames_per_video: int | None = None,
     test_objects_per_video: int | None = None,
+    workers: int = 1,
 ) -> dict:
     """Train videos of one category each (the paper's controlled capture) and mixed test videos of unseen
     instances, under out_dir/train/<category>_<k>/ and out_dir/test/mixed_<k>/. Test videos may have their
-    own length and object count (default: the training videos')."""
+    own length and object count (default: the training videos').
+
+    `workers` > 1 renders that many videos at once in separate processes (each video is a pure function of
+    its seed and the world, so the output is the same as with one worker)."""
     if train_videos_per_category < 0 or test_videos < 0:
         raise ValueError(
             f"train_videos_per_category/test_videos: must be >= 0, got {train_videos_per_category}/{test_videos}"
@@ -217,7 +221,15 @@ def generate_dataset(
     t_objects = objects_per_video if test_objects_per_video is None else int(test_objects_per_video)
     size = {"train": (frames_per_video, objects_per_video), "test": (t_frames, t_objects)}
     t0 = time.perf_counter()
-    videos = []
+    videos = [
+        {
+            "path": str(path.relative_to(out)),
+            "split": split,
+            "categories": cats or list(CATEGORIES),
+            "seed": vseed,
+        }
+        for split, cats, path, vseed in jobs
+    ]
     with Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -226,28 +238,34 @@ def generate_dataset(
         disable=not show_progress,
     ) as prog:
         task = prog.add_task("synth frames", total=sum(size[j[0]][0] for j in jobs))
-        for split, cats, path, vseed in jobs:
-            prog.update(task, description=f"{split} {path.name}")
-            generate_video(
-                path,
-                split=split,
-                categories=cats,
-                num_objects=size[split][1],
-                num_frames=size[split][0],
-                seed=vseed,
-                width=width,
-                height=height,
-                world=world,
-                progress=lambda: prog.advance(task),
-            )
-            videos.append(
-                {
-                    "path": str(path.relative_to(out)),
-                    "split": split,
-                    "categories": cats or list(CATEGORIES),
-                    "seed": vseed,
+
+        def kw(split: str) -> dict:
+            frames, objects = size[split]
+            return dict(num_objects=objects, num_frames=frames, width=width, height=height)
+
+        if workers > 1:
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futs = {
+                    pool.submit(_render_job, path, split, cats, vseed, seed, kw(split)): split
+                    for split, cats, path, vseed in jobs
                 }
-            )
+                for f in as_completed(futs):
+                    f.result()
+                    prog.advance(task, size[futs[f]][0])
+        else:
+            for split, cats, path, vseed in jobs:
+                prog.update(task, description=f"{split} {path.name}")
+                generate_video(
+                    path,
+                    split=split,
+                    categories=cats,
+                    seed=vseed,
+                    world=world,
+                    progress=lambda: prog.advance(task),
+                    **kw(split),
+                )
     summary = {
         "out_dir": str(out),
         "world_seed": seed,
@@ -262,3 +280,8 @@ def generate_dataset(
 
     (out / "dataset.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _render_job(path: Path, split: str, cats, vseed: int, world_seed: int, kw: dict) -> Path:
+    """One video of `generate_dataset` in a worker process (the world is rebuilt there from its seed)."""
+    return generate_video(path, split=split, categories=cats, seed=vseed, world=World(seed=world_seed), **kw)

@@ -279,6 +279,7 @@ class Demo:
                 height=c.height,
                 test_frames_per_video=c.test_frames_per_video,
                 test_objects_per_video=c.test_objects_per_video,
+                workers=c.render_workers,
             )
         self.dataset = summary
         self.videos = {p.name: p for p in find_videos(self.data_dir)}
@@ -293,7 +294,7 @@ class Demo:
         from weaksight.demo.pretrain import pretrain_default_model
 
         self.pretrained = self.out / "models" / "pretrained.pt"
-        info = pretrain_default_model(self.cfg, self.out / "models", self.pretrained)
+        info = pretrain_default_model(self.cfg, self.out / "models", self.pretrained, self.data_dir)
         self.result["pretraining"] = info
 
     def step_start(self) -> None:
@@ -577,8 +578,23 @@ class Demo:
             "metrics": ann.metrics,
             "job_id": self.job_id,
             "loss_curve": self.train_progress,
+            "loss_per_step": self.loss_curve(),  # every iteration, from the job checkpoint
         }
         console.print(f"model {ann.version} deployed; recognizer switched")
+
+    def loss_curve(self, window: int = 20) -> dict[str, list[float]]:
+        """Each fine-tuning step's loss, averaged over windows of `window` iterations, from the trainer's
+        resumable checkpoint of the job (it holds every iteration's loss)."""
+        import torch
+
+        path = self.out / "trainer" / "work" / str(self.job_id) / "finetune.pt"
+        if not path.exists():
+            return {}
+        losses = torch.load(path, map_location="cpu", weights_only=False).get("losses", {})
+        return {
+            step: [round(float(np.mean(v[i : i + window])), 4) for i in range(0, len(v), window)]
+            for step, v in losses.items()
+        }
 
     def step_test_replay(self) -> None:
         c = self.cfg
@@ -587,13 +603,18 @@ class Demo:
         try:
             r = self.replay(self.data_dir / "test", "cam_test", c.test_replay_fps)
             sent = r["frames"]
-            # every proposal set answered (0 until then), and nothing new for 2 s
-            wait_settled(
-                lambda: len(sem.items) if len(sem.items) >= len(props.items) else 0,
-                2.0,
-                60,
-                "the last semantic results",
-            )
+            # every proposal set answered and nothing new for 2 s; a recognizer that fell behind on a loaded
+            # machine drops frames (keep-newest, counted in `live`): then nothing new for 15 s ends the wait
+            last = {"n": -1, "t": time.monotonic()}
+
+            def settled() -> bool:
+                n = len(sem.items)
+                if n != last["n"]:
+                    last.update(n=n, t=time.monotonic())
+                quiet = time.monotonic() - last["t"]
+                return n > 0 and (quiet > 2.0 if n >= len(props.items) else quiet > 15.0)
+
+            wait_until(settled, c.timeout_s, "the last semantic results", poll=0.25)
         finally:
             sem.stop()
             props.stop()
