@@ -408,7 +408,8 @@ def test_controlled_capture_restricts_a_video_to_its_category(tmp_path):
     assert lab.capture("vidA", captured)["captures"] == 1
     with pytest.raises(LabelerError, match="unknown class"):
         lab.capture("vidA", "not-a-class")
-    lab.propagate(tau=0.7)
+    assert lab.propagate(tau=0.7)["controlled"] is False  # declared captures apply only when asked
+    assert lab.propagate(tau=0.7, controlled=True)["controlled"] is True
     dec = lab.store.gp_decisions()
     videos = dict(zip(dec, lab.store.videos_of(list(dec)), strict=True))
     a_labels = {d["label"] for pid, d in dec.items() if videos[pid] == "vidA" and d["label"] is not None}

@@ -40,6 +40,7 @@ from services.labeler.features import (
 )
 from services.labeler.queue import DEFAULT_LEASE_S, JobQueue
 from services.labeler.store import IngestResult, LabelerError, ProposalStore
+from services.labeler.tracks import DEFAULT_RADIUS_M, PoseStore, decision_probs_for
 
 log = logging.getLogger("weaksight.labeler")
 DEFAULT_TAU = 0.7  # tau: the paper's propagation threshold
@@ -66,8 +67,13 @@ class LabelerSettings:
     arch: str = "lite"
     classes: list[str] = field(default_factory=lambda: list(CATEGORIES))
     # proposals of a video declared as captured with one category may only get that category (the paper's
-    # controlled capture, binary GPC per category); proposals of other videos compete over every category
-    controlled: bool = True
+    # controlled capture, binary GPC per category); off: every proposal competes over every category
+    controlled: bool = False
+    # how one-vs-rest probabilities become decisions (propagation.py): "exclusive" conditions them on at most
+    # one category being true, "ovr" thresholds them as they are (the paper's binary rule)
+    rule: str = "exclusive"
+    tracks: bool = True  # decide per object track (same object across frames, by world centroid)
+    track_radius_m: float = DEFAULT_RADIUS_M
 
 
 class Labeler:
@@ -79,6 +85,7 @@ class Labeler:
         self.store = ProposalStore(self.root, durability=s.durability, classes=s.classes)  # type: ignore[arg-type]
         self.features = FeatureStore(self.root / "features", dtype=s.feature_dtype)
         self.queue = JobQueue(self.store, lease_s=s.lease_s)
+        self.poses = PoseStore(self.root)  # camera poses of ingested frames: object tracks (tracks.py)
         self.feature_fn = feature_fn
         self.classes = self.store.classes
         (self.root / "gp").mkdir(exist_ok=True)
@@ -117,6 +124,7 @@ class Labeler:
 
     def close(self) -> None:
         self.store.close()
+        self.poses.close()
 
     # --- ingest and labels ------------------------------------------------------------------------
     def ingest(self, pset: ProposalSet) -> IngestResult:
@@ -125,6 +133,7 @@ class Labeler:
     def ingest_many(self, psets: Sequence[ProposalSet]) -> list[IngestResult]:
         """Store sets (one group commit); features of the new proposals when a feature function is set."""
         results = self.store.ingest_many(psets)
+        self.poses.add(psets)
         if self.feature_fn is not None and self.settings.features_on_ingest:
             for pset, res in zip(psets, results, strict=True):
                 if res.new:
@@ -222,22 +231,27 @@ class Labeler:
         progress: bool = False,
         update_features: bool = True,
         enqueue: bool | None = None,
+        controlled: bool | None = None,
     ) -> dict[str, Any]:
         """Fit the GPCs on the people's labels, decide every other proposal, record it all; returns the report.
 
         One propagation at a time (the page and the bus may both ask): a second caller waits for the first.
-        ``enqueue`` (default: settings.enqueue_after_propagate) then queues a TrainJob of the labelled set."""
+        ``enqueue`` (default: settings.enqueue_after_propagate) then queues a TrainJob of the labelled set.
+        ``controlled`` (default: settings.controlled) applies the declared video captures."""
         with self._propagate_lock:
-            rep = self._propagate(tau, progress, update_features)
+            rep = self._propagate(tau, progress, update_features, controlled)
         if enqueue if enqueue is not None else self.settings.enqueue_after_propagate:
             rep["job_id"] = self.enqueue_job().job_id
         return rep
 
-    def _propagate(self, tau: float | None, progress: bool, update_features: bool) -> dict[str, Any]:
+    def _propagate(
+        self, tau: float | None, progress: bool, update_features: bool, controlled: bool | None = None
+    ) -> dict[str, Any]:
         from services.labeler.gpc import GPCConfig, OneVsRestGPC
         from services.labeler.propagation import predictive_entropy, propagate, propagation_report
 
         s = self.settings
+        controlled = s.controlled if controlled is None else bool(controlled)
         tau = s.tau if tau is None else float(tau)
         if not 0.0 < tau <= 1.0:
             raise LabelerError(f"tau: must be in (0, 1], got {tau}")
@@ -280,8 +294,12 @@ class Labeler:
         P_all = gpc.predict_proba(fm.matrix(n), chunk_size=s.predict_chunk, progress=progress)
         P = P_all[t_rows]
         t_pred = time.perf_counter() - t1
-        allowed = self._allowed([pid for _, pid in target], C) if s.controlled else None
-        res = propagate(P, tau=tau, policy=s.policy, allowed=allowed)  # type: ignore[arg-type]
+        allowed = self._allowed([pid for _, pid in target], C) if controlled else None
+        Pd, track_info = decision_probs_for(  # the multi-class rule, then one decision per object track
+            self.store, self.poses, P, [pid for _, pid in target], P_all[rows_tr], y, train_ids, allowed,
+            rule=s.rule, tracks=s.tracks, radius=s.track_radius_m,
+        )  # fmt: skip
+        res = propagate(Pd, tau=tau, policy=s.policy)  # type: ignore[arg-type]
         ent = predictive_entropy(P) if len(P) else np.zeros(0)
 
         # labels: assigned -> gp label; no longer assigned but GP-labelled before -> label removed
@@ -315,9 +333,7 @@ class Labeler:
             yt = np.array(
                 [-1 if gt[target[i][1]] is None else self.classes.index(gt[target[i][1]]) for i in gt_idx]
             )
-            sub = propagate(  # type: ignore[arg-type]
-                P[gt_idx], tau=tau, policy=s.policy, allowed=None if allowed is None else allowed[gt_idx]
-            )
+            sub = propagate(Pd[gt_idx], tau=tau, policy=s.policy)  # type: ignore[arg-type]
             gtrep = propagation_report(sub, C, y_true=yt, class_names=self.classes)
             rep.update({k: gtrep[k] for k in ("precision", "overall_precision", "recall", "gp_correct")})
             rep["precision_over"] = len(gt_idx)
@@ -327,6 +343,9 @@ class Labeler:
                 "gp_model_id": gp_id,
                 "feature_model": fm.model_version,
                 "n_train": int(len(y)),
+                "controlled": controlled,
+                "rule": s.rule,
+                "tracks": track_info,
                 "event_id": event_id,
                 "labels_changed": len(items),
                 "log_marginal_likelihood": fit["log_marginal_likelihood_after"],

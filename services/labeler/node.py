@@ -27,7 +27,8 @@ labeler_api("crops")        -                    job (job id) or ids (comma sepa
                                                  -> {job_id, total, offset, next_offset (None at the end),
                                                  items: [{proposal_id, label, source, confidence, depth_scale,
                                                  box, rgb: (S,S,3) uint8, depth: (S,S) uint16}]}
-labeler_api("propagate")    -                    tau?, enqueue? (1/0) -> the propagation report (+ job_id)
+labeler_api("propagate")    -                    tau?, enqueue? (1/0), controlled? (1/0: apply the declared
+                                                 captures) -> the propagation report (+ job_id)
 labeler_api("enqueue")      -                    eta?, preset?, arch? -> {job: TrainJob summary}
 labeler_api("suggest")      -                    n?, video? -> {items: [{proposal_id, score, method}]}
 labeler_api("report")       -                    -> n_proposals, features_missing, label counts, last propagation, jobs
@@ -64,6 +65,7 @@ from services.labeler.core import DEFAULT_TAU, Labeler, LabelerSettings
 from services.labeler.features import FeatureError, bus_feature_fn, compute_features
 from services.labeler.queue import DEFAULT_LEASE_S, QueueError
 from services.labeler.store import LabelerError
+from services.labeler.tracks import DEFAULT_RADIUS_M
 
 CROPS_PAGE = 64  # crops per 'crops' reply by default
 CROPS_MAX = 512
@@ -79,7 +81,12 @@ class LabelerConfig(ServiceConfig):
     durability: str = Field("full", pattern="^(full|normal)$")
     tau: float = Field(DEFAULT_TAU, gt=0, le=1)
     policy: str = Field("argmax", pattern="^(argmax|reject)$")
-    controlled: bool = Field(True, description="restrict a captured video's proposals to its category")
+    controlled: bool = Field(False, description="restrict a captured video's proposals to its category")
+    rule: str = Field(
+        "exclusive", pattern="^(exclusive|ovr)$", description="multi-class rule (propagation.py)"
+    )
+    tracks: bool = Field(True, description="one decision per object track (same object across frames)")
+    track_radius_m: float = Field(DEFAULT_RADIUS_M, gt=0, description="track linking distance, metres")
     optimize: bool = True
     gpc_max_iter: int = Field(60, ge=0)
     device: str = "cpu"
@@ -114,6 +121,9 @@ def settings_from(cfg: LabelerConfig) -> LabelerSettings:
         preset=cfg.preset,
         arch=cfg.arch,
         controlled=cfg.controlled,
+        rule=cfg.rule,
+        tracks=cfg.tracks,
+        track_radius_m=cfg.track_radius_m,
     )
 
 
@@ -440,8 +450,12 @@ class LabelerNode(Service):
 
     def _api_propagate(self, req: Request) -> Ack:
         p = params(req)
-        enq = _int(p, "enqueue")
-        rep = self.core.propagate(_float(p, "tau"), enqueue=None if enq is None else bool(enq))
+        enq, ctl = _int(p, "enqueue"), _int(p, "controlled")
+        rep = self.core.propagate(
+            _float(p, "tau"),
+            enqueue=None if enq is None else bool(enq),
+            controlled=None if ctl is None else bool(ctl),
+        )
         return Ack(ok=True, detail=f"assigned {rep['n_assigned']} of {rep['n_proposals']}", data=rep)
 
     def _api_enqueue(self, req: Request) -> Ack:

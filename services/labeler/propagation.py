@@ -16,6 +16,20 @@ Rule (the paper: "assign a category where the GP's probability is at least tau",
 * Below tau nothing is assigned (``reason="below_tau"``); the confidence is still recorded.
 
 Every proposal gets a decision, assigned or not, with its confidence.
+
+Without controlled capture every proposal competes over every category, and the raw one-vs-rest
+probabilities overstate confidence: a proposal between two categories can pass tau in both, and one that is
+neither (background, which no person labels) is not bound to score low in every binary problem. Two steps,
+each optional, turn the binary outputs into the probabilities the rule above thresholds:
+
+* ``rule="exclusive"`` (`exclusive_probs`): condition the C independent binary outcomes on *at most one*
+  category being true: q_c = o_c / (1 + sum_k o_k) with odds o_k = p_k / (1 - p_k), and 1 / (1 + sum_k o_k)
+  left for "none of them". q_c is high only when p_c is high *and* every other p_k is low; when one category
+  dominates it equals p_c (the paper's binary rule). Each q_c <= p_c, and at most one q_c can exceed 0.5, so
+  at tau >= 0.5 nothing is ambiguous.
+* tracks (`track_probs`): the proposals of one physical object across a video's frames (common/tracks.py)
+  share one decision, made on the mean of their probabilities: a view the GP misreads is outvoted by the
+  others. A track holding a person's label (all of one category) takes that category with probability 1.
 """
 
 from __future__ import annotations
@@ -29,6 +43,9 @@ import numpy as np
 DEFAULT_TAU = 0.7  # tau: the paper's propagation threshold
 UNASSIGNED = -1
 Policy = Literal["argmax", "reject"]
+Rule = Literal["ovr", "exclusive"]
+RULES = ("ovr", "exclusive")
+ODDS_CLIP = 1e-6  # probabilities are clipped to [ODDS_CLIP, 1 - ODDS_CLIP] before taking odds
 REASONS = ("assigned", "below_tau", "ambiguous_rejected", "tie")
 
 
@@ -147,6 +164,74 @@ def propagate(
         tau=float(tau),
         policy=policy,
     )
+
+
+def exclusive_probs(probs: np.ndarray) -> np.ndarray:
+    """q_c = o_c / (1 + sum_k o_k), o_k = p_k / (1 - p_k): one-vs-rest probabilities (N, C) conditioned on at
+    most one category being true (see the module docstring). A zero p_k (a category ruled out) stays zero."""
+    P = np.asarray(probs, dtype=np.float64)
+    if P.ndim != 2:
+        raise ValueError(f"probs: expected shape (N, C), got {P.shape}")
+    Pc = np.clip(P, ODDS_CLIP, 1.0 - ODDS_CLIP)
+    o = np.where(P > 0.0, Pc / (1.0 - Pc), 0.0)
+    return (o / (1.0 + o.sum(1, keepdims=True))).astype(np.float32)
+
+
+def track_probs(probs: np.ndarray, tracks: np.ndarray, anchors: np.ndarray | None = None) -> np.ndarray:
+    """Every row replaced by the mean over its track (tracks (N,) int ids); a track whose anchored rows
+    (anchors (N,) category index, -1 = none: people's labels) all name one category c becomes one-hot c.
+    Anchors that disagree leave their track to the mean."""
+    from common.tracks import track_mean
+
+    P = np.asarray(probs, dtype=np.float64)
+    t = np.asarray(tracks, dtype=np.int64)
+    if t.shape != (P.shape[0],):
+        raise ValueError(f"tracks: expected shape ({P.shape[0]},), got {t.shape}")
+    out = track_mean(P, t) if len(t) else P.copy()
+    if anchors is not None:
+        a = np.asarray(anchors, dtype=np.int64)
+        if a.shape != t.shape:
+            raise ValueError(f"anchors: expected shape {t.shape}, got {a.shape}")
+        has = a >= 0
+        if has.any():
+            if a.max() >= P.shape[1]:
+                raise ValueError(f"anchors: category {int(a.max())} >= {P.shape[1]}")
+            T = int(t.max()) + 1
+            lo = np.full(T, P.shape[1], np.int64)
+            hi = np.full(T, -1, np.int64)
+            np.minimum.at(lo, t[has], a[has])
+            np.maximum.at(hi, t[has], a[has])
+            one = (hi >= 0) & (lo == hi)  # anchored, and every anchor agrees
+            rows = one[t]
+            out[rows] = 0.0
+            out[rows, hi[t[rows]]] = 1.0
+    return out.astype(np.float32)
+
+
+def decision_probs(
+    probs: np.ndarray,
+    rule: Rule = "ovr",
+    allowed: np.ndarray | None = None,
+    tracks: np.ndarray | None = None,
+    anchors: np.ndarray | None = None,
+) -> np.ndarray:
+    """The probabilities `propagate` thresholds: ruled-out categories zeroed (controlled capture), the
+    multi-class rule applied per proposal, then averaged along tracks (anchored tracks one-hot)."""
+    P = np.asarray(probs, dtype=np.float32)
+    if rule not in RULES:
+        raise ValueError(f"rule: expected one of {', '.join(RULES)}, got {rule!r}")
+    if allowed is not None:
+        allowed = np.asarray(allowed, dtype=bool)
+        if allowed.shape != P.shape:
+            raise ValueError(f"allowed: expected shape {P.shape}, got {allowed.shape}")
+        P = np.where(allowed, P, 0.0).astype(np.float32)
+    if rule == "exclusive":
+        P = exclusive_probs(P)
+    if tracks is not None:
+        P = track_probs(P, tracks, anchors)
+        if allowed is not None:
+            P = np.where(allowed, P, 0.0).astype(np.float32)
+    return P
 
 
 def predictive_entropy(probs: np.ndarray) -> np.ndarray:

@@ -32,6 +32,9 @@ class DemoConfig(BaseModel):
     min_labels_per_category: int = Field(5, ge=1)
     clean_iou: float = Field(0.5, description="a person labels proposals that are clearly one object")
     tau: float = Field(0.7, gt=0, le=1)
+    controlled_capture: bool = Field(
+        False, description="train on GP labels restricted to each training video's declared category"
+    )
     # --- training (the paper: eta = 1, GPU preset) ------------------------------------------------
     eta: float = Field(1.0, ge=0, le=1)
     preset: str = "cpu"

@@ -8,7 +8,9 @@ Steps (each shows progress; a failing step says which and why):
 4. replay the training videos: bridge -> segmenter -> labeler (every proposal stored);
 5. play the human: label about 1% of the stored proposals (at least N per category), picked at random among
    those a person would recognise as one object, through the labeler's API;
-6. GPC propagation at tau, then the labeler queues a train job;
+6. GPC propagation at tau, scored with and without controlled capture (the model trains on the labels of
+   `controlled_capture`, default off: every proposal competes over all ten categories), then the labeler
+   queues a train job;
 7. the trainer claims it (CPU preset), registers the model and announces it; the recognizer hot-swaps;
 8. replay the test videos through the live pipeline and collect the semantic stream;
 9. score weaksight and the R-CNN-style baseline (same proposals, same pretrained features, linear SVM on the
@@ -151,6 +153,9 @@ class Demo:
         self.steps = Steps(9)
         self.result: dict[str, Any] = {"config": cfg.model_dump(mode="json")}
         self.truth: dict[str, ProposalTruth] = {}
+        # GP labels scored without / with controlled capture: precision, labelled_share, per category
+        self.propagation: dict[str, Any] | None = None
+        self.propagation_controlled: dict[str, Any] | None = None
         self.gt_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         self.launcher = None
         self.bus: ZenohBus | None = None
@@ -493,8 +498,42 @@ class Demo:
             return missing == 0 if missing is not None else True
 
         wait_until(features_ready, c.timeout_s, "features of every stored proposal")
-        rep = client.api("propagate", tau=c.tau, enqueue=1, timeout=c.timeout_s)
+        # both ways, the one the model trains on last (its labels are the store's current GP labels):
+        # without controlled capture every proposal competes over all ten categories; with it, a training
+        # video's proposals may only take the category it was recorded with (the paper's setting)
+        other = not c.controlled_capture
+        rep_other = client.api("propagate", tau=c.tau, enqueue=0, controlled=int(other), timeout=c.timeout_s)
+        scored_other = self.score_gp_labels(client, rep_other)
+        rep = client.api(
+            "propagate", tau=c.tau, enqueue=1, controlled=int(c.controlled_capture), timeout=c.timeout_s
+        )
         self.job_id = rep.get("job_id")
+        scored = self.score_gp_labels(client, rep)
+        kinds = [self.truth_of(pid) for pid in self.proposal_meta]
+        self.result["proposal_truth"] = {
+            "clean_objects": sum(1 for t in kinds if t is not None and t.is_clean(c.clean_iou)),
+            "object_fragments": sum(
+                1 for t in kinds if t is not None and t.category and not t.is_clean(c.clean_iou)
+            ),
+            "background": sum(1 for t in kinds if t is None or t.category is None),
+        }
+        free, controlled = (scored, scored_other) if not c.controlled_capture else (scored_other, scored)
+        free["trained_on"], controlled["trained_on"] = not c.controlled_capture, c.controlled_capture
+        (controlled if c.controlled_capture else free)["job_id"] = self.job_id
+        self.propagation, self.propagation_controlled = free, controlled
+        self.result["propagation"] = free
+        self.result["propagation_controlled"] = controlled
+        for name, r in (("without controlled capture", free), ("with controlled capture", controlled)):
+            prec = "-" if r["precision"] is None else f"{r['precision']:.1%}"
+            console.print(
+                f"{r['gp_labels']} GP labels at tau={c.tau} {name}: precision {prec} against ground truth, "
+                f"{r['labelled_share']:.1%} of the unlabelled proposals"
+                + (" (the model trains on these)" if r["trained_on"] else "")
+            )
+
+    def score_gp_labels(self, client, rep: dict) -> dict[str, Any]:
+        """The store's current GP labels against the ground truth: per category and overall, with the share
+        of the proposals a person did not label that got one."""
         gp_items, offset = [], 0
         while True:
             page = client.api("list", filter="gp", offset=offset, limit=1000)
@@ -519,22 +558,16 @@ class Demo:
             v["precision"] = v["correct"] / v["gp_labels"] if v["gp_labels"] else None
         n = sum(v["gp_labels"] for v in per.values())
         ok = sum(v["correct"] for v in per.values())
-        kinds = [self.truth_of(pid) for pid in self.proposal_meta]
-        self.result["proposal_truth"] = {
-            "clean_objects": sum(1 for t in kinds if t is not None and t.is_clean(c.clean_iou)),
-            "object_fragments": sum(
-                1 for t in kinds if t is not None and t.category and not t.is_clean(c.clean_iou)
-            ),
-            "background": sum(1 for t in kinds if t is None or t.category is None),
-        }
-        self.result["propagation"] = {
+        unlabelled = self.result["labelling"]["proposals"] - self.result["labelling"]["manual_labels"]
+        return {
             "labeler_report": {k: rep[k] for k in rep if k not in ("decisions",)},
             "per_category": per,
             "gp_labels": n,
+            "precision": ok / n if n else None,
             "gp_precision": ok / n if n else None,
-            "job_id": self.job_id,
+            "labelled_share": n / max(1, unlabelled),
+            "unlabelled_proposals": unlabelled,
         }
-        console.print(f"{n} GP labels at tau={c.tau}, precision {ok / max(1, n):.1%} against ground truth")
 
     def step_train(self) -> None:
         c = self.cfg
