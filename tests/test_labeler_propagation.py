@@ -142,3 +142,65 @@ def test_allowed_mask_restricts_each_row_to_its_categories():
     assert res.labels.tolist() == [1, -1, 0]
     with pytest.raises(ValueError, match="allowed"):
         propagate(P, tau=0.7, allowed=allowed[:2])
+
+
+def test_exclusive_rule_on_cases_computed_by_hand():
+    from services.labeler.propagation import exclusive_probs
+
+    # odds [4, 1, 0] over 1 + 5: one category high and the other not low enough -> 4/6 < tau
+    q = exclusive_probs(np.array([[0.8, 0.5, 0.0], [0.9, 0.1, 0.0], [0.8, 0.8, 0.1]]))
+    np.testing.assert_allclose(q[0], [4 / 6, 1 / 6, 0.0], rtol=1e-5)
+    np.testing.assert_allclose(q[1], [9 / (1 + 9 + 1 / 9), (1 / 9) / (1 + 9 + 1 / 9), 0.0], rtol=1e-5)
+    # two categories at 0.8: the binary rule assigns one of them (ambiguous), the exclusive rule neither
+    np.testing.assert_allclose(q[2], [4 / (9 + 1 / 9), 4 / (9 + 1 / 9), (1 / 9) / (9 + 1 / 9)], rtol=1e-5)
+    r_ovr = propagate(np.array([[0.8, 0.8001, 0.1]]), tau=0.7)
+    r_exc = propagate(exclusive_probs(np.array([[0.8, 0.8001, 0.1]])), tau=0.7)
+    assert r_ovr[0].assigned and r_ovr[0].ambiguous
+    assert not r_exc[0].assigned and r_exc[0].reason == "below_tau"
+    assert (q <= np.array([[0.8, 0.5, 0.0], [0.9, 0.1, 0.0], [0.8, 0.8, 0.1]]) + 1e-6).all()
+
+
+@settings(max_examples=100, deadline=None)
+@given(P=probs)
+def test_exclusive_probs_are_a_distribution_with_room_for_none(P):
+    from services.labeler.propagation import exclusive_probs
+
+    q = exclusive_probs(P)
+    assert q.shape == P.shape and (q >= 0).all() and (q.sum(1) <= 1 + 1e-5).all()
+    assert ((q > 0.5).sum(1) <= 1).all()  # at tau >= 0.5 at most one category can pass
+    assert ((P == 0) <= (q == 0)).all()  # a ruled-out category stays out
+
+
+def test_track_probs_mean_and_anchors():
+    from services.labeler.propagation import track_probs
+
+    P = np.array([[0.9, 0.1], [0.5, 0.5], [0.2, 0.2], [0.6, 0.1], [0.3, 0.9]])
+    t = np.array([0, 0, 1, 2, 2])
+    np.testing.assert_allclose(track_probs(P, t)[:3], [[0.7, 0.3], [0.7, 0.3], [0.2, 0.2]], rtol=1e-6)
+    # track 1 holds a person's label of category 1: it becomes one-hot; track 2's anchors disagree: the mean
+    out = track_probs(P, t, anchors=np.array([-1, -1, 1, 0, 1]))
+    np.testing.assert_allclose(out[2], [0.0, 1.0])
+    np.testing.assert_allclose(out[3:], [[0.45, 0.5], [0.45, 0.5]], rtol=1e-6)
+    np.testing.assert_allclose(out[:2], [[0.7, 0.3], [0.7, 0.3]], rtol=1e-6)
+    with pytest.raises(ValueError, match="tracks"):
+        track_probs(P, t[:3])
+
+
+def test_decision_probs_applies_capture_then_rule_then_tracks():
+    from services.labeler.propagation import decision_probs
+
+    P = np.array([[0.8, 0.8], [0.8, 0.8], [0.99, 0.01]])
+    allowed = np.array([[True, False], [True, False], [True, True]])
+    # controlled capture rules category 1 out of the first two rows: exclusive then sees odds [4, 0] -> 0.8
+    np.testing.assert_allclose(decision_probs(P, "exclusive", allowed)[:2], [[0.8, 0.0], [0.8, 0.0]], rtol=1e-5)
+    free = decision_probs(P, "exclusive")
+    np.testing.assert_allclose(free[0], [4 / 9, 4 / 9], rtol=1e-5)
+    # rows 0 and 2 are one object: the confident view (q = 99 / (100 + 1/99)) carries the ambiguous one over
+    # tau, (4/9 + 0.9899) / 2 = 0.717; row 1, the same probabilities alone, stays unassigned
+    tr = decision_probs(P, "exclusive", tracks=np.array([0, 1, 0]))
+    q2 = np.array([99.0, 1 / 99]) / (1 + 99 + 1 / 99)
+    np.testing.assert_allclose(tr[0], (np.array([4 / 9, 4 / 9]) + q2) / 2, rtol=1e-5)
+    assert propagate(tr, tau=0.7).labels.tolist() == [0, -1, 0]
+    np.testing.assert_allclose(decision_probs(P, "ovr"), P)
+    with pytest.raises(ValueError, match="rule"):
+        decision_probs(P, "softmax")  # type: ignore[arg-type]

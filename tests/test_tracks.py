@@ -54,3 +54,49 @@ def test_track_mean_broadcasts_each_tracks_mean():
     np.testing.assert_allclose(m, [[0.4, 0.6], [0.4, 0.6], [0.5, 0.5], [0.4, 0.6]])
     w = track_mean(V, np.array([0, 0, 1, 0]), weights=np.array([3.0, 1.0, 1.0, 0.0]))
     np.testing.assert_allclose(w[0], [0.75, 0.25])
+
+
+def test_labeler_links_posed_proposals_and_labels_a_manual_labels_track(tmp_path):
+    """Sets with a camera pose: proposals of one place across frames form a track; a person's label on one
+    member labels the whole track (probability 1) whatever the GP says about the others."""
+    from services.labeler.core import Labeler, LabelerSettings
+    from services.labeler.tracks import PoseStore, proposal_tracks
+    from synth.proposals import fake_proposal_set
+    from fixtures.labeler import fake_feature_fn
+
+    lab = Labeler(tmp_path, LabelerSettings(gpc_max_iter=3, durability="normal"), feature_fn=fake_feature_fn())
+    pose = np.eye(4)
+    pose[:3, 3] = [0.0, 0.0, 1.0]
+    truth: dict[str, str] = {}
+    for s in range(6):
+        ps, tr = fake_proposal_set(s, n=4)
+        # fake centroids are (0, 0, 0.5 + 0.06 c): one place per category; keep one proposal per category
+        keep, seen = [], set()
+        for p, c in zip(ps.proposals, tr, strict=True):
+            if c not in seen:
+                seen.add(c)
+                keep.append(p)
+                truth[p.proposal_id] = c
+        lab.ingest(ps.model_copy(update={"proposals": keep, "pose": pose.tolist() if s < 5 else None}))
+    assert len(lab.poses.poses()) == 5 and isinstance(lab.poses, PoseStore)
+    tracks, n_pose = proposal_tracks(lab.store, lab.poses)
+    assert n_pose == sum(1 for pid in truth if not pid.startswith("cam0/vid0/5/"))
+    posed = [pid for pid in truth if not pid.startswith("cam0/vid0/5/")]
+    for a in posed:  # same category and posed <=> same track
+        for b in posed:
+            assert (tracks[a] == tracks[b]) == (truth[a] == truth[b])
+    unposed = [pid for pid in truth if pid.startswith("cam0/vid0/5/")]
+    assert len({tracks[p] for p in unposed}) == len(unposed)
+    assert not {tracks[p] for p in unposed} & {tracks[p] for p in posed}
+    # label one posed proposal of two categories: their tracks take the label, with confidence 1
+    cats = sorted({truth[p] for p in posed})[:2]
+    first = {c: next(p for p in posed if truth[p] == c) for c in cats}
+    for c, pid in first.items():
+        lab.label([pid], c)
+    rep = lab.propagate(tau=0.7)
+    assert rep["tracks"]["n_tracks"] >= len(set(truth.values())) and rep["rule"] == "exclusive"
+    dec = lab.store.gp_decisions()
+    for c, pid in first.items():
+        mates = [p for p in posed if truth[p] == c and p != pid]
+        assert mates and all(dec[m]["label"] == c and dec[m]["confidence"] == pytest.approx(1.0) for m in mates)
+    lab.close()
