@@ -192,7 +192,9 @@ def test_decision_probs_applies_capture_then_rule_then_tracks():
     P = np.array([[0.8, 0.8], [0.8, 0.8], [0.99, 0.01]])
     allowed = np.array([[True, False], [True, False], [True, True]])
     # controlled capture rules category 1 out of the first two rows: exclusive then sees odds [4, 0] -> 0.8
-    np.testing.assert_allclose(decision_probs(P, "exclusive", allowed)[:2], [[0.8, 0.0], [0.8, 0.0]], rtol=1e-5)
+    np.testing.assert_allclose(
+        decision_probs(P, "exclusive", allowed)[:2], [[0.8, 0.0], [0.8, 0.0]], rtol=1e-5
+    )
     free = decision_probs(P, "exclusive")
     np.testing.assert_allclose(free[0], [4 / 9, 4 / 9], rtol=1e-5)
     # rows 0 and 2 are one object: the confident view (q = 99 / (100 + 1/99)) carries the ambiguous one over

@@ -59,12 +59,15 @@ def test_track_mean_broadcasts_each_tracks_mean():
 def test_labeler_links_posed_proposals_and_labels_a_manual_labels_track(tmp_path):
     """Sets with a camera pose: proposals of one place across frames form a track; a person's label on one
     member labels the whole track (probability 1) whatever the GP says about the others."""
+    from fixtures.labeler import fake_feature_fn
+
     from services.labeler.core import Labeler, LabelerSettings
     from services.labeler.tracks import PoseStore, proposal_tracks
     from synth.proposals import fake_proposal_set
-    from fixtures.labeler import fake_feature_fn
 
-    lab = Labeler(tmp_path, LabelerSettings(gpc_max_iter=3, durability="normal"), feature_fn=fake_feature_fn())
+    lab = Labeler(
+        tmp_path, LabelerSettings(gpc_max_iter=3, durability="normal"), feature_fn=fake_feature_fn()
+    )
     pose = np.eye(4)
     pose[:3, 3] = [0.0, 0.0, 1.0]
     truth: dict[str, str] = {}
@@ -98,5 +101,7 @@ def test_labeler_links_posed_proposals_and_labels_a_manual_labels_track(tmp_path
     dec = lab.store.gp_decisions()
     for c, pid in first.items():
         mates = [p for p in posed if truth[p] == c and p != pid]
-        assert mates and all(dec[m]["label"] == c and dec[m]["confidence"] == pytest.approx(1.0) for m in mates)
+        assert mates and all(
+            dec[m]["label"] == c and dec[m]["confidence"] == pytest.approx(1.0) for m in mates
+        )
     lab.close()
