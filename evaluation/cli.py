@@ -4,6 +4,8 @@
   overlap/boundary P/R/F), per video and overall.
 * `semantic DIR --model CKPT`: segmenter + recognizer on every frame, scored per category exactly as the demo
   scores the live semantic stream (the paper's instance-wise and pixel-wise P/R/F).
+* `propagation RUN`: replay GP label propagation on a finished demo run's labeler store with each decision
+  rule, with and without controlled capture: GP-label precision and labelled share against the ground truth.
 """
 
 from __future__ import annotations
@@ -179,3 +181,41 @@ def overlay_cmd(
             video, out_dir, rec, proposals, max_frames, stride, progress=lambda: prog.advance(task)
         )
     console.print(f"wrote {len(paths)} pictures to {out_dir}")
+
+
+@app.command("propagation")
+def propagation_cmd(
+    run: Annotated[Path, typer.Argument(help="a demo output folder (holds labeler/ and data/)")],
+    tau: Annotated[float, typer.Option("--tau", help="propagation threshold")] = 0.7,
+    radius: Annotated[float | None, typer.Option("--radius", help="track linking distance, metres")] = None,
+    feature_model: Annotated[
+        str | None, typer.Option("--features", help="feature model (default: the run's last GP run)")
+    ] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the rows here")] = None,
+) -> None:
+    """GP-label precision and labelled share of each decision rule, with and without controlled capture."""
+    import time
+
+    from evaluation.propagation import fit_predict, load_replay, replay_rules, to_json, truth_summary
+
+    try:
+        data = load_replay(run / "labeler", run / "data", feature_model)
+    except (FileNotFoundError, ValueError) as e:
+        console.print(f"[red]propagation: {e}[/red]")
+        raise typer.Exit(2) from None
+    t0 = time.perf_counter()
+    P, _ = fit_predict(data)
+    rows = replay_rules(data, P, tau, radius)
+    info = truth_summary(data) | {"features": data.feature_model, "fit_predict_s": time.perf_counter() - t0}
+    console.print(info)
+    console.print(
+        f"{'variant':<18} {'controlled':<10} {'precision':>9} {'share':>7} {'labelled':>8} {'bg':>5}"
+    )
+    for r in rows:
+        prec = "-" if r["precision"] is None else f"{r['precision']:.3f}"
+        console.print(
+            f"{r['variant']:<18} {str(r['controlled']):<10} {prec:>9} {r['labelled_share']:>7.3f} "
+            f"{r['n_labelled']:>8} {r['n_background_labelled']:>5}"
+        )
+    if json_path is not None:
+        json_path.write_text(to_json({"summary": info, "rows": rows}))

@@ -195,6 +195,40 @@ def score(data: ReplayData, labels: np.ndarray, exclude: np.ndarray | None = Non
     }
 
 
+VARIANTS = (  # (name, multi-class rule, tracks): the paper's binary rule first, the labeler's default last
+    ("ovr", "ovr", False),
+    ("exclusive", "exclusive", False),
+    ("ovr+tracks", "ovr", True),
+    ("exclusive+tracks", "exclusive", True),
+)
+
+
+def replay_rules(
+    data: ReplayData,
+    P: np.ndarray,
+    tau: float = 0.7,
+    radius: float | None = None,
+    variants: tuple = VARIANTS,
+) -> list[dict[str, Any]]:
+    """Score each decision variant on GP probabilities P (N, C), without and with controlled capture."""
+    from common.tracks import DEFAULT_RADIUS_M, link_tracks
+    from services.labeler.propagation import decision_probs, propagate
+
+    tracks = link_tracks(data.video, data.frame, data.world, radius or DEFAULT_RADIUS_M)
+    out = []
+    for name, rule, use_tracks in variants:
+        for controlled in (False, True):
+            allowed = data.allowed if controlled and data.captures else None
+            Pd = decision_probs(
+                P, rule, allowed, tracks if use_tracks else None, data.manual if use_tracks else None
+            )
+            labels = propagate(Pd, tau=tau).labels
+            s = score(data, labels)
+            s.update({"variant": name, "controlled": controlled, "tau": tau})
+            out.append(s)
+    return out
+
+
 def truth_summary(data: ReplayData) -> dict[str, Any]:
     return {
         "proposals": len(data.ids),
