@@ -40,6 +40,9 @@ class DemoConfig(BaseModel):
     preset: str = "cpu"
     arch: Literal["paper", "lite"] = "lite"
     train_iterations_scale: float = Field(1.0, gt=0, description="scales every fine-tuning step's iterations")
+    self_training_rounds: int = Field(
+        0, ge=0, description="after the first fine-tune: recompute features, propagate, fine-tune again"
+    )
     # --- live replay ----------------------------------------------------------------------------
     train_replay_fps: float = Field(8.0, gt=0)
     test_replay_fps: float = Field(10.0, gt=0)

@@ -150,7 +150,7 @@ class Demo:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.python = sys.executable
-        self.steps = Steps(9)
+        self.steps = Steps(9 + cfg.self_training_rounds)
         self.result: dict[str, Any] = {"config": cfg.model_dump(mode="json")}
         self.truth: dict[str, ProposalTruth] = {}
         # GP labels scored without / with controlled capture: precision, labelled_share, per category
@@ -254,6 +254,9 @@ class Demo:
                 self.step_propagate()
             with self.steps(f"train ({c.arch} nets, {c.preset} preset, eta = {c.eta}) and hot-swap"):
                 self.step_train()
+            for k in range(c.self_training_rounds):
+                with self.steps(f"self-training round {k + 1}: new features, propagate again, fine-tune"):
+                    self.step_self_train(k + 1)
             with self.steps("replay the test videos through the live pipeline"):
                 self.step_test_replay()
         finally:
@@ -600,6 +603,38 @@ class Demo:
             "job_id": self.job_id,
         }
         console.print(f"model {ann.version} deployed; recognizer switched")
+
+    def step_self_train(self, round_no: int) -> None:
+        """GP-guided self-training: the labeler recomputes every proposal's features with the model just
+        deployed; propagate on them (labels of the previous round are replaced) and fine-tune again."""
+        c = self.cfg
+        client = self.client()
+
+        def features_of_new_model() -> bool:
+            rep = client.api("report")
+            return rep.get("feature_model") == self.model_version and rep.get("features_missing") == 0
+
+        wait_until(features_of_new_model, c.timeout_s, f"features of model {self.model_version}", poll=1.0)
+        rep = client.api(
+            "propagate", tau=c.tau, enqueue=1, controlled=int(c.controlled_capture), timeout=c.timeout_s
+        )
+        self.job_id = rep.get("job_id")
+        scored = self.score_gp_labels(client, rep)
+        scored["features"] = self.model_version
+        previous = self.model_version
+        self.result.setdefault("training_rounds", []).append(
+            self.result["training"]
+        )  # step_train replaces it
+        self.step_train()
+        scored["trained_model"] = self.model_version
+        self.result.setdefault("self_training", []).append(
+            {"round": round_no, "features_of": previous} | scored
+        )
+        prec = "-" if scored["precision"] is None else f"{scored['precision']:.1%}"
+        console.print(
+            f"round {round_no}: {scored['gp_labels']} GP labels on {previous}'s features, precision {prec}, "
+            f"{scored['labelled_share']:.1%} of the unlabelled proposals; trained {self.model_version}"
+        )
 
     def step_test_replay(self) -> None:
         c = self.cfg
