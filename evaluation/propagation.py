@@ -132,8 +132,14 @@ def load_replay(store_dir: str | Path, data_dir: str | Path, feature_model: str 
         if fm is None:
             raise FileNotFoundError(f"features: none stored under {store_dir / 'features'}")
         rows = np.array([r.id - 1 for r in recs], np.int64)
-        if not fm.has(rows).all():
-            raise ValueError(f"features of {fm.model_version}: some proposals have none")
+        # proposals stored after that model's features were computed (the demo's test replay reaches the
+        # labeler too) were never part of that propagation: leave them out
+        keep = fm.has(rows)
+        if not keep.any():
+            raise ValueError(f"features of {fm.model_version}: no stored proposal has any")
+        recs = [r for r, k in zip(recs, keep, strict=True) if k]
+        ids, rows, manual = ids[keep], rows[keep], manual[keep]
+        cached = {k: v[keep] for k, v in cached.items()}
         X = np.asarray(fm.get(rows), np.float32)
         caps = {v: classes.index(c) for v, c in store.captures().items()}
         return ReplayData(
