@@ -9,10 +9,12 @@ from pydantic import Field, field_validator
 
 from common.bus import Bus, Delivery, open_bus
 from common.config import ServiceConfig
+from common.dataflow import Output, cfg
 from common.keys import check_chunk
 from common.messages import Frame
 from common.service import Service
 from services.bridge.core import FrameSource, SourceOptions, open_source
+from services.bridge.preload import preload
 
 
 class BridgeConfig(ServiceConfig):
@@ -42,6 +44,9 @@ class BridgeConfig(ServiceConfig):
     linger_s: float = Field(
         0.5, ge=0, description="after the last frame, wait this long before closing the session"
     )
+    preload: bool = Field(
+        False, description="decode one pass of the source into memory first, then publish from there"
+    )
 
     @field_validator("camera_id")
     @classmethod
@@ -64,6 +69,8 @@ class BridgeConfig(ServiceConfig):
 
 class BridgeNode(Service):
     name = "bridge"
+    config_class = BridgeConfig
+    ports = (Output("frame", Frame, cfg("delivery"), camera=cfg("camera_id")),)
 
     def __init__(self, bus: Bus, config: BridgeConfig, source: FrameSource | None = None):
         super().__init__(bus, config)
@@ -75,6 +82,8 @@ class BridgeNode(Service):
     def from_config(cls, config: BridgeConfig) -> BridgeNode:
         # the source first: a missing camera or folder fails before any network is touched
         source = open_source(config.source, config.source_options())
+        if config.preload:
+            source = preload(source)
         return cls(open_bus(config.bus), config, source)
 
     def setup(self) -> None:
@@ -128,9 +137,3 @@ class BridgeNode(Service):
 
     def teardown(self) -> None:
         self.source.close()
-
-    def run(self, install_signals: bool = True) -> None:
-        try:
-            super().run(install_signals)
-        finally:
-            self.bus.close()
