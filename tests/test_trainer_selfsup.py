@@ -1,4 +1,4 @@
-"""Track linking (common.tracks) and the self-supervised trainer (services.trainer.selfsup)."""
+"""The self-supervised trainer (services.trainer.selfsup); track linking itself: tests/test_tracks.py."""
 
 from __future__ import annotations
 
@@ -9,49 +9,7 @@ import pytest
 import torch
 
 from common.model.nets import build_model
-from common.tracks import link_tracks, link_videos, world_centroid
 from services.trainer.selfsup import SelfSupConfig, nt_xent, positive_pairs, train_selfsup
-
-
-def test_world_centroid_applies_the_pose():
-    T = np.eye(4)
-    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # 90 degrees about z
-    T[:3, 3] = [1.0, 2.0, 3.0]
-    assert np.allclose(world_centroid([1.0, 0.0, 0.0], T), [1.0, 3.0, 3.0])
-    assert np.allclose(world_centroid([1.0, 0.0, 0.0], None), [1.0, 0.0, 0.0])
-    with pytest.raises(ValueError, match="pose"):
-        world_centroid([0, 0, 0], np.eye(3))
-
-
-def test_link_tracks_follows_still_objects_and_never_joins_one_frame():
-    rng = np.random.default_rng(0)
-    objects = np.array([[0.0, 0.0, 0.0], [0.10, 0.0, 0.0], [0.0, 0.2, 0.0]])
-    frames, cents, truth = [], [], []
-    for f in range(6):
-        for k in rng.permutation(3):
-            if f == 3 and k == 2:
-                continue  # object 2 unseen in frame 3
-            frames.append(f)
-            cents.append(objects[k] + rng.normal(0, 0.005, 3))
-            truth.append(k)
-    t = link_tracks(frames, np.array(cents))
-    truth = np.array(truth)
-    assert len(np.unique(t)) == 3
-    for k in range(3):  # one track per object, one object per track
-        assert len(np.unique(t[truth == k])) == 1
-    frames = np.array(frames)
-    for tr in np.unique(t):
-        assert len(frames[t == tr]) == len(np.unique(frames[t == tr]))
-    # two proposals of one frame on the same spot still get two tracks
-    t2 = link_tracks([0, 0, 1], np.zeros((3, 3)))
-    assert t2[0] != t2[1] and t2[2] in (t2[0], t2[1])
-
-
-def test_link_videos_keeps_tracks_inside_their_video():
-    t = link_videos(["a", "a", "b", "b"], [0, 1, 0, 1], np.zeros((4, 3)))
-    assert t[0] == t[1] and t[2] == t[3] and t[0] != t[2]
-    with pytest.raises(ValueError, match="centroids"):
-        link_tracks([0, 1], np.zeros((3, 3)))
 
 
 def test_nt_xent_matches_a_hand_computed_case():

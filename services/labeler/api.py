@@ -82,8 +82,11 @@ class LabelerAPI(ABC):
     def crop_page(self, req: CropPageRequest) -> CropPage: ...
 
     @abstractmethod
-    def propagate(self, tau: float | None = None, enqueue: bool | None = None) -> dict[str, Any]:
-        """Fit the GPCs and propagate -> the propagation report (+ job_id when a job was queued)"""
+    def propagate(
+        self, tau: float | None = None, enqueue: bool | None = None, controlled: bool | None = None
+    ) -> dict[str, Any]:
+        """Fit the GPCs and propagate (``controlled``: apply the declared captures) -> the propagation report
+        (+ job_id when a job was queued)"""
 
     @abstractmethod
     def enqueue(
@@ -229,8 +232,10 @@ class LocalLabeler(LabelerAPI):
             items=items,
         )
 
-    def propagate(self, tau: float | None = None, enqueue: bool | None = None) -> dict[str, Any]:
-        return self.core.propagate(tau, progress=self.progress, enqueue=enqueue)
+    def propagate(
+        self, tau: float | None = None, enqueue: bool | None = None, controlled: bool | None = None
+    ) -> dict[str, Any]:
+        return self.core.propagate(tau, progress=self.progress, enqueue=enqueue, controlled=controlled)
 
     def enqueue(
         self, eta: float | None = None, preset: str | None = None, arch: str | None = None
@@ -336,8 +341,15 @@ class RemoteLabeler(LabelerAPI):
         except Refused as e:
             raise LabelerError(e.detail) from None
 
-    def propagate(self, tau: float | None = None, enqueue: bool | None = None) -> dict[str, Any]:
-        return self.api("propagate", tau=tau, enqueue=None if enqueue is None else int(enqueue))
+    def propagate(
+        self, tau: float | None = None, enqueue: bool | None = None, controlled: bool | None = None
+    ) -> dict[str, Any]:
+        return self.api(
+            "propagate",
+            tau=tau,
+            enqueue=None if enqueue is None else int(enqueue),
+            controlled=None if controlled is None else int(controlled),
+        )
 
     def enqueue(
         self, eta: float | None = None, preset: str | None = None, arch: str | None = None

@@ -45,6 +45,7 @@ from services.labeler.propagation import REASONS
 from services.labeler.propagation_run import TRAIN_SOURCES
 from services.labeler.queue import DEFAULT_LEASE_S, JobQueue
 from services.labeler.store import IngestResult, LabelerError, ProposalStore
+from services.labeler.tracks import DEFAULT_RADIUS_M, PoseStore
 
 log = logging.getLogger("weaksight.labeler")
 DEFAULT_TAU = 0.7  # tau: the paper's propagation threshold
@@ -69,8 +70,13 @@ class LabelerSettings:
     arch: str = "lite"
     classes: list[str] = field(default_factory=lambda: list(CATEGORIES))
     # proposals of a video declared as captured with one category may only get that category (the paper's
-    # controlled capture, binary GPC per category); proposals of other videos compete over every category
-    controlled: bool = True
+    # controlled capture, binary GPC per category); off: every proposal competes over every category
+    controlled: bool = False
+    # how one-vs-rest probabilities become decisions (propagation.py): "exclusive" conditions them on at most
+    # one category being true, "ovr" thresholds them as they are (the paper's binary rule)
+    rule: str = "exclusive"
+    tracks: bool = True  # decide per object track (same object across frames, by world centroid)
+    track_radius_m: float = DEFAULT_RADIUS_M
 
 
 class Labeler:
@@ -82,6 +88,7 @@ class Labeler:
         self.store = ProposalStore(self.root, durability=s.durability, classes=s.classes)  # type: ignore[arg-type]
         self.features = FeatureStore(self.root / "features", dtype=s.feature_dtype)
         self.queue = JobQueue(self.store, lease_s=s.lease_s)
+        self.poses = PoseStore(self.root)  # camera poses of ingested frames: object tracks (tracks.py)
         self.feature_fn = feature_fn
         self.classes = self.store.classes
         (self.root / "gp").mkdir(exist_ok=True)
@@ -120,6 +127,7 @@ class Labeler:
 
     def close(self) -> None:
         self.store.close()
+        self.poses.close()
 
     # --- ingest and labels ------------------------------------------------------------------------
     def ingest(self, pset: ProposalSet) -> IngestResult:
@@ -128,6 +136,7 @@ class Labeler:
     def ingest_many(self, psets: Sequence[ProposalSet]) -> list[IngestResult]:
         """Store sets (one group commit); features of the new proposals when a feature function is set."""
         results = self.store.ingest_many(psets)
+        self.poses.add(psets)
         if self.feature_fn is not None and self.settings.features_on_ingest:
             for pset, res in zip(psets, results, strict=True):
                 if res.new:
@@ -216,21 +225,26 @@ class Labeler:
         progress: bool = False,
         update_features: bool = True,
         enqueue: bool | None = None,
+        controlled: bool | None = None,
     ) -> dict[str, Any]:
         """Fit the GPCs on the people's labels, decide every other proposal, record it all; returns the report.
 
         One propagation at a time (the page and the bus may both ask): a second caller waits for the first.
-        ``enqueue`` (default: settings.enqueue_after_propagate) then queues a TrainJob of the labelled set."""
+        ``enqueue`` (default: settings.enqueue_after_propagate) then queues a TrainJob of the labelled set.
+        ``controlled`` (default: settings.controlled) applies the declared video captures."""
         with self._propagate_lock:
-            rep = self._propagate(tau, progress, update_features)
+            rep = self._propagate(tau, progress, update_features, controlled)
         if enqueue if enqueue is not None else self.settings.enqueue_after_propagate:
             rep["job_id"] = self.enqueue_job().job_id
         return rep
 
-    def _propagate(self, tau: float | None, progress: bool, update_features: bool) -> dict[str, Any]:
+    def _propagate(
+        self, tau: float | None, progress: bool, update_features: bool, controlled: bool | None = None
+    ) -> dict[str, Any]:
         """The steps of propagation_run.py in order; this adds the features refresh, emitting, timing."""
         run.load_gpc()  # torch's first import stays out of the timings
         s = self.settings
+        controlled = s.controlled if controlled is None else bool(controlled)
         tau = s.tau if tau is None else float(tau)
         if not 0.0 < tau <= 1.0:
             raise LabelerError(f"tau: must be in (0, 1], got {tau}")
@@ -246,7 +260,10 @@ class Labeler:
         fitted = run.fit(self.store, fm, s)
         run.save_gp(self.root / "gp", fitted)
         pred = run.predict(self.store, fm, fitted, s, progress)
-        result = run.decide(self.store, pred, tau, s.policy, s.controlled)
+        result, track_info = run.decide(
+            self.store, pred, tau, s.policy, controlled, poses=self.poses, train=fitted.train,
+            rule=s.rule, tracks=s.tracks, radius=s.track_radius_m,
+        )  # fmt: skip
         run_id = uuid.uuid4().hex
         changes = run.record_labels(self.store, pred.ids, result, fitted.gp_model_id, run_id)
         if changes.event_id is not None:
@@ -258,6 +275,9 @@ class Labeler:
                 "gp_model_id": fitted.gp_model_id,
                 "feature_model": fm.model_version,
                 "n_train": int(len(fitted.train.y)),
+                "controlled": controlled,
+                "rule": s.rule,
+                "tracks": track_info,
                 "event_id": changes.event_id,
                 "labels_changed": len(changes.items),
                 "log_marginal_likelihood": fitted.fit["log_marginal_likelihood_after"],

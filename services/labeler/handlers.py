@@ -15,7 +15,8 @@ undo                        -                    event_id?, source?, user? -> {e
 list                        -                    video?, filter?, label?, order?, offset?, limit? -> {total,
                                                  offset, items: [proposal summaries with label and gp]}
 show                        -                    id (proposal id) -> {item, history}
-propagate                   -                    tau?, enqueue? (1/0) -> the propagation report (+ job_id)
+propagate                   -                    tau?, enqueue? (1/0), controlled? (1/0: apply the declared
+                                                 captures) -> the propagation report (+ job_id)
 enqueue                     -                    eta?, preset?, arch? -> {job: TrainJob summary}
 suggest                     -                    n?, video? -> {items: [{proposal_id, score, method}]}
 report                      -                    -> n_proposals, features_missing, label counts, last
@@ -179,8 +180,12 @@ class LabelerHandlers:
 
     def on_propagate(self, req: Request) -> Ack:
         p = params(req)
-        enq = _int(p, "enqueue")
-        rep = self.api.propagate(_float(p, "tau"), enqueue=None if enq is None else bool(enq))
+        enq, ctl = _int(p, "enqueue"), _int(p, "controlled")
+        rep = self.api.propagate(
+            _float(p, "tau"),
+            enqueue=None if enq is None else bool(enq),
+            controlled=None if ctl is None else bool(ctl),
+        )
         return Ack(ok=True, detail=f"assigned {rep['n_assigned']} of {rep['n_proposals']}", data=rep)
 
     def on_enqueue(self, req: Request) -> Ack:

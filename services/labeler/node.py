@@ -46,6 +46,7 @@ from services.labeler.core import DEFAULT_TAU, Labeler, LabelerSettings
 from services.labeler.features import bus_feature_fn, compute_features
 from services.labeler.handlers import LabelerHandlers
 from services.labeler.queue import DEFAULT_LEASE_S
+from services.labeler.tracks import DEFAULT_RADIUS_M
 
 FEATURE_RETRY_S = 5.0  # wait before asking a recognizer again after a failed feature request
 
@@ -59,7 +60,12 @@ class LabelerConfig(ServiceConfig):
     durability: str = Field("full", pattern="^(full|normal)$")
     tau: float = Field(DEFAULT_TAU, gt=0, le=1)
     policy: str = Field("argmax", pattern="^(argmax|reject)$")
-    controlled: bool = Field(True, description="restrict a captured video's proposals to its category")
+    controlled: bool = Field(False, description="restrict a captured video's proposals to its category")
+    rule: str = Field(
+        "exclusive", pattern="^(exclusive|ovr)$", description="multi-class rule (propagation.py)"
+    )
+    tracks: bool = Field(True, description="one decision per object track (same object across frames)")
+    track_radius_m: float = Field(DEFAULT_RADIUS_M, gt=0, description="track linking distance, metres")
     optimize: bool = True
     gpc_max_iter: int = Field(60, ge=0)
     device: str = "cpu"
@@ -97,6 +103,9 @@ def settings_from(cfg: LabelerConfig) -> LabelerSettings:
         preset=cfg.preset,
         arch=cfg.arch,
         controlled=cfg.controlled,
+        rule=cfg.rule,
+        tracks=cfg.tracks,
+        track_radius_m=cfg.track_radius_m,
     )
 
 

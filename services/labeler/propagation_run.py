@@ -127,6 +127,7 @@ class Predictions:
     probs: np.ndarray  # (N, C) one-vs-rest probabilities
     entropy: np.ndarray  # (N,) predictive entropy (nats), the active-learning score
     time_s: float
+    train_probs: np.ndarray | None = None  # (M, C) the training examples' own probabilities (track anchors)
 
 
 def predict(
@@ -146,7 +147,7 @@ def predict(
     P = P_all[rows[has]]
     dt = time.perf_counter() - t
     ent = predictive_entropy(P) if len(P) else np.zeros(0)
-    return Predictions(ids, P, ent, dt)
+    return Predictions(ids, P, ent, dt, P_all[fitted.train.rows])
 
 
 # --- 3. decide ------------------------------------------------------------------------------------------
@@ -166,12 +167,38 @@ def capture_mask(store: ProposalStore, ids: Sequence[str]) -> np.ndarray | None:
 
 
 def decide(
-    store: ProposalStore, pred: Predictions, tau: float, policy: str, controlled: bool = True
-) -> PropagationResult:
-    """A category (or none) for every predicted proposal: propagation.propagate's tau rule; with
-    ``controlled``, a proposal of a video declared as captured with one category may only get that one."""
+    store: ProposalStore,
+    pred: Predictions,
+    tau: float,
+    policy: str,
+    controlled: bool = True,
+    *,
+    poses: Any = None,
+    train: TrainingSet | None = None,
+    rule: str = "ovr",
+    tracks: bool = False,
+    radius: float | None = None,
+) -> tuple[PropagationResult, dict[str, Any] | None]:
+    """A category (or none) for every predicted proposal, and a summary of the object tracks used (None
+    without). With ``controlled``, a proposal of a video declared as captured with one category may only get
+    that one; then the multi-class ``rule`` over the one-vs-rest probabilities, and with ``tracks`` (needs the
+    labeler's ``poses`` and the ``train`` set) one decision per object track (services/labeler/tracks.py);
+    last propagation.propagate's tau rule."""
+    from services.labeler.propagation import decision_probs
+    from services.labeler.tracks import DEFAULT_RADIUS_M, decision_probs_for
+
     allowed = capture_mask(store, pred.ids) if controlled else None
-    return propagate(pred.probs, tau=tau, policy=policy, allowed=allowed)  # type: ignore[arg-type]
+    info = None
+    if tracks and poses is not None and train is not None and pred.train_probs is not None:
+        probs, info = decision_probs_for(
+            store, poses, pred.probs, pred.ids, pred.train_probs, train.y, train.ids, allowed,
+            rule=rule, tracks=True, radius=DEFAULT_RADIUS_M if radius is None else radius,
+        )  # fmt: skip
+    else:
+        probs = decision_probs(pred.probs, rule, allowed)  # type: ignore[arg-type]
+    # ruled-out categories are already 0 in probs: tau > 0 never picks them
+    res = propagate(probs, tau=tau, policy=policy)  # type: ignore[arg-type]
+    return res, info
 
 
 # --- 4. record the labels -------------------------------------------------------------------------------

@@ -102,11 +102,11 @@ def unlabelled_training_crops(data_dir: Path, frame_stride: int = 1) -> dict[str
     import cv2
 
     from common.dataset import VideoReader, find_videos, frame_from_video
-    from common.tracks import link_videos, world_centroid
+    from common.tracks import link_tracks, world_points
     from services.segmenter.core import Segmenter, SegmenterConfig
 
     seg = Segmenter(SegmenterConfig(time_budget_ms=OFFLINE_BUDGET_MS))  # offline: no frame may time out
-    rgb, depth, videos, frames, cents = [], [], [], [], []
+    rgb, depth, videos, frames, cents, poses = [], [], [], [], [], []
     scale = 0.001
     for vdir in find_videos(Path(data_dir) / "train"):
         reader = VideoReader(vdir)
@@ -120,16 +120,17 @@ def unlabelled_training_crops(data_dir: Path, frame_stride: int = 1) -> dict[str
                 depth.append(cv2.resize(p.depth_crop, (side, side), interpolation=cv2.INTER_NEAREST))
                 videos.append(vdir.name)
                 frames.append(i)
-                cents.append(world_centroid(p.centroid, ps.pose))
+                cents.append(p.centroid)
+                poses.append(np.asarray(ps.pose, np.float64) if ps.pose is not None else np.eye(4))
     if not rgb:
         raise ValueError(f"selfsup: no proposals in the training videos under {data_dir}")
-    cents_a = np.asarray(cents)
+    world = world_points(np.asarray(cents, np.float64), np.asarray(poses))
     return {
         "rgb": np.stack(rgb),
         "depth": np.stack(depth),
         "depth_scale": np.float64(scale),
         "frames": np.asarray(frames),
-        "tracks": link_videos(videos, frames, cents_a),
+        "tracks": link_tracks(videos, frames, world),
     }
 
 
