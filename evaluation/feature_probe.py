@@ -87,8 +87,8 @@ def segment_pool(data_dir: str | Path, progress: bool = True, crop_side: int = 1
     kept at `crop_side` px (the lite nets read 64) so a 10K-proposal pool fits in memory."""
     from common.dataset import VideoReader, find_videos, frame_from_video
     from common.masks import rle_decode
+    from evaluation.truth import proposal_truth
     from services.segmenter.core import Segmenter, SegmenterConfig
-    from weaksight.demo.truth import proposal_truth
 
     root = Path(data_dir)
     seg = Segmenter(SegmenterConfig(time_budget_ms=OFFLINE_BUDGET_MS))  # offline: no frame may time out

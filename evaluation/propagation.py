@@ -6,7 +6,7 @@ the dataset it replayed (ground-truth instance/category maps and camera poses). 
 does, and scores any decision rule against the ground truth in seconds:
 
 * precision: share of GP-labelled proposals whose true category (the majority category of the mask's pixels,
-  `weaksight.demo.truth`) is the assigned one; background proposals count as wrong;
+  `evaluation.truth`) is the assigned one; background proposals count as wrong;
 * labelled share: GP-labelled proposals over the proposals a person did not label.
 
 Each rule is scored with and without controlled capture (the paper's one-category training videos).
@@ -60,7 +60,7 @@ class ReplayData:
 def _truth_arrays(store, recs, data_dir: Path) -> dict[str, np.ndarray]:
     from common.dataset import VideoReader, find_videos
     from common.masks import rle_decode
-    from weaksight.demo.truth import proposal_truth
+    from evaluation.truth import proposal_truth
 
     folders = {p.name: p for p in find_videos(data_dir)}
     readers: dict[str, Any] = {}

@@ -35,7 +35,7 @@ def preds(ids: list[str], probs) -> run.Predictions:
 
 def test_decide_assigns_at_tau_and_records_below_it(store):
     ids = ids_of(store)[:3]
-    r = run.decide(store, preds(ids, [[0.7, 0.1, 0.0], [0.69, 0.2, 0.1], [0.1, 0.95, 0.3]]), 0.7, "argmax")
+    r, _ = run.decide(store, preds(ids, [[0.7, 0.1, 0.0], [0.69, 0.2, 0.1], [0.1, 0.95, 0.3]]), 0.7, "argmax")
     assert r.labels.tolist() == [0, -1, 1]
     assert [REASONS[i] for i in r.reason] == ["assigned", "below_tau", "assigned"]
     assert r.confidence[1] == pytest.approx(0.69)  # unassigned, still recorded with its confidence
@@ -45,12 +45,12 @@ def test_decide_assigns_at_tau_and_records_below_it(store):
 def test_decide_competing_categories_follow_the_policy(store):
     ids = ids_of(store)[:3]
     P = [[0.9, 0.8, 0.1], [0.75, 0.75, 0.1], [0.2, 0.3, 0.95]]  # two pass; an exact tie; one passes
-    a = run.decide(store, preds(ids, P), 0.7, "argmax")
+    a, _ = run.decide(store, preds(ids, P), 0.7, "argmax")
     assert a.labels.tolist() == [0, -1, 2]
     assert a.ambiguous.tolist() == [True, True, False]
     assert a.runner_up[0] == 1 and a.runner_up_confidence[0] == pytest.approx(0.8)
     assert REASONS[a.reason[1]] == "tie"
-    r = run.decide(store, preds(ids, P), 0.7, "reject")
+    r, _ = run.decide(store, preds(ids, P), 0.7, "reject")
     assert r.labels.tolist() == [-1, -1, 2]
     assert [REASONS[i] for i in r.reason] == ["ambiguous_rejected", "tie", "assigned"]
 
@@ -59,12 +59,12 @@ def test_decide_keeps_a_captured_video_to_its_category(store):
     ids = ids_of(store)  # first three: v1, last three: v2
     store.set_capture("v1", "c")
     P = [[0.9, 0.1, 0.8]] * 3 + [[0.9, 0.1, 0.8]] * 3
-    r = run.decide(store, preds(ids, P), 0.7, "argmax")
+    r, _ = run.decide(store, preds(ids, P), 0.7, "argmax")
     assert r.labels.tolist() == [2, 2, 2, 0, 0, 0]  # v1 may only be 'c'; v2 competes over every category
     assert r.n_passing.tolist() == [1, 1, 1, 2, 2, 2]
-    free = run.decide(store, preds(ids, P), 0.7, "argmax", controlled=False)
+    free, _ = run.decide(store, preds(ids, P), 0.7, "argmax", controlled=False)
     assert free.labels.tolist() == [0] * 6
-    low = run.decide(store, preds(ids[:1], [[0.9, 0.1, 0.5]]), 0.7, "argmax")
+    low, _ = run.decide(store, preds(ids[:1], [[0.9, 0.1, 0.5]]), 0.7, "argmax")
     assert low.labels.tolist() == [-1]  # its own category is below tau: nothing, not the other class
 
 

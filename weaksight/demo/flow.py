@@ -43,8 +43,8 @@ from common.config import ConfigError, parse_overrides
 from common.dataset import VideoReader, find_videos
 from common.masks import rle_decode
 from common.messages import ModelAnnouncement, ProposalSet, SemanticResult, ServiceStatus, TrainProgress
+from evaluation.truth import ProposalTruth, proposal_truth
 from weaksight.demo.config import DemoConfig, load_demo_config
-from weaksight.demo.truth import ProposalTruth, proposal_truth
 
 console = Console()
 SERVICES = ("segmenter", "labeler", "recognizer", "trainer")

@@ -96,6 +96,10 @@ OFFLINE_BUDGET_MS = 60_000.0  # an offline pass over recorded frames has no real
 SELFSUP_CROP_SIDE = 96  # crops are kept this small (the lite nets read 64): 10K proposals in < 300 MB
 
 
+# track mates are the positives: 4 cm kept 99.8% of tracks to one instance on the demo's world (FEATURES.md)
+SELFSUP_TRACK_RADIUS_M = 0.04
+
+
 def unlabelled_training_crops(data_dir: Path, frame_stride: int = 1) -> dict[str, np.ndarray]:
     """Segment the training videos as the live segmenter does (no labels, no ground truth): crops, and
     track ids linking each video's proposals by world-frame centroid (`common.tracks`)."""
@@ -130,7 +134,7 @@ def unlabelled_training_crops(data_dir: Path, frame_stride: int = 1) -> dict[str
         "depth": np.stack(depth),
         "depth_scale": np.float64(scale),
         "frames": np.asarray(frames),
-        "tracks": link_tracks(videos, frames, world),
+        "tracks": link_tracks(videos, frames, world, SELFSUP_TRACK_RADIUS_M),
     }
 
 
