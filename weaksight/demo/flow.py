@@ -526,6 +526,7 @@ class Demo:
         }
         free, controlled = (scored, scored_other) if not c.controlled_capture else (scored_other, scored)
         free["trained_on"], controlled["trained_on"] = not c.controlled_capture, c.controlled_capture
+        free["controlled"], controlled["controlled"] = False, True  # the report's summary reads these
         (controlled if c.controlled_capture else free)["job_id"] = self.job_id
         self.propagation, self.propagation_controlled = free, controlled
         self.result["propagation"] = free
