@@ -19,9 +19,10 @@ from rich.table import Table
 
 from common.bus import ZenohBus
 from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
-from common.codec import ENCODING_PREFIX, CodecError
+from common.codec import CodecError
 from common.keys import DEFAULT_PREFIX
 from common.messages import MESSAGE_TYPES
+from common.recording import parse_encoding
 from weaksight.ops.common import (
     PrefixOpt,
     ZenohCfgOpt,
@@ -62,17 +63,6 @@ def summarise(value: Any, width: int = 6) -> Any:
     if isinstance(value, float):
         return round(value, 6)
     return value
-
-
-def parse_encoding(encoding: str) -> tuple[str, int] | None:
-    """'application/msgpack;weaksight/Frame/1' -> ('Frame', 1); None for anything else."""
-    if not encoding.startswith(ENCODING_PREFIX + "/"):
-        return None
-    parts = encoding[len(ENCODING_PREFIX) + 1 :].split("/")
-    try:
-        return parts[0], int(parts[1])
-    except (IndexError, ValueError):
-        return None
 
 
 def describe_sample(key: str, payload: bytes, encoding: str, codec: Any) -> dict[str, Any]:
