@@ -69,6 +69,7 @@ class ArcConfig:
     distance_max_m: float = 1.3
     target_jitter_m: float = 0.02
     hand_shake_m: float = 0.004  # a hand-held / arm-held camera is not on a perfect curve
+    azimuth_deg: float | None = None  # centre of the arc (a bin's or shelf's open side); None = random
 
 
 def arc_poses(
@@ -82,6 +83,8 @@ def arc_poses(
     span = np.deg2rad(c.arc_deg + rng.uniform(-c.arc_jitter_deg, c.arc_jitter_deg))
     span = min(span, np.deg2rad(c.arc_deg + c.arc_jitter_deg))
     az0 = rng.uniform(0, 2 * np.pi)
+    if c.azimuth_deg is not None:
+        az0 = np.deg2rad(c.azimuth_deg) - span / 2
     s = np.linspace(0.0, 1.0, num_frames)
     az = az0 + span * s
     # Elevation and distance sweep smoothly within their ranges.

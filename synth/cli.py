@@ -29,9 +29,29 @@ def scenes(
     objects: int = typer.Option(6, "--objects", help="objects per video"),
     width: int = typer.Option(960, "--width"),
     height: int = typer.Option(540, "--height"),
+    layouts: str = typer.Option(
+        "tabletop", "--layouts", help="comma-separated scene layouts mixed over the videos: tabletop,bin,shelf"
+    ),
+    sensors: str = typer.Option(
+        "tof", "--sensors", help="comma-separated depth sensors mixed over the videos: tof,structured_light"
+    ),
+    valid_share: float = typer.Option(
+        0.27, "--valid-share", help="structured light: share of the pixels with depth (0.2-0.6)"
+    ),
 ) -> None:
-    """Render a dataset of table-top videos (colour, depth, instance/category ground truth, poses)."""
+    """Render a dataset of videos (colour, depth, instance/category ground truth, poses): table tops, bins
+    and shelves, seen by a time-of-flight or a structured-light depth sensor."""
     from synth.video import generate_dataset
+
+    try:
+        mix = {
+            "layouts": [x.strip() for x in layouts.split(",") if x.strip()],
+            "sensors": [x.strip().replace("-", "_") for x in sensors.split(",") if x.strip()],
+        }
+        if not 0 < valid_share <= 1:
+            raise ValueError(f"valid_share: must be in (0, 1], got {valid_share}")
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
 
     summary = generate_dataset(
         out,
@@ -42,6 +62,8 @@ def scenes(
         seed=seed,
         width=width,
         height=height,
+        valid_share=valid_share,
+        **mix,
     )
     typer.echo(
         f"wrote {summary['num_videos']} videos, {summary['num_frames']} frames to {out} in {summary['seconds']} s"

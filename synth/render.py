@@ -20,6 +20,7 @@ import open3d as o3d
 
 from common.dataset import Intrinsics
 from synth.scene import Scene
+from synth.structured_light import StructuredLightConfig, structured_light_depth
 
 
 @dataclass
@@ -198,7 +199,7 @@ class SceneRenderer:
         intrinsics: Intrinsics,
         *,
         light_seed: int = 0,
-        sensor: SensorConfig | None = None,
+        sensor: SensorConfig | StructuredLightConfig | None = None,
         light: LightConfig | None = None,
     ):
         _keep_freed_memory()
@@ -263,6 +264,9 @@ class SceneRenderer:
         br = np.random.default_rng([light_seed, 7])
         self._gauss_bank = br.standard_normal(n + self._bank_slack, dtype=np.float32)
         self._unif_bank = br.random(n + self._bank_slack, dtype=np.float32)
+        if isinstance(self.sensor, StructuredLightConfig):  # the projector's fixed dot pattern
+            self._pattern = np.random.default_rng([light_seed, 11]).random((intrinsics.height, intrinsics.width),
+                                                                           dtype=np.float32)  # fmt: skip
         lr = np.random.default_rng([light_seed, 99])
         az, el = lr.uniform(0, 2 * np.pi), np.deg2rad(lr.uniform(45, 80))
         self.light_dir = np.array(
@@ -588,7 +592,12 @@ class SceneRenderer:
         flying = np.zeros(H * W, dtype=bool)
         if noise:
             rng = rng if rng is not None else np.random.default_rng(0)
-            depth, dropped, flying = self._sensor(depth_gt, valid, ndv, albedo, shine, nrm, view, rng)
+            if isinstance(self.sensor, StructuredLightConfig):
+                depth, dropped, flying = structured_light_depth(
+                    self.sensor, depth_gt, valid, ndv, albedo, shine, (H, W), self.K.fx, self._pattern, rng
+                )
+            else:
+                depth, dropped, flying = self._sensor(depth_gt, valid, ndv, albedo, shine, nrm, view, rng)
             # luminance noise, the same on the three channels (cheap, and what a Bayer sensor mostly shows)
             color += (self._gauss(rng, H * W) * self.sensor.colour_noise + 0.5)[:, None]
         else:

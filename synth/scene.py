@@ -75,6 +75,8 @@ class Scene:
     objects: list[PlacedObject]
     static: list[StaticPart]
     config: SceneConfig
+    layout: str = "tabletop"  # or "bin", "shelf" (synth/layouts.py)
+    walls: list[str] = field(default_factory=list)  # the walls of a bin or shelf: back, left, right
 
     @property
     def centre(self) -> np.ndarray:

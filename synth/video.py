@@ -13,9 +13,11 @@ import numpy as np
 from common.categories import CATEGORIES, category_id
 from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
 from synth.camera import ArcConfig, arc_poses, kinect_intrinsics
+from synth.layouts import LAYOUTS, LayoutConfig, build_layout_scene, camera_arc
 from synth.objects import World
-from synth.render import SceneRenderer
+from synth.render import SceneRenderer, SensorConfig
 from synth.scene import Scene, build_scene
+from synth.structured_light import SENSORS, StructuredLightConfig
 
 VIDEO_FPS = 5.0  # the paper's Kinect v2 videos: 5-6 fps
 SOURCE = "weaksight.synth"
@@ -65,11 +67,23 @@ def choose_instances(
 
 
 def make_scene(
-    *, split: str, categories: list[str], num_objects: int, seed: int, world: World
+    *, split: str, categories: list[str], num_objects: int, seed: int, world: World, layout: str = "tabletop"
 ) -> tuple[Scene, np.random.Generator]:
     rng = np.random.default_rng([int(seed), 1234])
     specs = choose_instances(world, split, categories, num_objects, rng)
-    return build_scene(specs, rng), rng
+    if layout == "tabletop":
+        return build_scene(specs, rng), rng
+    cfg = LayoutConfig.shelf() if layout == "shelf" else LayoutConfig()
+    return build_layout_scene(specs, rng, cfg), rng
+
+
+def make_sensor(sensor: str, valid_share: float = 0.27) -> SensorConfig | StructuredLightConfig:
+    """The depth sensor model by name: "tof" (Kinect v2, dense) or "structured_light" (a sparse dot pattern)."""
+    if sensor == "tof":
+        return SensorConfig()
+    if sensor == "structured_light":
+        return StructuredLightConfig(valid_share=float(valid_share))
+    raise ValueError(f"sensor: expected one of {', '.join(SENSORS)}, got {sensor!r}")
 
 
 def iter_video_frames(
@@ -83,16 +97,29 @@ def iter_video_frames(
     height: int = 540,
     world: World | None = None,
     noise: bool = True,
+    layout: str = "tabletop",
+    sensor: str = "tof",
+    valid_share: float = 0.27,
 ) -> tuple[Intrinsics, Manifest, Iterator[VideoFrame]]:
     """The frames of one synthetic video without touching disk (the bridge's synthetic source).
 
-    The scene is built eagerly (so the manifest is complete); frames are rendered lazily."""
+    `layout` is "tabletop", "bin" or "shelf" (synth/layouts.py); `sensor` "tof" or "structured_light" (with
+    `valid_share` of the pixels holding depth). The scene is built eagerly (so the manifest is complete);
+    frames are rendered lazily."""
     cats = _check_args(split, categories, num_objects, num_frames, width, height)
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout: expected one of {', '.join(LAYOUTS)}, got {layout!r}")
+    sensor_cfg = make_sensor(sensor, valid_share)
     world = world if world is not None else World(seed=0)
-    scene, rng = make_scene(split=split, categories=cats, num_objects=num_objects, seed=seed, world=world)
+    scene, rng = make_scene(
+        split=split, categories=cats, num_objects=num_objects, seed=seed, world=world, layout=layout
+    )
     K = kinect_intrinsics(width, height)
-    poses = arc_poses(num_frames, scene.centre, rng, ArcConfig())
-    renderer = SceneRenderer(scene, K, light_seed=int(seed))
+    if layout == "tabletop":
+        poses = arc_poses(num_frames, scene.centre, rng, ArcConfig())
+    else:  # look into the bin or compartment, at its middle a little above the floor
+        poses = arc_poses(num_frames, np.array([0.0, 0.0, 0.05]), rng, camera_arc(layout))
+    renderer = SceneRenderer(scene, K, light_seed=int(seed), sensor=sensor_cfg)
     manifest = Manifest(
         camera_id=f"synth-{split}-{seed}",
         fps=VIDEO_FPS,
@@ -121,6 +148,9 @@ def iter_video_frames(
             "scene_centre": np.round(scene.centre, 6).tolist(),
             "camera_model": "Kinect v2 colour (1920x1080, f=1081.37) scaled; depth registered to colour",
             "sensor_model": asdict(renderer.sensor) if noise else None,
+            "layout": layout,
+            "sensor": sensor,
+            "walls": list(scene.walls),
         },
     )
 
@@ -152,9 +182,15 @@ def generate_video(
     world: World | None = None,
     noise: bool = True,
     progress=None,
+    layout: str = "tabletop",
+    sensor: str = "tof",
+    valid_share: float = 0.27,
 ) -> Path:
     """Render one video folder (colour, depth, instance and category PNGs, poses, manifest) to out_dir."""
     K, manifest, frames = iter_video_frames(
+        layout=layout,
+        sensor=sensor,
+        valid_share=valid_share,
         split=split,
         categories=categories,
         num_objects=num_objects,
@@ -196,27 +232,43 @@ def generate_dataset(
     test_frames_per_video: int | None = None,
     test_objects_per_video: int | None = None,
     workers: int = 1,
+    layouts: tuple[str, ...] | list[str] = ("tabletop",),
+    sensors: tuple[str, ...] | list[str] = ("tof",),
+    valid_share: float = 0.27,
 ) -> dict:
     """Train videos of one category each (the paper's controlled capture) and mixed test videos of unseen
     instances, under out_dir/train/<category>_<k>/ and out_dir/test/mixed_<k>/. Test videos may have their
     own length and object count (default: the training videos').
 
     `workers` > 1 renders that many videos at once in separate processes (each video is a pure function of
-    its seed and the world, so the output is the same as with one worker)."""
+    its seed and the world, so the output is the same as with one worker).
+
+    `layouts` and `sensors` mix scene layouts and depth sensors over the videos: video k (train and test
+    numbered separately) gets layout k mod L and sensor (k div L) mod S, so every pair occurs."""
     if train_videos_per_category < 0 or test_videos < 0:
         raise ValueError(
             f"train_videos_per_category/test_videos: must be >= 0, got {train_videos_per_category}/{test_videos}"
         )
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    layouts, sensors = list(layouts), list(sensors)
+    for name, got, allowed in (("layouts", layouts, LAYOUTS), ("sensors", sensors, SENSORS)):
+        bad = [x for x in got if x not in allowed] or ([] if got else ["(empty)"])
+        if bad:
+            raise ValueError(f"{name}: {bad[0]!r} is not one of {', '.join(allowed)}")
     out = Path(out_dir)
     world = World(seed=seed)
+
+    def mix(k: int) -> dict:
+        return {"layout": layouts[k % len(layouts)], "sensor": sensors[(k // len(layouts)) % len(sensors)],
+                "valid_share": valid_share}  # fmt: skip
+
     jobs = []
     for ci, cat in enumerate(CATEGORIES):
         for k in range(train_videos_per_category):
-            jobs.append(("train", [cat], out / "train" / f"{cat}_{k:02d}", seed * 100003 + ci * 1009 + k))
+            jobs.append(("train", [cat], out / "train" / f"{cat}_{k:02d}", seed * 100003 + ci * 1009 + k, mix(k)))
     for k in range(test_videos):
-        jobs.append(("test", None, out / "test" / f"mixed_{k:02d}", seed * 100003 + 50000 + k))
+        jobs.append(("test", None, out / "test" / f"mixed_{k:02d}", seed * 100003 + 50000 + k, mix(k)))
     t_frames = frames_per_video if test_frames_per_video is None else int(test_frames_per_video)
     t_objects = objects_per_video if test_objects_per_video is None else int(test_objects_per_video)
     size = {"train": (frames_per_video, objects_per_video), "test": (t_frames, t_objects)}
@@ -227,8 +279,10 @@ def generate_dataset(
             "split": split,
             "categories": cats or list(CATEGORIES),
             "seed": vseed,
+            "layout": m["layout"],
+            "sensor": m["sensor"],
         }
-        for split, cats, path, vseed in jobs
+        for split, cats, path, vseed, m in jobs
     ]
     with Progress(
         TextColumn("[bold]{task.description}"),
@@ -248,14 +302,14 @@ def generate_dataset(
 
             with ProcessPoolExecutor(max_workers=workers) as pool:
                 futs = {
-                    pool.submit(_render_job, path, split, cats, vseed, seed, kw(split)): split
-                    for split, cats, path, vseed in jobs
+                    pool.submit(_render_job, path, split, cats, vseed, seed, {**kw(split), **m}): split
+                    for split, cats, path, vseed, m in jobs
                 }
                 for f in as_completed(futs):
                     f.result()
                     prog.advance(task, size[futs[f]][0])
         else:
-            for split, cats, path, vseed in jobs:
+            for split, cats, path, vseed, m in jobs:
                 prog.update(task, description=f"{split} {path.name}")
                 generate_video(
                     path,
@@ -265,6 +319,7 @@ def generate_dataset(
                     world=world,
                     progress=lambda: prog.advance(task),
                     **kw(split),
+                    **m,
                 )
     summary = {
         "out_dir": str(out),

@@ -288,6 +288,9 @@ class Demo:
                 test_frames_per_video=c.test_frames_per_video,
                 test_objects_per_video=c.test_objects_per_video,
                 workers=c.render_workers,
+                layouts=c.layouts,
+                sensors=c.sensors,
+                valid_share=c.valid_share,
             )
         self.dataset = summary
         self.videos = {p.name: p for p in find_videos(self.data_dir)}
