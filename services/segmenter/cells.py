@@ -42,6 +42,21 @@ def choose_block_px(z: np.ndarray, fx: float, cfg: SegmenterConfig) -> int:
     return int(np.clip(round(s), cfg.min_block_px, cfg.max_block_px))
 
 
+def depth_density(share: np.ndarray) -> float:
+    """The frame's depth density: the mean share of pixels with depth over the cells that have any."""
+    has = share > 0
+    return float(share[has].mean()) if has.any() else 0.0
+
+
+def min_valid_share(share: np.ndarray, cfg: SegmenterConfig) -> float:
+    """The share of a cell's pixels that must have depth. Refined, sparse frames (a structured-light dot
+    pattern: a quarter of the pixels) ask for the fixed share of the frame's own density, so that a cell of
+    a surface covered as densely as the rest of the frame counts; dense frames keep the fixed rule."""
+    if cfg.method != "refined" or not cfg.sparse_support:
+        return cfg.min_block_valid_share
+    return cfg.min_block_valid_share * min(1.0, depth_density(share) / cfg.dense_share)
+
+
 def _area_mean(img: np.ndarray, s: int, h: int, w: int) -> np.ndarray:
     return cv2.resize(img[: h * s, : w * s], (w, h), interpolation=cv2.INTER_AREA)
 
@@ -70,7 +85,7 @@ def make_cells(
     uc = ((np.arange(w, dtype=np.float32) * s + (s - 1) / 2 - cx) / fx).astype(np.float32)
     vc = ((np.arange(h, dtype=np.float32) * s + (s - 1) / 2 - cy) / fy).astype(np.float32)
     lims = np.array(
-        [cfg.min_block_valid_share, cfg.block_depth_std(), cfg.min_depth_m, cfg.max_depth_m], np.float32
+        [min_valid_share(share, cfg), cfg.block_depth_std(), cfg.min_depth_m, cfg.max_depth_m], np.float32
     )
     if cfg.compiled and HAVE_NUMBA:
         zb, ib, ok = (np.empty((h, w), dt) for dt in (np.float32, np.float32, bool))

@@ -23,12 +23,13 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from services.segmenter import grow as G
-from services.segmenter.cells import Cells, choose_block_px, make_cells
+from services.segmenter.cells import Cells, choose_block_px, make_cells, min_valid_share
 from services.segmenter.connect import paper_links, refined_links
 from services.segmenter.jit import HAVE_NUMBA
 from services.segmenter.normals import block_normals, smooth_normals
 from services.segmenter.pixels import _pixels_kernel, label_windows, pixel_labels
 from services.segmenter.planes import Plane, ransac_planes
+from services.segmenter.sparse import fill_sparse
 
 if TYPE_CHECKING:
     from services.segmenter.core import Clock, SegmenterConfig
@@ -127,7 +128,9 @@ class RefinedMethod:
         return G.merge_fragments(cl, cells, active, dh, dv, fx, cfg) if cfg.merge_fragments else cl
 
     def keep(self, kept: G.Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> G.Kept:
-        return G.support_filter(kept, n, cells, planes, cfg) if cfg.support_filter else kept
+        if not cfg.support_filter:
+            return kept
+        return G.flat_support_filter(G.support_filter(kept, n, cells, planes, cfg), n, cells, cfg)
 
 
 METHODS: dict[str, ConditionalMethod] = {"paper": PaperMethod(), "refined": RefinedMethod()}
@@ -189,6 +192,8 @@ def segment_blocks(
     timings["filter"] = clock.lap()
 
     labels = pixel_labels(z, lb, cells.zb, cells.s, planes, cells.pts, fx, fy, cx, cy, cfg)
+    if min_valid_share(cells.share, cfg) < cfg.min_block_valid_share:  # sparse depth (refined)
+        labels = fill_sparse(labels, valid, lb, cells.s, cfg.sparse_fill_px)
     slices = label_windows(lb, cells.s)  # a label's pixels lie within one cell of its cells
     timings["pixels"] = clock.lap()
     kept_cells = None

@@ -93,6 +93,21 @@ class SegmenterConfig(BaseModel):
     ransac_iterations: int = Field(64, ge=1, le=100000)
     ransac_sample_points: int = Field(600, ge=10)
     ransac_refits: int = Field(1, ge=0, le=5, description="least-squares refits of the best hypothesis")
+    # support planes (refined): walls, floors and boards smaller than plane_min_share (services/segmenter/planes.py)
+    support_planes: int = Field(4, ge=0, le=20, description="bounding planes removed beyond max_planes")
+    support_plane_min_share: float = Field(0.02, gt=0, le=1, description="a support plane holds this share")
+    support_min_extent_m: float = Field(0.3, ge=0, description="... and spans at least this")
+    support_min_width_m: float = Field(0.1, ge=0, description="a flat cluster this wide both ways is support")
+    support_flat_rms_m: float = Field(
+        0.006, ge=0, description="... if flatter than this (RMS off its plane); 0 = keep flat clusters"
+    )
+    support_max_behind_share: float = Field(
+        0.1, ge=0, le=1, description="... with at most this share of the other cells behind it"
+    )
+    # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
+    sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")
+    dense_share: float = Field(0.8, gt=0, le=1, description="frames at least this dense keep the fixed rule")
+    sparse_fill_px: int = Field(2, ge=0, le=16, description="labels grow this far into pixels without depth")
 
     # cluster size limits
     min_cluster_points: int = Field(150, ge=1, description="pixels with depth")

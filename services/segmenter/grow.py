@@ -178,18 +178,52 @@ def size_filter(cl: Clusters, cells: Cells, fx: float, cfg: SegmenterConfig) -> 
 
 
 def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> Kept:
-    """Objects stand on the largest plane: drop clusters mostly below it (the table's edge and legs, the floor
-    around it) and clusters that never come near it (a wall far behind)."""
+    """Objects stand on the support plane: drop clusters mostly below it (the table's edge and legs, the
+    floor around it) and clusters that never come near it (a wall far behind). The support plane is the
+    removed plane that the most cluster pixels stand on (ties: the larger plane): the table, a bin's floor, a
+    shelf's board, rather than a large wall or the front of a cabinet."""
     if not planes:
         return kept
     pts, ls = cells.pts, kept.ls
-    sup = max(planes, key=lambda p: p.inliers)
-    height = (pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset).ravel()
-    hs = height[kept.sel]
-    mean_h = np.bincount(ls, weights=hs, minlength=n) / np.maximum(np.bincount(ls, minlength=n), 1)
-    low = np.full(n, np.inf, np.float32)
-    np.minimum.at(low, ls, hs.astype(np.float32))
-    return Kept(kept.keep & (mean_h > 0) & (low < cfg.support_max_gap_m), kept.sel, ls)
+    counts = np.maximum(np.bincount(ls, minlength=n), 1)
+    best, best_score = None, None
+    for sup in sorted(planes, key=lambda p: -p.inliers):
+        height = (pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset).ravel()
+        hs = height[kept.sel]
+        mean_h = np.bincount(ls, weights=hs, minlength=n) / counts
+        low = np.full(n, np.inf, np.float32)
+        np.minimum.at(low, ls, hs.astype(np.float32))
+        ok = kept.keep & (mean_h > 0) & (low < cfg.support_max_gap_m)
+        score = float(counts[ok].sum())
+        if best_score is None or score > best_score:
+            best, best_score = ok, score
+    return Kept(best, kept.sel, ls)
+
+
+def flat_support_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) -> Kept:
+    """Drop clusters that are one wide flat plate: a wall, a board or a floor patch too small (or with too
+    much behind it) for the plane stage. Such a cluster's cell centres scatter less than
+    `support_flat_rms_m` off their best plane while it spans at least `support_min_extent_m` one way and
+    `support_min_width_m` the other (a uniform plate of side L has standard deviation L / sqrt(12));
+    books, boxes and plates are smaller, curved and crumpled things are not flat."""
+    if cfg.support_flat_rms_m <= 0:
+        return kept
+    ls = kept.ls
+    if len(ls) == 0:
+        return kept
+    c = [p.ravel()[kept.sel].astype(np.float64) for p in cells.pts]
+    cnt = np.maximum(np.bincount(ls, minlength=n), 1)
+    mu = [np.bincount(ls, weights=x, minlength=n) / cnt for x in c]
+    cov = np.empty((n, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            v = np.bincount(ls, weights=c[a] * c[b], minlength=n) / cnt - mu[a] * mu[b]
+            cov[:, a, b] = cov[:, b, a] = v
+    ev = np.sqrt(np.maximum(np.linalg.eigvalsh(cov), 0))  # ascending: thickness, width, length
+    side = ev * np.sqrt(12)
+    flat = (ev[:, 0] < cfg.support_flat_rms_m) & (side[:, 2] >= cfg.support_min_extent_m)
+    flat &= side[:, 1] >= cfg.support_min_width_m
+    return Kept(kept.keep & ~flat, kept.sel, ls)
 
 
 def rank(cl: Clusters, keep: np.ndarray, cfg: SegmenterConfig) -> tuple[np.ndarray, int, int]:

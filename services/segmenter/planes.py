@@ -1,6 +1,13 @@
 """Stage 3, planes: RANSAC removal of large planes (the table, the floor, a wall). Hypotheses come from random
 triplets of nearby cells, scored on a sample in one matrix product and refitted by least squares; planes are
-removed one after another while one holds `plane_min_share` of the cells."""
+removed one after another while one holds `plane_min_share` of the cells.
+
+With `support_planes` > 0 (refined) smaller planes are removed too when they bound the scene: a bin's or a
+shelf's walls, a floor seen past an object. Such a plane holds at least `support_plane_min_share` of the
+cells, spans at least `support_min_extent_m`, and hardly anything lies behind it (at most
+`support_max_behind_share` of the other cells, removed ones included, more than 3 cm behind it): an
+object's face always has its support (the floor, a wall) behind it, a wall does not. A rejected plane's cells seed no
+further hypotheses."""
 
 from __future__ import annotations
 
@@ -43,13 +50,20 @@ def ransac_planes(
     cos_lim = np.float32(np.cos(np.deg2rad(cfg.plane_normal_angle_deg)))
     thr = np.float32(cfg.plane_distance_m)
     need = max(3, int(np.ceil(cfg.plane_min_share * total)))
+    extra = cfg.support_planes if cfg.method == "refined" else 0  # the paper removes large planes only
+    small = extra > 0
+    need_small = max(3, int(np.ceil(cfg.support_plane_min_share * total))) if small else need
+    tried = np.zeros(total, bool)  # cells of rejected planes: no more hypotheses from them
+    support_phase = False
     pos = np.full(h * w, -1, np.int64)  # grid index -> row in pts
     pos[flat_idx] = np.arange(total)
     radius = max(3, min(h, w) // 6)
     k = cfg.ransac_iterations
-    for _ in range(cfg.max_planes):
-        free = np.flatnonzero(~on_plane)
-        if len(free) < need:
+    for _ in range(cfg.max_planes + 2 * extra):
+        if len(planes) >= cfg.max_planes + extra:
+            break
+        free = np.flatnonzero(~on_plane & ~tried)
+        if len(free) < need_small:
             break
         first = free[rng.integers(0, len(free), k)]
         fi, fj = np.divmod(flat_idx[first], w)
@@ -95,8 +109,33 @@ def ransac_planes(
             pn, po = -pn, -po
         sel = inliers(pn, po)
         count = int(sel.sum())
-        if count < need:
-            break
+        large = count >= need and len(planes) < cfg.max_planes and not support_phase
+        if not large:
+            if not small or count < need_small:
+                break
+            if not support_phase:  # the large planes first (a floor seen past a wall is behind the wall)
+                support_phase = True
+                continue
+            if not _bounding(pts, sel, on_plane, pn, po, cfg):
+                tried |= sel
+                continue
         planes.append(Plane(pn.astype(np.float64), po, count))
         on_plane |= sel
     return planes, on_plane
+
+
+def _bounding(
+    pts: np.ndarray, sel: np.ndarray, on_plane: np.ndarray, pn: np.ndarray, po: float, cfg: SegmenterConfig
+) -> bool:
+    """A support plane: wide enough, and (almost) nothing behind it."""
+    q = pts[sel]
+    ax = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][0]
+    proj = q @ ax.astype(np.float32)
+    if float(proj.max() - proj.min()) < cfg.support_min_extent_m:
+        return False
+    rest = ~sel  # removed planes count: an object's face has its (removed) floor behind it
+    n_rest = int(rest.sum())
+    if n_rest == 0:
+        return True
+    behind = (pts[rest] @ pn.astype(np.float32) + np.float32(po)) < -0.03
+    return int(behind.sum()) <= cfg.support_max_behind_share * n_rest

@@ -1,0 +1,35 @@
+"""Sparse depth (refined): masks over the pixels a dot pattern left without depth.
+
+Cells accept sparse support (cells.py, `min_valid_share`); the pixel stage labels only pixels with depth, so
+on a frame with a quarter of its pixels measured the masks would be a sieve. `fill_sparse` gives every
+pixel without depth inside a cell whose 3x3 neighbourhood is one cluster that cluster's label, and lets
+labels grow `sparse_fill_px` pixels into depth-less pixels at the edges (never over a pixel with depth,
+which the pixel stage has settled by its depth).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+_K3 = np.ones((3, 3), np.uint8)
+
+
+def fill_sparse(labels: np.ndarray, valid: np.ndarray, lb: np.ndarray, s: int, grow_px: int) -> np.ndarray:
+    """`labels` (H, W) uint16 pixel labels, `valid` the pixels with depth, `lb` (h, w) cell labels."""
+    h, w = lb.shape
+    if not lb.any():
+        return labels
+    uniform = (cv2.erode(lb, _K3) == cv2.dilate(lb, _K3)) & (lb > 0)
+    up = cv2.resize(np.where(uniform, lb, 0).astype(np.uint16), (w * s, h * s), interpolation=cv2.INTER_NEAREST)
+    out = labels.copy()
+    region = out[: h * s, : w * s]
+    hole = (region == 0) & ~valid[: h * s, : w * s] & (up > 0)
+    region[hole] = up[hole]
+    for _ in range(grow_px):
+        grown = cv2.dilate(out, _K3)
+        m = (out == 0) & ~valid & (grown > 0)
+        if not m.any():
+            break
+        out[m] = grown[m]
+    return out
