@@ -1,6 +1,7 @@
 """`weaksight bench segmenter`: per-frame time of the segmenter, per stage, against the DBSCAN baseline.
 
-Frames: synthetic 540x960 table tops with ground truth (synth; services/segmenter/testscenes.py if the
+Frames: synthetic 540x960 table tops with ground truth, synthetic bins seen by the structured-light sensor
+(27% of the pixels with depth, "sparse bin", target median <= 20 ms), (synth; services/segmenter/testscenes.py if the
 synthetic world cannot render here) and the real frames in ../shared/data (the D435 table tops scaled to
 540x960, the RealSense table tops at their own 480x640). Every method runs on the same frames in the same
 process; the first call of each is a warm-up and not counted. Besides wall time, the CPU time of the calling
@@ -29,6 +30,24 @@ SHARED_DATA = Path(
 )
 TARGET_MEDIAN_MS = 15.0
 TARGET_RATIO = 10.0
+TARGET_SPARSE_MEDIAN_MS = 20.0  # sparse bins: structured-light depth, 540x960
+
+
+def sparse_bin_frames(n: int, seed: int = 0, valid_share: float = 0.27) -> list[Frame]:
+    """n synthetic 540x960 bin frames seen by the structured-light sensor (a dot pattern, `valid_share`)."""
+    from synth import World
+    from synth.video import iter_video_frames
+
+    frames: list[Frame] = []
+    world, v = World(seed=0), 0
+    while len(frames) < n:
+        k, _, it = iter_video_frames(split="test", num_objects=6, num_frames=min(3, n - len(frames)),
+                                     seed=seed + 7000 + v, world=world, layout="bin",
+                                     sensor="structured_light", valid_share=valid_share)  # fmt: skip
+        for f in it:
+            frames.append(_frame(f.color, f.depth, k.fx, k.fy, k.cx, k.cy, f"bin{v}", len(frames)))
+        v += 1
+    return frames
 
 
 def synthetic_frames(n: int, seed: int = 0) -> tuple[list[Frame], str]:
@@ -216,6 +235,9 @@ def run_segmenter_bench(quick: bool = False, frames: int | None = None, repeats:
                 continue
             r = time_method(scaled, methods[name], reps if name != "dbscan" else 1)
             record("synthetic", size, name, r)
+    sparse = sparse_bin_frames(n)
+    for name in ("refined", "dbscan"):
+        record("sparse bin", "540x960", name, time_method(sparse, methods[name], reps if name != "dbscan" else 1))
     for label, fr in real.items():
         kind, size = label.split(" ")
         for name, cfg in methods.items():
@@ -230,6 +252,7 @@ def run_segmenter_bench(quick: bool = False, frames: int | None = None, repeats:
         key.rsplit("/", 1)[0]: ratio(*key.split("/")[:2]) for key in results if key.endswith("/refined")
     }
     main = results["synthetic/540x960/refined"]
+    sparse_main = results["sparse bin/540x960/refined"]
     return {
         "rows": rows,
         "stages": stage_rows,
@@ -240,6 +263,9 @@ def run_segmenter_bench(quick: bool = False, frames: int | None = None, repeats:
         "refined_median_ms_540x960": main["median_ms"],
         "meets_median_target": main["median_ms"] <= TARGET_MEDIAN_MS,
         "meets_ratio_target": (ratios.get("synthetic/540x960") or 0) >= TARGET_RATIO,
+        "sparse_bin_median_ms": sparse_main["median_ms"],
+        "meets_sparse_median_target": sparse_main["median_ms"] <= TARGET_SPARSE_MEDIAN_MS,
+        "load_average": [round(x, 2) for x in os.getloadavg()],
         "settings": {
             "frames": n,
             "repeats": reps,

@@ -2,7 +2,9 @@
 
 Every video folder under DIR (common.dataset.find_videos) that has instance/ ground truth is run through the
 segmenter frame by frame; per video and overall it reports the paper's instance-wise P/R/F (IoU > 0.5) and
-pixel-wise P/R/F, and the UOIS overlap / boundary P/R/F with %75. Writes ``segmentation_eval.json`` and
+pixel-wise P/R/F, and the UOIS overlap / boundary P/R/F with %75, and the same per scene type (tabletop,
+bin, shelf: the manifest's ``layout``) and per depth sensor model (tof, structured_light: ``sensor``;
+recordings without them count as tabletop / tof). Writes ``segmentation_eval.json`` and
 overlay PNGs of a few frames (ground truth contours in white, proposals filled in colour) into out_dir.
 """
 
@@ -43,6 +45,7 @@ def evaluate_segmentation(
     seg = Segmenter(config)
     overall = SegmentationAccumulator()
     per_video: dict[str, dict] = {}
+    groups: dict[str, SegmentationAccumulator] = {}
     times: list[float] = []
     statuses: dict[str, int] = {}
     with Progress(disable=not show_progress, transient=True) as progress:
@@ -72,12 +75,17 @@ def evaluate_segmentation(
                 progress.advance(task)
             per_video[vid] = acc.summary()
             overall.merge(acc)
+            extra = reader.manifest.extra
+            for key in (f"layout={extra.get('layout', 'tabletop')}", f"sensor={extra.get('sensor', 'tof')}",
+                        f"{extra.get('layout', 'tabletop')}+{extra.get('sensor', 'tof')}"):  # fmt: skip
+                groups.setdefault(key, SegmentationAccumulator()).merge(acc)
     result = {
         "dataset": str(dataset_dir),
         "method": config.method,
         "config": config.model_dump(),
         "videos": per_video,
         "overall": overall.summary(),
+        "groups": {k: g.summary() for k, g in sorted(groups.items())},
         "status_counts": statuses,
         "time_ms": {
             "median": float(np.median(times)) if times else 0.0,
@@ -133,6 +141,8 @@ def results_table(results: list[dict], per_video: bool = True) -> Table:
         if per_video:
             for vid, s in r["videos"].items():
                 table.add_row(r["method"], *_row(vid, s))
+        for key, g in r.get("groups", {}).items():
+            table.add_row(r["method"], *_row(key, g))
         table.add_row(f"[bold]{r['method']}[/bold]", *_row("[bold]overall[/bold]", r["overall"]))
     return table
 

@@ -42,7 +42,7 @@ def test_evaluate_writes_json_overlays_and_scores(dataset, tmp_path):
     paper = evaluate_segmentation(dataset, SegmenterConfig(method="paper"), None, show_progress=False)
     assert paper["overall"]["instance"]["f"] < o["instance"]["f"]  # the literal rule splits cans and balls
     table = results_table([res, paper])
-    assert table.row_count == 6
+    assert table.row_count == 12  # per method: 2 videos, 3 groups (layout, sensor, both), overall
 
 
 def test_evaluate_refuses_a_folder_without_ground_truth(tmp_path):

@@ -59,7 +59,7 @@ def ransac_planes(
     pos[flat_idx] = np.arange(total)
     radius = max(3, min(h, w) // 6)
     k = cfg.ransac_iterations
-    for _ in range(cfg.max_planes + 2 * extra):
+    for _ in range(cfg.max_planes + extra + 3):  # a few rejected support candidates at most
         if len(planes) >= cfg.max_planes + extra:
             break
         free = np.flatnonzero(~on_plane & ~tried)
@@ -137,5 +137,6 @@ def _bounding(
     n_rest = int(rest.sum())
     if n_rest == 0:
         return True
-    behind = (pts[rest] @ pn.astype(np.float32) + np.float32(po)) < -0.03
+    d = pts[rest] @ pn.astype(np.float32) + np.float32(po)
+    behind = d < -0.03
     return int(behind.sum()) <= cfg.support_max_behind_share * n_rest
