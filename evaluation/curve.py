@@ -50,6 +50,8 @@ class CurveConfig:
     seed: int = 0
     device: str = "cpu"
     max_crop_side: int = 128  # crops are shrunk to this for fine-tuning (memory); the lite net sees 64
+    rule: str = "exclusive"  # the live labeler's decision rule (services.labeler.core.LabelerSettings)
+    tracks: bool = True  # one decision per object track, as the live labeler
     n_boot: int = 1000
 
     def __post_init__(self) -> None:
@@ -185,12 +187,16 @@ def fit_and_propagate(
     truth: dict[str, Sequence[Any]],
     captures: dict[str, str] | None = None,
     videos: Sequence[str] | None = None,
+    tracks: dict[str, int] | None = None,
+    rule: str = "exclusive",
 ) -> tuple[Any, dict[str, str], dict[str, Any]]:
-    """The labeler's propagation on arrays: one-vs-rest GPC (ML-II) on the manual labels, then every other
-    proposal gets the argmax category where its probability is >= tau (only its video's declared category
-    under controlled capture). Returns (gpc, {proposal_id: GP label}, precision / share against truth)."""
+    """The labeler's propagation on arrays: one-vs-rest GPC (ML-II) on the manual labels, the live labeler's
+    multi-class `rule` over its probabilities and, with `tracks` ({proposal_id: track id}, the labeler's
+    object tracks), one decision per track (a track holding a manual label takes its category); then every
+    other proposal gets the category whose probability is >= tau (only its video's declared category under
+    controlled capture). Returns (gpc, {proposal_id: GP label}, precision / share against truth)."""
     from services.labeler.gpc import OneVsRestGPC
-    from services.labeler.propagation import propagate
+    from services.labeler.propagation import decision_probs, propagate
 
     C = len(CATEGORIES)
     row = {pid: i for i, pid in enumerate(ids)}
@@ -209,7 +215,19 @@ def fit_and_propagate(
             if cat is not None:
                 allowed[k] = False
                 allowed[k, CATEGORIES.index(cat)] = True
-    res = propagate(P_pool, tau=tau, allowed=allowed)
+    if tracks:
+        # the manual labels ride along as anchors of their tracks, as in the labeler (tracks.py)
+        order = pool + [row[p] for p in m_ids]
+        t = np.array([tracks.get(ids[i], -1) for i in order], np.int64)
+        lone = t < 0
+        t[lone] = t.max(initial=-1) + 1 + np.arange(int(lone.sum()))
+        anchors = np.concatenate([np.full(len(pool), -1, np.int64), y])
+        A = None if allowed is None else np.vstack([allowed, np.ones((len(m_ids), C), bool)])
+        P_all = np.vstack([P_pool, gpc.predict_proba(X[[row[p] for p in m_ids]])])
+        P_dec = decision_probs(P_all, rule, A, t, anchors)[: len(pool)]  # type: ignore[arg-type]
+    else:
+        P_dec = decision_probs(P_pool, rule, allowed)  # type: ignore[arg-type]
+    res = propagate(P_dec, tau=tau)
     gp = {ids[pool[k]]: CATEGORIES[int(lab)] for k, lab in enumerate(res.labels) if lab >= 0}
     correct = sum(1 for pid, c in gp.items() if (truth.get(pid) or [None])[0] == c)
     prop = {
@@ -220,6 +238,8 @@ def fit_and_propagate(
         "gp_labelled_share": len(gp) / len(pool) if pool else None,
         "controlled": bool(captures),
         "tau": tau,
+        "rule": rule,
+        "tracks": bool(tracks),
     }
     return gpc, gp, prop
 
@@ -256,6 +276,15 @@ def run_curve(
         row = {pid: i for i, pid in enumerate(ids)}
         captures = store.captures() if cfg.controlled else {}
         videos = store.videos_of(ids) if captures else []
+        track_of = None
+        if cfg.tracks:
+            from services.labeler.tracks import PoseStore, proposal_tracks
+
+            poses = PoseStore(Path(store_dir))
+            try:
+                track_of, _ = proposal_tracks(store, poses)
+            finally:
+                poses.close()
         if feats_test is None:
             rec0 = Recognizer(RecognizerConfig(checkpoint=str(pretrained), label_map=False))
             feats_test = test_features(rec0, test_sets)
@@ -290,7 +319,9 @@ def run_curve(
             if len(np.unique(y)) < 2:
                 log(f"budget {b}: labels of fewer than 2 categories, skipped")
                 continue
-            gpc, gp, prop = fit_and_propagate(X, ids, manual, dims, cfg.tau, truth, captures, videos)
+            gpc, gp, prop = fit_and_propagate(
+                X, ids, manual, dims, cfg.tau, truth, captures, videos, track_of, cfg.rule
+            )
             prop["budget"] = b
             P_test = gpc.predict_proba(X_test) if len(X_test) else np.zeros((0, C))
             gpc_pred = per_frame(P_test)

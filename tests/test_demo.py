@@ -79,6 +79,17 @@ def test_table_has_real_numbers(demo_run) -> None:
     assert res["live"]["models_seen"] == [res["training"]["model_version"]]
 
 
+def test_self_training_round_propagated_on_the_fine_tuned_features(demo_run) -> None:
+    out, _ = demo_run
+    res = json.loads((out / "results.json").read_text())
+    (rnd,) = res["self_training"]
+    first = res["training_rounds"][0]["model_version"]
+    # round 1 propagated on the first fine-tuned model's features and trained the model the test ran on
+    assert rnd["features_of"] == first != rnd["trained_model"] == res["training"]["model_version"]
+    assert rnd["gp_labels"] >= 0 and rnd["unlabelled_proposals"] > 0
+    assert rnd["labeler_report"]["feature_model"] == first
+
+
 SUMMARY_KEYS = (
     "ours_instance_f",
     "ours_instance_f_ci95",

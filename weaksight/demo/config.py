@@ -56,7 +56,7 @@ class DemoConfig(BaseModel):
     arch: Literal["paper", "lite"] = "lite"
     train_iterations_scale: float = Field(5.0, gt=0, description="scales every fine-tuning step's iterations")
     self_training_rounds: int = Field(
-        0, ge=0, description="after the first fine-tune: recompute features, propagate, fine-tune again"
+        1, ge=0, description="after the first fine-tune: recompute features, propagate, fine-tune again"
     )
     # --- live replay ----------------------------------------------------------------------------
     train_replay_fps: float = Field(16.0, gt=0)
