@@ -241,6 +241,8 @@ class ModelAnnouncement(Message):
     fetch_key: str = ""
     metrics: dict[str, float] = Field(default_factory=dict)
     rgb_init: str = Field("", description="how the RGB-Net was initialised: imagenet | synthetic | random")
+    signature: str = Field("", description="ed25519 signature of the model statement (common/signing.py)")
+    signer: str = Field("", description="the signing public key, 'ed25519 <base64>'")
 
 
 class ServiceStatus(Message):
@@ -313,6 +315,7 @@ class JobHeartbeat(Message):
     job_id: str = Field(min_length=1)
     trainer: str = Field(min_length=1)
     lease_s: float | None = Field(None, gt=0)
+    lease: str = Field("", description="the lease token the claim's reply gave (only its holder may renew)")
 
 
 class JobComplete(Message):
@@ -321,6 +324,8 @@ class JobComplete(Message):
     job_id: str = Field(min_length=1)
     trainer: str = Field(min_length=1)
     model: str = Field(min_length=1, description="the registry version the job produced")
+    lease: str = Field("", description="the lease token of the claim")
+    record: ModelInfo | None = Field(None, description="the produced model's registry record, signed")
 
 
 class JobFail(Message):
@@ -330,6 +335,7 @@ class JobFail(Message):
     trainer: str = Field(min_length=1)
     error: str = ""
     requeue: bool = False
+    lease: str = Field("", description="the lease token of the claim")
 
 
 class JobReply(Reply):
@@ -338,6 +344,7 @@ class JobReply(Reply):
     job: TrainJob | None = Field(
         None, description="with its samples on claim; heartbeat, complete and fail leave samples empty"
     )
+    lease: str = Field("", description="on claim only: the secret lease token heartbeat/complete/fail must give")
 
 
 class CropPageRequest(Message):
@@ -390,6 +397,8 @@ class ModelInfo(BaseModel):
     size_bytes: int = 0
     file: str = ""
     extra: dict[str, Any] = Field(default_factory=dict)
+    signature: str = Field("", description="ed25519 signature of the model statement (common/signing.py)")
+    signer: str = Field("", description="the signing public key, 'ed25519 <base64>'")
 
 
 class RegistryList(Message):

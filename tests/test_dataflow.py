@@ -105,7 +105,7 @@ def system(tmp_path_factory):
             truth.update({p.proposal_id: c for p, c in zip(pset.proposals, cats, strict=True)})
         for pid, c in truth.items():
             ack = client.request_one(
-                client.keys.labeler_api("label"), LabelEvent(proposal_ids=[pid], label=c), Ack
+                client.keys.labeler_api("label"), LabelEvent(proposal_ids=[pid], label=c, user="test"), Ack
             )
             assert ack.ok, ack.detail
         ack = client.request_one(client.keys.labeler_api("enqueue"), None, Ack, 10)

@@ -11,9 +11,18 @@ import pytest
 import torch
 from fixtures.labeler import fake_feature_fn
 from fixtures.net import free_port, loopback_config, wait_until
+from fixtures.signing import signed, trust
 
 from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus
-from common.messages import FeatureReply, FeatureRequest, LabelEvent, ModelAnnouncement, ProposalSet, TrainJob
+from common.messages import (
+    FeatureReply,
+    FeatureRequest,
+    LabelEvent,
+    ModelAnnouncement,
+    ModelInfo,
+    ProposalSet,
+    TrainJob,
+)
 from services.labeler.api import RemoteLabeler
 from services.labeler.core import Labeler, LabelerSettings
 from services.labeler.node import LabelerConfig, LabelerNode
@@ -43,6 +52,11 @@ class FakeRecognizer:
         return FeatureReply(request_id=m.request_id, model_version=v, features=f, block_dims=dims)
 
 
+def model_record(version: str) -> ModelInfo:
+    """A registry record of a produced model, signed as the trainer's registry signs it."""
+    return signed(ModelInfo(version=version, arch="lite", classes=["cans"], sha256="cd" * 32, size_bytes=5))
+
+
 @pytest.fixture
 def world(tmp_path):
     net = MemoryNetwork()
@@ -56,6 +70,7 @@ def world(tmp_path):
         gpc_max_iter=5,
         recognizer="fake",
         feature_timeout_s=5,
+        model_trust=trust(),
     )
     node = LabelerNode(node_bus, cfg)
     thread = node.run_in_thread()
@@ -108,9 +123,9 @@ def test_api_label_list_undo_and_events(world):
     assert ev.label is None and set(ev.proposal_ids) == set(ids[:2])
     # bad input: a clear error naming the value, nothing stored
     with pytest.raises(LabelerError, match="unknown proposal 'cam9/x/0/0'"):
-        client.label(["cam9/x/0/0"], "cans")
+        client.label(["cam9/x/0/0"], "cans", user="ann")
     with pytest.raises(LabelerError, match="unknown class 'banana'"):
-        client.label(ids, "banana")
+        client.label(ids, "banana", user="ann")
     with pytest.raises(LabelerError, match="filter: expected one of"):
         client.api("list", filter="weird")
     with pytest.raises(LabelerError, match="limit: expected an integer"):
@@ -132,7 +147,7 @@ def test_propagate_enqueue_claim_fetch_crops_complete(world):
         if sum(truth[m] == truth[pid] for m in manual) < 2:
             manual.append(pid)
     for pid in manual:
-        client.label([pid], truth[pid])
+        client.label([pid], truth[pid], user="ann")
     rep = client.api("propagate", tau=0.7)
     assert rep["n_train"] == len(manual) and rep["gp_model_id"].startswith("gpc-")
     assert rep["n_assigned"] > 0 and rep["job_id"]
@@ -152,9 +167,21 @@ def test_propagate_enqueue_claim_fetch_crops_complete(world):
     hb = client.heartbeat(job.job_id, "trainer-1")
     assert hb.lease_until > job.lease_until - 1
     with pytest.raises(LabelerError, match="not 'trainer-2'"):
-        client.complete(job.job_id, "trainer-2", "m")
-    assert node.counters.get("bad_requests", 0) == 1
-    done = client.complete(job.job_id, "trainer-1", "model-v2")
+        client.complete(job.job_id, "trainer-2", "m", model_record("m"))
+    # the holder's name is not enough: another client calling itself trainer-1 has no lease token
+    mallory = RemoteLabeler(bus, timeout=10)
+    with pytest.raises(LabelerError, match="lease: the token does not match"):
+        mallory.complete(job.job_id, "trainer-1", "v9999", model_record("v9999"))
+    with pytest.raises(LabelerError, match="lease"):
+        mallory.heartbeat(job.job_id, "trainer-1")
+    # and the holder must show the produced model's signed record
+    with pytest.raises(LabelerError, match="without its signed registry record"):
+        client.complete(job.job_id, "trainer-1", "model-v2")
+    forged = model_record("model-v2").model_copy(update={"sha256": "ee" * 32})
+    with pytest.raises(LabelerError, match="signature does not match"):
+        client.complete(job.job_id, "trainer-1", "model-v2", forged)
+    assert node.counters.get("bad_requests", 0) == 5
+    done = client.complete(job.job_id, "trainer-1", "model-v2", model_record("model-v2"))
     assert done.state == "done" and done.result_model == "model-v2"
     assert node.core.queue.get(job.job_id).result_model == "model-v2"
     assert jobs.recv(5).state == "done"
@@ -178,7 +205,13 @@ def test_model_deploy_recomputes_every_stored_feature(world):
     )
     rec.version = "rec-v2"
     ann = bus.publisher(bus.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
-    ann.put(ModelAnnouncement(version="rec-v2", arch="lite", classes=list(node.core.classes)))
+    ann.put(
+        signed(
+            ModelAnnouncement(
+                version="rec-v2", arch="lite", classes=list(node.core.classes), sha256="ab" * 32, size_bytes=9
+            )
+        )
+    )
     assert wait_until(lambda: node.core.features.current_version == "rec-v2", 20)
     m2 = node.core.features.matrix_for("rec-v2")
     assert m2.n_valid() == 24
@@ -202,7 +235,7 @@ def test_over_zenoh_nothing_is_lost(tmp_path, endpoint):
         assert wait_until(lambda: core.store.count() == 120, 30), core.store.count()
         client = RemoteLabeler(other, timeout=10)
         ids = [r.proposal_id for r in core.store.query(limit=3)]
-        assert client.label(ids, "sponges")["n"] == 3
+        assert client.label(ids, "sponges", user="ann")["n"] == 3
         assert core.store.get(ids[2]).label == "sponges"
         assert node.status().dropped == 0
     finally:
@@ -360,7 +393,7 @@ def test_local_and_remote_api_give_the_same_answers(world):
     assert [c.proposal_id for c in r] == [c.proposal_id for c in l_] == ids
     np.testing.assert_array_equal(r[1].depth, l_[1].depth)
     with pytest.raises(LabelerError, match="unknown class 'banana'"):
-        remote.label(ids, "banana")
+        remote.label(ids, "banana", user="ann")
     with pytest.raises(LabelerError, match="unknown class 'banana'"):
         local.label(ids, "banana")
 

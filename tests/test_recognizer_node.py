@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from fixtures.net import wait_until
+from fixtures.signing import signed, trust
 
 from common.bus import Delivery, MemoryBus, MemoryNetwork
 from common.messages import FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult, WeightsChunk
@@ -47,7 +48,7 @@ def start_node(net: MemoryNetwork, **over) -> RecognizerNode:
     cfg = RecognizerNodeConfig(
         instance="rec0",
         net=RecognizerConfig(arch="lite", batch_size=8),
-        **{"fetch_deployed_on_start": False, **over},
+        **{"fetch_deployed_on_start": False, "model_trust": trust(), **over},
     )
     node = RecognizerNode(MemoryBus(network=net), cfg)
     node.run_in_thread()
@@ -84,20 +85,19 @@ def test_hot_swap_under_stream_loses_nothing_and_rollback(net: MemoryNetwork) ->
         pub = client.publisher(client.keys.proposals("cam0"), type(make_set([])))
         announce = client.publisher(client.keys.model_announce(), ModelAnnouncement)
         props = [make_proposal(i, (2 + 8 * i, 2, 8 + 8 * i, 20)) for i in range(4)]
+        v1 = ModelAnnouncement(
+            version="v0001",
+            arch="lite",
+            classes=["x", "y", "z"],
+            fetch_key=client.keys.model_fetch("v0001"),
+            sha256=sha256_hex(blob),
+            size_bytes=len(blob),
+        )
         n = 50
         for seq in range(n):
             pub.put(make_set(props, seq=seq))
             if seq == 15:
-                announce.put(
-                    ModelAnnouncement(
-                        version="v0001",
-                        arch="lite",
-                        classes=["x", "y", "z"],
-                        fetch_key=client.keys.model_fetch("v0001"),
-                        sha256=sha256_hex(blob),
-                        size_bytes=len(blob),
-                    )
-                )
+                announce.put(signed(v1))
             time.sleep(0.01)
         got = collect(results, n)
         seqs = [m.seq for _, m in got]
@@ -122,9 +122,7 @@ def test_hot_swap_under_stream_loses_nothing_and_rollback(net: MemoryNetwork) ->
         ((_, after),) = collect(results, 1)
         assert after.seq == n and after.model_version == DEFAULT_VERSION_UNTRAINED and after.model_is_default
         # and a rollback announcement naming the version returns to it without fetching again
-        announce.put(
-            ModelAnnouncement(version="v0001", action="rollback", arch="lite", classes=["x", "y", "z"])
-        )
+        announce.put(signed(v1.model_copy(update={"action": "rollback", "fetch_key": ""})))
         time.sleep(0.5)
         pub.put(make_set(props, seq=n + 1))
         ((_, again),) = collect(results, 1)
@@ -197,13 +195,15 @@ def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -
     treg = pytest.importorskip("services.trainer.registry")
     from common.model.checkpoint import save_checkpoint
 
-    reg = treg.ModelRegistry(tmp_path / "reg")
+    reg = treg.ModelRegistry(tmp_path / "reg")  # its own signing key: the recognizer must trust its .pub
     save_checkpoint(build_model("lite", ["x", "y"]), tmp_path / "m.pt", {"kind": "finetune"})
     rec = reg.register(tmp_path / "m.pt", treg.ModelRecord(version="", arch="lite", classes=["x", "y"]))
     reg.promote(rec.version)
     server_bus = MemoryBus(network=net)
     tnode.RegistryServer(server_bus, reg, chunk_bytes=50_000)
-    node = start_node(net, fetch_deployed_on_start=True)
+    node = start_node(
+        net, fetch_deployed_on_start=True, model_trust={"trusted_keys": [str(tmp_path / "reg" / "signing.pub")]}
+    )
     try:
         wait_until(
             lambda: node.core._staged is not None or node.core.active.version == rec.version,

@@ -203,7 +203,7 @@ def test_with_the_real_labeler_node(tmp_path: Path):
             truth.update({p.proposal_id: c for p, c in zip(pset.proposals, cats, strict=True)})
         for pid, c in truth.items():
             ack = client.request_one(
-                client.keys.labeler_api("label"), LabelEvent(proposal_ids=[pid], label=c), Ack, 10
+                client.keys.labeler_api("label"), LabelEvent(proposal_ids=[pid], label=c, user="test"), Ack, 10
             )
             assert ack.ok, ack.detail
         ack = client.request_one(client.keys.labeler_api("enqueue"), None, Ack, 10)

@@ -6,7 +6,10 @@
 # OUT_DIR (default ./certs) gets:
 #   ca.pem, ca.key          the certificate authority: ca.pem goes to every host, keep ca.key offline
 #   router.pem, router.key  the router's certificate; its names: localhost, 127.0.0.1 and NAME_OR_IP ...
-#   client.pem, client.key  a client certificate, for mutual TLS (enable_mtls in router-tls.json5)
+#   client.pem, client.key  a generic client certificate (CN weaksight-client), for tls/router.json5 with mTLS
+#   <identity>.pem/.key     one client identity per participant, CN = the identity, for mutual TLS and the
+#                           routers' access control (deploy/multi-host/): bridge segmenter recognizer labeler
+#                           trainer annotator operator viewer (IDENTITIES="..." to choose others)
 # Clients verify the router's name against the endpoint they connect to, so list every name and IP
 # address the router is reached by, e.g.: make-certs.sh /etc/weaksight/tls router.lan 10.0.0.10
 set -euo pipefail
@@ -37,6 +40,14 @@ issue() {  # issue NAME CN EXTENDED_KEY_USAGE SAN
 }
 issue router weaksight-router serverAuth,clientAuth "$san"
 issue client weaksight-client clientAuth "DNS:weaksight-client"
+# one identity per service and role: the access control of deploy/multi-host/router-*.json5 matches the CN
+IDENTITIES=${IDENTITIES:-bridge segmenter recognizer labeler trainer annotator operator viewer}
+for id in $IDENTITIES; do
+  [[ $id =~ ^[A-Za-z0-9_.-]+$ ]] || { echo "make-certs.sh: bad identity name '$id'" >&2; exit 1; }
+  issue "$id" "$id" clientAuth "DNS:$id"
+  chmod 644 "$id.pem"
+done
 rm -f ca.srl
 chmod 644 ca.pem router.pem client.pem
 echo "certificates in $(pwd): ca.pem router.pem router.key client.pem client.key (router names: $san)"
+echo "identities (CN = name, <name>.pem/.key): $IDENTITIES"

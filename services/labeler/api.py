@@ -27,13 +27,16 @@ from common.messages import (
     JobHeartbeat,
     LabelEvent,
     Message,
+    ModelInfo,
     ProposalSet,
     TrainJob,
 )
 from common.protocols.base import Refused
 from common.protocols.crops import CropClient, iter_pages
 from common.protocols.jobs import JobQueueClient
+from common.signing import ModelVerifier, SignatureError
 from services.labeler.core import Labeler
+from services.labeler.queue import QueueError
 from services.labeler.store import LabelerError
 
 
@@ -146,8 +149,12 @@ class LocalLabeler(LabelerAPI):
         publish: Callable[[Message], None] | None = None,
         owns_core: bool = False,
         progress: bool = False,
+        models: ModelVerifier | None = None,
     ):
+        """`models`: when given, a job is completed over the bus only with the produced model's record
+        signed by a trusted key (the labeler's ``model_trust``)."""
         self.core, self.publish, self.owns_core, self.progress = core, publish, owns_core, progress
+        self.models = models
 
     def _changed(self, job: TrainJob | None) -> TrainJob | None:
         if job is not None and self.publish is not None:
@@ -266,18 +273,27 @@ class LocalLabeler(LabelerAPI):
     def fail(self, job_id: str, trainer: str, error: str = "", requeue: bool = False) -> TrainJob:
         return self._changed(self.core.queue.fail(job_id, trainer, error, requeue))
 
-    # the job-queue protocol's handler functions (common/protocols/jobs.py)
-    def on_claim(self, m: JobClaim) -> TrainJob | None:
-        return self.claim(m.trainer, m.lease_s)
+    # the job-queue protocol's handler functions (common/protocols/jobs.py): requests from the bus must carry
+    # the claim's lease token, and a completion the produced model's signed record
+    def on_claim(self, m: JobClaim) -> tuple[TrainJob | None, str]:
+        job, lease = self.core.queue.claim_leased(m.trainer, m.lease_s)
+        return self._changed(job), lease
 
     def on_heartbeat(self, m: JobHeartbeat) -> TrainJob:
-        return self.heartbeat(m.job_id, m.trainer, m.lease_s)
+        return self.core.queue.heartbeat(m.job_id, m.trainer, m.lease_s, lease=m.lease)
 
     def on_complete(self, m: JobComplete) -> TrainJob:
-        return self.complete(m.job_id, m.trainer, m.model)
+        if self.models is not None and not self.models.trust.allow_unsigned:
+            if m.record is None or m.record.version != m.model:
+                raise QueueError(f"complete: model {m.model!r} comes without its signed registry record")
+            try:
+                self.models.check(m.record)
+            except SignatureError as e:
+                raise QueueError(f"complete: {e}") from None
+        return self._changed(self.core.queue.complete(m.job_id, m.trainer, m.model, lease=m.lease))
 
     def on_fail(self, m: JobFail) -> TrainJob:
-        return self.fail(m.job_id, m.trainer, m.error, m.requeue)
+        return self._changed(self.core.queue.fail(m.job_id, m.trainer, m.error, m.requeue, lease=m.lease))
 
     def close(self) -> None:
         if self.owns_core:
@@ -295,6 +311,7 @@ class RemoteLabeler(LabelerAPI):
 
     def __init__(self, bus: Bus, timeout: float | None = None, owns_bus: bool = False):
         self.bus, self.keys, self.timeout, self.owns_bus = bus, bus.keys, timeout, owns_bus
+        self._queues: dict[str, JobQueueClient] = {}  # one per trainer name: it keeps the lease tokens
 
     def api(
         self, verb: str, body: Message | None = None, timeout: float | None = None, **params: Any
@@ -369,7 +386,9 @@ class RemoteLabeler(LabelerAPI):
         return self.api("capture", video=video, label=label or "")
 
     def _queue(self, trainer: str) -> JobQueueClient:
-        return JobQueueClient(self.bus, trainer, self.timeout)
+        if trainer not in self._queues:
+            self._queues[trainer] = JobQueueClient(self.bus, trainer, self.timeout)
+        return self._queues[trainer]
 
     def _job(self, fn: Callable[[], TrainJob | None]) -> Any:
         try:
@@ -383,8 +402,8 @@ class RemoteLabeler(LabelerAPI):
     def heartbeat(self, job_id: str, trainer: str, lease_s: float | None = None) -> TrainJob:
         return self._job(lambda: self._queue(trainer).heartbeat(job_id, lease_s))
 
-    def complete(self, job_id: str, trainer: str, model: str) -> TrainJob:
-        return self._job(lambda: self._queue(trainer).complete(job_id, model))
+    def complete(self, job_id: str, trainer: str, model: str, record: ModelInfo | None = None) -> TrainJob:
+        return self._job(lambda: self._queue(trainer).complete(job_id, model, record))
 
     def fail(self, job_id: str, trainer: str, error: str = "", requeue: bool = False) -> TrainJob:
         return self._job(lambda: self._queue(trainer).fail(job_id, error, requeue))

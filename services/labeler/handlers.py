@@ -10,7 +10,8 @@ Two kinds of requests (docs/PROTOCOL.md and docs/LABELER.md list every key):
 verb                        body                 parameters -> ``Ack.data``
 ==========================  ===================  =========================================================
 ingest                      ProposalSet          -> {new: [ids], duplicate: [ids]}  (acked after commit)
-label                       LabelEvent           (label None removes) -> {event_id, n}
+label                       LabelEvent           (label None removes) -> {event_id, n}; ``user`` (who
+                                                 labels) is required, source 'manual' or 'import' only
 undo                        -                    event_id?, source?, user? -> {event_id, proposal_ids}
 list                        -                    video?, filter?, label?, order?, offset?, limit? -> {total,
                                                  offset, items: [proposal summaries with label and gp]}
@@ -51,6 +52,7 @@ from services.labeler.queue import QueueError
 from services.labeler.store import LabelerError
 
 EXPECTED = (LabelerError, QueueError, FeatureError)  # bad input: a refusal, not a server error
+API_LABEL_SOURCES = ("manual", "import")  # what a label request over the bus may say it is
 Handler = Callable[[Request], Message]
 
 
@@ -153,6 +155,17 @@ class LabelerHandlers:
         ev = req.msg
         if not isinstance(ev, LabelEvent):
             raise LabelerError("label: the request body must be a LabelEvent")
+        # 'gp' labels are the labeler's own propagation (with the id of a GP model it fitted): never taken
+        # from outside, where anyone could claim any confidence and model id
+        if ev.source not in API_LABEL_SOURCES:
+            raise LabelerError(
+                f"source: {ev.source!r} labels come only from the labeler's own propagation; "
+                f"the API takes {' or '.join(API_LABEL_SOURCES)}"
+            )
+        if ev.gp_model_id:
+            raise LabelerError(f"gp_model_id: {ev.gp_model_id!r} is set only by the labeler's propagation")
+        if not ev.user.strip():
+            raise LabelerError("user: a label must name its annotator (LabelEvent.user)")
         out = self.api.label(
             ev.proposal_ids, ev.label, ev.source, ev.user, ev.confidence, ev.gp_model_id, event_id=ev.event_id
         )

@@ -6,6 +6,8 @@ Inputs
     ``ingest_batch``); features are computed afterwards in a worker thread, never on the ingest path.
     ``keys.model_announce()`` ModelAnnouncement: on ``deploy``/``rollback`` the features of every stored
     proposal are recomputed in batch with the recognizer's new model (progress bar in the log console).
+    Only announcements whose weights key is under ``keys.model_fetch`` and whose signature verifies with a
+    ``model_trust.trusted_keys`` key are followed; others are logged, counted (``models_refused``), ignored.
 
 Outputs (RELIABLE, published after the commit)
     ``keys.labels()`` LabelEvent; ``keys.train_jobs(job_id)`` TrainJob (on enqueue and every state change).
@@ -41,6 +43,7 @@ from common.messages import (
     TrainJob,
 )
 from common.service import Service
+from common.signing import ModelTrust
 from services.labeler.api import LocalLabeler
 from services.labeler.core import DEFAULT_TAU, Labeler, LabelerSettings
 from services.labeler.features import bus_feature_fn, compute_features
@@ -83,6 +86,10 @@ class LabelerConfig(ServiceConfig):
     web_port: int = Field(8765, ge=0, le=65535)
     recordings: list[Path] = Field(
         default_factory=list, description="MCAP recordings whose frames the page shows proposals in"
+    )
+    model_trust: ModelTrust = Field(
+        default_factory=ModelTrust,
+        description="whose signed models to follow and accept as job results (common/signing.py)",
     )
 
 
@@ -153,7 +160,10 @@ class LabelerNode(Service):
         self._job_pubs: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
         self.core.listeners.append(self._publish)
-        self.api = LocalLabeler(self.core, publish=self._publish)
+        self.model_verifier = cfg.model_trust.verifier(k.prefix)
+        if not cfg.model_trust.trusted_keys and not cfg.model_trust.allow_unsigned:
+            self.log.warning("model_trust.trusted_keys is empty: every model announcement and job result is refused")
+        self.api = LocalLabeler(self.core, publish=self._publish, models=self.model_verifier)
         handlers = LabelerHandlers(
             self.api, ingest=lambda pset: self._ingest_many([pset])[0], on_refused=self._refused
         )
@@ -220,9 +230,18 @@ class LabelerNode(Service):
                         with self.handling(one):
                             self._ingest_many([one])
             ann = self.models.recv(0.0)
-            if ann is not None and ann.action in ("deploy", "rollback"):
+            if ann is not None and ann.action in ("deploy", "rollback") and self._trusted(ann):
                 self.log.info("model %s %s: recomputing stored features", ann.version, ann.action)
                 self._deploy.put(ann.version)
+
+    def _trusted(self, ann: ModelAnnouncement) -> bool:
+        """A model announcement under our registry prefix, signed by a trusted key; else counted and ignored."""
+        refusal = self.model_verifier.screen(ann, self.keys.model_fetch(ann.version or "deployed"))
+        if refusal:
+            self.count("models_refused")
+            self.record_error(f"model_announce: {refusal}")
+            self.log.warning("ignoring a model announcement: %s", refusal)
+        return not refusal
 
     def _ingest_many(self, psets: list[ProposalSet]) -> list[dict[str, Any]]:
         out = []

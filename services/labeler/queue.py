@@ -6,6 +6,11 @@ and goes to the next trainer that asks; the old trainer's heartbeat/complete the
 (it lost the job). ``complete`` records the model version produced; ``fail`` records the error and either
 ends the job or puts it back in the queue (``requeue=True``).
 
+Only the claimant acts on its job: a claim draws a secret lease token (`claim_leased`), which the claim's reply
+gives the claimant alone (TrainJob messages never carry it). Requests from the bus must present it with every
+heartbeat, complete and fail (``lease=``); a name alone is not enough, since anyone can type a trainer's name.
+In-process callers (tests, the local CLI) pass ``lease=None`` and are checked by name only.
+
 A job is an immutable snapshot: its samples (proposal id, label, source, confidence) and settings are
 written once at enqueue; only the state fields change afterwards. Every state change is one committed
 SQLite transaction, so an acknowledged claim/complete survives a crash of the labeler.
@@ -14,7 +19,9 @@ SQLite transaction, so an acknowledged claim/complete survives a crash of the la
 from __future__ import annotations
 
 import hashlib
+import hmac
 import json
+import secrets
 import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -53,6 +60,10 @@ class JobQueue:
         if lease_s <= 0:
             raise QueueError(f"lease_s: must be > 0, got {lease_s}")
         self.store, self.lease_s, self.clock = store, float(lease_s), clock
+        cols = {r["name"] for r in store.db.execute("PRAGMA table_info(train_jobs)")}
+        if "lease_token" not in cols:  # stores made before lease tokens
+            with store.write() as db:
+                db.execute("ALTER TABLE train_jobs ADD COLUMN lease_token TEXT")
 
     def _row_to_job(self, r: Any) -> TrainJob:
         job = TrainJob.model_validate_json(r["job"])
@@ -107,6 +118,10 @@ class JobQueue:
 
     def claim(self, trainer: str, lease_s: float | None = None) -> TrainJob | None:
         """The oldest queued job, or one whose lease expired; None when there is nothing to do."""
+        return self.claim_leased(trainer, lease_s)[0]
+
+    def claim_leased(self, trainer: str, lease_s: float | None = None) -> tuple[TrainJob | None, str]:
+        """`claim`, with the lease token that heartbeat/complete/fail from the bus must present."""
         if not trainer:
             raise QueueError("trainer: a claim needs the trainer's name")
         lease = float(lease_s or self.lease_s)
@@ -118,21 +133,22 @@ class JobQueue:
                 (now,),
             ).fetchone()
             if r is None:
-                return None
+                return None, ""
             if r["attempts"] >= MAX_ATTEMPTS:
                 db.execute(
                     "UPDATE train_jobs SET state='failed', error=?, updated=? WHERE job_id=?",
                     (f"gave up after {r['attempts']} claims whose leases expired", now, r["job_id"]),
                 )
-                return None
+                return None, ""
+            token = secrets.token_urlsafe(24)
             db.execute(
-                "UPDATE train_jobs SET state='claimed', claimed_by=?, lease_until=?, attempts=attempts+1, updated=? "
-                "WHERE job_id=?",
-                (trainer, now + lease, now, r["job_id"]),
+                "UPDATE train_jobs SET state='claimed', claimed_by=?, lease_until=?, attempts=attempts+1, updated=?, "
+                "lease_token=? WHERE job_id=?",
+                (trainer, now + lease, now, token, r["job_id"]),
             )
-        return self.get(r["job_id"])
+        return self.get(r["job_id"]), token
 
-    def _owned(self, db: Any, job_id: str, trainer: str) -> Any:
+    def _owned(self, db: Any, job_id: str, trainer: str, lease: str | None = None) -> Any:
         r = db.execute("SELECT * FROM train_jobs WHERE job_id=?", (job_id,)).fetchone()
         if r is None:
             raise QueueError(f"job_id: unknown job {job_id!r}")
@@ -142,37 +158,46 @@ class JobQueue:
             raise QueueError(
                 f"job {job_id}: claimed by {r['claimed_by']!r}, not {trainer!r} (your lease expired)"
             )
+        held = r["lease_token"] or ""
+        if lease is not None and held and not hmac.compare_digest(lease, held):
+            raise QueueError(f"job {job_id}: lease: the token does not match the claim's (not the lease holder)")
         return r
 
-    def heartbeat(self, job_id: str, trainer: str, lease_s: float | None = None) -> TrainJob:
+    def heartbeat(
+        self, job_id: str, trainer: str, lease_s: float | None = None, lease: str | None = None
+    ) -> TrainJob:
         now = self.clock()
         with self.store.write() as db:
             # a lease that ran out while nobody else claimed the job is simply renewed: its trainer is alive
-            self._owned(db, job_id, trainer)
+            self._owned(db, job_id, trainer, lease)
             db.execute(
                 "UPDATE train_jobs SET lease_until=?, updated=? WHERE job_id=?",
                 (now + float(lease_s or self.lease_s), now, job_id),
             )
         return self.get(job_id)
 
-    def complete(self, job_id: str, trainer: str, result_model: str) -> TrainJob:
+    def complete(self, job_id: str, trainer: str, result_model: str, lease: str | None = None) -> TrainJob:
         if not result_model:
             raise QueueError("result_model: a completed job must name the model version it produced")
         now = self.clock()
         with self.store.write() as db:
-            self._owned(db, job_id, trainer)
+            self._owned(db, job_id, trainer, lease)
             db.execute(
-                "UPDATE train_jobs SET state='done', result_model=?, lease_until=NULL, updated=? WHERE job_id=?",
+                "UPDATE train_jobs SET state='done', result_model=?, lease_until=NULL, lease_token=NULL, updated=? "
+                "WHERE job_id=?",
                 (result_model, now, job_id),
             )
         return self.get(job_id)
 
-    def fail(self, job_id: str, trainer: str, error: str, requeue: bool = False) -> TrainJob:
+    def fail(
+        self, job_id: str, trainer: str, error: str, requeue: bool = False, lease: str | None = None
+    ) -> TrainJob:
         now = self.clock()
         with self.store.write() as db:
-            self._owned(db, job_id, trainer)
+            self._owned(db, job_id, trainer, lease)
             db.execute(
-                "UPDATE train_jobs SET state=?, error=?, claimed_by=?, lease_until=NULL, updated=? WHERE job_id=?",
+                "UPDATE train_jobs SET state=?, error=?, claimed_by=?, lease_until=NULL, lease_token=NULL, updated=? "
+                "WHERE job_id=?",
                 (
                     "queued" if requeue else "failed",
                     str(error)[:2000],

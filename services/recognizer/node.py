@@ -14,7 +14,11 @@ Inputs / outputs (keys from common/keys.py):
 
 Weights come from the trainer's registry through `common.protocols.registry.RegistryClient` (chunked,
 size and sha256 checked before loading: the announced sha256, else the registry's);
-``keys.model_fetch("deployed")`` gives the registry's deployed version (asked once at start). The feature
+``keys.model_fetch("deployed")`` gives the registry's deployed version (asked once at start). Nothing is
+loaded unless a ``model_trust.trusted_keys`` key signed it (common/signing.py): an announcement must name a
+weights key under ``keys.model_fetch`` and carry a valid signature (checked before fetching); a control
+request or the start-up fetch uses the registry record's signature; the downloaded bytes must then match the
+signed sha256 and size. Anything else is logged, counted (``models_refused``) and ignored. The feature
 queryable is `common.protocols.features`' server: a request that does not decode gets a FeatureReply whose
 ``error`` names the field.
 """
@@ -45,6 +49,7 @@ from common.messages import (
 from common.protocols import features as feature_protocol
 from common.protocols.registry import RegistryClient
 from common.service import Service
+from common.signing import ModelTrust, SignatureError, check_blob
 from services.recognizer.core import ModelSlot, Recognizer, RecognizerConfig
 
 
@@ -60,6 +65,9 @@ class RecognizerNodeConfig(ServiceConfig):
         True, description="ask the registry for its deployed model at start"
     )
     fetch_timeout_s: float = Field(30.0, gt=0, description="per chunk query")
+    model_trust: ModelTrust = Field(
+        default_factory=ModelTrust, description="whose signed models to load (common/signing.py)"
+    )
     serve_features: bool = True
 
     @property
@@ -96,10 +104,13 @@ class RecognizerNode(Service):
         self.swap_log: list[dict[str, Any]] = []
         self.max_frame_ms = 0.0
         self.registry = RegistryClient(bus, config.fetch_timeout_s)  # weights download
+        self.model_verifier = config.model_trust.verifier(bus.keys.prefix)
 
     # --- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:
         cfg = self.config
+        if not cfg.model_trust.trusted_keys and not cfg.model_trust.allow_unsigned:
+            self.log.warning("model_trust.trusted_keys is empty: no model will be loaded from the registry")
         delivery = Delivery(cfg.proposals_delivery)
         depth = 1 if cfg.keep_newest else cfg.queue_depth
         self.proposals = self.input(self.keys.proposals(cfg.camera), ProposalSet, delivery, depth=depth)
@@ -204,6 +215,11 @@ class RecognizerNode(Service):
         except BusError as e:
             self.log.info("no deployed model fetched at start (%s); running %s", e, self.core.active.version)
             return
+        try:
+            self._verify_weights(record, blob)
+        except SignatureError as e:
+            self._refuse(f"deployed model: {e}")
+            return
         slot = self.core.load_slot(blob, version=record.version or None)
         self._remember(slot)
         self.core.stage(slot)
@@ -215,7 +231,12 @@ class RecognizerNode(Service):
                 self._fetch_deployed()
         while self.running:
             ann = self.announcements.recv(0.2)
-            if ann is None:
+            if ann is not None:
+                refusal = self.model_verifier.screen(ann, self.keys.model_fetch(ann.version or "deployed"))
+                if refusal and ann.action != "registered":
+                    self._refuse(f"model_announce: {refusal}")
+                    continue
+            else:
                 try:
                     job = self._jobs.get_nowait()
                 except queue.Empty:
@@ -224,7 +245,21 @@ class RecognizerNode(Service):
                     return
                 ann = job
             with self.handling(ann):
-                self.apply_announcement(ann)
+                try:
+                    self.apply_announcement(ann)
+                except SignatureError as e:
+                    self._refuse(f"model {ann.version}: {e}")
+
+    def _refuse(self, why: str) -> None:
+        self.count("models_refused")
+        self.record_error(why)
+        self.log.warning("refused a model: %s", why)
+
+    def _verify_weights(self, signed: Any, blob: bytes) -> None:
+        """The statement (announcement or registry record) verifies with a trusted key and names these bytes."""
+        self.model_verifier.check(signed)
+        if not self.config.model_trust.allow_unsigned:
+            check_blob(blob, signed)
 
     def apply_announcement(self, ann: ModelAnnouncement) -> str:
         """Load (fetching if needed) and stage the announced version; returns what was done. Runs off the main loop."""
@@ -241,7 +276,13 @@ class RecognizerNode(Service):
         if slot is None:
             t0 = time.perf_counter()
             key = ann.fetch_key or self.keys.model_fetch(ann.version)
-            blob, _record = self.registry.fetch_bytes(key, ann.sha256)
+            self.model_verifier.check_fetch_key(key)
+            blob, record = self.registry.fetch_bytes(key, ann.sha256)
+            # a bus announcement was verified before the fetch; a control request has only the registry's word
+            signed = ann if ann.signature else record
+            if signed.version != ann.version and not self.config.model_trust.allow_unsigned:
+                raise SignatureError(f"the registry sent {signed.version!r} for {ann.version!r}")
+            self._verify_weights(signed, blob)
             slot = self.core.load_slot(blob, version=ann.version)
             slot.meta.setdefault("rgb_init", ann.rgb_init)
             self.count("models_loaded")

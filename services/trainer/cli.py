@@ -208,6 +208,26 @@ def finetune(
     )
 
 
+@app.command("keygen")
+def keygen(
+    key: Annotated[
+        Path, typer.Argument(help="private key file to write (its public key goes next to it as .pub)")
+    ] = DEFAULT_REGISTRY / "signing.key",
+) -> None:
+    """Make the ed25519 key pair that signs every registered model. Give the private key to the trainer
+    (`signing_key`, default <registry_dir>/signing.key) and the .pub to every recognizer and labeler
+    (`model_trust.trusted_keys`)."""
+    from common.signing import SignatureError, write_keypair
+
+    try:
+        priv, pub = write_keypair(key)
+    except (SignatureError, OSError) as e:
+        console.print(f"[red]keygen: {e}[/red]")
+        raise typer.Exit(2) from None
+    console.print(f"private key {priv} (mode 0600, keep it on the trainer's host)")
+    console.print(f"public key  {pub}: {pub.read_text().strip()}")
+
+
 @registry_app.command("list")
 def reg_list(registry: RegistryOpt = DEFAULT_REGISTRY) -> None:
     from common.report import print_table

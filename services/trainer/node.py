@@ -53,6 +53,11 @@ from services.trainer.registry import DEFAULT_CHUNK_BYTES, ModelRecord, ModelReg
 
 class TrainerConfig(ServiceConfig):
     registry_dir: Path = Field(Path("runs/trainer/registry"), description="durable model registry")
+    signing_key: Path | None = Field(
+        None,
+        description="ed25519 key that signs every model (`weaksight trainer keygen`); default "
+        "<registry_dir>/signing.key, created with its .pub when missing",
+    )
     work_dir: Path = Field(Path("runs/trainer/work"), description="per-job checkpoints (resume after a kill)")
     lease_s: float = Field(60.0, gt=0, description="job lease; a silent trainer loses its job after this")
     heartbeat_s: float = Field(10.0, gt=0, description="lease renewal period (well under lease_s)")
@@ -87,6 +92,8 @@ def announcement(rec: ModelRecord, keys: Keys, action: str = "deploy") -> ModelA
         fetch_key=keys.model_fetch(rec.version),
         metrics={k: float(v) for k, v in rec.metrics.items()},
         rgb_init=rec.rgb_init,
+        signature=rec.signature,
+        signer=rec.signer,
     )
 
 
@@ -183,7 +190,8 @@ class TrainerNode(Service):
 
         if self.config.torch_threads:
             torch.set_num_threads(self.config.torch_threads)
-        self.registry = ModelRegistry(self.config.registry_dir)
+        self.registry = ModelRegistry(self.config.registry_dir, self.config.signing_key)
+        self.log.info("models are signed by %s (%s)", self.registry.signer.public, self.registry.signing_key)
         settings = TrainerSettings(
             work_dir=self.config.work_dir,
             rgb_init=self.config.rgb_init,
@@ -294,7 +302,7 @@ class TrainerNode(Service):
                     message=f"registered {rec.version}",
                 )
             )
-            self.queue.complete(job.job_id, rec.version)
+            self.queue.complete(job.job_id, rec.version, model_info(rec))
             self.count("jobs_done")
             return rec.version
         except JobCancelled as e:

@@ -4,13 +4,19 @@ Layout::
 
     <root>/registry.json              {"format", "deployed", "stack": [deploys], "history": [{version, action, stamp}]}
     <root>/models/<version>/model.pt  the checkpoint file, read-only once written
-    <root>/models/<version>/meta.json ModelRecord as JSON, read-only
+    <root>/models/<version>/meta.json ModelRecord as JSON, read-only, with its ed25519 signature
+    <root>/signing.key, signing.pub   the registry's signing key pair when no other key is given (0600)
 
 Versions are ``v0001``, ``v0002``... allocated under an exclusive file lock, so two trainers on one machine
 never collide. A version directory is written under a temporary name and renamed into place, so a crash never
 leaves a half-registered model; files are made read-only and their sha256 recorded (``verify`` rechecks it).
 ``promote`` sets the deployed version; ``rollback`` returns to the version deployed before it. Other machines
 fetch weights through the node's queryable in chunks (`describe` / `read_chunk` are the transport-free part).
+
+Every artifact is signed (common/signing.py): ``register`` stores the signature of the model statement
+(version, sha256, size, arch, classes) and the signer's public key in meta.json; a version registered before
+signing existed is signed when it is read (ed25519 signatures are deterministic, so this is the same
+signature every time). Recognizers and labelers trust the public key, never the announcement's word.
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
+
+from common.signing import ModelSigner
 
 FORMAT = "weaksight-registry/1"
 MODEL_FILE = "model.pt"
@@ -55,6 +63,8 @@ class ModelRecord:
     size_bytes: int = 0
     file: str = MODEL_FILE
     extra: dict[str, Any] = field(default_factory=dict)
+    signature: str = ""
+    signer: str = ""
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelRecord:
@@ -79,11 +89,18 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+SIGNING_KEY = "signing.key"
+
+
 class ModelRegistry:
-    def __init__(self, root: str | Path):
+    def __init__(self, root: str | Path, signing_key: str | Path | None = None):
+        """`signing_key`: the ed25519 private key that signs artifacts (created with its .pub when missing);
+        default ``<root>/signing.key``."""
         self.root = Path(root)
         self.models = self.root / "models"
         self.models.mkdir(parents=True, exist_ok=True)
+        self.signing_key = Path(signing_key) if signing_key else self.root / SIGNING_KEY
+        self.signer = ModelSigner.load_or_create(self.signing_key)
         self._index = self.root / "registry.json"
         if not self._index.exists():
             with self._locked():
@@ -140,6 +157,7 @@ class ModelRegistry:
             rec.file = MODEL_FILE
             if rec.parent is None:
                 rec.parent = self._read_index().get("deployed")
+            rec.signature, rec.signer = self.signer.sign_model(rec)
             _write_json_atomic(tmp / META_FILE, asdict(rec))
             for p in (dst, tmp / META_FILE):
                 os.chmod(p, 0o444)
@@ -195,7 +213,10 @@ class ModelRegistry:
 
     def show(self, version: str) -> ModelRecord:
         v = self.resolve(version)
-        return ModelRecord.from_dict(json.loads((self.models / v / META_FILE).read_text()))
+        rec = ModelRecord.from_dict(json.loads((self.models / v / META_FILE).read_text()))
+        if not rec.signature:  # registered before signing: sign what was recorded then
+            rec.signature, rec.signer = self.signer.sign_model(rec)
+        return rec
 
     def list(self) -> list[ModelRecord]:
         return [self.show(v) for v in self.versions()]
@@ -210,7 +231,14 @@ class ModelRegistry:
         return self.models / self.resolve(version) / MODEL_FILE
 
     def verify(self, version: str) -> bool:
+        """The file is the one recorded, and the record's signature is this registry's key's."""
+        from common.signing import ModelTrust, SignatureError
+
         rec = self.show(version)
+        try:
+            ModelTrust(trusted_keys=[self.signer.public]).verifier("").check(rec)
+        except SignatureError:
+            return False
         return sha256_file(self.path(rec.version)) == rec.sha256
 
     # --- chunked serving (transport-free; the node's queryable calls these) ------------------------------
