@@ -188,7 +188,8 @@ class ModelVerifier:
             if entry in self._loaded:
                 continue
             text = entry
-            if not _B64_KEY.match(entry.strip()):  # a path: read it (again) until it exists
+            if not entry.strip().startswith(PUBLIC_TAG) and not _B64_KEY.match(entry.strip()):
+                # a path: read it (again) until it exists
                 try:
                     text = Path(entry).read_text().strip()
                 except OSError:

@@ -431,3 +431,33 @@ def test_cli_against_a_running_node_over_zenoh(tmp_path):
         node.stop()
         thread.join(10)
         node_bus.close()
+
+
+def test_untrusted_announcements_and_forged_labels_are_refused(world):
+    """An unsigned or foreign-key model announcement starts no recompute; a 'gp' label or one without an
+    annotator is refused at the API; each refusal is counted."""
+    from common.signing import ModelSigner
+
+    node, bus, rec = world
+    client = RemoteLabeler(bus, timeout=10)
+    pset = fake_proposal_set(0, n=3)[0]
+    ids = client.api("ingest", pset)["new"]
+    assert wait_until(lambda: node.core.features.current_version == "rec-v1", 20)
+    ann = bus.publisher(bus.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
+    base = dict(version="rec-v9", arch="lite", classes=list(node.core.classes), sha256="ab" * 32, size_bytes=9)
+    ann.put(ModelAnnouncement(**base))
+    ann.put(signed(ModelAnnouncement(**base), ModelSigner.generate()))
+    ann.put(signed(ModelAnnouncement(**base, fetch_key="attacker/weights")))
+    assert wait_until(lambda: node.counters.get("models_refused", 0) == 3, 10)
+    assert node._deploy.empty() and node.core.features.current_version == "rec-v1"
+    for ev, match in [
+        (LabelEvent(proposal_ids=ids, label="cans", source="gp", confidence=1.0, user="m"), "source: 'gp'"),
+        (LabelEvent(proposal_ids=ids, label="cans", gp_model_id="gpc-x", user="m"), "gp_model_id"),
+        (LabelEvent(proposal_ids=ids, label="cans"), "user: a label must name its annotator"),
+    ]:
+        with pytest.raises(LabelerError, match=match):
+            client.api("label", ev)
+    assert all(node.core.store.get(i).label is None for i in ids)
+    assert node.counters["bad_requests"] == 3
+    client.label(ids[:1], "cans", user="alice")
+    assert node.core.store.history(ids[0])[-1]["user"] == "alice"

@@ -122,3 +122,30 @@ def test_enqueue_bad_input(tmp_path):
     with pytest.raises(QueueError, match="trainer"):
         lab.queue.claim("")
     lab.close()
+
+
+def test_only_the_lease_token_holder_acts_on_a_job(tmp_path):
+    """A claim draws a fresh secret token; a request with the holder's name but another (or no) token is
+    refused, and a re-claim after expiry makes the old token worthless."""
+    clock = Clock()
+    lab = Labeler(tmp_path)
+    ids = lab.store.ingest(fake_proposal_set(0, n=2)[0]).new
+    lab.label(ids, "cans")
+    q = JobQueue(lab.store, lease_s=30, clock=clock)
+    job = lab.enqueue_job()
+    got, token = q.claim_leased("trainer-a")
+    assert got.job_id == job.job_id and len(token) >= 24
+    assert "token" not in got.model_dump_json()  # TrainJob messages never carry it
+    for lease in ("", "guess"):
+        with pytest.raises(QueueError, match="not the lease holder"):
+            q.complete(job.job_id, "trainer-a", "v9999", lease=lease)
+        with pytest.raises(QueueError, match="not the lease holder"):
+            q.fail(job.job_id, "trainer-a", "x", lease=lease)
+    q.heartbeat(job.job_id, "trainer-a", lease=token)
+    clock.t += 31
+    again, token_b = q.claim_leased("trainer-a")  # the same name claims again after expiry: a new token
+    assert again.job_id == job.job_id and token_b != token
+    with pytest.raises(QueueError, match="not the lease holder"):
+        q.heartbeat(job.job_id, "trainer-a", lease=token)
+    assert q.complete(job.job_id, "trainer-a", "v0002", lease=token_b).state == "done"
+    lab.close()

@@ -11,7 +11,7 @@ from fixtures.net import wait_until
 from fixtures.signing import signed, trust
 
 from common.bus import Delivery, MemoryBus, MemoryNetwork
-from common.messages import FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult, WeightsChunk
+from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult, WeightsChunk
 from common.model.checkpoint import checkpoint_to_bytes, sha256_hex
 from common.model.nets import build_model
 from common.protocols import registry as registry_protocol
@@ -24,12 +24,14 @@ torch.set_num_threads(1)
 CHUNK = 100_000  # small chunks so that the chunked fetch path is exercised
 
 
-def serve_registry(bus: MemoryBus, version: str, blob: bytes) -> None:
+def serve_registry(bus: MemoryBus, version: str, blob: bytes, key: str | None = None) -> list[int]:
     """A one-model registry on the registry protocol's server helper (the trainer's RegistryServer does the
-    same over its ModelRegistry)."""
+    same over its ModelRegistry); returns the chunk indices asked, in order."""
     n = -(-len(blob) // CHUNK)
+    asked: list[int] = []
 
     def on_chunk(_version: str, req) -> WeightsChunk:
+        asked.append(req.index)
         data = blob[req.index * CHUNK : (req.index + 1) * CHUNK]
         return WeightsChunk(
             version=version,
@@ -41,7 +43,8 @@ def serve_registry(bus: MemoryBus, version: str, blob: bytes) -> None:
             data=data,
         )
 
-    bus.serve(bus.keys.model_fetch(version), registry_protocol.weights_server(bus.codec, on_chunk))
+    bus.serve(key or bus.keys.model_fetch(version), registry_protocol.weights_server(bus.codec, on_chunk))
+    return asked
 
 
 def start_node(net: MemoryNetwork, **over) -> RecognizerNode:
@@ -222,6 +225,47 @@ def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -
         wait_until(lambda: node.core._staged is not None, 20, what="the announced model staged")
         node.core._current()
         assert node.core.active.version == rec2.version and node.core.active.classes == ["x", "y", "z"]
+    finally:
+        node.stop()
+        time.sleep(0.3)
+
+
+def test_untrusted_models_are_counted_and_never_loaded(net: MemoryNetwork) -> None:
+    """What an attacker on the bus tries: weights from its own key, unsigned or self-signed announcements,
+    other bytes than the signed ones, a control deploy of an unsigned record. Nothing is loaded; each is
+    counted in models_refused (or errors, for the bytes that fail the sha256 check during the download)."""
+    from common.signing import ModelSigner
+
+    client = MemoryBus(network=net)
+    good = checkpoint_to_bytes(build_model("lite", ["x", "y"]), {"version": "v0005"})
+    evil = checkpoint_to_bytes(build_model("lite", ["evil"]), {"version": "v0005"})
+    outside = serve_registry(client, "v0005", evil, key="attacker/weights")
+    inside = serve_registry(client, "v0005", good)
+    node = start_node(net)
+    base = dict(version="v0005", arch="lite", classes=["x", "y"], sha256=sha256_hex(good), size_bytes=len(good))
+    announce = client.publisher(client.keys.model_announce(), ModelAnnouncement)
+    try:
+        announce.put(signed(ModelAnnouncement(**base, fetch_key="attacker/weights")))
+        announce.put(ModelAnnouncement(**base, fetch_key=client.keys.model_fetch("v0005")))  # unsigned
+        announce.put(signed(ModelAnnouncement(**base), ModelSigner.generate()))  # signed by a stranger
+        announce.put(ModelAnnouncement(version="", action="rollback", arch="lite", classes=[]))
+        wait_until(lambda: node.counters.get("models_refused", 0) >= 4, 10, what="four refusals")
+        assert outside == [] and inside == [], "a refused announcement must not even be fetched"
+        # the signed statement names the good bytes; a registry answering with others fails the download
+        bad = dict(base, sha256=sha256_hex(evil), size_bytes=len(evil))
+        serve_registry(client, "v0006", good)
+        announce.put(signed(ModelAnnouncement(**{**bad, "version": "v0006"})))
+        wait_until(lambda: node.errors >= 5, 10, what="the mismatching download refused")
+        # a control deploy has no signature: the registry's record must carry one (this fake registry's has none)
+        ack = client.request_one(client.keys.recognizer_control("rec0") + "?action=deploy;version=v0005", None, Ack)
+        assert ack.ok
+        wait_until(lambda: node.counters.get("models_refused", 0) >= 5, 10, what="the unsigned record refused")
+        assert node.core.active.is_default and node.core._staged is None
+        assert node.counters.get("models_loaded", 0) == 0
+        assert node.status().counters["models_refused"] == 5 and "not signed" in node.status().last_error
+        # the trainer's signed announcement still goes through
+        announce.put(signed(ModelAnnouncement(**base)))
+        wait_until(lambda: node.counters.get("models_loaded", 0) == 1, 20, what="the signed model loaded")
     finally:
         node.stop()
         time.sleep(0.3)

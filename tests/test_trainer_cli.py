@@ -87,3 +87,12 @@ def test_pretrain_command_on_a_views_folder(tmp_path: Path):
     assert {"view_acc", "model_acc"} <= set(res) and out.exists()
     r = runner.invoke(app, ["pretrain", "--views", str(tmp_path / "missing")])
     assert r.exit_code == 2 and "views" in r.output
+
+
+def test_keygen_writes_a_key_pair_once(tmp_path: Path):
+    key = tmp_path / "keys" / "signing.key"
+    res = runner.invoke(app, ["keygen", str(key)])
+    assert res.exit_code == 0, res.output
+    assert key.is_file() and (tmp_path / "keys" / "signing.pub").read_text().startswith("ed25519 ")
+    again = runner.invoke(app, ["keygen", str(key)])
+    assert again.exit_code == 2 and "already exists" in again.output

@@ -12,6 +12,7 @@ from fixtures.labeler import labeler_with_synthetic_job, serve_labeler
 
 from common.bus import MemoryBus, MemoryNetwork
 from common.messages import ModelAnnouncement, TrainProgress
+from common.signing import ModelTrust
 from common.protocols.base import Refused
 from common.protocols.jobs import JobQueueClient
 from services.trainer.core import TrainerCore, TrainerSettings
@@ -85,6 +86,9 @@ def test_node_trains_registers_announces_and_completes(world, tmp_path: Path):
         assert ann is not None, node.last_error
         assert ann.action == "deploy" and ann.job_id == job.job_id and ann.classes == CLASSES
         assert ann.fetch_key == bus.keys.model_fetch(ann.version) and ann.rgb_init == "random"
+        # signed by the registry's key (made at start under registry_dir), the .pub being what consumers trust
+        pub = (tmp_path / "t1-registry" / "signing.pub").read_text().strip()
+        assert ModelTrust(trusted_keys=[pub]).verifier(bus.keys.prefix).check_announcement(ann, "") == pub
         deadline = time.time() + 10
         while lab.queue.get(job.job_id).state != "done" and time.time() < deadline:
             time.sleep(0.05)
@@ -185,7 +189,14 @@ def test_with_the_real_labeler_node(tmp_path: Path):
 
     net = MemoryNetwork()
     lab_cfg = labeler_node.LabelerConfig(
-        instance="lab", store=tmp_path / "store", features=False, web=False, durability="normal", preset="cpu"
+        instance="lab",
+        store=tmp_path / "store",
+        features=False,
+        web=False,
+        durability="normal",
+        preset="cpu",
+        # the trainer's registry makes its key at start; the labeler reads the .pub when a result comes
+        model_trust={"trusted_keys": [str(tmp_path / "t-real-registry" / "signing.pub")]},
     )
     lab = labeler_node.LabelerNode(MemoryBus(network=net), lab_cfg)
     lt = lab.run_in_thread()

@@ -168,3 +168,29 @@ def test_the_deployed_alias_fetches_the_deployed_file(tmp_path: Path):
     blob, record = RegistryClient(client_bus).fetch_bytes(client_bus.keys.model_fetch("deployed"))
     assert blob == reg.path(v).read_bytes() and record.version == v
     srv.close()
+
+
+def test_every_artifact_is_signed_with_the_registry_key(tmp_path: Path):
+    """register signs (key made under the registry unless given), the signature verifies with the .pub, a
+    record changed on disk no longer verifies, and one written before signing is signed when read."""
+    import json
+
+    from common.signing import ModelTrust, write_keypair
+
+    key, pub = write_keypair(tmp_path / "keys" / "model.key")
+    reg = ModelRegistry(tmp_path / "reg", signing_key=key)
+    assert not (tmp_path / "reg" / "signing.key").exists()
+    r1 = reg.register(lite_file(tmp_path), rec())
+    assert r1.signature and r1.signer == pub.read_text().strip()
+    verifier = ModelTrust(trusted_keys=[str(pub)]).verifier("weaksight")
+    assert verifier.check(reg.show("v0001")) == r1.signer and reg.verify("v0001")
+    meta = reg.models / "v0001" / "meta.json"
+    os.chmod(meta, 0o644)
+    d = json.loads(meta.read_text())
+    meta.write_text(json.dumps({**d, "classes": ["a", "attacker"]}))
+    assert not reg.verify("v0001")
+    meta.write_text(json.dumps({**d, "signature": "", "signer": ""}))  # a version from before signing
+    assert verifier.check(reg.show("v0001")) == r1.signer
+    default = ModelRegistry(tmp_path / "reg2")  # no key given: one is made beside the registry
+    assert (tmp_path / "reg2" / "signing.key").exists() and (tmp_path / "reg2" / "signing.pub").exists()
+    assert default.signer.public != r1.signer
