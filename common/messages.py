@@ -344,7 +344,9 @@ class JobReply(Reply):
     job: TrainJob | None = Field(
         None, description="with its samples on claim; heartbeat, complete and fail leave samples empty"
     )
-    lease: str = Field("", description="on claim only: the secret lease token heartbeat/complete/fail must give")
+    lease: str = Field(
+        "", description="on claim only: the secret lease token heartbeat/complete/fail must give"
+    )
 
 
 class CropPageRequest(Message):

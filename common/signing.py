@@ -167,7 +167,8 @@ class ModelTrust(BaseModel):
         description="public keys allowed to sign models: 'ed25519 <base64>' or the path of a .pub file",
     )
     allow_unsigned: bool = Field(
-        False, description="development only: accept unsigned or untrusted models (the prefix is still checked)"
+        False,
+        description="development only: accept unsigned or untrusted models (the prefix is still checked)",
     )
 
     def verifier(self, prefix: str) -> ModelVerifier:
@@ -216,7 +217,9 @@ class ModelVerifier:
         if not keys:
             if self.trust.allow_unsigned:
                 return ""
-            raise SignatureError(f"model {obj.version!r}: no trusted key is configured (model_trust.trusted_keys)")
+            raise SignatureError(
+                f"model {obj.version!r}: no trusted key is configured (model_trust.trusted_keys)"
+            )
         key = keys.get(signer.strip()) if signer else None
         candidates = [key] if key is not None else ([] if signer else list(keys.values()))
         if not candidates:
@@ -238,7 +241,9 @@ class ModelVerifier:
                 continue
         if self.trust.allow_unsigned:
             return ""
-        raise SignatureError(f"model {obj.version!r}: the signature does not match its version/sha256/classes")
+        raise SignatureError(
+            f"model {obj.version!r}: the signature does not match its version/sha256/classes"
+        )
 
     def check_announcement(self, ann: Any, default_fetch_key: str) -> str:
         """Prefix and signature of an announcement, before anything is fetched."""

@@ -55,6 +55,7 @@ def system(tmp_path_factory):
     from services.trainer.registry import ModelRecord, ModelRegistry
 
     tmp = tmp_path_factory.mktemp("dataflow")
+    trust = {"trusted_keys": [str(tmp / "registry" / "signing.pub")]}  # the registry's own key (made below)
     configs = {  # in start order: the registry first, the bridge last (everyone listens when frames come)
         "trainer": TrainerConfig(
             instance="t1",
@@ -66,9 +67,14 @@ def system(tmp_path_factory):
             progress_bar=False,
         ),
         "labeler": LabelerConfig(
-            instance="l1", store=tmp / "store", web=False, durability="normal", preset="cpu"
+            instance="l1",
+            store=tmp / "store",
+            web=False,
+            durability="normal",
+            preset="cpu",
+            model_trust=trust,
         ),
-        "recognizer": RecognizerNodeConfig(instance="r1"),
+        "recognizer": RecognizerNodeConfig(instance="r1", model_trust=trust),
         "segmenter": SegmenterNodeConfig(instance="s1"),
         "bridge": BridgeConfig(
             instance="b1", source="synthetic:frames=2,width=320,height=240,objects=3", rate_hz=0, linger_s=0

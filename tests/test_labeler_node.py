@@ -444,7 +444,9 @@ def test_untrusted_announcements_and_forged_labels_are_refused(world):
     ids = client.api("ingest", pset)["new"]
     assert wait_until(lambda: node.core.features.current_version == "rec-v1", 20)
     ann = bus.publisher(bus.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
-    base = dict(version="rec-v9", arch="lite", classes=list(node.core.classes), sha256="ab" * 32, size_bytes=9)
+    base = dict(
+        version="rec-v9", arch="lite", classes=list(node.core.classes), sha256="ab" * 32, size_bytes=9
+    )
     ann.put(ModelAnnouncement(**base))
     ann.put(signed(ModelAnnouncement(**base), ModelSigner.generate()))
     ann.put(signed(ModelAnnouncement(**base, fetch_key="attacker/weights")))

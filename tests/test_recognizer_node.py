@@ -205,7 +205,9 @@ def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -
     server_bus = MemoryBus(network=net)
     tnode.RegistryServer(server_bus, reg, chunk_bytes=50_000)
     node = start_node(
-        net, fetch_deployed_on_start=True, model_trust={"trusted_keys": [str(tmp_path / "reg" / "signing.pub")]}
+        net,
+        fetch_deployed_on_start=True,
+        model_trust={"trusted_keys": [str(tmp_path / "reg" / "signing.pub")]},
     )
     try:
         wait_until(
@@ -242,7 +244,9 @@ def test_untrusted_models_are_counted_and_never_loaded(net: MemoryNetwork) -> No
     outside = serve_registry(client, "v0005", evil, key="attacker/weights")
     inside = serve_registry(client, "v0005", good)
     node = start_node(net)
-    base = dict(version="v0005", arch="lite", classes=["x", "y"], sha256=sha256_hex(good), size_bytes=len(good))
+    base = dict(
+        version="v0005", arch="lite", classes=["x", "y"], sha256=sha256_hex(good), size_bytes=len(good)
+    )
     announce = client.publisher(client.keys.model_announce(), ModelAnnouncement)
     try:
         announce.put(signed(ModelAnnouncement(**base, fetch_key="attacker/weights")))
@@ -257,9 +261,13 @@ def test_untrusted_models_are_counted_and_never_loaded(net: MemoryNetwork) -> No
         announce.put(signed(ModelAnnouncement(**{**bad, "version": "v0006"})))
         wait_until(lambda: node.errors >= 5, 10, what="the mismatching download refused")
         # a control deploy has no signature: the registry's record must carry one (this fake registry's has none)
-        ack = client.request_one(client.keys.recognizer_control("rec0") + "?action=deploy;version=v0005", None, Ack)
+        ack = client.request_one(
+            client.keys.recognizer_control("rec0") + "?action=deploy;version=v0005", None, Ack
+        )
         assert ack.ok
-        wait_until(lambda: node.counters.get("models_refused", 0) >= 5, 10, what="the unsigned record refused")
+        wait_until(
+            lambda: node.counters.get("models_refused", 0) >= 5, 10, what="the unsigned record refused"
+        )
         assert node.core.active.is_default and node.core._staged is None
         assert node.counters.get("models_loaded", 0) == 0
         assert node.status().counters["models_refused"] == 5 and "not signed" in node.status().last_error

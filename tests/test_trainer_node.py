@@ -12,9 +12,9 @@ from fixtures.labeler import labeler_with_synthetic_job, serve_labeler
 
 from common.bus import MemoryBus, MemoryNetwork
 from common.messages import ModelAnnouncement, TrainProgress
-from common.signing import ModelTrust
 from common.protocols.base import Refused
 from common.protocols.jobs import JobQueueClient
+from common.signing import ModelTrust
 from services.trainer.core import TrainerCore, TrainerSettings
 from services.trainer.node import TrainerConfig, TrainerNode
 from services.trainer.registry import ModelRegistry
@@ -214,7 +214,10 @@ def test_with_the_real_labeler_node(tmp_path: Path):
             truth.update({p.proposal_id: c for p, c in zip(pset.proposals, cats, strict=True)})
         for pid, c in truth.items():
             ack = client.request_one(
-                client.keys.labeler_api("label"), LabelEvent(proposal_ids=[pid], label=c, user="test"), Ack, 10
+                client.keys.labeler_api("label"),
+                LabelEvent(proposal_ids=[pid], label=c, user="test"),
+                Ack,
+                10,
             )
             assert ack.ok, ack.detail
         ack = client.request_one(client.keys.labeler_api("enqueue"), None, Ack, 10)

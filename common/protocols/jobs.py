@@ -63,7 +63,11 @@ class JobQueueClient:
     def complete(self, job_id: str, model: str, record: ModelInfo | None = None) -> TrainJob | None:
         """`record`: the produced model's signed registry record (a labeler that checks signatures needs it)."""
         msg = JobComplete(
-            job_id=job_id, trainer=self.trainer_id, model=model, lease=self.leases.get(job_id, ""), record=record
+            job_id=job_id,
+            trainer=self.trainer_id,
+            model=model,
+            lease=self.leases.get(job_id, ""),
+            record=record,
         )
         job = self._call("complete", msg).job
         self.leases.pop(job_id, None)  # kept while refused: the holder may try again

@@ -162,7 +162,9 @@ class LabelerNode(Service):
         self.core.listeners.append(self._publish)
         self.model_verifier = cfg.model_trust.verifier(k.prefix)
         if not cfg.model_trust.trusted_keys and not cfg.model_trust.allow_unsigned:
-            self.log.warning("model_trust.trusted_keys is empty: every model announcement and job result is refused")
+            self.log.warning(
+                "model_trust.trusted_keys is empty: every model announcement and job result is refused"
+            )
         self.api = LocalLabeler(self.core, publish=self._publish, models=self.model_verifier)
         handlers = LabelerHandlers(
             self.api, ingest=lambda pset: self._ingest_many([pset])[0], on_refused=self._refused

@@ -160,7 +160,9 @@ class JobQueue:
             )
         held = r["lease_token"] or ""
         if lease is not None and held and not hmac.compare_digest(lease, held):
-            raise QueueError(f"job {job_id}: lease: the token does not match the claim's (not the lease holder)")
+            raise QueueError(
+                f"job {job_id}: lease: the token does not match the claim's (not the lease holder)"
+            )
         return r
 
     def heartbeat(

@@ -319,10 +319,15 @@ class Demo:
             ready=self.endpoint,
             router=True,
         )
+        # models are verified in the demo too: the registry signs with the key it makes under its folder, and
+        # the recognizer and the labeler trust only that key's .pub
+        pub = self.out / "trainer" / "registry" / "signing.pub"
+        trust = ["--set", "model_trust.trusted_keys=" + json.dumps([str(pub)])]
         sets = {
             "segmenter": [],
-            "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"tau={c.tau}"],
+            "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"tau={c.tau}", *trust],
             "recognizer": [
+                *trust,
                 "--set",
                 f"net.arch={c.arch}",
                 "--set",
