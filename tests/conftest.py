@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 from fixtures.net import free_port as _free_port
 from fixtures.net import loopback_config, unique_prefix
+from fixtures.netns import two_hosts  # noqa: F401 - a fixture for every multi-host test
 
 from common.bus import BusConfig, MemoryBus, MemoryNetwork
 

@@ -62,10 +62,12 @@ def test_launch_files_build() -> None:
         assert [c.spec.name for c in la.children] == expected
         for c in la.children[1:]:
             cmd = c.spec.command
-            assert cmd[cmd.index("--connect") + 1] == "tcp/127.0.0.1:7447" and "--no-multicast" in cmd
+            assert cmd[cmd.index("--connect") + 1] == "tls/localhost:7447" and "--no-multicast" in cmd
+            # each service joins with its own certificate: the identity the routers' access control knows
+            assert f"bus.zenoh_config=/etc/weaksight/client-{c.spec.name}.json5" in cmd
         router_cmd = la.child("router").spec.command
         if host != "gpu-box":
-            assert router_cmd[router_cmd.index("--connect") + 1] == "tcp/10.0.0.20:7447"
+            assert router_cmd[router_cmd.index("--connect") + 1] == "tls/10.0.0.20:7447"
 
 
 def test_zenoh_json5_files_parse() -> None:
@@ -76,7 +78,7 @@ def test_zenoh_json5_files_parse() -> None:
         if f.name.startswith("router"):
             assert json.loads(cfg.get_json("mode")) == "router", f
     hub = zenoh.Config.from_file(str(DEPLOY / "multi-host" / "router-gpu-box.json5"))
-    assert "tcp/10.0.0.20:7447" in json.loads(hub.get_json("listen/endpoints"))
+    assert "tls/10.0.0.20:7447" in json.loads(hub.get_json("listen/endpoints"))
 
 
 def test_unit_files_and_scripts() -> None:
@@ -88,7 +90,7 @@ def test_unit_files_and_scripts() -> None:
     assert "%i run --config /etc/weaksight/%i.toml" in (DEPLOY / "systemd" / "weaksight@.service").read_text()
     subprocess.run(["bash", "-n", str(DEPLOY / "tls" / "make-certs.sh")], check=True)
     for env in (DEPLOY / "multi-host").glob("*.env"):
-        assert "WEAKSIGHT_ARGS=--connect tcp/127.0.0.1:7447" in env.read_text()
+        assert "WEAKSIGHT_ARGS=--connect tls/localhost:7447" in env.read_text()
     for lf in (DEPLOY / "multi-host").glob("*.toml"):
         tomllib.loads(lf.read_text())
 
