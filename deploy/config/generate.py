@@ -33,7 +33,10 @@ EXAMPLE: dict[str, dict[str, Any]] = {
     "bridge": {"source": "synthetic", "loop": True, "rate_hz": 5.0},
     "labeler": {"store": "runs/local/labeler-store"},
     "trainer": {"registry_dir": "runs/local/registry", "work_dir": "runs/local/trainer-work"},
+    # the trainer signs with the key it makes under its registry; both consumers trust that key only
+    "recognizer": {"model_trust": {"trusted_keys": ["runs/local/registry/signing.pub"]}},
 }
+EXAMPLE["labeler"]["model_trust"] = EXAMPLE["recognizer"]["model_trust"]
 
 HEADER = {
     "bridge": "Sensor bridge: publishes Frames on <prefix>/cam/<camera_id>/frame.",
