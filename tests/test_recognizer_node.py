@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 from fixtures.net import wait_until
+from fixtures.signing import signed, trust
 
 from common.bus import Delivery, MemoryBus, MemoryNetwork
-from common.messages import FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult, WeightsChunk
+from common.messages import Ack, FeatureReply, FeatureRequest, ModelAnnouncement, SemanticResult, WeightsChunk
 from common.model.checkpoint import checkpoint_to_bytes, sha256_hex
 from common.model.nets import build_model
 from common.protocols import registry as registry_protocol
@@ -23,12 +24,14 @@ torch.set_num_threads(1)
 CHUNK = 100_000  # small chunks so that the chunked fetch path is exercised
 
 
-def serve_registry(bus: MemoryBus, version: str, blob: bytes) -> None:
+def serve_registry(bus: MemoryBus, version: str, blob: bytes, key: str | None = None) -> list[int]:
     """A one-model registry on the registry protocol's server helper (the trainer's RegistryServer does the
-    same over its ModelRegistry)."""
+    same over its ModelRegistry); returns the chunk indices asked, in order."""
     n = -(-len(blob) // CHUNK)
+    asked: list[int] = []
 
     def on_chunk(_version: str, req) -> WeightsChunk:
+        asked.append(req.index)
         data = blob[req.index * CHUNK : (req.index + 1) * CHUNK]
         return WeightsChunk(
             version=version,
@@ -40,14 +43,15 @@ def serve_registry(bus: MemoryBus, version: str, blob: bytes) -> None:
             data=data,
         )
 
-    bus.serve(bus.keys.model_fetch(version), registry_protocol.weights_server(bus.codec, on_chunk))
+    bus.serve(key or bus.keys.model_fetch(version), registry_protocol.weights_server(bus.codec, on_chunk))
+    return asked
 
 
 def start_node(net: MemoryNetwork, **over) -> RecognizerNode:
     cfg = RecognizerNodeConfig(
         instance="rec0",
         net=RecognizerConfig(arch="lite", batch_size=8),
-        **{"fetch_deployed_on_start": False, **over},
+        **{"fetch_deployed_on_start": False, "model_trust": trust(), **over},
     )
     node = RecognizerNode(MemoryBus(network=net), cfg)
     node.run_in_thread()
@@ -84,20 +88,19 @@ def test_hot_swap_under_stream_loses_nothing_and_rollback(net: MemoryNetwork) ->
         pub = client.publisher(client.keys.proposals("cam0"), type(make_set([])))
         announce = client.publisher(client.keys.model_announce(), ModelAnnouncement)
         props = [make_proposal(i, (2 + 8 * i, 2, 8 + 8 * i, 20)) for i in range(4)]
+        v1 = ModelAnnouncement(
+            version="v0001",
+            arch="lite",
+            classes=["x", "y", "z"],
+            fetch_key=client.keys.model_fetch("v0001"),
+            sha256=sha256_hex(blob),
+            size_bytes=len(blob),
+        )
         n = 50
         for seq in range(n):
             pub.put(make_set(props, seq=seq))
             if seq == 15:
-                announce.put(
-                    ModelAnnouncement(
-                        version="v0001",
-                        arch="lite",
-                        classes=["x", "y", "z"],
-                        fetch_key=client.keys.model_fetch("v0001"),
-                        sha256=sha256_hex(blob),
-                        size_bytes=len(blob),
-                    )
-                )
+                announce.put(signed(v1))
             time.sleep(0.01)
         got = collect(results, n)
         seqs = [m.seq for _, m in got]
@@ -122,9 +125,7 @@ def test_hot_swap_under_stream_loses_nothing_and_rollback(net: MemoryNetwork) ->
         ((_, after),) = collect(results, 1)
         assert after.seq == n and after.model_version == DEFAULT_VERSION_UNTRAINED and after.model_is_default
         # and a rollback announcement naming the version returns to it without fetching again
-        announce.put(
-            ModelAnnouncement(version="v0001", action="rollback", arch="lite", classes=["x", "y", "z"])
-        )
+        announce.put(signed(v1.model_copy(update={"action": "rollback", "fetch_key": ""})))
         time.sleep(0.5)
         pub.put(make_set(props, seq=n + 1))
         ((_, again),) = collect(results, 1)
@@ -197,13 +198,17 @@ def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -
     treg = pytest.importorskip("services.trainer.registry")
     from common.model.checkpoint import save_checkpoint
 
-    reg = treg.ModelRegistry(tmp_path / "reg")
+    reg = treg.ModelRegistry(tmp_path / "reg")  # its own signing key: the recognizer must trust its .pub
     save_checkpoint(build_model("lite", ["x", "y"]), tmp_path / "m.pt", {"kind": "finetune"})
     rec = reg.register(tmp_path / "m.pt", treg.ModelRecord(version="", arch="lite", classes=["x", "y"]))
     reg.promote(rec.version)
     server_bus = MemoryBus(network=net)
     tnode.RegistryServer(server_bus, reg, chunk_bytes=50_000)
-    node = start_node(net, fetch_deployed_on_start=True)
+    node = start_node(
+        net,
+        fetch_deployed_on_start=True,
+        model_trust={"trusted_keys": [str(tmp_path / "reg" / "signing.pub")]},
+    )
     try:
         wait_until(
             lambda: node.core._staged is not None or node.core.active.version == rec.version,
@@ -222,6 +227,53 @@ def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -
         wait_until(lambda: node.core._staged is not None, 20, what="the announced model staged")
         node.core._current()
         assert node.core.active.version == rec2.version and node.core.active.classes == ["x", "y", "z"]
+    finally:
+        node.stop()
+        time.sleep(0.3)
+
+
+def test_untrusted_models_are_counted_and_never_loaded(net: MemoryNetwork) -> None:
+    """What an attacker on the bus tries: weights from its own key, unsigned or self-signed announcements,
+    other bytes than the signed ones, a control deploy of an unsigned record. Nothing is loaded; each is
+    counted in models_refused (or errors, for the bytes that fail the sha256 check during the download)."""
+    from common.signing import ModelSigner
+
+    client = MemoryBus(network=net)
+    good = checkpoint_to_bytes(build_model("lite", ["x", "y"]), {"version": "v0005"})
+    evil = checkpoint_to_bytes(build_model("lite", ["evil"]), {"version": "v0005"})
+    outside = serve_registry(client, "v0005", evil, key="attacker/weights")
+    inside = serve_registry(client, "v0005", good)
+    node = start_node(net)
+    base = dict(
+        version="v0005", arch="lite", classes=["x", "y"], sha256=sha256_hex(good), size_bytes=len(good)
+    )
+    announce = client.publisher(client.keys.model_announce(), ModelAnnouncement)
+    try:
+        announce.put(signed(ModelAnnouncement(**base, fetch_key="attacker/weights")))
+        announce.put(ModelAnnouncement(**base, fetch_key=client.keys.model_fetch("v0005")))  # unsigned
+        announce.put(signed(ModelAnnouncement(**base), ModelSigner.generate()))  # signed by a stranger
+        announce.put(ModelAnnouncement(version="", action="rollback", arch="lite", classes=[]))
+        wait_until(lambda: node.counters.get("models_refused", 0) >= 4, 10, what="four refusals")
+        assert outside == [] and inside == [], "a refused announcement must not even be fetched"
+        # the signed statement names the good bytes; a registry answering with others fails the download
+        bad = dict(base, sha256=sha256_hex(evil), size_bytes=len(evil))
+        serve_registry(client, "v0006", good)
+        announce.put(signed(ModelAnnouncement(**{**bad, "version": "v0006"})))
+        wait_until(lambda: node.errors >= 5, 10, what="the mismatching download refused")
+        # a control deploy has no signature: the registry's record must carry one (this fake registry's has none)
+        ack = client.request_one(
+            client.keys.recognizer_control("rec0") + "?action=deploy;version=v0005", None, Ack
+        )
+        assert ack.ok
+        wait_until(
+            lambda: node.counters.get("models_refused", 0) >= 5, 10, what="the unsigned record refused"
+        )
+        assert node.core.active.is_default and node.core._staged is None
+        assert node.counters.get("models_loaded", 0) == 0
+        assert node.status().counters["models_refused"] == 5 and "not signed" in node.status().last_error
+        # the trainer's signed announcement still goes through
+        announce.put(signed(ModelAnnouncement(**base)))
+        wait_until(lambda: node.counters.get("models_loaded", 0) == 1, 20, what="the signed model loaded")
     finally:
         node.stop()
         time.sleep(0.3)
