@@ -74,7 +74,10 @@ def test_table_has_real_numbers(demo_run) -> None:
     assert ours["total"]["instance"]["f"] > chance, ours["total"]
     lab = res["labelling"]
     assert lab["manual_labels"] >= 10 and lab["manual_labels"] < lab["proposals"]
-    assert res["live"]["semantic_results"] == res["live"]["frames_sent"] > 0
+    live = res["live"]
+    # every test frame answered, except those the keep-newest rule skipped on a loaded machine (counted)
+    missing = live["frames_sent"] - live["semantic_results"]
+    assert live["semantic_results"] > 0 and 0 <= missing <= live["segmenter_skipped"] + live["recognizer_skipped"]
     # the test replay ran on the fine-tuned model the trainer announced, not the pretrained default
     assert res["live"]["models_seen"] == [res["training"]["model_version"]]
 

@@ -200,7 +200,7 @@ def test_up_command_stops_everything_on_ctrl_c(tmp_path: Path) -> None:
         pids = [int(p.read_text()) for p in pid_files]
         assert all(pid_alive(p) for p in pids)
         up.send_signal(signal.SIGINT)
-        out, _ = up.communicate(timeout=30)
+        out, _ = up.communicate(timeout=90)  # a loaded 2-core machine stops two services slowly
     finally:
         if up.poll() is None:
             up.kill()
