@@ -299,6 +299,9 @@ def unpack_array(obj: dict) -> np.ndarray:
         if len(data) != nbytes:
             raise CodecError(f"array.data: {len(data)} bytes for shape {shape} {dtype} (needs {nbytes})")
         return np.frombuffer(data, dtype=dt).reshape(shape)
+    dims = _image_dims(data, kind)  # from the image's own header: a small payload may decode to gigabytes
+    if dims is None or list(dims) != shape[:2]:
+        raise CodecError(f"array.data: {kind} image header says {dims}, the array header says {shape}")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CodecError(f"array.data: corrupt {kind} image for shape {shape}")
@@ -309,6 +312,23 @@ def unpack_array(obj: dict) -> np.ndarray:
     if list(img.shape) != shape or img.dtype != dt:
         raise CodecError(f"array.data: {kind} image is {img.shape} {img.dtype}, header says {shape} {dtype}")
     return img
+
+
+def _image_dims(data: bytes, kind: str) -> tuple[int, int] | None:
+    """(height, width) a PNG's IHDR or a JPEG's first SOF marker declares, without decoding; None if absent."""
+    if kind == "png":
+        if len(data) < 24 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+            return None
+        return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+    i = 2 if data[:2] == b"\xff\xd8" else len(data)
+    while i + 9 <= len(data):  # walk the marker segments up to the frame header
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return None
 
 
 DEFAULT_CODEC = Codec()

@@ -16,7 +16,35 @@ import uuid
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PlainValidator, WithJsonSchema, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainValidator,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
+
+from common import limits as L
+from common.limits import (
+    Coord,
+    DepthScale,
+    Loose,
+    Name,
+    Part,
+    Pixel,
+    Pose,
+    Probability,
+    Seq,
+    Side,
+    Stamp,
+    Text,
+    Timings,
+    check_array,
+    check_crops,
+    finite_all,
+)
 
 SCHEMA_VERSION = 2  # 2: large raw arrays travel out of line (common/codec.py)
 
@@ -47,7 +75,9 @@ NDArray = Annotated[np.ndarray, PlainValidator(_as_array), WithJsonSchema(_ND_JS
 class Message(BaseModel):
     """Base of every bus message. Unknown fields are ignored so that additive changes never break readers."""
 
-    model_config = ConfigDict(arbitrary_types_allowed=True, extra="ignore", validate_assignment=False)
+    model_config = ConfigDict(
+        arbitrary_types_allowed=True, extra="ignore", validate_assignment=False, allow_inf_nan=False
+    )
     kind: ClassVar[str] = "Message"
     schema_version: int = SCHEMA_VERSION
 
@@ -64,20 +94,13 @@ def new_id() -> str:
     return uuid.uuid4().hex
 
 
-class CameraIntrinsics(BaseModel):
-    width: int = Field(gt=0, le=16384)
-    height: int = Field(gt=0, le=16384)
-    fx: float = Field(gt=0)
-    fy: float = Field(gt=0)
-    cx: float
-    cy: float
-
-    @field_validator("cx", "cy")
-    @classmethod
-    def _finite(cls, v: float) -> float:
-        if not np.isfinite(v):
-            raise ValueError(f"principal point must be finite, got {v}")
-        return v
+class CameraIntrinsics(Part):
+    width: Side
+    height: Side
+    fx: float = Field(gt=0, le=1e7)
+    fy: float = Field(gt=0, le=1e7)
+    cx: float = Field(ge=-1e7, le=1e7)
+    cy: float = Field(ge=-1e7, le=1e7)
 
     def matrix(self) -> np.ndarray:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
@@ -86,61 +109,104 @@ class CameraIntrinsics(BaseModel):
 class Frame(Message):
     """One RGB-D frame from a camera (bridge -> segmenter)."""
 
-    camera_id: str
-    seq: int = Field(ge=0)
-    stamp: float = Field(default_factory=now, description="capture time, unix seconds")
+    camera_id: Name
+    seq: int = Field(ge=0, le=L.MAX_INT)
+    stamp: Stamp = Field(default_factory=now, description="capture time, unix seconds")
     intrinsics: CameraIntrinsics
-    depth_scale: float = Field(0.001, gt=0, description="metres per depth unit")
-    pose: list[list[float]] | None = Field(None, description="4x4 camera-to-world, row major")
+    depth_scale: DepthScale = Field(0.001, description="metres per depth unit")
+    pose: Pose | None = Field(None, description="4x4 camera-to-world, row major")
     color: NDArray = Field(description="(H, W, 3) uint8 RGB")
     depth: NDArray = Field(description="(H, W) uint16 depth in depth_scale units, 0 = no reading")
-    video: str = Field("", description="video / session id for provenance")
-    frame_index: int = -1
-    source: str = ""
+    video: Name = Field("", description="video / session id for provenance")
+    frame_index: Seq = -1
+    source: Text = ""
+
+    @model_validator(mode="after")
+    def _images(self) -> Frame:
+        k = self.intrinsics
+        check_array(self.color, "color", 3, np.uint8, (k.height, k.width, 3))
+        check_array(self.depth, "depth", 2, np.uint16, (k.height, k.width))
+        return self
 
 
-class RLEMask(BaseModel):
+class RLEMask(Part):
     """COCO-style uncompressed RLE over the full image, column-major (as pycocotools)."""
 
-    model_config = ConfigDict(arbitrary_types_allowed=True)
-    size: tuple[int, int] = Field(description="(height, width)")
+    size: tuple[Side, Side] = Field(description="(height, width)")
     counts: NDArray = Field(description="uint32 run lengths, starting with a run of zeros")
+
+    @model_validator(mode="after")
+    def _runs(self) -> RLEMask:
+        c, (h, w) = self.counts, self.size
+        if not isinstance(c, np.ndarray) or c.ndim != 1 or c.dtype.kind not in "iu":
+            raise ValueError(f"mask.counts: expected a 1-d integer array, got {getattr(c, 'shape', c)!r}")
+        if c.size > h * w + 1:
+            raise ValueError(f"mask.counts: {c.size} runs for a {h}x{w} mask")
+        if c.size and (int(c.min()) < 0 or int(c.astype(np.int64).sum()) != h * w):
+            raise ValueError(f"mask.counts: runs must be >= 0 and sum to {h * w} ({h}x{w})")
+        return self
 
 
 class Proposal(Message):
     """One objectness proposal: a 3D cluster back-projected to the image."""
 
-    proposal_id: str = Field(description="globally unique: '<camera>/<video>/<seq>/<index>'")
-    index: int = Field(ge=0)
-    box: tuple[int, int, int, int] = Field(description="x0, y0, x1, y1 (exclusive) in image pixels")
+    proposal_id: Name = Field(description="globally unique: '<camera>/<video>/<seq>/<index>'")
+    index: int = Field(ge=0, le=L.MAX_INT)
+    box: tuple[Pixel, Pixel, Pixel, Pixel] = Field(description="x0, y0, x1, y1 (exclusive) in image pixels")
     mask: RLEMask
-    centroid: tuple[float, float, float] = Field(description="camera frame, metres")
+    centroid: tuple[Coord, Coord, Coord] = Field(description="camera frame, metres")
     extent: tuple[float, float, float] = Field(description="axis-aligned size, metres")
-    num_points: int = Field(ge=0)
+    num_points: int = Field(ge=0, le=L.MAX_IMAGE_SIDE**2)
     rgb_crop: NDArray = Field(description="(S, S, 3) uint8, object centred, mask applied")
     depth_crop: NDArray = Field(description="(S, S) uint16 in the set's depth_scale units, mask applied")
     points: NDArray | None = Field(None, description="(N, 3) float32 camera-frame sample of the cluster")
-    score: float = 1.0
+    score: float = Field(1.0, ge=-1e6, le=1e6)
+
+    @model_validator(mode="after")
+    def _arrays(self) -> Proposal:
+        if not all(0 <= e <= 2 * L.MAX_COORD_M for e in self.extent):
+            raise ValueError(f"extent: {self.extent} must lie in [0, {2 * L.MAX_COORD_M}] m")
+        check_crops(self.rgb_crop, self.depth_crop, "", batch=False)
+        if self.points is not None:
+            check_array(self.points, "points", 2, self.points.dtype, (None, 3))
+            if len(self.points) > L.MAX_POINTS:
+                raise ValueError(f"points: {len(self.points)} rows, over the limit of {L.MAX_POINTS}")
+            finite_all(self.points, "points", L.MAX_COORD_M)
+        return self
 
 
 class ProposalSet(Message):
     """Every proposal of one frame (segmenter -> recognizer, labeler)."""
 
-    camera_id: str
-    seq: int
-    stamp: float = Field(default_factory=now)
-    frame_stamp: float = 0.0
-    video: str = ""
-    frame_index: int = -1
-    image_size: tuple[int, int] = Field(description="(height, width)")
+    camera_id: Name
+    seq: int = Field(ge=0, le=L.MAX_INT)
+    stamp: Stamp = Field(default_factory=now)
+    frame_stamp: Stamp = 0.0
+    video: Name = ""
+    frame_index: Seq = -1
+    image_size: tuple[Pixel, Pixel] = Field(description="(height, width); (0, 0) in an error set")
     intrinsics: CameraIntrinsics | None = None
-    pose: list[list[float]] | None = None
-    depth_scale: float = 0.001
-    method: str = "conditional"
-    proposals: list[Proposal] = Field(default_factory=list)
-    timings_ms: dict[str, float] = Field(default_factory=dict)
+    pose: Pose | None = None
+    depth_scale: DepthScale = 0.001
+    method: Name = "conditional"
+    proposals: list[Proposal] = Field(default_factory=list, max_length=L.MAX_PROPOSALS)
+    timings_ms: Timings = Field(default_factory=dict)
     status: Literal["ok", "empty", "timeout", "error"] = "ok"
-    error: str = ""
+    error: Text = ""
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ProposalSet:
+        h, w = self.image_size
+        k = self.intrinsics
+        if k is not None and (k.height, k.width) != (h, w):
+            raise ValueError(f"image_size: {self.image_size} != the intrinsics' {(k.height, k.width)}")
+        for i, p in enumerate(self.proposals):
+            if tuple(p.mask.size) != (h, w):
+                raise ValueError(f"proposals.{i}.mask.size: {tuple(p.mask.size)} != image_size {(h, w)}")
+            x0, y0, x1, y1 = p.box
+            if x1 > w or y1 > h or x0 > x1 or y0 > y1:
+                raise ValueError(f"proposals.{i}.box: {tuple(p.box)} is not inside a {h}x{w} image")
+        return self
 
 
 class ProposalResult(BaseModel):
@@ -179,21 +245,21 @@ class SemanticResult(Message):
 class LabelEvent(Message):
     """A label given to (or taken from) proposals; manual from a person, 'gp' from propagation."""
 
-    event_id: str = Field(default_factory=new_id)
-    proposal_ids: list[str]
-    label: str | None = Field(description="category name; None removes the label")
+    event_id: Name = Field(default_factory=new_id)
+    proposal_ids: list[Name] = Field(max_length=L.MAX_IDS)
+    label: Name | None = Field(description="category name; None removes the label")
     source: Literal["manual", "gp", "import"] = "manual"
-    confidence: float | None = None
-    gp_model_id: str | None = None
-    user: str = ""
-    stamp: float = Field(default_factory=now)
+    confidence: Probability | None = None
+    gp_model_id: Name | None = None
+    user: Name = ""
+    stamp: Stamp = Field(default_factory=now)
 
 
-class TrainSample(BaseModel):
-    proposal_id: str
-    label: str
+class TrainSample(Part):
+    proposal_id: Name
+    label: Name
     source: Literal["manual", "gp", "import"]
-    confidence: float | None = None
+    confidence: Probability | None = None
 
 
 class TrainJob(Message):
@@ -221,7 +287,7 @@ class TrainProgress(Message):
     stage: str
     step: int
     total: int
-    loss: float | None = None
+    loss: Loose | None = None
     message: str = ""
     stamp: float = Field(default_factory=now)
 
@@ -229,18 +295,18 @@ class TrainProgress(Message):
 class ModelAnnouncement(Message):
     """A registered model version (trainer -> recognizer, labeler). Weights are fetched by `fetch_key`."""
 
-    version: str
+    version: Name
     action: Literal["deploy", "rollback", "registered"] = "deploy"
     arch: Literal["paper", "lite"]
-    classes: list[str]
-    created: float = Field(default_factory=now)
-    parent: str | None = None
-    job_id: str | None = None
-    sha256: str = ""
-    size_bytes: int = 0
-    fetch_key: str = ""
-    metrics: dict[str, float] = Field(default_factory=dict)
-    rgb_init: str = Field("", description="how the RGB-Net was initialised: imagenet | synthetic | random")
+    classes: list[Name] = Field(max_length=L.MAX_CLASSES)
+    created: Stamp = Field(default_factory=now)
+    parent: Name | None = None
+    job_id: Name | None = None
+    sha256: str = Field("", pattern="^([0-9a-fA-F]{64})?$")
+    size_bytes: int = Field(0, ge=0, le=L.MAX_MODEL_BYTES)
+    fetch_key: Name = ""
+    metrics: dict[str, Loose] = Field(default_factory=dict, max_length=L.MAX_TIMINGS)
+    rgb_init: Name = Field("", description="how the RGB-Net was initialised: imagenet | synthetic | random")
 
 
 class ServiceStatus(Message):
@@ -257,26 +323,47 @@ class ServiceStatus(Message):
     dropped: int = 0
     skipped: int = 0
     last_error: str = ""
-    counters: dict[str, float] = Field(default_factory=dict)
+    counters: dict[str, Loose] = Field(default_factory=dict)
     config: dict[str, Any] = Field(default_factory=dict)
+    rejected: int = Field(0, description="input messages refused (malformed or out of bounds)")
+    rejected_reasons: dict[str, int] = Field(default_factory=dict, description="reason (field) -> count")
 
 
 class FeatureRequest(Message):
     """Batch feature request to a recognizer (labeler -> recognizer): crops in, [fc7_RGB, fc7_D] out."""
 
     request_id: str = Field(default_factory=new_id)
-    proposal_ids: list[str] = Field(default_factory=list)
+    proposal_ids: list[Name] = Field(default_factory=list, max_length=L.MAX_IDS)
     rgb_crops: NDArray = Field(description="(B, S, S, 3) uint8")
     depth_crops: NDArray = Field(description="(B, S, S) uint16")
-    depth_scale: float = 0.001
+    depth_scale: DepthScale = 0.001
+
+    @model_validator(mode="after")
+    def _batch(self) -> FeatureRequest:
+        check_crops(self.rgb_crops, self.depth_crops, "", batch=True)
+        b = len(self.rgb_crops)
+        if b > L.MAX_FEATURE_BATCH:
+            raise ValueError(f"rgb_crops: {b} crops, over the limit of {L.MAX_FEATURE_BATCH} per request")
+        if self.proposal_ids and len(self.proposal_ids) != b:
+            raise ValueError(f"proposal_ids: {len(self.proposal_ids)} ids for {b} crops")
+        return self
 
 
 class FeatureReply(Message):
-    request_id: str
-    model_version: str
+    request_id: Name
+    model_version: Name
     features: NDArray = Field(description="(B, d_rgb + d_depth) float16")
-    block_dims: tuple[int, int]
-    error: str = ""
+    block_dims: tuple[int, int] = Field(description="(d_rgb, d_depth)")
+    error: Text = ""
+
+    @model_validator(mode="after")
+    def _dims(self) -> FeatureReply:
+        f = self.features
+        check_array(f, "features", 2, f.dtype if isinstance(f, np.ndarray) else np.float16)
+        if f.size and (f.shape[1] != sum(self.block_dims) or min(self.block_dims) < 0):
+            raise ValueError(f"features: {f.shape[1]} columns, block_dims {self.block_dims} say otherwise")
+        finite_all(f, "features")
+        return self
 
 
 class Ack(Message):
@@ -303,16 +390,20 @@ class Reply(Message):
 class JobClaim(Message):
     """Claim the oldest queued job, or one whose lease ran out (trainer -> labeler, ``job_queue('claim')``)."""
 
-    trainer: str = Field(min_length=1, description="the claiming trainer's instance name")
-    lease_s: float | None = Field(None, gt=0, description="lease length; None: the queue's default")
+    trainer: str = Field(
+        min_length=1, max_length=L.MAX_NAME, description="the claiming trainer's instance name"
+    )
+    lease_s: float | None = Field(
+        None, gt=0, le=L.MAX_LEASE_S, description="lease length; None: the queue's default"
+    )
 
 
 class JobHeartbeat(Message):
     """Renew the lease of a claimed job (``job_queue('heartbeat')``); refused when the lease was lost."""
 
-    job_id: str = Field(min_length=1)
-    trainer: str = Field(min_length=1)
-    lease_s: float | None = Field(None, gt=0)
+    job_id: str = Field(min_length=1, max_length=L.MAX_NAME)
+    trainer: str = Field(min_length=1, max_length=L.MAX_NAME)
+    lease_s: float | None = Field(None, gt=0, le=L.MAX_LEASE_S)
 
 
 class JobComplete(Message):

@@ -36,7 +36,26 @@ FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthChe
 
 
 def frame(color: np.ndarray, depth: np.ndarray, **kw) -> Frame:
-    return Frame(camera_id="cam0", seq=kw.pop("seq", 3), intrinsics=K, color=color, depth=depth, **kw)
+    h, w = color.shape[:2]
+    k = (
+        K
+        if (h, w) == (K.height, K.width)
+        else CameraIntrinsics(width=w, height=h, fx=50, fy=50, cx=w / 2, cy=h / 2)
+    )
+    return Frame(camera_id="cam0", seq=kw.pop("seq", 3), intrinsics=k, color=color, depth=depth, **kw)
+
+
+def carry(a: np.ndarray, b: np.ndarray) -> SemanticResult:
+    """Any two arrays in one message: the maps of a SemanticResult have no shape or dtype of their own."""
+    return SemanticResult(
+        camera_id="c",
+        seq=0,
+        model_version="v",
+        model_is_default=True,
+        classes=[],
+        label_map=a,
+        confidence_map=b,
+    )
 
 
 def arrays_of(dtype: str, max_side: int = 12) -> st.SearchStrategy[np.ndarray]:
@@ -62,8 +81,8 @@ def same(a: np.ndarray, b: np.ndarray) -> bool:
 def test_raw_round_trip_every_dtype_and_shape(data, dtype):
     a = data.draw(arrays_of(dtype), label="color")
     b = data.draw(arrays_of(dtype), label="depth")
-    out = RAW.decode(RAW.encode(frame(a, b)), Frame)
-    assert same(out.color, a) and same(out.depth, b)
+    out = RAW.decode(RAW.encode(carry(a, b)), SemanticResult)
+    assert same(out.label_map, a) and same(out.confidence_map, b)
 
 
 @FAST
@@ -71,16 +90,17 @@ def test_raw_round_trip_every_dtype_and_shape(data, dtype):
 def test_empty_arrays_round_trip(dtype, shape):
     shape[0] = 0  # at least one zero-length axis
     a = np.zeros(shape, dtype=dtype)
-    out = RAW.decode(RAW.encode(frame(a, a)), Frame)
-    assert out.color.shape == tuple(shape) and out.color.dtype == a.dtype and out.color.size == 0
+    out = RAW.decode(RAW.encode(carry(a, a)), SemanticResult)
+    assert out.label_map.shape == tuple(shape) and out.label_map.dtype == a.dtype and out.label_map.size == 0
 
 
 @FAST
 @given(arr=hnp.arrays(np.float32, (7, 9)), step=st.integers(2, 3))
 def test_non_contiguous_arrays_round_trip(arr, step):
     view = arr[::step, ::-1]
-    out = RAW.decode(RAW.encode(frame(view, arr.T)), Frame)
-    assert same(out.color, np.ascontiguousarray(view)) and same(out.depth, np.ascontiguousarray(arr.T))
+    out = RAW.decode(RAW.encode(carry(view, arr.T)), SemanticResult)
+    assert same(out.label_map, np.ascontiguousarray(view))
+    assert same(out.confidence_map, np.ascontiguousarray(arr.T))
 
 
 @pytest.mark.parametrize("codec", [RAW, PNG, JPEG], ids=["raw", "png", "jpeg"])
@@ -109,12 +129,10 @@ def smooth_image(seed: int, h: int, w: int) -> np.ndarray:
 @FAST
 @given(
     seed=st.integers(0, 2**16),
-    h=st.integers(MIN_IMAGE_SIDE, 80),
-    w=st.integers(MIN_IMAGE_SIDE, 80),
-    depth=hnp.arrays(np.uint16, st.tuples(st.just(MIN_IMAGE_SIDE), st.integers(MIN_IMAGE_SIDE, 64))),
+    depth=hnp.arrays(np.uint16, st.tuples(st.integers(MIN_IMAGE_SIDE, 80), st.integers(MIN_IMAGE_SIDE, 80))),
 )
-def test_png_is_lossless_jpeg_within_tolerance(seed, h, w, depth):
-    color = smooth_image(seed, h, w)
+def test_png_is_lossless_jpeg_within_tolerance(seed, depth):
+    color = smooth_image(seed, *depth.shape)
     labels = (color[..., 0] // 32).astype(np.uint8)
     msg = SemanticResult(
         camera_id="c", seq=0, model_version="v", model_is_default=True, classes=["a"], label_map=labels
@@ -138,14 +156,14 @@ def test_compression_applies_only_where_it_pays():
     assert body["color"]["$nd"] == "jpeg" and body["depth"]["$nd"] == "png"
     tiny = header(JPEG.encode(frame(color[:8, :8], depth[:8, :8])))
     assert tiny["color"]["$nd"] == "raw" and tiny["depth"]["$nd"] == "raw"  # smaller than MIN_IMAGE_SIDE
-    floaty = header(JPEG.encode(frame(color.astype(np.float32), depth.astype(np.float32))))
-    assert floaty["color"]["$nd"] == "raw" and floaty["depth"]["$nd"] == "raw"
+    floaty = header(JPEG.encode(carry(color.astype(np.float32), depth.astype(np.float32))))
+    assert floaty["label_map"]["$nd"] == "raw" and floaty["confidence_map"]["$nd"] == "raw"
     assert len(PNG.encode(frame(color, depth))) < len(RAW.encode(frame(color, depth))) / 2
 
 
 @FAST
 @given(
-    seq=st.integers(0, 2**62),
+    seq=st.integers(0, 2**53),
     stamp=st.floats(0, 2e9),
     video=st.text(max_size=20),
     pose=st.none() | st.just(np.eye(4).tolist()),
@@ -160,7 +178,13 @@ def test_message_fields_round_trip(seq, stamp, video, pose):
         pose=pose,
     )
     out = RAW.decode(RAW.encode(f), Frame)
-    assert (out.seq, out.stamp, out.video, out.pose, out.intrinsics) == (seq, stamp, video, pose, K)
+    assert (out.seq, out.stamp, out.video, out.pose, out.intrinsics) == (
+        seq,
+        stamp,
+        video,
+        pose,
+        f.intrinsics,
+    )
 
 
 def test_every_message_type_has_a_versioned_encoding():
@@ -246,7 +270,7 @@ BAD = [
     (["color", "shape"], [10**12, 10**12, 3], r"array\.shape: .* claims .* bytes, over the"),
     (["color", "shape"], [4, 4, 4], r"array\.data: 48 bytes for shape \[4, 4, 4\]"),
     (["color", "data"], "text", r"array\.data: expected bytes, got str"),
-    (["depth", "$nd"], "png", r"array\.data: corrupt png image"),
+    (["depth", "$nd"], "png", r"array\.data: png image header says None"),
 ]
 
 
@@ -285,10 +309,29 @@ def test_500_mb_claimed_by_a_msgpack_bin_header_is_refused():
 def test_image_whose_header_lies_about_its_shape():
     body = header(PNG.encode(frame(smooth_image(1, 32, 32), np.ones((32, 32), np.uint16))))
     body["color"]["shape"] = [16, 64, 3]
-    with pytest.raises(
-        CodecError, match=r"array\.data: png image is \(32, 32, 3\) uint8, header says \[16, 64, 3\]"
-    ):
+    with pytest.raises(CodecError, match=r"array\.data: png image header says \(32, 32\), the array header"):
         PNG.decode(msgpack.packb(body), Frame)
+    body["color"]["shape"] = [32, 32, 1]  # right size, wrong channels: caught after decoding
+    with pytest.raises(CodecError, match=r"array\.data: png image is \(32, 32, 3\) uint8, header says"):
+        PNG.decode(msgpack.packb(body), Frame)
+
+
+def test_image_bomb_is_refused_before_decoding():
+    """A few hundred bytes of PNG / JPEG that would decode to a 16000 x 16000 image: refused from its header."""
+    import cv2
+
+    for ext, kind in ((".png", "png"), (".jpg", "jpeg")):
+        ok, buf = cv2.imencode(ext, np.zeros((8, 8, 3), np.uint8))
+        data = bytearray(buf.tobytes())
+        if kind == "png":
+            data[16:24] = (16000).to_bytes(4, "big") * 2
+        else:
+            i = next(i for i in range(2, len(data)) if data[i] == 0xFF and data[i + 1] == 0xC0)
+            data[i + 5 : i + 9] = (16000).to_bytes(2, "big") * 2
+        body = good_body()
+        body["color"] = {"$nd": kind, "dtype": "|u1", "shape": [4, 4, 3], "data": bytes(data)}
+        with pytest.raises(CodecError, match=f"{kind} image header says \\(16000, 16000\\)"):
+            RAW.decode(msgpack.packb(body), Frame)
 
 
 def test_invalid_codec_settings_name_the_setting():

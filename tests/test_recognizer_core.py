@@ -63,19 +63,23 @@ def test_overlaps_go_to_the_more_confident(rec: Recognizer) -> None:
     assert np.array_equal(res.label_map, res2.label_map)
 
 
+def unchecked(i: int, **over) -> Proposal:
+    """A proposal the contract would refuse at the bus (tests/test_limits.py), built in process."""
+    return Proposal.model_construct(**{**dict(make_proposal(i, (2, 2, 20, 20))), "index": i, **over})
+
+
 def test_unusable_proposals_are_reported(rec: Recognizer) -> None:
     good = make_proposal(0, (2, 2, 20, 20))
     empty = make_proposal(1, (2, 2, 20, 20), mask=RLEMask(size=(H, W), counts=np.array([H * W], np.uint32)))
-    zero = make_proposal(
-        2, (2, 2, 20, 20), rgb_crop=np.zeros((0, 0, 3), np.uint8), depth_crop=np.zeros((0, 0), np.uint16)
-    )
-    dtype = make_proposal(3, (2, 2, 20, 20), depth_crop=np.ones((S, S), np.float32))
-    shape = make_proposal(4, (2, 2, 20, 20), rgb_crop=np.ones((S, S + 2, 3), np.uint8))
+    zero = unchecked(2, rgb_crop=np.zeros((0, 0, 3), np.uint8), depth_crop=np.zeros((0, 0), np.uint16))
+    dtype = unchecked(3, depth_crop=np.ones((S, S), np.float32))
+    shape = unchecked(4, rgb_crop=np.ones((S, S + 2, 3), np.uint8))
     blank = make_proposal(
         5, (2, 2, 20, 20), rgb_crop=np.zeros((S, S, 3), np.uint8), depth_crop=np.zeros((S, S), np.uint16)
     )
-    wrong_size = make_proposal(6, (2, 2, 20, 20), mask=rle_encode(np.ones((10, 10), bool)))
-    res = rec.recognize(make_set([good, empty, zero, dtype, shape, blank, wrong_size]))
+    wrong_size = unchecked(6, mask=rle_encode(np.ones((10, 10), bool)))
+    props = [good, empty, zero, dtype, shape, blank, wrong_size]
+    res = rec.recognize(make_set([good]).model_copy(update={"proposals": props}))
     assert len(res.results) == 7  # none dropped
     by = {r.index: r for r in res.results}
     assert by[0].usable and by[0].class_index >= 0

@@ -213,6 +213,10 @@ def labels_from_proposals(pset: ProposalSet) -> np.ndarray:
     return out
 
 
+def _size_of(k: object) -> tuple[int, int] | None:
+    return (getattr(k, "height", None), getattr(k, "width", None))  # type: ignore[return-value]
+
+
 class Segmenter:
     """Stateless per frame apart from counters; safe to call from one thread."""
 
@@ -240,7 +244,8 @@ class Segmenter:
             video=frame.video,
             frame_index=frame.frame_index,
             image_size=image_size,
-            intrinsics=frame.intrinsics,
+            # intrinsics that disagree with the depth image are the error below, not part of the set
+            intrinsics=frame.intrinsics if _size_of(frame.intrinsics) == image_size else None,
             pose=frame.pose,
             depth_scale=frame.depth_scale,
             method=cfg.method,
