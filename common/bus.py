@@ -41,6 +41,7 @@ from pydantic import BaseModel, Field, field_validator
 
 from common.codec import Codec, CodecError, encoding_for
 from common.keys import Keys
+from common.limits import MAX_PUBLISHERS, MAX_SEQ_GAP, ReasonCounter, reason_of
 from common.messages import Message
 
 log = logging.getLogger("weaksight.bus")
@@ -96,9 +97,11 @@ class StreamStats:
     last_error: str = ""
     sent: int = 0
     bytes: int = 0
+    seq_jumps: int = 0  # implausible sequence jumps in a sender's attachment: not believed, not `lost`
+    reasons: ReasonCounter = field(default_factory=ReasonCounter)  # decode_errors by field
 
     def as_dict(self) -> dict[str, Any]:
-        return dict(self.__dict__)
+        return {k: (v.counts if isinstance(v, ReasonCounter) else v) for k, v in self.__dict__.items()}
 
 
 @dataclass
@@ -125,7 +128,7 @@ def _unpack_attachment(raw: bytes | None) -> tuple[str, int, float]:
     try:
         tag, pid, seq, sent = msgpack.unpackb(raw)
         if tag == _ATT:
-            return str(pid), int(seq), float(sent)
+            return str(pid)[:64], int(seq), float(sent)  # ids are 12 hex chars; never keep more
     except Exception:
         pass
     return "", -1, 0.0
@@ -173,11 +176,18 @@ class _Inbox:
             return item
 
     def note_seq(self, pid: str, seq: int) -> None:
+        # the attachment is the sender's word: a gap counts as lost only when it is plausible, and only so
+        # many publishers are remembered (a sender inventing ids must not grow this map without bound)
         if seq < 0:
             return
-        last = self.last_seq.get(pid)
+        last = self.last_seq.pop(pid, None)
         if last is not None and seq > last + 1:
-            self.stats.lost += seq - last - 1
+            if seq - last - 1 <= MAX_SEQ_GAP:
+                self.stats.lost += seq - last - 1
+            else:
+                self.stats.seq_jumps += 1
+        elif len(self.last_seq) >= MAX_PUBLISHERS:
+            self.last_seq.pop(next(iter(self.last_seq)))  # the least recently heard publisher
         self.last_seq[pid] = seq
 
     def close(self) -> None:
@@ -206,6 +216,7 @@ class Subscription(Generic[M]):
                 msg = self._codec.decode(payload, self.cls)
             except CodecError as e:
                 self.stats.decode_errors += 1
+                self.stats.reasons.add(reason_of(str(e)))
                 self.stats.last_error = f"{key}: {e}"
                 log.warning("dropping a bad message on %s: %s", key, e)
                 continue

@@ -7,6 +7,14 @@ bumps the major version; a reader refuses a message of another major version wit
 
 Arrays are numpy arrays on the Python side; on the wire the codec writes them as
 ``{"$nd": codec, "dtype", "shape", "data"}`` maps (see common/codec.py).
+
+Bounds (common/limits.py): every number a sender gives is checked here, at decode, before a service
+allocates from it: image and crop sizes, finite coordinates and scores, list lengths, array shapes and
+dtypes consistent with the fields that describe them. A message outside them is refused, counted by reason.
+
+Longer than 500 lines because the whole contract is one file a reader can check in one place: every type
+that crosses the bus with its bounds beside each field (the limits and the checking helpers are in
+common/limits.py).
 """
 
 from __future__ import annotations

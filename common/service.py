@@ -43,8 +43,10 @@ from collections.abc import Callable, Iterator
 from typing import Any, ClassVar, TypeVar
 
 from common.bus import Bus, Delivery, Publisher, Request, Subscription, open_bus
+from common.codec import CodecError
 from common.config import ServiceConfig
 from common.dataflow import INSTANCE, NAME, Port, Serves, Token
+from common.limits import ReasonCounter, reason_of
 from common.messages import Message, ServiceStatus
 
 M = TypeVar("M", bound=Message)
@@ -80,6 +82,8 @@ class Service:
         self.skipped = 0
         self.last_error = ""
         self.counters: dict[str, float] = {}
+        self.rejected = ReasonCounter()  # requests refused as malformed or out of bounds, by reason
+        self.rejected_by_key: dict[str, int] = {}
         self._cleanup: list[Callable[[], None]] = []
 
     @classmethod
@@ -116,12 +120,21 @@ class Service:
     ) -> None:
         def guarded(req: Request) -> Any:
             try:
-                return handler(req)
+                if request_type is not None and req.payload:  # decoded here, so a refusal is counted
+                    req.msg = self.bus.codec.decode(req.payload, request_type)
+                reply = handler(req)
+            except CodecError as e:
+                self.reject(key, str(e))
+                raise
             except Exception as e:
                 self.record_error(f"{key}: {e}")
                 raise
+            refusal = getattr(reply, "error", "") or ("" if getattr(reply, "ok", True) else reply.detail)
+            if refusal:  # a typed protocol's or an Ack's refusal (ok=False, FeatureReply.error)
+                self.reject(key, refusal or "refused")
+            return reply
 
-        self._cleanup.append(self.bus.serve(key, guarded, request_type))
+        self._cleanup.append(self.bus.serve(key, guarded, None))
 
     @property
     def running(self) -> bool:
@@ -148,6 +161,11 @@ class Service:
         self.errors += 1
         self.last_error = text[:500]
 
+    def reject(self, key: str, text: str) -> None:
+        """Count one refused input on `key`, under the field its error names (``ProposalSet.image_size``)."""
+        self.rejected.add(reason_of(text))
+        self.rejected_by_key[key] = self.rejected_by_key.get(key, 0) + 1
+
     def count(self, name: str, inc: float = 1) -> None:
         self.counters[name] = self.counters.get(name, 0) + inc
 
@@ -156,9 +174,17 @@ class Service:
         decode_errors = sum(s.stats.decode_errors for s in self.inputs)
         last = self.last_error or next((s.stats.last_error for s in self.inputs if s.stats.last_error), "")
         counters = dict(self.counters)
+        reasons = dict(self.rejected.counts)
         for s in self.inputs:
             counters[f"in.{s.key}.lost"] = s.stats.lost
             counters[f"in.{s.key}.dropped"] = s.stats.dropped
+            counters[f"in.{s.key}.received"] = s.stats.received
+            counters[f"in.{s.key}.rejected"] = s.stats.decode_errors
+            counters[f"in.{s.key}.seq_jumps"] = s.stats.seq_jumps
+            for r, n in s.stats.reasons.counts.items():
+                reasons[r] = reasons.get(r, 0) + n
+        for key, n in self.rejected_by_key.items():
+            counters[f"in.{key}.rejected"] = n
         return ServiceStatus(
             service=self.name,
             instance=self.instance,
@@ -175,6 +201,8 @@ class Service:
             last_error=last,
             counters=counters,
             config=self.config.model_dump(mode="json"),
+            rejected=self.rejected.total + decode_errors,
+            rejected_reasons=reasons,
         )
 
     # --- lifecycle ----------------------------------------------------------------------------
