@@ -115,6 +115,14 @@ def run_node(node_class: Any, cfg: ServiceConfig) -> None:
         raise typer.Exit(2) from None
     try:
         node.run()
+    except Exception as e:
+        if node.state != "starting":
+            raise
+        # setup failed (a store path that is a file, a corrupt database, ...): one clear line, no traceback
+        console.print(f"{node.name}: cannot start: {e}", style="red", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
     finally:
         # a zenoh session left open at interpreter exit aborts the process; close it while we still can
         node.bus.close()
+    if getattr(node, "exit_code", 0):  # a node whose work failed (a bridge whose source broke) says so
+        raise typer.Exit(node.exit_code)

@@ -240,11 +240,12 @@ def test_replay_helper_yields_frames(tmp_path):
     assert [f.seq for f in replay(f"folder:{tmp_path / 'v'}", camera_id="r")] == [0, 1, 2]
 
 
-def test_mismatched_depth_and_colour_is_refused(tmp_path):
-    write_video(tmp_path / "v", 1)
+def test_mismatched_depth_and_colour_is_skipped_and_counted(tmp_path):
+    write_video(tmp_path / "v", 2)
     cv2.imwrite(str(tmp_path / "v" / "depth" / "000000.png"), np.zeros((10, 10), np.uint16))
-    with pytest.raises(SourceError, match="does not match colour"):
-        list(open_source(f"folder:{tmp_path / 'v'}"))
+    src = open_source(f"folder:{tmp_path / 'v'}")
+    assert [f.frame_index for f in src] == [1]
+    assert src.bad_frames == 1 and "does not match colour" in src.last_bad
 
 
 # --- the node --------------------------------------------------------------------------------------
@@ -347,15 +348,74 @@ def test_cli_probe(tmp_path):
     assert "3 frames per pass at 6 fps" in r.output and r.output.count("seq ") == 2
 
 
-def test_node_records_a_source_failure_and_exits(tmp_path):
-    write_video(tmp_path / "v", 4)
-    (tmp_path / "v" / "color" / "000002.png").write_bytes(b"not a png")
+def test_a_corrupt_frame_is_skipped_and_counted_and_the_stream_goes_on(tmp_path):
+    """The issue's case: a corrupt PNG stopped a folder bridge after 3 frames; every later video must play."""
+    write_video(tmp_path / "data" / "a", 5)
+    write_video(tmp_path / "data" / "b", 2)
+    (tmp_path / "data" / "a" / "color" / "000003.png").write_bytes(b"not a png")
     net = MemoryNetwork()
     with MemoryBus(network=net) as listener:
-        sub = listener.subscribe(listener.keys.frame("cam0"), Frame, Delivery.RELIABLE, depth=8)
-        cfg = BridgeConfig(source=f"folder:{tmp_path / 'v'}", rate_hz=0, linger_s=0)
+        sub = listener.subscribe(listener.keys.frame("cam0"), Frame, Delivery.RELIABLE, depth=16)
+        cfg = BridgeConfig(source=f"folder:{tmp_path / 'data'}", rate_hz=0, linger_s=0)
         node = run_node(cfg, net, sub)
-        got = [sub.recv(0.5) for _ in range(2)]
-    assert [f.frame_index for f in got] == [0, 1] and sub.recv(0.1) is None
+        got = [sub.recv(0.5) for _ in range(6)]
+    assert [(f.video, f.frame_index) for f in got] == [
+        ("a", 0),
+        ("a", 1),
+        ("a", 2),
+        ("a", 4),
+        ("b", 0),
+        ("b", 1),
+    ]
     st = node.status()
-    assert st.errors == 1 and "000002.png" in st.last_error and st.counters["frames"] == 2
+    assert st.counters["bad_frames"] == 1 and st.skipped == 1 and "000003.png" in st.last_error
+    assert st.counters["frames"] == 6 and node.exit_code == 0
+
+
+class _Broken:
+    """A reader that dies mid-stream (a camera unplugged): fatal, unlike one bad file."""
+
+    fps, live, name = 5.0, False, "broken"
+
+    def __init__(self, good):
+        self.good = good
+
+    def __len__(self) -> int:
+        return 0
+
+    def frames(self, start, stop, stride):
+        yield from self.good.frames(0, 1, 1)
+        raise RuntimeError("device disconnected")
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_fatal_source_error_exits_non_zero(tmp_path):
+    from services.bridge.core import FrameSource
+
+    write_video(tmp_path / "v", 2)
+    src = open_source(f"folder:{tmp_path / 'v'}")
+    cfg = BridgeConfig(source=f"folder:{tmp_path / 'v'}", rate_hz=0, linger_s=0)
+    node = BridgeNode(MemoryBus(cfg.bus, MemoryNetwork()), cfg, FrameSource(_Broken(src.reader), src.options))
+    t = node.run_in_thread()
+    t.join(30)
+    assert node.exit_code == 1 and "device disconnected" in node.status().last_error
+    # the run command turns it into the process's exit status
+    import typer
+
+    from common import cli as common_cli
+
+    class _Node:
+        name, state, exit_code = "bridge", "stopped", 1
+
+        @classmethod
+        def from_config(cls, cfg):
+            n = cls()
+            n.bus = MemoryBus()
+            n.run = lambda: None
+            return n
+
+    with pytest.raises(typer.Exit) as e:
+        common_cli.run_node(_Node, cfg)
+    assert e.value.exit_code == 1

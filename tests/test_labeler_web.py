@@ -149,8 +149,8 @@ def _get(url: str):
         return e.code, json.loads(e.read())
 
 
-def _post(url: str, body: bytes):
-    req = urllib.request.Request(url, body, {"Content-Type": "application/json"})
+def _post(url: str, body: bytes, headers: dict[str, str] | None = None):
+    req = urllib.request.Request(url, body, {"Content-Type": "application/json", **(headers or {})})
     try:
         with urllib.request.urlopen(req, timeout=10) as r:
             return r.status, json.loads(r.read())
@@ -161,11 +161,12 @@ def _post(url: str, body: bytes):
 def test_api_bad_input(served):
     lab, web, _ = served
     pid = lab.store.query(limit=1)[0].proposal_id
-    code, body = _post(web.url + "api/label", json.dumps({"ids": ["no/such/1/0"], "label": "cans"}).encode())
+    h = web.session_headers()  # what the page's script sends: its session cookie and token
+    code, body = _post(web.url + "api/label", json.dumps({"ids": ["no/such/1/0"], "label": "cans"}).encode(), h)
     assert code == 400 and "unknown proposal 'no/such/1/0'" in body["error"]
-    code, body = _post(web.url + "api/label", json.dumps({"ids": [pid], "label": "banana"}).encode())
+    code, body = _post(web.url + "api/label", json.dumps({"ids": [pid], "label": "banana"}).encode(), h)
     assert code == 400 and "unknown class 'banana'" in body["error"]
-    code, body = _post(web.url + "api/label", b"{not json")
+    code, body = _post(web.url + "api/label", b"{not json", h)
     assert code == 400 and "not valid JSON" in body["error"]
     code, body = _get(web.url + "api/items?filter=odd")
     assert code == 400 and "filter" in body["error"]

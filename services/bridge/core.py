@@ -9,6 +9,7 @@ frames, loop) and turns them into `Frame` messages with a running `seq`.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -20,7 +21,9 @@ import numpy as np
 from common.dataset import Intrinsics
 from common.messages import CameraIntrinsics, Frame
 from services.bridge.readers import SOURCE_KINDS, make_reader, sniff_reader
-from services.bridge.readers.base import RawFrame, Reader, SourceError
+from services.bridge.readers.base import BadFrame, RawFrame, Reader, SourceError
+
+log = logging.getLogger("weaksight.bridge")
 
 __all__ = [
     "SOURCE_KINDS",
@@ -99,6 +102,8 @@ class FrameSource:
     options: SourceOptions = field(default_factory=SourceOptions)
     spec: str = ""
     seq: int = 0  # next seq to hand out
+    bad_frames: int = 0  # frames that could not be read (corrupt or missing files): skipped
+    last_bad: str = ""
 
     @property
     def fps(self) -> float:
@@ -122,7 +127,16 @@ class FrameSource:
             for raw in self.reader.frames(o.start, o.stop, o.stride):
                 if o.max_frames is not None and count >= o.max_frames:
                     return
-                _check_raw(raw, f"{self.spec or self.reader.name} frame {raw.index}")
+                where = f"{self.spec or self.reader.name} frame {raw.index}"
+                try:
+                    if isinstance(raw, BadFrame):
+                        raise SourceError(raw.reason)
+                    _check_raw(raw, where)
+                except SourceError as e:  # skipped and counted; the stream goes on
+                    self.bad_frames += 1
+                    self.last_bad = f"{where}: {e}"
+                    log.warning("skipping %s", self.last_bad)
+                    continue
                 yield resize_frame(raw, o.resize)
                 count += 1
                 got += 1

@@ -77,6 +77,7 @@ class BridgeNode(Service):
         self.config: BridgeConfig = config
         self.source = source if source is not None else open_source(config.source, config.source_options())
         self.done = False
+        self.exit_code = 0  # non-zero when the source failed: the launcher restarts a bridge that exits so
 
     @classmethod
     def from_config(cls, config: BridgeConfig) -> BridgeNode:
@@ -91,7 +92,7 @@ class BridgeNode(Service):
         self.out = self.output(self.keys.frame(self.config.camera_id), Frame, delivery)
         rate = self.config.rate_hz
         self.rate_hz = self.source.fps if rate is None else rate
-        self.counters.update({"rate_hz": self.rate_hz, "frames": 0, "late": 0, "bytes": 0})
+        self.counters.update({"rate_hz": self.rate_hz, "frames": 0, "late": 0, "bytes": 0, "bad_frames": 0})
 
     def _wait_for_subscriber(self) -> None:
         deadline = time.monotonic() + self.config.wait_for_subscriber_s
@@ -118,6 +119,7 @@ class BridgeNode(Service):
                         self.count("late")
                         next_t = time.monotonic()
                     next_t += period
+                self._note_bad_frames()
                 with self.handling(raw):
                     frame = self.source.to_frame(raw, stamp=time.time())
                     self.counters["bytes"] += self.out.put(frame)
@@ -125,15 +127,25 @@ class BridgeNode(Service):
                     elapsed = time.monotonic() - t0
                     if elapsed > 0:
                         self.counters["fps"] = round(self.counters["frames"] / elapsed, 2)
-        except Exception as e:  # a reader that fails mid-stream ends the stream, visibly
+        except Exception as e:  # a reader that fails mid-stream ends the stream, visibly, with a failing exit
             self.record_error(f"source {self.config.source}: {type(e).__name__}: {e}")
             self.log.error("source failed: %s", e)
+            self.exit_code = 1
+        self._note_bad_frames()
         self.done = True
         self.log.info("published %d frames", self.counters["frames"])
         if self.config.linger_s and self.running:
             self.stop_event.wait(self.config.linger_s)  # let the last frames leave before the session closes
         if not self.config.exit_when_done:
             self.stop_event.wait()
+
+    def _note_bad_frames(self) -> None:
+        """Frames the source skipped (corrupt files): counted in the status, the last reason as its error."""
+        n = getattr(self.source, "bad_frames", 0)
+        if n > self.counters["bad_frames"]:
+            self.counters["bad_frames"] = n
+            self.skipped = n
+            self.last_error = self.source.last_bad[:500]
 
     def teardown(self) -> None:
         self.source.close()

@@ -113,6 +113,9 @@ def serve_web(
     store: Annotated[Path, typer.Option("--store", help="store folder")],
     host: Annotated[str, typer.Option(help="address to listen on")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="port (0 = any free port)")] = 8765,
+    token: Annotated[
+        str | None, typer.Option(help="login token (needed beyond loopback; made and printed if not given)")
+    ] = None,
     recording: Annotated[
         list[Path] | None,
         typer.Option("--recording", help="MCAP recording(s) holding the full frames (`weaksight record`)"),
@@ -123,13 +126,21 @@ def serve_web(
 
     from common.recording import FrameLookup
     from services.labeler.core import Labeler
+    from services.labeler.store import LabelerError
     from services.labeler.web import LabelerWeb
 
     setup_logging()
     frames = FrameLookup(recording) if recording else None
+    if not 0 <= port <= 65535:
+        _fail(f"--port: {port} is not a TCP port (0-65535)")
     core = Labeler(store)
-    web = LabelerWeb(core, host, port, frames).start()
-    err.print(f"labelling page at {web.url} (Ctrl-C to stop)")
+    try:
+        web = LabelerWeb(core, host, port, frames, token).start()
+    except LabelerError:
+        core.close()
+        raise
+    login = f"?token={web.guard.token}" if web.guard.generated else ""
+    err.print(f"labelling page at {web.url}{login} (Ctrl-C to stop)", markup=False)
     try:
         threading.Event().wait()
     except KeyboardInterrupt:

@@ -46,6 +46,7 @@ from services.labeler.core import DEFAULT_TAU, Labeler, LabelerSettings
 from services.labeler.features import bus_feature_fn, compute_features
 from services.labeler.handlers import LabelerHandlers
 from services.labeler.queue import DEFAULT_LEASE_S
+from services.labeler.store import LabelerError
 from services.labeler.tracks import DEFAULT_RADIUS_M
 
 FEATURE_RETRY_S = 5.0  # wait before asking a recognizer again after a failed feature request
@@ -81,6 +82,9 @@ class LabelerConfig(ServiceConfig):
     web: bool = Field(True, description="serve the labelling web page")
     web_host: str = "127.0.0.1"
     web_port: int = Field(8765, ge=0, le=65535)
+    web_token: str | None = Field(
+        None, description="login token of the page; needed beyond loopback (one is made and logged if unset)"
+    )
     recordings: list[Path] = Field(
         default_factory=list, description="MCAP recordings whose frames the page shows proposals in"
     )
@@ -172,10 +176,10 @@ class LabelerNode(Service):
                 self.record_error(f"recordings: {e}")
                 self.log.warning("labelling page without frames: %s", e)
             try:
-                self.web = LabelerWeb(self.core, cfg.web_host, cfg.web_port, frames).start()
+                self.web = LabelerWeb(self.core, cfg.web_host, cfg.web_port, frames, cfg.web_token).start()
                 self.log.info("labelling page at %s", self.web.url)
-            except OSError as e:  # a busy port must not stop the store from taking proposals
-                self.record_error(f"web: cannot listen on {cfg.web_host}:{cfg.web_port}: {e}")
+            except LabelerError as e:  # a busy port must not stop the store from taking proposals
+                self.record_error(str(e))
                 self.log.warning("labelling page not served: %s (set web_port)", e)
 
     def teardown(self) -> None:

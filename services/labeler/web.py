@@ -21,6 +21,19 @@ Pages and endpoints (all JSON unless noted; errors are ``{"error": text}`` with 
     POST /api/enqueue  {eta?}
 
 No extra dependencies: the server is ``http.server.ThreadingHTTPServer``; the page is plain JS.
+
+Who may use it (services/labeler/websec.py has the checks):
+
+* every request's ``Host`` must name this server (a loopback name when it binds to loopback), so a web page
+  elsewhere cannot reach it through DNS rebinding;
+* every POST must be same-origin (``Origin``, when the browser sends one, equals ``Host``) and carry the
+  page's per-session token (``X-Weaksight-Token``, HMAC of the session cookie the page set): a cross-site
+  form or fetch has neither;
+* bound beyond loopback the page needs a login: a token (``labeler.web_token``, ``serve-web --token``; one is
+  made and logged when none is set), given once as ``/?token=...`` (kept in an HttpOnly cookie) or as
+  ``Authorization: Bearer ...`` by scripts;
+* ``Content-Length`` is checked (not a number or negative: 400, over MAX_BODY: 413) and bad input is a
+  400 with the reason, never a 500.
 """
 
 from __future__ import annotations
@@ -41,6 +54,7 @@ from services.labeler.core import Labeler
 from services.labeler.features import FeatureError
 from services.labeler.queue import QueueError
 from services.labeler.store import LabelerError, decode_depth
+from services.labeler.websec import Denied, WebGuard
 
 if TYPE_CHECKING:
     from common.recording import FrameLookup
@@ -99,10 +113,16 @@ def _json_safe(x: Any) -> Any:
     return x
 
 
+BAD_INPUT = (LabelerError, QueueError, FeatureError, ValueError, TypeError, KeyError, OverflowError)
+
+
 class _Handler(BaseHTTPRequestHandler):
     core: Labeler  # set on the subclass made per server
     frames: FrameLookup | None = None
+    guard: WebGuard
     server_version = "weaksight-labeler/1"
+    timeout = 10.0  # a client that claims a body and never sends it must not hold a thread forever
+    _cookies: list[str]
 
     def log_message(self, fmt: str, *args: Any) -> None:
         log.debug("%s " + fmt, self.address_string(), *args)
@@ -113,6 +133,8 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
+        for c in getattr(self, "_cookies", ()):
+            self.send_header("Set-Cookie", c)
         self.end_headers()
         self.wfile.write(body)
 
@@ -123,9 +145,7 @@ class _Handler(BaseHTTPRequestHandler):
         self._json({"error": text}, status)
 
     def _body(self) -> dict[str, Any]:
-        n = int(self.headers.get("Content-Length") or 0)
-        if n > MAX_BODY:
-            raise LabelerError(f"request body: {n} bytes is over the {MAX_BODY}-byte limit")
+        n = self.guard.content_length(self.headers.get("Content-Length"), MAX_BODY)
         raw = self.rfile.read(n) if n else b"{}"
         try:
             body = json.loads(raw or b"{}")
@@ -136,14 +156,25 @@ class _Handler(BaseHTTPRequestHandler):
         return body
 
     def _dispatch(self, method: str) -> None:
-        url = urlparse(self.path)
-        q = {k: v[-1] for k, v in parse_qs(url.query).items()}
+        self._cookies = []
         try:
+            url = urlparse(self.path)
+            q = {k: v[-1] for k, v in parse_qs(url.query).items()}
+            login = self.guard.check(method, url.path, q, self.headers)
+            if login is not None:  # /?token=...: keep it in a cookie, then show the page without it
+                self.send_response(HTTPStatus.SEE_OTHER)
+                self.send_header("Location", "/")
+                self.send_header("Set-Cookie", login)
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+                return
             handled = self._route(method, url.path, q)
             if not handled:
                 self._error(HTTPStatus.NOT_FOUND, f"{method} {url.path}: no such page or endpoint")
-        except (LabelerError, QueueError, FeatureError) as e:
-            self._error(HTTPStatus.BAD_REQUEST, str(e))
+        except Denied as e:
+            self._error(e.status, str(e))
+        except BAD_INPUT as e:
+            self._error(HTTPStatus.BAD_REQUEST, str(e) or type(e).__name__)
         except BrokenPipeError:
             pass
         except Exception as e:  # keep serving; the page shows the text
@@ -234,7 +265,7 @@ class _Handler(BaseHTTPRequestHandler):
                 self._json({"ok": True, "event_id": ev.event_id, "n": len(ids), "label": lab})
                 return True
             if path == "/api/undo":
-                self._json(core.undo(body.get("event_id"), body.get("source")))
+                self._json(core.undo(_opt_str(body, "event_id"), _opt_str(body, "source")))
                 return True
             if path == "/api/propagate":
                 tau = body.get("tau")
@@ -272,8 +303,20 @@ class _Handler(BaseHTTPRequestHandler):
         p = (STATIC / name).resolve()
         if STATIC.resolve() not in p.parents or not p.is_file():
             return False
-        self._send(200, p.read_bytes(), STATIC_TYPES.get(p.suffix, "application/octet-stream"))
+        body = p.read_bytes()
+        if name == "index.html":  # a new session: its cookie, and its token in the page for app.js
+            cookie, token = self.guard.new_session()
+            self._cookies.append(cookie)
+            body = body.replace(b"{{session_token}}", token.encode())
+        self._send(200, body, STATIC_TYPES.get(p.suffix, "application/octet-stream"))
         return True
+
+
+def _opt_str(body: dict[str, Any], name: str) -> str | None:
+    v = body.get(name)
+    if v is not None and not isinstance(v, str):
+        raise LabelerError(f"{name}: expected a string or null, got {v!r}"[:200])
+    return v
 
 
 def _qint(q: dict[str, str], name: str, default: int) -> int:
@@ -290,17 +333,36 @@ class LabelerWeb:
     """The page's server; ``port=0`` picks a free port (see ``.url``)."""
 
     def __init__(
-        self, core: Labeler, host: str = "127.0.0.1", port: int = 8765, frames: FrameLookup | None = None
+        self,
+        core: Labeler,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        frames: FrameLookup | None = None,
+        token: str | None = None,
     ):
-        handler = type("LabelerHandler", (_Handler,), {"core": core, "frames": frames})
-        self.httpd = ThreadingHTTPServer((host, port), handler)
+        if not 0 <= port <= 65535:
+            raise LabelerError(f"web port: {port} is not a TCP port (0-65535)")
+        self.guard = WebGuard(host, token)
+        handler = type("LabelerHandler", (_Handler,), {"core": core, "frames": frames, "guard": self.guard})
+        try:
+            self.httpd = ThreadingHTTPServer((host, port), handler)
+        except (OSError, OverflowError) as e:
+            raise LabelerError(f"web: cannot listen on {host}:{port} ({e})") from None
         self.httpd.daemon_threads = True
         self.thread: threading.Thread | None = None
+        if self.guard.generated:
+            log.warning(
+                "labelling page beyond loopback: log in once with %s?token=%s", self.url, self.guard.token
+            )
 
     @property
     def url(self) -> str:
         host, port = self.httpd.server_address[:2]
         return f"http://{host}:{port}/"
+
+    def session_headers(self) -> dict[str, str]:
+        """Headers a local script sends with its POSTs (what the page's JavaScript sends)."""
+        return self.guard.script_headers()
 
     def start(self) -> LabelerWeb:
         self.thread = threading.Thread(

@@ -35,6 +35,18 @@ class RawFrame:
     stamp: float | None = None  # capture time when the source knows it
 
 
+@dataclass
+class BadFrame:
+    """A frame that could not be read (a corrupt or missing image): skipped and counted, the stream goes on."""
+
+    index: int
+    video: str
+    reason: str
+
+
+READ_ERRORS = (SourceError, OSError, ValueError, cv2.error)
+
+
 class Reader(ABC):
     """One recorded or live stream of RawFrames."""
 
@@ -43,8 +55,9 @@ class Reader(ABC):
     live: bool = False  # a live camera cannot be rewound (loop, start are frame counts)
 
     @abstractmethod
-    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame]:
-        """Frames start, start + stride, ... below stop (per video). Called again for every loop."""
+    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame | BadFrame]:
+        """Frames start, start + stride, ... below stop (per video), a `BadFrame` for each one that could not
+        be read. Called again for every loop."""
 
     def __len__(self) -> int:
         return 0

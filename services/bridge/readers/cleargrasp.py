@@ -10,7 +10,9 @@ from typing import Any
 from common.dataset import Intrinsics
 from services.bridge.readers.base import (
     MM,
+    READ_ERRORS,
     SAMPLE_FPS,
+    BadFrame,
     RawFrame,
     Reader,
     SourceError,
@@ -71,11 +73,15 @@ class ClearGraspSampleReader(Reader):
     def __len__(self) -> int:
         return len(self.items)
 
-    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame]:
+    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame | BadFrame]:
         for i in indices(len(self.items), start, stop, stride):
             sid, v = self.items[i]
-            color = read_color(self.root / f"{sid}-{v}-rgb.jpg")
-            depth = read_depth(self.root / f"{sid}-{v}-depth-mm.png")
+            try:
+                color = read_color(self.root / f"{sid}-{v}-rgb.jpg")
+                depth = read_depth(self.root / f"{sid}-{v}-depth-mm.png")
+            except READ_ERRORS as e:
+                yield BadFrame(i, f"{self.root.name}/{sid}-{v}", str(e))
+                continue
             yield RawFrame(i, color, depth, self.intrinsics, MM, None, f"{self.root.name}/{sid}-{v}")
 
 

@@ -6,7 +6,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from common.dataset import VideoReader, find_videos
-from services.bridge.readers.base import RawFrame, Reader, SourceError, indices
+from services.bridge.readers.base import READ_ERRORS, BadFrame, RawFrame, Reader, SourceError, indices
 
 KIND = "folder"
 
@@ -36,11 +36,15 @@ class VideoFolderReader(Reader):
         rel = video.relative_to(self.root).as_posix() if video != self.root else ""
         return rel or video.name
 
-    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame]:
+    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame | BadFrame]:
         for video, reader in zip(self.videos, self.readers, strict=True):
             scale = float(reader.manifest.depth_scale)
             for i in indices(len(reader), start, stop, stride):
-                vf = reader[i]
+                try:
+                    vf = reader[i]
+                except READ_ERRORS as e:  # one corrupt file must not end the recording: skipped, counted
+                    yield BadFrame(i, self._video_id(video), str(e))
+                    continue
                 yield RawFrame(
                     i, vf.color, vf.depth, reader.intrinsics, scale, vf.pose, self._video_id(video)
                 )

@@ -9,7 +9,16 @@ from pathlib import Path
 import numpy as np
 
 from common.dataset import Intrinsics
-from services.bridge.readers.base import RawFrame, Reader, SourceError, indices, read_color, read_depth
+from services.bridge.readers.base import (
+    READ_ERRORS,
+    BadFrame,
+    RawFrame,
+    Reader,
+    SourceError,
+    indices,
+    read_color,
+    read_depth,
+)
 
 KIND = "tum"
 TUM_DEPTH_SCALE = 1.0 / 5000.0  # TUM RGB-D: 16-bit PNG, 5000 units per metre
@@ -117,13 +126,16 @@ class TumReader(Reader):
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame]:
+    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame | BadFrame]:
         for i in indices(len(self.pairs), start, stop, stride):
             t, cname, dname = self.pairs[i]
             j = _nearest(self.pose_stamps, t, TUM_MAX_DT_S)
             pose = self.poses[j] if j is not None else None
-            color = read_color(self.root / cname)
-            depth = read_depth(self.root / dname)
+            try:
+                color, depth = read_color(self.root / cname), read_depth(self.root / dname)
+            except READ_ERRORS as e:
+                yield BadFrame(i, self.root.name, str(e))
+                continue
             yield RawFrame(i, color, depth, self.intrinsics, TUM_DEPTH_SCALE, pose, self.root.name, stamp=t)
 
 

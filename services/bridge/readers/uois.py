@@ -10,7 +10,9 @@ from pathlib import Path
 from common.dataset import Intrinsics
 from services.bridge.readers.base import (
     MM,
+    READ_ERRORS,
     SAMPLE_FPS,
+    BadFrame,
     RawFrame,
     Reader,
     SourceError,
@@ -49,11 +51,15 @@ class UoisSampleReader(Reader):
     def __len__(self) -> int:
         return len(self.ids)
 
-    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame]:
+    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame | BadFrame]:
         for i in indices(len(self.ids), start, stop, stride):
             fid = self.ids[i]
-            color = read_color(self.root / f"{fid}-color.png")
-            depth = read_depth(self.root / f"{fid}-depth.png")
+            try:
+                color = read_color(self.root / f"{fid}-color.png")
+                depth = read_depth(self.root / f"{fid}-depth.png")
+            except READ_ERRORS as e:
+                yield BadFrame(i, f"{self.root.name}/{fid}", str(e))
+                continue
             yield RawFrame(i, color, depth, self.intrinsics, MM, None, f"{self.root.name}/{fid}")
 
 

@@ -34,14 +34,23 @@ class StoreDB:
         self.root = Path(root)
         if not create and not (self.root / DB_NAME).exists():
             raise LabelerError(f"store: no labeler store at {self.root} (missing {DB_NAME})")
-        self.root.mkdir(parents=True, exist_ok=True)
+        if self.root.exists() and not self.root.is_dir():
+            raise LabelerError(f"store: {self.root} is a file, not a store folder")
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise LabelerError(f"store: cannot create the store folder {self.root} ({e.strerror or e})") from None
         self.durability = durability
         self.blobs = BlobStore(self.root / "blobs", durability)
         self._local = threading.local()
         self._write_lock = threading.RLock()
         self._conns: list[sqlite3.Connection] = []
-        create_tables(self.db)
-        stored = self.get_meta("classes")
+        try:
+            create_tables(self.db)
+            stored = self.get_meta("classes")
+        except sqlite3.DatabaseError as e:  # a truncated or foreign file where labeler.db should be
+            self.close()
+            raise LabelerError(f"store: {self.root / DB_NAME} is not a readable labeler database ({e})") from None
         if stored is None:
             self.set_meta("classes", json.dumps(list(classes or CATEGORIES)))
             self.set_meta("schema", str(SCHEMA))

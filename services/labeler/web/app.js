@@ -10,8 +10,12 @@ function status(text, error = false) {
   s.className = error ? "error" : "";
 }
 
+// every POST carries the session token the server put in the page (it refuses cross-site requests without it)
+const TOKEN = document.querySelector("meta[name='session-token']").content;
+
 async function api(path, body) {
-  const opts = body === undefined ? {} : { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) };
+  const headers = { "Content-Type": "application/json", "X-Weaksight-Token": TOKEN };
+  const opts = body === undefined ? {} : { method: "POST", headers, body: JSON.stringify(body) };
   const r = await fetch(path, opts);
   const data = await r.json();
   if (!r.ok) throw new Error(data.error || r.statusText);
