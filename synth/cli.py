@@ -80,7 +80,10 @@ def _views_job(job: tuple[str, str, int, float, int]) -> str:
     from synth.views import virtual_depth_views
 
     src, dst, num_points, noise_std, seed = job
-    depth = virtual_depth_views(src, num_points=num_points, noise_std=noise_std, seed=seed)
+    try:
+        depth = virtual_depth_views(src, num_points=num_points, noise_std=noise_std, seed=seed)
+    except (ValueError, OSError, RuntimeError) as e:  # one unreadable mesh must not stop the folder
+        return f"skip:{src}: {e}"
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(dst, depth=depth)
     return dst
@@ -115,13 +118,12 @@ def views(
     files = sorted(p for p in meshes.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
     if not files:
         raise typer.BadParameter(f"--meshes: no {'/'.join(MESH_SUFFIXES)} files under {meshes}")
-    index: dict[str, list[str]] = {}
-    jobs = []
+    jobs, where = [], {}  # where: source file -> (class, .npz path relative to out)
     for i, f in enumerate(files):
         rel = f.relative_to(meshes)
         cls = rel.parts[0] if len(rel.parts) > 1 else "unlabelled"
         dst = out / cls / (f.stem + ".npz")
-        index.setdefault(cls, []).append(str(dst.relative_to(out)))
+        where[str(f)] = (cls, str(dst.relative_to(out)))
         jobs.append((str(f), str(dst), num_points, noise_std, seed + i))
     columns = (
         TextColumn("[bold]{task.description}"),
@@ -129,18 +131,31 @@ def views(
         MofNCompleteColumn(),
         TimeRemainingColumn(),
     )
+    skipped: list[str] = []  # "file: why" of every mesh that could not be read
     with Progress(*columns) as prog:
         task = prog.add_task("virtual views", total=len(jobs))
-        if workers == 1:
-            for job in jobs:
-                _views_job(job)
+        pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+        try:
+            for res in pool.map(_views_job, jobs) if pool else map(_views_job, jobs):
+                if res.startswith("skip:"):
+                    skipped.append(res[len("skip:") :])
                 prog.advance(task)
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for _ in pool.map(_views_job, jobs):
-                    prog.advance(task)
+        finally:
+            if pool is not None:
+                pool.shutdown()
+    bad = {line.split(": ", 1)[0] for line in skipped}
+    index: dict[str, list[str]] = {}
+    for src, (cls, rel) in where.items():
+        if src not in bad:
+            index.setdefault(cls, []).append(rel)
+    if not index:
+        raise typer.BadParameter(
+            f"--meshes: none of the {len(files)} meshes under {meshes} could be read, e.g. {skipped[0]}"
+        )
     out.mkdir(parents=True, exist_ok=True)
     meta = {"classes": sorted(index), "files": index, "shape": [30, 224, 224], "unit": "m"}
+    if skipped:  # kept in index.json too, so the unreadable files can be fixed or removed
+        meta["skipped"] = skipped
     (out / "index.json").write_text(json.dumps(meta, indent=1))
     if preview:
         import cv2
@@ -151,7 +166,12 @@ def views(
             depth = np.load(out / rels[0])["depth"]
             strip = np.concatenate([colorize_depth(d) for d in depth[::3]], 1)
             cv2.imwrite(str(out / f"{cls}_views.png"), strip[..., ::-1])
-    typer.echo(f"wrote {len(files)} models x 30 views for {len(index)} classes to {out}")
+    n_ok = sum(len(r) for r in index.values())
+    typer.echo(f"wrote {n_ok} models x 30 views for {len(index)} classes to {out}")
+    if skipped:
+        typer.echo(f"skipped {len(skipped)} unreadable meshes:", err=True)
+        for line in skipped:
+            typer.echo(f"  {line}", err=True)
 
 
 @app.command()

@@ -208,3 +208,39 @@ def to_open3d(mesh: Mesh):
     )
     m.vertex_normals = o3d.utility.Vector3dVector(mesh.vertex_normals())
     return m
+
+
+def read_off(path) -> Mesh:
+    """A mesh from an OFF file, including ModelNet40's common first line ``OFF<n> <m> <k>`` (the counts glued
+    to the keyword, which open3d refuses); polygons are fanned into triangles. ValueError names the file."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        words = path.read_text(errors="replace").split("\n")
+    except OSError as e:
+        raise ValueError(f"mesh: cannot read {path} ({e.strerror or e})") from None
+    lines = [w.split("#", 1)[0].strip() for w in words]
+    lines = [w for w in lines if w]
+    if not lines or not lines[0].upper().startswith("OFF"):
+        raise ValueError(f"mesh: {path} does not start with OFF")
+    head = lines[0][3:].split()  # 'OFF' alone, or 'OFF490 518 0'
+    body = lines[1:]
+    if not head:
+        head, body = (body[0].split() if body else []), body[1:]
+    try:
+        nv, nf = int(head[0]), int(head[1])
+        verts = np.array([[float(x) for x in body[i].split()[:3]] for i in range(nv)], dtype=float)
+        tris: list[list[int]] = []
+        for line in body[nv : nv + nf]:
+            nums = [int(x) for x in line.split()]
+            idx = nums[1 : 1 + nums[0]]
+            tris += [[idx[0], idx[j], idx[j + 1]] for j in range(1, len(idx) - 1)]
+    except (IndexError, ValueError):
+        raise ValueError(f"mesh: {path} is not a valid OFF file (bad counts, vertex or face line)") from None
+    if verts.shape != (nv, 3) or not np.isfinite(verts).all():
+        raise ValueError(f"mesh: {path} has malformed vertices")
+    faces = np.array(tris, dtype=np.int32).reshape(-1, 3)
+    if len(faces) == 0 or faces.min() < 0 or faces.max() >= nv:
+        raise ValueError(f"mesh: {path} has no faces or a face index outside its {nv} vertices")
+    return Mesh(verts, faces)

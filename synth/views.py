@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from synth.meshes import Mesh, rotation_x, rotation_y, rotation_z
+from synth.meshes import Mesh, read_off, rotation_x, rotation_y, rotation_z
 
 
 @dataclass
@@ -122,6 +122,8 @@ def _load_mesh(mesh) -> Mesh:
         path = Path(mesh)
         if not path.exists():
             raise FileNotFoundError(f"mesh: no such file {path}")
+        if path.suffix.lower() == ".off":  # our own reader: open3d refuses ModelNet40's 'OFF<n> <m> <k>'
+            return read_off(path)
         m = o3d.io.read_triangle_mesh(str(path))
         if len(m.triangles) == 0:
             raise ValueError(f"mesh: {path} has no triangles (unreadable or a point cloud)")

@@ -115,3 +115,65 @@ def test_shared_data_has_no_cad_models():
         assert views.shape == (30, 224, 224) and (views > 0).any()
     else:
         assert any(SHARED_DATA.rglob("*.png"))  # real RGB-D frames, but no meshes
+
+
+CUBE_OFF = """{head}
+# a unit cube, quads (fanned into triangles by the reader)
+{verts}
+4 0 1 2 3
+4 4 5 6 7
+4 0 1 5 4
+4 2 3 7 6
+4 1 2 6 5
+4 0 3 7 4
+"""
+CUBE_VERTS = "\n".join(f"{x} {y} {z}" for z in (0, 1) for x, y in ((0, 0), (1, 0), (1, 1), (0, 1)))
+
+
+@pytest.mark.parametrize("head", ["OFF\n8 6 0", "OFF8 6 0", "off 8 6 0"])
+def test_off_reader_accepts_modelnet40_first_lines(tmp_path, head):
+    from synth.meshes import read_off
+
+    p = tmp_path / "cube.off"
+    p.write_text(CUBE_OFF.format(head=head, verts=CUBE_VERTS))
+    m = read_off(p)
+    assert m.vertices.shape == (8, 3) and m.triangles.shape == (12, 3)
+    views = virtual_depth_views(p, num_points=5000, seed=0)
+    assert views.shape == (30, 224, 224) and (views > 0).any()
+
+
+@pytest.mark.parametrize(
+    "text,why",
+    [
+        ("PLY\n", "does not start with OFF"),
+        ("OFF\n8 6 0\n0 0 0\n", "not a valid OFF"),
+        ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n", "face index"),
+    ],
+)
+def test_off_reader_names_what_is_wrong(tmp_path, text, why):
+    from synth.meshes import read_off
+
+    p = tmp_path / "bad.off"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=why):
+        read_off(p)
+
+
+def test_views_skips_and_lists_unreadable_meshes(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from synth.cli import app
+
+    for cls in ("cans", "bottles"):
+        (tmp_path / "m" / cls).mkdir(parents=True)
+        (tmp_path / "m" / cls / "good.off").write_text(CUBE_OFF.format(head="OFF8 6 0", verts=CUBE_VERTS))
+    (tmp_path / "m" / "cans" / "broken.off").write_text("OFF\n99 1 0\n")
+    args = ["views", "--meshes", str(tmp_path / "m"), "--out", str(tmp_path / "v"), "--num-points", "3000"]
+    r = CliRunner().invoke(app, [*args, "--no-preview"])
+    assert r.exit_code == 0, r.output
+    assert "skipped 1 unreadable meshes" in r.output and "broken.off" in r.output
+    index = json.loads((tmp_path / "v" / "index.json").read_text())
+    assert index["files"] == {"bottles": ["bottles/good.npz"], "cans": ["cans/good.npz"]}
+    assert len(index["skipped"]) == 1 and "broken.off" in index["skipped"][0]
