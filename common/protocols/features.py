@@ -13,7 +13,7 @@ import numpy as np
 from common.bus import Bus, Request
 from common.codec import Codec
 from common.messages import FeatureReply, FeatureRequest
-from common.protocols.base import ProtocolError, handler
+from common.protocols.base import ProtocolError, Refused, handler
 
 Features = tuple[np.ndarray, str, tuple[int, int]]  # (B, d) features, model version, block dims
 
@@ -35,7 +35,8 @@ class FeatureClient:
                 return np.asarray(r.features), r.model_version, (int(r.block_dims[0]), int(r.block_dims[1]))
         if not replies:
             raise ProtocolError(f"{self.key}: no recognizer answered the feature request (is one running?)")
-        raise ProtocolError(f"{self.key}: feature request failed: {'; '.join(errors)}")
+        # a recognizer answered and refused these crops: the request, not the network, is at fault
+        raise Refused(f"{self.key}: feature request failed: {'; '.join(errors)}")
 
     __call__ = features  # a FeatureFn (services/labeler/features.py)
 

@@ -307,6 +307,7 @@ class Labeler:
         return {
             "n_proposals": n,
             "features_missing": missing,  # stored proposals without features of the current model
+            "features_failed": len(self.store.feature_failed()),  # given up on: see store.feature_failed()
             "feature_model": self.features.current_version,
             "labels": counts,
             "last_propagation": None if last is None else last["report"],

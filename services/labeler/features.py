@@ -290,6 +290,8 @@ def compute_features(
 
 def _compute(store, fstore, feature_fn, only_missing, batch_size, progress, ids, guess) -> dict[str, Any]:
     recs = store.query(ids=list(ids)) if ids is not None else store.query()
+    given_up = {f["proposal_id"] for f in store.feature_failed()}  # poison proposals: recorded, not retried
+    recs = [r for r in recs if r.proposal_id not in given_up]
     version: str | None = None
     matrix: FeatureMatrix | None = None
     if guess is not None and (fstore.folder(guess) / "meta.json").exists():
@@ -342,7 +344,7 @@ def _compute(store, fstore, feature_fn, only_missing, batch_size, progress, ids,
             bar.stop()
     complete = False
     if matrix is not None:
-        rows = [rid - 1 for rid, _ in store.all_rows()]
+        rows = [rid - 1 for rid, pid in store.all_rows() if pid not in given_up]
         complete = bool(matrix.has(rows).all())
         if complete and ids is None:
             fstore.set_current(version)

@@ -27,6 +27,7 @@ from pydantic import Field
 from common.bus import Bus, Delivery
 from common.config import ServiceConfig
 from common.dataflow import Input, Output, Queries, Serves, cfg
+from common.limits import MAX_FEATURE_ATTEMPTS
 from common.messages import (
     Ack,
     CropPage,
@@ -40,6 +41,7 @@ from common.messages import (
     ProposalSet,
     TrainJob,
 )
+from common.protocols.base import ProtocolError, Refused
 from common.service import Service
 from services.labeler.api import LocalLabeler
 from services.labeler.core import DEFAULT_TAU, Labeler, LabelerSettings
@@ -50,6 +52,11 @@ from services.labeler.store import LabelerError
 from services.labeler.tracks import DEFAULT_RADIUS_M
 
 FEATURE_RETRY_S = 5.0  # wait before asking a recognizer again after a failed feature request
+
+
+def _transient(e: Exception) -> bool:
+    """Nobody answered (no recognizer yet, a timeout): not the proposals' fault, so no attempt is counted."""
+    return isinstance(e, ProtocolError) and not isinstance(e, Refused)
 
 
 class LabelerConfig(ServiceConfig):
@@ -259,24 +266,52 @@ class LabelerNode(Service):
             if not ids:
                 continue
             try:
-                info = compute_features(
-                    self.core.store,
-                    self.core.features,
-                    self.core.feature_fn,
-                    only_missing=True,
-                    batch_size=self.cfg.feature_batch,
-                    progress=False,
-                    ids=ids,
-                    expected_version=self.core.features.current_version,  # saves a probe request per batch
-                )
-                if self.core.features.current_version is None and info["model_version"]:
-                    self.core.features.set_current(info["model_version"])
+                info = self._features_of(ids)
                 self.count("features_computed", info["computed"])
-            except Exception as e:  # no recognizer yet: keep the ids, try again later
+            except Exception as e:
                 self.record_error(f"features: {e}")
                 self.count("feature_failures")
-                self._pending.put(ids)
-                self.stop_event.wait(FEATURE_RETRY_S)
+                if _transient(e):  # no recognizer yet: keep the ids, try again later
+                    self._pending.put(ids)
+                    self.stop_event.wait(FEATURE_RETRY_S)
+                else:  # a recognizer refused the batch, or a crop does not read: find which proposal
+                    self._one_by_one(ids)
+
+    def _features_of(self, ids: list[str]) -> dict[str, Any]:
+        info = compute_features(
+            self.core.store,
+            self.core.features,
+            self.core.feature_fn,
+            only_missing=True,
+            batch_size=self.cfg.feature_batch,
+            progress=False,
+            ids=ids,
+            expected_version=self.core.features.current_version,  # saves a probe request per batch
+        )
+        if self.core.features.current_version is None and info["model_version"]:
+            self.core.features.set_current(info["model_version"])
+        return info
+
+    def _one_by_one(self, ids: list[str]) -> None:
+        """After a refused batch: each proposal alone; one that keeps failing is recorded as failed after
+        MAX_FEATURE_ATTEMPTS tries (store.feature_failed) instead of being retried forever."""
+        retry = []
+        for pid in ids:
+            try:
+                self.count("features_computed", self._features_of([pid])["computed"])
+            except Exception as e:
+                if _transient(e):
+                    retry.append(pid)
+                elif self.core.store.note_feature_failure(pid, str(e), MAX_FEATURE_ATTEMPTS):
+                    self.count("features_failed")
+                    self.log.warning(
+                        "features of %s failed %d times, giving up: %s", pid, MAX_FEATURE_ATTEMPTS, e
+                    )
+                else:
+                    retry.append(pid)
+        if retry:
+            self._pending.put(retry)
+            self.stop_event.wait(FEATURE_RETRY_S)
 
     def _recompute(self, version: str, attempts: int = 30) -> None:
         if self.core.feature_fn is None:

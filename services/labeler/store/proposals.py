@@ -133,6 +133,27 @@ class ProposalTables(StoreDB):
             (res.duplicate if pid in raced else res.new).append(pid)
         return results
 
+    # --- feature failures (a poison proposal gets a bounded number of tries) ------------------------------
+    def note_feature_failure(self, proposal_id: str, reason: str, max_attempts: int) -> bool:
+        """One more failed feature attempt; True when that was the last one (recorded as failed for good)."""
+        with self.write() as db:
+            row = db.execute(
+                "SELECT attempts FROM feature_failures WHERE proposal_id=?", (proposal_id,)
+            ).fetchone()
+            attempts = (row["attempts"] if row else 0) + 1
+            db.execute(
+                "INSERT OR REPLACE INTO feature_failures(proposal_id, attempts, failed, reason, stamp) "
+                "VALUES(?,?,?,?,?)",
+                (proposal_id, attempts, int(attempts >= max_attempts), reason[:500], time.time()),
+            )
+        return attempts >= max_attempts
+
+    def feature_failed(self, ids: Sequence[str] | None = None) -> list[dict[str, Any]]:
+        """Proposals given up on (features failed too often): id, attempts, the last reason, when."""
+        rows = self.db.execute("SELECT * FROM feature_failures WHERE failed=1 ORDER BY stamp").fetchall()
+        want = None if ids is None else set(ids)
+        return [dict(r) for r in rows if want is None or r["proposal_id"] in want]
+
     def _known(self, ids: Sequence[str]) -> set[str]:
         out: set[str] = set()
         for i in range(0, len(ids), 500):

@@ -55,6 +55,11 @@ CREATE TABLE IF NOT EXISTS gp_decisions (
     entropy REAL NOT NULL, gp_model_id TEXT NOT NULL, PRIMARY KEY (run_id, proposal_id)
 );
 CREATE INDEX IF NOT EXISTS gp_decisions_entropy ON gp_decisions(run_id, entropy);
+-- proposals whose features failed (a poison crop): attempts so far; failed = 1 once they are given up on
+CREATE TABLE IF NOT EXISTS feature_failures (
+    proposal_id TEXT PRIMARY KEY, attempts INTEGER NOT NULL, failed INTEGER NOT NULL, reason TEXT NOT NULL,
+    stamp REAL NOT NULL
+);
 """
 
 
