@@ -97,6 +97,24 @@ for _name, (_m, _f, _doc) in BENCHES.items():
     _make_command(_name, _doc)
 
 
+@app.command("chaos")
+def bench_chaos(
+    json: JsonOpt = None,
+    quick: Annotated[bool, typer.Option("--quick", help="1,000 payloads per key (CI), not 10,000")] = False,
+    per_key: Annotated[int | None, typer.Option("--per-key", help="malformed payloads per input key")] = None,
+) -> None:
+    """Benchmark: malformed payloads on every input key of running services (counted, bounded, survived)."""
+    from bench.chaos import run_chaos_bench
+
+    t0 = time.perf_counter()
+    figures = run_chaos_bench(quick=quick, per_key=per_key)
+    figures["bench_wall_s"] = round(time.perf_counter() - t0, 2)
+    show("chaos", figures)
+    write_report(json, "chaos", figures, {"quick": quick, "per_key": figures["per_key"]})
+    if not figures["all_ok"]:
+        raise typer.Exit(1)
+
+
 @app.command("all")
 def bench_all(
     json: JsonOpt = Path("runs/bench.json"),
