@@ -220,8 +220,12 @@ class Codec:
         except ValidationError as e:
             err = e.errors()[0]
             loc = ".".join(str(p) for p in err["loc"])
+            text = err["msg"]
+            if text.startswith("Value error, ") and ": " in text:  # a whole-message check names its field
+                field, _, text = text[len("Value error, ") :].partition(": ")
+                loc = f"{loc}.{field}" if loc else field
             value = repr(err.get("input"))[:80]
-            raise CodecError(f"{kind}.{loc}: {err['msg']} (value {value})") from None
+            raise CodecError(f"{kind}.{loc}: {text} (value {value})") from None
 
 
 def _aligned(n: int) -> int:

@@ -55,15 +55,15 @@ def test_node_publishes_one_set_per_frame(scene, memory_network, memory_bus):
             assert len(got) == 1 and got[0].seq == seq
             assert got[0].status == "ok" and len(got[0].proposals) == inst.max()
             assert got[0].timings_ms["total"] > 0
-        # a bad frame is answered with an error set, and the node keeps going
+        # a frame whose depth does not match its size is refused at decode, counted, and the node goes on
         bad = frame.model_copy(update={"seq": 9, "depth": frame.depth[:100]})
         pub.put(bad)
-        err = collect(sub, 1)
-        assert err and err[0].status == "error" and "depth" in err[0].error
+        assert collect(sub, 1) == []
         pub.put(frame.model_copy(update={"seq": 10}))
         assert collect(sub, 1)[0].status == "ok"
         status = bus.request_one(bus.keys.status("segmenter", "seg0"), None, ServiceStatus, timeout=5)
-        assert status.counters["frames"] == 5 and status.counters["error"] == 1 and status.errors >= 1
+        assert status.counters["frames"] == 4 and status.rejected == 1 and status.errors >= 1
+        assert status.rejected_reasons == {"Frame.depth": 1}
     finally:
         node.stop()
 
