@@ -6,15 +6,21 @@ Two delivery semantics, chosen per stream (docs/PROTOCOL.md lists which stream u
   subscriber keeps only the newest ``depth`` samples. Every loss is counted: samples we overwrite locally
   (``dropped``) and samples that never arrived, found from gaps in the per-publisher sequence number that
   every put carries in its attachment (``lost``).
-* ``Delivery.RELIABLE`` - proposals the labeler stores, labels, jobs, model announcements. The publisher uses
-  BLOCK congestion control and the subscriber a bounded FIFO that blocks the network side when full, so a
-  slow consumer slows the producer down instead of losing data; memory stays bounded either way.
+* ``Delivery.RELIABLE`` - proposals the labeler stores, labels, jobs. The publisher uses BLOCK congestion
+  control; the subscriber keeps ``depth`` samples in memory and the rest in a bounded disk spill, in order
+  (common/inbox.py), so a slow consumer never blocks Zenoh's receive threads (which would stall every other
+  key and query of the link); a sample refused at the spill's byte limit is counted (``overflow``).
+* ``Delivery.NEWEST`` - a subscriber-side choice for state streams (model announcements, status): the
+  publisher is reliable, the subscriber keeps the newest sample per key (replaced ones counted
+  ``coalesced``).
 
 Where a sender must *know* that a message was taken (ingest into the store, a label, a job claim), it sends a
 request (`Bus.request`) and the receiver replies with an `Ack` after the fact is durable.
 
-No zenoh call is made inside a zenoh callback: callbacks only append to our own queues; decoding,
-handlers and replies run in our threads.
+No zenoh call is made inside a zenoh callback and no callback waits: callbacks only append to our own
+queues (common/inbox.py); decoding, handlers and replies run in our threads. A queryable's callback hands
+the query to its worker through a bounded queue; queries past the bound are answered "busy" by the worker
+(counted), so a flood of queries on one key neither blocks Zenoh nor delays other keys.
 
 Longer than 500 lines on purpose: the interface, the Zenoh bus and its in-memory twin share the inbox,
 attachment, parameter and reply code, and one file keeps the twin's behaviour next to what it imitates.
@@ -36,10 +42,10 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, Generic, Literal, TypeVar
 
-import msgpack
 from pydantic import BaseModel, Field, field_validator
 
 from common.codec import Codec, CodecError, encoding_for
+from common.inbox import FifoInbox, Inbox, LatestInbox, NewestInbox, pack_attachment, unpack_attachment
 from common.keys import Keys
 from common.messages import Message
 
@@ -51,6 +57,7 @@ R = TypeVar("R", bound=Message)
 class Delivery(StrEnum):
     LATEST = "latest"
     RELIABLE = "reliable"
+    NEWEST = "newest"  # subscribers only: newest sample per key (publishers of such streams are reliable)
 
 
 class BusConfig(BaseModel):
@@ -68,6 +75,9 @@ class BusConfig(BaseModel):
     depth_codec: Literal["raw", "png"] = "raw"
     jpeg_quality: int = Field(90, ge=1, le=100)
     query_timeout_s: float = Field(10.0, gt=0)
+    spill_dir: Path | None = Field(None, description="where full reliable inboxes spill (None: the temp dir)")
+    spill_max_mb: float = Field(256.0, gt=0, description="disk a reliable inbox may spill, MiB")
+    query_depth: int = Field(256, ge=1, description="queries waiting per queryable; more are answered busy")
 
     @field_validator("connect", "listen")
     @classmethod
@@ -92,6 +102,9 @@ class StreamStats:
     received: int = 0
     dropped: int = 0  # overwritten in our keep-latest slot
     lost: int = 0  # sequence gaps: never reached us
+    spilled: int = 0  # reliable samples that waited on disk (not lost)
+    overflow: int = 0  # reliable samples refused: memory and spill full (lost, counted)
+    coalesced: int = 0  # newest-per-key samples replaced by a newer one of the same key (by design)
     decode_errors: int = 0
     last_error: str = ""
     sent: int = 0
@@ -112,84 +125,10 @@ class Envelope(Generic[M]):
     size: int = 0
 
 
-_ATT = "ws1"  # attachment tag: [tag, publisher id, seq, sent_at]
-
-
-def _pack_attachment(pid: str, seq: int) -> bytes:
-    return msgpack.packb([_ATT, pid, seq, time.time()])
-
-
-def _unpack_attachment(raw: bytes | None) -> tuple[str, int, float]:
-    if not raw:
-        return "", -1, 0.0
-    try:
-        tag, pid, seq, sent = msgpack.unpackb(raw)
-        if tag == _ATT:
-            return str(pid), int(seq), float(sent)
-    except Exception:
-        pass
-    return "", -1, 0.0
-
-
-class _Inbox:
-    """The consumer side of a subscription: keep-latest slot or bounded blocking FIFO, with counters."""
-
-    def __init__(self, delivery: Delivery, depth: int, stats: StreamStats):
-        self.delivery, self.depth, self.stats = delivery, max(1, depth), stats
-        self.items: deque = deque()
-        self.cond = threading.Condition()
-        self.closed = False
-        self.last_seq: dict[str, int] = {}
-
-    def push(self, item: tuple[str, bytes, bytes | None]) -> None:
-        pid, seq, _ = _unpack_attachment(item[2])
-        with self.cond:
-            # gaps are counted on arrival: a sample we overwrite below is `dropped`, never also `lost`
-            self.note_seq(pid, seq)
-            if self.delivery is Delivery.LATEST:
-                if len(self.items) >= self.depth:
-                    self.items.popleft()
-                    self.stats.dropped += 1
-            else:
-                while len(self.items) >= self.depth and not self.closed:
-                    self.cond.wait(0.1)  # back-pressure into the transport (BLOCK end to end)
-            if self.closed:
-                return
-            self.items.append(item)
-            self.cond.notify_all()
-
-    def pop(self, timeout: float | None) -> tuple[str, bytes, bytes | None] | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        with self.cond:
-            while not self.items and not self.closed:
-                left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0:
-                    return None
-                self.cond.wait(left)
-            if not self.items:
-                return None
-            item = self.items.popleft()
-            self.cond.notify_all()
-            return item
-
-    def note_seq(self, pid: str, seq: int) -> None:
-        if seq < 0:
-            return
-        last = self.last_seq.get(pid)
-        if last is not None and seq > last + 1:
-            self.stats.lost += seq - last - 1
-        self.last_seq[pid] = seq
-
-    def close(self) -> None:
-        with self.cond:
-            self.closed = True
-            self.cond.notify_all()
-
-
 class Subscription(Generic[M]):
     """Typed receiving end. `recv` returns the next valid message; bad ones are counted, logged and skipped."""
 
-    def __init__(self, key: str, cls: type[M], inbox: _Inbox, codec: Codec, closer: Callable[[], None]):
+    def __init__(self, key: str, cls: type[M], inbox: Inbox, codec: Codec, closer: Callable[[], None]):
         self.key, self.cls, self._inbox, self._codec, self._closer = key, cls, inbox, codec, closer
         self.stats = inbox.stats
 
@@ -201,7 +140,7 @@ class Subscription(Generic[M]):
             if item is None:
                 return None
             key, payload, att = item
-            pid, seq, sent = _unpack_attachment(att)
+            pid, seq, sent = unpack_attachment(att)
             try:
                 msg = self._codec.decode(payload, self.cls)
             except CodecError as e:
@@ -217,7 +156,30 @@ class Subscription(Generic[M]):
         return None if env is None else env.msg
 
     def pending(self) -> int:
-        return len(self._inbox.items)
+        with self._inbox.cond:
+            return self._inbox.pending()
+
+    def take(self, n: int) -> list[M]:
+        """Up to `n` messages already waiting, without waiting (bad ones counted and skipped)."""
+        out: list[M] = []
+        while len(out) < n:
+            msg = self.recv(0.0)
+            if msg is None:
+                break
+            out.append(msg)
+        return out
+
+    def add_waker(self, ev: threading.Event) -> None:
+        """`ev` is set on every arrival (and on close): a `FairScheduler` waits on one event for many inputs."""
+        with self._inbox.cond:
+            self._inbox.wakers.append(ev)
+            if self._inbox.pending():
+                ev.set()
+
+    def remove_waker(self, ev: threading.Event) -> None:
+        with self._inbox.cond:
+            if ev in self._inbox.wakers:
+                self._inbox.wakers.remove(ev)
 
     def __iter__(self) -> Iterator[M]:
         while not self._inbox.closed:
@@ -237,12 +199,18 @@ class Publisher(Generic[M]):
         self.stats = StreamStats()
         self._lock = threading.Lock()
 
-    def put(self, msg: M) -> int:
+    def encode(self, msg: M) -> bytes:
         if not isinstance(msg, self.cls):
             raise TypeError(f"{self.key}: expected {self.cls.kind}, got {type(msg).__name__}")
-        payload = self._codec.encode(msg)
+        return self._codec.encode(msg)
+
+    def put(self, msg: M) -> int:
+        return self.put_payload(self.encode(msg))
+
+    def put_payload(self, payload: bytes) -> int:
+        """Publish an already encoded message (one `encode` serves an outbox and the wire)."""
         with self._lock:  # sequence numbers must reach the wire in order
-            att = _pack_attachment(self._pid, next(self._seq))
+            att = pack_attachment(self._pid, next(self._seq))
             self._send(payload, att)
         self.stats.sent += 1
         self.stats.bytes += len(payload)
@@ -270,9 +238,19 @@ class Bus(ABC):
         self.keys = Keys(self.config.prefix)
         self.codec = self.config.codec()
         self.id = uuid.uuid4().hex[:12]
+        self.queries_refused: dict[str, int] = {}  # per served key: queries answered "busy"
 
     @abstractmethod
     def publisher(self, key: str, cls: type[M], delivery: Delivery = Delivery.RELIABLE) -> Publisher[M]: ...
+
+    def inbox(self, delivery: Delivery, depth: int) -> Inbox:
+        """The receiving queue of one subscription (the same for Zenoh and in memory): never waits on push."""
+        stats, delivery = StreamStats(), Delivery(delivery)
+        if delivery is Delivery.LATEST:
+            return LatestInbox(depth, stats)
+        if delivery is Delivery.NEWEST:
+            return NewestInbox(depth, stats)
+        return FifoInbox(depth, stats, self.config.spill_dir, int(self.config.spill_max_mb * 2**20))
 
     @abstractmethod
     def subscribe(
@@ -393,7 +371,8 @@ class ZenohBus(Bus):
 
     def publisher(self, key: str, cls: type[M], delivery: Delivery = Delivery.RELIABLE) -> Publisher[M]:
         z = self._z
-        cc = z.CongestionControl.BLOCK if delivery is Delivery.RELIABLE else z.CongestionControl.DROP
+        latest = Delivery(delivery) is Delivery.LATEST
+        cc = z.CongestionControl.DROP if latest else z.CongestionControl.BLOCK
         zpub = self.session.declare_publisher(
             key, encoding=encoding_for(cls), congestion_control=cc, reliability=z.Reliability.RELIABLE
         )
@@ -409,7 +388,7 @@ class ZenohBus(Bus):
     def subscribe(
         self, key: str, cls: type[M], delivery: Delivery = Delivery.RELIABLE, depth: int = 64
     ) -> Subscription[M]:
-        inbox = _Inbox(delivery, depth, StreamStats())
+        inbox = self.inbox(delivery, depth)
 
         def on_sample(sample: Any) -> None:  # zenoh thread: copy out and return, no zenoh calls
             att = sample.attachment
@@ -429,20 +408,39 @@ class ZenohBus(Bus):
     def serve(
         self, key: str, handler: Callable[[Request], Reply], request_type: type[Message] | None = None
     ) -> Callable[[], None]:
-        z = self._z
-        q = self.session.declare_queryable(key, z.handlers.FifoChannel(256))
-        self._decls.append(q)
+        waiting: deque[Any] = deque()  # queries for the worker, at most `query_depth`
+        refused: deque[Any] = deque()  # past the bound: the worker answers them "busy"
+        cond = threading.Condition()
         stop = threading.Event()
-        # receive through the handler object, not `q`: q.recv() holds a borrow of `q` that makes q.undeclare()
-        # from another thread fail ("Already borrowed"), so the worker would never wake up
-        inbox = q.handler
+        depth = self.config.query_depth
+
+        def on_query(query: Any) -> None:  # zenoh thread: hand over and return, never wait, no zenoh calls
+            with cond:
+                (waiting if len(waiting) < depth else refused).append(query)
+                cond.notify()
+
+        q = self.session.declare_queryable(key, on_query)
+        self._decls.append(q)
 
         def worker() -> None:
-            while not stop.is_set():
-                try:
-                    query = inbox.recv()
-                except Exception:
-                    return
+            while True:
+                with cond:
+                    while not waiting and not refused and not stop.is_set():
+                        cond.wait(0.5)
+                    if stop.is_set():
+                        return
+                    busy = list(refused)
+                    refused.clear()
+                    query = waiting.popleft() if waiting else None
+                for b in busy:
+                    self.queries_refused[key] = self.queries_refused.get(key, 0) + 1
+                    try:
+                        b.reply_err(f"busy: more than {depth} queries waiting on {key}; retry later")
+                        b.drop()
+                    except Exception:
+                        pass
+                if query is None:
+                    continue
                 try:
                     payload = query.payload.to_bytes() if query.payload is not None else b""
                     req = Request(str(query.key_expr), _parse_params(str(query.parameters)), None, payload)
@@ -471,6 +469,8 @@ class ZenohBus(Bus):
                 q.undeclare()
             except Exception:
                 pass
+            with cond:
+                cond.notify_all()
             # let the worker leave recv() before the interpreter can finalise: a daemon thread still inside
             # zenoh at exit is torn down mid-Rust-frame and the process aborts ("FATAL: exception not rethrown")
             if t is not threading.current_thread():
@@ -543,7 +543,7 @@ class MemoryNetwork:
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.subs: list[tuple[str, _Inbox]] = []
+        self.subs: list[tuple[str, Inbox]] = []
         self.servers: list[tuple[str, Callable[[str, bytes], list[tuple[str, bytes | None, str]]]]] = []
         self.tokens: set[str] = set()
 
@@ -568,7 +568,7 @@ class MemoryBus(Bus):
     def subscribe(
         self, key: str, cls: type[M], delivery: Delivery = Delivery.RELIABLE, depth: int = 64
     ) -> Subscription[M]:
-        inbox = _Inbox(delivery, depth, StreamStats())
+        inbox = self.inbox(delivery, depth)
         entry = (key, inbox)
         with self.network.lock:
             self.network.subs.append(entry)

@@ -16,8 +16,8 @@ field, ``INSTANCE`` the node's instance name, ``NAME`` the service name, a strin
 strings several literal chunks (one key each: the verbs of an API), and nothing (the default) a chunk chosen
 at run time (a job id, the camera of the frame at hand), written ``*``.
 
-Deliveries: ``latest`` and ``reliable`` for streams (`common.bus.Delivery`; ``cfg("field")`` when the config
-chooses), ``request`` for a query and its reply, ``token`` for a liveliness token. tests/test_dataflow.py runs every node on a recording in-memory bus
+Deliveries: ``latest``, ``reliable`` and (subscribers only) ``newest`` for streams (`common.bus.Delivery`;
+``cfg("field")`` when the config chooses), ``request`` for a query and its reply, ``token`` for a liveliness token. tests/test_dataflow.py runs every node on a recording in-memory bus
 and checks that the keys it really uses are the ones it declares.
 """
 
@@ -190,8 +190,8 @@ def Token(key: str, doc: str = "", **params: ParamValue) -> Port:  # noqa: N802
 def _delivery(d: Any) -> str | Param:
     if isinstance(d, Param):
         return d
-    if str(d) not in ("latest", "reliable"):
-        raise ValueError(f"delivery: {d!r} is not latest or reliable (queries: Serves/Queries)")
+    if str(d) not in ("latest", "reliable", "newest"):
+        raise ValueError(f"delivery: {d!r} is not latest, reliable or newest (queries: Serves/Queries)")
     return str(d)
 
 

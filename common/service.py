@@ -39,12 +39,13 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, ClassVar, TypeVar
 
 from common.bus import Bus, Delivery, Publisher, Request, Subscription, open_bus
 from common.config import ServiceConfig
 from common.dataflow import INSTANCE, NAME, Port, Serves, Token
+from common.inbox import FairScheduler
 from common.messages import Message, ServiceStatus
 
 M = TypeVar("M", bound=Message)
@@ -134,6 +135,15 @@ class Service:
             if msg is not None:
                 yield msg
 
+    def receive_fair(
+        self, subs: Sequence[Subscription], per_turn: int | Sequence[int] = 16, poll_s: float = 0.2
+    ) -> Iterator[tuple[Subscription, list[Any]]]:
+        """(input, messages) from several inputs until the service stops: round-robin, up to `per_turn`
+        messages of each input per turn, waiting only while every input is empty (common/inbox.py)."""
+        sched = FairScheduler(subs, per_turn)
+        for i, batch in sched.run(lambda: self.running, poll_s):
+            yield subs[i], batch
+
     @contextlib.contextmanager
     def handling(self, what: Any = None) -> Iterator[None]:
         """Run one unit of work; an exception is logged, counted and swallowed so the service goes on."""
@@ -159,6 +169,12 @@ class Service:
         for s in self.inputs:
             counters[f"in.{s.key}.lost"] = s.stats.lost
             counters[f"in.{s.key}.dropped"] = s.stats.dropped
+            counters[f"in.{s.key}.queued"] = s.pending()
+            for name in ("spilled", "overflow", "coalesced"):  # reliable spill, refused, newest-per-key
+                if getattr(s.stats, name):
+                    counters[f"in.{s.key}.{name}"] = getattr(s.stats, name)
+        for key, n in self.bus.queries_refused.items():
+            counters[f"serve.{key}.busy"] = n
         return ServiceStatus(
             service=self.name,
             instance=self.instance,
@@ -170,7 +186,7 @@ class Service:
             messages_in=sum(s.stats.received for s in self.inputs),
             messages_out=sum(p.stats.sent for p in self.outputs),
             errors=self.errors + decode_errors,
-            dropped=sum(s.stats.dropped + s.stats.lost for s in self.inputs),
+            dropped=sum(s.stats.dropped + s.stats.lost + s.stats.overflow for s in self.inputs),
             skipped=self.skipped,
             last_error=last,
             counters=counters,

@@ -1,7 +1,8 @@
 """Delivery semantics under an overloaded consumer, and a service that survives bad input.
 
 LATEST: old frames are dropped in favour of the newest, and every drop is counted and visible in status.
-RELIABLE: nothing is dropped; a slow consumer slows the producer down instead.
+RELIABLE: nothing is dropped; what a slow consumer cannot hold in memory waits on disk, in order, and the
+producer (Zenoh's receive thread) never waits; past the spill's limit a sample is refused and counted.
 """
 
 from __future__ import annotations
@@ -76,22 +77,20 @@ def test_memory_latest_keeps_the_newest_and_counts_every_drop():
         node.shutdown()
 
 
-def test_memory_reliable_never_drops_and_blocks_the_producer():
+def test_memory_reliable_never_drops_and_never_blocks_the_producer():
     net = MemoryNetwork()
     with MemoryBus(network=net) as a, MemoryBus(network=net) as b:
         node = SlowConsumer(b, b.keys.frame("c"), Delivery.RELIABLE, depth=4, delay_s=0.002)
         node.run_in_thread()
         pub = a.publisher(a.keys.frame("c"), Frame, Delivery.RELIABLE)
-        peak = 0
-        t0 = time.monotonic()
         for i in range(200):
             pub.put(tiny_frame(i))
-            peak = max(peak, node.frames.pending())
+            assert len(node.frames._inbox.items) <= 4  # bounded memory: the rest waits on disk
+        assert node.frames.stats.spilled > 0  # the producer never waited for the slow consumer
         assert wait_until(lambda: len(node.seqs) == 200, 10)
-        assert node.seqs == list(range(200))
-        assert peak <= 4  # bounded memory: the producer waited instead
-        assert time.monotonic() - t0 >= 200 * 0.002 * 0.9
-        assert node.status().dropped == 0
+        assert node.seqs == list(range(200))  # every frame, in order, through the spill
+        st = node.status()
+        assert st.dropped == 0 and st.counters[f"in.{node.key}.spilled"] == node.frames.stats.spilled
         node.stop()
 
 
@@ -215,20 +214,17 @@ def test_service_counts_a_handler_exception_and_goes_on():
         node.stop()
 
 
-def test_reliable_publisher_thread_is_released_when_the_subscriber_closes():
+def test_reliable_inbox_past_its_spill_limit_refuses_and_counts():
     net = MemoryNetwork()
-    with MemoryBus(network=net) as a, MemoryBus(network=net) as b:
+    cfg = BusConfig(spill_max_mb=0.001)  # ~1 KiB of disk: a few tiny frames
+    with MemoryBus(network=net) as a, MemoryBus(cfg, network=net) as b:
         sub = b.subscribe(b.keys.frame("c"), Frame, Delivery.RELIABLE, depth=1)
         pub = a.publisher(a.keys.frame("c"), Frame, Delivery.RELIABLE)
-        done = threading.Event()
-
-        def produce() -> None:
-            for i in range(3):
-                pub.put(tiny_frame(i))
-            done.set()
-
-        threading.Thread(target=produce, daemon=True).start()
-        time.sleep(0.3)
-        assert not done.is_set()  # blocked: the inbox is full
+        for i in range(50):
+            pub.put(tiny_frame(i))  # returns at once: nobody consumes
+        st = sub.stats
+        assert st.overflow > 0 and 1 + st.spilled + st.overflow == 50
+        got = [sub.recv(0.1).seq for _ in range(1 + st.spilled)]
+        assert got == list(range(len(got)))  # what was kept is the oldest, in order
+        assert sub.recv(0.0) is None
         sub.close()
-        assert done.wait(2)
