@@ -218,7 +218,9 @@ class FifoInbox(Inbox):
     """Every sample in order: `depth` in memory, the rest in a disk spill. Memory samples are always older
     than spilled ones (once spilling starts, new samples go to disk until it is read empty)."""
 
-    def __init__(self, depth: int, stats: Any, spill_dir: Path | None = None, spill_max_bytes: int = 256 << 20):
+    def __init__(
+        self, depth: int, stats: Any, spill_dir: Path | None = None, spill_max_bytes: int = 256 << 20
+    ):
         super().__init__(depth, stats)
         self.items: deque[Item] = deque()
         self.spill = DiskSpill(spill_dir, spill_max_bytes)

@@ -7,7 +7,6 @@ producer (Zenoh's receive thread) never waits; past the spill's limit a sample i
 
 from __future__ import annotations
 
-import threading
 import time
 
 import msgpack
