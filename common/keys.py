@@ -50,6 +50,10 @@ class Keys:
         """TrainJob announcements (a job was queued / changed state)."""
         return f"{self.prefix}/labeler/jobs/{check_chunk(job_id, 'job_id')}"
 
+    def proposal_acks(self, camera: str = "*") -> str:
+        """ProposalAck stream: proposal sets of `camera` the labeler has stored (the segmenter's outbox)."""
+        return f"{self.prefix}/labeler/acks/{check_chunk(camera, 'camera')}"
+
     def job_queue(self, verb: str = "*") -> str:
         """Queryable: claim / heartbeat / complete / fail a train job (reply: Ack with the job)."""
         return f"{self.prefix}/labeler/queue/{check_chunk(verb, 'verb')}"

@@ -141,6 +141,9 @@ class ProposalSet(Message):
     timings_ms: dict[str, float] = Field(default_factory=dict)
     status: Literal["ok", "empty", "timeout", "error"] = "ok"
     error: str = ""
+    set_id: str = Field(
+        "", max_length=64, description="unique per set (the segmenter's outbox); the labeler acks it"
+    )
 
 
 class ProposalResult(BaseModel):
@@ -277,6 +280,15 @@ class FeatureReply(Message):
     features: NDArray = Field(description="(B, d_rgb + d_depth) float16")
     block_dims: tuple[int, int]
     error: str = ""
+
+
+class ProposalAck(Message):
+    """The labeler stored these proposal sets (labeler -> segmenter outboxes, ``proposal_acks(camera)``):
+    published after the commit, for new and already stored sets alike; unknown ids are ignored."""
+
+    set_ids: list[str] = Field(default_factory=list, max_length=4096)
+    labeler: str = Field("", description="instance that stored them")
+    stamp: float = Field(default_factory=now)
 
 
 class Ack(Message):
@@ -444,6 +456,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         ServiceStatus,
         FeatureRequest,
         FeatureReply,
+        ProposalAck,
         Ack,
         JobClaim,
         JobHeartbeat,
