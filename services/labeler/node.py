@@ -1,14 +1,19 @@
 """The labeler node: stores every proposal it hears, answers labelling/queue requests, publishes labels and jobs.
 
-Inputs
-    ``keys.proposals(camera)`` ProposalSet, RELIABLE (BLOCK + bounded FIFO: a slow store slows the segmenter
-    down, nothing is dropped). Sets already waiting are committed together (group commit, at most
-    ``ingest_batch``); features are computed afterwards in a worker thread, never on the ingest path.
-    ``keys.model_announce()`` ModelAnnouncement: on ``deploy``/``rollback`` the features of every stored
-    proposal are recomputed in batch with the recognizer's new model (progress bar in the log console).
+Inputs (drained round-robin, several per turn: a flood on one cannot starve the other)
+    ``keys.proposals(camera)`` ProposalSet, RELIABLE (BLOCK publisher; ``ingest_depth`` sets in memory, the
+    rest in a disk spill, in order, so Zenoh's threads never wait). Sets already waiting are committed
+    together (group commit, at most ``ingest_batch``); features are computed afterwards in a worker thread,
+    never on the ingest path. At start every stored proposal without features is queued for them again
+    (the queue of a killed labeler is rebuilt from the store).
+    ``keys.model_announce()`` ModelAnnouncement, NEWEST (the newest announcement wins: a burst of them costs
+    one recompute): on ``deploy``/``rollback`` the features of every stored proposal are recomputed in batch
+    with the recognizer's new model (progress bar in the log console).
 
 Outputs (RELIABLE, published after the commit)
-    ``keys.labels()`` LabelEvent; ``keys.train_jobs(job_id)`` TrainJob (on enqueue and every state change).
+    ``keys.labels()`` LabelEvent; ``keys.train_jobs(job_id)`` TrainJob (on enqueue and every state change);
+    ``keys.proposal_acks(camera)`` ProposalAck: the ``set_id`` of every set stored (new or already stored),
+    which the segmenter's outbox waits for before it forgets a set.
 
 Requests: services/labeler/handlers.py answers them (the labeler API's Ack verbs, the typed crop pages and
 the job queue of common/protocols/) by calling a `services.labeler.api.LocalLabeler` on this node's core;
@@ -37,6 +42,7 @@ from common.messages import (
     LabelEvent,
     Message,
     ModelAnnouncement,
+    ProposalAck,
     ProposalSet,
     TrainJob,
 )
@@ -120,9 +126,10 @@ class LabelerNode(Service):
     ports = (
         Input("proposals", ProposalSet, Delivery.RELIABLE, camera=cfg("camera")),
         Input(
-            "model_announce", ModelAnnouncement, Delivery.RELIABLE, doc="deploy/rollback: recompute features"
+            "model_announce", ModelAnnouncement, Delivery.NEWEST, doc="deploy/rollback: recompute features"
         ),
         Output("labels", LabelEvent, Delivery.RELIABLE),
+        Output("proposal_acks", ProposalAck, Delivery.RELIABLE, doc="set ids stored, per camera"),
         Output("train_jobs", TrainJob, Delivery.RELIABLE, doc="on enqueue and every state change"),
         Serves("labeler_api", None, Ack, verb=API_VERBS, doc="handlers.py; ingest/label carry a body"),
         Serves("labeler_api", CropPageRequest, CropPage, verb=("crops",), doc="a job's crops, page by page"),
@@ -148,9 +155,10 @@ class LabelerNode(Service):
         self.proposals = self.input(
             k.proposals(cfg.camera), ProposalSet, Delivery.RELIABLE, depth=cfg.ingest_depth
         )
-        self.models = self.input(k.model_announce(), ModelAnnouncement, Delivery.RELIABLE, depth=16)
+        self.models = self.input(k.model_announce(), ModelAnnouncement, Delivery.NEWEST, depth=4)
         self.labels_out = self.output(k.labels(), LabelEvent)
         self._job_pubs: dict[str, Any] = {}
+        self._ack_pubs: dict[str, Any] = {}
         self._pub_lock = threading.Lock()
         self.core.listeners.append(self._publish)
         self.api = LocalLabeler(self.core, publish=self._publish)
@@ -159,6 +167,8 @@ class LabelerNode(Service):
         )
         for key, handler, body in handlers.routes(k, self.bus.codec):
             self.serve(key, handler, body)
+        if self.core.feature_fn is not None:
+            self._queue_missing_features()
         self._worker = threading.Thread(target=self._feature_worker, name="labeler-features", daemon=True)
         self._worker.start()
         if cfg.web:
@@ -204,23 +214,19 @@ class LabelerNode(Service):
 
     # --- loop: ingest ---------------------------------------------------------------------------------
     def loop(self) -> None:
-        while self.running:
-            pset = self.proposals.recv(0.1)
-            if pset is not None:
-                batch = [pset]  # group commit: whatever else is already waiting goes in the same transaction
-                while len(batch) < self.cfg.ingest_batch:
-                    more = self.proposals.recv(0.0)
-                    if more is None:
-                        break
-                    batch.append(more)
+        per_turn = [self.cfg.ingest_batch, 4]
+        for sub, batch in self.receive_fair([self.proposals, self.models], per_turn):
+            if sub is self.proposals:  # group commit: what was waiting goes in one transaction
                 try:
                     self._ingest_many(batch)
                 except Exception:  # one bad set must not cost the others: store them one by one
                     for one in batch:
                         with self.handling(one):
                             self._ingest_many([one])
-            ann = self.models.recv(0.0)
-            if ann is not None and ann.action in ("deploy", "rollback"):
+                continue
+            deploys = [a for a in batch if a.action in ("deploy", "rollback")]
+            if deploys:
+                ann = deploys[-1]
                 self.log.info("model %s %s: recomputing stored features", ann.version, ann.action)
                 self._deploy.put(ann.version)
 
@@ -233,7 +239,39 @@ class LabelerNode(Service):
                 self._pending.put(res.new)
             out.append({"new": res.new, "duplicate": res.duplicate})
         self.count("ingest_commits")
+        self._ack(psets)
         return out
+
+    def _ack(self, psets: list[ProposalSet]) -> None:
+        """Tell each set's segmenter outbox it is stored (after the commit; a lost ack means a resend and a
+        duplicate, never a loss)."""
+        by_camera: dict[str, list[str]] = {}
+        for p in psets:
+            if p.set_id:
+                by_camera.setdefault(p.camera_id, []).append(p.set_id)
+        with self._pub_lock:
+            for camera, ids in by_camera.items():
+                pub = self._ack_pubs.get(camera)
+                if pub is None:
+                    pub = self._ack_pubs[camera] = self.output(self.keys.proposal_acks(camera), ProposalAck)
+                pub.put(ProposalAck(set_ids=ids, labeler=self.instance))
+                self.count("sets_acked", len(ids))
+
+    def _queue_missing_features(self) -> None:
+        """Every stored proposal without features of the current model goes back on the feature queue."""
+        rows = self.core.store.all_rows()
+        fm = self.core.features.current()
+        if fm is not None and rows:
+            have = fm.has([rid - 1 for rid, _ in rows])
+            missing = [pid for (_, pid), h in zip(rows, have, strict=True) if not h]
+        else:
+            missing = [pid for _, pid in rows]
+        step = 4 * self.cfg.feature_batch
+        for i in range(0, len(missing), step):
+            self._pending.put(missing[i : i + step])
+        self.count("features_resumed", len(missing))
+        if missing:
+            self.log.info("%d stored proposals without features: queued for them", len(missing))
 
     def _feature_worker(self) -> None:
         """Features of new proposals (batched) and full recomputes after a deploy, off the ingest path."""

@@ -73,7 +73,9 @@ class RecognizerNode(Service):
     ports = (
         Input("proposals", ProposalSet, cfg("proposals_delivery"), camera=cfg("camera"), doc="keep_newest"),
         Output("semantic", SemanticResult, Delivery.LATEST, camera=cfg("camera"), doc="camera of the set"),
-        Input("model_announce", ModelAnnouncement, Delivery.RELIABLE, doc="when follow_announcements"),
+        Input(
+            "model_announce", ModelAnnouncement, Delivery.NEWEST, doc="when follow_announcements; newest wins"
+        ),
         Serves("features", FeatureRequest, FeatureReply, instance=INSTANCE, doc="when serve_features"),
         Serves("recognizer_control", None, Ack, instance=INSTANCE, doc="?action=status|rollback|deploy"),
         Queries(
@@ -104,7 +106,10 @@ class RecognizerNode(Service):
         depth = 1 if cfg.keep_newest else cfg.queue_depth
         self.proposals = self.input(self.keys.proposals(cfg.camera), ProposalSet, delivery, depth=depth)
         if cfg.follow_announcements:
-            self.announcements = self.input(self.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
+            # newest wins: a burst of announcements costs one fetch, and never waits in Zenoh's threads
+            self.announcements = self.input(
+                self.keys.model_announce(), ModelAnnouncement, Delivery.NEWEST, depth=4
+            )
             self._loader = threading.Thread(
                 target=self._announcement_loop, name="recognizer-loader", daemon=True
             )
