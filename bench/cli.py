@@ -118,3 +118,14 @@ def bench_all(
             console.print(f"[red]bench {name} failed: {type(e).__name__}: {e}[/red]")
             results[name] = {"error": f"{type(e).__name__}: {e}"}
     write_report(json, "all", results, {"quick": quick, "benches": only or default})
+
+
+def _add_flow() -> None:
+    from bench.flow import app as flow_app
+
+    app.add_typer(
+        flow_app, name="flow", help="Reliable delivery: `burst` (2,000 messages), `restart` (kill -9)."
+    )
+
+
+_add_flow()

@@ -50,6 +50,7 @@ from common.keys import Keys
 from common.messages import Message
 
 log = logging.getLogger("weaksight.bus")
+_pack_attachment, _unpack_attachment = pack_attachment, unpack_attachment  # the names recorder/replay/tap use
 M = TypeVar("M", bound=Message)
 R = TypeVar("R", bound=Message)
 

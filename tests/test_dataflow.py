@@ -69,7 +69,7 @@ def system(tmp_path_factory):
             instance="l1", store=tmp / "store", web=False, durability="normal", preset="cpu"
         ),
         "recognizer": RecognizerNodeConfig(instance="r1"),
-        "segmenter": SegmenterNodeConfig(instance="s1"),
+        "segmenter": SegmenterNodeConfig(instance="s1", outbox=tmp / "outbox", resend_after_s=0.5),
         "bridge": BridgeConfig(
             instance="b1", source="synthetic:frames=2,width=320,height=240,objects=3", rate_hz=0, linger_s=0
         ),
@@ -96,6 +96,11 @@ def system(tmp_path_factory):
         wait_until(lambda: seg.counters["frames"] >= 1, 120, what="a frame segmented")
         wait_until(lambda: rec.counters.get("frames", 0) >= 1, 60, what="a proposal set recognised")
         wait_until(lambda: lab.counters.get("proposals_stored", 0) >= 1, 60, what="proposals stored")
+        # a set the labeler never heard of: the segmenter's outbox resends it through ingest
+        missed, _ = fake_proposal_set(99, n=2)
+        missed.set_id = "missed"
+        seg.outbox.add("missed", seg.keys.proposals("cam0"), client.codec.encode(missed))
+        wait_until(lambda: seg.outbox.stats()["resent"] >= 1, 30, what="the outbox resent a set")
 
         # a labelled job for the trainer
         truth: dict[str, str] = {}

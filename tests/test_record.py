@@ -46,7 +46,7 @@ def zbus(listen: int | None = None, connect: int | None = None, prefix: str = "w
 
 def segmenter(bus, camera: str = "test") -> SegmenterNode:
     node = SegmenterNode(
-        bus, SegmenterNodeConfig(instance="seg0", camera=camera, queue_depth=64, segmenter=SEG)
+        bus, SegmenterNodeConfig(instance="seg0", camera=camera, queue_depth=64, segmenter=SEG, outbox=None)
     )
     node.run_in_thread()
     return node

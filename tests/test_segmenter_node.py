@@ -1,5 +1,6 @@
 """Segmenter node on the in-memory bus: one ProposalSet per processed frame, keep-newest with skip counting,
-bad frames answered with an error set, the status queryable; plus the CLI's `once` command."""
+bad frames answered with an error set, the status queryable, the outbox (kept until acked, resent through
+ingest when not); plus the CLI's `once` command."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from typer.testing import CliRunner
 
 from common.bus import Delivery, MemoryBus, MemoryNetwork
 from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
-from common.messages import ProposalSet, ServiceStatus
+from common.messages import Ack, ProposalAck, ProposalSet, ServiceStatus
 from services.segmenter.cli import app
 from services.segmenter.node import SegmenterNode, SegmenterNodeConfig
 from synth.testscenes import render, tabletop_scene
@@ -24,6 +25,12 @@ W, H = 480, 270
 @pytest.fixture(scope="module")
 def scene():
     return render(tabletop_scene(4, seed=3), width=W, height=H, noise_m=0.001)
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path, monkeypatch):
+    """The node's default outbox folder (relative) lands in the test's own folder."""
+    monkeypatch.chdir(tmp_path)
 
 
 def start(net: MemoryNetwork, **over) -> SegmenterNode:
@@ -89,6 +96,38 @@ def test_node_keeps_newest_and_counts_skipped(scene, memory_network, memory_bus)
         assert len(got) < n
         wait_until(lambda: node.skipped + len(got) >= n, 5, what="every frame processed or skipped")
         assert node.skipped + len(got) == n  # every frame is either processed or counted as skipped
+    finally:
+        node.stop()
+
+
+def test_outbox_keeps_a_set_until_acked_and_resends_it_through_ingest(scene, memory_network, memory_bus):
+    frame, _ = scene
+    node = start(memory_network, resend_after_s=0.3)
+    bus = memory_bus
+    ingested: list[ProposalSet] = []
+    try:
+        sub = bus.subscribe(bus.keys.proposals("test"), ProposalSet, Delivery.RELIABLE)
+        pub = bus.publisher(bus.keys.frame("test"), type(frame), Delivery.LATEST)
+        pub.put(frame.model_copy(update={"seq": 0}))
+        first = collect(sub, 1)[0]
+        assert first.set_id and node.outbox.stats()["pending"] == 1
+        acks = bus.publisher(bus.keys.proposal_acks("test"), ProposalAck)
+        acks.put(ProposalAck(set_ids=[first.set_id]))
+        wait_until(lambda: node.outbox.stats()["pending"] == 0, 5, what="the ack processed")
+
+        # nobody acks the next one: it comes again through the labeler's ingest request
+        bus.serve(
+            bus.keys.labeler_api("ingest"),
+            lambda req: (ingested.append(req.msg), Ack(ok=True))[1],
+            ProposalSet,
+        )
+        pub.put(frame.model_copy(update={"seq": 1}))
+        second = collect(sub, 1)[0]
+        wait_until(lambda: node.outbox.stats()["resent"] == 1, 10, what="the set resent")
+        assert [p.set_id for p in ingested] == [second.set_id] and len(ingested[0].proposals) > 0
+        st = bus.request_one(bus.keys.status("segmenter", "seg0"), None, ServiceStatus, timeout=5)
+        assert st.counters["outbox.pending"] == 0 and st.counters["outbox.acked"] == 1
+        assert st.counters["outbox.resent"] == 1
     finally:
         node.stop()
 

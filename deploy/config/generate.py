@@ -32,6 +32,7 @@ CLASSES = {
 EXAMPLE: dict[str, dict[str, Any]] = {
     "bridge": {"source": "synthetic", "loop": True, "rate_hz": 5.0},
     "labeler": {"store": "runs/local/labeler-store"},
+    "segmenter": {"outbox": "runs/local/segmenter-outbox"},
     "trainer": {"registry_dir": "runs/local/registry", "work_dir": "runs/local/trainer-work"},
 }
 
