@@ -11,6 +11,8 @@ segmenter and a recognizer); the bench process publishes, taps and asks like any
   labeler's inbox counters (spilled, coalesced, overflow).
 * ``restart``: bridge (synthetic, 4 fps) -> segmenter (outbox on) -> labeler + recognizer (features). The
   labeler is killed with SIGKILL mid-stream and started again ``--down`` seconds later on the same store.
+  By default the recognizer starts only after the restart, so every proposal stored before the kill is
+  still waiting for features when the labeler dies (the case whose features were never computed).
   After the stream the bench waits for the outbox to drain and every feature to be computed. Figures:
   proposal sets lost (sets the bench tapped whose proposals are not all in the store), proposals the
   segmenter published minus those stored, proposals without features, the outbox's counters.
@@ -132,7 +134,7 @@ def _wait(cond: Any, timeout: float, every: float = 0.5) -> bool:
 def _counters(st: ServiceStatus | None, *names: str) -> dict[str, float]:
     if st is None:
         return {}
-    return {k: v for k, v in st.counters.items() if any(n in k for n in names)}
+    return {k.replace("weaksight/", ""): v for k, v in st.counters.items() if any(n in k for n in names)}
 
 
 class _Querier:
@@ -268,7 +270,11 @@ def run_burst(
 
 
 def run_restart(
-    seconds: float = 30.0, fps: float = 4.0, kill_at: float = 10.0, down: float = 2.0
+    seconds: float = 30.0,
+    fps: float = 4.0,
+    kill_at: float = 10.0,
+    down: float = 2.0,
+    late_recognizer: bool = True,
 ) -> dict[str, Any]:
     from services.labeler.store import ProposalStore
 
@@ -277,10 +283,12 @@ def run_restart(
     store = root / "store"
     labeler = ["--set", f"store={store}", "--set", "web=false"]
     try:
-        cl.service("recognizer", "--set", "net.arch=lite", "--set", "net.device=cpu")
+        recognizer = ["--set", "net.arch=lite", "--set", "net.device=cpu"]
+        if not late_recognizer:
+            cl.service("recognizer", *recognizer)
         cl.service("labeler", *labeler)
         cl.service("segmenter", "--set", f"outbox={root / 'outbox'}")
-        cl.wait_alive("recognizer", "labeler", "segmenter")
+        cl.wait_alive("labeler", "segmenter", *(() if late_recognizer else ("recognizer",)))
         tap = cl.bus.subscribe(cl.bus.keys.proposals("*"), ProposalSet, Delivery.RELIABLE, depth=4096)
         time.sleep(1.0)
         frames = int(seconds * fps)
@@ -292,7 +300,7 @@ def run_restart(
         )
         sets: dict[str, list[str]] = {}
         t_first = None
-        killed = restarted_after = None
+        killed = down_s = waiting_at_kill = None
         deadline = time.monotonic() + seconds + START_TIMEOUT_S
         while cl.procs["bridge"].poll() is None and time.monotonic() < deadline:
             m = tap.recv(0.2)
@@ -300,15 +308,19 @@ def run_restart(
                 sets[m.set_id] = [p.proposal_id for p in m.proposals]
                 t_first = t_first or time.monotonic()
             if t_first and killed is None and time.monotonic() - t_first >= kill_at:
+                waiting_at_kill = (cl.api("report") or Ack(ok=False)).data.get("features_missing")
                 cl.kill9("labeler")
                 killed = time.monotonic()
                 time.sleep(down)
                 cl.service("labeler", *labeler)
-                restarted_after = round(time.monotonic() - killed, 2)
+                cl.wait_alive("labeler")
+                down_s = round(time.monotonic() - killed, 2)
+                if late_recognizer:  # features only now: every proposal stored before the kill was waiting
+                    cl.service("recognizer", *recognizer)
         while (m := tap.recv(1.0)) is not None:
             if m.proposals:
                 sets[m.set_id] = [p.proposal_id for p in m.proposals]
-        alive_s = round(cl.wait_alive("labeler"), 2) if killed else None
+        cl.wait_alive("labeler", "recognizer")
         seg = lambda: cl.status("segmenter")  # noqa: E731
         drained = _wait(lambda: (s := seg()) is not None and s.counters.get("outbox.pending", 1) == 0, 120)
         report = lambda: (cl.api("report") or Ack(ok=False)).data  # noqa: E731
@@ -325,8 +337,10 @@ def run_restart(
             "frames": frames,
             "sets_tapped": len(sets),
             "labeler_killed_at_s": kill_at,
-            "labeler_restarted_after_s": restarted_after,
-            "labeler_alive_again_after_s": alive_s,
+            "labeler_restarted_after_s": down,
+            "labeler_down_s": down_s,  # kill -9 -> the new process's liveliness token
+            "proposals_waiting_for_features_at_kill": waiting_at_kill,
+            "late_recognizer": late_recognizer,
             "proposal_sets_lost": len(lost_sets),
             "proposals_published": published,
             "proposals_stored": len(have),
@@ -374,11 +388,15 @@ def restart(
     seconds: Annotated[float, typer.Option(help="length of the 4 fps stream")] = 30.0,
     kill_at: Annotated[float, typer.Option(help="kill -9 the labeler this long after the first set")] = 10.0,
     down: Annotated[float, typer.Option(help="seconds before it is started again")] = 2.0,
+    late_recognizer: Annotated[
+        bool, typer.Option(help="start the recognizer only after the restart (all features wait)")
+    ] = True,
     json: JsonOpt = None,
 ) -> None:
     """kill -9 of the labeler mid-stream and a restart: sets lost, proposals without features."""
-    figures = run_restart(seconds, 4.0, kill_at, down)
-    _show("restart", figures, json, {"seconds": seconds, "kill_at": kill_at, "down": down})
+    figures = run_restart(seconds, 4.0, kill_at, down, late_recognizer)
+    settings = {"seconds": seconds, "kill_at": kill_at, "down": down, "late_recognizer": late_recognizer}
+    _show("restart", figures, json, settings)
 
 
 if __name__ == "__main__":
