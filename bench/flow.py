@@ -52,27 +52,30 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _wait_port(port: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), 0.5).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the router did not listen on {port} within {timeout:.0f} s") from None
+            time.sleep(0.1)
+
+
 class Cluster:
     """A router and services as OS processes, their logs in one folder; everything killed at the end."""
 
     def __init__(self, root: Path):
         self.root = root
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        self.flags = [
-            "--connect",
-            self.endpoint,
-            "--no-multicast",
-            "--mode",
-            "peer",
-            "--listen",
-            "tcp/127.0.0.1:0",
-        ]
+        # clients of one router, as the multi-host deployment: all of a service's traffic on one link
+        self.flags = ["--connect", self.endpoint, "--no-multicast", "--mode", "client"]
         self.procs: dict[str, subprocess.Popen] = {}
         self.start("router", [*PY, "router", "--listen", self.endpoint, "--no-multicast"])
-        time.sleep(0.5)  # the router's socket first: no peer waits on a reconnect back-off
-        self.bus = ZenohBus(
-            BusConfig(connect=[self.endpoint], multicast_scouting=False, listen=["tcp/127.0.0.1:0"])
-        )
+        _wait_port(int(self.endpoint.rsplit(":", 1)[1]), 60.0)  # clients do not retry their first connect
+        self.bus = ZenohBus(BusConfig(mode="client", connect=[self.endpoint], multicast_scouting=False))
 
     def start(self, name: str, args: list[str]) -> None:
         log = open(self.root / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
@@ -143,6 +146,7 @@ class _Querier:
     def __init__(self, cluster: Cluster, every: float = 0.1):
         self.cluster, self.every = cluster, every
         self.latencies: list[float | None] = []
+        self.answered_at: list[float] = []
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -151,7 +155,10 @@ class _Querier:
         while not self.stop.is_set():
             t0 = time.perf_counter()
             ack = self.cluster.api("report", timeout=5.0)
-            self.latencies.append(time.perf_counter() - t0 if ack is not None and ack.ok else None)
+            ok = ack is not None and ack.ok
+            self.latencies.append(time.perf_counter() - t0 if ok else None)
+            if ok:
+                self.answered_at.append(time.perf_counter())
             self.stop.wait(self.every)
 
     def figures(self) -> dict[str, Any]:
@@ -165,6 +172,10 @@ class _Querier:
             "api_median_ms": round(float(np.median(got)) * 1e3, 1) if len(got) else None,
             "api_p99_ms": round(float(np.percentile(got, 99)) * 1e3, 1) if len(got) else None,
             "api_max_ms": round(float(got.max()) * 1e3, 1) if len(got) else None,
+            # the longest time without an answer: a stalled API shows here even when queries time out
+            "api_longest_gap_s": round(float(np.diff(self.answered_at).max()), 2)
+            if len(self.answered_at) > 1
+            else None,
         }
 
 
@@ -193,7 +204,7 @@ def _burst_messages(key: str, n: int) -> tuple[str, list[Any]]:
 def publish_burst(endpoint: str, key: str = "announce", n: int = 2000, ready: Path | None = None) -> None:
     """(helper process) Publish `n` messages on one key as fast as possible, BLOCK, then linger."""
     zkey, msgs = _burst_messages(key, n)
-    bus = ZenohBus(BusConfig(connect=[endpoint], multicast_scouting=False))
+    bus = ZenohBus(BusConfig(mode="client", connect=[endpoint], multicast_scouting=False))
     pub = bus.publisher(zkey, type(msgs[0]), Delivery.RELIABLE)
     payloads = [pub.encode(m) for m in msgs]
     time.sleep(1.0)  # routes to the labeler's subscription

@@ -104,7 +104,11 @@ def run_one(
 
     start("router", [*py, "router", "--listen", endpoint, "--no-multicast"])
     time.sleep(0.5)  # the router's listen socket first, so no peer waits on its reconnect back-off
-    start("segmenter", [*py, "segmenter", "run", *bus_flags, "--instance", "bench-segmenter"])
+    # no labeler in this bench: no outbox (it would keep every set for a labeler that never comes)
+    start(
+        "segmenter",
+        [*py, "segmenter", "run", *bus_flags, "--instance", "bench-segmenter", "--set", "outbox="],
+    )
     start(
         "recognizer",
         [*py, "recognizer", "run", *bus_flags, "--instance", "bench-recognizer"]

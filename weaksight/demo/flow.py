@@ -320,7 +320,7 @@ class Demo:
             router=True,
         )
         sets = {
-            "segmenter": [],
+            "segmenter": ["--set", f"outbox={self.out / 'segmenter-outbox'}"],
             "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"tau={c.tau}"],
             "recognizer": [
                 "--set",
