@@ -27,7 +27,7 @@ from typing import Literal
 
 DEFAULT_MAX_BYTES = 512 << 20
 DEFAULT_MAX_ITEMS = 100_000
-COUNTERS = ("overflow", "acked", "resent", "refused")
+COUNTERS = ("overflow", "acked", "resent", "refused", "armed")  # armed: 0/1, see `arm`
 
 _DDL = """
 CREATE TABLE IF NOT EXISTS outbox (
@@ -142,14 +142,30 @@ class Outbox:
             self._bump(counter, removed)
         return removed
 
-    def ack(self, ids: Iterable[str], counter: Literal["acked", "resent"] = "acked") -> int:
-        """The receiver has these: forget them. Unknown ids (another sender's, already acked) are ignored.
-        ``counter``: "acked" (the ack stream) or "resent" (the reply to a resend)."""
-        return self._remove(ids, counter)
+    def ack(self, ids: Iterable[str]) -> int:
+        """The receiver has these: forget them (counted ``acked``). Unknown ids (another sender's, already
+        acked) are ignored."""
+        return self._remove(ids, "acked")
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Add to one of the persisted counters (``resent``: entries the receiver took after a resend)."""
+        with self._tx():
+            self._bump(name, n)
 
     def refuse(self, ids: Iterable[str]) -> int:
         """The receiver will never take these: forget them, counted."""
         return self._remove(ids, "refused")
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.counters["armed"])
+
+    def arm(self) -> None:
+        """Note, for good (kept across restarts), that a receiver exists: a sender may keep nothing before
+        it has ever seen one, so a deployment without a receiver does not write every message to disk."""
+        if not self.armed:
+            with self._tx():
+                self._bump("armed", 1)
 
     def due(self, resend_after_s: float, limit: int = 64) -> list[Entry]:
         """Entries not acknowledged within `resend_after_s` of their last sending, oldest first."""
@@ -192,7 +208,8 @@ def resend_due(outbox: Outbox, send: Send, resend_after_s: float, limit: int = 6
             out["unanswered"] += 1
             break
         if res:
-            outbox.ack([e.id], "resent")
+            outbox.ack([e.id])  # (the receiver's ack stream may have been quicker: then this removes nothing)
+            outbox.count("resent")
             out["resent"] += 1
         else:
             outbox.refuse([e.id])

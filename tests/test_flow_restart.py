@@ -113,7 +113,7 @@ def test_kill_9_of_the_labeler_mid_stream_loses_no_set_and_every_proposal_gets_f
         st = bus.request_one(bus.keys.status("labeler", "e2e"), None, ServiceStatus, 10)
         assert st.counters["features_resumed"] > 0  # the dead labeler's waiting proposals, from the store
         out = seg.outbox.stats()
-        assert out["resent"] > 0 and out["overflow"] == 0 and out["refused"] == 0
+        assert out["resent"] > 0 and out["overflow"] == 0 and out["refused"] == 0, (out, seg.counters)
     finally:
         if stop_features is not None:
             stop_features()

@@ -23,10 +23,13 @@ def test_kept_until_acked_and_survives_a_reopen(tmp_path):
         box.add(f"s{i}", "k", b"x" * 10)
     box.add("s0", "k", b"x" * 10)  # the same id again: kept once
     assert box.ack(["s1", "s3", "unknown"]) == 2
-    assert box.stats() == {"pending": 3, "bytes": 30, "overflow": 0, "acked": 2, "resent": 0, "refused": 0}
+    assert box.stats() == {
+        "pending": 3, "bytes": 30, "overflow": 0, "acked": 2, "resent": 0, "refused": 0, "armed": 0
+    }  # fmt: skip
+    box.arm()
     box.close()
     again = Outbox(tmp_path / "o.db", clock=clock)
-    assert again.stats()["pending"] == 3 and again.stats()["acked"] == 2
+    assert again.stats()["pending"] == 3 and again.stats()["acked"] == 2 and again.armed
     clock.t += 10
     assert [e.id for e in again.due(5.0)] == ["s0", "s2", "s4"]  # oldest first
     again.close()
@@ -75,7 +78,7 @@ def test_resend_round_stops_at_the_first_unanswered_and_counts(tmp_path):
     assert res == {"resent": 1, "refused": 1, "unanswered": 1}
     assert sent == ["s0", "s1", "s2"]  # s3 waits for the next round: the receiver stopped answering
     st = box.stats()
-    assert st["pending"] == 2 and st["resent"] == 1 and st["refused"] == 1
+    assert st["pending"] == 2 and st["resent"] == 1 and st["acked"] == 1 and st["refused"] == 1
     assert [e.id for e in box.due(5.0)] == ["s3"]  # s2 was just tried: it waits resend_after_s again
 
 

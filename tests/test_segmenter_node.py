@@ -109,8 +109,13 @@ def test_outbox_keeps_a_set_until_acked_and_resends_it_through_ingest(scene, mem
         sub = bus.subscribe(bus.keys.proposals("test"), ProposalSet, Delivery.RELIABLE)
         pub = bus.publisher(bus.keys.frame("test"), type(frame), Delivery.LATEST)
         pub.put(frame.model_copy(update={"seq": 0}))
+        assert collect(sub, 1)[0].set_id and node.outbox.stats()["pending"] == 0  # no labeler yet: not kept
+        assert node.counters["outbox_waiting"] == 1 and not node.outbox.armed
+        bus.token(bus.keys.alive("labeler", "l1"))  # a labeler appears: from now on every set is kept
+        time.sleep(1.0)  # the node looks for one at most once a second
+        pub.put(frame.model_copy(update={"seq": 1}))
         first = collect(sub, 1)[0]
-        assert first.set_id and node.outbox.stats()["pending"] == 1
+        assert node.outbox.armed and node.outbox.stats()["pending"] == 1
         acks = bus.publisher(bus.keys.proposal_acks("test"), ProposalAck)
         acks.put(ProposalAck(set_ids=[first.set_id]))
         wait_until(lambda: node.outbox.stats()["pending"] == 0, 5, what="the ack processed")
@@ -121,12 +126,12 @@ def test_outbox_keeps_a_set_until_acked_and_resends_it_through_ingest(scene, mem
             lambda req: (ingested.append(req.msg), Ack(ok=True))[1],
             ProposalSet,
         )
-        pub.put(frame.model_copy(update={"seq": 1}))
+        pub.put(frame.model_copy(update={"seq": 2}))
         second = collect(sub, 1)[0]
         wait_until(lambda: node.outbox.stats()["resent"] == 1, 10, what="the set resent")
         assert [p.set_id for p in ingested] == [second.set_id] and len(ingested[0].proposals) > 0
         st = bus.request_one(bus.keys.status("segmenter", "seg0"), None, ServiceStatus, timeout=5)
-        assert st.counters["outbox.pending"] == 0 and st.counters["outbox.acked"] == 1
+        assert st.counters["outbox.pending"] == 0 and st.counters["outbox.acked"] == 2  # stream + resend
         assert st.counters["outbox.resent"] == 1
     finally:
         node.stop()

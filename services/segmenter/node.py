@@ -9,12 +9,15 @@
 - Keeps every set with proposals in a durable outbox (common/outbox.py, ``outbox`` folder) until the labeler
   acknowledges it (``ProposalAck`` on ``keys.proposal_acks(camera)``); a set unacknowledged for
   ``resend_after_s`` goes again through the labeler's acknowledged ``ingest`` request, so a labeler killed
-  and restarted (or a segmenter restarted) loses no set. ``outbox = ""`` turns it off (no labeler).
+  and restarted (or a segmenter restarted) loses no set. The outbox keeps sets only once it has seen a
+  labeler (its liveliness token or an ack; remembered on disk), so a deployment without one writes nothing
+  (``outbox_waiting`` counts the sets not kept before that). ``outbox = ""`` turns it off.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 from typing import Literal
 
@@ -77,6 +80,7 @@ class SegmenterNode(Service):
         self.pubs: dict[str, Publisher[ProposalSet]] = {}
         self.outbox: Outbox | None = None
         self._threads: list[threading.Thread] = []
+        self._looked_for_labeler = 0.0
 
     def setup(self) -> None:
         cfg = self.config
@@ -110,11 +114,25 @@ class SegmenterNode(Service):
     def _ack_loop(self) -> None:
         for ack in self.receive(self.acks):
             with self.handling(ack):
+                self.outbox.arm()
                 self.outbox.ack(ack.set_ids)
+
+    def _labeler_seen(self) -> bool:
+        """Whether the outbox keeps sets: armed for good once a labeler was seen (looked for at most 1/s)."""
+        if self.outbox.armed:
+            return True
+        now = time.monotonic()
+        if now - self._looked_for_labeler >= 1.0:
+            self._looked_for_labeler = now
+            if self.bus.alive(self.keys.alive("labeler"), timeout=0.5):
+                self.outbox.arm()
+        return self.outbox.armed
 
     def _resend_loop(self) -> None:
         while not self.stop_event.wait(min(1.0, self.config.resend_after_s / 2)):
             with self.handling("outbox resend"):
+                if not self._labeler_seen():
+                    continue
                 res = resend_due(self.outbox, self._resend, self.config.resend_after_s)
                 self.count("outbox_unanswered", res["unanswered"])
 
@@ -162,7 +180,10 @@ class SegmenterNode(Service):
         pset.set_id = pset.set_id or new_id()
         payload = pub.encode(pset)
         if self.outbox is not None and pset.proposals:  # kept before it is sent: an ack never comes first
-            self.outbox.add(pset.set_id, pub.key, payload)
+            if self._labeler_seen():
+                self.outbox.add(pset.set_id, pub.key, payload)
+            else:
+                self.count("outbox_waiting")
         pub.put_payload(payload)
         return pset
 
