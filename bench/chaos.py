@@ -9,7 +9,8 @@ checks:
 
 * the process is alive;
 * every payload is counted: ``rejected`` (the status' ``in.<key>.rejected``), plus, on a keep-newest stream,
-  ``dropped`` (overwritten in the one-deep inbox before it was decoded);
+  ``dropped`` (overwritten in the one-deep inbox before it was decoded), on a newest-per-publisher stream
+  (model announcements) ``coalesced`` (replaced by the same sender's next payload before it was decoded);
 * its resident memory grew by less than 100 MB;
 * a valid message sent after the flood is processed within 1 s (a frame comes out as a ProposalSet, a
   ProposalSet as a SemanticResult and as stored proposals, an announcement is received, a request answered).
@@ -218,7 +219,7 @@ class _Services:
         py = [sys.executable, "-m", "weaksight.cli"]
         bus = ["--connect", self.endpoint, "--no-multicast", "--mode", "peer", "--listen", "tcp/127.0.0.1:0"]
         sets = {
-            "segmenter": [f"camera={CAMERA}"],
+            "segmenter": [f"camera={CAMERA}", f"outbox={store / 'segmenter-outbox'}"],  # not in the cwd
             "recognizer": [f"camera={CAMERA}", "fetch_deployed_on_start=false", "net.arch=lite"],
             "labeler": [
                 f"camera={CAMERA}",

@@ -32,7 +32,7 @@ def flood_plan(bus: Any) -> dict[str, tuple[str, str, list[tuple[str, str]]]]:
         k.model_announce(): (
             "ModelAnnouncement",
             "stream",
-            [("recognizer", "reliable"), ("labeler", "reliable")],
+            [("recognizer", "newest"), ("labeler", "newest")],
         ),
         k.features("chaos-recognizer"): ("FeatureRequest", "query", [("recognizer", "request")]),
         k.labeler_api("ingest"): ("ProposalSet", "query", [("labeler", "request")]),
@@ -42,8 +42,10 @@ def flood_plan(bus: Any) -> dict[str, tuple[str, str, list[tuple[str, str]]]]:
 
 
 def _counted(st: Any, key: str) -> tuple[int, int]:
+    """(rejected at decode, never decoded): overwritten (keep-newest) or coalesced (newest per publisher)."""
     c = st.counters
-    return int(c.get(f"in.{key}.rejected", 0)), int(c.get(f"in.{key}.dropped", 0))
+    gone = c.get(f"in.{key}.dropped", 0) + c.get(f"in.{key}.coalesced", 0)
+    return int(c.get(f"in.{key}.rejected", 0)), int(gone)
 
 
 def after_flood(svc, plan, n, before, rss0, tmpl, sent_kinds, wait, rss_mb) -> list[dict[str, Any]]:
@@ -134,7 +136,7 @@ def _valid_checks(svc, plan, tmpl, wait) -> dict[tuple[str, str], float | None]:
     calls: list[tuple[str, str, Message, type, Any]] = [
         ("recognizer", k.features("chaos-recognizer"), tmpl["FeatureRequest"], FeatureReply, lambda r: not r.error),
         ("labeler", k.labeler_api("ingest"), ingest, Ack, lambda r: r.ok),
-        ("labeler", k.labeler_api("label"), LabelEvent(proposal_ids=["chaos/valid/0/0"], label="cans"), Ack, lambda r: r.ok),
+        ("labeler", k.labeler_api("label"), LabelEvent(proposal_ids=["chaos/valid/0/0"], label="cans", user="chaos"), Ack, lambda r: r.ok),
         ("labeler", k.job_queue("claim"), tmpl["JobClaim"], JobReply, lambda r: r.ok),
     ]  # fmt: skip
     for name, key, msg, reply_type, good in calls:

@@ -33,6 +33,8 @@ MAX_STAMP = 1e11  # unix seconds (year ~5138): a stamp must be finite and below 
 MAX_MODEL_BYTES = 16 * 1024**3  # an announced weights file
 MAX_LEASE_S = 7 * 24 * 3600.0  # a job lease
 MAX_TIMINGS = 64  # entries of a timings_ms map
+MAX_SET_ID = 64  # characters of a proposal set's id (the segmenter's outbox gives 32 hex chars)
+MAX_ACK_IDS = 4096  # set ids in one ProposalAck (the labeler splits a larger ingest batch)
 
 # counters fed by what a sender says about itself (Zenoh attachments): believed only this far
 MAX_SEQ_GAP = 100_000  # a jump in a publisher's sequence number larger than this is not counted as lost
@@ -46,6 +48,7 @@ MAX_FEATURE_ATTEMPTS = 3
 # bounded scalars of the contract (common/limits.py); every float is finite unless it says otherwise
 Name = Annotated[str, Field(max_length=MAX_NAME)]
 Text = Annotated[str, Field(max_length=MAX_TEXT)]
+SetId = Annotated[str, Field(max_length=MAX_SET_ID)]
 Count = Annotated[int, Field(ge=0, le=MAX_INT)]
 Seq = Annotated[int, Field(ge=-1, le=MAX_INT)]  # -1: unknown (frame_index)
 Stamp = Annotated[float, Field(ge=0, le=MAX_STAMP)]

@@ -45,6 +45,7 @@ from common.limits import (
     Pose,
     Probability,
     Seq,
+    SetId,
     Side,
     Stamp,
     Text,
@@ -201,6 +202,7 @@ class ProposalSet(Message):
     timings_ms: Timings = Field(default_factory=dict)
     status: Literal["ok", "empty", "timeout", "error"] = "ok"
     error: Text = ""
+    set_id: SetId = Field("", description="unique per set (the segmenter's outbox); the labeler acks it")
 
     @model_validator(mode="after")
     def _consistent(self) -> ProposalSet:
@@ -374,6 +376,15 @@ class FeatureReply(Message):
             raise ValueError(f"features: {f.shape[1]} columns, block_dims {self.block_dims} say otherwise")
         finite_all(f, "features")
         return self
+
+
+class ProposalAck(Message):
+    """The labeler stored these proposal sets (labeler -> segmenter outboxes, ``proposal_acks(camera)``):
+    published after the commit, for new and already stored sets alike; unknown ids are ignored."""
+
+    set_ids: list[SetId] = Field(default_factory=list, max_length=L.MAX_ACK_IDS)
+    labeler: Name = Field("", description="instance that stored them")
+    stamp: Stamp = Field(default_factory=now)
 
 
 class Ack(Message):
@@ -554,6 +565,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         ServiceStatus,
         FeatureRequest,
         FeatureReply,
+        ProposalAck,
         Ack,
         JobClaim,
         JobHeartbeat,

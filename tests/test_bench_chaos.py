@@ -40,5 +40,7 @@ def test_quick_chaos_run(tmp_path):
     for row in rows:
         assert row["alive"] and row["rejected"] + row["dropped"] == row["sent"] == 1000, row
         assert row["rss_growth_mb"] < 100 and row["valid_s"] is not None and row["valid_s"] <= 1.0, row
-    # on a reliable stream or a request nothing is dropped: every payload was decoded and refused
-    assert all(row["rejected"] == 1000 for row in rows if row["delivery"] != "latest")
+    # on a reliable stream or a request nothing is dropped: every payload was decoded and refused; a
+    # newest-per-publisher stream (announcements) coalesces a sender's flood, and its newest is refused
+    assert all(row["rejected"] == 1000 for row in rows if row["delivery"] not in ("latest", "newest"))
+    assert all(row["rejected"] >= 1 for row in rows if row["delivery"] == "newest")

@@ -443,14 +443,22 @@ def test_untrusted_announcements_and_forged_labels_are_refused(world):
     pset = fake_proposal_set(0, n=3)[0]
     ids = client.api("ingest", pset)["new"]
     assert wait_until(lambda: node.core.features.current_version == "rec-v1", 20)
-    ann = bus.publisher(bus.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE)
     base = dict(
         version="rec-v9", arch="lite", classes=list(node.core.classes), sha256="ab" * 32, size_bytes=9
     )
-    ann.put(ModelAnnouncement(**base))
-    ann.put(signed(ModelAnnouncement(**base), ModelSigner.generate()))
-    ann.put(signed(ModelAnnouncement(**base, fetch_key="attacker/weights")))
+    # three senders: the node's inbox keeps the newest announcement of each publisher, so all three are
+    # screened (one sender's burst would be coalesced to its newest, counted)
+    senders = [MemoryBus(network=bus.network) for _ in range(3)]
+    anns = [
+        ModelAnnouncement(**base),
+        signed(ModelAnnouncement(**base), ModelSigner.generate()),
+        signed(ModelAnnouncement(**base, fetch_key="attacker/weights")),
+    ]
+    for sender, msg in zip(senders, anns, strict=True):
+        sender.publisher(bus.keys.model_announce(), ModelAnnouncement, Delivery.RELIABLE).put(msg)
     assert wait_until(lambda: node.counters.get("models_refused", 0) == 3, 10)
+    for sender in senders:
+        sender.close()
     assert node._deploy.empty() and node.core.features.current_version == "rec-v1"
     for ev, match in [
         (LabelEvent(proposal_ids=ids, label="cans", source="gp", confidence=1.0, user="m"), "source: 'gp'"),

@@ -1,5 +1,6 @@
 """A poison proposal (one whose crop every recognizer refuses) gets MAX_FEATURE_ATTEMPTS tries and is then
-recorded as failed in the store; the rest of its batch gets features, and nothing is retried forever."""
+recorded as failed in the store; the rest of its batch gets features, and nothing is retried forever, not even
+by the feature queue a restarted labeler rebuilds from the store."""
 
 from __future__ import annotations
 
@@ -59,3 +60,20 @@ def test_a_poison_proposal_is_given_up_on_and_the_rest_get_features(tmp_path, mo
         node.stop()
         t.join(10)
         node.bus.close()
+    # a restart rebuilds the feature queue from the store (issue 15) but skips what was given up on
+    core2 = Labeler(
+        tmp_path / "s", LabelerSettings(durability="normal", features_on_ingest=False), feature_fn=fn
+    )
+    node2 = LabelerNode(MemoryBus(network=net), LabelerConfig(store=tmp_path / "s", web=False), core=core2)
+    t2 = node2.run_in_thread()
+    try:
+        assert wait_until(lambda: "features_resumed" in node2.counters, timeout=20)
+        assert node2.counters["features_resumed"] == 0
+        assert node2.counters["features_resume_skipped_failed"] == 1
+        n = len(calls)
+        node2.stop_event.wait(0.3)
+        assert len(calls) == n, "the poison proposal is not retried after a restart"
+    finally:
+        node2.stop()
+        t2.join(10)
+        node2.bus.close()

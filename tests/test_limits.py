@@ -12,9 +12,10 @@ import pytest
 from pydantic import ValidationError
 
 from common import limits as L
-from common.bus import Delivery, MemoryBus, MemoryNetwork, StreamStats, _Inbox
+from common.bus import Delivery, MemoryBus, MemoryNetwork, StreamStats
 from common.codec import Codec, CodecError
 from common.config import ServiceConfig
+from common.inbox import FifoInbox, LatestInbox, NewestInbox
 from common.messages import (
     CameraIntrinsics,
     FeatureReply,
@@ -24,6 +25,7 @@ from common.messages import (
     LabelEvent,
     ModelAnnouncement,
     Proposal,
+    ProposalAck,
     ProposalSet,
     RLEMask,
     ServiceStatus,
@@ -163,6 +165,21 @@ def test_labels_announcements_and_claims_bounds():
         JobClaim(trainer="t", lease_s=math.inf)
 
 
+def test_outbox_set_ids_and_acks_bounds():
+    make_set([make_proposal(0, (2, 2, 20, 20))]).model_copy(update={"set_id": "a" * L.MAX_SET_ID})
+    with pytest.raises(ValidationError, match="set_id"):
+        ProposalSet(camera_id="c", seq=0, image_size=(48, 64), set_id="a" * (L.MAX_SET_ID + 1))
+    ProposalAck(set_ids=["a" * 32] * L.MAX_ACK_IDS, labeler="l1")
+    with pytest.raises(ValidationError, match="set_ids"):
+        ProposalAck(set_ids=["a"] * (L.MAX_ACK_IDS + 1))
+    with pytest.raises(ValidationError, match="set_ids"):
+        ProposalAck(set_ids=["a" * (L.MAX_SET_ID + 1)])
+    with pytest.raises(ValidationError, match="labeler"):
+        ProposalAck(labeler="x" * (L.MAX_NAME + 1))
+    with pytest.raises(ValidationError, match="stamp"):
+        ProposalAck(stamp=math.nan)
+
+
 def test_mask_rle_runs_must_cover_the_image_exactly():
     RLEMask(size=(4, 4), counts=np.array([3, 10, 3], np.uint32))
     with pytest.raises(ValidationError, match="sum to 16"):
@@ -189,22 +206,35 @@ def att(pid: str, seq: int) -> bytes:
     return msgpack.packb(["ws1", pid, seq, 0.0])
 
 
-def test_an_implausible_sequence_jump_is_not_counted_as_lost():
+# every inbox kind (common/inbox.py) shares the base's sequence accounting
+INBOXES = {
+    "latest": lambda depth, stats: LatestInbox(depth, stats),
+    "newest": lambda depth, stats: NewestInbox(depth, stats),
+    "fifo": lambda depth, stats: FifoInbox(depth, stats, None, 1 << 20),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(INBOXES))
+def test_an_implausible_sequence_jump_is_not_counted_as_lost(kind):
     stats = StreamStats()
-    inbox = _Inbox(Delivery.LATEST, 4, stats)
+    inbox = INBOXES[kind](4, stats)
     for seq in (0, 1, 5):  # a real gap of 3
         inbox.push(("k", b"", att("p", seq)))
     inbox.push(("k", b"", att("p", 10**12)))  # the spoofed attachment of the issue
     assert stats.lost == 3 and stats.seq_jumps == 1
 
 
-def test_invented_publisher_ids_do_not_grow_memory():
+@pytest.mark.parametrize("kind", sorted(INBOXES))
+def test_invented_publisher_ids_do_not_grow_memory(kind):
     stats = StreamStats()
-    inbox = _Inbox(Delivery.LATEST, 1, stats)
+    inbox = INBOXES[kind](1, stats)
     for i in range(L.MAX_PUBLISHERS + 500):
         inbox.push(("k", b"", att(f"pub{i}" + "x" * 1000, 5)))
     assert len(inbox.last_seq) <= L.MAX_PUBLISHERS
     assert all(len(k) <= 64 for k in inbox.last_seq)
+    if kind == "newest":  # one slot per (key, publisher), at most `depth` of them
+        assert inbox.pending() == 1 and stats.dropped == L.MAX_PUBLISHERS + 499
+    inbox.close()
 
 
 # --- refusals are counted in the status, by key and reason ---------------------------------------------

@@ -249,11 +249,20 @@ def test_untrusted_models_are_counted_and_never_loaded(net: MemoryNetwork) -> No
         version="v0005", arch="lite", classes=["x", "y"], sha256=sha256_hex(good), size_bytes=len(good)
     )
     announce = client.publisher(client.keys.model_announce(), ModelAnnouncement)
+    # one sender each: the node's inbox keeps the newest announcement per publisher, so all four are screened
+    senders = [MemoryBus(network=net) for _ in range(4)]
     try:
-        announce.put(signed(ModelAnnouncement(**base, fetch_key="attacker/weights")))
-        announce.put(ModelAnnouncement(**base, fetch_key=client.keys.model_fetch("v0005")))  # unsigned
-        announce.put(signed(ModelAnnouncement(**base), ModelSigner.generate()))  # signed by a stranger
-        announce.put(ModelAnnouncement(version="", action="rollback", arch="lite", classes=[]))
+        for sender, msg in zip(
+            senders,
+            [
+                signed(ModelAnnouncement(**base, fetch_key="attacker/weights")),
+                ModelAnnouncement(**base, fetch_key=client.keys.model_fetch("v0005")),  # unsigned
+                signed(ModelAnnouncement(**base), ModelSigner.generate()),  # signed by a stranger
+                ModelAnnouncement(version="", action="rollback", arch="lite", classes=[]),
+            ],
+            strict=True,
+        ):
+            sender.publisher(client.keys.model_announce(), ModelAnnouncement).put(msg)
         wait_until(lambda: node.counters.get("models_refused", 0) >= 4, 10, what="four refusals")
         assert outside == [] and inside == [], "a refused announcement must not even be fetched"
         # the signed statement names the good bytes; a registry answering with others fails the download
@@ -276,5 +285,7 @@ def test_untrusted_models_are_counted_and_never_loaded(net: MemoryNetwork) -> No
         announce.put(signed(ModelAnnouncement(**base)))
         wait_until(lambda: node.counters.get("models_loaded", 0) == 1, 20, what="the signed model loaded")
     finally:
+        for sender in senders:
+            sender.close()
         node.stop()
         time.sleep(0.3)

@@ -327,7 +327,7 @@ class Demo:
         pub = self.out / "trainer" / "registry" / "signing.pub"
         trust = ["--set", "model_trust.trusted_keys=" + json.dumps([str(pub)])]
         sets = {
-            "segmenter": [],
+            "segmenter": ["--set", f"outbox={self.out / 'segmenter-outbox'}"],
             "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"tau={c.tau}", *trust],
             "recognizer": [
                 *trust,
