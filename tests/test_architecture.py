@@ -18,9 +18,7 @@ SAME_FLOOR_OK = {("bench", "evaluation")}  # a benchmark may score with the eval
 MAX_LINES = 500
 REASON = "500 lines"  # a longer file says why in its module docstring ("Longer than 500 lines because ...")
 # longer today without a reason; each is being split (issue 12). Remove an entry once its file is short.
-TOO_LONG_TODAY = {
-    "services/trainer/finetune.py": "not planned yet",
-}
+TOO_LONG_TODAY: dict[str, str] = {}
 
 
 def package_of(module: str) -> str | None:

@@ -1,0 +1,41 @@
+"""BatchNorm recalibration after a step ("precise BN"): see recalibrate_batchnorm."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from services.trainer.finetune.data import CropData, to_tensors
+
+
+@torch.no_grad()
+def recalibrate_batchnorm(
+    model: nn.Module, data: CropData, modules: list[nn.Module], batch_size: int, max_batches: int
+) -> int:
+    """Re-estimate the BatchNorm statistics of the trained modules on un-augmented training crops.
+
+    Running averages lag behind weights that moved fast (lr 1e-2, a few hundred iterations), and the eval-mode
+    net is then much worse than the train-mode one; a cumulative pass over the data fixes that ("precise BN").
+    Every DDP rank uses the same (full) data, so the buffers stay identical across ranks. Returns #BN layers.
+    """
+    bns = [m for mod in modules for m in mod.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not bns or max_batches < 1:
+        return 0
+    was = model.training
+    model.eval()
+    saved = [bn.momentum for bn in bns]
+    for bn in bns:
+        bn.reset_running_stats()
+        bn.momentum = None  # cumulative average over the passes below
+        bn.train()
+    n = len(data)
+    for b in range(min(max_batches, -(-n // batch_size))):
+        idx = np.arange(b * batch_size, min((b + 1) * batch_size, n))
+        rgb, d, _, _ = to_tensors(data, idx, model.input_size, None, None)
+        dev = next(model.parameters()).device
+        model(rgb.to(dev), d.to(dev))
+    for bn, mom in zip(bns, saved, strict=True):
+        bn.momentum = mom
+    model.train(was)
+    return len(bns)
