@@ -16,9 +16,7 @@ from typing import Annotated
 
 import typer
 
-from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
 from common.config import ServiceConfig
-from common.keys import DEFAULT_PREFIX
 from common.recorder import (
     COMPRESSIONS,
     DEFAULT_CHUNK_BYTES,
@@ -29,6 +27,7 @@ from common.recorder import (
     default_keys,
     print_summary,
 )
+from weaksight.ops.common import BusFlags, with_bus_flags
 
 
 def _foxglove():
@@ -39,6 +38,7 @@ def _foxglove():
 
 def register(app: typer.Typer) -> None:
     @app.command("record")
+    @with_bus_flags
     def record_cmd(
         keyexprs: Annotated[
             list[str] | None, typer.Argument(help="key expressions (default: every stream of --camera)")
@@ -68,19 +68,12 @@ def register(app: typer.Typer) -> None:
         foxglove: Annotated[
             bool, typer.Option("--foxglove", help="add Foxglove image/annotation/cloud channels")
         ] = False,
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = None,
-        no_multicast: NoMcastOpt = False,
-        zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 file")] = None,
-        prefix: Annotated[
-            str, typer.Option("--prefix", help="key prefix of the deployment")
-        ] = DEFAULT_PREFIX,
         instance: Annotated[str, typer.Option("--instance", help="instance name in `weaksight status`")] = "",
+        *,
+        bus_flags: BusFlags,
     ) -> None:
         """Record bus traffic into MCAP (exact payloads, one channel per key); Ctrl-C or SIGTERM closes cleanly."""
         from common.cli import setup_logging
-        from weaksight.ops import bus_config, open_bus, tool_connect
 
         if compression not in COMPRESSIONS:
             raise typer.BadParameter(
@@ -94,15 +87,12 @@ def register(app: typer.Typer) -> None:
             if v is not None and v <= 0:
                 raise typer.BadParameter(f"{v} must be positive", param_hint=name)
         setup_logging("INFO")
-        cfg = bus_config(
-            tool_connect(connect, mode, zenoh_config), listen, mode, no_multicast, zenoh_config, prefix
-        )
-        bus = open_bus(cfg)
+        bus = bus_flags.open()
         try:
             rec = Recorder(
                 bus,
                 out,
-                keyexprs or default_keys(prefix, camera),
+                keyexprs or default_keys(bus_flags.prefix, camera),
                 split_bytes=int(split_size * 1e6) if split_size else None,
                 split_s=split_duration,
                 compression=compression,
@@ -110,7 +100,7 @@ def register(app: typer.Typer) -> None:
                 status_s=status_every or None,
                 converter=_foxglove() if foxglove else None,
             )
-            svc = RecorderService(bus, ServiceConfig(instance=instance, bus=cfg), rec, duration)
+            svc = RecorderService(bus, ServiceConfig(instance=instance, bus=bus.config), rec, duration)
             svc.run()  # SIGINT/SIGTERM stop the loop; the file is drained, closed and fsynced
             print_summary(rec)
         finally:

@@ -27,9 +27,8 @@ from typing import Annotated, Any
 import typer
 
 from common.bus import Bus, MemoryBus, ZenohBus, _pack_attachment, key_matches
-from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
-from common.keys import DEFAULT_PREFIX
 from common.recording import RecordedMessage, RecordingError, iter_messages, read_info
+from weaksight.ops.common import BusFlags, with_bus_flags
 
 log = logging.getLogger("weaksight.replay")
 FRAMES = "**/cam/*/frame"
@@ -192,6 +191,7 @@ def replay(
 
 def register(app: typer.Typer) -> None:
     @app.command("replay")
+    @with_bus_flags
     def replay_cmd(
         files: Annotated[list[Path], typer.Argument(help="MCAP recordings (played one after another)")],
         speed: Annotated[
@@ -213,19 +213,11 @@ def register(app: typer.Typer) -> None:
         lossy: Annotated[
             bool, typer.Option("--lossy", help="DROP congestion control instead of BLOCK")
         ] = False,
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = None,
-        no_multicast: NoMcastOpt = False,
-        zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 file")] = None,
-        prefix: Annotated[
-            str, typer.Option("--prefix", help="key prefix of the deployment")
-        ] = DEFAULT_PREFIX,
+        *,
+        bus_flags: BusFlags,
     ) -> None:
         """Publish a recording back onto the bus (recorded speed, a factor, or as fast as possible)."""
         from rich.console import Console
-
-        from weaksight.ops import bus_config, open_bus, tool_connect
 
         err = Console(stderr=True)
         sel = list(select or [])
@@ -246,10 +238,7 @@ def register(app: typer.Typer) -> None:
         except (ValueError, RecordingError) as e:
             err.print(f"[red]replay: {e}[/red]")
             raise typer.Exit(2) from None
-        cfg = bus_config(
-            tool_connect(connect, mode, zenoh_config), listen, mode, no_multicast, zenoh_config, prefix
-        )
-        bus = open_bus(cfg)
+        bus = bus_flags.open()
         ev = threading.Event()
         import signal
 

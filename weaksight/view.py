@@ -35,12 +35,11 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
-from common.keys import DEFAULT_PREFIX
 from common.masks import rle_decode
 from common.messages import Frame, Message, ProposalSet, SemanticResult, ServiceStatus
 from common.recording import iter_messages
 from services.recognizer.overlay import PALETTE, UNUSABLE_RGB
+from weaksight.ops.common import BusFlags, with_bus_flags
 
 log = logging.getLogger("weaksight.view")
 STATUS_FIELDS = ("messages_in", "messages_out", "errors", "dropped", "skipped", "uptime_s")
@@ -264,6 +263,7 @@ def view_live(
 
 def register(app: typer.Typer) -> None:
     @app.command("view")
+    @with_bus_flags
     def view_cmd(
         files: Annotated[
             list[Path] | None, typer.Argument(help="MCAP recordings (default: live from the bus)")
@@ -275,14 +275,8 @@ def register(app: typer.Typer) -> None:
         grpc_port: Annotated[
             int, typer.Option("--grpc-port", help="Rerun data port the web viewer reads")
         ] = 9876,
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = None,
-        no_multicast: NoMcastOpt = False,
-        zenoh_config: Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh JSON5 file")] = None,
-        prefix: Annotated[
-            str, typer.Option("--prefix", help="key prefix of the deployment")
-        ] = DEFAULT_PREFIX,
+        *,
+        bus_flags: BusFlags,
     ) -> None:
         """Show frames, depth, proposals, semantic maps, the 3D semantic cloud and status counters in Rerun."""
         from rich.console import Console
@@ -313,17 +307,7 @@ def register(app: typer.Typer) -> None:
                     while not stop.wait(0.5):  # keep serving until Ctrl-C
                         pass
             else:
-                from weaksight.ops import bus_config, open_bus, tool_connect
-
-                cfg = bus_config(
-                    tool_connect(connect, mode, zenoh_config),
-                    listen,
-                    mode,
-                    no_multicast,
-                    zenoh_config,
-                    prefix,
-                )
-                bus = open_bus(cfg)
+                bus = bus_flags.open()
                 try:
                     view_live(bus, logger, camera, stop)
                 finally:

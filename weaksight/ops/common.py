@@ -1,16 +1,25 @@
-"""What every operator command shares: the consoles, the common bus flags and how they become a BusConfig."""
+"""What every operator command shares: the consoles, the common bus flags and how they become a BusConfig.
+
+`with_bus_flags` gives a command (`status`, `tap`, `record`, `replay`, `view`) the six bus flags at once and
+hands them to it as one `BusFlags`; `BusFlags.open()` is the tool's way from flags to an open bus.
+"""
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 import typer
 from pydantic import ValidationError
 from rich.console import Console
 
 from common.bus import BusConfig, BusError, ZenohBus
+from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
 from common.keys import DEFAULT_PREFIX
 
 console = Console()
@@ -80,3 +89,55 @@ def open_bus(cfg: BusConfig) -> ZenohBus:
     except BusError as e:
         err_console.print(f"[red]{e}[/red]")
         raise typer.Exit(2) from None
+
+
+@dataclass(frozen=True)
+class BusFlags:
+    """The common bus flags as a tool was given them (None / False where absent)."""
+
+    connect: list[str] | None = None
+    listen: list[str] | None = None
+    mode: str | None = None
+    no_multicast: bool = False
+    zenoh_config: Path | None = None
+    prefix: str = DEFAULT_PREFIX
+
+    def config(self) -> BusConfig:
+        """The tool's BusConfig: the local router where no endpoint is given (see tool_connect)."""
+        connect = tool_connect(self.connect, self.mode, self.zenoh_config)
+        return bus_config(connect, self.listen, self.mode, self.no_multicast, self.zenoh_config, self.prefix)
+
+    def open(self) -> ZenohBus:
+        """An open bus (its config is ``bus.config``); exits with one clear line when Zenoh refuses."""
+        return open_bus(self.config())
+
+
+_KW = inspect.Parameter.KEYWORD_ONLY
+_BUS_FLAG_PARAMS = (
+    inspect.Parameter("connect", _KW, default=None, annotation=ConnectOpt),
+    inspect.Parameter("listen", _KW, default=None, annotation=ListenOpt),
+    inspect.Parameter("mode", _KW, default=None, annotation=ModeOpt),
+    inspect.Parameter("no_multicast", _KW, default=False, annotation=NoMcastOpt),
+    inspect.Parameter("zenoh_config", _KW, default=None, annotation=ZenohCfgOpt),
+    inspect.Parameter("prefix", _KW, default=DEFAULT_PREFIX, annotation=PrefixOpt),
+)
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def with_bus_flags(command: F) -> F:
+    """Declare the common bus flags on a typer command, which takes them as one ``bus_flags: BusFlags``.
+
+    Typer reads a command's options from its signature, so the wrapper shows the command's own parameters
+    followed by the six flags, and folds the flags back into a BusFlags before calling the command.
+    """
+    own = [p for p in inspect.signature(command, eval_str=True).parameters.values() if p.name != "bus_flags"]
+    params = [*own, *_BUS_FLAG_PARAMS]
+
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        flags = BusFlags(**{p.name: kwargs.pop(p.name, p.default) for p in _BUS_FLAG_PARAMS})
+        return command(*args, bus_flags=flags, **kwargs)
+
+    wrapper.__signature__ = inspect.Signature(params, return_annotation=None)  # type: ignore[attr-defined]
+    wrapper.__annotations__ = {p.name: p.annotation for p in params}
+    return wrapper  # type: ignore[return-value]

@@ -12,11 +12,9 @@ from rich.live import Live
 from rich.table import Table
 
 from common.bus import ZenohBus
-from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
 from common.codec import CodecError
-from common.keys import DEFAULT_PREFIX
 from common.messages import ServiceStatus
-from weaksight.ops.common import PrefixOpt, ZenohCfgOpt, bus_config, console, open_bus, tool_connect
+from weaksight.ops.common import BusFlags, console, with_bus_flags
 
 
 def collect_status(bus: ZenohBus, timeout: float = 2.0) -> list[dict[str, Any]]:
@@ -89,23 +87,18 @@ def status_table(rows: list[dict[str, Any]]) -> Table:
 
 def register(app: typer.Typer) -> None:
     @app.command("status")
+    @with_bus_flags
     def status_cmd(
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = None,
-        no_multicast: NoMcastOpt = False,
-        zenoh_config: ZenohCfgOpt = None,
-        prefix: PrefixOpt = DEFAULT_PREFIX,
         timeout: Annotated[
             float, typer.Option("--timeout", help="seconds to wait for tokens and replies")
         ] = 2.0,
         as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of a table")] = False,
         watch: Annotated[float, typer.Option("--watch", help="refresh every N seconds (0: once)")] = 0.0,
+        *,
+        bus_flags: BusFlags,
     ) -> None:
         """List live services (liveliness tokens) and each one's status (uptime, in/out, errors, drops)."""
-        connect = tool_connect(connect, mode, zenoh_config)
-        cfg = bus_config(connect, listen, mode, no_multicast, zenoh_config, prefix)
-        bus = open_bus(cfg)
+        bus = bus_flags.open()
         try:
             if watch > 0 and not as_json:
                 with Live(

@@ -18,20 +18,10 @@ from rich.live import Live
 from rich.table import Table
 
 from common.bus import ZenohBus
-from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt
 from common.codec import CodecError
-from common.keys import DEFAULT_PREFIX
 from common.messages import MESSAGE_TYPES
 from common.recording import parse_encoding
-from weaksight.ops.common import (
-    PrefixOpt,
-    ZenohCfgOpt,
-    bus_config,
-    console,
-    err_console,
-    open_bus,
-    tool_connect,
-)
+from weaksight.ops.common import BusFlags, console, err_console, with_bus_flags
 
 
 def summarise(value: Any, width: int = 6) -> Any:
@@ -258,6 +248,7 @@ def _format_fields(value: Any, indent: int) -> list[str]:
 
 def register(app: typer.Typer) -> None:
     @app.command("tap")
+    @with_bus_flags
     def tap_cmd(
         keyexpr: Annotated[
             str, typer.Argument(help="key expression, e.g. 'weaksight/cam/*/semantic' or 'weaksight/**'")
@@ -267,21 +258,15 @@ def register(app: typer.Typer) -> None:
         duration: Annotated[float | None, typer.Option("--duration", help="stop after S seconds")] = None,
         as_json: Annotated[bool, typer.Option("--json", help="one JSON summary per sample")] = False,
         window: Annotated[float, typer.Option("--window", help="rate window in seconds (--hz)")] = 5.0,
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = None,
-        no_multicast: NoMcastOpt = False,
-        zenoh_config: ZenohCfgOpt = None,
-        prefix: PrefixOpt = DEFAULT_PREFIX,
+        *,
+        bus_flags: BusFlags,
     ) -> None:
         """Print a readable summary of any stream (like `ros2 topic echo` / `ros2 topic hz`)."""
         if count is not None and count <= 0:
             raise typer.BadParameter(f"{count} must be positive", param_hint="--count")
         if not math.isfinite(window) or window <= 0:
             raise typer.BadParameter(f"{window} must be a positive number of seconds", param_hint="--window")
-        connect = tool_connect(connect, mode, zenoh_config)
-        cfg = bus_config(connect, listen, mode, no_multicast, zenoh_config, prefix)
-        bus = open_bus(cfg)
+        bus = bus_flags.open()
         try:
             tap_stream(bus, keyexpr, count=count, hz=hz, duration=duration, span=window, as_json=as_json)
         except KeyboardInterrupt:
