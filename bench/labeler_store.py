@@ -18,6 +18,7 @@ import numpy as np
 
 from services.labeler.core import Labeler, LabelerSettings
 from services.labeler.features import static_feature_fn
+from services.labeler.params import ListQuery
 from synth.proposals import fake_projection, fake_proposal_set
 
 
@@ -98,7 +99,7 @@ def run_labeler_store_bench(
             "overall_precision": rep["overall_precision"],
         }
         t = time.perf_counter()
-        lab.list_items(filter="unlabelled", offset=100, limit=60)
+        lab.list_items(ListQuery(filter="unlabelled", offset=100, limit=60))
         out["list_page_s"] = time.perf_counter() - t
         t = time.perf_counter()
         lab.suggest(20)

@@ -36,6 +36,7 @@ from common.protocols.crops import CropClient, iter_pages
 from common.protocols.jobs import JobQueueClient
 from common.signing import ModelVerifier, SignatureError
 from services.labeler.core import Labeler
+from services.labeler.params import DEFAULT_LIMIT, ListQuery
 from services.labeler.queue import QueueError
 from services.labeler.store import LabelerError
 
@@ -65,7 +66,6 @@ class LabelerAPI(ABC):
     ) -> dict[str, Any]:
         """Undo a label event (default: the latest) -> {event_id, source, proposal_ids}"""
 
-    @abstractmethod
     def list_items(
         self,
         video: str | None = None,
@@ -73,9 +73,14 @@ class LabelerAPI(ABC):
         label: str | None = None,
         order: str = "ingest",
         offset: int = 0,
-        limit: int = 100,
+        limit: int = DEFAULT_LIMIT,
     ) -> dict[str, Any]:
-        """-> {total, offset, items: [proposal summaries with label and gp]}"""
+        """-> {total, offset, items: [proposal summaries with label and gp]} (fields: see `ListQuery`)"""
+        return self.list_query(ListQuery(video, filter, label, order, offset, limit))
+
+    @abstractmethod
+    def list_query(self, query: ListQuery) -> dict[str, Any]:
+        """`list_items` with its fields checked (the same checks on every side)."""
 
     @abstractmethod
     def show(self, proposal_id: str) -> dict[str, Any]:
@@ -183,16 +188,8 @@ class LocalLabeler(LabelerAPI):
     ) -> dict[str, Any]:
         return self.core.undo(event_id, source, user)
 
-    def list_items(
-        self,
-        video: str | None = None,
-        filter: str = "all",
-        label: str | None = None,
-        order: str = "ingest",
-        offset: int = 0,
-        limit: int = 100,
-    ) -> dict[str, Any]:
-        return self.core.list_items(video, filter, label, order, offset, limit)
+    def list_query(self, query: ListQuery) -> dict[str, Any]:
+        return self.core.list_items(query)
 
     def show(self, proposal_id: str) -> dict[str, Any]:
         store = self.core.store
@@ -336,18 +333,8 @@ class RemoteLabeler(LabelerAPI):
     ) -> dict[str, Any]:
         return self.api("undo", event_id=event_id, source=source, user=user)
 
-    def list_items(
-        self,
-        video: str | None = None,
-        filter: str = "all",
-        label: str | None = None,
-        order: str = "ingest",
-        offset: int = 0,
-        limit: int = 100,
-    ) -> dict[str, Any]:
-        return self.api(
-            "list", video=video, filter=filter, label=label, order=order, offset=offset, limit=limit
-        )
+    def list_query(self, query: ListQuery) -> dict[str, Any]:
+        return self.api("list", **query.params())
 
     def show(self, proposal_id: str) -> dict[str, Any]:
         return self.api("show", id=proposal_id)

@@ -41,6 +41,7 @@ from services.labeler.features import (
     compute_features,
     features_for_sets,
 )
+from services.labeler.params import ListQuery
 from services.labeler.propagation import REASONS
 from services.labeler.propagation_run import TRAIN_SOURCES
 from services.labeler.queue import DEFAULT_LEASE_S, JobQueue
@@ -350,28 +351,8 @@ class Labeler:
         return job
 
     # --- browsing (web page and bus 'list') -------------------------------------------------------------
-    FILTERS = ("all", "unlabelled", "labelled", "manual", "gp", "uncertain")
-
-    def list_items(
-        self,
-        video: str | None = None,
-        filter: str = "all",
-        label: str | None = None,
-        order: str = "ingest",
-        offset: int = 0,
-        limit: int = 100,
-    ) -> dict[str, Any]:
-        """Proposal summaries with their label and the last GP decision.
-
-        filter: all | unlabelled (no label at all) | labelled | manual (manual/import) | gp | uncertain (the last
-        propagation left it unassigned, or more than one category passed tau). label: current label class.
-        order: ingest | suggest (most informative first, see `suggest`)."""
-        if filter not in self.FILTERS:
-            raise LabelerError(f"filter: expected one of {', '.join(self.FILTERS)}, got {filter!r}")
-        if order not in ("ingest", "suggest"):
-            raise LabelerError(f"order: expected 'ingest' or 'suggest', got {order!r}")
-        if limit < 1 or offset < 0:
-            raise LabelerError(f"limit/offset: need limit >= 1 and offset >= 0, got {limit}/{offset}")
+    def list_items(self, query: ListQuery) -> dict[str, Any]:
+        """Proposal summaries with their label and the last GP decision (`query` was checked when made)."""
         where = {
             "all": {},
             "unlabelled": {"labelled": False},
@@ -379,9 +360,9 @@ class Labeler:
             "manual": {"sources": TRAIN_SOURCES},
             "gp": {"source": "gp"},
             "uncertain": {"uncertain": True},
-        }[filter]
-        video, label = video or None, label or None
-        if order == "ingest":  # paged in SQL: cheap at any store size
+        }[query.filter]
+        video, label, offset, limit = query.video, query.label, query.offset, query.limit
+        if query.order == "ingest":  # paged in SQL: cheap at any store size
             total = self.store.count_where(video=video, label=label, **where)
             page = self.store.query(video=video, label=label, limit=limit, offset=offset, **where)
         else:

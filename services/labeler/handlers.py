@@ -48,6 +48,7 @@ from common.protocols import crops as crop_protocol
 from common.protocols import jobs as job_protocol
 from services.labeler.api import LocalLabeler
 from services.labeler.features import FeatureError
+from services.labeler.params import ListQuery, float_param, int_param, need
 from services.labeler.queue import QueueError
 from services.labeler.store import LabelerError
 
@@ -58,31 +59,6 @@ Handler = Callable[[Request], Message]
 
 def params(req: Request) -> dict[str, str]:
     return {k: unquote(v) for k, v in req.params.items()}
-
-
-def _int(p: dict[str, str], name: str, default: int | None = None) -> int | None:
-    if name not in p or p[name] == "":
-        return default
-    try:
-        return int(p[name])
-    except ValueError:
-        raise LabelerError(f"{name}: expected an integer, got {p[name]!r}") from None
-
-
-def _float(p: dict[str, str], name: str, default: float | None = None) -> float | None:
-    if name not in p or p[name] == "":
-        return default
-    try:
-        return float(p[name])
-    except ValueError:
-        raise LabelerError(f"{name}: expected a number, got {p[name]!r}") from None
-
-
-def _need(p: dict[str, str], *names: str) -> list[str]:
-    missing = [n for n in names if not p.get(n)]
-    if missing:
-        raise LabelerError(f"{missing[0]}: missing parameter")
-    return [p[n] for n in names]
 
 
 class LabelerHandlers:
@@ -177,25 +153,16 @@ class LabelerHandlers:
         return Ack(ok=True, detail=f"undid {info['event_id']}", data=info)
 
     def on_list(self, req: Request) -> Ack:
-        p = params(req)
-        res = self.api.list_items(
-            p.get("video"),
-            p.get("filter", "all"),
-            p.get("label"),
-            p.get("order", "ingest"),
-            _int(p, "offset", 0),
-            _int(p, "limit", 100),
-        )
-        return Ack(ok=True, data=res)
+        return Ack(ok=True, data=self.api.list_query(ListQuery.from_params(params(req))))
 
     def on_show(self, req: Request) -> Ack:
         return Ack(ok=True, data=self.api.show(params(req).get("id", "")))
 
     def on_propagate(self, req: Request) -> Ack:
         p = params(req)
-        enq, ctl = _int(p, "enqueue"), _int(p, "controlled")
+        enq, ctl = int_param(p, "enqueue"), int_param(p, "controlled")
         rep = self.api.propagate(
-            _float(p, "tau"),
+            float_param(p, "tau"),
             enqueue=None if enq is None else bool(enq),
             controlled=None if ctl is None else bool(ctl),
         )
@@ -203,19 +170,19 @@ class LabelerHandlers:
 
     def on_enqueue(self, req: Request) -> Ack:
         p = params(req)
-        job = self.api.enqueue(_float(p, "eta"), p.get("preset") or None, p.get("arch") or None)
+        job = self.api.enqueue(float_param(p, "eta"), p.get("preset") or None, p.get("arch") or None)
         return Ack(ok=True, detail=f"queued {job['job_id']}", data={"job": job})
 
     def on_suggest(self, req: Request) -> Ack:
         p = params(req)
-        return Ack(ok=True, data={"items": self.api.suggest(_int(p, "n", 20), p.get("video") or None)})
+        return Ack(ok=True, data={"items": self.api.suggest(int_param(p, "n", 20), p.get("video") or None)})
 
     def on_report(self, req: Request) -> Ack:
         return Ack(ok=True, data=self.api.report())
 
     def on_capture(self, req: Request) -> Ack:
         p = params(req)
-        (video,) = _need(p, "video")
+        (video,) = need(p, "video")
         return Ack(ok=True, data=self.api.capture(video, p.get("label") or None))
 
     def on_jobs(self, req: Request) -> Ack:

@@ -52,6 +52,7 @@ import numpy as np
 
 from services.labeler.core import Labeler
 from services.labeler.features import FeatureError
+from services.labeler.params import ListQuery, int_param
 from services.labeler.queue import QueueError
 from services.labeler.store import LabelerError, decode_depth
 from services.labeler.websec import Denied, WebGuard
@@ -64,6 +65,7 @@ STATIC = Path(__file__).parent / "web"
 STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript", ".css": "text/css"}
 MAX_BODY = 4 * 1024 * 1024
 THUMB_FIELDS = ("rgb_blob", "depth_blob", "mask_blob", "points_blob")
+PAGE_ITEMS = 60  # proposals per page of the grid (PAGE in web/app.js)
 
 
 def depth_png(depth: np.ndarray) -> bytes:
@@ -210,14 +212,7 @@ class _Handler(BaseHTTPRequestHandler):
                 )
                 return True
             if path == "/api/items":
-                res = core.list_items(
-                    q.get("video") or None,
-                    q.get("filter", "all"),
-                    q.get("label") or None,
-                    q.get("order", "ingest"),
-                    _qint(q, "offset", 0),
-                    _qint(q, "limit", 60),
-                )
+                res = core.list_items(ListQuery.from_params(q, limit=PAGE_ITEMS))
                 for it in res["items"]:
                     for f in THUMB_FIELDS:
                         it.pop(f, None)
@@ -243,7 +238,7 @@ class _Handler(BaseHTTPRequestHandler):
                 self._frame(int(name[:-4]))
                 return True
             if path == "/api/suggest":
-                self._json({"items": core.suggest(_qint(q, "n", 20), q.get("video") or None)})
+                self._json({"items": core.suggest(int_param(q, "n", 20), q.get("video") or None)})
                 return True
             if path == "/api/report":
                 self._json(core.report())
@@ -317,16 +312,6 @@ def _opt_str(body: dict[str, Any], name: str) -> str | None:
     if v is not None and not isinstance(v, str):
         raise LabelerError(f"{name}: expected a string or null, got {v!r}"[:200])
     return v
-
-
-def _qint(q: dict[str, str], name: str, default: int) -> int:
-    v = q.get(name)
-    if v in (None, ""):
-        return default
-    try:
-        return int(v)
-    except ValueError:
-        raise LabelerError(f"{name}: expected an integer, got {v!r}") from None
 
 
 class LabelerWeb:
