@@ -16,6 +16,8 @@ A source spec is ``KIND:ARG`` (see `make_reader`):
 
 A bare path is sniffed: a video/dataset folder, a TUM sequence, or one of the sample layouts. A new kind is a
 module with `KIND` and `from_spec(arg, variant) -> Reader`, listed in `_MODULES`.
+The still-sample layouts (`uois`, `cleargrasp`) share their folder reading (samples.py) and say only
+where their files are.
 """
 
 from __future__ import annotations

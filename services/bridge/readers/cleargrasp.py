@@ -2,26 +2,14 @@
 
 from __future__ import annotations
 
-import re
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from common.dataset import Intrinsics
-from services.bridge.readers.base import (
-    MM,
-    READ_ERRORS,
-    SAMPLE_FPS,
-    BadFrame,
-    RawFrame,
-    Reader,
-    SourceError,
-    indices,
-    read_color,
-    read_depth,
-)
+from services.bridge.readers.base import Reader, SourceError
+from services.bridge.readers.samples import SampleFolderReader, camera_file, intrinsics_from, matching_ids
 
 KIND = "cleargrasp"
+CAMERA_FIELDS = ("xres", "yres", "fx", "fy", "cx", "cy")  # in camera_intrinsics.yaml
 
 
 def _read_simple_yaml(path: Path) -> dict[str, Any]:
@@ -40,49 +28,32 @@ def _read_simple_yaml(path: Path) -> dict[str, Any]:
     return out
 
 
-class ClearGraspSampleReader(Reader):
+class ClearGraspSampleReader(SampleFolderReader):
     """The d435-transparent layout: ID-<variant>-rgb.jpg + ID-<variant>-depth-mm.png, camera_intrinsics.yaml.
 
     variant: 'transparent' (raw sensor depth with holes on the glass), 'opaque' (replicas, good depth) or
     'all' (each scene twice: transparent then opaque)."""
 
     name = "cleargrasp"
-    fps = SAMPLE_FPS
     VARIANTS = ("transparent", "opaque")
 
     def __init__(self, path: str | Path, variant: str = "transparent"):
         self.root = Path(path)
         if variant not in (*self.VARIANTS, "all"):
             raise SourceError(f"cleargrasp: variant {variant!r} is not one of transparent, opaque, all")
-        ypath = self.root / "camera_intrinsics.yaml"
-        if not ypath.is_file():
-            raise SourceError(f"cleargrasp: {self.root} has no camera_intrinsics.yaml")
-        y = _read_simple_yaml(ypath)
-        try:
-            self.intrinsics = Intrinsics(int(y["xres"]), int(y["yres"]), y["fx"], y["fy"], y["cx"], y["cy"])
-        except KeyError as e:
-            raise SourceError(f"cleargrasp: {ypath}: missing field {e}") from None
+        ypath = camera_file(self.root, "camera_intrinsics.yaml", KIND)
+        self.intrinsics = intrinsics_from(_read_simple_yaml(ypath), CAMERA_FIELDS, ypath, KIND)
         variants = self.VARIANTS if variant == "all" else (variant,)
-        ids = sorted(
-            {m.group(1) for f in self.root.iterdir() if (m := re.match(r"^(\d+)-\w+-rgb\.jpg$", f.name))}
-        )
-        self.items = [(i, v) for i in ids for v in variants if (self.root / f"{i}-{v}-rgb.jpg").is_file()]
-        if not self.items:
+        ids = matching_ids(self.root, r"^(\d+)-\w+-rgb\.jpg$")
+        # a sample is '<id>-<variant>', the prefix of both its files
+        self.samples = [
+            f"{i}-{v}" for i in ids for v in variants if (self.root / f"{i}-{v}-rgb.jpg").is_file()
+        ]
+        if not self.samples:
             raise SourceError(f"cleargrasp: {self.root} has no ID-{variant}-rgb.jpg files")
 
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def frames(self, start: int, stop: int | None, stride: int) -> Iterator[RawFrame | BadFrame]:
-        for i in indices(len(self.items), start, stop, stride):
-            sid, v = self.items[i]
-            try:
-                color = read_color(self.root / f"{sid}-{v}-rgb.jpg")
-                depth = read_depth(self.root / f"{sid}-{v}-depth-mm.png")
-            except READ_ERRORS as e:
-                yield BadFrame(i, f"{self.root.name}/{sid}-{v}", str(e))
-                continue
-            yield RawFrame(i, color, depth, self.intrinsics, MM, None, f"{self.root.name}/{sid}-{v}")
+    def files(self, sample: str) -> tuple[Path, Path]:
+        return self.root / f"{sample}-rgb.jpg", self.root / f"{sample}-depth-mm.png"
 
 
 def from_spec(arg: str, variant: str = "") -> Reader:
