@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from weaksight.demo.report import SUMMARY_KEYS
+
 ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.slow
@@ -93,29 +95,11 @@ def test_self_training_round_propagated_on_the_fine_tuned_features(demo_run) -> 
     assert rnd["labeler_report"]["feature_model"] == first
 
 
-SUMMARY_KEYS = (
-    "ours_instance_f",
-    "ours_instance_f_ci95",
-    "baseline_instance_f",
-    "baseline_instance_f_ci95",
-    "ours_pixel_f",
-    "baseline_pixel_f",
-    "oracle_instance_f",
-    "gp_precision",
-    "gp_labelled_share",
-    "gp_precision_controlled",
-    "unlabelled_proposals",
-    "manual_labels",
-    "test_objects",
-    "wall_s",
-)
-
-
 def test_summary_holds_real_numbers(demo_run) -> None:
     out, _ = demo_run
     res = json.loads((out / "results.json").read_text())
     s = res["summary"]
-    assert tuple(s) == SUMMARY_KEYS
+    assert tuple(s) == SUMMARY_KEYS  # the report contract's figures, in its order
     for k in ("ours", "baseline"):
         f, (lo, hi) = s[f"{k}_instance_f"], s[f"{k}_instance_f_ci95"]
         assert 0.0 <= lo <= f <= hi <= 1.0, (k, lo, f, hi)
@@ -127,9 +111,17 @@ def test_summary_holds_real_numbers(demo_run) -> None:
     for k in ("gp_precision", "gp_labelled_share", "gp_precision_controlled"):
         assert s[k] is None or 0.0 <= s[k] <= 1.0, (k, s[k])
     assert s["gp_precision_controlled"] is not None or s["gp_precision"] is not None
-    assert s["manual_labels"] == res["labelling"]["manual_labels"]
-    assert s["unlabelled_proposals"] == res["labelling"]["proposals"] - s["manual_labels"]
-    assert s["test_objects"] > 0 and s["wall_s"] > 0
+    # the counts agree with facts counted elsewhere: the demo's labels per category, the labeler's own
+    # report of its first propagation (trained on the manual labels, decided every other proposal), and the
+    # test world the config asked for
+    assert s["manual_labels"] == sum(res["labelling"]["per_category"].values()) > 0
+    gp = res["propagation"]["labeler_report"]
+    assert s["manual_labels"] == gp["n_train"]
+    assert s["unlabelled_proposals"] == gp["n_proposals"] > 0
+    cfg = res["config"]
+    per_video = cfg["test_objects_per_video"] or cfg["objects_per_video"]
+    assert s["test_objects"] == cfg["test_videos"] * per_video > 0
+    assert s["wall_s"] > 0
 
 
 def test_learning_curve_and_loss_plot_are_written(demo_run) -> None:
