@@ -100,6 +100,25 @@ def test_node_keeps_newest_and_counts_skipped(scene, memory_network, memory_bus)
         node.stop()
 
 
+def test_reliable_frames_are_all_segmented_in_order(scene, memory_network, memory_bus):
+    """frame_delivery=reliable (ingesting recorded videos): a burst far beyond queue_depth waits, spilled to
+    disk past the memory queue, and every frame gets its set, in order; none is skipped."""
+    frame, _ = scene
+    node = start(memory_network, frame_delivery="reliable", queue_depth=2)
+    bus = memory_bus
+    try:
+        sub = bus.subscribe(bus.keys.proposals("test"), ProposalSet, Delivery.RELIABLE)
+        pub = bus.publisher(bus.keys.frame("test"), type(frame), Delivery.RELIABLE)
+        n = 12
+        for seq in range(n):  # far faster than the node can work
+            pub.put(frame.model_copy(update={"seq": seq}))
+        got = collect(sub, n, timeout=60)
+        assert [g.seq for g in got] == list(range(n))
+        assert node.skipped == 0
+    finally:
+        node.stop()
+
+
 def test_outbox_keeps_a_set_until_acked_and_resends_it_through_ingest(scene, memory_network, memory_bus):
     frame, _ = scene
     node = start(memory_network, resend_after_s=0.3)

@@ -37,7 +37,16 @@ from services.segmenter.core import Segmenter, SegmenterConfig
 class SegmenterNodeConfig(ServiceConfig):
     camera: str = Field("*", description="camera id to segment, '*' for every camera")
     queue_depth: int = Field(
-        1, ge=1, le=64, description="newest frames kept while busy (1 = only the newest)"
+        1,
+        ge=1,
+        le=64,
+        description="frames kept in memory while busy (latest: the newest n; reliable: before spilling)",
+    )
+    frame_delivery: Literal["latest", "reliable"] = Field(
+        "latest",
+        description="latest: live, skip to the newest frame when busy (counted); reliable: segment every "
+        "frame in order, a backlog waiting in memory (queue_depth) then on disk (bus.spill_max_mb) - for "
+        "ingesting recorded videos, where a skipped frame is lost training data",
     )
     segmenter: SegmenterConfig = Field(default_factory=SegmenterConfig)
     outbox: Path | None = Field(
@@ -84,7 +93,8 @@ class SegmenterNode(Service):
 
     def setup(self) -> None:
         cfg = self.config
-        self.frames = self.input(self.keys.frame(cfg.camera), Frame, Delivery.LATEST, cfg.queue_depth)
+        delivery = Delivery.RELIABLE if cfg.frame_delivery == "reliable" else Delivery.LATEST
+        self.frames = self.input(self.keys.frame(cfg.camera), Frame, delivery, cfg.queue_depth)
         if cfg.camera != "*":
             self._publisher(cfg.camera)
         self.counters.update({"frames": 0, "proposals": 0, "ok": 0, "empty": 0, "error": 0, "timeout": 0})

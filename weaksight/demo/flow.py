@@ -48,6 +48,8 @@ from weaksight.demo.config import DemoConfig, load_demo_config
 
 console = Console()
 SERVICES = ("segmenter", "labeler", "recognizer", "trainer")
+SEGMENTER_FRAME_QUEUE = 32  # frames held in memory while the segmenter is busy (~2.5 MB each at 540x960)
+SEGMENTER_SPILL_MB = 8192  # then on disk: a training replay ahead of a loaded segmenter by minutes fits
 
 
 class StepFailed(RuntimeError):
@@ -327,7 +329,20 @@ class Demo:
         pub = self.out / "trainer" / "registry" / "signing.pub"
         trust = ["--set", "model_trust.trusted_keys=" + json.dumps([str(pub)])]
         sets = {
-            "segmenter": ["--set", f"outbox={self.out / 'segmenter-outbox'}"],
+            # every recorded training frame must be segmented, whatever the machine's load: frames wait (in
+            # memory, then spilled to disk) instead of being skipped; the live latency figure includes the wait
+            "segmenter": [
+                "--set",
+                f"outbox={self.out / 'segmenter-outbox'}",
+                "--set",
+                "frame_delivery=reliable",
+                "--set",
+                f"queue_depth={SEGMENTER_FRAME_QUEUE}",
+                "--set",
+                f"bus.spill_max_mb={SEGMENTER_SPILL_MB}",
+                "--set",
+                f"bus.spill_dir={self.out / 'segmenter-spill'}",
+            ],
             "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"tau={c.tau}", *trust],
             "recognizer": [
                 *trust,
