@@ -21,7 +21,8 @@ from services.labeler.propagation import (
 probs = arrays(
     np.float32,
     st.tuples(st.integers(1, 30), st.integers(1, 6)),
-    elements=st.sampled_from([0.0, 0.1, 0.5, 0.69, 0.7, 0.71, 0.8, 0.95, 1.0]),
+    # float32 values exactly (newer hypothesis refuses elements the dtype cannot represent); near tau on purpose
+    elements=st.sampled_from([float(np.float32(v)) for v in (0.0, 0.1, 0.5, 0.69, 0.7, 0.71, 0.8, 0.95, 1.0)]),
 )
 
 

@@ -58,7 +58,8 @@ def test_each_output_belongs_to_one_identity() -> None:
     assert _who(acl, "declare_queryable", "ingress", k.job_queue("claim")) == {"labeler"}
     assert _who(acl, "query", "ingress", k.job_queue("claim")) == {"trainer"}
     assert _who(acl, "query", "ingress", k.labeler_api("label")) == {"annotator", "operator"}
-    assert _who(acl, "query", "ingress", k.labeler_api("ingest")) == set()
+    # only the segmenter's outbox resends proposal sets the labeler has not acknowledged
+    assert _who(acl, "query", "ingress", k.labeler_api("ingest")) == {"segmenter"}
     assert _who(acl, "put", "ingress", k.proposals("*")) == {"segmenter"}
     assert _who(acl, "query", "ingress", k.model_registry_api("*")) == {"operator"}
     assert not any(
