@@ -47,7 +47,8 @@ from common.messages import (
 CAMERA = "chaos"
 KINDS = ("random_bytes", "truncated", "wrong_type", "out_of_bounds", "huge_size", "nan")
 START_TIMEOUT_S = 120.0
-VALID_WITHIN_S = 1.0
+VALID_WITHIN_S = 1.0  # the target: a valid message after the flood is processed this fast
+VALID_WAIT_S = 15.0  # how long the check waits, so a slow (loaded) machine still gets a figure
 RSS_LIMIT_MB = 100.0
 RAW = Codec()
 

@@ -50,6 +50,7 @@ def _counted(st: Any, key: str) -> tuple[int, int]:
 
 def after_flood(svc, plan, n, before, rss0, tmpl, sent_kinds, wait, rss_mb) -> list[dict[str, Any]]:
     """Per (service, key): counted, alive, memory, and a valid message through after the flood."""
+    from bench.chaos import VALID_WITHIN_S
 
     # 1. every payload counted (a reliable inbox may still be draining: give it time)
     def settled() -> bool:
@@ -91,7 +92,7 @@ def after_flood(svc, plan, n, before, rss0, tmpl, sent_kinds, wait, rss_mb) -> l
                 and row["rejected"] + row["dropped"] == n
                 and growth < 100
                 and v is not None
-                and v <= 1.0
+                and v <= VALID_WITHIN_S
             )
             rows.append(row)
     return rows
@@ -99,7 +100,7 @@ def after_flood(svc, plan, n, before, rss0, tmpl, sent_kinds, wait, rss_mb) -> l
 
 def _valid_checks(svc, plan, tmpl, wait) -> dict[tuple[str, str], float | None]:
     """Seconds from sending one valid message to seeing it processed, per (service, key)."""
-    from bench.chaos import CAMERA, VALID_WITHIN_S
+    from bench.chaos import CAMERA, VALID_WAIT_S
 
     bus, k, out = svc.bus, svc.bus.keys, {}
     # a frame -> the segmenter's ProposalSet
@@ -109,16 +110,14 @@ def _valid_checks(svc, plan, tmpl, wait) -> dict[tuple[str, str], float | None]:
     frame = _scene_frame()
     t0 = time.monotonic()
     bus.publisher(k.frame(CAMERA), type(frame), Delivery.LATEST).put(frame)
-    out[("segmenter", k.frame(CAMERA))] = _seen(sets, lambda m: m.seq == frame.seq, t0, VALID_WITHIN_S)
+    out[("segmenter", k.frame(CAMERA))] = _seen(sets, lambda m: m.seq == frame.seq, t0, VALID_WAIT_S)
     # a proposal set -> a SemanticResult (recognizer) and stored proposals (labeler)
     pset = tmpl["ProposalSet"].model_copy(update={"seq": VALID_SEQ + 1})
     stored0 = svc.status("labeler").counters.get("proposals_stored", 0)
     t0 = time.monotonic()
     bus.publisher(k.proposals(CAMERA), ProposalSet).put(pset)
-    out[("recognizer", k.proposals(CAMERA))] = _seen(
-        semantic, lambda m: m.seq == pset.seq, t0, VALID_WITHIN_S
-    )
-    got = wait(lambda: svc.status("labeler").counters.get("proposals_stored", 0) > stored0, VALID_WITHIN_S)
+    out[("recognizer", k.proposals(CAMERA))] = _seen(semantic, lambda m: m.seq == pset.seq, t0, VALID_WAIT_S)
+    got = wait(lambda: svc.status("labeler").counters.get("proposals_stored", 0) > stored0, VALID_WAIT_S)
     out[("labeler", k.proposals(CAMERA))] = None if got is None else time.monotonic() - t0
     # an announcement -> received by both
     key = k.model_announce()
@@ -127,7 +126,7 @@ def _valid_checks(svc, plan, tmpl, wait) -> dict[tuple[str, str], float | None]:
     bus.publisher(key, ModelAnnouncement).put(tmpl["ModelAnnouncement"])
     for name in recv0:
         got = wait(
-            lambda n=name: svc.status(n).counters.get(f"in.{key}.received", 0) > recv0[n], VALID_WITHIN_S
+            lambda n=name: svc.status(n).counters.get(f"in.{key}.received", 0) > recv0[n], VALID_WAIT_S
         )
         out[(name, key)] = None if got is None else time.monotonic() - t0
     # requests: one valid each, answered without a refusal

@@ -237,7 +237,9 @@ def run_segmenter_bench(quick: bool = False, frames: int | None = None, repeats:
             record("synthetic", size, name, r)
     sparse = sparse_bin_frames(n)
     for name in ("refined", "dbscan"):
-        record("sparse bin", "540x960", name, time_method(sparse, methods[name], reps if name != "dbscan" else 1))
+        record(
+            "sparse bin", "540x960", name, time_method(sparse, methods[name], reps if name != "dbscan" else 1)
+        )
     for label, fr in real.items():
         kind, size = label.split(" ")
         for name, cfg in methods.items():

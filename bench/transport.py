@@ -187,7 +187,7 @@ def _sender(
             tiny = Frame(
                 camera_id="bench",
                 seq=total,
-                intrinsics=intr,
+                intrinsics=intr.model_copy(update={"width": 1, "height": 1, "cx": 0.5, "cy": 0.5}),
                 video=f"end:{total}",
                 color=np.zeros((1, 1, 3), np.uint8),
                 depth=np.zeros((1, 1), np.uint16),
