@@ -25,6 +25,7 @@ class Cells:
     intensity: np.ndarray  # (h, w) float32 ITU-R 601 luma of the mean colour
     ok: np.ndarray  # (h, w) bool: usable cells
     pts: tuple[np.ndarray, np.ndarray, np.ndarray]  # (x, y, z) of the cell centres, each (h, w) float32
+    fx: float = 0.0  # focal length in pixels (a cell is s * z / fx metres wide)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -91,7 +92,7 @@ def make_cells(
         zb, ib, ok = (np.empty((h, w), dt) for dt in (np.float32, np.float32, bool))
         px, py = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
         _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py)
-        return Cells(s, share, zb, ib, ok, (px, py, zb))
+        return Cells(s, share, zb, ib, ok, (px, py, zb), fx)
     rgb = rgb.astype(np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
         zb = zs / share
@@ -102,7 +103,7 @@ def make_cells(
     ok &= (zb >= lims[2]) & (zb <= lims[3])
     zb = np.where(ok, zb, 0).astype(np.float32)
     pts = (uc[None, :] * zb, vc[:, None] * zb, zb)
-    return Cells(s, share, zb, ib, ok, pts)
+    return Cells(s, share, zb, ib, ok, pts, fx)
 
 
 def _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py):

@@ -101,8 +101,12 @@ class SegmenterConfig(BaseModel):
     support_flat_rms_m: float = Field(
         0.006, ge=0, description="... if flatter than this (RMS off its plane); 0 = keep flat clusters"
     )
+    support_strip_width_m: float = Field(0.03, ge=0, description="... and so is a long strip narrower than this")
     support_max_behind_share: float = Field(
         0.1, ge=0, le=1, description="... with at most this share of the other cells behind it"
+    )
+    support_parallel_deg: float = Field(
+        30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )
     # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
     sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")

@@ -205,7 +205,8 @@ def flat_support_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) 
     much behind it) for the plane stage. Such a cluster's cell centres scatter less than
     `support_flat_rms_m` off their best plane while it spans at least `support_min_extent_m` one way and
     `support_min_width_m` the other (a uniform plate of side L has standard deviation L / sqrt(12));
-    books, boxes and plates are smaller, curved and crumpled things are not flat."""
+    books, boxes and plates are smaller, curved and crumpled things are not flat. Strips at least
+    `support_min_extent_m` long and under `support_strip_width_m` wide go too (rims, board edges)."""
     if cfg.support_flat_rms_m <= 0:
         return kept
     ls = kept.ls
@@ -223,6 +224,12 @@ def flat_support_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) 
     side = ev * np.sqrt(12)
     flat = (ev[:, 0] < cfg.support_flat_rms_m) & (side[:, 2] >= cfg.support_min_extent_m)
     flat &= side[:, 1] >= cfg.support_min_width_m
+    # a long narrow strip: a wall's rim or a board's front edge (no object is this long and this narrow);
+    # its mean width is its area (cells x cell side^2) over its length, which holds round a corner too
+    if cells.fx > 0:
+        area = cnt * (cells.s * np.maximum(mu[2], 0) / cells.fx) ** 2
+        strip = (side[:, 2] >= cfg.support_min_extent_m) & (area < cfg.support_strip_width_m * side[:, 2])
+        flat |= strip
     return Kept(kept.keep & ~flat, kept.sel, ls)
 
 

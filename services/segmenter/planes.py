@@ -46,6 +46,7 @@ def ransac_planes(
     total = len(pts)
     h, w = grid_shape
     on_plane = np.zeros(total, bool)
+    plane_id = np.full(total, -1, np.int32)  # which removed plane a cell is on
     planes: list[Plane] = []
     cos_lim = np.float32(np.cos(np.deg2rad(cfg.plane_normal_angle_deg)))
     thr = np.float32(cfg.plane_distance_m)
@@ -59,7 +60,7 @@ def ransac_planes(
     pos[flat_idx] = np.arange(total)
     radius = max(3, min(h, w) // 6)
     k = cfg.ransac_iterations
-    for _ in range(cfg.max_planes + extra + 3):  # a few rejected support candidates at most
+    for _ in range(cfg.max_planes + 2 * extra + 3):  # a few rejected support candidates at most
         if len(planes) >= cfg.max_planes + extra:
             break
         free = np.flatnonzero(~on_plane & ~tried)
@@ -116,18 +117,30 @@ def ransac_planes(
             if not support_phase:  # the large planes first (a floor seen past a wall is behind the wall)
                 support_phase = True
                 continue
-            if not _bounding(pts, sel, on_plane, pn, po, cfg):
+            if not _bounding(pts, sel, plane_id, planes, pn, po, cfg):
                 tried |= sel
                 continue
+        if support_phase:  # a rejected candidate may bound the scene once what lay behind it is gone
+            tried[:] = False
+        plane_id[sel] = len(planes)
         planes.append(Plane(pn.astype(np.float64), po, count))
         on_plane |= sel
     return planes, on_plane
 
 
 def _bounding(
-    pts: np.ndarray, sel: np.ndarray, on_plane: np.ndarray, pn: np.ndarray, po: float, cfg: SegmenterConfig
+    pts: np.ndarray,
+    sel: np.ndarray,
+    plane_id: np.ndarray,
+    planes: list[Plane],
+    pn: np.ndarray,
+    po: float,
+    cfg: SegmenterConfig,
 ) -> bool:
-    """A support plane: wide enough, and (almost) nothing behind it."""
+    """A support plane: wide enough, and (almost) nothing behind it. Cells of a removed plane that crosses
+    the candidate (a shelf's front face under its board, a wall under a floor) are not behind it in that
+    sense: an object's face has its support behind it, parallel to it; a board has the cabinet's front
+    below it, at an angle."""
     q = pts[sel]
     ax = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][0]
     proj = q @ ax.astype(np.float32)
@@ -139,4 +152,8 @@ def _bounding(
         return True
     d = pts[rest] @ pn.astype(np.float32) + np.float32(po)
     behind = d < -0.03
+    if planes:
+        cos = np.abs(np.array([p.normal for p in planes]) @ pn)
+        crossing = np.r_[cos < np.cos(np.deg2rad(cfg.support_parallel_deg)), False]  # index -1: no plane
+        behind &= ~crossing[plane_id[rest]]
     return int(behind.sum()) <= cfg.support_max_behind_share * n_rest
