@@ -58,9 +58,8 @@ def test_object_leaning_on_a_wall_is_one_proposal_and_the_wall_none(sensor):
         assert ((pred > 0) & (pred != hits[0])).sum() < 0.01 * pred.size
 
 
-@pytest.mark.xfail(strict=True, reason="open: under a 25% dot pattern the back wall, split in two by the "
-                   "leaning block and with the room floor seen past it, is not yet taken for support")
 def test_the_wall_is_not_a_proposal_under_a_dot_pattern():
+    # the back wall is split in two by the leaning block and has the room floor (noisy, far) seen past it
     frame, inst = _frame(StructuredLightConfig(valid_share=0.25), noise=True)
     pred = labels_from_proposals(Segmenter(SegmenterConfig(time_budget_ms=30000)).process(frame))
     assert ((pred > 0) & (inst == 0)).sum() < 0.01 * pred.size

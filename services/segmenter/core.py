@@ -105,6 +105,7 @@ class SegmenterConfig(BaseModel):
     support_max_behind_share: float = Field(
         0.1, ge=0, le=1, description="... with at most this share of the other cells behind it"
     )
+    support_behind_max_m: float = Field(0.25, gt=0.03, description="... and lie at most this far behind it")
     support_parallel_deg: float = Field(
         30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )

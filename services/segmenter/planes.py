@@ -140,7 +140,9 @@ def _bounding(
     """A support plane: wide enough, and (almost) nothing behind it. Cells of a removed plane that crosses
     the candidate (a shelf's front face under its board, a wall under a floor) are not behind it in that
     sense: an object's face has its support behind it, parallel to it; a board has the cabinet's front
-    below it, at an angle."""
+    below it, at an angle. Nor is what lies more than `support_behind_max_m` behind and on no removed plane:
+    the room seen past a shelf's board, noisy and far (a removed parallel plane counts at any depth: the
+    floor under a table behind a layer of flat objects on it)."""
     q = pts[sel]
     ax = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][0]
     proj = q @ ax.astype(np.float32)
@@ -151,9 +153,10 @@ def _bounding(
     if n_rest == 0:
         return True
     d = pts[rest] @ pn.astype(np.float32) + np.float32(po)
-    behind = d < -0.03
+    pid = plane_id[rest]
+    behind = (d < -0.03) & ((d > -cfg.support_behind_max_m) | (pid >= 0))
     if planes:
         cos = np.abs(np.array([p.normal for p in planes]) @ pn)
         crossing = np.r_[cos < np.cos(np.deg2rad(cfg.support_parallel_deg)), False]  # index -1: no plane
-        behind &= ~crossing[plane_id[rest]]
+        behind &= ~crossing[pid]
     return int(behind.sum()) <= cfg.support_max_behind_share * n_rest
