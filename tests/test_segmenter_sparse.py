@@ -88,3 +88,65 @@ def test_no_coverage_crashes_or_hangs_a_frame(coverage):
         assert len(ps.proposals) >= 3  # the objects are still found
     if coverage == 0.0:
         assert ps.status == "empty" and not ps.proposals
+
+
+def _shelf_frame(seed: int) -> tuple[Frame, np.ndarray]:
+    """A 12 x 8 x 10 cm block on a shelf's board, seen from in front and a little above (the board at a
+    grazing angle) through a 27% dot pattern."""
+    spec = World(seed=0).instances("wood_blocks", "train")[0]
+    m = box([0.12, 0.08, 0.10], 1).translated([0.05, 0.02, 0.05])
+    obj = PlacedObject(1, spec, m, np.eye(3), np.zeros(3))
+    walls = ["back", "left", "right"]
+    static = _static(np.random.default_rng(seed), LayoutConfig.shelf(), 0.7, 0.38, 0.34, walls)
+    scene = Scene([obj], static, SceneConfig(), layout="shelf", walls=walls)
+    k = kinect_intrinsics(W, H)
+    r = SceneRenderer(scene, k, light_seed=3, sensor=StructuredLightConfig(valid_share=0.27))
+    res = r.render(look_at([0.0, -0.6, 0.15], [0.0, 0.05, 0.05]), np.random.default_rng(0), noise=True)
+    intr = CameraIntrinsics(width=W, height=H, fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy)
+    return Frame(camera_id="t", seq=0, intrinsics=intr, color=res.color, depth=res.depth_mm()), res.instance
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_an_object_on_a_shelf_board_seen_at_a_grazing_angle(seed):
+    frame, inst = _shelf_frame(seed)
+    pred = labels_from_proposals(Segmenter(SegmenterConfig(time_budget_ms=30000)).process(frame))
+    obj = inst == 1
+    best = max(((pred == k) & obj).sum() / ((pred == k) | obj).sum() for k in np.unique(pred[obj]) if k > 0)
+    assert best > 0.8  # the block is one proposal
+    assert ((pred > 0) & ~obj).mean() < 0.05  # the board, the walls and the cabinet are support
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "numba"])
+def test_grazing_steps_join_a_board_and_keep_a_depth_jump(compiled):
+    """Cells 3 cm apart in a row of equal steps (a board at a grazing angle) are distance-connected, a 3 cm
+    jump between 1 cm steps is not; the numba kernels and the numpy code agree."""
+    from services.segmenter.connect import refined_links
+    from services.segmenter.normals import block_normals
+
+    h, w = 6, 12
+    z = np.tile(0.5 + 0.03 * np.arange(w, dtype=np.float32), (h, 1))  # 3 cm steps along the row
+    z2 = np.tile(0.5 + 0.01 * np.arange(w, dtype=np.float32), (h, 1))
+    z2[:, 6:] += 0.03  # a jump in the middle of 1 cm steps
+    y = np.tile(0.01 * np.arange(h, dtype=np.float32)[:, None], (1, w))
+    x = np.tile(0.01 * np.arange(w, dtype=np.float32), (h, 1))
+    cfg = SegmenterConfig()
+    for zz, want in ((z, True), (z2, False)):
+        pts = (x, y, zz)
+        nrm = block_normals(pts, np.ones((h, w), bool), 0.02, compiled=compiled, grazing=2.0)
+        assert np.isfinite(nrm[0][:, 1:-1]).all()  # (the end cells have one step only: no normal)
+        _, dh, _, _ = refined_links(pts, nrm, np.zeros((h, w), np.float32), cfg, compiled=compiled, grazing=2.0)
+        assert bool(dh[:, 5].all()) is want
+        _, dh0, _, _ = refined_links(pts, nrm, np.zeros((h, w), np.float32), cfg, compiled=compiled, grazing=0)
+        assert not dh0[:, 5].any()
+
+
+def test_dot_patterns_are_told_from_a_dense_sensor_s_holes():
+    from services.segmenter.cells import dot_pattern
+
+    rng = np.random.default_rng(0)
+    dots = (rng.random((540, 960)) < 0.27).astype(np.float32)
+    share = dots.reshape(60, 9, 120, 8).mean((1, 3))
+    holes = np.ones((60, 120), np.float32)
+    holes[10:30, 20:50] = 0  # a dark object without depth
+    holes[40:, :] = 0.5  # and a far noisy band
+    assert dot_pattern(share) and not dot_pattern(holes)

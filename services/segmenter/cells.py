@@ -26,6 +26,8 @@ class Cells:
     ok: np.ndarray  # (h, w) bool: usable cells
     pts: tuple[np.ndarray, np.ndarray, np.ndarray]  # (x, y, z) of the cell centres, each (h, w) float32
     fx: float = 0.0  # focal length in pixels (a cell is s * z / fx metres wide)
+    sparse: bool = False  # sparse depth: cells accept fewer readings (`min_valid_share`)
+    dots: bool = False  # the depth is a dot pattern (`dot_pattern`)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -47,6 +49,13 @@ def depth_density(share: np.ndarray) -> float:
     """The frame's depth density: the mean share of pixels with depth over the cells that have any."""
     has = share > 0
     return float(share[has].mean()) if has.any() else 0.0
+
+
+def dot_pattern(share: np.ndarray, partial: float = 0.9) -> bool:
+    """A dot pattern (structured light): nearly every cell with depth is partly covered, where the holes of a
+    dense sensor (dark, shiny or far surfaces) leave cells either full or empty."""
+    has = share > 0
+    return bool(has.any() and (share[has] < 0.9).mean() >= partial)
 
 
 def min_valid_share(share: np.ndarray, cfg: SegmenterConfig) -> float:
@@ -92,7 +101,10 @@ def make_cells(
         zb, ib, ok = (np.empty((h, w), dt) for dt in (np.float32, np.float32, bool))
         px, py = np.empty((h, w), np.float32), np.empty((h, w), np.float32)
         _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py)
-        return Cells(s, share, zb, ib, ok, (px, py, zb), fx)
+        sparse = bool(lims[0] < cfg.min_block_valid_share)
+        if sparse:
+            px, py = _sparse_centres(z, s, h, w, share, zb, ok, fx, fy, cx, cy)
+        return Cells(s, share, zb, ib, ok, (px, py, zb), fx, sparse, sparse and dot_pattern(share))
     rgb = rgb.astype(np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
         zb = zs / share
@@ -103,7 +115,29 @@ def make_cells(
     ok &= (zb >= lims[2]) & (zb <= lims[3])
     zb = np.where(ok, zb, 0).astype(np.float32)
     pts = (uc[None, :] * zb, vc[:, None] * zb, zb)
-    return Cells(s, share, zb, ib, ok, pts, fx)
+    sparse = bool(lims[0] < cfg.min_block_valid_share)
+    if sparse:
+        pts = (*_sparse_centres(z, s, h, w, share, zb, ok, fx, fy, cx, cy), zb)
+    return Cells(s, share, zb, ib, ok, pts, fx, sparse, sparse and dot_pattern(share))
+
+
+def _sparse_centres(
+    z: np.ndarray, s: int, h: int, w: int, share: np.ndarray, zb: np.ndarray, ok: np.ndarray,
+    fx: float, fy: float, cx: float, cy: float,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """x and y of the cells' mean 3D points over their valid pixels. Under a dot pattern those pixels'
+    centroid is a pixel or two off the cell's centre; on a surface seen at a grazing angle (a shelf's board)
+    the centre's ray times the mean depth then misses the surface by centimetres, and the normals turn."""
+    H, W = s * h, s * w
+    zc = z[:H, :W]
+    u = np.arange(W, dtype=np.float32)[None, :]
+    v = np.arange(H, dtype=np.float32)[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        uz = _area_mean(zc * u, s, h, w) / share
+        vz = _area_mean(zc * v, s, h, w) / share
+    px = np.where(ok, (uz - np.float32(cx) * zb) / np.float32(fx), 0).astype(np.float32)
+    py = np.where(ok, (vz - np.float32(cy) * zb) / np.float32(fy), 0).astype(np.float32)
+    return px, py
 
 
 def _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py):

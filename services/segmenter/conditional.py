@@ -107,8 +107,9 @@ class RefinedMethod:
 
     def normals(self, cells: Cells, usable: np.ndarray, cfg: SegmenterConfig) -> tuple:
         nrm = block_normals(
-            cells.pts, usable, cfg.distance_threshold_m, step=cfg.normal_step_blocks, compiled=cfg.compiled
-        )
+            cells.pts, usable, cfg.distance_threshold_m, step=cfg.normal_step_blocks, compiled=cfg.compiled,
+            grazing=_grazing(cells, cfg),
+        )  # fmt: skip
         return smooth_normals(nrm, cfg.normal_smoothing_blocks)
 
     def after_planes(
@@ -119,7 +120,7 @@ class RefinedMethod:
         return self.normals(cells, active, cfg), np.where(active, cells.intensity, np.nan).astype(np.float32)
 
     def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
-        return refined_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled)
+        return refined_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg))
 
     def merge(
         self, cl: G.Clusters, cells: Cells, active: np.ndarray, dh: np.ndarray, dv: np.ndarray, fx: float,
@@ -131,6 +132,12 @@ class RefinedMethod:
         if not cfg.support_filter:
             return kept
         return G.flat_support_filter(G.support_filter(kept, n, cells, planes, cfg), n, cells, cfg)
+
+
+def _grazing(cells: Cells, cfg: SegmenterConfig) -> float:
+    """Grazing steps under a dot pattern only: there a shelf's board seen at a grazing angle falls apart in
+    stripes without them; on a dense sensor's frames (a D435's far, noisy table) they join noise into blobs."""
+    return cfg.grazing_steps if cells.dots else 0.0
 
 
 METHODS: dict[str, ConditionalMethod] = {"paper": PaperMethod(), "refined": RefinedMethod()}

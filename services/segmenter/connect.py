@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from services.segmenter.jit import HAVE_NUMBA, njit
+from services.segmenter.normals import _alike, alike
 
 if TYPE_CHECKING:
     from services.segmenter.core import SegmenterConfig
@@ -106,7 +107,13 @@ def _paper_edges(pts: tuple, nrm: tuple, inten: np.ndarray, axis: int, cfg: Segm
 
 
 def _refined_edges(
-    pts: tuple, nrm: tuple, inten: np.ndarray, axis: int, cfg: SegmenterConfig, flat: np.ndarray | None
+    pts: tuple,
+    nrm: tuple,
+    inten: np.ndarray,
+    axis: int,
+    cfg: SegmenterConfig,
+    flat: np.ndarray | None,
+    grazing: float = 0.0,
 ) -> tuple:
     """(connected, distance-ok) of every pair along `axis` by the refined rule (numpy)."""
     n = pts[0].shape[axis] - 1
@@ -121,6 +128,13 @@ def _refined_edges(
         fb = [_shifted(c, axis, 2, n) for c in nrm]
         pa = [_shifted(c, axis, -1, n) for c in pts]
         pb = [_shifted(c, axis, 2, n) for c in pts]
+        if grazing > 1:  # a step too long for C_d between two alike ones: a grazing surface
+            glim = np.float32(grazing * cfg.distance_threshold_m)
+            step_k = np.sqrt(dx * dx + dy * dy + dz * dz)
+            step_a = np.sqrt(sum((c[a] - x) ** 2 for c, x in zip(pts, pa, strict=False)))
+            step_b = np.sqrt(sum((x - c[b]) ** 2 for c, x in zip(pts, pb, strict=False)))
+            outer = (pa[2] > 0) & (pb[2] > 0)
+            c_d = c_d | (outer & alike(step_k, step_a, glim) & alike(step_k, step_b, glim))
         far_ok = np.isfinite(fa[0]) & np.isfinite(fb[0])
         far_ok &= (pb[2] - pa[2]) ** 2 < np.float32((3 * cfg.distance_threshold_m) ** 2)
         cos_f = sum(x * y for x, y in zip(fa, fb, strict=False))
@@ -182,7 +196,7 @@ _paper_kernel = njit(_paper_kernel)
 
 
 def _refined_kernel(px, py, pz, nx, ny, nz, inten, flat_only, sd2, cos_s, sig_c, cos_convex, cos_colour,
-                    sanity, colour_cut, far_lim2, eh, dh, ev, dv):  # noqa: ANN001  # fmt: skip
+                    sanity, colour_cut, far_lim2, glim, eh, dh, ev, dv):  # noqa: ANN001  # fmt: skip
     """`_refined_edges` (with `flat_cells` when `flat_only`) for both axes in one compiled pass."""
     h, w = px.shape
     flat = np.ones((h, w), np.bool_)
@@ -223,6 +237,14 @@ def _refined_kernel(px, py, pz, nx, ny, nz, inten, flat_only, sd2, cos_s, sig_c,
                 dz = pz[i2, j2] - pz[i, j]
                 d2 = dx * dx + dy * dy + dz * dz
                 c_d = d2 < sd2
+                if not c_d and glim > 0 and 0 <= ia < h and 0 <= ja < w and 0 <= ib < h and 0 <= jb < w:
+                    if pz[ia, ja] > 0 and pz[ib, jb] > 0:
+                        sa = np.sqrt((px[i, j] - px[ia, ja]) ** 2 + (py[i, j] - py[ia, ja]) ** 2
+                                     + (pz[i, j] - pz[ia, ja]) ** 2)  # fmt: skip
+                        sb = np.sqrt((px[ib, jb] - px[i2, j2]) ** 2 + (py[ib, jb] - py[i2, j2]) ** 2
+                                     + (pz[ib, jb] - pz[i2, j2]) ** 2)  # fmt: skip
+                        sk = np.sqrt(d2)
+                        c_d = _alike(sk, sa, glim) and _alike(sk, sb, glim)
                 cos = nx[i, j] * nx[i2, j2] + ny[i, j] * ny[i2, j2] + nz[i, j] * nz[i2, j2]
                 c_s = cos > cos_s
                 di = abs(inten[i2, j2] - inten[i, j])
@@ -298,14 +320,21 @@ def paper_links(
 
 
 def refined_links(
-    pts: tuple, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig, compiled: bool = True
+    pts: tuple,
+    nrm: tuple,
+    inten: np.ndarray,
+    cfg: SegmenterConfig,
+    compiled: bool = True,
+    grazing: float | None = None,
 ) -> tuple:
-    """(eh, dh, ev, dv): the refined connectability and C_d of every horizontal and vertical cell pair."""
+    """(eh, dh, ev, dv): the refined connectability and C_d of every horizontal and vertical cell pair;
+    `grazing` overrides `cfg.grazing_steps` (the segmenter uses it on sparse frames only)."""
+    g = cfg.grazing_steps if grazing is None else grazing
     if not (compiled and HAVE_NUMBA):
         flat = flat_cells(pts, nrm, cfg) if cfg.flat_links_only else None
         return (
-            *_refined_edges(pts, nrm, inten, 1, cfg, flat),
-            *_refined_edges(pts, nrm, inten, 0, cfg, flat),
+            *_refined_edges(pts, nrm, inten, 1, cfg, flat, g),
+            *_refined_edges(pts, nrm, inten, 0, cfg, flat, g),
         )
     out = _outputs(inten.shape)
     f32 = np.float32
@@ -320,6 +349,7 @@ def refined_links(
         f32(cfg.convexity_sanity),
         f32(cfg.colour_cut_threshold),
         f32((3 * cfg.distance_threshold_m) ** 2),
+        f32(g * cfg.distance_threshold_m if g > 1 else 0),
         *out,
     )
     return out

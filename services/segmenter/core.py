@@ -73,6 +73,9 @@ class SegmenterConfig(BaseModel):
     colour_cut_threshold: float = Field(
         0.0, ge=0, description="cut any edge with a larger intensity step; 0=off"
     )
+    grazing_steps: float = Field(
+        2.0, ge=0, description="dot patterns: C_d and normals accept steps up to this x sigma_d between alike ones; <=1 off"
+    )
     merge_fragments: bool = True
     refined_block_depth_std_m: float = Field(0.02, gt=0, description="the mixed-cell limit in refined mode")
     support_filter: bool = Field(True, description="keep clusters standing on the largest plane (refined)")
@@ -106,6 +109,10 @@ class SegmenterConfig(BaseModel):
         0.1, ge=0, le=1, description="... with at most this share of the other cells behind it"
     )
     support_behind_max_m: float = Field(0.25, gt=0.03, description="... and lie at most this far behind it")
+    support_front_share: float = Field(
+        0.1, ge=0, le=1, description="... if at most this share of that plane lies before the candidate"
+    )
+    support_wall_extent_m: float = Field(0.4, ge=0, description="... or if its main piece spans this")
     support_parallel_deg: float = Field(
         30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )

@@ -16,10 +16,12 @@ def _cross(a: tuple, b: tuple) -> tuple:
     return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
 
 
-def _normals_kernel(px, py, pz, ok, lim, step, nx, ny, nz):
+def _normals_kernel(px, py, pz, ok, lim, step, glim, nx, ny, nz):
     """`block_normals` in one compiled pass (same arithmetic order)."""
     h, w = px.shape
     t = np.zeros((2, 3), np.float32)
+    dzs = np.zeros(2, np.float32)
+    have = np.zeros(2, np.bool_)
     for i in range(h):
         for j in range(w):
             t[:] = 0
@@ -29,13 +31,22 @@ def _normals_kernel(px, py, pz, ok, lim, step, nx, ny, nz):
                         i0, j0, i1, j1 = (i, j, i, j + step) if side == 0 else (i, j - step, i, j)
                     else:
                         i0, j0, i1, j1 = (i, j, i + step, j) if side == 0 else (i - step, j, i, j)
+                    have[side] = False
                     if i0 < 0 or j0 < 0 or i1 >= h or j1 >= w:
                         continue
-                    dz = pz[i1, j1] - pz[i0, j0]
-                    if ok[i0, j0] and ok[i1, j1] and abs(dz) < lim:
+                    have[side] = ok[i0, j0] and ok[i1, j1]
+                    dzs[side] = pz[i1, j1] - pz[i0, j0]
+                # a grazing surface: both steps beyond the jump limit but alike (no jump between them)
+                graze = have[0] and have[1] and _alike(dzs[0], dzs[1], glim)
+                for side in range(2):
+                    if axis == 1:
+                        i0, j0, i1, j1 = (i, j, i, j + step) if side == 0 else (i, j - step, i, j)
+                    else:
+                        i0, j0, i1, j1 = (i, j, i + step, j) if side == 0 else (i - step, j, i, j)
+                    if have[side] and (abs(dzs[side]) < lim or graze):
                         t[axis, 0] += px[i1, j1] - px[i0, j0]
                         t[axis, 1] += py[i1, j1] - py[i0, j0]
-                        t[axis, 2] += dz
+                        t[axis, 2] += dzs[side]
             ax, ay, az = t[0, 0], t[0, 1], t[0, 2]  # ty (axis 0) x tx (axis 1)
             bx, by, bz = t[1, 0], t[1, 1], t[1, 2]
             cx_ = ay * bz - az * by
@@ -59,17 +70,35 @@ def _normals_kernel(px, py, pz, ok, lim, step, nx, ny, nz):
 _normals_kernel = njit(_normals_kernel)
 
 
-def block_normals(pts: tuple, ok: np.ndarray, jump_m: float, step: int = 1, compiled: bool = True) -> tuple:
+GRAZE_RATIO = 1.5  # two steps are alike when the larger is at most this times the smaller
+
+
+def alike(a, b, glim):  # noqa: ANN001, ANN201 - floats in the kernels, arrays in numpy
+    """Two successive depth steps that both stay under `glim` and differ by at most GRAZE_RATIO: a surface
+    seen at a grazing angle (a shelf's board), not a depth jump (one step much larger than the next)."""
+    aa, bb = abs(a), abs(b)
+    return (aa < glim) & (bb < glim) & (a * b > 0) & (aa <= GRAZE_RATIO * bb) & (bb <= GRAZE_RATIO * aa)
+
+
+_alike = njit(alike)
+
+
+def block_normals(
+    pts: tuple, ok: np.ndarray, jump_m: float, step: int = 1, compiled: bool = True, grazing: float = 0.0
+) -> tuple:
     """Normals (nx, ny, nz) from differences to neighbouring blocks `step` away.
 
     Each tangent is the sum of the forward and backward differences that are available; a difference
-    across a depth jump (> jump_m per step) or to an invalid block is left out (one-sided at edges).
+    across a depth jump (> jump_m per step) or to an invalid block is left out (one-sided at edges). With
+    `grazing` > 1, differences up to `grazing` x jump_m count where the forward and the backward one are
+    alike (`alike`): a surface at a grazing angle, whose cells step further in depth than jump_m.
     """
     px, py, pz = pts
     lim = jump_m * step
+    glim = np.float32(lim * grazing)
     if compiled and HAVE_NUMBA:
         out = tuple(np.empty_like(px, dtype=np.float32) for _ in range(3))
-        _normals_kernel(px, py, pz, ok, np.float32(lim), int(step), *out)
+        _normals_kernel(px, py, pz, ok, np.float32(lim), int(step), glim, *out)
         return out
 
     def tangent(axis: int) -> tuple:
@@ -78,13 +107,23 @@ def block_normals(pts: tuple, ok: np.ndarray, jump_m: float, step: int = 1, comp
         else:
             a, b = (slice(None, -step), slice(None)), (slice(step, None), slice(None))
         dz = pz[b] - pz[a]
-        good = (ok[a] & ok[b] & (np.abs(dz) < lim)).astype(np.float32)
+        have = ok[a] & ok[b]
+        # per cell: its forward step (k -> k+step) and backward step (k-step -> k), where they exist
+        fwd, bwd = np.zeros_like(pz), np.zeros_like(pz)
+        hf, hb = np.zeros(pz.shape, bool), np.zeros(pz.shape, bool)
+        fwd[a], hf[a] = dz, have
+        bwd[b], hb[b] = dz, have
+        graze = hf & hb & alike(fwd, bwd, glim)
+        # an edge (k, k+step) counts for cell k if its step is small or k grazes, and likewise for k+step
+        small = np.abs(dz) < lim
+        good_a = (have & (small | graze[a])).astype(np.float32)
+        good_b = (have & (small | graze[b])).astype(np.float32)
         out = []
         for ch, d in ((px, None), (py, None), (pz, dz)):
-            diff = (ch[b] - ch[a] if d is None else d) * good
+            diff = ch[b] - ch[a] if d is None else d
             t = np.zeros_like(ch)
-            t[a] += diff
-            t[b] += diff
+            t[a] += diff * good_a
+            t[b] += diff * good_b
             out.append(t)
         return tuple(out)
 

@@ -14,10 +14,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 if TYPE_CHECKING:
     from services.segmenter.core import SegmenterConfig
+
+
+_K3 = np.ones((3, 3), np.uint8)
 
 
 @dataclass
@@ -117,7 +121,7 @@ def ransac_planes(
             if not support_phase:  # the large planes first (a floor seen past a wall is behind the wall)
                 support_phase = True
                 continue
-            if not _bounding(pts, sel, plane_id, planes, pn, po, cfg):
+            if not _bounding(pts, sel, plane_id, planes, pn, po, cfg, flat_idx, grid_shape):
                 tried |= sel
                 continue
         if support_phase:  # a rejected candidate may bound the scene once what lay behind it is gone
@@ -128,6 +132,27 @@ def ransac_planes(
     return planes, on_plane
 
 
+def _extent(q: np.ndarray) -> float:
+    """Length of a point set along its main axis."""
+    ax = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][0]
+    proj = q @ ax.astype(np.float32)
+    return float(proj.max() - proj.min())
+
+
+def _main_piece(sel: np.ndarray, flat_idx: np.ndarray, grid_shape: tuple[int, int]) -> np.ndarray:
+    """The inliers in the largest 8-connected piece of the grid: a wall is one
+    piece, where the coplanar faces of two objects apart are two."""
+    img = np.zeros(grid_shape[0] * grid_shape[1], np.uint8)
+    img[flat_idx[sel]] = 1
+    img = img.reshape(grid_shape)
+    n, lab = cv2.connectedComponents(img, connectivity=8)
+    lab = lab.ravel()[flat_idx]
+    if n <= 2:
+        return sel
+    main = np.argmax(np.bincount(lab[sel], minlength=n)[1:]) + 1
+    return sel & (lab == main)
+
+
 def _bounding(
     pts: np.ndarray,
     sel: np.ndarray,
@@ -136,17 +161,16 @@ def _bounding(
     pn: np.ndarray,
     po: float,
     cfg: SegmenterConfig,
+    flat_idx: np.ndarray,
+    grid_shape: tuple[int, int],
 ) -> bool:
-    """A support plane: wide enough, and (almost) nothing behind it. Cells of a removed plane that crosses
-    the candidate (a shelf's front face under its board, a wall under a floor) are not behind it in that
-    sense: an object's face has its support behind it, parallel to it; a board has the cabinet's front
-    below it, at an angle. Nor is what lies more than `support_behind_max_m` behind and on no removed plane:
+    """A support plane: one piece wide enough (`_main_piece`: a box's face and a can's front side by side are
+    not), and (almost) nothing behind it. Cells of a removed plane that crosses the candidate (a shelf's front
+    face under its board, the room's floor outside a bin's wall) are not behind it in that sense: an
+    object's face has its support behind it, parallel to it. Nor is what lies more than `support_behind_max_m` behind and on no removed plane:
     the room seen past a shelf's board, noisy and far (a removed parallel plane counts at any depth: the
     floor under a table behind a layer of flat objects on it)."""
-    q = pts[sel]
-    ax = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][0]
-    proj = q @ ax.astype(np.float32)
-    if float(proj.max() - proj.min()) < cfg.support_min_extent_m:
+    if _extent(pts[sel]) < cfg.support_min_extent_m:
         return False
     rest = ~sel  # removed planes count: an object's face has its (removed) floor behind it
     n_rest = int(rest.sum())
@@ -157,6 +181,11 @@ def _bounding(
     behind = (d < -0.03) & ((d > -cfg.support_behind_max_m) | (pid >= 0))
     if planes:
         cos = np.abs(np.array([p.normal for p in planes]) @ pn)
-        crossing = np.r_[cos < np.cos(np.deg2rad(cfg.support_parallel_deg)), False]  # index -1: no plane
-        behind &= ~crossing[pid]
+        n_back = np.bincount(pid[(d < -0.03) & (pid >= 0)], minlength=len(planes))
+        n_front = np.bincount(pid[(d > 0.03) & (pid >= 0)], minlength=len(planes))
+        one_side = n_front <= cfg.support_front_share * (n_back + n_front)
+        if not one_side.all():  # a wall larger than any object may cross a floor on both sides
+            one_side |= _extent(pts[_main_piece(sel, flat_idx, grid_shape)]) >= cfg.support_wall_extent_m
+        crossing = cos < np.cos(np.deg2rad(cfg.support_parallel_deg))
+        behind &= ~np.r_[crossing & one_side, False][pid]  # (index -1: no plane)
     return int(behind.sum()) <= cfg.support_max_behind_share * n_rest
