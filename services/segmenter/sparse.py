@@ -18,8 +18,23 @@ _K3 = np.ones((3, 3), np.uint8)
 def fill_sparse(labels: np.ndarray, valid: np.ndarray, lb: np.ndarray, s: int, grow_px: int) -> np.ndarray:
     """`labels` (H, W) uint16 pixel labels, `valid` the pixels with depth, `lb` (h, w) cell labels."""
     h, w = lb.shape
-    if not lb.any():
+    rows, cols = np.flatnonzero(lb.any(1)), np.flatnonzero(lb.any(0))
+    if not len(rows):
         return labels
+    if grow_px >= s:
+        return _fill(labels, valid, lb, s, grow_px)
+    # labelled pixels lie within a cell of a cluster's cells and grow by under a cell: the rest stays
+    H, W = labels.shape
+    r0, r1 = max(rows[0] - 2, 0), min(rows[-1] + 3, h)
+    c0, c1 = max(cols[0] - 2, 0), min(cols[-1] + 3, w)
+    win = (slice(r0 * s, r1 * s if r1 < h else H), slice(c0 * s, c1 * s if c1 < w else W))
+    out = labels.copy()
+    out[win] = _fill(labels[win], valid[win], lb[r0:r1, c0:c1], s, grow_px)
+    return out
+
+
+def _fill(labels: np.ndarray, valid: np.ndarray, lb: np.ndarray, s: int, grow_px: int) -> np.ndarray:
+    h, w = lb.shape
     uniform = (cv2.erode(lb, _K3) == cv2.dilate(lb, _K3)) & (lb > 0)
     up = cv2.resize(np.where(uniform, lb, 0).astype(np.uint16), (w * s, h * s), interpolation=cv2.INTER_NEAREST)
     out = labels.copy()
