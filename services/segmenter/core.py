@@ -80,6 +80,7 @@ class SegmenterConfig(BaseModel):
     refined_block_depth_std_m: float = Field(0.02, gt=0, description="the mixed-cell limit in refined mode")
     support_filter: bool = Field(True, description="keep clusters standing on the largest plane (refined)")
     support_max_gap_m: float = Field(0.25, gt=0, description="a cluster's lowest point at most this above it")
+    support_touch_m: float = Field(0.03, gt=0, description="the support is the plane most clusters touch so")
     fragment_points: int = Field(
         400, ge=0, description="clusters below this (pixels) merge into a touching neighbour"
     )

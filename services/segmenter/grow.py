@@ -180,8 +180,9 @@ def size_filter(cl: Clusters, cells: Cells, fx: float, cfg: SegmenterConfig) -> 
 def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> Kept:
     """Objects stand on the support plane: drop clusters mostly below it (the table's edge and legs, the
     floor around it) and clusters that never come near it (a wall far behind). The support plane is the
-    removed plane that the most cluster pixels stand on (ties: the larger plane): the table, a bin's floor, a
-    shelf's board, rather than a large wall or the front of a cabinet."""
+    removed plane that the most clusters touch (within `support_touch_m`; ties: the most cluster pixels on
+    it, then the larger plane): the table, a bin's floor, a shelf's board, rather than a large wall or the
+    front of a cabinet."""
     if not planes:
         return kept
     pts, ls = cells.pts, kept.ls
@@ -194,7 +195,9 @@ def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
         low = np.full(n, np.inf, np.float32)
         np.minimum.at(low, ls, hs.astype(np.float32))
         ok = kept.keep & (mean_h > 0) & (low < cfg.support_max_gap_m)
-        score = float(counts[ok].sum())
+        # clusters that touch it first (objects stand on a floor or a board, few touch a wall), then pixels:
+        # a long strip below a board near a side wall must not make the wall the support
+        score = (int(np.count_nonzero(ok & (low < cfg.support_touch_m))), float(counts[ok].sum()))
         if best_score is None or score > best_score:
             best, best_score = ok, score
     return Kept(best, kept.sel, ls)
