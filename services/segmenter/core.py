@@ -73,10 +73,14 @@ class SegmenterConfig(BaseModel):
     colour_cut_threshold: float = Field(
         0.0, ge=0, description="cut any edge with a larger intensity step; 0=off"
     )
+    grazing_steps: float = Field(
+        2.0, ge=0, description="dot patterns: C_d and normals accept steps up to this x sigma_d between alike ones; <=1 off"
+    )
     merge_fragments: bool = True
     refined_block_depth_std_m: float = Field(0.02, gt=0, description="the mixed-cell limit in refined mode")
     support_filter: bool = Field(True, description="keep clusters standing on the largest plane (refined)")
     support_max_gap_m: float = Field(0.25, gt=0, description="a cluster's lowest point at most this above it")
+    support_touch_m: float = Field(0.03, gt=0, description="the support is the plane most clusters touch so")
     fragment_points: int = Field(
         400, ge=0, description="clusters below this (pixels) merge into a touching neighbour"
     )
@@ -101,8 +105,17 @@ class SegmenterConfig(BaseModel):
     support_flat_rms_m: float = Field(
         0.006, ge=0, description="... if flatter than this (RMS off its plane); 0 = keep flat clusters"
     )
+    support_strip_width_m: float = Field(0.03, ge=0, description="... and so is a long strip narrower than this")
     support_max_behind_share: float = Field(
         0.1, ge=0, le=1, description="... with at most this share of the other cells behind it"
+    )
+    support_behind_max_m: float = Field(0.25, gt=0.03, description="... and lie at most this far behind it")
+    support_front_share: float = Field(
+        0.1, ge=0, le=1, description="... if at most this share of that plane lies before the candidate"
+    )
+    support_wall_extent_m: float = Field(0.4, ge=0, description="... or if its main piece spans this")
+    support_parallel_deg: float = Field(
+        30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )
     # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
     sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")

@@ -180,8 +180,9 @@ def size_filter(cl: Clusters, cells: Cells, fx: float, cfg: SegmenterConfig) -> 
 def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> Kept:
     """Objects stand on the support plane: drop clusters mostly below it (the table's edge and legs, the
     floor around it) and clusters that never come near it (a wall far behind). The support plane is the
-    removed plane that the most cluster pixels stand on (ties: the larger plane): the table, a bin's floor, a
-    shelf's board, rather than a large wall or the front of a cabinet."""
+    removed plane that the most clusters touch (within `support_touch_m`; ties: the most cluster pixels on
+    it, then the larger plane): the table, a bin's floor, a shelf's board, rather than a large wall or the
+    front of a cabinet."""
     if not planes:
         return kept
     pts, ls = cells.pts, kept.ls
@@ -194,7 +195,9 @@ def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
         low = np.full(n, np.inf, np.float32)
         np.minimum.at(low, ls, hs.astype(np.float32))
         ok = kept.keep & (mean_h > 0) & (low < cfg.support_max_gap_m)
-        score = float(counts[ok].sum())
+        # clusters that touch it first (objects stand on a floor or a board, few touch a wall), then pixels:
+        # a long strip below a board near a side wall must not make the wall the support
+        score = (int(np.count_nonzero(ok & (low < cfg.support_touch_m))), float(counts[ok].sum()))
         if best_score is None or score > best_score:
             best, best_score = ok, score
     return Kept(best, kept.sel, ls)
@@ -205,7 +208,8 @@ def flat_support_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) 
     much behind it) for the plane stage. Such a cluster's cell centres scatter less than
     `support_flat_rms_m` off their best plane while it spans at least `support_min_extent_m` one way and
     `support_min_width_m` the other (a uniform plate of side L has standard deviation L / sqrt(12));
-    books, boxes and plates are smaller, curved and crumpled things are not flat."""
+    books, boxes and plates are smaller, curved and crumpled things are not flat. Strips at least
+    `support_min_extent_m` long and under `support_strip_width_m` wide go too (rims, board edges)."""
     if cfg.support_flat_rms_m <= 0:
         return kept
     ls = kept.ls
@@ -223,6 +227,12 @@ def flat_support_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) 
     side = ev * np.sqrt(12)
     flat = (ev[:, 0] < cfg.support_flat_rms_m) & (side[:, 2] >= cfg.support_min_extent_m)
     flat &= side[:, 1] >= cfg.support_min_width_m
+    # a long narrow strip: a wall's rim or a board's front edge (no object is this long and this narrow);
+    # its mean width is its area (cells x cell side^2) over its length, which holds round a corner too
+    if cells.fx > 0:
+        area = cnt * (cells.s * np.maximum(mu[2], 0) / cells.fx) ** 2
+        strip = (side[:, 2] >= cfg.support_min_extent_m) & (area < cfg.support_strip_width_m * side[:, 2])
+        flat |= strip
     return Kept(kept.keep & ~flat, kept.sel, ls)
 
 
