@@ -54,6 +54,8 @@ def register(app: typer.Typer) -> None:
             return
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        # also when started in the background by a non-interactive shell, which starts it with SIGINT ignored
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
         console.print(f"logs in {launcher.run_dir}")
         try:
             launcher.start()
