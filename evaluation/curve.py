@@ -216,15 +216,11 @@ def fit_and_propagate(
                 allowed[k] = False
                 allowed[k, CATEGORIES.index(cat)] = True
     if tracks:
-        # the manual labels ride along as anchors of their tracks, as in the labeler (tracks.py)
-        order = pool + [row[p] for p in m_ids]
-        t = np.array([tracks.get(ids[i], -1) for i in order], np.int64)
-        lone = t < 0
-        t[lone] = t.max(initial=-1) + 1 + np.arange(int(lone.sum()))
-        anchors = np.concatenate([np.full(len(pool), -1, np.int64), y])
-        A = None if allowed is None else np.vstack([allowed, np.ones((len(m_ids), C), bool)])
-        P_all = np.vstack([P_pool, gpc.predict_proba(X[[row[p] for p in m_ids]])])
-        P_dec = decision_probs(P_all, rule, A, t, anchors)[: len(pool)]  # type: ignore[arg-type]
+        from services.labeler.tracks import tracked_decision_probs
+
+        P_train = gpc.predict_proba(X[[row[p] for p in m_ids]])
+        targets = [ids[i] for i in pool]
+        P_dec, _ = tracked_decision_probs(tracks, P_pool, targets, P_train, y, m_ids, allowed, rule)
     else:
         P_dec = decision_probs(P_pool, rule, allowed)  # type: ignore[arg-type]
     res = propagate(P_dec, tau=tau)

@@ -115,6 +115,27 @@ def decision_probs_for(
     if not tracks:
         return decision_probs(P, rule, allowed), None  # type: ignore[arg-type]
     track_of, n_pose = proposal_tracks(store, poses, radius)
+    Pd, n = tracked_decision_probs(track_of, P, target_ids, P_train, y, train_ids, allowed, rule)
+    total = len(target_ids) + len(train_ids)
+    info = {"n_tracks": n, "mean_size": round(total / max(1, n), 2), "radius_m": radius}
+    info["stored_with_pose"] = n_pose
+    return Pd, info
+
+
+def tracked_decision_probs(
+    track_of: dict[str, int],
+    P: np.ndarray,
+    target_ids: Sequence[str],
+    P_train: np.ndarray,
+    y: np.ndarray,
+    train_ids: Sequence[str],
+    allowed: np.ndarray | None,
+    rule: str = "exclusive",
+) -> tuple[np.ndarray, int]:
+    """decision_probs with one decision per track ({proposal_id: track id}): the training examples ride
+    along as anchors of their tracks. Returns the target rows' probabilities and the number of tracks."""
+    from services.labeler.propagation import decision_probs
+
     ids = list(target_ids) + list(train_ids)
     t = np.array([track_of.get(pid, -1) for pid in ids], np.int64)
     lone = t < 0  # not in the listing (stored meanwhile): a track of its own
@@ -122,7 +143,4 @@ def decision_probs_for(
     anchors = np.concatenate([np.full(len(target_ids), -1, np.int64), np.asarray(y, np.int64)])
     A = None if allowed is None else np.vstack([allowed, np.ones((len(train_ids), P.shape[1]), bool)])
     Pd = decision_probs(np.vstack([P, P_train]), rule, A, t, anchors)  # type: ignore[arg-type]
-    n = len(np.unique(t)) if len(t) else 0
-    info = {"n_tracks": n, "mean_size": round(len(ids) / max(1, n), 2), "radius_m": radius}
-    info["stored_with_pose"] = n_pose
-    return Pd[: len(target_ids)], info
+    return Pd[: len(target_ids)], len(np.unique(t)) if len(t) else 0
