@@ -19,8 +19,8 @@ checks:
 from __future__ import annotations
 
 import math
+import os
 import random
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,6 +32,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from bench.procs import free_port, spawn, stop_all
 from common.bus import BusConfig, ZenohBus
 from common.codec import Codec, CodecError
 from common.messages import (
@@ -51,12 +52,6 @@ VALID_WITHIN_S = 1.0  # the target: a valid message after the flood is processed
 VALID_WAIT_S = 15.0  # how long the check waits, so a slow (loaded) machine still gets a figure
 RSS_LIMIT_MB = 100.0
 RAW = Codec()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _rss_mb(pid: int) -> float:
@@ -213,7 +208,7 @@ class _Services:
     NAMES = ("segmenter", "recognizer", "labeler")
 
     def __init__(self, store: Path):
-        port = _free_port()
+        port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
         self.bus = ZenohBus(BusConfig(mode="router", listen=[self.endpoint], multicast_scouting=False))
         self.logs = Path(tempfile.mkdtemp(prefix="ws-bench-chaos-"))
@@ -230,18 +225,13 @@ class _Services:
                 "durability=normal",
             ],
         }
-        env = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-        import os
-
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
         self.procs: dict[str, subprocess.Popen] = {}
         for name in self.NAMES:
             args = [*py, name, "run", *bus, "--instance", f"chaos-{name}"]
             for s in sets[name]:
                 args += ["--set", s]
-            log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
-            self.procs[name] = subprocess.Popen(
-                args, env={**os.environ, **env}, stdout=log, stderr=subprocess.STDOUT
-            )
+            self.procs[name] = spawn(args, self.logs / f"{name}.log", env)
 
     def wait_alive(self) -> None:
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -258,15 +248,7 @@ class _Services:
         return self.bus.request_one(self.bus.keys.status(name, f"chaos-{name}"), None, ServiceStatus, 5.0)
 
     def close(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.terminate()
-        for p in self.procs.values():
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop_all(self.procs.values())
         self.bus.close()
 
 

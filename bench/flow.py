@@ -34,6 +34,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
+from bench.procs import free_port, spawn, stop_all
 from common.bus import BusConfig, BusError, Delivery, ZenohBus
 from common.messages import Ack, ModelAnnouncement, ProposalSet, ServiceStatus, new_id
 from common.report import print_table, write_report
@@ -44,12 +45,6 @@ app = typer.Typer(
 PY = [sys.executable, "-m", "weaksight.cli"]
 ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
 START_TIMEOUT_S = 180.0  # fresh processes import torch and compile numba kernels on a busy machine
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_port(port: int, timeout: float) -> None:
@@ -69,7 +64,7 @@ class Cluster:
 
     def __init__(self, root: Path):
         self.root = root
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         # clients of one router, as the multi-host deployment: all of a service's traffic on one link
         self.flags = ["--connect", self.endpoint, "--no-multicast", "--mode", "client"]
         self.procs: dict[str, subprocess.Popen] = {}
@@ -78,8 +73,7 @@ class Cluster:
         self.bus = ZenohBus(BusConfig(mode="client", connect=[self.endpoint], multicast_scouting=False))
 
     def start(self, name: str, args: list[str]) -> None:
-        log = open(self.root / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
-        self.procs[name] = subprocess.Popen(args, env=ENV, stdout=log, stderr=subprocess.STDOUT)
+        self.procs[name] = spawn(args, self.root / f"{name}.log", ENV)
 
     def service(self, name: str, *args: str) -> None:
         self.start(name, [*PY, name, "run", *self.flags, "--instance", f"bench-{name}", *args])
@@ -114,14 +108,7 @@ class Cluster:
         self.procs[name].wait()
 
     def close(self) -> None:
-        for p in reversed(list(self.procs.values())):
-            if p.poll() is None:
-                p.terminate()
-        for p in self.procs.values():
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(reversed(list(self.procs.values())))
         self.bus.close()
 
 

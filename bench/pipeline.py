@@ -11,7 +11,6 @@ clock), frames published / segmented / recognised, what each stage skipped by it
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -22,17 +21,12 @@ from typing import Any
 
 import numpy as np
 
+from bench.procs import free_port, stop_all
 from common.bus import BusConfig, Delivery, ZenohBus
 from common.messages import SemanticResult, ServiceStatus
 
 WARMUP_TIMEOUT_S = 180.0  # first results need model loading and numba compilation in fresh processes
 SETTLE_S = 3.0  # after the first result, before the measured window: every camera up to speed
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _dataset(root: Path, frames: int, objects: int, seed: int) -> Path:
@@ -90,7 +84,7 @@ def _cpu_s(pid: int) -> float:
 def run_one(
     cameras: int, video: Path, seconds: float, arch: str, device: str, rate_hz: float = 0.0
 ) -> dict[str, Any]:
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     py = [sys.executable, "-m", "weaksight.cli"]
     bus_flags = ["--connect", endpoint, "--no-multicast", "--mode", "peer", "--listen", "tcp/127.0.0.1:0"]
@@ -151,13 +145,7 @@ def run_one(
     finally:
         collector.close()
         bus.close()
-        for p in procs.values():
-            p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs.values(), grace_s=10.0)
     window = [r for r in collector.rows if t0 <= r[0] < t1]
     lat = np.array([r[2] for r in window if np.isfinite(r[2])]) * 1e3
 

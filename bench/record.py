@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import resource
-import socket
 import subprocess
 import sys
 import tempfile
@@ -20,16 +19,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.procs import free_port
+
 ROOT = Path(__file__).resolve().parent.parent
 FPS = 10.0  # the target's camera rate
 WIDTH, HEIGHT = 960, 540
 CPU_TARGET_PCT = 15.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _cpu_s() -> float:
@@ -132,7 +127,7 @@ def recorder_main(endpoint: str, out: str, n: int, compression: str, timeout_s: 
 
 
 def _one(compression: str, n: int, tmp: Path) -> dict[str, Any]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
     out = tmp / f"bench_{compression}.mcap"
     timeout = n / FPS + 60

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from bench.procs import free_port
+
 QHD = (540, 960)  # height, width: the paper's Kinect v2 colour stream at half resolution
 TRANSPORTS = ("zenoh", "weaksight-raw", "weaksight-jpeg+png")
 KEY = "wsbench/cam/bench/frame"
@@ -245,14 +247,6 @@ def _child_main(argv: list[str]) -> None:
 # --------------------------------------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _percentile(x: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(x), q)) if x else float("nan")
 
@@ -260,7 +254,7 @@ def _percentile(x: list[float], q: float) -> float:
 def run_one(
     transport: str, shm: bool, payload: Path, frames: int, seconds: float, lat_frames: int, lat_hz: float
 ) -> dict[str, Any]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     base = [sys.executable, "-m", "bench.transport"]
     flag = "1" if shm else "0"

@@ -345,17 +345,24 @@ class LabelerNode(Service):
                 else:  # a recognizer refused the batch, or a crop does not read: find which proposal
                     self._one_by_one(ids)
 
-    def _features_of(self, ids: list[str]) -> dict[str, Any]:
-        info = compute_features(
+    def _compute(
+        self, ids: list[str] | None, expected_version: str | None, progress: bool = False
+    ) -> dict[str, Any]:
+        """The missing features of `ids` (all stored proposals if None), in the node's batch size."""
+        return compute_features(
             self.core.store,
             self.core.features,
             self.core.feature_fn,
             only_missing=True,
             batch_size=self.cfg.feature_batch,
-            progress=False,
+            progress=progress,
             ids=ids,
-            expected_version=self.core.features.current_version,  # saves a probe request per batch
+            expected_version=expected_version,
         )
+
+    def _features_of(self, ids: list[str]) -> dict[str, Any]:
+        # the current version as the expected one saves a probe request per batch
+        info = self._compute(ids, self.core.features.current_version)
         if self.core.features.current_version is None and info["model_version"]:
             self.core.features.set_current(info["model_version"])
         return info
@@ -391,15 +398,7 @@ class LabelerNode(Service):
             if not self.running:
                 return
             try:
-                info = compute_features(
-                    self.core.store,
-                    self.core.features,
-                    self.core.feature_fn,
-                    only_missing=True,
-                    batch_size=self.cfg.feature_batch,
-                    progress=True,
-                    expected_version=version,
-                )
+                info = self._compute(None, version, progress=True)
             except Exception as e:
                 self.record_error(f"recompute for {version}: {e}")
                 self.stop_event.wait(FEATURE_RETRY_S)

@@ -54,7 +54,8 @@ from services.labeler.core import Labeler
 from services.labeler.features import FeatureError
 from services.labeler.params import ListQuery, int_param
 from services.labeler.queue import QueueError
-from services.labeler.store import LabelerError, decode_depth
+from services.labeler.store import LabelerError
+from services.labeler.store.codecs import decode_depth
 from services.labeler.websec import Denied, WebGuard
 
 if TYPE_CHECKING:

@@ -297,16 +297,7 @@ def reg_promote(
     no_multicast: NoMcastOpt = False,
 ) -> None:
     """Deploy a version. A running trainer's `models/api/promote` queryable does the same and announces."""
-    from services.trainer.registry import ModelRegistry, RegistryError
-
-    try:
-        rec = ModelRegistry(registry).promote(version)
-    except RegistryError as e:
-        console.print(f"[red]{e}[/red]")
-        raise typer.Exit(2) from None
-    if announce:
-        _announce(rec, "deploy", connect, listen, mode, no_multicast)
-    _print({"deployed": rec.version})
+    _deploy(registry, "promote", version, announce, (connect, listen, mode, no_multicast))
 
 
 @registry_app.command("rollback")
@@ -319,15 +310,22 @@ def reg_rollback(
     mode: ModeOpt = None,
     no_multicast: NoMcastOpt = False,
 ) -> None:
+    """Deploy the version before (or `to`). A running trainer's `models/api/rollback` does the same."""
+    _deploy(registry, "rollback", to, announce, (connect, listen, mode, no_multicast))
+
+
+def _deploy(registry: Path, op: str, version: str | None, announce: bool, bus: tuple) -> None:
+    """promote | rollback in the registry folder, then (if asked) announce the deployed version."""
     from services.trainer.registry import ModelRegistry, RegistryError
 
+    reg = ModelRegistry(registry)
     try:
-        rec = ModelRegistry(registry).rollback(to)
+        rec = reg.promote(version) if op == "promote" else reg.rollback(version)
     except RegistryError as e:
         console.print(f"[red]{e}[/red]")
         raise typer.Exit(2) from None
     if announce:
-        _announce(rec, "rollback", connect, listen, mode, no_multicast)
+        _announce(rec, "deploy" if op == "promote" else "rollback", *bus)
     _print({"deployed": rec.version})
 
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,11 +35,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.trainer.steps import ProgressFn, Steps
+
 VIEWS_PER_MESH = 30  # the paper: 3 rolls x 10 yaws on a hemisphere
 VIEW_DEPTH_SCALE = 0.001  # views are stored in metres and fed as millimetre crops, like the camera's
 PAPER_WEIGHT_DECAY = 5e-4
-
-ProgressFn = Callable[[str, int, int, float], None]
 
 
 @dataclass(frozen=True)
@@ -240,7 +239,8 @@ def pretrain_depth(
     n_views = views.train[0].load().shape[0]
     pairs = np.array([(i, v) for i in range(len(views.train)) for v in range(n_views)], np.int64)
     rng = np.random.default_rng(cfg.seed)
-    losses: list[float] = []
+    steps = Steps("pretrain-depth", cfg.iterations, opt, progress, sched)
+    losses = steps.losses
     t0 = time.perf_counter()
     per = max(1, min(cfg.views_per_draw, n_views, cfg.batch_size))
     for it in range(cfg.iterations):
@@ -254,14 +254,7 @@ def pretrain_depth(
         arr = np.stack(arr_list[: cfg.batch_size])
         y = torch.tensor(labels[: cfg.batch_size], dtype=torch.long)
         x = views_to_input(arr, model.input_size, rng.random(len(arr)) < cfg.flip_prob)
-        loss = F.cross_entropy(net.classify(x), y)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        losses.append(float(loss.detach()))
-        if progress is not None:
-            progress("pretrain-depth", it + 1, cfg.iterations, losses[-1])
+        steps.step(it, F.cross_entropy(net.classify(x), y))
     _recalibrate_bn(net, views, pairs, cfg, model.input_size)
     metrics = evaluate_views(net, views.test, model.input_size)
     metrics["train_loss_last"] = float(np.mean(losses[-10:]))
@@ -373,17 +366,12 @@ def pretrain_rgb_synthetic(
     params = list(net.parameters()) + list(head.parameters())
     opt = torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
     side = model.input_size
-    losses = []
+    steps = Steps("pretrain-rgb", cfg.iterations, opt, progress)
+    losses = steps.losses
     for it in range(cfg.iterations):
         y = rng.integers(0, len(cats), cfg.batch_size)
         x = prepare_rgb(np.stack([render_synthetic_rgb(cats[k], side, rng) for k in y]), side)
-        loss = F.cross_entropy(head(net(x)), torch.from_numpy(y))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-        if progress is not None:
-            progress("pretrain-rgb", it + 1, cfg.iterations, losses[-1])
+        steps.step(it, F.cross_entropy(head(net(x)), torch.from_numpy(y)))
     net.eval()
     with torch.no_grad():
         y = rng.integers(0, len(cats), 128)

@@ -13,7 +13,6 @@ BatchNorm statistics are re-estimated on un-augmented crops.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,8 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.trainer.augment import AugmentConfig, augment_crops
-
-ProgressFn = Callable[[str, int, int, float], None]
+from services.trainer.steps import ProgressFn, Steps
 
 
 @dataclass(frozen=True)
@@ -150,7 +148,8 @@ def train_selfsup(
     for p in params:
         p.requires_grad_(True)
     size = model.input_size
-    losses: list[float] = []
+    steps = Steps("selfsup", cfg.iterations, opt, progress, sched)
+    losses = steps.losses
     t0 = time.perf_counter()
     frames = np.asarray(frames)
     for it in range(cfg.iterations):
@@ -167,13 +166,7 @@ def train_selfsup(
                 cross_modal_nce(z_rgb[:n], z_d[n:], cfg.temperature)
                 + cross_modal_nce(z_d[:n], z_rgb[n:], cfg.temperature)
             )
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        losses.append(float(loss.detach()))
-        if progress is not None:
-            progress("selfsup", it + 1, cfg.iterations, losses[-1])
+        steps.step(it, loss)
     for p in model.parameters():
         p.requires_grad_(True)
     # BN statistics of un-augmented crops, as the recognizer will see them

@@ -10,7 +10,7 @@ Layout of a store folder::
     gp/                 fitted GP models (propagation_run.py)
 
 One job per module: ``schema`` (the SQL and how a connection is opened), ``db`` (connections, transactions,
-meta), ``blobs`` (content-addressed files), ``codecs`` (arrays <-> blob bytes), ``proposals`` (ingest and
+meta), ``blobs`` (content-addressed files), ``codecs`` (arrays <-> blob bytes: import them from there), ``proposals`` (ingest and
 queries), ``labels`` (label events, history, undo), ``groundtruth`` (known true classes), ``gpruns``
 (propagation runs and decisions). `ProposalStore` is them all on one database.
 
@@ -39,16 +39,6 @@ from __future__ import annotations
 
 from services.labeler.store.base import SOURCES, Durability, LabelerError, LabelSource
 from services.labeler.store.blobs import BlobStore
-from services.labeler.store.codecs import (
-    decode_depth,
-    decode_mask,
-    decode_points,
-    decode_rgb,
-    encode_depth,
-    encode_mask,
-    encode_points,
-    encode_rgb,
-)
 from services.labeler.store.gpruns import GPRunTables
 from services.labeler.store.groundtruth import GroundTruthTable
 from services.labeler.store.labels import LabelTables
@@ -74,12 +64,4 @@ __all__ = [
     "LabelerError",
     "ProposalRecord",
     "ProposalStore",
-    "decode_depth",
-    "decode_mask",
-    "decode_points",
-    "decode_rgb",
-    "encode_depth",
-    "encode_mask",
-    "encode_points",
-    "encode_rgb",
 ]

@@ -17,8 +17,7 @@ from services.trainer.finetune.batchnorm import recalibrate_batchnorm
 from services.trainer.finetune.config import FinetuneConfig, TrainError
 from services.trainer.finetune.data import CropData, batch_indices, to_tensors
 from services.trainer.finetune.loss import StepLoss, set_trainable, step_modules
-
-ProgressFn = Callable[[str, int, int, float], None]  # (stage, iteration done, iterations of stage, loss)
+from services.trainer.steps import ProgressFn, Steps
 
 
 @dataclass
@@ -123,6 +122,7 @@ class Finetuner:
             if self.wrap is not None:
                 loss_mod = self.wrap(loss_mod)
             local_b = sc.batch_size // self.world
+            steps = Steps(sc.name, sc.iterations, opt, self.progress, losses=losses[sc.name])
             for it in range(it0, sc.iterations):
                 idx = batch_indices(n, sc.batch_size, self.cfg.seed, step_i, it)
                 idx = idx[self.rank * local_b : (self.rank + 1) * local_b]
@@ -132,16 +132,9 @@ class Finetuner:
                     t.to(self.device, non_blocking=True)
                     for t in to_tensors(self.data, idx, self.model.input_size, rng, self.cfg.augment)
                 )
-                loss = loss_mod(rgb, d, y, w)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                lv = float(loss.detach())
-                losses[sc.name].append(lv)
+                steps.step(it, loss_mod(rgb, d, y, w))
                 seen += len(idx)
                 done_total += 1
-                if self.progress is not None:
-                    self.progress(sc.name, it + 1, sc.iterations, lv)
                 last = it + 1 == sc.iterations
                 if last:
                     recalibrate_batchnorm(
