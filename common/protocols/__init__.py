@@ -11,6 +11,9 @@ reaches the transport as an error and never stops the server.
 * `crops`: stored crops, page by page (a job's samples or given proposal ids).
 * `registry`: the trainer's model registry (list, show, promote, rollback) and chunked weights download.
 * `features`: a recognizer's [fc7_RGB, fc7_D] features of a batch of crops.
+* `labeler_api`: the labeler API's other verbs (ingest, label, list, report, ...): `Ack` on the wire, its
+  ``data`` typed per verb.
+* `control`: a recognizer's control (status, rollback, deploy): `Ack` on the wire, data `RecognizerState`.
 
 docs/PROTOCOL.md documents the messages and keys.
 """

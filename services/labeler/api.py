@@ -12,12 +12,10 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
-from urllib.parse import quote
 
 from common.bus import Bus
 from common.messages import (
     CROP_PAGE,
-    Ack,
     CropItem,
     CropPage,
     CropPageRequest,
@@ -34,6 +32,7 @@ from common.messages import (
 from common.protocols.base import Refused
 from common.protocols.crops import CropClient, iter_pages
 from common.protocols.jobs import JobQueueClient
+from common.protocols.labeler_api import ApiData, LabelerApiClient
 from common.signing import ModelVerifier, SignatureError
 from services.labeler.core import Labeler
 from services.labeler.params import DEFAULT_LIMIT, ListQuery
@@ -48,7 +47,8 @@ def job_summary(job: TrainJob) -> dict[str, Any]:
 
 
 class LabelerAPI(ABC):
-    """What a person's tools (CLI, demo) and trainers ask a labeler. Plain dicts are the node's Ack data."""
+    """What a person's tools (CLI, demo) and trainers ask a labeler. Plain dicts: the node's ``Ack.data``, typed per
+    verb in common/protocols/labeler_api.py."""
 
     @abstractmethod
     def ingest(self, pset: ProposalSet) -> dict[str, Any]:
@@ -297,47 +297,45 @@ class LocalLabeler(LabelerAPI):
             self.core.close()
 
 
-def selector(key: str, **kw: Any) -> str:
-    """``key?k=v;...`` with URL-quoted values; None values are left out (the node's parameter convention)."""
-    parts = [f"{k}={quote(str(v), safe='')}" for k, v in kw.items() if v is not None]
-    return key + ("?" + ";".join(parts) if parts else "")
-
-
 class RemoteLabeler(LabelerAPI):
     """The API over the bus against a running labeler node; the node's refusals raise `LabelerError`."""
 
     def __init__(self, bus: Bus, timeout: float | None = None, owns_bus: bool = False):
         self.bus, self.keys, self.timeout, self.owns_bus = bus, bus.keys, timeout, owns_bus
+        self.client = LabelerApiClient(bus, timeout)  # the typed verbs; this class turns them into dicts
         self._queues: dict[str, JobQueueClient] = {}  # one per trainer name: it keeps the lease tokens
 
     def api(
         self, verb: str, body: Message | None = None, timeout: float | None = None, **params: Any
     ) -> dict[str, Any]:
-        """One ``labeler_api(verb)`` request (parameters in the selector) -> its ``Ack.data``."""
-        key = selector(self.keys.labeler_api(verb), **params)
-        ack = self.bus.request_one(key, body, Ack, timeout or self.timeout)
-        if not ack.ok:
-            raise LabelerError(ack.detail)
-        return ack.data
+        """Any ``labeler_api(verb)`` request (parameters in the selector) -> its typed ``Ack.data`` as a dict."""
+        return self._data(lambda: self.client.call(verb, body, timeout, **params))
+
+    def _data(self, fn: Callable[[], ApiData]) -> dict[str, Any]:
+        try:
+            return fn().model_dump()
+        except Refused as e:
+            raise LabelerError(e.detail) from None
 
     def ingest(self, pset: ProposalSet) -> dict[str, Any]:
-        return self.api("ingest", pset)
+        return self._data(lambda: self.client.ingest(pset))
 
     def label(
         self, ids: Sequence[str], label: str | None, source: str = "manual", user: str = ""
     ) -> dict[str, Any]:
-        return self.api("label", LabelEvent(proposal_ids=list(ids), label=label, source=source, user=user))  # type: ignore[arg-type]
+        ev = LabelEvent(proposal_ids=list(ids), label=label, source=source, user=user)  # type: ignore[arg-type]
+        return self._data(lambda: self.client.label(ev))
 
     def undo(
         self, event_id: str | None = None, source: str | None = None, user: str | None = None
     ) -> dict[str, Any]:
-        return self.api("undo", event_id=event_id, source=source, user=user)
+        return self._data(lambda: self.client.undo(event_id, source, user))
 
     def list_query(self, query: ListQuery) -> dict[str, Any]:
-        return self.api("list", **query.params())
+        return self._data(lambda: self.client.list(**query.params()))
 
     def show(self, proposal_id: str) -> dict[str, Any]:
-        return self.api("show", id=proposal_id)
+        return self._data(lambda: self.client.show(proposal_id))
 
     def crop_page(self, req: CropPageRequest) -> CropPage:
         try:
@@ -348,29 +346,24 @@ class RemoteLabeler(LabelerAPI):
     def propagate(
         self, tau: float | None = None, enqueue: bool | None = None, controlled: bool | None = None
     ) -> dict[str, Any]:
-        return self.api(
-            "propagate",
-            tau=tau,
-            enqueue=None if enqueue is None else int(enqueue),
-            controlled=None if controlled is None else int(controlled),
-        )
+        return self._data(lambda: self.client.propagate(tau, enqueue, controlled))
 
     def enqueue(
         self, eta: float | None = None, preset: str | None = None, arch: str | None = None
     ) -> dict[str, Any]:
-        return self.api("enqueue", eta=eta, preset=preset, arch=arch)["job"]
+        return self._data(lambda: self.client.enqueue(eta, preset, arch))["job"]
 
     def suggest(self, n: int = 20, video: str | None = None) -> list[dict[str, Any]]:
-        return self.api("suggest", n=n, video=video)["items"]
+        return self._data(lambda: self.client.suggest(n, video))["items"]
 
     def report(self) -> dict[str, Any]:
-        return self.api("report")
+        return self._data(self.client.report)
 
     def jobs(self, state: str | None = None) -> list[dict[str, Any]]:
-        return self.api("jobs", state=state)["jobs"]
+        return self._data(lambda: self.client.jobs(state))["jobs"]
 
     def capture(self, video: str, label: str | None = None) -> dict[str, Any]:
-        return self.api("capture", video=video, label=label or "")
+        return self._data(lambda: self.client.capture(video, label))
 
     def _queue(self, trainer: str) -> JobQueueClient:
         if trainer not in self._queues:

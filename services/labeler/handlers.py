@@ -4,7 +4,8 @@ Two kinds of requests (docs/PROTOCOL.md and docs/LABELER.md list every key):
 
 * the labeler API, ``keys.labeler_api(verb)``: parameters in the selector (``key?a=1;b=x``, values
   URL-quoted), a message body where noted; reply `Ack` sent after the fact is committed, ``ok=False`` with a
-  ``detail`` naming the bad field/value.
+  ``detail`` naming the bad field/value. ``Ack.data`` is typed per verb in common/protocols/labeler_api.py
+  (`LabelerApiClient` is the client, its `server` wraps the handlers below).
 
 ==========================  ===================  =========================================================
 verb                        body                 parameters -> ``Ack.data``
@@ -43,9 +44,10 @@ from urllib.parse import unquote
 from common.bus import Request
 from common.codec import Codec
 from common.keys import Keys
-from common.messages import Ack, LabelEvent, Message, ProposalSet
+from common.messages import LabelEvent, Message, ProposalSet
 from common.protocols import crops as crop_protocol
 from common.protocols import jobs as job_protocol
+from common.protocols import labeler_api as api_protocol
 from services.labeler.api import LocalLabeler
 from services.labeler.features import FeatureError
 from services.labeler.params import ListQuery, float_param, int_param, need
@@ -79,21 +81,26 @@ class LabelerHandlers:
 
     def routes(self, keys: Keys, codec: Codec) -> list[tuple[str, Handler, type[Message] | None]]:
         """(key, Bus.serve handler, request body type) for everything the node serves."""
-        acked: dict[str, tuple[Callable[[Request], Ack], type[Message] | None]] = {
-            "ingest": (self.on_ingest, ProposalSet),
-            "label": (self.on_label, LabelEvent),
-            "undo": (self.on_undo, None),
-            "list": (self.on_list, None),
-            "show": (self.on_show, None),
-            "propagate": (self.on_propagate, None),
-            "enqueue": (self.on_enqueue, None),
-            "suggest": (self.on_suggest, None),
-            "report": (self.on_report, None),
-            "jobs": (self.on_jobs, None),
-            "capture": (self.on_capture, None),
+        verbs: dict[str, Callable[[Request], dict[str, Any]]] = {
+            "ingest": self.on_ingest,
+            "label": self.on_label,
+            "undo": self.on_undo,
+            "list": self.on_list,
+            "show": self.on_show,
+            "propagate": self.on_propagate,
+            "enqueue": self.on_enqueue,
+            "suggest": self.on_suggest,
+            "report": self.on_report,
+            "jobs": self.on_jobs,
+            "capture": self.on_capture,
         }
         out: list[tuple[str, Handler, type[Message] | None]] = [
-            (keys.labeler_api(verb), self._acked(fn), typ) for verb, (fn, typ) in acked.items()
+            (
+                keys.labeler_api(verb),
+                api_protocol.server(verb, fn, EXPECTED, self.on_refused),
+                api_protocol.VERBS[verb].body,
+            )
+            for verb, fn in verbs.items()
         ]
         out.append(
             (
@@ -108,29 +115,12 @@ class LabelerHandlers:
             out.append((keys.job_queue(verb), h, None))
         return out
 
-    def _acked(self, fn: Callable[[Request], Ack]) -> Callable[[Request], Ack]:
-        """Bad input becomes Ack(ok=False, detail=...) instead of a transport error."""
+    # --- the Ack verbs: each answers its common/protocols/labeler_api.py data (as a dict) ---------------
+    def on_ingest(self, req: Request) -> dict[str, Any]:
+        return self.ingest(req.msg)  # type: ignore[arg-type] - the server checked the body's type
 
-        def handler(req: Request) -> Ack:
-            try:
-                return fn(req)
-            except EXPECTED as e:
-                if self.on_refused is not None:
-                    self.on_refused(str(e))
-                return Ack(ok=False, detail=str(e))
-
-        return handler
-
-    # --- the Ack verbs ----------------------------------------------------------------------------------
-    def on_ingest(self, req: Request) -> Ack:
-        if not isinstance(req.msg, ProposalSet):
-            raise LabelerError("ingest: the request body must be a ProposalSet")
-        return Ack(ok=True, data=self.ingest(req.msg))
-
-    def on_label(self, req: Request) -> Ack:
-        ev = req.msg
-        if not isinstance(ev, LabelEvent):
-            raise LabelerError("label: the request body must be a LabelEvent")
+    def on_label(self, req: Request) -> dict[str, Any]:
+        ev: LabelEvent = req.msg  # type: ignore[assignment]
         # 'gp' labels are the labeler's own propagation (with the id of a GP model it fitted): never taken
         # from outside, where anyone could claim any confidence and model id
         if ev.source not in API_LABEL_SOURCES:
@@ -142,48 +132,46 @@ class LabelerHandlers:
             raise LabelerError(f"gp_model_id: {ev.gp_model_id!r} is set only by the labeler's propagation")
         if not ev.user.strip():
             raise LabelerError("user: a label must name its annotator (LabelEvent.user)")
-        out = self.api.label(
+        return self.api.label(
             ev.proposal_ids, ev.label, ev.source, ev.user, ev.confidence, ev.gp_model_id, event_id=ev.event_id
         )
-        return Ack(ok=True, detail=f"labelled {out['n']}", data=out)
 
-    def on_undo(self, req: Request) -> Ack:
+    def on_undo(self, req: Request) -> dict[str, Any]:
         p = params(req)
-        info = self.api.undo(p.get("event_id") or None, p.get("source") or None, p.get("user") or None)
-        return Ack(ok=True, detail=f"undid {info['event_id']}", data=info)
+        return self.api.undo(p.get("event_id") or None, p.get("source") or None, p.get("user") or None)
 
-    def on_list(self, req: Request) -> Ack:
-        return Ack(ok=True, data=self.api.list_query(ListQuery.from_params(params(req))))
+    def on_list(self, req: Request) -> dict[str, Any]:
+        return self.api.list_query(ListQuery.from_params(params(req)))
 
-    def on_show(self, req: Request) -> Ack:
-        return Ack(ok=True, data=self.api.show(params(req).get("id", "")))
+    def on_show(self, req: Request) -> dict[str, Any]:
+        return self.api.show(params(req).get("id", ""))
 
-    def on_propagate(self, req: Request) -> Ack:
+    def on_propagate(self, req: Request) -> dict[str, Any]:
         p = params(req)
         enq, ctl = int_param(p, "enqueue"), int_param(p, "controlled")
-        rep = self.api.propagate(
+        return self.api.propagate(
             float_param(p, "tau"),
             enqueue=None if enq is None else bool(enq),
             controlled=None if ctl is None else bool(ctl),
         )
-        return Ack(ok=True, detail=f"assigned {rep['n_assigned']} of {rep['n_proposals']}", data=rep)
 
-    def on_enqueue(self, req: Request) -> Ack:
+    def on_enqueue(self, req: Request) -> dict[str, Any]:
         p = params(req)
-        job = self.api.enqueue(float_param(p, "eta"), p.get("preset") or None, p.get("arch") or None)
-        return Ack(ok=True, detail=f"queued {job['job_id']}", data={"job": job})
+        return {
+            "job": self.api.enqueue(float_param(p, "eta"), p.get("preset") or None, p.get("arch") or None)
+        }
 
-    def on_suggest(self, req: Request) -> Ack:
+    def on_suggest(self, req: Request) -> dict[str, Any]:
         p = params(req)
-        return Ack(ok=True, data={"items": self.api.suggest(int_param(p, "n", 20), p.get("video") or None)})
+        return {"items": self.api.suggest(int_param(p, "n", 20), p.get("video") or None)}
 
-    def on_report(self, req: Request) -> Ack:
-        return Ack(ok=True, data=self.api.report())
+    def on_report(self, req: Request) -> dict[str, Any]:
+        return self.api.report()
 
-    def on_capture(self, req: Request) -> Ack:
+    def on_capture(self, req: Request) -> dict[str, Any]:
         p = params(req)
         (video,) = need(p, "video")
-        return Ack(ok=True, data=self.api.capture(video, p.get("label") or None))
+        return self.api.capture(video, p.get("label") or None)
 
-    def on_jobs(self, req: Request) -> Ack:
-        return Ack(ok=True, data={"jobs": self.api.jobs(params(req).get("state") or None)})
+    def on_jobs(self, req: Request) -> dict[str, Any]:
+        return {"jobs": self.api.jobs(params(req).get("state") or None)}

@@ -78,9 +78,9 @@ def rollback_cmd(
             raise typer.Exit(1) from None
         failed = False
         for a in acks:
-            name = a.data.get("instance", "?")
+            name, was = (a.state.instance, a.state.model_version) if a.state else ("?", None)
             colour = "green" if a.ok else "red"
-            out.print(f"[{colour}]{name}[/{colour}]: {a.detail} (was {a.data.get('model_version')})")
+            out.print(f"[{colour}]{name}[/{colour}]: {a.detail} (was {was})")
             failed |= not a.ok
         if failed:
             raise typer.Exit(1)
@@ -99,16 +99,17 @@ def status_cmd(
     prefix: PrefixOpt = "weaksight",
 ) -> None:
     """Which model each running recognizer uses (version, default or trained, previous version)."""
-    from common.messages import Ack
+    from common.protocols.control import ControlClient
 
     bus = _bus(connect, listen, mode, no_multicast, prefix)
     try:
-        acks = bus.request(f"{bus.keys.recognizer_control(instance)}?action=status", None, Ack, timeout)
-        if not acks:
+        try:
+            replies = ControlClient(bus, timeout).status(instance)
+        except BusError:
             console.print("[yellow]no recognizer answered[/yellow]")
-            raise typer.Exit(1)
-        for a in acks:
-            typer.echo(json.dumps(a.data, default=str))
+            raise typer.Exit(1) from None
+        for a in replies:
+            typer.echo(json.dumps(a.state.model_dump() if a.state else {}, default=str))
     finally:
         bus.close()
 

@@ -9,8 +9,9 @@ Inputs / outputs (keys from common/keys.py):
   background thread beside the running model and stages them; the main loop switches between two frames, so no
   message is lost and the only pause is the batch in flight. ``rollback`` returns to the previous version (or
   the named one). ``registered`` is ignored.
-- ``<prefix>/recognizer/<instance>/control`` queryable (reply: Ack): ``?action=rollback[;version=V]``,
-  ``?action=status``, ``?action=deploy;version=V[;fetch_key=K]``.
+- ``<prefix>/recognizer/<instance>/control`` queryable: ``?action=rollback[;version=V]``, ``?action=status``,
+  ``?action=deploy;version=V[;fetch_key=K]``; reply `Ack` whose data is a `RecognizerState`
+  (common/protocols/control.py: `ControlClient` and the server).
 
 Weights come from the trainer's registry through `common.protocols.registry.RegistryClient` (chunked,
 size and sha256 checked before loading: the announced sha256, else the registry's);
@@ -28,12 +29,13 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections.abc import Mapping
 from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
 
-from common.bus import Bus, BusError, Delivery, Publisher, Request
+from common.bus import Bus, BusError, Delivery, Publisher
 from common.config import ServiceConfig
 from common.dataflow import INSTANCE, Input, Output, Queries, Serves, cfg
 from common.messages import (
@@ -46,7 +48,9 @@ from common.messages import (
     WeightsChunk,
     WeightsChunkRequest,
 )
+from common.protocols import control
 from common.protocols import features as feature_protocol
+from common.protocols.control import ControlClient, ControlReply, RecognizerState
 from common.protocols.registry import RegistryClient
 from common.service import Service
 from common.signing import ModelTrust, SignatureError, check_blob
@@ -133,7 +137,10 @@ class RecognizerNode(Service):
                 on_refused=self.record_error,
             )
             self.serve(self.keys.features(self.instance), serve)
-        self.serve(self.keys.recognizer_control(self.instance), self._on_control)
+        self.serve(
+            self.keys.recognizer_control(self.instance),
+            control.server(self._state, self._on_rollback, self._on_deploy),
+        )
         self._remember(self.core.active)
 
     def teardown(self) -> None:
@@ -298,73 +305,55 @@ class RecognizerNode(Service):
         self.core.stage(slot)
         return f"staged {ann.action} to {slot.version}"
 
-    def _on_control(self, req: Request) -> Ack:
-        action = req.params.get("action", "status")
+    def _state(self) -> RecognizerState:
         core = self.core
-        info = {
-            "instance": self.instance,
-            "model_version": core.active.version,
-            "model_is_default": core.active.is_default,
-            "previous": core.previous.version if core.previous else None,
-            "arch": core.active.model.arch,
-            "classes": core.active.classes,
-        }
-        if action == "status":
-            return Ack(ok=True, detail=f"running {core.active.version}", data=info)
-        if action == "rollback":
-            version = req.params.get("version", "")
-            try:
-                if version and version in self._slots:
-                    self._remember(self._slots[version])
-                    core.stage(self._slots[version])
-                    detail = f"staged rollback to {version}"
-                elif version:
-                    # not loaded here: fetch it like a deploy, in the loader thread
-                    self._jobs.put(
-                        ModelAnnouncement(
-                            version=version,
-                            action="rollback",
-                            arch=core.active.model.arch,
-                            classes=core.active.classes,
-                            fetch_key=req.params.get("fetch_key", ""),
-                        )
-                    )
-                    detail = f"fetching {version} for rollback"
-                else:
-                    prev = core.rollback()
-                    self._remember(prev)
-                    detail = f"staged rollback to {prev.version}"
-            except ValueError as e:
-                return Ack(ok=False, detail=str(e), data=info)
-            return Ack(ok=True, detail=detail, data=info)
-        if action == "deploy":
-            version = req.params.get("version", "")
-            if not version:
-                return Ack(ok=False, detail="deploy: parameter 'version' is required", data=info)
-            self._jobs.put(
-                ModelAnnouncement(
-                    version=version,
-                    action="deploy",
-                    arch=core.active.model.arch,
-                    classes=core.active.classes,
-                    fetch_key=req.params.get("fetch_key", ""),
-                )
-            )
-            return Ack(ok=True, detail=f"fetching {version}", data=info)
-        return Ack(
-            ok=False, detail=f"action: unknown {action!r}; expected status, rollback or deploy", data=info
+        return RecognizerState(
+            instance=self.instance,
+            model_version=core.active.version,
+            model_is_default=core.active.is_default,
+            previous=core.previous.version if core.previous else None,
+            arch=core.active.model.arch,
+            classes=core.active.classes,
         )
 
+    def _fetch(self, version: str, action: str, params: Mapping[str, str]) -> None:
+        """A version not loaded here: fetched like an announced one, in the loader thread."""
+        self._jobs.put(
+            ModelAnnouncement(
+                version=version,
+                action=action,  # type: ignore[arg-type]
+                arch=self.core.active.model.arch,
+                classes=self.core.active.classes,
+                fetch_key=params.get("fetch_key", ""),
+            )
+        )
 
-def request_rollback(bus: Bus, instance: str = "*", version: str = "", timeout: float = 5.0) -> list[Ack]:
-    """Ask running recognizers to roll back; returns one Ack per recognizer that answered."""
-    sel = f"{bus.keys.recognizer_control(instance)}?action=rollback"
-    if version:
-        sel += f";version={version}"
-    acks = bus.request(sel, None, Ack, timeout)
-    if not acks:
-        raise BusError(f"{sel}: no recognizer answered")
-    return acks
+    def _on_rollback(self, params: Mapping[str, str]) -> str:
+        version = params.get("version", "")
+        if version and version in self._slots:
+            self._remember(self._slots[version])
+            self.core.stage(self._slots[version])
+            return f"staged rollback to {version}"
+        if version:
+            self._fetch(version, "rollback", params)
+            return f"fetching {version} for rollback"
+        prev = self.core.rollback()  # ValueError when there is none: refused
+        self._remember(prev)
+        return f"staged rollback to {prev.version}"
+
+    def _on_deploy(self, params: Mapping[str, str]) -> str:
+        version = params.get("version", "")
+        if not version:
+            raise ValueError("deploy: parameter 'version' is required")
+        self._fetch(version, "deploy", params)
+        return f"fetching {version}"
+
+
+def request_rollback(
+    bus: Bus, instance: str = "*", version: str = "", timeout: float = 5.0
+) -> list[ControlReply]:
+    """Ask running recognizers to roll back; returns one reply per recognizer that answered."""
+    return ControlClient(bus, timeout).rollback(instance, version)
 
 
 def announce_rollback(
