@@ -222,7 +222,7 @@ class _Services:
                 f"store={store}",
                 "web=false",
                 "features=false",
-                "durability=normal",
+                "settings.durability=normal",
             ],
         }
         env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}

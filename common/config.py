@@ -13,9 +13,9 @@ import json
 import os
 import tomllib
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from common.bus import BusConfig
 
@@ -33,6 +33,33 @@ class ServiceConfig(BaseModel):
     instance: str = Field("", description="instance name (default: <host>-<pid>)")
     bus: BusConfig = Field(default_factory=BusConfig)
     log_level: str = "INFO"
+
+    # nested settings tables whose fields an older (flat) config file, environment variable or ``--set`` may
+    # still name at the top level: each source's flat names are moved into the table (`nest_flat`) before
+    # the sources are merged, so precedence stays file < environment < flags whichever spelling each uses
+    flat_compat: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def nest_flat(cls, data: dict) -> dict:
+        """``{"tau": 0.6}`` -> ``{"settings": {"tau": 0.6}}`` for the tables in `flat_compat` (the nested
+        spelling wins where one source gives both)."""
+        if not cls.flat_compat or not isinstance(data, dict):
+            return data
+        out = dict(data)
+        for name in cls.flat_compat:
+            sub = cls.model_fields[name].annotation
+            assert isinstance(sub, type) and issubclass(sub, BaseModel), f"{name}: not a nested model"
+            flat = {k: out.pop(k) for k in list(out) if k in sub.model_fields and k not in cls.model_fields}
+            if flat:
+                nested = out.get(name, {})
+                nested = nested.model_dump() if isinstance(nested, BaseModel) else nested
+                out[name] = {**flat, **nested} if isinstance(nested, dict) else nested
+        return out
+
+    @model_validator(mode="before")
+    @classmethod
+    def _nest_flat(cls, data: Any) -> Any:
+        return cls.nest_flat(data)  # a config made in code, e.g. LabelerConfig(tau=0.6)
 
 
 def _set_path(d: dict, path: list[str], value: Any) -> None:
@@ -87,6 +114,8 @@ def load_config(
     environ: dict[str, str] | None = None,
 ) -> C:
     data: dict = {}
+    # a ServiceConfig may take older flat names of its nested tables; other models (the demo's) take theirs
+    nest = cls.nest_flat if issubclass(cls, ServiceConfig) else (lambda d: d)
     if path is not None:
         p = Path(path)
         try:
@@ -99,9 +128,9 @@ def load_config(
         section = toml.get(service, toml)
         if "bus" in toml and service in toml:
             section = _merge({"bus": toml["bus"]}, section)
-        data = _merge(data, section)
-    data = _merge(data, env_overrides(service, environ))
-    data = _merge(data, overrides or {})
+        data = _merge(data, nest(section))
+    data = _merge(data, nest(env_overrides(service, environ)))
+    data = _merge(data, nest(overrides or {}))
     try:
         return cls.model_validate(data)
     except ValidationError as e:

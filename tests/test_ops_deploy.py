@@ -47,6 +47,31 @@ def test_example_config_loads(service: str) -> None:
     assert cfg.bus.prefix == "weaksight"
 
 
+def test_nested_settings_and_older_flat_files_load_with_the_same_precedence(tmp_path: Path) -> None:
+    """labeler.settings / trainer.settings are nested; a file, variable or flag of the older flat spelling
+    still means the nested field, and a later source wins whichever spelling each uses."""
+    from services.labeler.node import LabelerConfig, settings_from
+    from services.trainer.node import TrainerConfig
+
+    flat = tmp_path / "old.toml"
+    flat.write_text('[labeler]\ntau = 0.6\ndurability = "normal"\nweb = false\n')
+    cfg = load_config(LabelerConfig, "labeler", flat, environ={})
+    assert (cfg.settings.tau, cfg.settings.durability, cfg.web) == (0.6, "normal", False)
+    cfg = load_config(
+        LabelerConfig, "labeler", flat, {"settings": {"tau": 0.5}}, {"WEAKSIGHT_LABELER__TAU": "0.4"}
+    )
+    assert cfg.settings.tau == 0.5  # the flag (nested) beats the variable (flat) beats the file (flat)
+    cfg = load_config(LabelerConfig, "labeler", DEPLOY / "config" / "labeler.toml", {"tau": 0.3}, {})
+    assert cfg.settings.tau == 0.3 and settings_from(cfg).tau == 0.3  # a flat flag beats the nested file
+    assert not settings_from(cfg).features_on_ingest  # the node's feature thread computes them
+    assert LabelerConfig(gpc_max_iter=5).settings.gpc_max_iter == 5
+    with pytest.raises(Exception, match="settings.tau"):
+        load_config(LabelerConfig, "labeler", None, {"tau": 3}, {})
+    t = load_config(TrainerConfig, "trainer", DEPLOY / "config" / "trainer.toml", {"work_dir": "/w"}, {})
+    assert t.settings.work_dir == Path("/w") and t.settings.to_core().work_dir == Path("/w")
+    assert "work_dir" not in TrainerConfig.model_fields and "tau" not in LabelerConfig.model_fields
+
+
 def test_launch_files_build() -> None:
     local = Launcher.from_file(DEPLOY / "local.toml", python="PY")
     names = [c.spec.name for c in local.children]

@@ -33,7 +33,7 @@ EXAMPLE: dict[str, dict[str, Any]] = {
     "bridge": {"source": "synthetic", "loop": True, "rate_hz": 5.0},
     "labeler": {"store": "runs/local/labeler-store"},
     "segmenter": {"outbox": "runs/local/segmenter-outbox"},
-    "trainer": {"registry_dir": "runs/local/registry", "work_dir": "runs/local/trainer-work"},
+    "trainer": {"registry_dir": "runs/local/registry", "settings": {"work_dir": "runs/local/trainer-work"}},
     # the trainer signs with the key it makes under its registry; both consumers trust that key only
     "recognizer": {"model_trust": {"trusted_keys": ["runs/local/registry/signing.pub"]}},
 }

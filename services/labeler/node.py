@@ -27,9 +27,9 @@ from __future__ import annotations
 import queue as queue_mod
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from common.bus import Bus, Delivery
 from common.config import ServiceConfig
@@ -68,31 +68,43 @@ def _transient(e: Exception) -> bool:
     return isinstance(e, ProtocolError) and not isinstance(e, Refused)
 
 
-class LabelerConfig(ServiceConfig):
-    store: Path = Field(Path("labeler-store"), description="store folder (SQLite + blobs + features)")
-    camera: str = Field("*", description="camera id to take proposals from ('*' = every camera)")
-    recognizer: str = Field("*", description="recognizer instance answering feature requests")
-    feature_timeout_s: float = Field(60.0, gt=0)
-    features: bool = Field(True, description="compute features of new proposals through the recognizer")
-    durability: str = Field("full", pattern="^(full|normal)$")
+class LabelerCoreConfig(BaseModel):
+    """The core's settings a deployment chooses (`LabelerSettings`, services/labeler/core.py), checked."""
+
+    model_config = ConfigDict(extra="forbid")
+    durability: Literal["full", "normal"] = Field("full", description="the store's fsync policy (store/)")
     tau: float = Field(DEFAULT_TAU, gt=0, le=1)
-    policy: str = Field("argmax", pattern="^(argmax|reject)$")
+    policy: Literal["argmax", "reject"] = "argmax"
     controlled: bool = Field(False, description="restrict a captured video's proposals to its category")
-    rule: str = Field(
-        "exclusive", pattern="^(exclusive|ovr)$", description="multi-class rule (propagation.py)"
-    )
+    rule: Literal["exclusive", "ovr"] = Field("exclusive", description="multi-class rule (propagation.py)")
     tracks: bool = Field(True, description="one decision per object track (same object across frames)")
     track_radius_m: float = Field(DEFAULT_RADIUS_M, gt=0, description="track linking distance, metres")
     optimize: bool = True
     gpc_max_iter: int = Field(60, ge=0)
     device: str = "cpu"
-    feature_dtype: str = Field("float16", pattern="^(float16|float32)$")
-    feature_batch: int = Field(64, ge=1)
+    feature_dtype: Literal["float16", "float32"] = "float16"
+    feature_batch: int = Field(64, ge=1, description="crops per feature request")
     lease_s: float = Field(DEFAULT_LEASE_S, gt=0)
     eta: float = Field(1.0, ge=0, le=1)
     preset: str = "cpu"
-    arch: str = Field("lite", pattern="^(paper|lite)$")
+    arch: Literal["paper", "lite"] = "lite"
     enqueue_after_propagate: bool = True
+
+    def to_core(self) -> LabelerSettings:
+        # the node computes features itself (its feature thread), never inside ingest
+        return LabelerSettings(**self.model_dump(), features_on_ingest=False)
+
+
+class LabelerConfig(ServiceConfig):
+    flat_compat = ("settings",)  # `tau = 0.7` at the top level of an older file still means settings.tau
+    store: Path = Field(Path("labeler-store"), description="store folder (SQLite + blobs + features)")
+    camera: str = Field("*", description="camera id to take proposals from ('*' = every camera)")
+    recognizer: str = Field("*", description="recognizer instance answering feature requests")
+    feature_timeout_s: float = Field(60.0, gt=0)
+    features: bool = Field(True, description="compute features of new proposals through the recognizer")
+    settings: LabelerCoreConfig = Field(
+        default_factory=LabelerCoreConfig, description="store, propagation and job settings of the core"
+    )
     ingest_depth: int = Field(64, ge=1, description="proposal sets buffered before the segmenter is slowed")
     ingest_batch: int = Field(32, ge=1, description="most proposal sets stored in one transaction")
     web: bool = Field(True, description="serve the labelling web page")
@@ -111,26 +123,7 @@ class LabelerConfig(ServiceConfig):
 
 
 def settings_from(cfg: LabelerConfig) -> LabelerSettings:
-    return LabelerSettings(
-        tau=cfg.tau,
-        policy=cfg.policy,
-        optimize=cfg.optimize,
-        gpc_max_iter=cfg.gpc_max_iter,
-        device=cfg.device,
-        durability=cfg.durability,
-        feature_dtype=cfg.feature_dtype,
-        feature_batch=cfg.feature_batch,
-        features_on_ingest=False,
-        lease_s=cfg.lease_s,
-        eta=cfg.eta,
-        enqueue_after_propagate=cfg.enqueue_after_propagate,
-        preset=cfg.preset,
-        arch=cfg.arch,
-        controlled=cfg.controlled,
-        rule=cfg.rule,
-        tracks=cfg.tracks,
-        track_radius_m=cfg.track_radius_m,
-    )
+    return cfg.settings.to_core()
 
 
 API_VERBS = ("ingest", "label", "undo", "list", "show", "propagate", "enqueue", "suggest", "report")
@@ -307,7 +300,7 @@ class LabelerNode(Service):
             n = len(missing)
             missing = [pid for pid in missing if pid not in given_up]
             self.count("features_resume_skipped_failed", n - len(missing))
-        step = 4 * self.cfg.feature_batch
+        step = 4 * self.cfg.settings.feature_batch
         for i in range(0, len(missing), step):
             self._pending.put(missing[i : i + step])
         self.count("features_resumed", len(missing))
@@ -327,7 +320,7 @@ class LabelerNode(Service):
             ids: list[str] = []
             try:
                 ids.extend(self._pending.get(timeout=0.2))
-                while len(ids) < 4 * self.cfg.feature_batch:
+                while len(ids) < 4 * self.cfg.settings.feature_batch:
                     ids.extend(self._pending.get_nowait())
             except queue_mod.Empty:
                 pass
@@ -354,7 +347,7 @@ class LabelerNode(Service):
             self.core.features,
             self.core.feature_fn,
             only_missing=True,
-            batch_size=self.cfg.feature_batch,
+            batch_size=self.cfg.settings.feature_batch,
             progress=progress,
             ids=ids,
             expected_version=expected_version,

@@ -20,9 +20,9 @@ import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from common.bus import Bus, BusError, Delivery
 from common.config import ServiceConfig
@@ -50,15 +50,41 @@ from common.protocols.jobs import JobQueueClient
 from common.service import Service
 from services.trainer.registry import DEFAULT_CHUNK_BYTES, ModelRecord, ModelRegistry, RegistryError
 
+if TYPE_CHECKING:
+    from services.trainer.core import TrainerSettings
+
+
+class TrainerCoreConfig(BaseModel):
+    """The core's settings a deployment chooses (`TrainerSettings`, services/trainer/core.py), checked."""
+
+    model_config = ConfigDict(extra="forbid")
+    work_dir: Path = Field(Path("runs/trainer/work"), description="per-job checkpoints (resume after a kill)")
+    rgb_init: Literal["auto", "imagenet", "synthetic", "random"] = Field("auto", description="see core.py")
+    device: str = Field("auto", description="auto (cuda when available) | cpu | cuda | cuda:N")
+    imagenet_vgg16_path: Path | None = None
+    rgb_pretrained: Path | None = None
+    depth_pretrained: Path | None = None
+    iterations_scale: float = Field(1.0, gt=0)
+
+    def to_core(self) -> TrainerSettings:
+        from services.trainer.core import TrainerSettings  # torch: imported when the node starts
+
+        return TrainerSettings(**self.model_dump())
+
 
 class TrainerConfig(ServiceConfig):
+    flat_compat = (
+        "settings",
+    )  # `work_dir = ...` at the top level of an older file still means settings.work_dir
     registry_dir: Path = Field(Path("runs/trainer/registry"), description="durable model registry")
     signing_key: Path | None = Field(
         None,
         description="ed25519 key that signs every model (`weaksight trainer keygen`); default "
         "<registry_dir>/signing.key, created with its .pub when missing",
     )
-    work_dir: Path = Field(Path("runs/trainer/work"), description="per-job checkpoints (resume after a kill)")
+    settings: TrainerCoreConfig = Field(
+        default_factory=TrainerCoreConfig, description="where jobs train, how nets start, on which device"
+    )
     lease_s: float = Field(60.0, gt=0, description="job lease; a silent trainer loses its job after this")
     heartbeat_s: float = Field(10.0, gt=0, description="lease renewal period (well under lease_s)")
     poll_s: float = Field(2.0, gt=0, description="wait between claims when the queue is empty")
@@ -68,12 +94,6 @@ class TrainerConfig(ServiceConfig):
     serve_registry: bool = True
     progress_interval_s: float = Field(1.0, gt=0, description="TrainProgress message period")
     progress_bar: bool = True
-    rgb_init: str = Field("auto", pattern="^(auto|imagenet|synthetic|random)$", description="see core.py")
-    device: str = Field("auto", description="auto (cuda when available) | cpu | cuda | cuda:N")
-    imagenet_vgg16_path: Path | None = None
-    rgb_pretrained: Path | None = None
-    depth_pretrained: Path | None = None
-    iterations_scale: float = Field(1.0, gt=0)
     torch_threads: int = Field(0, ge=0, description="0: torch's default")
     seed: int = 0
 
@@ -186,22 +206,13 @@ class TrainerNode(Service):
     def setup(self) -> None:
         import torch
 
-        from services.trainer.core import TrainerCore, TrainerSettings
+        from services.trainer.core import TrainerCore
 
         if self.config.torch_threads:
             torch.set_num_threads(self.config.torch_threads)
         self.registry = ModelRegistry(self.config.registry_dir, self.config.signing_key)
         self.log.info("models are signed by %s (%s)", self.registry.signer.public, self.registry.signing_key)
-        settings = TrainerSettings(
-            work_dir=self.config.work_dir,
-            rgb_init=self.config.rgb_init,
-            imagenet_vgg16_path=self.config.imagenet_vgg16_path,
-            rgb_pretrained=self.config.rgb_pretrained,
-            depth_pretrained=self.config.depth_pretrained,
-            iterations_scale=self.config.iterations_scale,
-            device=self.config.device,
-        )
-        self.core = TrainerCore(self.registry, settings)
+        self.core = TrainerCore(self.registry, self.config.settings.to_core())
         self.queue = JobQueueClient(self.bus, self.instance)
         self.crops = CropClient(self.bus)
         self.announce = self.output(self.keys.model_announce(), ModelAnnouncement)

@@ -343,7 +343,7 @@ class Demo:
                 "--set",
                 f"bus.spill_dir={self.out / 'segmenter-spill'}",
             ],
-            "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"tau={c.tau}", *trust],
+            "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"settings.tau={c.tau}", *trust],
             "recognizer": [
                 *trust,
                 "--set",
@@ -357,11 +357,11 @@ class Demo:
                 "--set",
                 f"registry_dir={self.out / 'trainer' / 'registry'}",
                 "--set",
-                f"work_dir={self.out / 'trainer' / 'work'}",
+                f"settings.work_dir={self.out / 'trainer' / 'work'}",
                 "--set",
-                f"rgb_pretrained={self.pretrained}",
+                f"settings.rgb_pretrained={self.pretrained}",
                 "--set",
-                f"depth_pretrained={self.pretrained}",
+                f"settings.depth_pretrained={self.pretrained}",
                 "--set",
                 "progress_bar=false",
                 "--set",
@@ -369,7 +369,7 @@ class Demo:
                 "--set",
                 "heartbeat_s=5",
                 "--set",
-                f"iterations_scale={c.train_iterations_scale}",
+                f"settings.iterations_scale={c.train_iterations_scale}",
             ],
         }
         # the pretrained model is the registry's first version: the recognizer fetches the deployed model over
