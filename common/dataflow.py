@@ -17,7 +17,7 @@ strings several literal chunks (one key each: the verbs of an API), and nothing 
 at run time (a job id, the camera of the frame at hand), written ``*``.
 
 Deliveries: ``latest``, ``reliable`` and (subscribers only) ``newest`` for streams (`common.bus.Delivery`;
-``cfg("field")`` when the config chooses), ``request`` for a query and its reply, ``token`` for a liveliness token. tests/test_dataflow.py runs every node on a recording in-memory bus
+``cfg("field")`` when the config chooses), ``request`` for a query and its reply, ``token`` for a liveliness token. tests/common/test_dataflow.py runs every node on a recording in-memory bus
 and checks that the keys it really uses are the ones it declares.
 """
 

@@ -1,4 +1,4 @@
-"""Run inside a network namespace by tests/test_ops_acl.py: participants with their own certificates join the
+"""Run inside a network namespace by tests/weaksight/test_ops_acl.py: participants with their own certificates join the
 secure router, the authorised ones do their job and the others try what the issue's attacker did (a label put,
 a label request, a job claim, a model announcement, a rogue weights queryable). Prints one JSON line of what
 arrived where.

@@ -1,4 +1,4 @@
-"""Shared helpers of the tests/test_ops_*.py files."""
+"""Shared helpers of the tests/weaksight/test_ops_*.py files."""
 
 from __future__ import annotations
 

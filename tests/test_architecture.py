@@ -8,8 +8,9 @@ import functools
 from pathlib import Path
 
 import pytest
+from fixtures.paths import REPO_ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 PACKAGES = ("common", "synth", "services", "evaluation", "bench", "weaksight")
 # the floors: a package imports only from floors below its own (and from itself)
 LAYER = {"common": 0, "synth": 1, "services": 2, "evaluation": 3, "bench": 3, "weaksight": 4}

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 from fixtures.net import wait_until
+from fixtures.paths import REPO_ROOT
 from fixtures.recording_bus import RecordingBus, Use
 
 from common.bus import MemoryBus, MemoryNetwork
@@ -207,7 +208,7 @@ def test_the_graph_has_the_edges_the_running_system_had(system):
 
 # --- the graph of the launch files, and docs/ARCHITECTURE.md -------------------------------------------
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 
 
 @pytest.fixture(scope="module")

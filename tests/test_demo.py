@@ -11,10 +11,11 @@ import sys
 from pathlib import Path
 
 import pytest
+from fixtures.paths import REPO_ROOT
 
 from weaksight.demo.report import SUMMARY_KEYS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 
 pytestmark = pytest.mark.slow
 

@@ -1,14 +1,13 @@
 """The demo's scale knobs: the shipped configs load, the default file is the built-in default, bad values fail
 with the field name."""
 
-from pathlib import Path
-
 import pytest
+from fixtures.paths import REPO_ROOT
 
 from common.config import ConfigError
 from weaksight.demo.config import DemoConfig, load_demo_config
 
-DEMO = Path(__file__).resolve().parents[1] / "deploy" / "demo"
+DEMO = REPO_ROOT / "deploy" / "demo"
 
 
 def test_default_file_is_the_builtin_default() -> None:

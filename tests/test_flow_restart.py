@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fixtures.net import free_port, loopback_config, unique_prefix, wait_until
+from fixtures.paths import REPO_ROOT
 
 from common.bus import Delivery, ZenohBus
 from common.messages import Ack, FeatureReply, FeatureRequest, Frame, ServiceStatus
 from services.segmenter.node import SegmenterNode, SegmenterNodeConfig
 from synth.testscenes import render, tabletop_scene
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 LABELER = """
 import sys
 from pathlib import Path

@@ -11,6 +11,7 @@ import pytest
 import torch
 from fixtures.labeler import fake_feature_fn
 from fixtures.net import free_port, loopback_config, wait_until
+from fixtures.paths import REPO_ROOT
 from fixtures.signing import signed, trust
 
 from common.bus import BusConfig, Delivery, MemoryBus, MemoryNetwork, ZenohBus
@@ -322,11 +323,10 @@ def test_node_killed_mid_burst_keeps_every_acked_set(tmp_path):
     import signal
     import subprocess
     import sys
-    from pathlib import Path
 
     from services.labeler.store import ProposalStore
 
-    root = Path(__file__).resolve().parents[1]
+    root = REPO_ROOT
     ep = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(root))
     proc = subprocess.Popen(

@@ -9,12 +9,12 @@ import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from fixtures.labeler import fake_feature_fn, fake_labeler, label_per_class
+from fixtures.paths import REPO_ROOT
 
 from common.categories import CATEGORIES
 from services.labeler.coco import export_coco, import_file, read_label_csv, write_coco
@@ -23,7 +23,7 @@ from services.labeler.features import FeatureStore, compute_features
 from services.labeler.store import LabelerError, ProposalStore
 from synth.proposals import fake_proposal_set
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 
 INGEST_SCRIPT = textwrap.dedent(
     """

@@ -15,11 +15,12 @@ from pathlib import Path
 
 import pytest
 from fixtures.net import free_port
+from fixtures.paths import REPO_ROOT
 
 from common.keys import Keys
 from weaksight.ops.acl import IDENTITIES, access_control, deploy_files
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO_ROOT
 MULTI = ROOT / "deploy" / "multi-host"
 
 

@@ -64,7 +64,7 @@ def test_overlaps_go_to_the_more_confident(rec: Recognizer) -> None:
 
 
 def unchecked(i: int, **over) -> Proposal:
-    """A proposal the contract would refuse at the bus (tests/test_limits.py), built in process."""
+    """A proposal the contract would refuse at the bus (tests/common/test_limits.py), built in process."""
     return Proposal.model_construct(**{**dict(make_proposal(i, (2, 2, 20, 20))), "index": i, **over})
 
 

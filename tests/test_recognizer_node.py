@@ -171,7 +171,7 @@ def test_feature_queryable(net: MemoryNetwork) -> None:
         assert rep.features.shape == (3, 512) and rep.features.dtype == np.float16
         assert tuple(rep.block_dims) == (256, 256) and rep.model_version == DEFAULT_VERSION_UNTRAINED
         assert np.allclose(rep.features, node.core.features(rgb, depth, 0.001), atol=1e-3)
-        # a sender without our checks (the contract refuses it at construction, tests/test_limits.py)
+        # a sender without our checks (the contract refuses it at construction, tests/common/test_limits.py)
         bad = FeatureRequest.model_construct(rgb_crops=rgb, depth_crops=depth.astype(np.int32))
         rep = client.request_one(client.keys.features("rec0"), bad, FeatureReply)
         assert "depth_crops" in rep.error and rep.features.shape[0] == 0

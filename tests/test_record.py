@@ -17,6 +17,7 @@ import msgpack
 import numpy as np
 import pytest
 from fixtures.net import free_port, wait_until
+from fixtures.paths import REPO_ROOT
 from fixtures.recording import make_recording, scene_frame
 from mcap.reader import make_reader
 
@@ -28,7 +29,7 @@ from services.segmenter.core import SegmenterConfig
 from services.segmenter.node import SegmenterNode, SegmenterNodeConfig
 from weaksight.replay import FRAMES, ReplayOptions, parse_remap, remap_key, replay
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = REPO_ROOT
 N_FRAMES = 4
 SEG = SegmenterConfig(time_budget_ms=120_000)  # no frame may time out under CI load: replay must be exact
 

@@ -202,7 +202,7 @@ def test_rle_from_crop_matches_full_encoder():
 def _frame(color: np.ndarray, depth: np.ndarray, **intr) -> Frame:
     h, w = depth.shape[:2]
     k = dict(width=w, height=h, fx=0.6 * w, fy=0.6 * w, cx=w / 2, cy=h / 2) | intr
-    # unchecked (the contract refuses most of these frames at the bus, tests/test_limits.py): the core
+    # unchecked (the contract refuses most of these frames at the bus, tests/common/test_limits.py): the core
     # must still cope with whatever a caller in the same process hands it
     intrinsics = CameraIntrinsics.model_construct(**k)
     return Frame.model_construct(camera_id="t", seq=1, intrinsics=intrinsics, color=color, depth=depth)

@@ -4,7 +4,7 @@
 They pin the behaviour through refactors of services/segmenter/ (issue 12 split conditional.py into stages
 with these hashes unchanged). A mismatch means the labels changed: if that is intended (a better rule, new
 defaults) or the libraries moved (OpenCV, numba, BLAS), print the new hashes with
-`python tests/test_segmenter_golden.py` and paste them here, saying why in the commit.
+`python tests/services/segmenter/test_segmenter_golden.py` and paste them here, saying why in the commit.
 """
 
 from __future__ import annotations

@@ -1,9 +1,8 @@
 """Virtual depth views from CAD models (the paper's Depth-Net pretraining data)."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from fixtures.paths import REPO_ROOT
 
 from synth import World, virtual_depth_views
 from synth.meshes import box, merge, to_open3d
@@ -15,7 +14,7 @@ from synth.views import (
     sample_surface,
 )
 
-SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+SHARED_DATA = REPO_ROOT / ".." / "shared" / "data"
 CAD_SUFFIXES = {".off", ".ply", ".obj", ".stl"}
 
 

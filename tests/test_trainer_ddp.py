@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 from fixtures.net import free_port
+from fixtures.paths import REPO_ROOT
 
 from services.trainer.core import load_bundle, save_bundle
 from services.trainer.synthetic import make_synthetic_job
@@ -47,7 +48,7 @@ def test_two_process_gloo_ddp_trains(tmp_path: Path):
         "0.1",
     ]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    p = subprocess.run(cmd, env=env, capture_output=True, timeout=300, cwd=Path(__file__).parent.parent)
+    p = subprocess.run(cmd, env=env, capture_output=True, timeout=300, cwd=REPO_ROOT)
     assert p.returncode == 0, p.stderr.decode()[-3000:]
     r0 = json.loads((out / "rank0.json").read_text())
     r1 = json.loads((out / "rank1.json").read_text())

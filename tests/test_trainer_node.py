@@ -117,7 +117,7 @@ def test_killed_trainer_resumes_the_same_job_from_its_checkpoint(tmp_path: Path)
 
     def die(stage, it, total, loss):
         if stage == "both" and it == 5:
-            raise Killed  # stands in for SIGKILL (tests/test_trainer_finetune.py does a real one)
+            raise Killed  # stands in for SIGKILL (tests/services/trainer/test_trainer_finetune.py does a real one)
 
     first = TrainerCore(ModelRegistry(tmp_path / "reg"), settings)
     with pytest.raises(Killed):

@@ -1,4 +1,4 @@
-"""The self-supervised trainer (services.trainer.selfsup); track linking itself: tests/test_tracks.py."""
+"""The self-supervised trainer (services.trainer.selfsup); track linking itself: tests/common/test_tracks.py."""
 
 from __future__ import annotations
 

@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fixtures.net import free_port, wait_until
+from fixtures.paths import REPO_ROOT
 from fixtures.recording import CLASSES, make_recording
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = REPO_ROOT
 CHROMIUM = "/usr/bin/chromium"
 
 

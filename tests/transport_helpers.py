@@ -11,7 +11,7 @@ from common.bus import BusConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 # the same typer app as `weaksight bridge` (the weaksight-bridge console script), without importing every
-# other service's CLI in the child; tests/test_bridge.py checks the umbrella mounts it
+# other service's CLI in the child; tests/services/bridge/test_bridge.py checks the umbrella mounts it
 BRIDGE_MODULE = "services.bridge.cli"
 
 

@@ -4,7 +4,7 @@
 
 Every field is listed with its default (or the example value in EXAMPLE below) and its description, so a
 config file doubles as the reference of what can be set. Fields without a value (None) are written commented
-out. tests/test_ops_deploy.py checks that every file still loads with its class (extra fields are refused).
+out. tests/weaksight/test_ops_deploy.py checks that every file still loads with its class (extra fields are refused).
 """
 
 from __future__ import annotations

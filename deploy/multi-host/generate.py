@@ -4,7 +4,7 @@ client-<identity>.json5 (one certificate per service and role), from weaksight/o
     python deploy/multi-host/generate.py
 
 Edit HOSTS for your addresses (and the launch files' [router] listen/connect to match).
-tests/test_ops_acl.py checks that the shipped files are what this writes.
+tests/weaksight/test_ops_acl.py checks that the shipped files are what this writes.
 """
 
 from __future__ import annotations

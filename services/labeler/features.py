@@ -6,7 +6,7 @@ each model version has its own folder holding a row-major ``np.memmap`` of shape
 streams the memmap in chunks (``OneVsRestGPC.predict_proba`` releases finished pages).
 
 Storage dtype: float16 by default (half the disk and page cache). The recognizer already sends float16 on
-the wire (`FeatureReply.features`), and tests/test_labeler_store.py shows the GPC's propagation decisions do
+the wire (`FeatureReply.features`), and tests/services/labeler/test_labeler_store.py shows the GPC's propagation decisions do
 not change between float32 and float16 features (probabilities agree to ~1e-3). ``dtype="float32"`` is there
 for anyone who wants to check at their own scale.
 

@@ -1,6 +1,6 @@
 """Stage 2, normals: per cell from the differences to the neighbouring cells `step` away (one-sided across a
 depth jump or next to an unusable cell), optionally box-smoothed. A numba kernel and the numpy code give the
-same normals (tests/test_segmenter_core.py)."""
+same normals (tests/services/segmenter/test_segmenter_core.py)."""
 
 from __future__ import annotations
 

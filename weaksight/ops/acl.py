@@ -19,7 +19,7 @@ reaches a queryable only where the egress rule covers the wildcard: every servic
 ``<prefix>/status/**`` (it answers with its own status only; the reply key is checked on ingress).
 
 `python deploy/multi-host/generate.py` writes the routers' and the clients' JSON5 from here;
-tests/test_ops_acl.py checks the shipped files are what this module makes and runs one router with them in
+tests/weaksight/test_ops_acl.py checks the shipped files are what this module makes and runs one router with them in
 network namespaces.
 """
 
