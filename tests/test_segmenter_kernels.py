@@ -8,12 +8,12 @@ import hashlib
 
 import numpy as np
 import pytest
+from test_segmenter_golden import scene  # the same folder: on sys.path, as pytest imports it
 
 from services.segmenter.cells import make_cells
 from services.segmenter.core import Segmenter, SegmenterConfig
 from services.segmenter.jit import HAVE_NUMBA
 from services.segmenter.proposals import _rle_from_crop
-from tests.test_segmenter_golden import scene
 
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
 

@@ -62,7 +62,7 @@ def test_finetune_from_a_bundle_and_registry_commands(tmp_path: Path):
 
 
 def test_pretrain_command_on_a_views_folder(tmp_path: Path):
-    from tests.test_trainer_pretrain import write_views
+    from test_trainer_pretrain import write_views  # the same folder, the module pytest imported
 
     views = write_views(tmp_path / "views", meshes=3, views=6)
     out = tmp_path / "depth.pt"
