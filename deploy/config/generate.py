@@ -4,7 +4,7 @@
 
 Every field is listed with its default (or the example value in EXAMPLE below) and its description, so a
 config file doubles as the reference of what can be set. Fields without a value (None) are written commented
-out. tests/test_ops_deploy.py checks that every file still loads with its class (extra fields are refused).
+out. tests/weaksight/test_ops_deploy.py checks that every file still loads with its class (extra fields are refused).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ EXAMPLE: dict[str, dict[str, Any]] = {
     "bridge": {"source": "synthetic", "loop": True, "rate_hz": 5.0},
     "labeler": {"store": "runs/local/labeler-store"},
     "segmenter": {"outbox": "runs/local/segmenter-outbox"},
-    "trainer": {"registry_dir": "runs/local/registry", "work_dir": "runs/local/trainer-work"},
+    "trainer": {"registry_dir": "runs/local/registry", "settings": {"work_dir": "runs/local/trainer-work"}},
     # the trainer signs with the key it makes under its registry; both consumers trust that key only
     "recognizer": {"model_trust": {"trusted_keys": ["runs/local/registry/signing.pub"]}},
 }
