@@ -169,23 +169,44 @@ def run_one(
         vb = b.counters.get(counter, 0.0) if counter else getattr(b, field)
         return va - vb
 
+    def stream(instance: str, suffix: str, what: str) -> float:
+        # an input's own counters (common/service.py): in.<key>.dropped / .lost / .received
+        a, b = after.get(instance), before.get(instance)
+        if a is None or b is None:
+            return float("nan")
+        tail = f"{suffix}.{what}"
+        return sum(v - b.counters.get(k, 0.0) for k, v in a.counters.items() if k.endswith(tail))
+
     published = sum(delta(f"bench-bridge-cam{c}", "", "frames") for c in range(cameras))
     segmented = delta("bench-segmenter", "", "frames")
     recognised = delta("bench-recognizer", "", "frames")
+    n = len(window)
     return {
         "cameras": cameras,
-        "results_per_s": round(len(window) / (t1 - t0), 2),
+        "results_per_s": round(n / (t1 - t0), 2),
         "latency_median_ms": round(float(np.median(lat)), 1) if lat.size else None,
         "latency_p90_ms": round(float(np.percentile(lat, 90)), 1) if lat.size else None,
         "published": published,
         "segmented": segmented,
         "recognised": recognised,
-        "results": len(window),
+        "results": n,
+        # per stage: `dropped` = overwritten in the one-deep keep-newest inbox (the documented rule);
+        # `gaps` = sequence numbers that never arrived: on a keep-newest stream, Zenoh's DROP congestion
+        # control at the sender (the same rule, applied before the wire); anything else would be a loss
+        "segmenter_dropped": stream("bench-segmenter", "/frame", "dropped"),
+        "segmenter_gaps": stream("bench-segmenter", "/frame", "lost"),
+        "recognizer_dropped": stream("bench-recognizer", "/proposals", "dropped"),
+        "recognizer_gaps": stream("bench-recognizer", "/proposals", "lost"),
+        "sink_dropped": collector.sub.stats.dropped,
+        "sink_gaps": collector.sub.stats.lost,
         "segmenter_skipped": delta("bench-segmenter", "skipped"),
         "recognizer_skipped": delta("bench-recognizer", "skipped"),
         "errors": sum(delta(i, "errors") for i in after),
-        "cpu_percent": {n: round(100 * (cpu1[n] - cpu0[n]) / (t1 - t0), 1) for n in procs},
+        "cpu_percent": {k: round(100 * (cpu1[k] - cpu0[k]) / (t1 - t0), 1) for k in procs},
+        # CPU per semantic result: what each stage costs, less sensitive to other work on the machine
+        "cpu_ms_per_result": {k: round(1e3 * (cpu1[k] - cpu0[k]) / n, 1) if n else None for k in procs},
         "window_s": round(t1 - t0, 2),
+        "load_avg": [round(x, 2) for x in os.getloadavg()],
     }
 
 
@@ -220,12 +241,18 @@ def run_pipeline_bench(
                 "segmented",
                 "recognised",
                 "results",
-                "segmenter_skipped",
-                "recognizer_skipped",
+                "segmenter_dropped",
+                "segmenter_gaps",
+                "recognizer_dropped",
+                "recognizer_gaps",
+                "sink_dropped",
+                "sink_gaps",
                 "errors",
             )
         }
         | {f"cpu_{k}": v for k, v in r["cpu_percent"].items()}
+        | {f"cpu_ms_per_result_{k}": v for k, v in r["cpu_ms_per_result"].items()}
+        | {"load_avg_1m": r["load_avg"][0]}
         for r in rows
     ]
     return {

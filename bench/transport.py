@@ -78,6 +78,7 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready: Callable[[], None
             cpu.append(time.process_time())
 
     sent_total = -1
+    spilled = 0  # reliable samples our inbox had to park on disk (the consumer fell behind)
     cfg = _bus_config(endpoint, None, shm)
     try:
         if transport == "zenoh":
@@ -120,10 +121,11 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready: Callable[[], None
                     break
                 records.append((0 if f.video == "tp" else 1, f.stamp, time.time(), env.size))
                 mark(records[-1][0])
+            spilled = sub.stats.spilled
             bus.close()
         n_tp = sum(1 for r in records if r[0] == 0)
         cpu_ms = (cpu[1] - cpu[0]) / n_tp * 1000 if len(cpu) == 2 and n_tp else float("nan")
-        results({"records": records, "sent": sent_total, "cpu_ms_per_frame": cpu_ms})
+        results({"records": records, "sent": sent_total, "cpu_ms_per_frame": cpu_ms, "spilled": spilled})
     except Exception as e:  # report instead of hanging the parent
         results({"error": f"{type(e).__name__}: {e}"})
 
@@ -306,6 +308,7 @@ def run_one(
         lat_p99_ms=round(_percentile(lat, 99), 2),
         saturated_lat_median_ms=round(_percentile([(r[2] - r[1]) * 1000 for r in tp], 50), 2),
         lost=res["sent"] - len(rec),
+        spilled=res.get("spilled", 0),
         tx_cpu_ms=round(res["tx_cpu_ms_per_frame"], 2),
         rx_cpu_ms=round(res["cpu_ms_per_frame"], 2),
         # what frames/s would be with a core per process: robust to a busy machine, an estimate not a measurement

@@ -144,6 +144,8 @@ class Subscription(Generic[M]):
             if item is None:
                 return None
             key, payload, att = item
+            if not isinstance(payload, bytes):
+                payload = payload.to_bytes()  # a lazily held Zenoh buffer (keep-newest): the one copy, here
             pid, seq, sent = unpack_attachment(att)
             try:
                 msg = self._codec.decode(payload, self.cls)
@@ -394,10 +396,17 @@ class ZenohBus(Bus):
         self, key: str, cls: type[M], delivery: Delivery = Delivery.RELIABLE, depth: int = 64
     ) -> Subscription[M]:
         inbox = self.inbox(delivery, depth)
+        # keep-newest streams hold Zenoh's own buffer (ZBytes) and copy it out only when the consumer takes
+        # it: most frames of a fast camera are overwritten unread, and each to_bytes() of a 540x960 frame is
+        # ~0.5 ms of a core (measured). Holding a shared-memory buffer is safe: when the pool is short the
+        # sender falls back to the socket (checked with zenoh 1.10), it never waits. Reliable samples are
+        # all read anyway, and a FIFO may hold many: they are copied at once, freeing the buffer.
+        lazy = Delivery(delivery) is not Delivery.RELIABLE
 
-        def on_sample(sample: Any) -> None:  # zenoh thread: copy out and return, no zenoh calls
+        def on_sample(sample: Any) -> None:  # zenoh thread: hand over and return, no zenoh calls
             att = sample.attachment
-            inbox.push((str(sample.key_expr), sample.payload.to_bytes(), att.to_bytes() if att else None))
+            payload = sample.payload if lazy else sample.payload.to_bytes()
+            inbox.push((str(sample.key_expr), payload, att.to_bytes() if att else None))
 
         zsub = self.session.declare_subscriber(key, on_sample)
         self._decls.append(zsub)

@@ -37,7 +37,9 @@ import msgpack
 from common.limits import MAX_PUBLISHERS, MAX_SEQ_GAP
 
 log = logging.getLogger("weaksight.bus")
-Item = tuple[str, bytes, bytes | None]  # key, payload, attachment
+# key, payload, attachment; a keep-newest payload may still be Zenoh's buffer (ZBytes, `to_bytes()`):
+# the subscription copies it out when it is read (common/bus.py)
+Item = tuple[str, Any, bytes | None]
 _ATT = "ws1"  # attachment tag: [tag, publisher id, seq, sent_at]
 _REC = struct.Struct("<III")  # key, payload, attachment lengths of one spilled sample
 _NO_ATT = 0xFFFFFFFF

@@ -30,5 +30,8 @@ def test_quick_pipeline_bench_produces_semantic_results(tmp_path) -> None:
     assert row["cameras"] == 1 and row["errors"] == 0
     assert row["published"] > 0 and row["segmented"] > 0 and row["recognised"] > 0
     assert row["results_per_s"] > 0 and row["latency_median_ms"] > 0
-    # every frame the segmenter took is accounted for: recognised, skipped by keep-newest, or in flight
-    assert row["recognised"] + row["recognizer_skipped"] <= row["segmented"] + 2
+    # every set the segmenter made is accounted for: recognised, dropped by keep-newest, or in flight; the
+    # segmenter publishes reliably (BLOCK), so no sequence number may be missing at the recognizer
+    assert row["recognised"] + row["recognizer_dropped"] <= row["segmented"] + 2
+    assert row["recognizer_gaps"] == 0
+    assert row["cpu_ms_per_result_segmenter"] > 0 and row["cpu_ms_per_result_recognizer"] > 0

@@ -404,3 +404,46 @@ def test_trailing_bytes_with_no_array_referring_to_them_are_refused():
     data = RAW.encode(frame(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.uint16))) + b"junk"
     with pytest.raises(CodecError, match="not valid msgpack: 4 bytes after the header"):
         RAW.decode(data, Frame)
+
+
+def _root(a: np.ndarray) -> object:
+    """The object whose memory `a` finally views (the payload for a zero-copy decode)."""
+    base = a
+    while isinstance(base, np.ndarray) and base.base is not None:
+        base = base.base
+    return base
+
+
+def test_encoding_a_frame_copies_its_arrays_once():
+    import tracemalloc
+
+    color = np.random.default_rng(1).integers(0, 256, (540, 960, 3), dtype=np.uint8)
+    depth = np.random.default_rng(2).integers(0, 5000, (540, 960), dtype=np.uint16)
+    msg = frame(color, depth)
+    RAW.encode(msg)  # warm: first-call allocations (msgpack, pydantic) are not the frame's
+    tracemalloc.start()
+    payload = RAW.encode(msg)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    # the payload itself is the one copy; a tobytes() per array, or packb's growing buffer, would double it
+    assert len(payload) >= color.nbytes + depth.nbytes
+    assert peak < 1.1 * len(payload), f"encode peaked at {peak} bytes for a {len(payload)}-byte payload"
+
+
+def test_frames_received_over_the_bus_are_views_of_the_payload():
+    from common.bus import Delivery, MemoryBus
+
+    bus = MemoryBus()
+    sub = bus.subscribe("cam/frame", Frame, Delivery.LATEST, depth=1)
+    pub = bus.publisher("cam/frame", Frame, Delivery.LATEST)
+    color = np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    depth = np.arange(48 * 64, dtype=np.uint16).reshape(48, 64)
+    size = pub.put(frame(color, depth))
+    env = sub.recv_envelope(timeout=1.0)
+    assert env is not None and env.size == size
+    out = env.msg
+    assert same(out.color, color) and same(out.depth, depth)
+    # inbox and decode handed the arrays through without a copy: both view the one received payload
+    root = _root(out.color)
+    assert isinstance(root, bytes) and len(root) == size and _root(out.depth) is root
+    bus.close()
