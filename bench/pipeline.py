@@ -27,6 +27,10 @@ from common.messages import SemanticResult, ServiceStatus
 
 WARMUP_TIMEOUT_S = 180.0  # first results need model loading and numba compilation in fresh processes
 SETTLE_S = 3.0  # after the first result, before the measured window: every camera up to speed
+# An unpaced bridge is a busy loop (encode + send a 2.6 MB frame, again and again): at the same priority it
+# takes a third of a 2-core machine from the stages it feeds (measured: ~34 ms of CPU per semantic result).
+# A camera does not; so the bridges run at a lower priority and publish with whatever CPU the stages leave.
+BRIDGE_NICE = 10
 
 
 def _free_port() -> int:
@@ -88,7 +92,13 @@ def _cpu_s(pid: int) -> float:
 
 
 def run_one(
-    cameras: int, video: Path, seconds: float, arch: str, device: str, rate_hz: float = 0.0
+    cameras: int,
+    video: Path,
+    seconds: float,
+    arch: str,
+    device: str,
+    rate_hz: float = 0.0,
+    bridge_nice: int = BRIDGE_NICE,
 ) -> dict[str, Any]:
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -98,9 +108,10 @@ def run_one(
     procs: dict[str, subprocess.Popen] = {}
     log_dir = Path(tempfile.mkdtemp(prefix="ws-bench-pipeline-"))
 
-    def start(name: str, args: list[str]) -> None:
+    def start(name: str, args: list[str], nice: int = 0) -> None:
         log = open(log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process below
-        procs[name] = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT)
+        lower = (lambda: os.nice(nice)) if nice else None
+        procs[name] = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT, preexec_fn=lower)
 
     start("router", [*py, "router", "--listen", endpoint, "--no-multicast"])
     time.sleep(0.5)  # the router's listen socket first, so no peer waits on its reconnect back-off
@@ -135,6 +146,7 @@ def run_one(
                     f"rate_hz={rate_hz}",
                 ]
                 + ["--set", "loop=true", "--set", "preload=true", "--set", "delivery=latest"],
+                nice=bridge_nice,
             )
         while not collector.rows:
             if time.monotonic() > deadline:
@@ -221,14 +233,16 @@ def run_pipeline_bench(
     rate_hz: float = 0.0,
     quick: bool = False,
     data_dir: str | Path | None = None,
+    bridge_nice: int = BRIDGE_NICE,
 ) -> dict[str, Any]:
-    """rate_hz: each bridge's publish rate (0: as fast as it can). quick=True (CI): one camera, a 4-frame
-    video, a 3 s window: it runs, no figure is meant."""
+    """rate_hz: each bridge's publish rate (0: as fast as it can); bridge_nice: how much lower the
+    bridges' priority is (0: the same as the stages'). quick=True (CI): one camera, a 4-frame video, a 3 s
+    window: it runs, no figure is meant."""
     if quick:
         cameras, seconds, frames = (1,), 3.0, 4
     root = Path(data_dir) if data_dir else Path(tempfile.gettempdir()) / "weaksight-bench-data"
     video = _dataset(root, frames, objects, seed)
-    rows = [run_one(n, video, seconds, arch, device, rate_hz) for n in cameras]
+    rows = [run_one(n, video, seconds, arch, device, rate_hz, bridge_nice) for n in cameras]
     table = [
         {
             k: r[k]
@@ -260,6 +274,7 @@ def run_pipeline_bench(
         "settings": {
             "frame": "540x960 synthetic, preloaded, keep-newest",
             "bridge_rate_hz": rate_hz or "unpaced",
+            "bridge_nice": bridge_nice,
             "objects": objects,
             "video_frames": frames,
             "arch": arch,

@@ -164,3 +164,44 @@ def test_stage_and_rollback_switch_between_calls(tmp_path) -> None:
     assert res.model_version == DEFAULT_VERSION_UNTRAINED and res.model_is_default
     with pytest.raises(ValueError, match="recognizer.arch"):
         RecognizerConfig(arch="big")
+
+
+def _maps_by_runs(pset, results, usable, hw):
+    """The label / confidence maps painted run by run in column-major order (the previous implementation)."""
+    h, w = hw
+    labels, conf = np.zeros(h * w, np.uint8), np.zeros(h * w, np.uint8)
+    for i in sorted(usable, key=lambda i: results[i].probability):
+        counts = np.asarray(pset.proposals[i].mask.counts, np.int64)
+        bounds = np.concatenate(([0], np.cumsum(counts)))
+        for s, e in zip(bounds[1:-1:2], bounds[2::2], strict=True):
+            labels[s:e] = min(results[i].class_index + 1, 255)
+            conf[s:e] = int(round(results[i].probability * 255))
+    return labels.reshape(w, h).T, conf.reshape(w, h).T
+
+
+def test_vectorised_maps_equal_painting_run_by_run(rec: Recognizer) -> None:
+    rng = np.random.default_rng(5)
+    props = []
+    for i in range(8):  # overlapping, irregular masks (several runs per column), one empty box edge case
+        x0, y0 = int(rng.integers(0, W - 20)), int(rng.integers(0, H - 20))
+        box = (x0, y0, x0 + int(rng.integers(8, 20)), y0 + int(rng.integers(8, 20)))
+        m = np.zeros((H, W), bool)
+        m[box[1] : box[3], box[0] : box[2]] = rng.random((box[3] - box[1], box[2] - box[0])) > 0.3
+        props.append(make_proposal(i, box, seed=i, mask=rle_encode(m)))
+    pset = make_set(props)
+    res = rec.recognize(pset)
+    usable = [i for i, r in enumerate(res.results) if r.usable]
+    assert len(usable) == 8
+    labels, conf = _maps_by_runs(pset, res.results, usable, (H, W))
+    assert np.array_equal(res.label_map, labels) and np.array_equal(res.confidence_map, conf)
+    assert res.label_map.flags.c_contiguous and (res.label_map > 0).sum() > 0
+
+
+def test_inference_model_is_fused_and_gives_the_unfused_outputs() -> None:
+    torch.manual_seed(0)
+    plain = build_model("lite", ["a", "b", "c"]).eval()
+    fused = Recognizer(RecognizerConfig(arch="lite", classes=["a", "b", "c"], seed=0)).active.model
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    r, d = torch.randn(5, 3, 64, 64), torch.randn(5, 1, 64, 64)
+    with torch.inference_mode():
+        assert torch.allclose(fused(r, d), plain(r, d), atol=1e-5)

@@ -20,7 +20,7 @@ import torch
 from common.categories import CATEGORIES
 from common.messages import Proposal, ProposalResult, ProposalSet, RLEMask, SemanticResult
 from common.model.checkpoint import import_torchvision_vgg16, load_checkpoint
-from common.model.nets import TwoStreamNet, build_model
+from common.model.nets import TwoStreamNet, build_model, fuse_conv_bn_
 from common.model.preprocess import check_crops, prepare_batch
 
 DEFAULT_VERSION_UNTRAINED = "default-untrained"
@@ -98,6 +98,21 @@ def _mask_runs(rle: RLEMask) -> tuple[np.ndarray, np.ndarray]:
     return bounds[1:-1:2], bounds[2::2]
 
 
+def _mask_pixels(rle: RLEMask) -> np.ndarray:
+    """Flat row-major indices of the mask's pixels, in one vectorised pass over its runs (a Python loop
+    over a few hundred runs per proposal cost ~1 ms a frame)."""
+    starts, ends = _mask_runs(rle)
+    lengths = ends - starts
+    total = int(lengths.sum())
+    if total <= 0:
+        return np.zeros(0, np.int64)
+    # every pixel's column-major index: its run's start plus its place in the run
+    first = np.cumsum(lengths) - lengths  # where each run begins in the concatenation
+    col_major = np.arange(total, dtype=np.int64) + np.repeat(starts - first, lengths)
+    h, w = rle.size
+    return (col_major % h) * w + col_major // h
+
+
 def unusable_reason(p: Proposal, image_size: tuple[int, int], min_mask_pixels: int) -> str:
     """Why proposal `p` cannot be classified, or '' when it can."""
     h, w = image_size
@@ -167,7 +182,10 @@ class Recognizer:
         model = model.to(self.device).eval()
         if self.config.half and self.device.type == "cuda":
             model = model.half()
-        return model
+        # inference only from here: BatchNorm folded into the convs, NHWC weights (faster convolutions on
+        # CPU, and tensor cores on CUDA); outputs equal to float rounding. Lite net, 6 crops, one core:
+        # ~15-20% less time (measured, bench recognizer)
+        return fuse_conv_bn_(model).to(memory_format=torch.channels_last)
 
     def load_slot(
         self, source: str | Path | bytes, version: str | None = None, warmup: bool = True
@@ -351,17 +369,15 @@ class Recognizer:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Label map (0 background, k = classes[k-1]) and confidence map; higher-confidence proposals win overlaps."""
         h, w = hw
-        labels = np.zeros(h * w, np.uint8)  # column-major, as the RLE runs
+        labels = np.zeros(h * w, np.uint8)  # row-major, painted straight from the column-major RLE runs
         conf = np.zeros(h * w, np.uint8)
         for i in sorted(
             usable, key=lambda i: results[i].probability
         ):  # ascending: the most confident paints last
-            k = min(results[i].class_index + 1, 255)
-            c = int(round(results[i].probability * 255))
-            for s, e in zip(*_mask_runs(pset.proposals[i].mask), strict=True):
-                labels[s:e] = k
-                conf[s:e] = c
-        return np.ascontiguousarray(labels.reshape(w, h).T), np.ascontiguousarray(conf.reshape(w, h).T)
+            idx = _mask_pixels(pset.proposals[i].mask)
+            labels[idx] = min(results[i].class_index + 1, 255)
+            conf[idx] = int(round(results[i].probability * 255))
+        return labels.reshape(h, w), conf.reshape(h, w)
 
     def _cloud(self, pset: ProposalSet, results: list[ProposalResult], usable: list[int]) -> np.ndarray:
         """(N, 5) float32: x, y, z (world when the set has a pose, else camera), class k (1-based), probability."""
