@@ -4,8 +4,12 @@ A router, one segmenter, one recognizer and one bridge per camera run as separat
 runs them); each bridge publishes a preloaded synthetic video (frames decoded in memory, so disk and PNG are
 not the limit) as fast as it can, looping. The bench subscribes to the semantic stream and reports, per
 number of cameras: semantic results/s, end-to-end latency (bridge publish -> result received; one host, one
-clock), frames published / segmented / recognised, what each stage skipped by its documented keep-newest rule
-(and whether anything was lost otherwise), and the CPU each process used.
+clock), frames published / segmented / recognised, per stage what its one-deep keep-newest inbox overwrote
+(`*_dropped`) and which sequence numbers never arrived (`*_gaps`: on a keep-newest stream Zenoh's DROP
+congestion control at the sender, the same rule before the wire; on the reliable segmenter -> recognizer
+stream there must be none), the CPU each process used (% of a core, and ms per semantic result: the figure
+that survives a machine shared with other work), and the load average. The unpaced bridges run at a lower
+priority (`bridge_nice`), so the load generator does not take the CPU of the stages it measures.
 """
 
 from __future__ import annotations

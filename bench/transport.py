@@ -36,9 +36,12 @@ QHD = (540, 960)  # height, width: the paper's Kinect v2 colour stream at half r
 TRANSPORTS = ("zenoh", "weaksight-raw", "weaksight-jpeg+png")
 KEY = "wsbench/cam/bench/frame"
 END_SEQ = -1
-# targets of issue 2 on a 2-core machine
-TARGET_RAW_SHARE_OF_ZENOH = 0.5
-TARGET_RAW_MEDIAN_MS = 5.0
+# targets on a 2-core machine (issue 16; issue 2 asked 0.5x and 5 ms): raw frames/s as a share of bare
+# zenoh's in the same run (shared memory on / off), raw median latency with shared memory, CPU per frame on
+# each side at most this many times bare zenoh's
+TARGET_RAW_SHARE_OF_ZENOH = {True: 0.8, False: 1.0}
+TARGET_RAW_MEDIAN_MS = 3.0
+TARGET_CPU_VS_ZENOH = 2.0
 TARGET_COMPRESSED_FPS = 30.0
 
 
@@ -381,26 +384,33 @@ def run_transport_bench(
 
 
 def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The issue's targets per shm setting: raw >= half bare zenoh's frames/s, raw median < 5 ms, jpeg >= 30/s."""
+    """The issue's targets per shm setting: raw frames/s >= 0.8x (SHM on) / 1.0x (off) bare zenoh's, raw
+    median < 3 ms with SHM, CPU per frame on each side <= 2x bare zenoh's, jpeg >= 30/s."""
     out = []
     by = {(r["transport"], r["shm"]): r for r in rows if "error" not in r}
     for s in sorted({r["shm"] for r in rows}, reverse=True):
         z, raw, comp = by.get(("zenoh", s)), by.get(("weaksight-raw", s)), by.get(("weaksight-jpeg+png", s))
         if z and raw:
             share = raw["fps"] / z["fps"] if z["fps"] else float("nan")
+            want = TARGET_RAW_SHARE_OF_ZENOH[s]
             out.append(
-                dict(
-                    shm=s,
-                    target="raw fps >= 0.5 x zenoh",
-                    value=round(share, 2),
-                    ok=share >= TARGET_RAW_SHARE_OF_ZENOH,
-                )
+                dict(shm=s, target=f"raw fps >= {want} x zenoh", value=round(share, 2), ok=share >= want)
             )
-        if raw:
+            for side in ("tx", "rx"):
+                ratio = raw[f"{side}_cpu_ms"] / z[f"{side}_cpu_ms"] if z[f"{side}_cpu_ms"] else float("nan")
+                out.append(
+                    dict(
+                        shm=s,
+                        target=f"raw {side} CPU/frame <= {TARGET_CPU_VS_ZENOH} x zenoh",
+                        value=round(ratio, 2),
+                        ok=ratio <= TARGET_CPU_VS_ZENOH,
+                    )
+                )
+        if raw and s:
             out.append(
                 dict(
                     shm=s,
-                    target="raw median latency < 5 ms",
+                    target=f"raw median latency < {TARGET_RAW_MEDIAN_MS:g} ms",
                     value=raw["lat_median_ms"],
                     ok=raw["lat_median_ms"] < TARGET_RAW_MEDIAN_MS,
                 )

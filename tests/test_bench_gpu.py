@@ -1,6 +1,13 @@
-"""The GPU benchmark's smoke path on the CPU (`weaksight bench gpu --device cpu --quick`): every part runs."""
+"""The GPU benchmark's smoke path on the CPU (`weaksight bench gpu --device cpu --quick`, and bench/gpu.sh with
+--device cpu): every part runs, the script checks its environment."""
 
 from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -27,3 +34,44 @@ def test_cuda_without_a_gpu_is_a_clear_error() -> None:
         pytest.skip("a GPU is present")
     with pytest.raises(RuntimeError, match="sees no CUDA device"):
         run_gpu_bench(device="cuda", quick=True)
+
+
+GPU_SH = Path(__file__).resolve().parents[1] / "bench" / "gpu.sh"
+
+
+def _gpu_sh(*args: str, timeout: float) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHON": sys.executable}
+    return subprocess.run(
+        ["bash", str(GPU_SH), *args], env=env, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_gpu_script_checks_its_environment_on_the_cpu() -> None:
+    ok = _gpu_sh("--device", "cpu", "--check", timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    assert "gpu.sh: ready" in ok.stdout and f"at {sys.executable}" in ok.stdout
+    bad = _gpu_sh("--device", "tpu9", "--bogus", timeout=30)
+    assert bad.returncode == 2 and "unknown argument '--device'" not in bad.stderr
+    assert "unknown argument '--bogus'" in bad.stderr
+
+
+def test_gpu_script_refuses_cuda_without_a_gpu() -> None:
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    res = _gpu_sh("--check", timeout=120)
+    assert res.returncode == 1 and "sees no CUDA device" in res.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_gpu_script_runs_the_whole_bench_on_the_cpu(tmp_path) -> None:
+    out = tmp_path / "gpu.json"
+    res = _gpu_sh("--device", "cpu", "--quick", "--json", str(out), timeout=840)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    figures = json.loads(out.read_text())["figures"]
+    assert figures["device"] == "cpu" and figures["nets"][0]["proposals_per_s"] > 0
+    assert (
+        figures["training"] and figures["gpc"]["propagate_s"] > 0 and figures["pipeline"][0]["published"] > 0
+    )
