@@ -85,6 +85,16 @@ def _statuses(bus: ZenohBus) -> dict[str, ServiceStatus]:
     return out
 
 
+def _renice(pid: int, by: int) -> None:
+    import psutil
+
+    try:
+        proc = psutil.Process(pid)
+        proc.nice(min(19, proc.nice() + by))
+    except psutil.Error:
+        pass
+
+
 def _cpu_s(pid: int) -> float:
     import psutil
 
@@ -112,10 +122,9 @@ def run_one(
     procs: dict[str, subprocess.Popen] = {}
     log_dir = Path(tempfile.mkdtemp(prefix="ws-bench-pipeline-"))
 
-    def start(name: str, args: list[str], nice: int = 0) -> None:
+    def start(name: str, args: list[str]) -> None:
         log = open(log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process below
-        lower = (lambda: os.nice(nice)) if nice else None
-        procs[name] = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT, preexec_fn=lower)
+        procs[name] = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT)
 
     start("router", [*py, "router", "--listen", endpoint, "--no-multicast"])
     time.sleep(0.5)  # the router's listen socket first, so no peer waits on its reconnect back-off
@@ -150,12 +159,16 @@ def run_one(
                     f"rate_hz={rate_hz}",
                 ]
                 + ["--set", "loop=true", "--set", "preload=true", "--set", "delivery=latest"],
-                nice=bridge_nice,
             )
         while not collector.rows:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no semantic result within {WARMUP_TIMEOUT_S:.0f} s (logs in {log_dir})")
             time.sleep(0.1)
+        # lowered only once they publish: a bridge that preloads at the lowest priority on a busy machine
+        # may not start within the warm-up time at all
+        for name, p in procs.items():
+            if name.startswith("bridge") and bridge_nice:
+                _renice(p.pid, bridge_nice)
         time.sleep(SETTLE_S)
         before = _statuses(bus)
         cpu0 = {n: _cpu_s(p.pid) for n, p in procs.items()}
@@ -246,7 +259,14 @@ def run_pipeline_bench(
         cameras, seconds, frames = (1,), 3.0, 4
     root = Path(data_dir) if data_dir else Path(tempfile.gettempdir()) / "weaksight-bench-data"
     video = _dataset(root, frames, objects, seed)
-    rows = [run_one(n, video, seconds, arch, device, rate_hz, bridge_nice) for n in cameras]
+    rows = []
+    for n in cameras:
+        try:
+            rows.append(run_one(n, video, seconds, arch, device, rate_hz, bridge_nice))
+        except TimeoutError as e:  # one camera count that never started does not hide the others
+            if quick:
+                raise
+            rows.append({"cameras": n, "error": str(e)})
     table = [
         {
             k: r[k]
@@ -271,6 +291,8 @@ def run_pipeline_bench(
         | {f"cpu_{k}": v for k, v in r["cpu_percent"].items()}
         | {f"cpu_ms_per_result_{k}": v for k, v in r["cpu_ms_per_result"].items()}
         | {"load_avg_1m": r["load_avg"][0]}
+        if "error" not in r
+        else r
         for r in rows
     ]
     return {
