@@ -143,8 +143,10 @@ class Inbox:
         with self.cond:
             if self.closed:
                 return
-            # gaps are counted on arrival: a sample we overwrite is `dropped`, never also `lost`
-            self.note_seq(pid, seq)
+            # gaps are counted on arrival: a sample we overwrite is `dropped`, never also `lost`. Sequence
+            # numbers run per publisher *and key*: one bus's publishers (a segmenter's one per camera) share
+            # its id, so a wildcard subscription would otherwise see their counters interleave as gaps
+            self.note_seq(f"{pid}\x00{item[0]}" if pid else pid, seq)
             self._put(item)
             self.cond.notify_all()
             wakers = list(self.wakers)

@@ -74,6 +74,18 @@ def test_sequence_gaps_count_lost():
     assert box.stats.lost == 3
 
 
+def test_one_senders_publishers_on_different_keys_are_not_gaps_of_each_other():
+    # a segmenter publishes every camera's sets from one bus (one publisher id), a counter per key; a
+    # wildcard subscriber sees them interleaved: no gap, while a real one on either key still counts
+    box = FifoInbox(16, StreamStats())
+    for i in range(4):
+        box.push(item(i, "cam/a/proposals"))
+        box.push(item(10 + i, "cam/b/proposals"))
+    assert box.stats.lost == 0 and box.stats.seq_jumps == 0
+    box.push(item(6, "cam/a/proposals"))
+    assert box.stats.lost == 2
+
+
 class FakeSource:
     def __init__(self, n: int):
         self.items = list(range(n))
