@@ -4,8 +4,12 @@ A router, one segmenter, one recognizer and one bridge per camera run as separat
 runs them); each bridge publishes a preloaded synthetic video (frames decoded in memory, so disk and PNG are
 not the limit) as fast as it can, looping. The bench subscribes to the semantic stream and reports, per
 number of cameras: semantic results/s, end-to-end latency (bridge publish -> result received; one host, one
-clock), frames published / segmented / recognised, what each stage skipped by its documented keep-newest rule
-(and whether anything was lost otherwise), and the CPU each process used.
+clock), frames published / segmented / recognised, per stage what its one-deep keep-newest inbox overwrote
+(`*_dropped`) and which sequence numbers never arrived (`*_gaps`: on a keep-newest stream Zenoh's DROP
+congestion control at the sender, the same rule before the wire; on the reliable segmenter -> recognizer
+stream there must be none), the CPU each process used (% of a core, and ms per semantic result: the figure
+that survives a machine shared with other work), and the load average. The unpaced bridges run at a lower
+priority (`bridge_nice`), so the load generator does not take the CPU of the stages it measures.
 """
 
 from __future__ import annotations
@@ -27,6 +31,10 @@ from common.messages import SemanticResult, ServiceStatus
 
 WARMUP_TIMEOUT_S = 180.0  # first results need model loading and numba compilation in fresh processes
 SETTLE_S = 3.0  # after the first result, before the measured window: every camera up to speed
+# An unpaced bridge is a busy loop (encode + send a 2.6 MB frame, again and again): at the same priority it
+# takes a third of a 2-core machine from the stages it feeds (measured: ~34 ms of CPU per semantic result).
+# A camera does not; so the bridges run at a lower priority and publish with whatever CPU the stages leave.
+BRIDGE_NICE = 10
 
 
 def _dataset(root: Path, frames: int, objects: int, seed: int) -> Path:
@@ -71,6 +79,16 @@ def _statuses(bus: ZenohBus) -> dict[str, ServiceStatus]:
     return out
 
 
+def _renice(pid: int, by: int) -> None:
+    import psutil
+
+    try:
+        proc = psutil.Process(pid)
+        proc.nice(min(19, proc.nice() + by))
+    except psutil.Error:
+        pass
+
+
 def _cpu_s(pid: int) -> float:
     import psutil
 
@@ -82,7 +100,13 @@ def _cpu_s(pid: int) -> float:
 
 
 def run_one(
-    cameras: int, video: Path, seconds: float, arch: str, device: str, rate_hz: float = 0.0
+    cameras: int,
+    video: Path,
+    seconds: float,
+    arch: str,
+    device: str,
+    rate_hz: float = 0.0,
+    bridge_nice: int = BRIDGE_NICE,
 ) -> dict[str, Any]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -134,6 +158,11 @@ def run_one(
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no semantic result within {WARMUP_TIMEOUT_S:.0f} s (logs in {log_dir})")
             time.sleep(0.1)
+        # lowered only once they publish: a bridge that preloads at the lowest priority on a busy machine
+        # may not start within the warm-up time at all
+        for name, p in procs.items():
+            if name.startswith("bridge") and bridge_nice:
+                _renice(p.pid, bridge_nice)
         time.sleep(SETTLE_S)
         before = _statuses(bus)
         cpu0 = {n: _cpu_s(p.pid) for n, p in procs.items()}
@@ -157,23 +186,44 @@ def run_one(
         vb = b.counters.get(counter, 0.0) if counter else getattr(b, field)
         return va - vb
 
+    def stream(instance: str, suffix: str, what: str) -> float:
+        # an input's own counters (common/service.py): in.<key>.dropped / .lost / .received
+        a, b = after.get(instance), before.get(instance)
+        if a is None or b is None:
+            return float("nan")
+        tail = f"{suffix}.{what}"
+        return sum(v - b.counters.get(k, 0.0) for k, v in a.counters.items() if k.endswith(tail))
+
     published = sum(delta(f"bench-bridge-cam{c}", "", "frames") for c in range(cameras))
     segmented = delta("bench-segmenter", "", "frames")
     recognised = delta("bench-recognizer", "", "frames")
+    n = len(window)
     return {
         "cameras": cameras,
-        "results_per_s": round(len(window) / (t1 - t0), 2),
+        "results_per_s": round(n / (t1 - t0), 2),
         "latency_median_ms": round(float(np.median(lat)), 1) if lat.size else None,
         "latency_p90_ms": round(float(np.percentile(lat, 90)), 1) if lat.size else None,
         "published": published,
         "segmented": segmented,
         "recognised": recognised,
-        "results": len(window),
+        "results": n,
+        # per stage: `dropped` = overwritten in the one-deep keep-newest inbox (the documented rule);
+        # `gaps` = sequence numbers that never arrived: on a keep-newest stream, Zenoh's DROP congestion
+        # control at the sender (the same rule, applied before the wire); anything else would be a loss
+        "segmenter_dropped": stream("bench-segmenter", "/frame", "dropped"),
+        "segmenter_gaps": stream("bench-segmenter", "/frame", "lost"),
+        "recognizer_dropped": stream("bench-recognizer", "/proposals", "dropped"),
+        "recognizer_gaps": stream("bench-recognizer", "/proposals", "lost"),
+        "sink_dropped": collector.sub.stats.dropped,
+        "sink_gaps": collector.sub.stats.lost,
         "segmenter_skipped": delta("bench-segmenter", "skipped"),
         "recognizer_skipped": delta("bench-recognizer", "skipped"),
         "errors": sum(delta(i, "errors") for i in after),
-        "cpu_percent": {n: round(100 * (cpu1[n] - cpu0[n]) / (t1 - t0), 1) for n in procs},
+        "cpu_percent": {k: round(100 * (cpu1[k] - cpu0[k]) / (t1 - t0), 1) for k in procs},
+        # CPU per semantic result: what each stage costs, less sensitive to other work on the machine
+        "cpu_ms_per_result": {k: round(1e3 * (cpu1[k] - cpu0[k]) / n, 1) if n else None for k in procs},
         "window_s": round(t1 - t0, 2),
+        "load_avg": [round(x, 2) for x in os.getloadavg()],
     }
 
 
@@ -188,14 +238,23 @@ def run_pipeline_bench(
     rate_hz: float = 0.0,
     quick: bool = False,
     data_dir: str | Path | None = None,
+    bridge_nice: int = BRIDGE_NICE,
 ) -> dict[str, Any]:
-    """rate_hz: each bridge's publish rate (0: as fast as it can). quick=True (CI): one camera, a 4-frame
-    video, a 3 s window: it runs, no figure is meant."""
+    """rate_hz: each bridge's publish rate (0: as fast as it can); bridge_nice: how much lower the
+    bridges' priority is (0: the same as the stages'). quick=True (CI): one camera, a 4-frame video, a 3 s
+    window: it runs, no figure is meant."""
     if quick:
         cameras, seconds, frames = (1,), 3.0, 4
     root = Path(data_dir) if data_dir else Path(tempfile.gettempdir()) / "weaksight-bench-data"
     video = _dataset(root, frames, objects, seed)
-    rows = [run_one(n, video, seconds, arch, device, rate_hz) for n in cameras]
+    rows = []
+    for n in cameras:
+        try:
+            rows.append(run_one(n, video, seconds, arch, device, rate_hz, bridge_nice))
+        except TimeoutError as e:  # one camera count that never started does not hide the others
+            if quick:
+                raise
+            rows.append({"cameras": n, "error": str(e)})
     table = [
         {
             k: r[k]
@@ -208,12 +267,20 @@ def run_pipeline_bench(
                 "segmented",
                 "recognised",
                 "results",
-                "segmenter_skipped",
-                "recognizer_skipped",
+                "segmenter_dropped",
+                "segmenter_gaps",
+                "recognizer_dropped",
+                "recognizer_gaps",
+                "sink_dropped",
+                "sink_gaps",
                 "errors",
             )
         }
         | {f"cpu_{k}": v for k, v in r["cpu_percent"].items()}
+        | {f"cpu_ms_per_result_{k}": v for k, v in r["cpu_ms_per_result"].items()}
+        | {"load_avg_1m": r["load_avg"][0]}
+        if "error" not in r
+        else r
         for r in rows
     ]
     return {
@@ -221,6 +288,7 @@ def run_pipeline_bench(
         "settings": {
             "frame": "540x960 synthetic, preloaded, keep-newest",
             "bridge_rate_hz": rate_hz or "unpaced",
+            "bridge_nice": bridge_nice,
             "objects": objects,
             "video_frames": frames,
             "arch": arch,

@@ -38,9 +38,12 @@ QHD = (540, 960)  # height, width: the paper's Kinect v2 colour stream at half r
 TRANSPORTS = ("zenoh", "weaksight-raw", "weaksight-jpeg+png")
 KEY = "wsbench/cam/bench/frame"
 END_SEQ = -1
-# targets of issue 2 on a 2-core machine
-TARGET_RAW_SHARE_OF_ZENOH = 0.5
-TARGET_RAW_MEDIAN_MS = 5.0
+# targets on a 2-core machine (issue 16; issue 2 asked 0.5x and 5 ms): raw frames/s as a share of bare
+# zenoh's in the same run (shared memory on / off), raw median latency with shared memory, CPU per frame on
+# each side at most this many times bare zenoh's
+TARGET_RAW_SHARE_OF_ZENOH = {True: 0.8, False: 1.0}
+TARGET_RAW_MEDIAN_MS = 3.0
+TARGET_CPU_VS_ZENOH = 2.0
 TARGET_COMPRESSED_FPS = 30.0
 
 
@@ -80,6 +83,7 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready: Callable[[], None
             cpu.append(time.process_time())
 
     sent_total = -1
+    spilled = 0  # reliable samples our inbox had to park on disk (the consumer fell behind)
     cfg = _bus_config(endpoint, None, shm)
     try:
         if transport == "zenoh":
@@ -122,10 +126,11 @@ def _receiver(transport: str, shm: bool, endpoint: str, ready: Callable[[], None
                     break
                 records.append((0 if f.video == "tp" else 1, f.stamp, time.time(), env.size))
                 mark(records[-1][0])
+            spilled = sub.stats.spilled
             bus.close()
         n_tp = sum(1 for r in records if r[0] == 0)
         cpu_ms = (cpu[1] - cpu[0]) / n_tp * 1000 if len(cpu) == 2 and n_tp else float("nan")
-        results({"records": records, "sent": sent_total, "cpu_ms_per_frame": cpu_ms})
+        results({"records": records, "sent": sent_total, "cpu_ms_per_frame": cpu_ms, "spilled": spilled})
     except Exception as e:  # report instead of hanging the parent
         results({"error": f"{type(e).__name__}: {e}"})
 
@@ -300,6 +305,7 @@ def run_one(
         lat_p99_ms=round(_percentile(lat, 99), 2),
         saturated_lat_median_ms=round(_percentile([(r[2] - r[1]) * 1000 for r in tp], 50), 2),
         lost=res["sent"] - len(rec),
+        spilled=res.get("spilled", 0),
         tx_cpu_ms=round(res["tx_cpu_ms_per_frame"], 2),
         rx_cpu_ms=round(res["cpu_ms_per_frame"], 2),
         # what frames/s would be with a core per process: robust to a busy machine, an estimate not a measurement
@@ -372,26 +378,33 @@ def run_transport_bench(
 
 
 def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The issue's targets per shm setting: raw >= half bare zenoh's frames/s, raw median < 5 ms, jpeg >= 30/s."""
+    """The issue's targets per shm setting: raw frames/s >= 0.8x (SHM on) / 1.0x (off) bare zenoh's, raw
+    median < 3 ms with SHM, CPU per frame on each side <= 2x bare zenoh's, jpeg >= 30/s."""
     out = []
     by = {(r["transport"], r["shm"]): r for r in rows if "error" not in r}
     for s in sorted({r["shm"] for r in rows}, reverse=True):
         z, raw, comp = by.get(("zenoh", s)), by.get(("weaksight-raw", s)), by.get(("weaksight-jpeg+png", s))
         if z and raw:
             share = raw["fps"] / z["fps"] if z["fps"] else float("nan")
+            want = TARGET_RAW_SHARE_OF_ZENOH[s]
             out.append(
-                dict(
-                    shm=s,
-                    target="raw fps >= 0.5 x zenoh",
-                    value=round(share, 2),
-                    ok=share >= TARGET_RAW_SHARE_OF_ZENOH,
-                )
+                dict(shm=s, target=f"raw fps >= {want} x zenoh", value=round(share, 2), ok=share >= want)
             )
-        if raw:
+            for side in ("tx", "rx"):
+                ratio = raw[f"{side}_cpu_ms"] / z[f"{side}_cpu_ms"] if z[f"{side}_cpu_ms"] else float("nan")
+                out.append(
+                    dict(
+                        shm=s,
+                        target=f"raw {side} CPU/frame <= {TARGET_CPU_VS_ZENOH} x zenoh",
+                        value=round(ratio, 2),
+                        ok=ratio <= TARGET_CPU_VS_ZENOH,
+                    )
+                )
+        if raw and s:
             out.append(
                 dict(
                     shm=s,
-                    target="raw median latency < 5 ms",
+                    target=f"raw median latency < {TARGET_RAW_MEDIAN_MS:g} ms",
                     value=raw["lat_median_ms"],
                     ok=raw["lat_median_ms"] < TARGET_RAW_MEDIAN_MS,
                 )

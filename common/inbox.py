@@ -37,7 +37,9 @@ import msgpack
 from common.limits import MAX_PUBLISHERS, MAX_SEQ_GAP
 
 log = logging.getLogger("weaksight.bus")
-Item = tuple[str, bytes, bytes | None]  # key, payload, attachment
+# key, payload, attachment; a keep-newest payload may still be Zenoh's buffer (ZBytes, `to_bytes()`):
+# the subscription copies it out when it is read (common/bus.py)
+Item = tuple[str, Any, bytes | None]
 _ATT = "ws1"  # attachment tag: [tag, publisher id, seq, sent_at]
 _REC = struct.Struct("<III")  # key, payload, attachment lengths of one spilled sample
 _NO_ATT = 0xFFFFFFFF
@@ -141,8 +143,10 @@ class Inbox:
         with self.cond:
             if self.closed:
                 return
-            # gaps are counted on arrival: a sample we overwrite is `dropped`, never also `lost`
-            self.note_seq(pid, seq)
+            # gaps are counted on arrival: a sample we overwrite is `dropped`, never also `lost`. Sequence
+            # numbers run per publisher *and key*: one bus's publishers (a segmenter's one per camera) share
+            # its id, so a wildcard subscription would otherwise see their counters interleave as gaps
+            self.note_seq(f"{pid}\x00{item[0]}" if pid else pid, seq)
             self._put(item)
             self.cond.notify_all()
             wakers = list(self.wakers)
