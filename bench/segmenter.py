@@ -4,8 +4,9 @@ Frames: synthetic 540x960 table tops with ground truth, synthetic bins seen by t
 (27% of the pixels with depth, "sparse bin", target median <= 20 ms), (synth; services/segmenter/testscenes.py if the
 synthetic world cannot render here) and the real frames in ../shared/data (the D435 table tops scaled to
 540x960, the RealSense table tops at their own 480x640). Every method runs on the same frames in the same
-process; the first call of each is a warm-up and not counted. Besides wall time, the CPU time of the calling
-thread is reported: on a shared machine it is the figure least disturbed by other processes. Synthetic frames are also timed at three
+process; the first call of each is a warm-up and not counted. Besides wall time, the CPU time of the process
+per frame is reported (every thread, OpenCV's included): on a shared machine it is the figure least disturbed
+by other processes, and the load average before and after the run says how shared it was. Synthetic frames are also timed at three
 resolutions (scale 0.5, 1, 1.5 of 540x960: cost grows with the number of points). Reported: median and p90
 of the total and of every stage, proposals per frame, and the DBSCAN / default ratio of medians.
 """
@@ -28,8 +29,9 @@ from services.segmenter.core import Segmenter, SegmenterConfig
 SHARED_DATA = Path(
     os.environ.get("WEAKSIGHT_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data")
 )
-TARGET_MEDIAN_MS = 15.0
-TARGET_RATIO = 10.0
+TARGET_MEDIAN_MS = 10.0  # synthetic 540x960 tabletop, the default method (issue 16)
+TARGET_P90_MS = 14.0
+TARGET_RATIO = 15.0  # DBSCAN / default, medians in the same run
 TARGET_SPARSE_MEDIAN_MS = 20.0  # sparse bins: structured-light depth, 540x960
 
 
@@ -168,9 +170,9 @@ def time_method(frames: list[Frame], cfg: SegmenterConfig, repeats: int = 1) -> 
     counts, statuses, cpu = [], {}, []
     for _ in range(repeats):
         for f in frames:
-            t0 = time.thread_time()
+            t0 = time.process_time()
             ps = seg.process(f)
-            cpu.append((time.thread_time() - t0) * 1000.0)
+            cpu.append((time.process_time() - t0) * 1000.0)
             statuses[ps.status] = statuses.get(ps.status, 0) + 1
             counts.append(len(ps.proposals))
             for k, v in ps.timings_ms.items():
@@ -181,6 +183,7 @@ def time_method(frames: list[Frame], cfg: SegmenterConfig, repeats: int = 1) -> 
         "median_ms": float(np.median(tot)),
         "p90_ms": float(np.percentile(tot, 90)),
         "cpu_median_ms": float(np.median(cpu)),
+        "cpu_p90_ms": float(np.percentile(cpu, 90)),
         "proposals_mean": float(np.mean(counts)) if counts else 0.0,
         "status": statuses,
         "stages": {
@@ -192,6 +195,7 @@ def time_method(frames: list[Frame], cfg: SegmenterConfig, repeats: int = 1) -> 
 
 
 def run_segmenter_bench(quick: bool = False, frames: int | None = None, repeats: int | None = None) -> dict:
+    load_before = [round(x, 2) for x in os.getloadavg()]
     n = frames or (3 if quick else 12)
     reps = repeats or (1 if quick else 3)
     synth, synth_source = synthetic_frames(n)
@@ -218,6 +222,7 @@ def run_segmenter_bench(quick: bool = False, frames: int | None = None, repeats:
                 "median ms": r["median_ms"],
                 "p90 ms": r["p90_ms"],
                 "cpu median ms": r["cpu_median_ms"],
+                "cpu p90 ms": r["cpu_p90_ms"],
                 "proposals": r["proposals_mean"],
             }
         )
@@ -262,12 +267,19 @@ def run_segmenter_bench(quick: bool = False, frames: int | None = None, repeats:
         "synthetic_source": synth_source,
         "real_sets": {k: len(v) for k, v in real.items()},
         "target_median_ms": TARGET_MEDIAN_MS,
+        "target_p90_ms": TARGET_P90_MS,
+        "target_ratio": TARGET_RATIO,
         "refined_median_ms_540x960": main["median_ms"],
+        "refined_p90_ms_540x960": main["p90_ms"],
+        "refined_cpu_median_ms_540x960": main["cpu_median_ms"],
         "meets_median_target": main["median_ms"] <= TARGET_MEDIAN_MS,
+        "meets_p90_target": main["p90_ms"] <= TARGET_P90_MS,
         "meets_ratio_target": (ratios.get("synthetic/540x960") or 0) >= TARGET_RATIO,
         "sparse_bin_median_ms": sparse_main["median_ms"],
+        "sparse_bin_cpu_median_ms": sparse_main["cpu_median_ms"],
         "meets_sparse_median_target": sparse_main["median_ms"] <= TARGET_SPARSE_MEDIAN_MS,
-        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "load_average": [round(x, 2) for x in os.getloadavg()],  # 1, 5, 15 min, after the run
+        "load_average_before": load_before,
         "settings": {
             "frames": n,
             "repeats": reps,

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from services.segmenter.cvexact import FAST_AREA_MIN, cell_sums
 from services.segmenter.jit import HAVE_NUMBA, njit
 
 if TYPE_CHECKING:
@@ -81,17 +82,21 @@ def make_cells(
     cy: float,
     cfg: SegmenterConfig,
 ) -> Cells:
-    """Cell statistics by area resizing: means of z, z^2 and colour over the valid pixels."""
+    """Cell statistics by area resizing: means of z, z^2 and colour over the valid pixels (`valid` is z > 0,
+    as validate_frame gives it: the fused compiled pass counts z > 0 itself)."""
     H, W = z.shape
     s = choose_block_px(z, fx, cfg)
     h, w = H // s, W // s
     if h < 3 or w < 3:
         raise ValueError(f"image: {W}x{H} is too small for {s}-pixel cells (need at least 3x3 cells)")
-    vf = valid.astype(np.float32)
-    share = _area_mean(vf, s, h, w)
-    rgb = _area_mean(color, s, h, w)
-    zs = _area_mean(z, s, h, w)
-    z2s = _area_mean(z * z, s, h, w)
+    means = None  # the sparse centres' z*u and z*v means, where the fused pass gives them
+    if cfg.compiled and HAVE_NUMBA and s >= FAST_AREA_MIN:  # one pass instead of six full-frame resizes
+        share, rgb, zs, z2s, *means = cell_sums(z, color, s, h, w, True)
+    else:
+        share = _area_mean(valid.astype(np.float32), s, h, w)
+        rgb = _area_mean(color, s, h, w)
+        zs = _area_mean(z, s, h, w)
+        z2s = _area_mean(z * z, s, h, w)
     uc = ((np.arange(w, dtype=np.float32) * s + (s - 1) / 2 - cx) / fx).astype(np.float32)
     vc = ((np.arange(h, dtype=np.float32) * s + (s - 1) / 2 - cy) / fy).astype(np.float32)
     lims = np.array(
@@ -103,7 +108,7 @@ def make_cells(
         _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py)
         sparse = bool(lims[0] < cfg.min_block_valid_share)
         if sparse:
-            px, py = _sparse_centres(z, s, h, w, share, zb, ok, fx, fy, cx, cy)
+            px, py = _sparse_centres(z, s, h, w, share, zb, ok, fx, fy, cx, cy, means)
         return Cells(s, share, zb, ib, ok, (px, py, zb), fx, sparse, sparse and dot_pattern(share))
     rgb = rgb.astype(np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -123,18 +128,21 @@ def make_cells(
 
 def _sparse_centres(
     z: np.ndarray, s: int, h: int, w: int, share: np.ndarray, zb: np.ndarray, ok: np.ndarray,
-    fx: float, fy: float, cx: float, cy: float,
+    fx: float, fy: float, cx: float, cy: float, means: list | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """x and y of the cells' mean 3D points over their valid pixels. Under a dot pattern those pixels'
     centroid is a pixel or two off the cell's centre; on a surface seen at a grazing angle (a shelf's board)
-    the centre's ray times the mean depth then misses the surface by centimetres, and the normals turn."""
-    H, W = s * h, s * w
-    zc = z[:H, :W]
-    u = np.arange(W, dtype=np.float32)[None, :]
-    v = np.arange(H, dtype=np.float32)[:, None]
+    the centre's ray times the mean depth then misses the surface by centimetres, and the normals turn.
+    `means`: the cell means of z*u and z*v (u, v the pixel column and row) when the caller has them."""
+    if means is None:
+        H, W = s * h, s * w
+        zc = z[:H, :W]
+        u = np.arange(W, dtype=np.float32)[None, :]
+        v = np.arange(H, dtype=np.float32)[:, None]
+        means = [_area_mean(zc * u, s, h, w), _area_mean(zc * v, s, h, w)]
     with np.errstate(invalid="ignore", divide="ignore"):
-        uz = _area_mean(zc * u, s, h, w) / share
-        vz = _area_mean(zc * v, s, h, w) / share
+        uz = means[0] / share
+        vz = means[1] / share
     px = np.where(ok, (uz - np.float32(cx) * zb) / np.float32(fx), 0).astype(np.float32)
     py = np.where(ok, (vz - np.float32(cy) * zb) / np.float32(fy), 0).astype(np.float32)
     return px, py
@@ -166,3 +174,11 @@ def _cells_kernel(share, rgb, zs, z2s, uc, vc, lims, zb, ib, ok, px, py):
 
 
 _cells_kernel = njit(_cells_kernel)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the cell kernels, the fused pass included, on a tiny frame."""
+    from services.segmenter.core import SegmenterConfig
+
+    z = np.ones((9, 9), np.float32)
+    make_cells(z, z > 0, np.zeros((9, 9, 3), np.uint8), 1.0, 1.0, 0.0, 0.0, SegmenterConfig(block_px=3))

@@ -25,8 +25,11 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from common.masks import rle_decode
 from common.messages import Frame, ProposalSet
+from services.segmenter.cells import warm_up as warm_up_cells
 from services.segmenter.connect import SIGMA_C, SIGMA_D_M, SIGMA_S_DEG
+from services.segmenter.pixels import warm_up as warm_up_pixels
 from services.segmenter.proposals import build_proposals
+from services.segmenter.proposals import warm_up as warm_up_proposals
 
 
 class SegmenterError(ValueError):
@@ -255,6 +258,9 @@ class Segmenter:
             from services.segmenter.conditional import warm_up_kernels
 
             warm_up_kernels()  # compile (or load from numba's cache) before the first frame's budget starts
+            warm_up_proposals()
+            warm_up_cells()
+            warm_up_pixels()
 
     def process(self, frame: Frame) -> ProposalSet:
         cfg = self.config

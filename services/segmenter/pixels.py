@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from services.segmenter.cvexact import nn_offsets, nn_starts
 from services.segmenter.jit import HAVE_NUMBA, njit
 from services.segmenter.planes import Plane
 
@@ -153,6 +154,70 @@ def pixel_labels(
             lab[t[on]] = 0
     out[v, u] = lab
     return out
+
+
+def _fill_flat(out, src, valid):
+    """out[i] = src[i] where out has no label, src has one and the pixel has no depth (flat C arrays, valid
+    as uint8: a select the compiler vectorises)."""
+    n = 0
+    for i in range(out.size):
+        o = out[i]
+        v = src[i]
+        take = (o == 0) & (v > 0) & (valid[i] == 0)
+        out[i] = v if take else o
+        n += take
+    return n
+
+
+def _fill_runs(out, src, yofs, xstart, valid):
+    """`_fill_flat` from src enlarged by an index map: output row i reads src row yofs[i], output columns
+    xstart[c]:xstart[c + 1] read src column c; src's zero cells (most of them) are skipped whole."""
+    n = 0
+    for i in range(len(yofs)):
+        srow = src[yofs[i]]
+        for c in range(len(xstart) - 1):
+            v = srow[c]
+            if v == 0:
+                continue
+            for j in range(xstart[c], xstart[c + 1]):
+                if out[i, j] == 0 and valid[i, j] == 0:
+                    out[i, j] = v
+                    n += 1
+    return n
+
+
+_fill_flat = njit(_fill_flat)
+_fill_runs = njit(_fill_runs)
+
+
+def fill_empty(
+    out: np.ndarray, src: np.ndarray, valid: np.ndarray, size: tuple[int, int] | None = None
+) -> int:
+    """In place over valid's shape (the top-left of `out`, a uint16 label image): pixels without a label and
+    without depth take the label of `src` (the same size, or `size` = (width, height) = valid's once
+    cv2.resize(INTER_NEAREST) has enlarged it: read through that resize's index map, never built); returns
+    how many did. No full-frame masks."""
+    hh, ww = valid.shape
+    if HAVE_NUMBA and out.flags.c_contiguous and (size is not None or out.shape == valid.shape):
+        v8 = np.ascontiguousarray(valid).view(np.uint8)
+        if size is None:
+            return int(_fill_flat(out.reshape(-1), np.ascontiguousarray(src).reshape(-1), v8.reshape(-1)))
+        yofs = nn_offsets(src.shape[0], size[1])
+        xstart = nn_starts(src.shape[1], size[0])
+        return int(_fill_runs(out, np.ascontiguousarray(src), yofs, xstart, v8))
+    if size is not None:
+        src = cv2.resize(src, size, interpolation=cv2.INTER_NEAREST)
+    region = out[:hh, :ww]
+    m = (region == 0) & ~valid & (src > 0)
+    region[m] = src[m]
+    return int(np.count_nonzero(m))
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) `fill_empty`'s kernel."""
+    a = np.zeros((2, 2), np.uint16)
+    fill_empty(a, a + 1, np.zeros((2, 2), bool))
+    fill_empty(a, a[:1, :1] + 1, np.zeros((2, 2), bool), (2, 2))
 
 
 def label_windows(lb: np.ndarray, s: int) -> list[tuple[slice, slice] | None]:

@@ -12,6 +12,7 @@ import numpy as np
 from scipy import ndimage
 
 from common.messages import Frame, Proposal, RLEMask
+from services.segmenter.cvexact import _crop_area, _crop_nn, area_table, nn_offsets
 from services.segmenter.jit import HAVE_NUMBA, njit
 
 if TYPE_CHECKING:  # core imports this module: the config and clock types only for annotations
@@ -185,8 +186,8 @@ def build_proposals(
     `slices` (optional): per label a window holding its pixels (else found with ndimage.find_objects)."""
     H, W = labels.shape
     intr = frame.intrinsics
-    color = frame.color
-    depth = frame.depth if frame.depth.dtype == np.uint16 else _as_u16(z, frame)
+    color = np.ascontiguousarray(frame.color)
+    depth = np.ascontiguousarray(frame.depth) if frame.depth.dtype == np.uint16 else _as_u16(z, frame)
     if slices is None:
         slices = ndimage.find_objects(labels)
     k = cfg.hole_close_px
@@ -198,7 +199,6 @@ def build_proposals(
     colf_all = (np.arange(0, W, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
     rowf_all = (np.arange(0, H, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
     out: list[Proposal] = []
-    S = cfg.crop_size
     for lab, sl in enumerate(slices, start=1):
         if sl is None:
             continue
@@ -208,25 +208,8 @@ def build_proposals(
         lc = labels[y0:y1, x0:x1]
         m0 = lc == lab
         zc = z[y0:y1, x0:x1]
-        m = m0
-        have_bbox = False  # the tight box of m from the compiled hole closing
-        if kernel is not None:
-            # close small holes: a gap pixel joins when it has no depth or a depth within sigma_d of the
-            # cluster's depths around it, and belongs to no other cluster (the background stays out)
-            # (bool <-> uint8 views, no copies; the min filter is an erosion: equal to -dilate(-z) wherever
-            # `gap` holds, as every gap pixel has a cluster pixel under the kernel)
-            closed = cv2.morphologyEx(m0.view(np.uint8), cv2.MORPH_CLOSE, kernel).view(bool)
-            if compiled:
-                m = np.empty_like(m0)
-                _close_gaps(m0, closed, lc, zc, kernel, np.float32(cfg.distance_threshold_m), m, bbox)
-                have_bbox = True
-            elif (gap := np.greater(closed, m0) & (lc == 0)).any():
-                zmax = cv2.dilate(np.where(m0, zc, np.float32(0)), kernel)
-                zmin = cv2.erode(np.where(m0, zc, np.float32(np.inf)), kernel)
-                tol = cfg.distance_threshold_m
-                fits = (zc == 0) | ((zc >= zmin - tol) & (zc <= zmax + tol))
-                m = m0 | (gap & fits)
-        # 3D statistics from the clustered pixels only (not the closed-in ones), on 1-D float32 arrays
+        # 3D statistics first (a cluster out of the size limits needs no hole closing), from the clustered
+        # pixels only (not the closed-in ones), on 1-D float32 arrays
         colf, rowf = colf_all[x0:x1], rowf_all[y0:y1]
         if compiled:
             buf = np.empty((3, m0.size), np.float32)
@@ -248,6 +231,24 @@ def build_proposals(
         ext = hi - lo
         if ext.max() < cfg.min_extent_m or ext.max() > cfg.max_extent_m:
             continue
+        m = m0
+        have_bbox = False  # the tight box of m from the compiled hole closing
+        if kernel is not None:
+            # close small holes: a gap pixel joins when it has no depth or a depth within sigma_d of the
+            # cluster's depths around it, and belongs to no other cluster (the background stays out)
+            # (bool <-> uint8 views, no copies; the min filter is an erosion: equal to -dilate(-z) wherever
+            # `gap` holds, as every gap pixel has a cluster pixel under the kernel)
+            closed = cv2.morphologyEx(m0.view(np.uint8), cv2.MORPH_CLOSE, kernel).view(bool)
+            if compiled:
+                m = np.empty_like(m0)
+                _close_gaps(m0, closed, lc, zc, kernel, np.float32(cfg.distance_threshold_m), m, bbox)
+                have_bbox = True
+            elif (gap := np.greater(closed, m0) & (lc == 0)).any():
+                zmax = cv2.dilate(np.where(m0, zc, np.float32(0)), kernel)
+                zmin = cv2.erode(np.where(m0, zc, np.float32(np.inf)), kernel)
+                tol = cfg.distance_threshold_m
+                fits = (zc == 0) | ((zc >= zmin - tol) & (zc <= zmax + tol))
+                m = m0 | (gap & fits)
         if have_bbox:
             by0, by1, bx0, bx1 = (int(v) for v in bbox)
         else:
@@ -258,16 +259,7 @@ def build_proposals(
         mtight = m[by0:by1, bx0:bx1]
         box = (x0 + bx0, y0 + by0, x0 + bx1, y0 + by1)
         rle = _rle_from_crop(mtight, box[1], box[0], H, W, compiled)
-        # crops centred on the box, mask applied
-        side = max(int(round(max(box[2] - box[0], box[3] - box[1]) * (1 + 2 * cfg.crop_margin))), 2)
-        ccy, ccx = (box[1] + box[3]) / 2, (box[0] + box[2]) / 2
-        mwin = _square_crop_mask(mtight, box, ccy, ccx, side)
-        rgbw = _square_crop(color, ccy, ccx, side)
-        rgbw = cv2.bitwise_and(rgbw, rgbw, mask=mwin)
-        depw = _square_crop(depth, ccy, ccx, side)
-        depw = cv2.bitwise_and(depw, depw, mask=mwin)
-        rgb_crop = cv2.resize(rgbw, (S, S), interpolation=cv2.INTER_AREA if side > S else cv2.INTER_LINEAR)
-        depth_crop = cv2.resize(depw, (S, S), interpolation=cv2.INTER_NEAREST)
+        rgb_crop, depth_crop = _crops(color, depth, mtight, box, cfg, compiled)
         n_pts = len(zz)
         if n_pts > cfg.max_points_per_proposal:  # an even spread over the mask, deterministic
             take = np.linspace(0, n_pts - 1, cfg.max_points_per_proposal).astype(np.int64)
@@ -290,6 +282,47 @@ def build_proposals(
             )
         )
     return out
+
+
+def _crops(
+    color: np.ndarray, depth: np.ndarray, mtight: np.ndarray, box: tuple, cfg: SegmenterConfig, compiled: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """The S x S RGB and depth crops: a square window centred on the box, `crop_margin` wider, zero outside
+    the mask, resized (INTER_AREA when it shrinks the RGB, else INTER_LINEAR; depth INTER_NEAREST). Compiled,
+    a shrink reads only the mask's pixels and never builds the window (cvexact.py: the same bytes as cv2)."""
+    S = cfg.crop_size
+    side = max(int(round(max(box[2] - box[0], box[3] - box[1]) * (1 + 2 * cfg.crop_margin))), 2)
+    ccy, ccx = (box[1] + box[3]) / 2, (box[0] + box[2]) / 2
+    tab = area_table(side, S) if compiled and side > S else None
+    if tab is None:  # cv2 (an upscale is cheap; an integer factor is OpenCV's other area path)
+        mwin = _square_crop_mask(mtight, box, ccy, ccx, side)
+        rgbw = _square_crop(color, ccy, ccx, side)
+        rgbw = cv2.bitwise_and(rgbw, rgbw, mask=mwin)
+        depw = _square_crop(depth, ccy, ccx, side)
+        depw = cv2.bitwise_and(depw, depw, mask=mwin)
+        rgb = cv2.resize(rgbw, (S, S), interpolation=cv2.INTER_AREA if side > S else cv2.INTER_LINEAR)
+        return rgb, cv2.resize(depw, (S, S), interpolation=cv2.INTER_NEAREST)
+    wy0, wx0 = int(round(ccy - side / 2)), int(round(ccx - side / 2))
+    ry0, rx0 = box[1] - wy0, box[0] - wx0  # the mask's place in the window, clipped to it
+    hh, ww = mtight.shape
+    sy0, sx0, sy1, sx1 = max(ry0, 0), max(rx0, 0), min(ry0 + hh, side), min(rx0 + ww, side)
+    mt = np.ascontiguousarray(mtight[sy0 - ry0 : max(sy1 - ry0, 0), sx0 - rx0 : max(sx1 - rx0, 0)])
+    depth_crop = np.zeros((S, S), depth.dtype)
+    xy = nn_offsets(side, S)
+    _crop_nn(depth, mt, sy0, sx0, wy0, wx0, xy, xy, depth_crop)
+    rgb_crop = np.zeros((S, S, 3), np.uint8)
+    _crop_area(color, mt, sy0, sx0, wy0, wx0, *tab, *tab[:3], rgb_crop.reshape(-1))
+    return rgb_crop, depth_crop
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the crop kernels on a tiny input, both paths."""
+    if not HAVE_NUMBA:
+        return
+    color, depth = np.zeros((8, 8, 3), np.uint8), np.zeros((8, 8), np.uint16)
+    m = np.ones((6, 6), bool)[1:5, 1:5]
+    cfg = type("C", (), {"crop_size": 2, "crop_margin": 0.1})()
+    _crops(color, depth, m, (2, 2, 6, 6), cfg, True)  # a 5-pixel window shrunk to 2
 
 
 def _as_u16(z: np.ndarray, frame: Frame) -> np.ndarray:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from services.segmenter.pixels import fill_empty
+
 _K3 = np.ones((3, 3), np.uint8)
 
 
@@ -36,15 +38,10 @@ def fill_sparse(labels: np.ndarray, valid: np.ndarray, lb: np.ndarray, s: int, g
 def _fill(labels: np.ndarray, valid: np.ndarray, lb: np.ndarray, s: int, grow_px: int) -> np.ndarray:
     h, w = lb.shape
     uniform = (cv2.erode(lb, _K3) == cv2.dilate(lb, _K3)) & (lb > 0)
-    up = cv2.resize(np.where(uniform, lb, 0).astype(np.uint16), (w * s, h * s), interpolation=cv2.INTER_NEAREST)
     out = labels.copy()
-    region = out[: h * s, : w * s]
-    hole = (region == 0) & ~valid[: h * s, : w * s] & (up > 0)
-    region[hole] = up[hole]
+    # (out == 0) & ~valid & (up > 0) take up's label, up the uniform cells' labels resized (INTER_NEAREST)
+    fill_empty(out, np.where(uniform, lb, 0).astype(np.uint16), valid[: h * s, : w * s], (w * s, h * s))
     for _ in range(grow_px):
-        grown = cv2.dilate(out, _K3)
-        m = (out == 0) & ~valid & (grown > 0)
-        if not m.any():
+        if not fill_empty(out, cv2.dilate(out, _K3), valid):
             break
-        out[m] = grown[m]
     return out
