@@ -88,6 +88,16 @@ def test_proposals_golden(name: str, method: str) -> None:
     assert proposals_digest(name, method) == PROPOSALS_GOLDEN[(name, method)]
 
 
+def test_plane_cross_matches_numpy() -> None:
+    from services.segmenter.planes import _cross
+
+    rng = np.random.default_rng(0)
+    for n, dt in ((1, np.float32), (64, np.float32), (999, np.float64)):
+        a, b = (rng.standard_normal((n, 3)).astype(dt) for _ in range(2))
+        want, got = np.cross(a, b), _cross(a, b)
+        assert want.dtype == got.dtype and want.tobytes() == got.tobytes()
+
+
 if __name__ == "__main__":  # print the digests to paste above
     for name, method in PROPOSALS_GOLDEN:
         print(f'    ("{name}", "{method}"): "{proposals_digest(name, method)}",')

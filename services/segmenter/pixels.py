@@ -67,6 +67,43 @@ def _pixels_kernel(
 _pixels_kernel = njit(_pixels_kernel)
 
 
+def _prep_kernel(lb, px, py, pz, planes, lim, near, uniform, cell_near):
+    """`pixel_labels`' cell masks in two passes, as its numpy code makes them: near = a cluster cell in the
+    3x3 around (cv2.dilate), uniform = the 3x3 around is all this cell's label (outside the grid: 0),
+    cell_near = a cell in the 3x3 around whose centre lies within `lim` of a plane (float64 like numpy's
+    float32 x float64 products)."""
+    h, w = lb.shape
+    close = np.zeros((h, w), np.bool_)
+    for i in range(h):
+        for j in range(w):
+            lab = lb[i, j]
+            anyc = False
+            uni = True
+            for di in range(-1, 2):
+                for dj in range(-1, 2):
+                    ni, nj = i + di, j + dj
+                    v = lb[ni, nj] if 0 <= ni < h and 0 <= nj < w else 0
+                    anyc = anyc or v > 0
+                    uni = uni and v == lab
+            near[i, j] = anyc
+            uniform[i, j] = uni
+            x, y, z = np.float64(px[i, j]), np.float64(py[i, j]), np.float64(pz[i, j])
+            for k in range(planes.shape[0]):
+                if abs(x * planes[k, 0] + y * planes[k, 1] + z * planes[k, 2] + planes[k, 3]) < lim:
+                    close[i, j] = True
+                    break
+    for i in range(h):
+        for j in range(w):
+            c = False
+            for ni in range(max(i - 1, 0), min(i + 2, h)):
+                for nj in range(max(j - 1, 0), min(j + 2, w)):
+                    c = c or close[ni, nj]
+            cell_near[i, j] = c
+
+
+_prep_kernel = njit(_prep_kernel)
+
+
 def pixel_labels(
     z: np.ndarray,
     lb: np.ndarray,
@@ -91,6 +128,18 @@ def pixel_labels(
         return out
     tol = np.float32(cfg.distance_threshold_m)
     own_pref = np.float32(0.25) * tol  # a neighbour cell must match clearly better to win
+    lim = 3 * cfg.plane_distance_m + cfg.block_depth_std()  # cells this close to a plane test their pixels
+    px, py, pz = pts
+    if cfg.compiled and HAVE_NUMBA:
+        pl_arr = np.array([[*p.normal, p.offset] for p in planes], np.float64).reshape(-1, 4)
+        near, uniform, cell_near = (np.empty((h, w), bool) for _ in range(3))
+        _prep_kernel(lb, px, py, pz, pl_arr, float(lim), near, uniform, cell_near)
+        zbf = np.where(lb > 0, zb, np.inf).astype(np.float32)
+        _pixels_kernel(
+            np.ascontiguousarray(z, np.float32), lb, zbf, near, uniform, cell_near, int(s), tol, own_pref,
+            pl_arr, float(cfg.plane_distance_m), float(fx), float(fy), float(cx), float(cy), out,
+        )  # fmt: skip
+        return out
     near = cv2.dilate((lb > 0).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     # cells whose 3x3 neighbourhood is one label: their matching pixels need no neighbour search
     wp = w + 2
@@ -102,19 +151,10 @@ def pixel_labels(
             uniform &= lp2[di : di + h, dj : dj + w] == lb
     # only cells close to a removed plane are tested per pixel
     cell_near = np.zeros((h, w), bool)
-    px, py, pz = pts
     for pl in planes:
         d = np.abs(px * pl.normal[0] + py * pl.normal[1] + pz * pl.normal[2] + pl.offset)
-        cell_near |= d < 3 * cfg.plane_distance_m + cfg.block_depth_std()
+        cell_near |= d < lim
     cell_near = cv2.dilate(cell_near.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    if cfg.compiled and HAVE_NUMBA:
-        pl_arr = np.array([[*p.normal, p.offset] for p in planes], np.float64).reshape(-1, 4)
-        zbf = np.where(lb > 0, zb, np.inf).astype(np.float32)
-        _pixels_kernel(
-            np.ascontiguousarray(z, np.float32), lb, zbf, near, uniform, cell_near, int(s), tol, own_pref,
-            pl_arr, float(cfg.plane_distance_m), float(fx), float(fy), float(cx), float(cy), out,
-        )  # fmt: skip
-        return out
     bi, bj = np.nonzero(near)
     dy, dx = np.divmod(np.arange(s * s), s)
     v = (bi[:, None] * s + dy[None, :]).ravel()
@@ -214,7 +254,11 @@ def fill_empty(
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) `fill_empty`'s kernel."""
+    """Compile (or load from numba's cache) `fill_empty`'s kernels and the cell masks' one."""
+    if not HAVE_NUMBA:
+        return
+    lb, f, b = np.ones((2, 2), np.uint16), np.zeros((2, 2), np.float32), np.empty((2, 2), bool)
+    _prep_kernel(lb, f, f, f, np.zeros((1, 4)), 0.1, b, b.copy(), b.copy())
     a = np.zeros((2, 2), np.uint16)
     fill_empty(a, a + 1, np.zeros((2, 2), bool))
     fill_empty(a, a[:1, :1] + 1, np.zeros((2, 2), bool), (2, 2))

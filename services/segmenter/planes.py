@@ -39,6 +39,13 @@ def _clamp(a: np.ndarray, n: int) -> np.ndarray:
     return np.minimum(np.maximum(a, 0), n - 1)
 
 
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """np.cross of (N, 3) rows, the same products and differences without its axis handling (~20 us a call)."""
+    u0, u1, u2 = u[:, 0], u[:, 1], u[:, 2]
+    v0, v1, v2 = v[:, 0], v[:, 1], v[:, 2]
+    return np.stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0], 1)
+
+
 def ransac_planes(
     pts: np.ndarray,
     normals: np.ndarray,
@@ -82,7 +89,7 @@ def ransac_planes(
         third = pos[_clamp(fi + off[1, 0], h) * w + _clamp(fj + off[1, 1], w)]
         good = (second >= 0) & (third >= 0)
         a, b, c = pts[first], pts[np.maximum(second, 0)], pts[np.maximum(third, 0)]
-        hyp = np.cross(b - a, c - a)
+        hyp = _cross(b - a, c - a)
         norm = np.linalg.norm(hyp, axis=1, keepdims=True)
         norm[(norm[:, 0] < 1e-9) | ~good] = np.inf
         hyp = (hyp / norm).astype(np.float32)
