@@ -131,7 +131,9 @@ class RefinedMethod:
     def keep(self, kept: G.Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> G.Kept:
         if not cfg.support_filter:
             return kept
-        return G.flat_support_filter(G.support_filter(kept, n, cells, planes, cfg), n, cells, cfg)
+        kept = G.stripe_filter(kept, n, cells, cfg)  # (before the support vote: stripes do not vote)
+        kept = G.remnant_filter(G.support_filter(kept, n, cells, planes, cfg), n, cells, planes, cfg)
+        return G.flat_support_filter(kept, n, cells, cfg)
 
 
 def _grazing(cells: Cells, cfg: SegmenterConfig) -> float:

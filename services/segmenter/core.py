@@ -81,6 +81,13 @@ class SegmenterConfig(BaseModel):
     support_filter: bool = Field(True, description="keep clusters standing on the largest plane (refined)")
     support_max_gap_m: float = Field(0.25, gt=0, description="a cluster's lowest point at most this above it")
     support_touch_m: float = Field(0.03, gt=0, description="the support is the plane most clusters touch so")
+    support_rise_m: float = Field(0.01, ge=0, description="... and rise from (mean height above their lowest)")
+    stripe_width_cells: float = Field(2.0, ge=0, description="dot patterns: drop stripes this thin; 0 = off")
+    stripe_min_cells: float = Field(6.0, ge=1, description="... and at least this long (cells)")
+    remnant_spread: float = Field(
+        1.5, ge=0, description="dot patterns: drop clusters within this x plane_distance_m of removed planes; 0=off"
+    )
+    remnant_corner_share: float = Field(0.2, gt=0, le=1, description="... a crease: this share by each of two")
     fragment_points: int = Field(
         400, ge=0, description="clusters below this (pixels) merge into a touching neighbour"
     )
@@ -101,7 +108,7 @@ class SegmenterConfig(BaseModel):
     support_planes: int = Field(4, ge=0, le=20, description="bounding planes removed beyond max_planes")
     support_plane_min_share: float = Field(0.02, gt=0, le=1, description="a support plane holds this share")
     support_min_extent_m: float = Field(0.3, ge=0, description="... and spans at least this")
-    support_min_width_m: float = Field(0.1, ge=0, description="a flat cluster this wide both ways is support")
+    support_min_width_m: float = Field(0.1, ge=0, description="support (a plane, a flat cluster) is this wide both ways")
     support_flat_rms_m: float = Field(
         0.006, ge=0, description="... if flatter than this (RMS off its plane); 0 = keep flat clusters"
     )
@@ -114,6 +121,9 @@ class SegmenterConfig(BaseModel):
         0.1, ge=0, le=1, description="... if at most this share of that plane lies before the candidate"
     )
     support_wall_extent_m: float = Field(0.4, ge=0, description="... or if its main piece spans this")
+    support_layer_m: float = Field(
+        0.04, ge=0, description="a candidate this close in front of a parallel removed plane lies on it; 0=off"
+    )
     support_parallel_deg: float = Field(
         30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )

@@ -195,12 +195,65 @@ def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
         low = np.full(n, np.inf, np.float32)
         np.minimum.at(low, ls, hs.astype(np.float32))
         ok = kept.keep & (mean_h > 0) & (low < cfg.support_max_gap_m)
-        # clusters that touch it first (objects stand on a floor or a board, few touch a wall), then pixels:
-        # a long strip below a board near a side wall must not make the wall the support
-        score = (int(np.count_nonzero(ok & (low < cfg.support_touch_m))), float(counts[ok].sum()))
+        # clusters that stand on it first (objects stand on a floor or a board, few touch a wall), then
+        # pixels: a long strip below a board near a side wall must not make the wall the support, nor the
+        # crease cells along a wall (touching it but hardly rising from it) outvote the objects on a board
+        stand = ok & (low < cfg.support_touch_m) & (mean_h - low > cfg.support_rise_m)
+        score = (int(np.count_nonzero(stand)), float(counts[ok].sum()))
         if best_score is None or score > best_score:
             best, best_score = ok, score
     return Kept(best, kept.sel, ls)
+
+
+def stripe_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) -> Kept:
+    """Under a dot pattern, drop stripes: clusters at most `stripe_width_cells` cells wide on average (their
+    cell count over their length on the grid) and at least `stripe_min_cells` long. A surface seen at a
+    grazing angle (a shelf's board, the underside of the shelf above) and the crease where two walls meet
+    fall apart in rows of cells there, each one cell tall; objects are wider than two cells (~2 cm)."""
+    if not cells.dots or cfg.stripe_width_cells <= 0 or len(kept.ls) == 0:
+        return kept
+    ls = kept.ls
+    idx = np.flatnonzero(kept.sel)
+    r, c = np.divmod(idx, cells.shape[1])
+    cnt = np.maximum(np.bincount(ls, minlength=n), 1)
+    mr, mc = (np.bincount(ls, weights=x.astype(np.float64), minlength=n) / cnt for x in (r, c))
+    vrr = np.bincount(ls, weights=(r - mr[ls]) ** 2, minlength=n) / cnt
+    vcc = np.bincount(ls, weights=(c - mc[ls]) ** 2, minlength=n) / cnt
+    vrc = np.bincount(ls, weights=(r - mr[ls]) * (c - mc[ls]), minlength=n) / cnt
+    lam = (vrr + vcc) / 2 + np.sqrt(((vrr - vcc) / 2) ** 2 + vrc**2)  # the larger eigenvalue
+    length = np.sqrt(12 * lam) + 1  # a uniform run of L cells has variance (L^2 - 1) / 12
+    stripe = (length >= cfg.stripe_min_cells) & (cnt < cfg.stripe_width_cells * length)
+    return Kept(kept.keep & ~stripe, kept.sel, ls)
+
+
+def remnant_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> Kept:
+    """Under a dot pattern, drop what is left of the removed planes: clusters lying in one (their cells' mean
+    distance to it under `plane_distance_m`, and their spread under `remnant_spread` times that), and the
+    creases where two of them meet (a bin's corners, the seam of a wall and its floor), whose cells are nearly
+    all within `remnant_spread` x `plane_distance_m` of a removed plane, a share `remnant_corner_share` of
+    them by each of two planes. The RANSAC inliers miss them, their normals being bent or their cells noisy."""
+    if not cells.dots or not planes or cfg.remnant_spread <= 0 or len(kept.ls) == 0:
+        return kept
+    ls, sel = kept.ls, kept.sel
+    cnt = np.maximum(np.bincount(ls, minlength=n), 1)
+    near_lim = cfg.remnant_spread * cfg.plane_distance_m
+    c = [p.ravel()[sel] for p in cells.pts]
+    near_any = np.zeros(len(ls), bool)
+    on = np.zeros(n, bool)
+    near_counts = []
+    for pl in planes:
+        h = c[0] * np.float32(pl.normal[0]) + c[1] * np.float32(pl.normal[1]) + c[2] * np.float32(pl.normal[2])
+        h += np.float32(pl.offset)
+        mean = np.bincount(ls, weights=h, minlength=n) / cnt
+        rms = np.sqrt(np.bincount(ls, weights=h * h, minlength=n) / cnt)
+        on |= (np.abs(mean) < cfg.plane_distance_m) & (rms < near_lim)
+        near = np.abs(h) < near_lim
+        near_any |= near
+        near_counts.append(np.bincount(ls[near], minlength=n))
+    share_any = np.bincount(ls[near_any], minlength=n) / cnt
+    by_plane = np.sort(np.stack(near_counts), axis=0) / cnt  # ascending over planes
+    crease = (share_any >= 1 - cfg.remnant_corner_share / 2) & (by_plane[-2] >= cfg.remnant_corner_share)
+    return Kept(kept.keep & ~on & ~crease, kept.sel, ls)
 
 
 def flat_support_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) -> Kept:

@@ -139,9 +139,15 @@ def ransac_planes(
 
 def _extent(q: np.ndarray) -> float:
     """Length of a point set along its main axis."""
-    ax = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][0]
-    proj = q @ ax.astype(np.float32)
-    return float(proj.max() - proj.min())
+    return _sides(q)[0]
+
+
+def _sides(q: np.ndarray) -> tuple[float, float]:
+    """Length of a point set along its main axis and its width along the second one."""
+    axes = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][:2]
+    proj = q @ axes.T.astype(np.float32)
+    side = proj.max(0) - proj.min(0)
+    return float(side[0]), float(side[1]) if len(side) > 1 else 0.0
 
 
 def _main_piece(sel: np.ndarray, flat_idx: np.ndarray, grid_shape: tuple[int, int]) -> np.ndarray:
@@ -177,6 +183,12 @@ def _bounding(
     floor under a table behind a layer of flat objects on it)."""
     if _extent(pts[sel]) < cfg.support_min_extent_m:
         return False
+    main = _main_piece(sel, flat_idx, grid_shape)
+    main_len, main_width = _sides(pts[main])
+    if main_width < cfg.support_min_width_m:  # the side of a pipe or a stick: long, but a band
+        return False
+    if _layer_on(pts[main], pn, planes, cfg):
+        return False
     rest = ~sel  # removed planes count: an object's face has its (removed) floor behind it
     n_rest = int(rest.sum())
     if n_rest == 0:
@@ -190,7 +202,22 @@ def _bounding(
         n_front = np.bincount(pid[(d > 0.03) & (pid >= 0)], minlength=len(planes))
         one_side = n_front <= cfg.support_front_share * (n_back + n_front)
         if not one_side.all():  # a wall larger than any object may cross a floor on both sides
-            one_side |= _extent(pts[_main_piece(sel, flat_idx, grid_shape)]) >= cfg.support_wall_extent_m
+            one_side |= main_len >= cfg.support_wall_extent_m
         crossing = cos < np.cos(np.deg2rad(cfg.support_parallel_deg))
         behind &= ~np.r_[crossing & one_side, False][pid]  # (index -1: no plane)
     return int(behind.sum()) <= cfg.support_max_behind_share * n_rest
+
+
+def _layer_on(q: np.ndarray, pn: np.ndarray, planes: list[Plane], cfg: SegmenterConfig) -> bool:
+    """A candidate parallel to a removed plane and lying just in front of it (within `support_layer_m`) is a
+    layer on that support: a cloth, a plate or a book lying flat on a bin's floor or a shelf's board."""
+    if cfg.support_layer_m <= 0:
+        return False
+    cos_par = np.cos(np.deg2rad(cfg.support_parallel_deg))
+    for p in planes:
+        if abs(float(p.normal @ pn)) < cos_par:
+            continue
+        d = float(np.median(q[:: max(1, len(q) // 500)] @ p.normal.astype(np.float32) + np.float32(p.offset)))
+        if cfg.plane_distance_m / 2 < d < cfg.support_layer_m:
+            return True
+    return False
