@@ -28,6 +28,7 @@ class Cells:
     fx: float = 0.0  # focal length in pixels (a cell is s * z / fx metres wide)
     sparse: bool = False  # sparse depth: cells accept fewer readings (`min_valid_share`)
     dots: bool = False  # the depth is a dot pattern (`dot_pattern`)
+    rgb: np.ndarray | None = None  # (h, w, 3) mean colour (colour.py's cuts)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -104,7 +105,7 @@ def make_cells(
         sparse = bool(lims[0] < cfg.min_block_valid_share)
         if sparse:
             px, py = _sparse_centres(z, s, h, w, share, zb, ok, fx, fy, cx, cy)
-        return Cells(s, share, zb, ib, ok, (px, py, zb), fx, sparse, sparse and dot_pattern(share))
+        return Cells(s, share, zb, ib, ok, (px, py, zb), fx, sparse, sparse and dot_pattern(share), rgb)
     rgb = rgb.astype(np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
         zb = zs / share
@@ -118,7 +119,7 @@ def make_cells(
     sparse = bool(lims[0] < cfg.min_block_valid_share)
     if sparse:
         pts = (*_sparse_centres(z, s, h, w, share, zb, ok, fx, fy, cx, cy), zb)
-    return Cells(s, share, zb, ib, ok, pts, fx, sparse, sparse and dot_pattern(share))
+    return Cells(s, share, zb, ib, ok, pts, fx, sparse, sparse and dot_pattern(share), rgb)
 
 
 def _sparse_centres(

@@ -24,6 +24,7 @@ import numpy as np
 
 from services.segmenter import grow as G
 from services.segmenter.cells import Cells, choose_block_px, make_cells, min_valid_share
+from services.segmenter.colour import colour_cuts
 from services.segmenter.connect import paper_links, refined_links
 from services.segmenter.jit import HAVE_NUMBA
 from services.segmenter.normals import block_normals, smooth_normals
@@ -50,6 +51,7 @@ class BlockResult:
         None  # per-cell arrays for inspection (labels before filtering, ...)
     )
     slices: list | None = None  # per label: pixel window (slice, slice) that holds its mask
+    hole_close_px: int | None = None  # the masks' closing kernel for this frame, if not the config's
 
 
 class ConditionalMethod(Protocol):
@@ -120,7 +122,9 @@ class RefinedMethod:
         return self.normals(cells, active, cfg), np.where(active, cells.intensity, np.nan).astype(np.float32)
 
     def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
-        return refined_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg))
+        eh, dh, ev, dv = refined_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg))
+        eh, ev = colour_cuts(cells.rgb, eh, ev, cfg)
+        return eh, dh, ev, dv
 
     def merge(
         self, cl: G.Clusters, cells: Cells, active: np.ndarray, dh: np.ndarray, dv: np.ndarray, fx: float,
@@ -201,14 +205,19 @@ def segment_blocks(
     timings["filter"] = clock.lap()
 
     labels = pixel_labels(z, lb, cells.zb, cells.s, planes, cells.pts, fx, fy, cx, cy, cfg)
+    close_px = None
     if min_valid_share(cells.share, cfg) < cfg.min_block_valid_share:  # sparse depth (refined)
-        labels = fill_sparse(labels, valid, lb, cells.s, cfg.sparse_fill_px)
+        close_px = max(cfg.hole_close_px, cfg.sparse_close_px)  # the gaps between dots, not just specks
+        labels = fill_sparse(labels, valid, lb, cells.s, cfg.sparse_fill_px, color, cfg.sparse_guided_px,
+                             cfg.sparse_edge_step)  # fmt: skip
     slices = label_windows(lb, cells.s)  # a label's pixels lie within one cell of its cells
     timings["pixels"] = clock.lap()
     kept_cells = None
     if cfg.keep_cells:
         kept_cells = {"clusters": clusters.lab, "sizes": clusters.sizes, "active": active, "kept": lb}
-    return BlockResult(labels, cells.s, planes, num_raw, num_dropped, truncated, timings, kept_cells, slices)
+    return BlockResult(
+        labels, cells.s, planes, num_raw, num_dropped, truncated, timings, kept_cells, slices, close_px
+    )
 
 
 def warm_up_kernels() -> None:

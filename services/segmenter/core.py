@@ -73,6 +73,9 @@ class SegmenterConfig(BaseModel):
     colour_cut_threshold: float = Field(
         0.0, ge=0, description="cut any edge with a larger intensity step; 0=off"
     )
+    colour_split: float = Field(
+        0.0, ge=0, description="cut links across a chromaticity step above this (services/segmenter/colour.py); 0=off"
+    )
     grazing_steps: float = Field(
         2.0, ge=0, description="dot patterns: C_d and normals accept steps up to this x sigma_d between alike ones; <=1 off"
     )
@@ -130,7 +133,10 @@ class SegmenterConfig(BaseModel):
     # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
     sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")
     dense_share: float = Field(0.8, gt=0, le=1, description="frames at least this dense keep the fixed rule")
-    sparse_fill_px: int = Field(2, ge=0, le=16, description="labels grow this far into pixels without depth")
+    sparse_fill_px: int = Field(3, ge=0, le=16, description="labels grow this far into pixels without depth")
+    sparse_close_px: int = Field(9, ge=0, le=63, description="... and masks close gaps this wide (hole_close_px)")
+    sparse_guided_px: int = Field(0, ge=0, le=16, description="... and this much further short of colour edges")
+    sparse_edge_step: float = Field(24.0, ge=0, description="... a colour edge: a channel step above this in 3x3")
 
     # cluster size limits
     min_cluster_points: int = Field(150, ge=1, description="pixels with depth")
@@ -307,6 +313,8 @@ class Segmenter:
 
                 res = segment_blocks(z, valid, color, intr.fx, intr.fy, intr.cx, intr.cy, cfg, rng, clock)
                 labels, slices = res.labels, res.slices
+                if res.hole_close_px is not None and res.hole_close_px != cfg.hole_close_px:
+                    cfg = cfg.model_copy(update={"hole_close_px": res.hole_close_px})  # (sparse depth)
                 timings.update(res.timings_ms)
                 info = {"planes": len(res.planes), "truncated": res.num_truncated, "block_px": res.block}
             pset.proposals = build_proposals(labels, frame, z, cfg, clock, rng, slices)
