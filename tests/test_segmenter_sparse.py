@@ -106,11 +106,6 @@ def _shelf_frame(seed: int) -> tuple[Frame, np.ndarray]:
     return Frame(camera_id="t", seq=0, intrinsics=intr, color=res.color, depth=res.depth_mm()), res.instance
 
 
-@pytest.mark.xfail(
-    reason="passed on its branch's machine state, fails on main and on a clean run of the branch: the block "
-    "on the board is lost (issue 13, open)",
-    strict=False,
-)
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_an_object_on_a_shelf_board_seen_at_a_grazing_angle(seed):
     frame, inst = _shelf_frame(seed)
@@ -155,3 +150,56 @@ def test_dot_patterns_are_told_from_a_dense_sensor_s_holes():
     holes[10:30, 20:50] = 0  # a dark object without depth
     holes[40:, :] = 0.5  # and a far noisy band
     assert dot_pattern(share) and not dot_pattern(holes)
+
+
+def _grid_cells(lab: np.ndarray, dots: bool = True):
+    """Cells of a flat grid 1 cm apart at 0.5 m (the floor z = 0.5 m faces the camera) and a Kept over `lab`."""
+    from services.segmenter.cells import Cells
+    from services.segmenter.grow import Kept
+
+    h, w = lab.shape
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32) * 0.01
+    z = np.full((h, w), 0.5, np.float32)
+    cells = Cells(8, np.full((h, w), 0.27, np.float32), z, np.zeros((h, w), np.float32), np.ones((h, w), bool),
+                  (x, y, z), fx=800.0, sparse=True, dots=dots)  # fmt: skip
+    sel = (lab > 0).ravel()
+    keep = np.zeros(lab.max() + 1, bool)
+    keep[1:] = True
+    return cells, Kept(keep, sel, lab.ravel()[sel])
+
+
+def test_stripes_and_plane_remnants_are_dropped_under_a_dot_pattern():
+    """A one-cell-tall row (a board seen at a grazing angle falls apart in them) goes, a block stays; a
+    cluster lying in a removed plane goes, one standing 5 cm in front of it stays; dense frames keep all."""
+    from services.segmenter.grow import remnant_filter, stripe_filter
+    from services.segmenter.planes import Plane
+
+    lab = np.zeros((20, 30), np.int32)
+    lab[2, 3:20] = 1  # a stripe
+    lab[8:14, 5:12] = 2  # a block
+    cells, kept = _grid_cells(lab)
+    assert stripe_filter(kept, 3, cells, SegmenterConfig()).keep.tolist() == [False, False, True]
+    dense, kept_d = _grid_cells(lab, dots=False)
+    assert stripe_filter(kept_d, 3, dense, SegmenterConfig()).keep.tolist() == [False, True, True]
+    on_it = Plane(np.array([0.0, 0.0, -1.0]), 0.5, 100)  # z = 0.5: cluster 2 lies in it
+    before = Plane(np.array([0.0, 0.0, -1.0]), 0.55, 100)  # z = 0.55: 5 cm behind both
+    assert remnant_filter(kept, 3, cells, [on_it], SegmenterConfig()).keep.tolist() == [False, False, False]
+    assert remnant_filter(kept, 3, cells, [before], SegmenterConfig()).keep.tolist() == [False, True, True]
+
+
+def test_colour_cuts_split_a_colour_edge_and_keep_specks_and_dark_cells():
+    from services.segmenter.colour import colour_cuts
+
+    h, w = 8, 12
+    rgb = np.full((h, w, 3), (200, 80, 20), np.uint8)  # orange
+    rgb[:, 6:] = (170, 150, 220)  # lilac from column 6: a glove on a cloth
+    rgb[2, 2] = (20, 200, 40)  # a one-cell speck of texture
+    rgb[6:, :] = (10, 5, 30)  # too dark to tell colours apart
+    rgb[6:, 6:] = (5, 20, 10)
+    eh, ev = np.ones((h, w - 1), bool), np.ones((h - 1, w), bool)
+    ch, cv = colour_cuts(rgb, eh, ev, SegmenterConfig(colour_split=0.08))
+    assert not ch[:6, 5].any()  # the edge between columns 5 and 6 is cut
+    assert ch[:6, :5].all() and ch[:6, 6:].all() and ch[6:].all()  # speck and dark rows keep their links
+    assert cv.all()
+    off = colour_cuts(rgb, eh, ev, SegmenterConfig())
+    assert off[0].all() and off[1].all()  # off by default

@@ -251,8 +251,10 @@ def remnant_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
         near_any |= near
         near_counts.append(np.bincount(ls[near], minlength=n))
     share_any = np.bincount(ls[near_any], minlength=n) / cnt
-    by_plane = np.sort(np.stack(near_counts), axis=0) / cnt  # ascending over planes
-    crease = (share_any >= 1 - cfg.remnant_corner_share / 2) & (by_plane[-2] >= cfg.remnant_corner_share)
+    crease = np.zeros(n, bool)
+    if len(planes) >= 2:
+        by_plane = np.sort(np.stack(near_counts), axis=0) / cnt  # ascending over planes
+        crease = (share_any >= 1 - cfg.remnant_corner_share / 2) & (by_plane[-2] >= cfg.remnant_corner_share)
     return Kept(kept.keep & ~on & ~crease, kept.sel, ls)
 
 
