@@ -111,7 +111,7 @@ class SegmenterConfig(BaseModel):
     support_planes: int = Field(4, ge=0, le=20, description="bounding planes removed beyond max_planes")
     support_plane_min_share: float = Field(0.02, gt=0, le=1, description="a support plane holds this share")
     support_min_extent_m: float = Field(0.3, ge=0, description="... and spans at least this")
-    support_min_width_m: float = Field(0.1, ge=0, description="support (a plane, a flat cluster) is this wide both ways")
+    support_min_width_m: float = Field(0.1, ge=0, description="a flat cluster this wide both ways is support")
     support_flat_rms_m: float = Field(
         0.006, ge=0, description="... if flatter than this (RMS off its plane); 0 = keep flat clusters"
     )
@@ -124,6 +124,7 @@ class SegmenterConfig(BaseModel):
         0.1, ge=0, le=1, description="... if at most this share of that plane lies before the candidate"
     )
     support_wall_extent_m: float = Field(0.4, ge=0, description="... or if its main piece spans this")
+    support_band_width_m: float = Field(0.05, ge=0, description="a support plane's main piece is this wide")
     support_layer_m: float = Field(
         0.04, ge=0, description="a candidate this close in front of a parallel removed plane lies on it; 0=off"
     )

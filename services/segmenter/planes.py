@@ -185,7 +185,7 @@ def _bounding(
         return False
     main = _main_piece(sel, flat_idx, grid_shape)
     main_len, main_width = _sides(pts[main])
-    if main_width < cfg.support_min_width_m:  # the side of a pipe or a stick: long, but a band
+    if main_width < cfg.support_band_width_m:  # the side of a pipe or a stick: long, but a band
         return False
     if _layer_on(pts[main], pn, planes, cfg):
         return False
