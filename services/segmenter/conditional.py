@@ -183,7 +183,7 @@ def segment_blocks(
     idx_ok = np.flatnonzero(cells.ok)
     p_ok = np.stack([c.ravel()[idx_ok] for c in cells.pts], 1)
     n_ok = np.stack([c.ravel()[idx_ok] for c in nrm], 1)
-    planes, on_plane = ransac_planes(p_ok, n_ok, (h, w), idx_ok, cfg, rng)
+    planes, on_plane = ransac_planes(p_ok, n_ok, (h, w), idx_ok, cfg, rng, cells.dots)
     active = np.zeros(h * w, bool)
     active[idx_ok[~on_plane]] = True
     active = active.reshape(h, w)

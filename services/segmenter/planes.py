@@ -46,6 +46,7 @@ def ransac_planes(
     flat_idx: np.ndarray,
     cfg: SegmenterConfig,
     rng: np.random.Generator,
+    dots: bool = False,
 ) -> tuple[list[Plane], np.ndarray]:
     """Remove large planes one after another; returns the planes and the per-point 'on a plane' flags.
 
@@ -126,7 +127,7 @@ def ransac_planes(
             if not support_phase:  # the large planes first (a floor seen past a wall is behind the wall)
                 support_phase = True
                 continue
-            if not _bounding(pts, sel, plane_id, planes, pn, po, cfg, flat_idx, grid_shape):
+            if not _bounding(pts, sel, plane_id, planes, pn, po, cfg, flat_idx, grid_shape, dots):
                 tried |= sel
                 continue
         if support_phase:  # a rejected candidate may bound the scene once what lay behind it is gone
@@ -174,6 +175,7 @@ def _bounding(
     cfg: SegmenterConfig,
     flat_idx: np.ndarray,
     grid_shape: tuple[int, int],
+    dots: bool = False,
 ) -> bool:
     """A support plane: one piece wide enough (`_main_piece`: a box's face and a can's front side by side are
     not), and (almost) nothing behind it. Cells of a removed plane that crosses the candidate (a shelf's front
@@ -185,9 +187,9 @@ def _bounding(
         return False
     main = _main_piece(sel, flat_idx, grid_shape)
     main_len, main_width = _sides(pts[main])
-    if main_width < cfg.support_band_width_m:  # the side of a pipe or a stick: long, but a band
-        return False
-    if _layer_on(pts[main], pn, planes, cfg):
+    # under a dot pattern (only there: on a D435's dense frames they cost 8 points of overlap F): the side
+    # of a pipe or a stick is long but a band, and a cloth lying on the floor is a layer on it
+    if dots and (main_width < cfg.support_band_width_m or _layer_on(pts[main], pn, planes, cfg)):
         return False
     rest = ~sel  # removed planes count: an object's face has its (removed) floor behind it
     n_rest = int(rest.sum())
