@@ -7,8 +7,11 @@
 3. planes.py  - RANSAC removal of large planes;
 4. connect.py - the connectability test on every horizontal and vertical cell pair: the paper's rule
                 C = C_d AND (C_s OR C_c), or the refined rule beside it;
-5. grow.py    - connected components of the cell graph, fragment merging, size and support filters;
-6. pixels.py  - back to pixel masks that follow depth edges to the pixel.
+   colour.py  - (refined, optional) colour cuts: no links across a chromaticity edge;
+5. grow.py    - connected components of the cell graph, fragment merging, size and support filters (under
+                a dot pattern also stripes and what is left of the removed planes);
+6. pixels.py  - back to pixel masks that follow depth edges to the pixel (sparse.py: over the gaps between
+                dots).
 
 What differs between "paper" and "refined" is one `ConditionalMethod` object, chosen once per frame from the
 config (`method_for`). The cell loops have numba kernels (`cache=True`) with the same results as the numpy

@@ -6,8 +6,10 @@ With `support_planes` > 0 (refined) smaller planes are removed too when they bou
 shelf's walls, a floor seen past an object. Such a plane holds at least `support_plane_min_share` of the
 cells, spans at least `support_min_extent_m`, and hardly anything lies behind it (at most
 `support_max_behind_share` of the other cells, removed ones included, more than 3 cm behind it): an
-object's face always has its support (the floor, a wall) behind it, a wall does not. A rejected plane's cells seed no
-further hypotheses."""
+object's face always has its support (the floor, a wall) behind it, a wall does not. Under a dot pattern its main
+piece is also at least `support_band_width_m` wide (a pipe's side is a long band) and it is no layer lying just
+in front of a parallel removed plane (`support_layer_m`: a cloth on a bin's floor). A rejected plane's cells
+seed no further hypotheses."""
 
 from __future__ import annotations
 
