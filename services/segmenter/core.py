@@ -123,6 +123,7 @@ class SegmenterConfig(BaseModel):
     support_front_share: float = Field(
         0.1, ge=0, le=1, description="... if at most this share of that plane lies before the candidate"
     )
+    support_layer_ring: float = Field(0.4, ge=0, le=1, description="... and that plane is this share around it")
     support_wall_extent_m: float = Field(0.4, ge=0, description="... or if its main piece spans this")
     support_band_width_m: float = Field(0.05, ge=0, description="a support plane's main piece is this wide")
     support_layer_m: float = Field(

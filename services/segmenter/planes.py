@@ -191,7 +191,9 @@ def _bounding(
     main_len, main_width = _sides(pts[main])
     # under a dot pattern (only there: on a D435's dense frames they cost 8 points of overlap F): the side
     # of a pipe or a stick is long but a band, and a cloth lying on the floor is a layer on it
-    if dots and (main_width < cfg.support_band_width_m or _layer_on(pts[main], pn, planes, cfg)):
+    if dots and main_width < cfg.support_band_width_m:
+        return False
+    if dots and _layer_on(pts, main, pn, planes, plane_id, cfg, flat_idx, grid_shape):
         return False
     rest = ~sel  # removed planes count: an object's face has its (removed) floor behind it
     n_rest = int(rest.sum())
@@ -212,16 +214,35 @@ def _bounding(
     return int(behind.sum()) <= cfg.support_max_behind_share * n_rest
 
 
-def _layer_on(q: np.ndarray, pn: np.ndarray, planes: list[Plane], cfg: SegmenterConfig) -> bool:
-    """A candidate parallel to a removed plane and lying just in front of it (within `support_layer_m`) is a
-    layer on that support: a cloth, a plate or a book lying flat on a bin's floor or a shelf's board."""
-    if cfg.support_layer_m <= 0:
+def _layer_on(
+    pts: np.ndarray, main: np.ndarray, pn: np.ndarray, planes: list[Plane], plane_id: np.ndarray,
+    cfg: SegmenterConfig, flat_idx: np.ndarray, grid_shape: tuple[int, int],
+) -> bool:  # fmt: skip
+    """A candidate parallel to a removed plane, lying just in front of it (within `support_layer_m`) and
+    bordered by it in the image (a share `support_layer_ring` of the removed cells around its main piece) is a
+    layer on that support: a cloth, a plate or a book lying flat on a bin's floor or a shelf's board. A bin's
+    floor just above the room's floor is no layer: its walls and objects, not the room's floor, border it."""
+    if cfg.support_layer_m <= 0 or not planes:
         return False
+    h, w = grid_shape
+    img = np.zeros(h * w, np.uint8)
+    img[flat_idx[main]] = 1
+    img = img.reshape(h, w)
+    ring = (cv2.dilate(img, _K3, iterations=2) > 0) & (img == 0)
+    pid = np.full(h * w, -1, np.int32)
+    pid[flat_idx] = plane_id
+    around = pid.reshape(h, w)[ring]
+    around = around[around >= 0]
+    if len(around) == 0:
+        return False
+    share = np.bincount(around, minlength=len(planes)) / max(int(ring.sum()), 1)  # of all cells around
+    q = pts[main]
+    q = q[:: max(1, len(q) // 500)]
     cos_par = np.cos(np.deg2rad(cfg.support_parallel_deg))
-    for p in planes:
-        if abs(float(p.normal @ pn)) < cos_par:
+    for k, p in enumerate(planes):
+        if abs(float(p.normal @ pn)) < cos_par or share[k] < cfg.support_layer_ring:
             continue
-        d = float(np.median(q[:: max(1, len(q) // 500)] @ p.normal.astype(np.float32) + np.float32(p.offset)))
+        d = float(np.median(q @ p.normal.astype(np.float32) + np.float32(p.offset)))
         if cfg.plane_distance_m / 2 < d < cfg.support_layer_m:
             return True
     return False
