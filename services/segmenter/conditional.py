@@ -7,8 +7,11 @@
 3. planes.py  - RANSAC removal of large planes;
 4. connect.py - the connectability test on every horizontal and vertical cell pair: the paper's rule
                 C = C_d AND (C_s OR C_c), or the refined rule beside it;
-5. grow.py    - connected components of the cell graph, fragment merging, size and support filters;
-6. pixels.py  - back to pixel masks that follow depth edges to the pixel.
+   colour.py  - (refined, optional) colour cuts: no links across a chromaticity edge;
+5. grow.py    - connected components of the cell graph, fragment merging, size and support filters (under
+                a dot pattern also stripes and what is left of the removed planes);
+6. pixels.py  - back to pixel masks that follow depth edges to the pixel (sparse.py: over the gaps between
+                dots).
 
 What differs between "paper" and "refined" is one `ConditionalMethod` object, chosen once per frame from the
 config (`method_for`). The cell loops have numba kernels (`cache=True`) with the same results as the numpy
@@ -24,6 +27,7 @@ import numpy as np
 
 from services.segmenter import grow as G
 from services.segmenter.cells import Cells, choose_block_px, make_cells, min_valid_share
+from services.segmenter.colour import colour_cuts
 from services.segmenter.connect import paper_links, refined_links
 from services.segmenter.jit import HAVE_NUMBA
 from services.segmenter.normals import block_normals, smooth_normals
@@ -50,6 +54,7 @@ class BlockResult:
         None  # per-cell arrays for inspection (labels before filtering, ...)
     )
     slices: list | None = None  # per label: pixel window (slice, slice) that holds its mask
+    hole_close_px: int | None = None  # the masks' closing kernel for this frame, if not the config's
 
 
 class ConditionalMethod(Protocol):
@@ -120,7 +125,9 @@ class RefinedMethod:
         return self.normals(cells, active, cfg), np.where(active, cells.intensity, np.nan).astype(np.float32)
 
     def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
-        return refined_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg))
+        eh, dh, ev, dv = refined_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg))
+        eh, ev = colour_cuts(cells.rgb, eh, ev, cfg)
+        return eh, dh, ev, dv
 
     def merge(
         self, cl: G.Clusters, cells: Cells, active: np.ndarray, dh: np.ndarray, dv: np.ndarray, fx: float,
@@ -131,7 +138,9 @@ class RefinedMethod:
     def keep(self, kept: G.Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> G.Kept:
         if not cfg.support_filter:
             return kept
-        return G.flat_support_filter(G.support_filter(kept, n, cells, planes, cfg), n, cells, cfg)
+        kept = G.stripe_filter(kept, n, cells, cfg)  # (before the support vote: stripes do not vote)
+        kept = G.remnant_filter(G.support_filter(kept, n, cells, planes, cfg), n, cells, planes, cfg)
+        return G.flat_support_filter(kept, n, cells, cfg)
 
 
 def _grazing(cells: Cells, cfg: SegmenterConfig) -> float:
@@ -177,7 +186,7 @@ def segment_blocks(
     idx_ok = np.flatnonzero(cells.ok)
     p_ok = np.stack([c.ravel()[idx_ok] for c in cells.pts], 1)
     n_ok = np.stack([c.ravel()[idx_ok] for c in nrm], 1)
-    planes, on_plane = ransac_planes(p_ok, n_ok, (h, w), idx_ok, cfg, rng)
+    planes, on_plane = ransac_planes(p_ok, n_ok, (h, w), idx_ok, cfg, rng, cells.dots)
     active = np.zeros(h * w, bool)
     active[idx_ok[~on_plane]] = True
     active = active.reshape(h, w)
@@ -199,14 +208,19 @@ def segment_blocks(
     timings["filter"] = clock.lap()
 
     labels = pixel_labels(z, lb, cells.zb, cells.s, planes, cells.pts, fx, fy, cx, cy, cfg)
+    close_px = None
     if min_valid_share(cells.share, cfg) < cfg.min_block_valid_share:  # sparse depth (refined)
-        labels = fill_sparse(labels, valid, lb, cells.s, cfg.sparse_fill_px)
+        close_px = max(cfg.hole_close_px, cfg.sparse_close_px)  # the gaps between dots, not just specks
+        labels = fill_sparse(labels, valid, lb, cells.s, cfg.sparse_fill_px, color, cfg.sparse_guided_px,
+                             cfg.sparse_edge_step)  # fmt: skip
     slices = label_windows(lb, cells.s)  # a label's pixels lie within one cell of its cells
     timings["pixels"] = clock.lap()
     kept_cells = None
     if cfg.keep_cells:
         kept_cells = {"clusters": clusters.lab, "sizes": clusters.sizes, "active": active, "kept": lb}
-    return BlockResult(labels, cells.s, planes, num_raw, num_dropped, truncated, timings, kept_cells, slices)
+    return BlockResult(
+        labels, cells.s, planes, num_raw, num_dropped, truncated, timings, kept_cells, slices, close_px
+    )
 
 
 def warm_up_kernels() -> None:

@@ -76,6 +76,9 @@ class SegmenterConfig(BaseModel):
     colour_cut_threshold: float = Field(
         0.0, ge=0, description="cut any edge with a larger intensity step; 0=off"
     )
+    colour_split: float = Field(
+        0.0, ge=0, description="cut links across a chromaticity step above this (services/segmenter/colour.py); 0=off"
+    )
     grazing_steps: float = Field(
         2.0, ge=0, description="dot patterns: C_d and normals accept steps up to this x sigma_d between alike ones; <=1 off"
     )
@@ -84,6 +87,13 @@ class SegmenterConfig(BaseModel):
     support_filter: bool = Field(True, description="keep clusters standing on the largest plane (refined)")
     support_max_gap_m: float = Field(0.25, gt=0, description="a cluster's lowest point at most this above it")
     support_touch_m: float = Field(0.03, gt=0, description="the support is the plane most clusters touch so")
+    support_rise_m: float = Field(0.01, ge=0, description="... and rise from (mean height above their lowest)")
+    stripe_width_cells: float = Field(2.0, ge=0, description="dot patterns: drop stripes this thin; 0 = off")
+    stripe_min_cells: float = Field(6.0, ge=1, description="... and at least this long (cells)")
+    remnant_spread: float = Field(
+        1.5, ge=0, description="dot patterns: drop clusters within this x plane_distance_m of removed planes; 0=off"
+    )
+    remnant_corner_share: float = Field(0.2, gt=0, le=1, description="... a crease: this share by each of two")
     fragment_points: int = Field(
         400, ge=0, description="clusters below this (pixels) merge into a touching neighbour"
     )
@@ -116,14 +126,22 @@ class SegmenterConfig(BaseModel):
     support_front_share: float = Field(
         0.1, ge=0, le=1, description="... if at most this share of that plane lies before the candidate"
     )
+    support_layer_ring: float = Field(0.4, ge=0, le=1, description="... and that plane is this share around it")
     support_wall_extent_m: float = Field(0.4, ge=0, description="... or if its main piece spans this")
+    support_band_width_m: float = Field(0.05, ge=0, description="a support plane's main piece is this wide")
+    support_layer_m: float = Field(
+        0.04, ge=0, description="a candidate this close in front of a parallel removed plane lies on it; 0=off"
+    )
     support_parallel_deg: float = Field(
         30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )
     # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
     sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")
     dense_share: float = Field(0.8, gt=0, le=1, description="frames at least this dense keep the fixed rule")
-    sparse_fill_px: int = Field(2, ge=0, le=16, description="labels grow this far into pixels without depth")
+    sparse_fill_px: int = Field(3, ge=0, le=16, description="labels grow this far into pixels without depth")
+    sparse_close_px: int = Field(9, ge=0, le=63, description="... and masks close gaps this wide (hole_close_px)")
+    sparse_guided_px: int = Field(0, ge=0, le=16, description="... and this much further short of colour edges")
+    sparse_edge_step: float = Field(24.0, ge=0, description="... a colour edge: a channel step above this in 3x3")
 
     # cluster size limits
     min_cluster_points: int = Field(150, ge=1, description="pixels with depth")
@@ -303,6 +321,8 @@ class Segmenter:
 
                 res = segment_blocks(z, valid, color, intr.fx, intr.fy, intr.cx, intr.cy, cfg, rng, clock)
                 labels, slices = res.labels, res.slices
+                if res.hole_close_px is not None and res.hole_close_px != cfg.hole_close_px:
+                    cfg = cfg.model_copy(update={"hole_close_px": res.hole_close_px})  # (sparse depth)
                 timings.update(res.timings_ms)
                 info = {"planes": len(res.planes), "truncated": res.num_truncated, "block_px": res.block}
             pset.proposals = build_proposals(labels, frame, z, cfg, clock, rng, slices)

@@ -6,8 +6,10 @@ With `support_planes` > 0 (refined) smaller planes are removed too when they bou
 shelf's walls, a floor seen past an object. Such a plane holds at least `support_plane_min_share` of the
 cells, spans at least `support_min_extent_m`, and hardly anything lies behind it (at most
 `support_max_behind_share` of the other cells, removed ones included, more than 3 cm behind it): an
-object's face always has its support (the floor, a wall) behind it, a wall does not. A rejected plane's cells seed no
-further hypotheses."""
+object's face always has its support (the floor, a wall) behind it, a wall does not. Under a dot pattern its main
+piece is also at least `support_band_width_m` wide (a pipe's side is a long band) and it is no layer lying just
+in front of a parallel removed plane (`support_layer_m`: a cloth on a bin's floor). A rejected plane's cells
+seed no further hypotheses."""
 
 from __future__ import annotations
 
@@ -53,6 +55,7 @@ def ransac_planes(
     flat_idx: np.ndarray,
     cfg: SegmenterConfig,
     rng: np.random.Generator,
+    dots: bool = False,
 ) -> tuple[list[Plane], np.ndarray]:
     """Remove large planes one after another; returns the planes and the per-point 'on a plane' flags.
 
@@ -133,7 +136,7 @@ def ransac_planes(
             if not support_phase:  # the large planes first (a floor seen past a wall is behind the wall)
                 support_phase = True
                 continue
-            if not _bounding(pts, sel, plane_id, planes, pn, po, cfg, flat_idx, grid_shape):
+            if not _bounding(pts, sel, plane_id, planes, pn, po, cfg, flat_idx, grid_shape, dots):
                 tried |= sel
                 continue
         if support_phase:  # a rejected candidate may bound the scene once what lay behind it is gone
@@ -146,9 +149,15 @@ def ransac_planes(
 
 def _extent(q: np.ndarray) -> float:
     """Length of a point set along its main axis."""
-    ax = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][0]
-    proj = q @ ax.astype(np.float32)
-    return float(proj.max() - proj.min())
+    return _sides(q)[0]
+
+
+def _sides(q: np.ndarray) -> tuple[float, float]:
+    """Length of a point set along its main axis and its width along the second one."""
+    axes = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][:2]
+    proj = q @ axes.T.astype(np.float32)
+    side = proj.max(0) - proj.min(0)
+    return float(side[0]), float(side[1]) if len(side) > 1 else 0.0
 
 
 def _main_piece(sel: np.ndarray, flat_idx: np.ndarray, grid_shape: tuple[int, int]) -> np.ndarray:
@@ -175,6 +184,7 @@ def _bounding(
     cfg: SegmenterConfig,
     flat_idx: np.ndarray,
     grid_shape: tuple[int, int],
+    dots: bool = False,
 ) -> bool:
     """A support plane: one piece wide enough (`_main_piece`: a box's face and a can's front side by side are
     not), and (almost) nothing behind it. Cells of a removed plane that crosses the candidate (a shelf's front
@@ -183,6 +193,14 @@ def _bounding(
     the room seen past a shelf's board, noisy and far (a removed parallel plane counts at any depth: the
     floor under a table behind a layer of flat objects on it)."""
     if _extent(pts[sel]) < cfg.support_min_extent_m:
+        return False
+    main = _main_piece(sel, flat_idx, grid_shape)
+    main_len, main_width = _sides(pts[main])
+    # under a dot pattern (only there: on a D435's dense frames they cost 8 points of overlap F): the side
+    # of a pipe or a stick is long but a band, and a cloth lying on the floor is a layer on it
+    if dots and main_width < cfg.support_band_width_m:
+        return False
+    if dots and _layer_on(pts, main, pn, planes, plane_id, cfg, flat_idx, grid_shape):
         return False
     rest = ~sel  # removed planes count: an object's face has its (removed) floor behind it
     n_rest = int(rest.sum())
@@ -197,7 +215,41 @@ def _bounding(
         n_front = np.bincount(pid[(d > 0.03) & (pid >= 0)], minlength=len(planes))
         one_side = n_front <= cfg.support_front_share * (n_back + n_front)
         if not one_side.all():  # a wall larger than any object may cross a floor on both sides
-            one_side |= _extent(pts[_main_piece(sel, flat_idx, grid_shape)]) >= cfg.support_wall_extent_m
+            one_side |= main_len >= cfg.support_wall_extent_m
         crossing = cos < np.cos(np.deg2rad(cfg.support_parallel_deg))
         behind &= ~np.r_[crossing & one_side, False][pid]  # (index -1: no plane)
     return int(behind.sum()) <= cfg.support_max_behind_share * n_rest
+
+
+def _layer_on(
+    pts: np.ndarray, main: np.ndarray, pn: np.ndarray, planes: list[Plane], plane_id: np.ndarray,
+    cfg: SegmenterConfig, flat_idx: np.ndarray, grid_shape: tuple[int, int],
+) -> bool:  # fmt: skip
+    """A candidate parallel to a removed plane, lying just in front of it (within `support_layer_m`) and
+    bordered by it in the image (a share `support_layer_ring` of the removed cells around its main piece) is a
+    layer on that support: a cloth, a plate or a book lying flat on a bin's floor or a shelf's board. A bin's
+    floor just above the room's floor is no layer: its walls and objects, not the room's floor, border it."""
+    if cfg.support_layer_m <= 0 or not planes:
+        return False
+    h, w = grid_shape
+    img = np.zeros(h * w, np.uint8)
+    img[flat_idx[main]] = 1
+    img = img.reshape(h, w)
+    ring = (cv2.dilate(img, _K3, iterations=2) > 0) & (img == 0)
+    pid = np.full(h * w, -1, np.int32)
+    pid[flat_idx] = plane_id
+    around = pid.reshape(h, w)[ring]
+    around = around[around >= 0]
+    if len(around) == 0:
+        return False
+    share = np.bincount(around, minlength=len(planes)) / max(int(ring.sum()), 1)  # of all cells around
+    q = pts[main]
+    q = q[:: max(1, len(q) // 500)]
+    cos_par = np.cos(np.deg2rad(cfg.support_parallel_deg))
+    for k, p in enumerate(planes):
+        if abs(float(p.normal @ pn)) < cos_par or share[k] < cfg.support_layer_ring:
+            continue
+        d = float(np.median(q @ p.normal.astype(np.float32) + np.float32(p.offset)))
+        if cfg.plane_distance_m / 2 < d < cfg.support_layer_m:
+            return True
+    return False
