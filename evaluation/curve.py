@@ -147,35 +147,52 @@ class CropCache:
         return {pid: self._c[pid] for pid in ids}
 
 
-def pool_features(store: Any, fstore: Any, version: str | None, pretrained: Path, log: Log) -> tuple:
-    """(proposal ids, features (N, D) float32, block dims) of every stored proposal under the pretrained
-    model: the labeler's stored features when it has them all, else computed here by the recognizer core."""
+def pool_features(
+    store: Any,
+    fstore: Any,
+    version: str | None,
+    pretrained: Path,
+    log: Log,
+    exclude: set[str] | frozenset[str] = frozenset(),
+) -> tuple:
+    """(proposal ids, features (N, D) float32, block dims) of every stored proposal not in `exclude` (the test
+    proposals: a store that also ingested the test camera must not put them in the unlabelled pool), under
+    the pretrained model: the labeler's stored features where it has them, the rest computed here by the
+    recognizer core (only those)."""
     from services.recognizer.core import Recognizer, RecognizerConfig
 
-    rows = store.all_rows()
+    rows = [(rid, pid) for rid, pid in store.all_rows() if pid not in exclude]
     ids = [pid for _, pid in rows]
     r = np.array([rid - 1 for rid, _ in rows], np.int64)
+    X = dims = None
+    have = np.zeros(len(ids), bool)
     if version is not None and (fstore.folder(version) / "meta.json").exists():
         fm = fstore.matrix_for(version)
-        if len(r) and fm.has(r).all():
-            return ids, fm.get(r).astype(np.float32), tuple(fm.block_dims)
-    log("computing pretrained features of the stored proposals")
+        dims = tuple(fm.block_dims)
+        X = np.zeros((len(ids), sum(dims)), np.float32)
+        if len(r):
+            have = fm.has(r)
+            X[have] = fm.get(r[have]).astype(np.float32)
+    todo = np.flatnonzero(~have)
+    if not len(todo) and X is not None:
+        return ids, X, dims
+    log(f"computing pretrained features of {len(todo)} of the {len(ids)} stored proposals")
     rec = Recognizer(RecognizerConfig(checkpoint=str(pretrained), label_map=False))
-    feats = []
-    for k in range(0, len(ids), 64):
-        recs = [store.get(pid) for pid in ids[k : k + 64]]
+    dims = tuple(rec.active.model.feature_dims)
+    if X is None:
+        X = np.zeros((len(ids), sum(dims)), np.float32)
+    for k in range(0, len(todo), 64):
+        part = todo[k : k + 64]
+        recs = [store.get(ids[i]) for i in part]
         crops = [store.crops(x) for x in recs]
         by_scale: dict[float, list[int]] = {}
-        for i, x in enumerate(recs):
-            by_scale.setdefault(float(x.depth_scale), []).append(i)
-        part = np.zeros((len(recs), sum(rec.active.model.feature_dims)), np.float32)
+        for j, x in enumerate(recs):
+            by_scale.setdefault(float(x.depth_scale), []).append(j)
         for scale, idx in by_scale.items():
-            part[idx] = rec.features(
-                np.stack([crops[i][0] for i in idx]), np.stack([crops[i][1] for i in idx]), scale
+            X[part[idx]] = rec.features(
+                np.stack([crops[j][0] for j in idx]), np.stack([crops[j][1] for j in idx]), scale
             )
-        feats.append(part)
-    dims = tuple(rec.active.model.feature_dims)
-    return ids, np.concatenate(feats) if feats else np.zeros((0, sum(dims)), np.float32), dims
+    return ids, X, dims
 
 
 def fit_and_propagate(
@@ -268,7 +285,8 @@ def run_curve(
     store = ProposalStore(Path(store_dir), durability="normal")
     try:
         fstore = FeatureStore(Path(store_dir) / "features")
-        ids, X, dims = pool_features(store, fstore, pretrained_version, pretrained, log)
+        test_ids = {p.proposal_id for ps in test_sets for p in ps.proposals}
+        ids, X, dims = pool_features(store, fstore, pretrained_version, pretrained, log, test_ids)
         row = {pid: i for i, pid in enumerate(ids)}
         captures = store.captures() if cfg.controlled else {}
         videos = store.videos_of(ids) if captures else []

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from services.trainer.finetune import (
+    WORK_SIDE_FACTOR,
     CropData,
     FinetuneConfig,
     Finetuner,
@@ -230,6 +231,7 @@ class TrainerCore:
         ):
             pretrain_rgb(job.arch, self.settings, progress)
         model, info = init_model(job.arch, job.classes, self.settings, self.registry, job.base_model, seed)
+        data = data.shrunk(WORK_SIDE_FACTOR * model.input_size)
 
         def hook(stage: str, it: int, total: int, loss: float) -> None:
             if should_stop is not None and should_stop():

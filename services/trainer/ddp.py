@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     from common.model.checkpoint import save_checkpoint
     from common.model.nets import build_model
     from services.trainer.core import TrainerSettings, job_config, load_bundle
-    from services.trainer.finetune import CropData, Finetuner, evaluate, split_validation
+    from services.trainer.finetune import WORK_SIDE_FACTOR, CropData, Finetuner, evaluate, split_validation
 
     torch.set_num_threads(args.threads)
     dist.init_process_group(args.backend)
@@ -64,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         train_idx, val_idx = split_validation(data, cfg)
         torch.manual_seed(args.seed)
         model = build_model(job.arch, job.classes).to(device)
+        data = data.shrunk(WORK_SIDE_FACTOR * model.input_size)
 
         def wrap(m: torch.nn.Module) -> torch.nn.Module:
             # only requires_grad parameters are synchronised: a new wrapper per step after its freezing

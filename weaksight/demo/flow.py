@@ -47,9 +47,15 @@ from evaluation.truth import ProposalTruth, proposal_truth
 from weaksight.demo.config import DemoConfig, load_demo_config
 
 console = Console()
-SERVICES = ("segmenter", "labeler", "recognizer", "trainer")
 SEGMENTER_FRAME_QUEUE = 32  # frames held in memory while the segmenter is busy (~2.5 MB each at 540x960)
 SEGMENTER_SPILL_MB = 8192  # then on disk: a training replay ahead of a loaded segmenter by minutes fits
+TRAIN_CAMERA, TEST_CAMERA = "cam_train", "cam_test"
+LIVE_SEGMENTER = "segmenter-live"  # a second segmenter process, keep-newest, for the live test camera
+
+
+def service_of(name: str) -> str:
+    """The service a launcher child runs ("segmenter-live" is a segmenter)."""
+    return name.split("-")[0]
 
 
 class StepFailed(RuntimeError):
@@ -173,8 +179,10 @@ class Demo:
 
         return RemoteLabeler(self.bus, timeout=120.0)
 
-    def service_status(self, service: str) -> ServiceStatus | None:
-        replies = self.bus.request(self.bus.keys.status(service, "*"), None, ServiceStatus, timeout=3.0)
+    def service_status(self, name: str) -> ServiceStatus | None:
+        """The status of one launcher child (its instance is demo-<name>)."""
+        key = self.bus.keys.status(service_of(name), f"demo-{name}")
+        replies = self.bus.request(key, None, ServiceStatus, timeout=3.0)
         return replies[0] if replies else None
 
     def gt(self, video: str, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -329,9 +337,11 @@ class Demo:
         pub = self.out / "trainer" / "registry" / "signing.pub"
         trust = ["--set", "model_trust.trusted_keys=" + json.dumps([str(pub)])]
         sets = {
-            # every recorded training frame must be segmented, whatever the machine's load: frames wait (in
-            # memory, then spilled to disk) instead of being skipped; the live latency figure includes the wait
+            # the training ingest: every recorded frame of the training camera is segmented, whatever the
+            # machine's load; frames wait (in memory, then spilled to disk) instead of being skipped
             "segmenter": [
+                "--set",
+                f"camera={TRAIN_CAMERA}",
                 "--set",
                 f"outbox={self.out / 'segmenter-outbox'}",
                 "--set",
@@ -343,9 +353,35 @@ class Demo:
                 "--set",
                 f"bus.spill_dir={self.out / 'segmenter-spill'}",
             ],
-            "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"tau={c.tau}", *trust],
+            # the live camera: keep-newest, as a deployment runs it, so the live figures are live ones (a
+            # frame that arrives while it is busy is skipped and counted, the latency has no backlog in it);
+            # no outbox: test proposals are recognised, never stored for training
+            LIVE_SEGMENTER: [
+                "--set",
+                f"camera={TEST_CAMERA}",
+                "--set",
+                "frame_delivery=latest",
+                "--set",
+                "queue_depth=1",
+                "--set",
+                "outbox=",
+            ],
+            # the labeler stores the training camera only: a test proposal never enters the unlabelled pool
+            "labeler": [
+                "--set",
+                f"store={self.out / 'labeler'}",
+                "--set",
+                f"tau={c.tau}",
+                "--set",
+                f"camera={TRAIN_CAMERA}",
+                *trust,
+            ],
+            # the recognizer serves the live camera (and the labeler's feature requests, any camera): it does
+            # not spend the training replay's CPU recognising frames nobody looks at
             "recognizer": [
                 *trust,
+                "--set",
+                f"camera={TEST_CAMERA}",
                 "--set",
                 f"net.arch={c.arch}",
                 "--set",
@@ -395,7 +431,9 @@ class Demo:
         self.pretrained_version = registry.deployed()
         specs = [router] + [
             ServiceSpec(
-                name, [*base, name, "run", *self.bus_flags(), "--instance", f"demo-{name}", *args], env
+                name,
+                [*base, service_of(name), "run", *self.bus_flags(), "--instance", f"demo-{name}", *args],
+                env,
             )
             for name, args in sets.items()
         ]
@@ -409,13 +447,14 @@ class Demo:
             BusConfig(connect=[self.endpoint], multicast_scouting=False, listen=["tcp/127.0.0.1:0"])
         )
 
-        def all_alive() -> bool:
+        instances = {f"demo-{name}" for name in sets}
+
+        def all_alive() -> bool:  # every child's own token (two segmenters share the service name)
             alive = self.bus.alive(self.bus.keys.alive("*", "*"))
-            names = {k.split("/")[-2] for k in alive}
-            return all(s in names for s in SERVICES)
+            return instances <= {k.split("/")[-1] for k in alive}
 
         wait_until(all_alive, 180, "every service to declare its liveliness token")
-        console.print(f"router at {self.endpoint}; services alive: {', '.join(SERVICES)}")
+        console.print(f"router at {self.endpoint}; services alive: {', '.join(sorted(instances))}")
 
     def step_train_replay(self) -> None:
         c = self.cfg
@@ -425,10 +464,10 @@ class Demo:
             for p in ps.proposals:
                 seen[p.proposal_id] = (ps.video, ps.frame_index, p.mask)
 
-        cap = Capture(self.bus, self.bus.keys.proposals("cam_train"), ProposalSet, keep)
+        cap = Capture(self.bus, self.bus.keys.proposals(TRAIN_CAMERA), ProposalSet, keep)
         try:
             # one bridge over the whole training folder: video after video, as the camera recorded them
-            r = self.replay(self.data_dir / "train", "cam_train", c.train_replay_fps, kill=c.kill_service)
+            r = self.replay(self.data_dir / "train", TRAIN_CAMERA, c.train_replay_fps, kill=c.kill_service)
             sent = r["frames"]
             if r["killed"]:
                 self.result["killed"] = r["killed"]
@@ -690,10 +729,10 @@ class Demo:
 
     def step_test_replay(self) -> None:
         c = self.cfg
-        sem = Capture(self.bus, self.bus.keys.semantic("cam_test"), SemanticResult)
-        props = Capture(self.bus, self.bus.keys.proposals("cam_test"), ProposalSet)
+        sem = Capture(self.bus, self.bus.keys.semantic(TEST_CAMERA), SemanticResult)
+        props = Capture(self.bus, self.bus.keys.proposals(TEST_CAMERA), ProposalSet)
         try:
-            r = self.replay(self.data_dir / "test", "cam_test", c.test_replay_fps)
+            r = self.replay(self.data_dir / "test", TEST_CAMERA, c.test_replay_fps)
             sent = r["frames"]
             # every proposal set answered and nothing new for 2 s; a recognizer that fell behind on a loaded
             # machine drops frames (keep-newest, counted in `live`): then nothing new for 15 s ends the wait
@@ -716,7 +755,7 @@ class Demo:
         rates = []
         if len(sem.times) > 1:
             rates.append((len(sem.times) - 1) / (sem.times[-1] - sem.times[0]))
-        seg, rec = self.service_status("segmenter"), self.service_status("recognizer")
+        seg, rec = self.service_status(LIVE_SEGMENTER), self.service_status("recognizer")
         self.result["live"] = {
             "frames_sent": sent,
             "publish_fps": c.test_replay_fps,

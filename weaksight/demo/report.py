@@ -437,7 +437,10 @@ def offline_propagation(demo: Demo) -> dict:
     store = ProposalStore(demo.out / "labeler", durability="normal")
     try:
         fstore = FeatureStore(demo.out / "labeler" / "features")
-        ids, X, dims = pool_features(store, fstore, demo.pretrained_version, demo.pretrained, console.print)
+        test_ids = {p.proposal_id for ps in demo.test_sets for p in ps.proposals}
+        ids, X, dims = pool_features(
+            store, fstore, demo.pretrained_version, demo.pretrained, console.print, test_ids
+        )
     finally:
         store.close()
     truth = {pid: [t.category] for pid in ids if (t := demo.truth_of(pid)) is not None}

@@ -31,6 +31,7 @@ from services.trainer.finetune.config import (
 from services.trainer.finetune.data import (
     CANONICAL_DEPTH_SCALE,
     SOURCE_WEIGHT_MANUAL,
+    WORK_SIDE_FACTOR,
     CropData,
     batch_indices,
     split_validation,
@@ -45,6 +46,7 @@ __all__ = [
     "PRESETS",
     "SOURCE_WEIGHT_MANUAL",
     "STEP_NAMES",
+    "WORK_SIDE_FACTOR",
     "CropData",
     "FinetuneConfig",
     "FinetuneResult",

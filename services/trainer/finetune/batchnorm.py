@@ -29,12 +29,25 @@ def recalibrate_batchnorm(
         bn.reset_running_stats()
         bn.momentum = None  # cumulative average over the passes below
         bn.train()
+    # a stream's BN statistics depend on that stream's input only: run just the streams that hold the layers
+    # (the depth step's recalibration needs no RGB pass); anything else with BN gets the whole forward
+    ids = {id(bn) for bn in bns}
+    streams = [getattr(model, n, None) for n in ("rgb", "depth")]
+    held = [any(id(m) in ids for m in s.modules()) if s is not None else False for s in streams]
+    inside = {id(m) for s, h in zip(streams, held, strict=True) if h for m in s.modules()}
+    whole = any(i not in inside for i in ids)
     n = len(data)
+    dev = next(model.parameters()).device
     for b in range(min(max_batches, -(-n // batch_size))):
         idx = np.arange(b * batch_size, min((b + 1) * batch_size, n))
         rgb, d, _, _ = to_tensors(data, idx, model.input_size, None, None)
-        dev = next(model.parameters()).device
-        model(rgb.to(dev), d.to(dev))
+        if whole:
+            model(rgb.to(dev), d.to(dev))
+            continue
+        if held[0]:
+            model.rgb(rgb.to(dev))
+        if held[1]:
+            model.depth(d.to(dev))
     for bn, mom in zip(bns, saved, strict=True):
         bn.momentum = mom
     model.train(was)

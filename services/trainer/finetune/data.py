@@ -17,6 +17,9 @@ from services.trainer.augment import AugmentConfig, augment_crops
 from services.trainer.finetune.config import FinetuneConfig, TrainError
 
 SOURCE_WEIGHT_MANUAL = 1.0  # manual and import labels; GP-labelled ones weigh eta
+# a job's crops are kept at most this many times the net's input side: room for the augmentation's zoom and
+# shift at twice the input resolution (the learning curve's crops were already shrunk to 128 for the lite nets)
+WORK_SIDE_FACTOR = 2
 CANONICAL_DEPTH_SCALE = 0.001  # crops of a job are brought to millimetres so one batch has one scale
 
 
@@ -44,6 +47,26 @@ class CropData:
             self.weights[idx],
             [self.sources[i] for i in idx],
             [self.proposal_ids[i] for i in idx],
+            self.classes,
+            self.depth_scale,
+        )
+
+    def shrunk(self, side: int) -> CropData:
+        """The same job with crops larger than `side` resized to it (RGB by area, depth nearest), once.
+
+        The nets read `input_size` pixels: augmenting and preparing 224-pixel crops every iteration for a
+        64-pixel net spent most of an iteration's CPU on pixels the resize to the input throws away."""
+        if self.rgb.shape[1] <= side:
+            return self
+        rgb = np.stack([cv2.resize(x, (side, side), interpolation=cv2.INTER_AREA) for x in self.rgb])
+        depth = np.stack([cv2.resize(x, (side, side), interpolation=cv2.INTER_NEAREST) for x in self.depth])
+        return CropData(
+            rgb,
+            depth,
+            self.labels,
+            self.weights,
+            self.sources,
+            self.proposal_ids,
             self.classes,
             self.depth_scale,
         )

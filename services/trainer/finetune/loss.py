@@ -87,7 +87,7 @@ def evaluate(model: nn.Module, data: CropData, batch_size: int = 32) -> dict[str
         idx = np.arange(start, min(start + batch_size, len(data)))
         rgb, d, y, w = (t.to(dev) for t in to_tensors(data, idx, model.input_size, None, None))
         f_rgb, f_d = model.features(rgb, d)
-        fused = model(rgb, d)
+        fused = model.fusion(torch.cat([f_rgb, f_d], dim=1))  # = model(rgb, d), without a second pass
         loss += float(weighted_nll(fused, y, w)) * len(idx)
         correct["fused"] += int((fused.argmax(1) == y).sum())
         correct["rgb"] += int((model.rgb_head(f_rgb).argmax(1) == y).sum())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -110,6 +111,31 @@ class Finetuner:
             )
         n = len(self.data)
         done_total = sum(s.iterations for s in self.cfg.steps[:start_step]) + start_it
+        with ThreadPoolExecutor(1, thread_name_prefix="finetune-batches") as prefetch:
+            done = self._steps(prefetch, st, start_step, start_it, losses, n, done_total, stop_after)
+        self.model.eval()
+        return FinetuneResult(losses, {}, resumed, time.perf_counter() - t0, done)
+
+    def _batch(self, step_i: int, local_b: int, it: int) -> tuple[np.ndarray, tuple]:
+        """(indices, tensors) of one rank's share of a mini-batch: a pure function of (seed, step, it)."""
+        sc = self.cfg.steps[step_i]
+        idx = batch_indices(len(self.data), sc.batch_size, self.cfg.seed, step_i, it)
+        idx = idx[self.rank * local_b : (self.rank + 1) * local_b]
+        rng = np.random.default_rng([self.cfg.seed, step_i, it, self.rank, 1])
+        return idx, to_tensors(self.data, idx, self.model.input_size, rng, self.cfg.augment)
+
+    def _steps(
+        self,
+        prefetch: ThreadPoolExecutor,
+        st: dict | None,
+        start_step: int,
+        start_it: int,
+        losses: dict[str, list[float]],
+        n: int,
+        done_total: int,
+        stop_after: int | None,
+    ) -> int:
+        """The steps from (start_step, start_it) on; returns the samples seen."""
         seen = 0
         for step_i in range(start_step, len(self.cfg.steps)):
             sc = self.cfg.steps[step_i]
@@ -123,15 +149,17 @@ class Finetuner:
             if self.wrap is not None:
                 loss_mod = self.wrap(loss_mod)
             local_b = sc.batch_size // self.world
+
+            # the next mini-batch is drawn, augmented and prepared in a thread while this one trains (OpenCV
+            # and NumPy release the GIL): a pure function of (seed, step, iteration), so nothing changes
+            pending = prefetch.submit(self._batch, step_i, local_b, it0) if it0 < sc.iterations else None
             for it in range(it0, sc.iterations):
-                idx = batch_indices(n, sc.batch_size, self.cfg.seed, step_i, it)
-                idx = idx[self.rank * local_b : (self.rank + 1) * local_b]
-                rng = np.random.default_rng([self.cfg.seed, step_i, it, self.rank, 1])
-                torch.manual_seed(_torch_seed(self.cfg.seed, step_i, it, self.rank))
-                rgb, d, y, w = (
-                    t.to(self.device, non_blocking=True)
-                    for t in to_tensors(self.data, idx, self.model.input_size, rng, self.cfg.augment)
+                idx, tensors = pending.result()
+                pending = (
+                    prefetch.submit(self._batch, step_i, local_b, it + 1) if it + 1 < sc.iterations else None
                 )
+                torch.manual_seed(_torch_seed(self.cfg.seed, step_i, it, self.rank))
+                rgb, d, y, w = (t.to(self.device, non_blocking=True) for t in tensors)
                 loss = loss_mod(rgb, d, y, w)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -159,6 +187,7 @@ class Finetuner:
                     nxt = (step_i + 1, 0) if last else (step_i, it + 1)
                     _atomic_torch_save(self._state(nxt[0], nxt[1], opt, losses), self.checkpoint)
                 if stop_after is not None and done_total >= stop_after:
-                    return FinetuneResult(losses, {}, resumed, time.perf_counter() - t0, seen)
-        self.model.eval()
-        return FinetuneResult(losses, {}, resumed, time.perf_counter() - t0, seen)
+                    if pending is not None:
+                        pending.cancel()
+                    return seen
+        return seen
