@@ -30,12 +30,8 @@ class DemoConfig(BaseModel):
     test_frames_per_video: int | None = Field(6, ge=1, description="None: frames_per_video")
     test_objects_per_video: int | None = Field(8, ge=1, description="None: objects_per_video")
     render_workers: int = Field(2, ge=1, description="videos rendered at once, one process each")
-    layouts: list[str] = Field(
-        ["tabletop"], description="scene layouts mixed over the videos: tabletop, bin, shelf"
-    )
-    sensors: list[str] = Field(
-        ["tof"], description="depth sensors mixed over the videos: tof, structured_light"
-    )
+    layouts: list[str] = Field(["tabletop"], description="scene layouts mixed over the videos: tabletop, bin, shelf")
+    sensors: list[str] = Field(["tof"], description="depth sensors mixed over the videos: tof, structured_light")
     valid_share: float = Field(0.27, gt=0, le=1, description="structured light: share of pixels with depth")
     # --- pretraining (the paper: ModelNet40 views for the Depth-Net, ImageNet for the RGB-Net) --------
     pretrain_meshes_per_category: int = Field(4, ge=1, description="meshes per generic CAD family")

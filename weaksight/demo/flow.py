@@ -249,10 +249,19 @@ class Demo:
     def run(self) -> dict:
         c = self.cfg
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
-        with self.steps("generate the synthetic industrial dataset"):
-            self.step_dataset()
-        with self.steps("pretrain the streams (virtual depth views of CAD meshes, synthetic RGB renders)"):
-            self.step_pretrain()
+        # generic pretraining needs none of the dataset (unless it self-trains on the training proposals):
+        # it runs in a process of its own while the videos render, so the two cores share both steps
+        early = self.start_pretrain() if not c.pretrain_selfsup_iterations else None
+        try:
+            with self.steps("generate the synthetic industrial dataset"):
+                self.step_dataset()
+            with self.steps(
+                "pretrain the streams (virtual depth views of CAD meshes, synthetic RGB renders)"
+            ):
+                self.step_pretrain(early)
+        finally:
+            if early is not None and early.is_alive():
+                early.kill()
         try:
             with self.steps("start the router and the services as separate processes"):
                 self.step_start()
@@ -311,11 +320,39 @@ class Demo:
             f"{summary['num_frames']} frames, in {self.data_dir}"
         )
 
-    def step_pretrain(self) -> None:
-        from weaksight.demo.pretrain import pretrain_default_model
+    def start_pretrain(self) -> Any:
+        """Pretraining in a spawned process (one torch thread: three processes share two cores without
+        OpenMP spinning); step_pretrain waits for it and reads its figures."""
+        import multiprocessing as mp
+
+        from weaksight.demo.pretrain import pretrain_in_process
 
         self.pretrained = self.out / "models" / "pretrained.pt"
-        info = pretrain_default_model(self.cfg, self.out / "models", self.pretrained, self.data_dir)
+        if self.pretrained.exists():
+            return None
+        proc = mp.get_context("spawn").Process(
+            target=pretrain_in_process,
+            args=(self.cfg.model_dump(mode="json"), self.out / "models", self.pretrained),
+            name="weaksight-pretrain",
+        )
+        proc.start()
+        return proc
+
+    def step_pretrain(self, early: Any = None) -> None:
+        from weaksight.demo.pretrain import PRETRAIN_INFO, pretrain_default_model
+
+        self.pretrained = self.out / "models" / "pretrained.pt"
+        if early is not None:
+            t0 = time.perf_counter()
+            early.join(self.cfg.timeout_s)
+            if early.exitcode != 0:
+                raise RuntimeError(f"the pretraining process exited with {early.exitcode}")
+            info_path = self.pretrained.with_name(PRETRAIN_INFO)
+            info = json.loads(info_path.read_text())
+            info["overlapped_with_dataset"] = True
+            info["waited_after_dataset_s"] = round(time.perf_counter() - t0, 1)
+        else:
+            info = pretrain_default_model(self.cfg, self.out / "models", self.pretrained, self.data_dir)
         self.result["pretraining"] = info
 
     def step_start(self) -> None:

@@ -223,3 +223,19 @@ def pretrain_default_model(cfg: Any, work: Path, out_path: Path, data_dir: Path 
         "selfsup": selfsup,
         "depth_keys_not_loaded": list(missing) + list(unexpected),
     }
+
+
+PRETRAIN_INFO = "pretrained.json"  # figures of a pretraining run in its own process, by the checkpoint
+
+
+def pretrain_in_process(cfg_json: dict, work: Path, out_path: Path) -> None:
+    """The target of the demo's pretraining process: one torch thread, figures to PRETRAIN_INFO."""
+    import json
+
+    import torch
+
+    from weaksight.demo.config import DemoConfig
+
+    torch.set_num_threads(1)
+    info = pretrain_default_model(DemoConfig(**cfg_json), work, out_path)
+    out_path.with_name(PRETRAIN_INFO).write_text(json.dumps(info, indent=1, default=str))
