@@ -13,8 +13,9 @@ budget 5's labels) and scores three systems on the same test proposals with the 
 * ``baseline``: the R-CNN-style linear SVM on the b x C labels (services.labeler.baseline);
 * ``gpc``: the GP alone, its predictive argmax on each test proposal's pretrained features.
 
-The fine-tune is shorter than the live one (a config knob) so that the curve costs minutes; its figures are
-the curve's, not the live demo's.
+The fine-tune is shorter than the live one (a config knob) and has no self-training round, so that five
+budgets cost minutes; the curve's JSON holds its recipe (`recipe`) and the demo's report puts it beside the
+live one. Its figures are the curve's, not the live demo's.
 """
 
 from __future__ import annotations
@@ -409,8 +410,23 @@ def run_curve(
         "systems": points,
         "propagation": propagation,
         "config": asdict(cfg),
+        "recipe": curve_recipe(cfg.preset, cfg.iterations_scale, self_training_rounds=0),
         "test_frames": len(test_sets),
         "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def curve_recipe(preset_name: str, iterations_scale: float, self_training_rounds: int) -> dict[str, Any]:
+    """What a weaksight fine-tune does: iterations per step (the preset scaled) and self-training rounds;
+    the report sets the curve's beside the live demo's, so the two are read for what they are."""
+    from services.trainer.finetune import preset
+
+    steps = preset(preset_name).scaled(iterations_scale).steps
+    return {
+        "preset": preset_name,
+        "iterations_scale": iterations_scale,
+        "iterations": {s.name: s.iterations for s in steps},
+        "self_training_rounds": self_training_rounds,
     }
 
 

@@ -273,3 +273,40 @@ def test_gpu_preset_is_the_paper_schedule():
     assert sum(s.iterations for s in cpu.steps) < 1000
     with pytest.raises(ValueError, match="preset"):
         preset("tpu")
+
+
+def test_shrunk_crops_keep_the_job_and_reach_the_work_side():
+    data = job_data(side=64)
+    small = data.shrunk(32)
+    assert small.rgb.shape[1:] == (32, 32, 3) and small.depth.shape[1:] == (32, 32)
+    assert small.rgb.dtype == np.uint8 and small.depth.dtype == np.uint16
+    assert np.array_equal(small.labels, data.labels) and small.proposal_ids == data.proposal_ids
+    # nearest keeps depth readings real: every value of the small crop exists in the large one
+    assert set(np.unique(small.depth[0])) <= set(np.unique(data.depth[0]))
+    assert data.shrunk(64) is data  # already small enough: nothing copied
+
+
+def test_bn_recalibration_of_one_stream_equals_the_whole_forward():
+    """Recalibrating the depth step's BN runs only the Depth-Net; the statistics are those of a full pass."""
+    from services.trainer.finetune import recalibrate_batchnorm, step_modules
+
+    data = job_data(per_class=6)
+    m = model()
+    m.train()
+    m(*to_tensors(data, np.arange(8), m.input_size, None, None)[:2])  # move the running stats off zero
+    ref = model()
+    ref.load_state_dict(m.state_dict())
+    n = recalibrate_batchnorm(m, data, step_modules(m, "depth"), 4, 3)
+    bns = [b for b in ref.depth.modules() if isinstance(b, torch.nn.modules.batchnorm._BatchNorm)]
+    assert n == len(bns) > 0
+    ref.eval()
+    for bn in bns:
+        bn.reset_running_stats()
+        bn.momentum = None
+        bn.train()
+    with torch.no_grad():
+        for b in range(3):
+            rgb, d, _, _ = to_tensors(data, np.arange(4 * b, 4 * b + 4), ref.input_size, None, None)
+            ref(rgb, d)
+    for k, v in ref.state_dict().items():
+        assert torch.allclose(v.float(), m.state_dict()[k].float()), k

@@ -200,10 +200,14 @@ def markdown(rows: list[dict[str, Any]], result: dict) -> str:
         "",
         f"Live test replay: {live.get('frames_sent')} frames published at {live.get('publish_fps')} fps, "
         f"{live.get('semantic_results')} semantic results at {live.get('results_per_s', 0):.1f} results/s, "
-        f"median latency {live.get('latency_ms_median') or 0:.0f} ms (p90 {live.get('latency_ms_p90') or 0:.0f} ms).",
+        f"median latency {live.get('latency_ms_median') or 0:.0f} ms (p90 {live.get('latency_ms_p90') or 0:.0f} ms); "
+        f"keep-newest skipped {live.get('segmenter_skipped')} frames in the live segmenter and "
+        f"{live.get('recognizer_skipped')} proposal sets in the recognizer (the scores cover the answered frames).",
     ]
     if result.get("curve"):
+        note = recipe_note(result["curve"])
         out += ["", "## Learning curve", "", "![learning curve](curve.png)", "", curve_table(result["curve"])]
+        out += ["", note] if note else []
     if result.get("training", {}).get("loss_plot"):
         out += ["", "## Fine-tuning loss", "", "![fine-tuning loss](loss.png)"]
     return "\n".join(out) + "\n"
@@ -491,9 +495,33 @@ def learning_curve(demo: Demo, gt: Any, feats_test: dict) -> dict:
         "weaksight": (quota, sc["ours"]["mean"]["instance"]["f"]),
         "baseline": (quota, sc["baseline"]["mean"]["instance"]["f"]),
     }
+    from evaluation.curve import curve_recipe
+
+    curve["live_recipe"] = curve_recipe(c.preset, c.train_iterations_scale, c.self_training_rounds)
     write_curve(curve, demo.out, live)
     curve["png"] = "curve.png"
     return curve
+
+
+def recipe_note(curve: dict) -> str:
+    """One sentence: how the curve's weaksight was trained against the live demo's (they differ on purpose:
+    five budgets of the live recipe do not fit the demo's wall budget)."""
+    cr, lr = curve.get("recipe"), curve.get("live_recipe")
+    if not cr or not lr:
+        return ""
+
+    def its(r: dict) -> str:
+        return " + ".join(f"{n} {k}" for k, n in r["iterations"].items()) + " iterations"
+
+    same = cr["iterations"] == lr["iterations"] and cr["self_training_rounds"] == lr["self_training_rounds"]
+    if same:
+        return "The curve's weaksight is trained with the live demo's recipe."
+    return (
+        f"The curve's weaksight is not the live recipe: each budget fine-tunes {its(cr)} with "
+        f"{cr['self_training_rounds']} self-training rounds; the live demo (the stars) {its(lr)} with "
+        f"{lr['self_training_rounds']}. Read the curve for the comparison between budgets and systems under "
+        "one recipe, the stars for the live figures."
+    )
 
 
 def plot_loss(points: list[dict], path: Path) -> Path:
