@@ -47,9 +47,15 @@ from evaluation.truth import ProposalTruth, proposal_truth
 from weaksight.demo.config import DemoConfig, load_demo_config
 
 console = Console()
-SERVICES = ("segmenter", "labeler", "recognizer", "trainer")
 SEGMENTER_FRAME_QUEUE = 32  # frames held in memory while the segmenter is busy (~2.5 MB each at 540x960)
 SEGMENTER_SPILL_MB = 8192  # then on disk: a training replay ahead of a loaded segmenter by minutes fits
+TRAIN_CAMERA, TEST_CAMERA = "cam_train", "cam_test"
+LIVE_SEGMENTER = "segmenter-live"  # a second segmenter process, keep-newest, for the live test camera
+
+
+def service_of(name: str) -> str:
+    """The service a launcher child runs ("segmenter-live" is a segmenter)."""
+    return name.split("-")[0]
 
 
 class StepFailed(RuntimeError):
@@ -173,8 +179,10 @@ class Demo:
 
         return RemoteLabeler(self.bus, timeout=120.0)
 
-    def service_status(self, service: str) -> ServiceStatus | None:
-        replies = self.bus.request(self.bus.keys.status(service, "*"), None, ServiceStatus, timeout=3.0)
+    def service_status(self, name: str) -> ServiceStatus | None:
+        """The status of one launcher child (its instance is demo-<name>)."""
+        key = self.bus.keys.status(service_of(name), f"demo-{name}")
+        replies = self.bus.request(key, None, ServiceStatus, timeout=3.0)
         return replies[0] if replies else None
 
     def gt(self, video: str, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -241,10 +249,19 @@ class Demo:
     def run(self) -> dict:
         c = self.cfg
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
-        with self.steps("generate the synthetic industrial dataset"):
-            self.step_dataset()
-        with self.steps("pretrain the streams (virtual depth views of CAD meshes, synthetic RGB renders)"):
-            self.step_pretrain()
+        # generic pretraining needs none of the dataset (unless it self-trains on the training proposals):
+        # it runs in a process of its own while the videos render, so the two cores share both steps
+        early = self.start_pretrain() if not c.pretrain_selfsup_iterations else None
+        try:
+            with self.steps("generate the synthetic industrial dataset"):
+                self.step_dataset()
+            with self.steps(
+                "pretrain the streams (virtual depth views of CAD meshes, synthetic RGB renders)"
+            ):
+                self.step_pretrain(early)
+        finally:
+            if early is not None and early.is_alive():
+                early.kill()
         try:
             with self.steps("start the router and the services as separate processes"):
                 self.step_start()
@@ -303,11 +320,39 @@ class Demo:
             f"{summary['num_frames']} frames, in {self.data_dir}"
         )
 
-    def step_pretrain(self) -> None:
-        from weaksight.demo.pretrain import pretrain_default_model
+    def start_pretrain(self) -> Any:
+        """Pretraining in a spawned process (one torch thread: three processes share two cores without
+        OpenMP spinning); step_pretrain waits for it and reads its figures."""
+        import multiprocessing as mp
+
+        from weaksight.demo.pretrain import pretrain_in_process
 
         self.pretrained = self.out / "models" / "pretrained.pt"
-        info = pretrain_default_model(self.cfg, self.out / "models", self.pretrained, self.data_dir)
+        if self.pretrained.exists():
+            return None
+        proc = mp.get_context("spawn").Process(
+            target=pretrain_in_process,
+            args=(self.cfg.model_dump(mode="json"), self.out / "models", self.pretrained),
+            name="weaksight-pretrain",
+        )
+        proc.start()
+        return proc
+
+    def step_pretrain(self, early: Any = None) -> None:
+        from weaksight.demo.pretrain import PRETRAIN_INFO, pretrain_default_model
+
+        self.pretrained = self.out / "models" / "pretrained.pt"
+        if early is not None:
+            t0 = time.perf_counter()
+            early.join(self.cfg.timeout_s)
+            if early.exitcode != 0:
+                raise RuntimeError(f"the pretraining process exited with {early.exitcode}")
+            info_path = self.pretrained.with_name(PRETRAIN_INFO)
+            info = json.loads(info_path.read_text())
+            info["overlapped_with_dataset"] = True
+            info["waited_after_dataset_s"] = round(time.perf_counter() - t0, 1)
+        else:
+            info = pretrain_default_model(self.cfg, self.out / "models", self.pretrained, self.data_dir)
         self.result["pretraining"] = info
 
     def step_start(self) -> None:
@@ -329,9 +374,11 @@ class Demo:
         pub = self.out / "trainer" / "registry" / "signing.pub"
         trust = ["--set", "model_trust.trusted_keys=" + json.dumps([str(pub)])]
         sets = {
-            # every recorded training frame must be segmented, whatever the machine's load: frames wait (in
-            # memory, then spilled to disk) instead of being skipped; the live latency figure includes the wait
+            # the training ingest: every recorded frame of the training camera is segmented, whatever the
+            # machine's load; frames wait (in memory, then spilled to disk) instead of being skipped
             "segmenter": [
+                "--set",
+                f"camera={TRAIN_CAMERA}",
                 "--set",
                 f"outbox={self.out / 'segmenter-outbox'}",
                 "--set",
@@ -343,9 +390,35 @@ class Demo:
                 "--set",
                 f"bus.spill_dir={self.out / 'segmenter-spill'}",
             ],
-            "labeler": ["--set", f"store={self.out / 'labeler'}", "--set", f"settings.tau={c.tau}", *trust],
+            # the live camera: keep-newest, as a deployment runs it, so the live figures are live ones (a
+            # frame that arrives while it is busy is skipped and counted, the latency has no backlog in it);
+            # no outbox: test proposals are recognised, never stored for training
+            LIVE_SEGMENTER: [
+                "--set",
+                f"camera={TEST_CAMERA}",
+                "--set",
+                "frame_delivery=latest",
+                "--set",
+                "queue_depth=1",
+                "--set",
+                "outbox=",
+            ],
+            # the labeler stores the training camera only: a test proposal never enters the unlabelled pool
+            "labeler": [
+                "--set",
+                f"store={self.out / 'labeler'}",
+                "--set",
+                f"settings.tau={c.tau}",
+                "--set",
+                f"camera={TRAIN_CAMERA}",
+                *trust,
+            ],
+            # the recognizer serves the live camera (and the labeler's feature requests, any camera): it does
+            # not spend the training replay's CPU recognising frames nobody looks at
             "recognizer": [
                 *trust,
+                "--set",
+                f"camera={TEST_CAMERA}",
                 "--set",
                 f"net.arch={c.arch}",
                 "--set",
@@ -395,7 +468,9 @@ class Demo:
         self.pretrained_version = registry.deployed()
         specs = [router] + [
             ServiceSpec(
-                name, [*base, name, "run", *self.bus_flags(), "--instance", f"demo-{name}", *args], env
+                name,
+                [*base, service_of(name), "run", *self.bus_flags(), "--instance", f"demo-{name}", *args],
+                env,
             )
             for name, args in sets.items()
         ]
@@ -409,13 +484,14 @@ class Demo:
             BusConfig(connect=[self.endpoint], multicast_scouting=False, listen=["tcp/127.0.0.1:0"])
         )
 
-        def all_alive() -> bool:
+        instances = {f"demo-{name}" for name in sets}
+
+        def all_alive() -> bool:  # every child's own token (two segmenters share the service name)
             alive = self.bus.alive(self.bus.keys.alive("*", "*"))
-            names = {k.split("/")[-2] for k in alive}
-            return all(s in names for s in SERVICES)
+            return instances <= {k.split("/")[-1] for k in alive}
 
         wait_until(all_alive, 180, "every service to declare its liveliness token")
-        console.print(f"router at {self.endpoint}; services alive: {', '.join(SERVICES)}")
+        console.print(f"router at {self.endpoint}; services alive: {', '.join(sorted(instances))}")
 
     def step_train_replay(self) -> None:
         c = self.cfg
@@ -425,10 +501,10 @@ class Demo:
             for p in ps.proposals:
                 seen[p.proposal_id] = (ps.video, ps.frame_index, p.mask)
 
-        cap = Capture(self.bus, self.bus.keys.proposals("cam_train"), ProposalSet, keep)
+        cap = Capture(self.bus, self.bus.keys.proposals(TRAIN_CAMERA), ProposalSet, keep)
         try:
             # one bridge over the whole training folder: video after video, as the camera recorded them
-            r = self.replay(self.data_dir / "train", "cam_train", c.train_replay_fps, kill=c.kill_service)
+            r = self.replay(self.data_dir / "train", TRAIN_CAMERA, c.train_replay_fps, kill=c.kill_service)
             sent = r["frames"]
             if r["killed"]:
                 self.result["killed"] = r["killed"]
@@ -690,10 +766,10 @@ class Demo:
 
     def step_test_replay(self) -> None:
         c = self.cfg
-        sem = Capture(self.bus, self.bus.keys.semantic("cam_test"), SemanticResult)
-        props = Capture(self.bus, self.bus.keys.proposals("cam_test"), ProposalSet)
+        sem = Capture(self.bus, self.bus.keys.semantic(TEST_CAMERA), SemanticResult)
+        props = Capture(self.bus, self.bus.keys.proposals(TEST_CAMERA), ProposalSet)
         try:
-            r = self.replay(self.data_dir / "test", "cam_test", c.test_replay_fps)
+            r = self.replay(self.data_dir / "test", TEST_CAMERA, c.test_replay_fps)
             sent = r["frames"]
             # every proposal set answered and nothing new for 2 s; a recognizer that fell behind on a loaded
             # machine drops frames (keep-newest, counted in `live`): then nothing new for 15 s ends the wait
@@ -716,7 +792,7 @@ class Demo:
         rates = []
         if len(sem.times) > 1:
             rates.append((len(sem.times) - 1) / (sem.times[-1] - sem.times[0]))
-        seg, rec = self.service_status("segmenter"), self.service_status("recognizer")
+        seg, rec = self.service_status(LIVE_SEGMENTER), self.service_status("recognizer")
         self.result["live"] = {
             "frames_sent": sent,
             "publish_fps": c.test_replay_fps,
