@@ -151,9 +151,67 @@ def test_lower_triangular_split_equals_dense_product():
     g = torch.Generator().manual_seed(0)
     W = torch.tril(torch.randn(3, 37, 37, generator=g, dtype=torch.float64))
     A = torch.randn(3, 11, 37, generator=g, dtype=torch.float64)
-    tri = LowerTriangularRight(W, min_block=5)  # several levels of splitting, odd sizes
+    tri = LowerTriangularRight(W, panels=5)  # uneven panels on an odd size
     torch.testing.assert_close(tri.matmul_t(A), A @ W.transpose(-1, -2))
     torch.testing.assert_close(tri.sq_row_norms(A), (A @ W.transpose(-1, -2)).square().sum(-1))
+
+
+def _textbook_grad_matrix(K, st):
+    """The gradient matrix as GPML writes it: b b^T - W^T W with W = L^-1 S^1/2 (the path before B^-1)."""
+    from services.labeler.gpc.ep import predictive_factors
+
+    b, W = predictive_factors(K, st)
+    return b[:, :, None] * b[:, None, :] - W.transpose(-1, -2) @ W
+
+
+def test_gradient_matrix_from_b_inverse_equals_textbook_form():
+    rng = np.random.default_rng(11)
+    X = torch.tensor(rng.normal(size=(45, D1 + D2)))
+    kern = ProductRBF((D1, D2))
+    D = kern.sqdists(X)
+    Y = torch.tensor(np.where(rng.normal(size=(3, 45)) + X[:, 1].numpy() > 0, 1.0, -1.0))
+    theta = torch.tensor([[0.3, -0.2, 0.5, 0.1], [0.8, 0.4, -0.3, 0.2], [1.5, 1.0, 0.0, 0.7]])
+    K = kern.K(theta.double(), D)
+    st = run_ep(K, Y, tol=1e-10, max_iter=1000)
+    torch.testing.assert_close(
+        log_marginal_grad_matrix(K, st), _textbook_grad_matrix(K, st), rtol=1e-9, atol=1e-11
+    )
+
+
+def test_fast_ml2_matches_the_tightly_converged_reference(monkeypatch):
+    # the fast path (warm-started EP converged to 1e-4 per evaluation, the first evaluation reusing the start's
+    # EP, the gradient from B^-1) against EP converged to 1e-10 at every evaluation with the textbook gradient;
+    # L-BFGS runs to a tight stop in both so that only the fast path's shortcuts can make them differ
+    from services.labeler.gpc import GPCConfig
+    from services.labeler.gpc import model as gpc_model
+
+    X, y, Xs = _data(n=80, m=40, seed=12)
+    stop = {"lbfgs_ftol": 1e-12, "lbfgs_pgtol": 1e-7, "max_iter": 500}
+    fast = OneVsRestGPC(3, (D1, D2), config=GPCConfig(**stop))
+    f_info = fast.fit(X, y, optimize=True)
+    monkeypatch.setattr(gpc_model, "log_marginal_grad_matrix", _textbook_grad_matrix)
+    ref = OneVsRestGPC(3, (D1, D2), config=GPCConfig(ep_tol=1e-10, ep_max_iter_ml2=1000, **stop))
+    r_info = ref.fit(X, y, optimize=True)
+    lz_f = np.array(f_info["log_marginal_likelihood_after"])
+    lz_r = np.array(r_info["log_marginal_likelihood_after"])
+    np.testing.assert_allclose(lz_f, lz_r, atol=1e-5)
+    np.testing.assert_allclose(fast.theta.numpy(), ref.theta.numpy(), atol=1e-2)
+    np.testing.assert_allclose(fast.predict_proba(Xs), ref.predict_proba(Xs), atol=1e-3)
+    # and it did less EP work for it
+    assert f_info["ep_task_iterations_total"] < r_info["ep_task_iterations_total"]
+
+
+def test_predict_from_a_memmap_view_with_read_ahead_equals_in_memory(tmp_path):
+    # a row slice of a memmap (as the labeler's FeatureMatrix hands over) has its own offset into the mapping
+    X, y, _ = _data(n=30, seed=13)
+    gpc = OneVsRestGPC(3, (D1, D2))
+    gpc.fit(X, y, optimize=False)
+    Xu = np.random.default_rng(14).normal(size=(5000, D1 + D2)).astype(np.float16)
+    Xu.tofile(tmp_path / "f.f16")
+    mm = np.memmap(tmp_path / "f.f16", dtype=np.float16, mode="r", shape=Xu.shape)[1234:4321]
+    np.testing.assert_allclose(
+        gpc.predict_proba(mm, chunk_size=500), gpc.predict_proba(Xu[1234:4321].astype(np.float32)), atol=1e-6
+    )
 
 
 def test_state_dict_round_trip_and_model_id(tmp_path):

@@ -181,44 +181,48 @@ def predictive_factors(K: torch.Tensor, state: EPState) -> tuple[torch.Tensor, t
 
 
 def log_marginal_grad_matrix(K: torch.Tensor, state: EPState) -> torch.Tensor:
-    """A = b b^T - S^1/2 B^-1 S^1/2, so that d log Z_EP / d theta = 1/2 sum(A * dK/dtheta) (GPML eq. 5.27)."""
-    b, W = predictive_factors(K, state)
-    return b[:, :, None] * b[:, None, :] - W.transpose(-1, -2) @ W
+    """A = b b^T - S^1/2 B^-1 S^1/2, so that d log Z_EP / d theta = 1/2 sum(A * dK/dtheta) (GPML eq. 5.27).
+
+    B^-1 comes from the Cholesky factor EP already has (potri, ~2/3 n^3): cheaper than forming L^-1 S^1/2 with a
+    triangular solve and squaring it (n^3 + 2 n^3), which only prediction needs.
+    """
+    sS = torch.sqrt(state.tau)
+    Binv = torch.cholesky_inverse(state.L)
+    Knu = (K @ state.nu[:, :, None])[..., 0]
+    b = state.nu - sS * (Binv @ (sS * Knu)[:, :, None])[..., 0]
+    return b[:, :, None] * b[:, None, :] - sS[:, :, None] * Binv * sS[:, None, :]
 
 
 class LowerTriangularRight:
-    """Products A @ W^T with W a batch of lower-triangular matrices (C, n, n), skipping W's zero upper half.
+    """Products A @ W^T with W a batch of lower-triangular matrices (C, n, n), skipping W's zero upper part.
 
-    W is split 2 x 2 recursively down to ``min_block``: [[W11, 0], [W21, W22]], so A @ W^T costs 1/2 + 1/2^(d+1)
-    of a full GEMM at depth d (5/8 for n = 524). The blocks are made contiguous once, at construction.
+    W is cut into ``panels`` row panels; panel i (rows r_i..r_i+1) only has columns < r_i+1, so row i of the
+    product is one GEMM over that prefix of A's columns: (p + 1) / 2p of a full GEMM (9/16 for 8 panels), with
+    no recursion and no concatenation in ``sq_row_norms`` (measured ~20% faster than a 2 x 2 recursive split at
+    n = 524). The panels are made contiguous once, at construction.
     """
 
-    def __init__(self, W: torch.Tensor, min_block: int = 192):
+    def __init__(self, W: torch.Tensor, panels: int = 8):
         n = W.shape[-1]
-        self.h = None if n <= min_block else n // 2
-        if self.h is None:
-            self.leaf = W.transpose(-1, -2).contiguous()
-            return
-        h = self.h
-        self.top = LowerTriangularRight(W[..., :h, :h], min_block)
-        self.bottom = LowerTriangularRight(W[..., h:, h:], min_block)
-        self.off = W[..., h:, :h].transpose(-1, -2).contiguous()  # W21^T, (C, h, n - h)
+        p = max(1, min(int(panels), n))
+        self.edges = [round(n * i / p) for i in range(p + 1)]
+        # panel i transposed: (C, stop_i, stop_i - start_i), the prefix of columns that can be non-zero
+        self.panels = [W[..., a:b, :b].transpose(-1, -2).contiguous() for a, b in self._ranges()]
 
-    def _bottom(self, A: torch.Tensor) -> torch.Tensor:
-        h = self.h
-        return self.bottom.matmul_t(A[..., h:]).baddbmm_(A[..., :h], self.off)
+    def _ranges(self):
+        return zip(self.edges[:-1], self.edges[1:], strict=True)
 
     def matmul_t(self, A: torch.Tensor) -> torch.Tensor:
         """A @ W^T for A (C, m, n)."""
-        if self.h is None:
-            return A @ self.leaf
-        return torch.cat([self.top.matmul_t(A[..., : self.h]), self._bottom(A)], -1)
+        return torch.cat([A[..., :b] @ P for (_, b), P in zip(self._ranges(), self.panels, strict=True)], -1)
 
     def sq_row_norms(self, A: torch.Tensor) -> torch.Tensor:
         """||W a||^2 for every row a of A (C, m, n) -> (C, m)."""
-        if self.h is None:
-            return (A @ self.leaf).square_().sum(-1)
-        return self.top.sq_row_norms(A[..., : self.h]) + self._bottom(A).square_().sum(-1)
+        acc = None
+        for (_, b), P in zip(self._ranges(), self.panels, strict=True):
+            y = (A[..., :b] @ P).square_().sum(-1)
+            acc = y if acc is None else acc.add_(y)
+        return acc
 
 
 def predict_latent(

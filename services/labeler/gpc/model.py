@@ -15,18 +15,16 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import mmap
 import os
 import time
-import warnings
 from collections.abc import Sequence
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from .chunks import as_tensor, read_ahead, release_pages, torch_threads
 from .ep import (
     EPError,
     EPState,
@@ -41,18 +39,6 @@ from .kernels import ProductRBF
 from .likelihoods import Probit
 
 STATE_VERSION = 1
-
-
-@contextmanager
-def _torch_threads(n: int | None):
-    old = torch.get_num_threads()
-    if n is not None and n != old:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if torch.get_num_threads() != old:
-            torch.set_num_threads(old)
 
 
 # nats: warm-start EP from the last point unless it was this much worse than the best
@@ -85,29 +71,6 @@ def _as_features(X: Any, name: str, dim: int) -> np.ndarray:
     if X.dtype.kind != "f":
         raise ValueError(f"{name}: expected a float dtype (float16/32/64), got {X.dtype}")
     return X
-
-
-def _as_tensor(a: np.ndarray) -> torch.Tensor:
-    with warnings.catch_warnings():  # a read-only memmap slice: the tensor is only copied from
-        warnings.simplefilter("ignore", UserWarning)
-        return torch.from_numpy(np.ascontiguousarray(a))
-
-
-def _release_pages(X: np.ndarray, row_start: int, row_stop: int) -> None:
-    """Drop the resident pages of rows [row_start, row_stop) of a C-contiguous np.memmap (they stay in the page
-    cache). Anything else is left alone."""
-    mm = getattr(X, "_mmap", None)
-    if not isinstance(mm, mmap.mmap) or not X.flags.c_contiguous or row_stop <= row_start:
-        return
-    base = np.frombuffer(mm, dtype=np.uint8).ctypes.data
-    start = X[row_start:].ctypes.data - base
-    stop = start + (row_stop - row_start) * X.strides[0]
-    page = mmap.PAGESIZE
-    start -= start % page
-    try:
-        mm.madvise(mmap.MADV_DONTNEED, start, stop - start)
-    except (OSError, ValueError, AttributeError):
-        pass
 
 
 class BinaryGPC:
@@ -177,7 +140,7 @@ class BinaryGPC:
             and self.num_tasks * X.shape[0] ** 2 < cfg.small_problem
         ):
             threads = 1
-        with _torch_threads(threads):
+        with torch_threads(threads):
             return self._fit(X, Y, optimize, max_iter)
 
     def _fit(self, X: np.ndarray, Y: np.ndarray, optimize: bool, max_iter: int | None) -> dict[str, Any]:
@@ -188,14 +151,15 @@ class BinaryGPC:
         Yt = torch.from_numpy(Y).to(self.device, torch.float64)
         D = self.kernel.sqdists(Xd)
         theta0 = self.init_theta(D)
-        state0 = run_ep(
-            self.kernel.K(theta0, D), Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter
-        )
+        K0 = self.kernel.K(theta0, D)
+        state0 = run_ep(K0, Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter)
         log_Z_before = state0.log_Z.cpu().numpy().copy()
         theta, n_evals, n_lbfgs, ep_iters = theta0, 0, 0, [state0.n_iter]
         warm = (state0.tau, state0.nu)
         if optimize:
-            theta, n_evals, n_lbfgs, ep_iters, warm = self._ml2(theta0, D, Yt, warm, max_iter or cfg.max_iter)
+            theta, n_evals, n_lbfgs, ep_iters, warm = self._ml2(
+                theta0, D, Yt, (K0, state0), max_iter or cfg.max_iter
+            )
         t_opt = time.perf_counter() - t0
         K = self.kernel.K(theta, D)
         state = run_ep(K, Yt, self.likelihood, *warm, tol=cfg.ep_tol_final, max_iter=cfg.ep_max_iter)
@@ -212,6 +176,10 @@ class BinaryGPC:
             "n_lbfgs_iter": n_lbfgs,
             "ep_iterations": ep_iters,
             "ep_task_iterations": getattr(self, "_work", 0) if optimize else 0,
+            # every EP posterior recomputation of the fit, summed over tasks: start, ML-II and the final EP
+            "ep_task_iterations_total": state0.task_iters
+            + state.task_iters
+            + (self._work if optimize else 0),
             "ep_converged": state.converged.cpu().numpy().tolist(),
             "time_optimize_s": t_opt,
             "trace": list(getattr(self, "_trace", [])) if optimize else [],  # (seconds, sum log Z) per eval
@@ -221,7 +189,7 @@ class BinaryGPC:
         self.fit_info = info
         return info
 
-    def _ml2(self, theta0, D, Yt, warm, max_iter):
+    def _ml2(self, theta0, D, Yt, start, max_iter):
         from scipy.optimize import minimize
 
         cfg = self.config
@@ -234,8 +202,9 @@ class BinaryGPC:
         hi[:, B:] += cfg.log_beta_span
         bounds = list(zip(lo.flatten().tolist(), hi.flatten().tolist(), strict=True))
         cache = {
-            "warm": warm,
-            "best": (-np.inf, theta0, warm),
+            "warm": (start[1].tau, start[1].nu),
+            "start": start,  # EP at theta0 is already converged: the first evaluation reuses it
+            "best": (-np.inf, theta0, (start[1].tau, start[1].nu)),
             "evals": 0,
             "work": 0,
             "ep_iters": [],
@@ -246,15 +215,14 @@ class BinaryGPC:
         def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
             cache["evals"] += 1
             theta = torch.from_numpy(x.reshape(T, P)).to(self.device, torch.float64)
-            K = self.kernel.K(theta, D)
-            try:
-                st = run_ep(
-                    K, Yt, self.likelihood, *cache["warm"], tol=cfg.ep_tol, max_iter=cfg.ep_max_iter_ml2
-                )
-            except EPError:  # a bad warm start at a far line-search point: start cold and damped
-                try:
-                    st = run_ep(K, Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter, damping=0.5)
-                except EPError:
+            first, cache["start"] = cache["start"], None
+            if first is not None and torch.equal(theta, theta0):
+                K, st = first
+                cache["work"] -= st.task_iters  # counted by fit() already
+            else:
+                K = self.kernel.K(theta, D)
+                st = self._ep_ml2(K, Yt, cache["warm"])
+                if st is None:
                     return 1e300, np.zeros_like(x)
             cache["ep_iters"].append(st.n_iter)
             cache["work"] += st.task_iters
@@ -281,6 +249,17 @@ class BinaryGPC:
         self._trace = cache["trace"]
         self._work = cache["work"]
         return theta, cache["evals"], int(res.nit), cache["ep_iters"], warm
+
+    def _ep_ml2(self, K, Yt, warm) -> EPState | None:
+        """EP for one ML-II evaluation, warm-started; None when it fails even cold and damped."""
+        cfg = self.config
+        try:
+            return run_ep(K, Yt, self.likelihood, *warm, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter_ml2)
+        except EPError:  # a bad warm start at a far line-search point: start cold and damped
+            try:
+                return run_ep(K, Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter, damping=0.5)
+            except EPError:
+                return None
 
     def _set_posterior(
         self, X32: np.ndarray, Y: np.ndarray, theta: torch.Tensor, K: torch.Tensor, st: EPState
@@ -357,14 +336,16 @@ class BinaryGPC:
             bar = Progress(transient=False)
             bar.start()
             task = bar.add_task("GPC predict", total=N)
+        read_ahead(X, 0, chunk)
         try:
             for i in range(0, N, chunk):
                 j = min(i + chunk, N)
                 m = j - i
                 xc = xbuf[:m]
                 # torch converts float16 into the reused buffer ~10x faster than numpy into a fresh array
-                xc.copy_(_as_tensor(X[i:j]))
-                _release_pages(X, i, j)
+                xc.copy_(as_tensor(X[i:j]))
+                release_pages(X, i, j)
+                read_ahead(X, j, j + chunk)  # the next chunk's reads overlap this chunk's matmuls
                 # the squared distances do not depend on the task: one matmul per block, shared by all T
                 log_k = kbuf[:, :m].copy_(log_amp.expand(-1, m, n))
                 d = dbuf[:m]
