@@ -7,8 +7,10 @@ plus Gaussian noise, through a ReLU; a share of the unlabelled proposals is back
 The unlabelled features are written to a float16 file once and streamed from an np.memmap in chunks.
 
 Measured: time to fit and ML-II-optimise all one-vs-rest GPCs, time to predict every unlabelled proposal,
-peak resident memory of each phase, GP-label counts and precision at tau, and GPy's EP (nested mode, L-BFGS-B)
-against ours on the same labelled data with a smaller per-block feature size (GPy recomputes the kernel and
+each over ``repeats`` runs from scratch (min/median/max), with the process CPU seconds and the machine's load
+average at the start and end of every phase (the machine may be shared: CPU seconds do not depend on the
+load, wall times do), peak resident memory of each phase, GP-label counts and precision at tau, and GPy's
+EP (nested mode, L-BFGS-B) against ours on the same labelled data with a smaller per-block feature size (GPy recomputes the kernel and
 runs a Python-loop EP per objective evaluation, so 2 x 4096 would take it far longer).
 """
 
@@ -284,6 +286,10 @@ def run_gpc_bench(
         "propagate_s_spread": sp["propagate_time_s"],
         "fit_cpu_s_spread": sp["fit_cpu_s"],
         "propagate_cpu_s_spread": sp["propagate_cpu_s"],
+        # 1-minute load average at the start of each repeat's phases: figures under load are not the machine's
+        "load_avg_1m_spread": _spread(
+            [r[ph]["load_avg_start"][0] for r in runs for ph in ("fit", "propagate")]
+        ),
         "propagate_per_second_worst": n_unlabelled / sp["propagate_time_s"]["max"],
         "peak_rss_gb": max(sp["fit_peak_rss_bytes"]["max"], sp["propagate_peak_rss_bytes"]["max"]) / 1e9,
         "speedup_vs_gpy": g.get("speedup"),
@@ -300,12 +306,16 @@ def _fit_and_propagate(classes, block_dims, device, X_lab, y_lab, X_unl, chunk_s
 
     gpc = OneVsRestGPC(classes, block_dims, device=device)
     with PeakRSS() as mem_fit:
-        c0 = _cpu_s()
+        c0, load0 = _cpu_s(), os.getloadavg()
         fit = gpc.fit(X_lab, y_lab, optimize=True)
         cpu_fit = _cpu_s() - c0
     fit_r = {
         "time_s": fit["time_s"],
         "cpu_s": cpu_fit,  # process CPU time: a load-independent check of the wall time
+        # the machine is shared: its 1/5/15-minute load averages when the phase started and ended
+        "load_avg_start": load0,
+        "load_avg_end": os.getloadavg(),
+        "ep_task_iterations_total": fit.get("ep_task_iterations_total"),
         "log_marginal_likelihood_before": fit["log_marginal_likelihood_before"],
         "log_marginal_likelihood_after": fit["log_marginal_likelihood_after"],
         "n_objective_evals": fit["n_objective_evals"],
@@ -314,12 +324,14 @@ def _fit_and_propagate(classes, block_dims, device, X_lab, y_lab, X_unl, chunk_s
         "peak_rss_bytes": mem_fit.peak_bytes,
     }
     with PeakRSS() as mem_pred:
-        t0, c0 = time.perf_counter(), _cpu_s()
+        t0, c0, load0 = time.perf_counter(), _cpu_s(), os.getloadavg()
         P = gpc.predict_proba(X_unl, chunk_size=chunk_size, progress=progress)
         t_pred, cpu_pred = time.perf_counter() - t0, _cpu_s() - c0
     prop_r = {
         "time_s": t_pred,
         "cpu_s": cpu_pred,
+        "load_avg_start": load0,
+        "load_avg_end": os.getloadavg(),
         "per_second": X_unl.shape[0] / t_pred,
         "peak_rss_bytes": mem_pred.peak_bytes,
         "peak_rss_sampled_bytes": mem_pred.sampled_peak,
