@@ -168,3 +168,17 @@ def test_the_list_of_long_files_is_current():
         if not (ROOT / f).exists() or _lines(ROOT / f) <= MAX_LINES or _says_why(ROOT / f)
     }
     assert stale == {}, "these are short now (or say why): remove them from TOO_LONG_TODAY"
+
+
+TESTS = ROOT / "tests"
+
+
+def test_tests_mirror_the_packages():
+    """Every test file sits in the folder of the package it tests (tests/common, tests/services/<name>, ...);
+    only this file, which checks the whole tree, stays at the top."""
+    loose = sorted(p.name for p in TESTS.glob("test_*.py") if p.name != Path(__file__).name)
+    assert loose == [], f"tests at the top of tests/: move them into the folder of their package: {loose}"
+    folders = {p.parent.relative_to(TESTS).as_posix() for p in TESTS.rglob("test_*.py")} - {"."}
+    services = {p.name for p in (ROOT / "services").iterdir() if (p / "__init__.py").exists()}
+    known = {f for f in PACKAGES if f != "services"} | {f"services/{s}" for s in services}
+    assert folders - known == set(), f"test folders that are no package: {sorted(folders - known)}"
