@@ -7,9 +7,9 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from fixtures.paths import REPO_ROOT
 
 from bench.gpu import run_gpu_bench
 
@@ -36,7 +36,7 @@ def test_cuda_without_a_gpu_is_a_clear_error() -> None:
         run_gpu_bench(device="cuda", quick=True)
 
 
-GPU_SH = Path(__file__).resolve().parents[1] / "bench" / "gpu.sh"
+GPU_SH = REPO_ROOT / "bench" / "gpu.sh"
 
 
 def _gpu_sh(*args: str, timeout: float) -> subprocess.CompletedProcess:
