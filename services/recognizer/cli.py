@@ -9,8 +9,8 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from common.bus import BusConfig, BusError, ZenohBus
-from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt, add_run_command
+from common.bus import BusError, ZenohBus
+from common.cli import BusFlags, add_run_command, with_bus_flags
 from services.recognizer.node import RecognizerNode
 
 app = typer.Typer(
@@ -27,25 +27,20 @@ add_run_command(
 )
 
 InstanceArg = Annotated[str, typer.Option("--instance", help="recognizer instance ('*': every running one)")]
-PrefixOpt = Annotated[str, typer.Option("--prefix", help="key prefix of the deployment")]
+# these commands have always taken five of the six bus flags (no --zenoh-config)
+bus_flags = with_bus_flags(only=("connect", "listen", "mode", "no_multicast", "prefix"))
 
 
-def _bus(connect, listen, mode, no_multicast, prefix: str) -> ZenohBus:
+def _bus(flags: BusFlags) -> ZenohBus:
     try:
-        cfg = BusConfig(
-            mode=mode or "peer",
-            connect=list(connect or []),
-            listen=list(listen or []),
-            multicast_scouting=not no_multicast,
-            prefix=prefix,
-        )
-        return ZenohBus(cfg)
+        return ZenohBus(flags.plain_config())
     except (BusError, ValueError) as e:
         console.print(f"[red]recognizer: {e}[/red]")
         raise typer.Exit(2) from None
 
 
 @app.command("rollback")
+@bus_flags
 def rollback_cmd(
     to: Annotated[str, typer.Option("--to", help="version to return to (default: the previous one)")] = "",
     instance: InstanceArg = "*",
@@ -56,16 +51,13 @@ def rollback_cmd(
         ),
     ] = False,
     timeout: Annotated[float, typer.Option("--timeout", help="seconds to wait for replies")] = 5.0,
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    mode: ModeOpt = None,
-    no_multicast: NoMcastOpt = False,
-    prefix: PrefixOpt = "weaksight",
+    *,
+    bus_flags: BusFlags,
 ) -> None:
     """Return running recognizers to their previous model version (switches between two batches)."""
     from services.recognizer.node import announce_rollback, request_rollback
 
-    bus = _bus(connect, listen, mode, no_multicast, prefix)
+    bus = _bus(bus_flags)
     try:
         if announce:
             ann = announce_rollback(bus, to)
@@ -89,19 +81,17 @@ def rollback_cmd(
 
 
 @app.command("status")
+@bus_flags
 def status_cmd(
     instance: InstanceArg = "*",
     timeout: Annotated[float, typer.Option("--timeout")] = 3.0,
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    mode: ModeOpt = None,
-    no_multicast: NoMcastOpt = False,
-    prefix: PrefixOpt = "weaksight",
+    *,
+    bus_flags: BusFlags,
 ) -> None:
     """Which model each running recognizer uses (version, default or trained, previous version)."""
     from common.protocols.control import ControlClient
 
-    bus = _bus(connect, listen, mode, no_multicast, prefix)
+    bus = _bus(bus_flags)
     try:
         try:
             replies = ControlClient(bus, timeout).status(instance)
@@ -115,21 +105,19 @@ def status_cmd(
 
 
 @app.command("overlay")
+@bus_flags
 def overlay_cmd(
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="folder for the PNGs")],
     camera: Annotated[str, typer.Option("--camera", help="camera id")] = "*",
     count: Annotated[int, typer.Option("--count", help="pictures to write")] = 10,
     timeout: Annotated[float, typer.Option("--timeout", help="seconds")] = 30.0,
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    mode: ModeOpt = None,
-    no_multicast: NoMcastOpt = False,
-    prefix: PrefixOpt = "weaksight",
+    *,
+    bus_flags: BusFlags,
 ) -> None:
     """Draw the running system's semantic stream on its colour frames (recorded videos: `weaksight eval overlay`)."""
     from services.recognizer import overlay
 
-    bus = _bus(connect, listen, mode, no_multicast, prefix)
+    bus = _bus(bus_flags)
     try:
         paths = overlay.overlay_stream(bus, camera, out_dir, count=count, timeout_s=timeout)
     finally:

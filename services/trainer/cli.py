@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from common.cli import ConnectOpt, ListenOpt, ModeOpt, NoMcastOpt, add_run_command, console
+from common.cli import BusFlags, add_run_command, console, with_bus_flags
 from services.trainer.node import TrainerNode
 
 app = typer.Typer(
@@ -27,6 +27,8 @@ add_run_command(
     help="Run the trainer: claim TrainJobs, fine-tune, register, announce; serve the registry.",
 )
 
+# the registry commands have always taken four of the six bus flags (no --zenoh-config, no --prefix)
+bus_flags = with_bus_flags(only=("connect", "listen", "mode", "no_multicast"))
 RegistryOpt = Annotated[Path, typer.Option("--registry", "-r", help="registry folder")]
 DEFAULT_REGISTRY = Path("runs/trainer/registry")
 
@@ -266,55 +268,43 @@ def reg_show(
         raise typer.Exit(2) from None
 
 
-def _announce(
-    rec: Any,
-    action: str,
-    connect: list[str] | None,
-    listen: list[str] | None,
-    mode: str | None,
-    no_multicast: bool,
-) -> None:
+def _announce(rec: Any, action: str, flags: BusFlags) -> None:
     """Tell running recognizers (over the bus) about a promote / rollback done on the registry folder."""
-    from common.bus import BusConfig, ZenohBus
+    from common.bus import ZenohBus
     from common.messages import ModelAnnouncement
     from services.trainer.node import announcement
 
-    cfg = BusConfig(
-        connect=connect or [], listen=listen or [], mode=mode or "peer", multicast_scouting=not no_multicast
-    )
-    with ZenohBus(cfg) as bus:
+    with ZenohBus(flags.plain_config()) as bus:
         bus.publisher(bus.keys.model_announce(), ModelAnnouncement).put(announcement(rec, bus.keys, action))
 
 
 @registry_app.command("promote")
+@bus_flags
 def reg_promote(
     version: Annotated[str, typer.Argument()],
     registry: RegistryOpt = DEFAULT_REGISTRY,
     announce: Annotated[bool, typer.Option(help="publish a ModelAnnouncement on the bus")] = False,
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    mode: ModeOpt = None,
-    no_multicast: NoMcastOpt = False,
+    *,
+    bus_flags: BusFlags,
 ) -> None:
     """Deploy a version. A running trainer's `models/api/promote` queryable does the same and announces."""
-    _deploy(registry, "promote", version, announce, (connect, listen, mode, no_multicast))
+    _deploy(registry, "promote", version, announce, bus_flags)
 
 
 @registry_app.command("rollback")
+@bus_flags
 def reg_rollback(
     to: Annotated[str | None, typer.Argument(help="version (default: the one deployed before)")] = None,
     registry: RegistryOpt = DEFAULT_REGISTRY,
     announce: Annotated[bool, typer.Option(help="publish a ModelAnnouncement on the bus")] = False,
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    mode: ModeOpt = None,
-    no_multicast: NoMcastOpt = False,
+    *,
+    bus_flags: BusFlags,
 ) -> None:
     """Deploy the version before (or `to`). A running trainer's `models/api/rollback` does the same."""
-    _deploy(registry, "rollback", to, announce, (connect, listen, mode, no_multicast))
+    _deploy(registry, "rollback", to, announce, bus_flags)
 
 
-def _deploy(registry: Path, op: str, version: str | None, announce: bool, bus: tuple) -> None:
+def _deploy(registry: Path, op: str, version: str | None, announce: bool, bus: BusFlags) -> None:
     """promote | rollback in the registry folder, then (if asked) announce the deployed version."""
     from services.trainer.registry import ModelRegistry, RegistryError
 
@@ -325,27 +315,23 @@ def _deploy(registry: Path, op: str, version: str | None, announce: bool, bus: t
         console.print(f"[red]{e}[/red]")
         raise typer.Exit(2) from None
     if announce:
-        _announce(rec, "deploy" if op == "promote" else "rollback", *bus)
+        _announce(rec, "deploy" if op == "promote" else "rollback", bus)
     _print({"deployed": rec.version})
 
 
 @registry_app.command("fetch")
+@bus_flags
 def reg_fetch(
     version: Annotated[str, typer.Argument(help="vNNNN | latest | deployed")],
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("model.pt"),
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    mode: ModeOpt = None,
-    no_multicast: NoMcastOpt = False,
+    *,
+    bus_flags: BusFlags,
 ) -> None:
     """Fetch a model from a running trainer over Zenoh (no shared file system), checking its sha256."""
-    from common.bus import BusConfig, BusError, ZenohBus
+    from common.bus import BusError, ZenohBus
     from common.protocols.registry import RegistryClient
 
-    cfg = BusConfig(
-        connect=connect or [], listen=listen or [], mode=mode or "peer", multicast_scouting=not no_multicast
-    )
-    with ZenohBus(cfg) as bus:
+    with ZenohBus(bus_flags.plain_config()) as bus:
         try:
             rec = RegistryClient(bus).fetch_file(bus.keys.model_fetch(version), out)
         except BusError as e:
