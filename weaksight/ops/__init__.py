@@ -1,7 +1,7 @@
 """Operator commands, one module each: `weaksight router`, `up`, `status`, `tap` (weaksight/ops/<command>.py).
 
 Each takes the common bus flags (``--connect``, ``--listen``, ``--mode``, ``--no-multicast``) plus
-``--zenoh-config`` (a Zenoh JSON5 file applied first: TLS, user/password) and ``--prefix`` (ops/common.py).
+``--zenoh-config`` (a Zenoh JSON5 file applied first: TLS, user/password) and ``--prefix`` (common/cli.py, re-exported by ops/common.py).
 `python -m weaksight.ops ...` runs them without importing every service (fast start).
 """
 
