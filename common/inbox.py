@@ -127,7 +127,7 @@ class Inbox:
         self.depth, self.stats = max(1, depth), stats
         self.cond = threading.Condition()
         self.closed = False
-        self.last_seq: dict[str, int] = {}
+        self.last_seq: dict[tuple[str, str], int] = {}  # (publisher id, key) -> last sequence
         self.wakers: list[threading.Event] = []
 
     # --- subclasses ---
@@ -146,7 +146,8 @@ class Inbox:
             # gaps are counted on arrival: a sample we overwrite is `dropped`, never also `lost`. Sequence
             # numbers run per publisher *and key*: one bus's publishers (a segmenter's one per camera) share
             # its id, so a wildcard subscription would otherwise see their counters interleave as gaps
-            self.note_seq(f"{pid}\x00{item[0]}" if pid else pid, seq)
+            if pid:
+                self.note_seq((pid, str(item[0])), seq)
             self._put(item)
             self.cond.notify_all()
             wakers = list(self.wakers)
@@ -163,12 +164,12 @@ class Inbox:
                 self.cond.wait(left)
             return self._take() if self.pending() else None
 
-    def note_seq(self, pid: str, seq: int) -> None:
+    def note_seq(self, source: tuple[str, str], seq: int) -> None:
         # the attachment is the sender's word: a gap counts as lost only when it is plausible, and only so
         # many publishers are remembered (a sender inventing ids must not grow this map without bound)
         if seq < 0:
             return
-        last = self.last_seq.pop(pid, None)
+        last = self.last_seq.pop(source, None)
         if last is not None and seq > last + 1:
             if seq - last - 1 <= MAX_SEQ_GAP:
                 self.stats.lost += seq - last - 1
@@ -176,7 +177,7 @@ class Inbox:
                 self.stats.seq_jumps += 1
         elif len(self.last_seq) >= MAX_PUBLISHERS:
             self.last_seq.pop(next(iter(self.last_seq)))  # the least recently heard publisher
-        self.last_seq[pid] = seq
+        self.last_seq[source] = seq
 
     def close(self) -> None:
         with self.cond:

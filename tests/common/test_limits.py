@@ -231,7 +231,7 @@ def test_invented_publisher_ids_do_not_grow_memory(kind):
     for i in range(L.MAX_PUBLISHERS + 500):
         inbox.push(("k", b"", att(f"pub{i}" + "x" * 1000, 5)))
     assert len(inbox.last_seq) <= L.MAX_PUBLISHERS
-    assert all(len(k) <= 64 for k in inbox.last_seq)
+    assert all(len(pid) <= 64 for pid, _key in inbox.last_seq)
     if kind == "newest":  # one slot per (key, publisher), at most `depth` of them
         assert inbox.pending() == 1 and stats.dropped == L.MAX_PUBLISHERS + 499
     inbox.close()
