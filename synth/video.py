@@ -14,7 +14,7 @@ from common.categories import CATEGORIES, category_id
 from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
 from synth.camera import ArcConfig, arc_poses, kinect_intrinsics
 from synth.layouts import LAYOUTS, LayoutConfig, build_layout_scene, camera_arc
-from synth.objects import World
+from synth.objects import World, WorldConfig
 from synth.render import SceneRenderer, SensorConfig
 from synth.scene import Scene, build_scene
 from synth.structured_light import SENSORS, StructuredLightConfig
@@ -235,6 +235,7 @@ def generate_dataset(
     layouts: tuple[str, ...] | list[str] = ("tabletop",),
     sensors: tuple[str, ...] | list[str] = ("tof",),
     valid_share: float = 0.27,
+    instances_per_category: int | None = None,
 ) -> dict:
     """Train videos of one category each (the paper's controlled capture) and mixed test videos of unseen
     instances, under out_dir/train/<category>_<k>/ and out_dir/test/mixed_<k>/. Test videos may have their
@@ -244,7 +245,10 @@ def generate_dataset(
     its seed and the world, so the output is the same as with one worker).
 
     `layouts` and `sensors` mix scene layouts and depth sensors over the videos: video k (train and test
-    numbered separately) gets layout k mod L and sensor (k div L) mod S, so every pair occurs."""
+    numbered separately) gets layout k mod L and sensor (k div L) mod S, so every pair occurs.
+
+    `instances_per_category`: the world's catalogue size (None: `WorldConfig`'s, the paper's 22); more
+    instances with more, shorter videos show the nets more objects for the same number of frames."""
     if train_videos_per_category < 0 or test_videos < 0:
         raise ValueError(
             f"train_videos_per_category/test_videos: must be >= 0, got {train_videos_per_category}/{test_videos}"
@@ -257,7 +261,9 @@ def generate_dataset(
         if bad:
             raise ValueError(f"{name}: {bad[0]!r} is not one of {', '.join(allowed)}")
     out = Path(out_dir)
-    world = World(seed=seed)
+    n_inst = instances_per_category
+    world_config = WorldConfig() if n_inst is None else WorldConfig(instances_per_category=int(n_inst))
+    world = World(seed=seed, config=world_config)
 
     def mix(k: int) -> dict:
         return {"layout": layouts[k % len(layouts)], "sensor": sensors[(k // len(layouts)) % len(sensors)],
@@ -302,7 +308,7 @@ def generate_dataset(
 
             with ProcessPoolExecutor(max_workers=workers) as pool:
                 futs = {
-                    pool.submit(_render_job, path, split, cats, vseed, seed, {**kw(split), **m}): split
+                    pool.submit(_render_job, path, split, cats, vseed, seed, world_config, {**kw(split), **m}): split
                     for split, cats, path, vseed, m in jobs
                 }
                 for f in as_completed(futs):
@@ -329,6 +335,7 @@ def generate_dataset(
         "num_frames": sum(size[j[0]][0] for j in jobs),
         "train_instances": {c: len(world.instances(c, "train")) for c in CATEGORIES},
         "test_instances": {c: len(world.instances(c, "test")) for c in CATEGORIES},
+        "instances_per_category": world_config.instances_per_category,
         "seconds": round(time.perf_counter() - t0, 2),
     }
     import json
@@ -337,6 +344,9 @@ def generate_dataset(
     return summary
 
 
-def _render_job(path: Path, split: str, cats, vseed: int, world_seed: int, kw: dict) -> Path:
+def _render_job(
+    path: Path, split: str, cats, vseed: int, world_seed: int, world_config: WorldConfig, kw: dict
+) -> Path:
     """One video of `generate_dataset` in a worker process (the world is rebuilt there from its seed)."""
-    return generate_video(path, split=split, categories=cats, seed=vseed, world=World(seed=world_seed), **kw)
+    world = World(seed=world_seed, config=world_config)
+    return generate_video(path, split=split, categories=cats, seed=vseed, world=world, **kw)

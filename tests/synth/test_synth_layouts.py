@@ -104,3 +104,18 @@ def test_dataset_mixes_layouts_and_sensors_per_video(tmp_path):
     with pytest.raises(ValueError, match="layouts"):
         generate_dataset(tmp_path / "x", train_videos_per_category=0, test_videos=1, layouts=["cave"],
                          show_progress=False)  # fmt: skip
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_dataset_world_size_reaches_every_video(tmp_path, workers):
+    """A larger catalogue: instance ids beyond the default 22 occur, with one or several render workers."""
+    s = generate_dataset(tmp_path / "ds", train_videos_per_category=2, test_videos=0, frames_per_video=1,
+                         objects_per_video=8, width=96, height=54, show_progress=False,
+                         instances_per_category=40, workers=workers)  # fmt: skip
+    assert s["instances_per_category"] == 40
+    assert sum(s["train_instances"].values()) == 10 * (40 - 12)  # 30% of 40 rounds to 12 test instances
+    ids = []
+    for v in s["videos"]:
+        man = json.loads((tmp_path / "ds" / v["path"] / "manifest.json").read_text())
+        ids += [int(o["instance"].rsplit("-", 1)[1]) for o in man["instances"]]
+    assert max(ids) >= 22

@@ -19,6 +19,9 @@ class DemoConfig(BaseModel):
     width: int = 960
     height: int = 540
     train_videos_per_category: int = Field(3, ge=1)
+    instances_per_category: int = Field(
+        22, ge=2, description="objects per category in the world (the paper: 217 over 10), 30% of them test"
+    )
     # 30 short test videos of 8 objects: ~240 test objects, enough for a 95% interval of about +-5 points on
     # the mean instance-wise F (the bootstrap reports the interval actually reached)
     test_videos: int = Field(

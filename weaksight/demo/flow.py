@@ -310,6 +310,7 @@ class Demo:
                 layouts=c.layouts,
                 sensors=c.sensors,
                 valid_share=c.valid_share,
+                instances_per_category=c.instances_per_category,
             )
         self.dataset = summary
         self.videos = {p.name: p for p in find_videos(self.data_dir)}
