@@ -23,6 +23,11 @@ class AugmentConfig:
     brightness: float = 0.2  # multiplicative, +- fraction
     contrast: float = 0.2  # +- fraction around the crop's mean grey
     saturation: float = 0.2  # +- fraction towards / away from grey
+    # hue rotation, +- fraction of the colour wheel (0.5: any hue). Colour is mostly an instance property
+    # (gloves, pipes, cloth come in every colour), so a net that keys on the training instances' hues does
+    # not carry over to unseen ones; rotating the hue makes it learn texture and shading instead.
+    hue: float = 0.5
+    grey_prob: float = 0.2  # a crop turned to grey (same reason, stronger)
     depth_noise_m: float = 0.002  # std of additive Gaussian noise on valid depth, metres (Kinect-like)
     depth_dropout: float = 0.02  # fraction of valid depth pixels set to 0 (missing readings)
 
@@ -36,6 +41,10 @@ class AugmentConfig:
             raise ValueError(f"augment.scale_range: {self.scale_range} must satisfy 0 < low <= high")
         if not 0.0 <= self.depth_dropout < 1.0:
             raise ValueError(f"augment.depth_dropout: {self.depth_dropout} is not in [0, 1)")
+        if not 0.0 <= self.hue <= 0.5:
+            raise ValueError(f"augment.hue: {self.hue} is not in [0, 0.5] (a fraction of the colour wheel)")
+        if not 0.0 <= self.grey_prob <= 1.0:
+            raise ValueError(f"augment.grey_prob: {self.grey_prob} is not in [0, 1]")
         for name in ("brightness", "contrast", "saturation", "depth_noise_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"augment.{name}: {getattr(self, name)} must be >= 0")
@@ -48,6 +57,14 @@ def _warp_matrix(side: int, flip: bool, shift: tuple[float, float], scale: float
         m[0, 0] = -scale
         m[0, 2] += scale * 2 * c
     return m
+
+
+def _rotate_hue(img: np.ndarray, turn: float) -> np.ndarray:
+    """Rotate the hue of an RGB uint8 image by `turn` of the colour wheel (OpenCV's hue runs 0..179)."""
+    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)
+    h = hsv[..., 0].astype(np.int16) + int(round(turn * 180))
+    hsv[..., 0] = np.mod(h, 180).astype(np.uint8)
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
 
 
 def augment_crops(
@@ -75,7 +92,11 @@ def augment_crops(
         # nearest keeps depth edges sharp: interpolating across an object boundary invents geometry
         d = cv2.warpAffine(depth[i], m, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
 
+        if cfg.hue > 0:
+            img = _rotate_hue(img, float(rng.uniform(-cfg.hue, cfg.hue)))
         f = img.astype(np.float32)
+        if cfg.grey_prob > 0 and rng.random() < cfg.grey_prob:
+            f[:] = f.mean(axis=2, keepdims=True)
         f *= 1.0 + rng.uniform(-cfg.brightness, cfg.brightness)
         grey = f.mean(axis=2, keepdims=True)
         f = grey + (f - grey) * (1.0 + rng.uniform(-cfg.saturation, cfg.saturation))

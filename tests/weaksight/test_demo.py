@@ -112,6 +112,12 @@ def test_summary_holds_real_numbers(demo_run) -> None:
     for k in ("gp_precision", "gp_labelled_share", "gp_precision_controlled"):
         assert s[k] is None or 0.0 <= s[k] <= 1.0, (k, s[k])
     assert s["gp_precision_controlled"] is not None or s["gp_precision"] is not None
+    # without capture control the headline GP figures are the last propagation's (the labels the deployed
+    # model was trained on), the first round's stay in the note
+    (rnd,) = res["self_training"]
+    assert not res["propagation"]["controlled"] and rnd["gp_precision"] is not None
+    assert (s["gp_precision"], s["gp_labelled_share"]) == (rnd["gp_precision"], rnd["labelled_share"])
+    assert "self-training round 1" in res["summary_notes"]["gp_precision"]
     # the counts agree with facts counted elsewhere: the demo's labels per category, the labeler's own
     # report of its first propagation (trained on the manual labels, decided every other proposal), and the
     # test world the config asked for

@@ -18,16 +18,19 @@ class DemoConfig(BaseModel):
     # --- the synthetic dataset (the paper: 23 training videos, 3 test videos, 540x960 at 5-6 fps) ----
     width: int = 960
     height: int = 540
-    train_videos_per_category: int = Field(3, ge=1)
+    # many short training videos of a larger catalogue: the fine-tuned net generalises to unseen objects from
+    # the number of distinct training objects, not from more views of the same ones (docs/FEATURES.md: 22 ->
+    # 60 instances per category, 3 x 56 -> 8 x 21 frames per category, same 1,680 frames: +9 points live)
+    train_videos_per_category: int = Field(8, ge=1)
     instances_per_category: int = Field(
-        22, ge=2, description="objects per category in the world (the paper: 217 over 10), 30% of them test"
+        60, ge=2, description="objects per category in the world (the paper: 217 over 10), 30% of them test"
     )
     # 30 short test videos of 8 objects: ~240 test objects, enough for a 95% interval of about +-5 points on
     # the mean instance-wise F (the bootstrap reports the interval actually reached)
     test_videos: int = Field(
         30, ge=1, description="mixed videos of unseen instances (more = steadier scores)"
     )
-    frames_per_video: int = Field(56, ge=1)
+    frames_per_video: int = Field(21, ge=1)
     objects_per_video: int = Field(6, ge=1)
     # the test set on its own: many short videos give many independent test objects for few frames
     test_frames_per_video: int | None = Field(6, ge=1, description="None: frames_per_video")

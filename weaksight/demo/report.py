@@ -579,11 +579,22 @@ def summary(demo: Demo) -> tuple[dict[str, Any], dict[str, str]]:
     def share(d: dict | None) -> float | None:
         if d is None:
             return None
-        if d.get("gp_labelled_share") is not None:
-            return d["gp_labelled_share"]
+        for k in ("gp_labelled_share", "labelled_share"):
+            if d.get(k) is not None:
+                return d[k]
         pool = lab["proposals"] - lab["manual_labels"]
         return d["gp_labels"] / pool if pool and d.get("gp_labels") is not None else None
 
+    # the self-training rounds propagate again on the fine-tuned features without capture control: the last
+    # one labels what the deployed model was trained on, so it is the headline; the first stays reported
+    rounds = [d for d in r.get("self_training") or [] if d.get("gp_precision") is not None]
+    if rounds and unc is not None and unc is r.get("propagation") and not unc.get("controlled"):
+        first, unc = unc, rounds[-1]
+        notes["gp_precision"] = (
+            f"the last propagation (self-training round {unc['round']}, {unc['features']}'s features), whose "
+            f"labels trained the deployed {unc['trained_model']}; the first, on the pretrained features: "
+            f"{first['gp_precision']:.1%} correct on {share(first):.1%}"
+        )
     if unc is not None and unc is r.get("propagation_uncontrolled_offline"):
         notes["gp_precision"] = unc["source"]
     elif unc is None:

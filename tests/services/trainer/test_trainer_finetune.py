@@ -244,6 +244,8 @@ def test_augmentation_keeps_shapes_holes_and_registration():
         brightness=0,
         contrast=0,
         saturation=0,
+        hue=0,
+        grey_prob=0,
         depth_noise_m=0,
         depth_dropout=0,
     )
@@ -258,6 +260,28 @@ def test_augmentation_keeps_shapes_holes_and_registration():
     assert 0.05 < (n_d[:, :, 5:] == 0).mean() < 0.15
     with pytest.raises(ValueError, match="flip_prob"):
         AugmentConfig(flip_prob=2)
+
+
+def test_hue_rotation_changes_hue_not_brightness_and_grey_removes_colour():
+    import cv2
+
+    rgb = np.zeros((2, 16, 16, 3), np.uint8)
+    rgb[..., 0] = 200  # saturated red
+    depth = np.full((2, 16, 16), 700, np.uint16)
+    still = dict(flip_prob=0, max_shift_frac=0, scale_range=(1, 1), brightness=0, contrast=0, saturation=0,
+                 depth_noise_m=0, depth_dropout=0)  # fmt: skip
+    h_rgb, h_d = augment_crops(rgb, depth, 0.001, np.random.default_rng(3),
+                               AugmentConfig(hue=0.5, grey_prob=0, **still))  # fmt: skip
+    hue = lambda a: cv2.cvtColor(a, cv2.COLOR_RGB2HSV)[..., 0].astype(int)  # noqa: E731
+    turned = [min(abs(hue(h_rgb[i]) - hue(rgb[i])).max(), 180 - abs(hue(h_rgb[i]) - hue(rgb[i])).max())
+              for i in range(2)]  # fmt: skip
+    assert max(turned) > 5  # some crop's hue moved
+    assert np.abs(h_rgb.max(-1).astype(int) - 200).max() <= 2  # the HSV value (brightness) stays
+    assert np.array_equal(h_d, depth)  # depth untouched
+    g_rgb, _ = augment_crops(rgb, depth, 0.001, np.random.default_rng(3), AugmentConfig(hue=0, grey_prob=1.0, **still))
+    assert np.all(g_rgb.max(-1) - g_rgb.min(-1) <= 1)
+    with pytest.raises(ValueError, match="augment.hue"):
+        AugmentConfig(hue=0.7)
 
 
 def test_gpu_preset_is_the_paper_schedule():
