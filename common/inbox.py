@@ -62,6 +62,16 @@ def unpack_attachment(raw: bytes | None) -> tuple[str, int, float]:
     return "", -1, 0.0
 
 
+def _skip(parts: list[Any], n: int) -> list[Any]:
+    """What is left of `parts` once `n` bytes of them are written (pwritev may write less than asked)."""
+    while parts and n >= len(parts[0]):
+        n -= len(parts[0])
+        parts = parts[1:]
+    if parts and n:
+        parts = [memoryview(parts[0])[n:], *parts[1:]]
+    return parts
+
+
 class DiskSpill:
     """FIFO of samples on disk, bounded by `max_bytes` of file space. Not thread-safe: the inbox's lock
     guards it. Files are anonymous temporary files (`tempfile.TemporaryFile`), freed when closed or when
@@ -76,9 +86,11 @@ class DiskSpill:
     def put(self, item: Item) -> bool:
         key, payload, att = item
         kb = key.encode()
-        rec = _REC.pack(len(kb), len(payload), _NO_ATT if att is None else len(att))
-        rec += kb + payload + (att or b"")
-        if self.disk_bytes + len(rec) > self.max_bytes:
+        parts = [_REC.pack(len(kb), len(payload), _NO_ATT if att is None else len(att)), kb, payload]
+        if att:
+            parts.append(att)
+        size = sum(len(p) for p in parts)
+        if self.disk_bytes + size > self.max_bytes:
             return False
         if not self.segments or self.segments[-1][1] >= self.segment_bytes:
             if self.directory is not None:
@@ -86,9 +98,15 @@ class DiskSpill:
             f = tempfile.TemporaryFile(prefix="weaksight-spill-", dir=self.directory)
             self.segments.append([f, 0, 0])
         seg = self.segments[-1]
-        os.pwrite(seg[0].fileno(), rec, seg[1])
-        seg[1] += len(rec)
-        self.disk_bytes += len(rec)
+        # gathered, not joined: a 540x960 frame joined first cost two more copies of 2.6 MB (and fresh pages)
+        # in the thread that feeds the inbox, when it is already behind
+        fd, off = seg[0].fileno(), seg[1]
+        while parts:
+            n = os.pwritev(fd, parts, off)
+            off += n
+            parts = _skip(parts, n)
+        seg[1] = off
+        self.disk_bytes += size
         self.count += 1
         return True
 
@@ -139,16 +157,21 @@ class Inbox:
 
     # --- shared ---
     def push(self, item: Item) -> None:
-        pid, seq, _ = unpack_attachment(item[2])
+        self.push_many((item,))
+
+    def push_many(self, items: Sequence[Item]) -> None:
+        """Several samples, in order, under one lock and one wake-up (a drainer's batch)."""
         with self.cond:
             if self.closed:
                 return
-            # gaps are counted on arrival: a sample we overwrite is `dropped`, never also `lost`. Sequence
-            # numbers run per publisher *and key*: one bus's publishers (a segmenter's one per camera) share
-            # its id, so a wildcard subscription would otherwise see their counters interleave as gaps
-            if pid:
-                self.note_seq((pid, str(item[0])), seq)
-            self._put(item)
+            for item in items:
+                # gaps are counted on arrival: a sample we overwrite is `dropped`, never also `lost`. Sequence
+                # numbers run per publisher *and key*: one bus's publishers (a segmenter's one per camera)
+                # share its id, so a wildcard subscription would otherwise see their counters interleave
+                pid, seq, _ = unpack_attachment(item[2])
+                if pid:
+                    self.note_seq((pid, str(item[0])), seq)
+                self._put(item)
             self.cond.notify_all()
             wakers = list(self.wakers)
         for ev in wakers:
