@@ -234,24 +234,24 @@ def _aligned(n: int) -> int:
 
 def _resolve_refs(body: Any, refs: list[dict], data: bytes, start: int) -> None:
     """Replace every out-of-line array map in the decoded header by a view of its bytes in `data`."""
-    views: dict[int, np.ndarray] = {}
-    for ref in refs:
-        views[id(ref)] = _view_array(ref, data, start)
+    _replace_refs(body, {id(ref): _view_array(ref, data, start) for ref in refs})
 
-    def walk(obj: Any) -> Any:
-        if isinstance(obj, dict):
-            if id(obj) in views:
-                return views[id(obj)]
-            for k, v in obj.items():
-                if isinstance(v, dict | list):
-                    obj[k] = walk(v)
-        elif isinstance(obj, list):
-            for i, v in enumerate(obj):
-                if isinstance(v, dict | list):
-                    obj[i] = walk(v)
-        return obj
 
-    walk(body)
+def _replace_refs(obj: Any, views: dict[int, np.ndarray]) -> Any:
+    # a module-level function, not a recursive closure: a closure that calls itself is a reference cycle,
+    # which kept `views` (so the arrays and the whole payload) alive until the garbage collector ran; a
+    # receiver then held tens of 2.6 MB payloads and paid fresh pages for every frame (~1 ms, measured)
+    if isinstance(obj, dict):
+        if id(obj) in views:
+            return views[id(obj)]
+        for k, v in obj.items():
+            if isinstance(v, dict | list):
+                obj[k] = _replace_refs(v, views)
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            if isinstance(v, dict | list):
+                obj[i] = _replace_refs(v, views)
+    return obj
 
 
 def _view_array(obj: dict, data: bytes, start: int) -> np.ndarray:

@@ -363,6 +363,26 @@ def test_large_raw_arrays_are_views_of_the_payload_and_equal_the_inline_path():
     assert same(old.color, out.color) and same(old.depth, out.depth)
 
 
+def test_a_decoded_frame_lets_go_of_its_payload_without_the_garbage_collector():
+    """The payload is freed as soon as the message is: a reference cycle in the decoder once kept every
+    received frame's payload alive until the collector ran (tens of 2.6 MB buffers, fresh pages each)."""
+    import gc
+    import sys
+
+    color = np.zeros((48, 64, 3), np.uint8)
+    payload = RAW.encode(frame(color, np.zeros((48, 64), np.uint16)))
+    base = sys.getrefcount(payload)
+    gc.disable()
+    try:
+        out = RAW.decode(payload, Frame)
+        assert np.shares_memory(out.color, np.frombuffer(payload, np.uint8))
+        assert sys.getrefcount(payload) > base  # the views hold it
+        del out
+        assert sys.getrefcount(payload) == base
+    finally:
+        gc.enable()
+
+
 def test_small_raw_arrays_stay_inline():
     payload = RAW.encode(frame(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.uint16)))
     assert "data" in header(payload)["color"] and len(payload) == len(msgpack.packb(header(payload)))
