@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 
 from common.bus import MemoryBus, MemoryNetwork, StreamStats
@@ -161,3 +162,19 @@ def test_newest_coalesces_per_publisher_so_a_flood_cannot_hide_another_senders_s
         got = [m.version for m in sub.take(10)]
         assert got == ["good", "evil199"] and sub.stats.coalesced == 199 and sub.stats.dropped == 0
         sub.close()
+
+
+def test_spill_survives_short_gathered_writes(monkeypatch, tmp_path):
+    """pwritev may write less than asked: the rest is written after it, nothing duplicated or skipped."""
+    real = os.pwritev
+
+    def short(fd: int, parts: list, off: int) -> int:  # at most 7 bytes per call
+        return real(fd, [b"".join(bytes(p) for p in parts)[:7]], off)
+
+    monkeypatch.setattr(os, "pwritev", short)
+    sp = DiskSpill(tmp_path, 1 << 20)
+    items = [("k/a", bytes(range(200)) * 3, b"att"), ("k/b", b"x" * 50, None), ("k/c", b"", b"")]
+    for it in items:
+        assert sp.put(it)
+    assert [sp.get() for _ in items] == items
+    sp.close()
