@@ -157,21 +157,16 @@ class Inbox:
 
     # --- shared ---
     def push(self, item: Item) -> None:
-        self.push_many((item,))
-
-    def push_many(self, items: Sequence[Item]) -> None:
-        """Several samples, in order, under one lock and one wake-up (a drainer's batch)."""
+        pid, seq, _ = unpack_attachment(item[2])
         with self.cond:
             if self.closed:
                 return
-            for item in items:
-                # gaps are counted on arrival: a sample we overwrite is `dropped`, never also `lost`. Sequence
-                # numbers run per publisher *and key*: one bus's publishers (a segmenter's one per camera)
-                # share its id, so a wildcard subscription would otherwise see their counters interleave
-                pid, seq, _ = unpack_attachment(item[2])
-                if pid:
-                    self.note_seq((pid, str(item[0])), seq)
-                self._put(item)
+            # gaps are counted on arrival: a sample we overwrite is `dropped`, never also `lost`. Sequence
+            # numbers run per publisher *and key*: one bus's publishers (a segmenter's one per camera) share
+            # its id, so a wildcard subscription would otherwise see their counters interleave as gaps
+            if pid:
+                self.note_seq((pid, str(item[0])), seq)
+            self._put(item)
             self.cond.notify_all()
             wakers = list(self.wakers)
         for ev in wakers:
