@@ -50,6 +50,10 @@ from services.labeler.tracks import DEFAULT_RADIUS_M, PoseStore
 
 log = logging.getLogger("weaksight.labeler")
 DEFAULT_TAU = 0.7  # tau: the paper's propagation threshold
+# ML-II keeps each kernel block's signal variance alpha_b within [e^-b, e^b]. With ~5 labels per category the
+# unbounded optimum inflated one category's prior variance ~50x: its classifier grew confident far from its
+# labels and claimed its neighbours (chains took 208 pipe joints: 71% precision). Bounded, 99.8% (FEATURES.md).
+DEFAULT_LOG_ALPHA_BOUND = 0.5
 
 
 @dataclass
@@ -58,6 +62,7 @@ class LabelerSettings:
     policy: str = "argmax"  # several categories >= tau: keep the argmax (flagged ambiguous) or "reject"
     optimize: bool = True  # ML-II on the EP marginal likelihood
     gpc_max_iter: int = 60  # L-BFGS iterations
+    gpc_log_alpha_bound: float = DEFAULT_LOG_ALPHA_BOUND  # |log signal variance| per kernel block, at most
     predict_chunk: int = 4096  # rows per GPC prediction chunk
     device: str = "cpu"  # "cuda" runs the GPC on a GPU
     durability: str = "full"  # store/: fsync policy

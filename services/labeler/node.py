@@ -53,7 +53,7 @@ from common.protocols.base import ProtocolError, Refused
 from common.service import Service
 from common.signing import ModelTrust
 from services.labeler.api import LocalLabeler
-from services.labeler.core import DEFAULT_TAU, Labeler, LabelerSettings
+from services.labeler.core import DEFAULT_LOG_ALPHA_BOUND, DEFAULT_TAU, Labeler, LabelerSettings
 from services.labeler.features import bus_feature_fn, compute_features
 from services.labeler.handlers import LabelerHandlers
 from services.labeler.queue import DEFAULT_LEASE_S
@@ -81,6 +81,9 @@ class LabelerCoreConfig(BaseModel):
     track_radius_m: float = Field(DEFAULT_RADIUS_M, gt=0, description="track linking distance, metres")
     optimize: bool = True
     gpc_max_iter: int = Field(60, ge=0)
+    gpc_log_alpha_bound: float = Field(
+        DEFAULT_LOG_ALPHA_BOUND, gt=0, description="ML-II keeps each block's log signal variance within +-this"
+    )
     device: str = "cpu"
     feature_dtype: Literal["float16", "float32"] = "float16"
     feature_batch: int = Field(64, ge=1, description="crops per feature request")

@@ -91,7 +91,11 @@ def fit(store: ProposalStore, fm: FeatureMatrix, settings: LabelerSettings) -> F
         len(store.classes),
         fm.block_dims,
         device=settings.device,
-        config=gpc_mod.GPCConfig(max_iter=settings.gpc_max_iter, chunk_size=settings.predict_chunk),
+        config=gpc_mod.GPCConfig(
+            max_iter=settings.gpc_max_iter,
+            chunk_size=settings.predict_chunk,
+            log_alpha_bound=settings.gpc_log_alpha_bound,
+        ),
     )
     t = time.perf_counter()
     info = gpc.fit(fm.get(train.rows), train.y, optimize=settings.optimize)

@@ -143,3 +143,45 @@ def test_decision_rows_name_the_categories():
     rows = run.decision_rows(["p0", "p1"], res, np.array([1.5, 2.0]), CLASSES)
     assert rows[0] == ("p0", "a", pytest.approx(0.9), "a", "b", pytest.approx(0.8), 2, "assigned", 1.5)
     assert rows[1] == ("p1", None, pytest.approx(0.3), "c", "b", pytest.approx(0.2), 0, "below_tau", 2.0)
+
+
+def test_ml2_keeps_the_signal_variance_within_the_labelers_bound(monkeypatch):
+    """Few labels on clean clusters: unbounded ML-II inflates a task's prior variance (it then claims far
+    neighbours); the labeler's bound holds it, and the labeler's fit passes the bound on."""
+    from services.labeler.core import DEFAULT_LOG_ALPHA_BOUND, LabelerSettings
+    from services.labeler.gpc import GPCConfig, OneVsRestGPC
+    from services.labeler.node import LabelerCoreConfig
+
+    rng = np.random.default_rng(0)
+    centres = rng.normal(0.0, 3.0, (3, 8))
+    X = np.concatenate([c + 0.05 * rng.normal(size=(4, 8)) for c in centres]).astype(np.float32)
+    y = np.repeat(np.arange(3), 4)
+    log_alpha = lambda g: g.theta[:, : g.kernel.num_blocks].abs().max().item()  # noqa: E731
+    free = OneVsRestGPC(3, (4, 4))
+    free.fit(X, y)
+    bounded = OneVsRestGPC(3, (4, 4), config=GPCConfig(log_alpha_bound=DEFAULT_LOG_ALPHA_BOUND))
+    bounded.fit(X, y)
+    assert log_alpha(free) > DEFAULT_LOG_ALPHA_BOUND + 0.1
+    assert log_alpha(bounded) <= DEFAULT_LOG_ALPHA_BOUND + 1e-9
+    # the service's config and the core's settings carry it to the GPC the labeler fits
+    assert LabelerCoreConfig().to_core().gpc_log_alpha_bound == DEFAULT_LOG_ALPHA_BOUND
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    class Spy:
+        def OneVsRestGPC(self, *a, config, **k):  # noqa: N802
+            seen["bound"] = config.log_alpha_bound
+            raise Stop
+
+    Spy.GPCConfig = GPCConfig
+    monkeypatch.setattr(run, "load_gpc", lambda: Spy())
+    monkeypatch.setattr(run, "training_set", lambda s, f: run.TrainingSet(np.arange(3), np.arange(3), ["a"] * 3))
+
+    class FM:  # stands for the store (its classes) and the feature matrix (its block dims)
+        classes, block_dims = CLASSES, (4, 4)
+
+    with pytest.raises(Stop):
+        run.fit(FM(), FM(), LabelerSettings(gpc_log_alpha_bound=0.25))
+    assert seen["bound"] == 0.25
