@@ -83,7 +83,24 @@ def write_unlabelled(spec: SynthSpec, n: int, path: Path, chunk: int = 4096) -> 
     with open(path, "wb") as f:
         for i in range(0, n, chunk):
             f.write(spec.sample(rng, protos, y[i : i + chunk]).astype(np.float16).tobytes())
+        # on disk before anything is timed: otherwise the kernel writes the 2.7 GB of dirty pages back during
+        # the first repeat, taking CPU and disk from it (a labeler's features are written long before it runs)
+        f.flush()
+        os.fsync(f.fileno())
     return y
+
+
+def drop_page_cache(path: Path) -> bool:
+    """Evict the file's pages from the page cache (clean after fsync), so the next read comes from disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        return True
+    except (OSError, AttributeError):
+        return False
+    finally:
+        os.close(fd)
 
 
 class PeakRSS:
@@ -182,6 +199,7 @@ def run_gpc_bench(
     seed: int = 0,
     progress: bool = False,
     repeats: int | None = None,
+    cold: bool = False,
 ) -> dict[str, Any]:
     """Fit + optimise, propagate and compare with GPy; returns the figures as a flat-ish dict.
 
@@ -193,6 +211,9 @@ def run_gpc_bench(
     import torch
 
     from services.labeler.propagation import propagate, propagation_report
+
+    # cold: the memmap's pages are dropped from the page cache before every repeat, so each propagation reads
+    # the 2.7 GB from disk, as the first one after a reboot (or after the cache was evicted) would
 
     if quick:
         n_labelled, n_unlabelled, dim_per_block, classes = 120, 3000, 64, 4
@@ -221,6 +242,7 @@ def run_gpc_bench(
             "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
             "quick": quick,
             "repeats": repeats,
+            "cold_page_cache": cold,
             "synth": spec.__dict__,
         },
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "load_avg": os.getloadavg()},
@@ -249,9 +271,11 @@ def run_gpc_bench(
         # ---- ours at full size: fit + ML-II, then propagate from the memmap, `repeats` times from scratch
         runs, P = [], None
         for _ in range(repeats):
+            dropped = drop_page_cache(path) if cold else False
             fit_r, prop_r, P_r = _fit_and_propagate(
                 classes, block_dims, device, X_lab, y_lab, X_unl, chunk_size, progress
             )
+            prop_r["page_cache_dropped"] = dropped
             if P is None:
                 P, res["fit"], res["propagate"] = P_r, fit_r, prop_r
             else:  # same data, same code: the answer must not move between repeats
@@ -411,6 +435,9 @@ def main() -> None:  # python -m bench.gpc [--quick]
     ap.add_argument("--json", default=None)
     ap.add_argument("--repeats", type=int, default=None, help="fit + propagation runs (default 3; quick 2)")
     ap.add_argument("--gpy-classes-none", action="store_true", help="skip the GPy comparison")
+    ap.add_argument(
+        "--cold", action="store_true", help="drop the memmap's pages from the page cache per repeat"
+    )
     a = ap.parse_args()
     if a.gpy_classes_none:
         a.gpy_classes = 0
@@ -421,6 +448,7 @@ def main() -> None:  # python -m bench.gpc [--quick]
         gpy_classes=a.gpy_classes,
         progress=True,
         repeats=a.repeats,
+        cold=a.cold,
     )
     text = json.dumps(r, indent=1, default=str)
     if a.json:

@@ -50,6 +50,18 @@ class EPState:
     max_change: torch.Tensor  # (C,) last relative site change
     converged: torch.Tensor  # (C,) bool
 
+    _TENSORS = ("tau", "nu", "tau_cav", "nu_cav", "L", "mu", "var", "log_Z", "max_change", "converged")
+
+    @staticmethod
+    def cat(states: list[EPState]) -> EPState:
+        """Join states of disjoint task shards (in order) into one; n_iter is the slowest shard's."""
+        if len(states) == 1:
+            return states[0]
+        kw = {k: torch.cat([getattr(s, k) for s in states]) for k in EPState._TENSORS}
+        return EPState(
+            **kw, n_iter=max(s.n_iter for s in states), task_iters=sum(s.task_iters for s in states)
+        )
+
 
 def _cholesky(B: torch.Tensor) -> torch.Tensor:
     L, info = torch.linalg.cholesky_ex(B)
@@ -98,8 +110,9 @@ def run_ep(
         raise ValueError(f"y: expected shape {tuple(K.shape[:2])}, got {tuple(y.shape)}")
     lik = likelihood or Probit()
     C, n = y.shape
-    tau = torch.zeros(C, n, dtype=K.dtype, device=K.device) if tau0 is None else tau0.clone()
-    nu = torch.zeros_like(tau) if nu0 is None else nu0.clone()
+    # warm sites may come from another precision (float32 ML-II into the float64 final EP)
+    tau = torch.zeros(C, n, dtype=K.dtype, device=K.device) if tau0 is None else tau0.to(K.dtype, copy=True)
+    nu = torch.zeros_like(tau) if nu0 is None else nu0.to(K.dtype, copy=True)
     step = torch.full((C, 1), float(damping), dtype=K.dtype, device=K.device)
     prev_change = torch.full((C,), float("inf"), dtype=K.dtype, device=K.device)
     # final quantities of each task, filled in as tasks converge; only unconverged tasks are recomputed

@@ -24,19 +24,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from .chunks import as_tensor, read_ahead, release_pages, torch_threads
-from .ep import (
-    EPError,
-    EPState,
-    LowerTriangularRight,
-    log_marginal_grad_matrix,
-    posterior,
-    predict_latent,
-    predictive_factors,
-    run_ep,
-)
+from .chunks import torch_threads
+from .ep import EPError, EPState, log_marginal_grad_matrix, posterior, predictive_factors, run_ep
 from .kernels import ProductRBF
 from .likelihoods import Probit
+from .predict import ChunkPredictor
 
 STATE_VERSION = 1
 
@@ -58,9 +50,16 @@ class GPCConfig:
     log_alpha_bound: float = 4.6  # each alpha_b within [1/100, 100]
     log_beta_span: float = 4.6  # each beta_b within the median-distance init x/÷ 100
     chunk_size: int = 4096  # test points per prediction chunk
-    num_threads: int | None = None  # torch CPU threads while fitting; None: 1 for small problems, else as is
+    num_threads: int | None = None  # torch CPU threads while fitting; None: 1 (see fit_workers)
     # tasks * n^2 below which one thread wins (thread sync costs more than it saves)
     small_problem: int = 1_000_000
+    # CPU: the tasks are split into this many shards, each fitted in its own Python thread with one torch
+    # thread (EP and the gradient are independent per task). None: torch's thread count for problems above
+    # small_problem, else 1. Faster than 2 OpenMP threads on one batch, and far steadier on a loaded machine:
+    # OpenMP's per-call barriers wait for a descheduled thread (cholesky_inverse took 30x its 1-thread CPU).
+    fit_workers: int | None = None
+    # the same for prediction: chunks computed by this many threads (predict.py); None: torch's thread count
+    predict_workers: int | None = None
 
 
 def _as_features(X: Any, name: str, dim: int) -> np.ndarray:
@@ -133,15 +132,46 @@ class BinaryGPC:
         if not np.isfinite(X).all():
             raise ValueError("X: contains NaN or infinite values")
         cfg = self.config
+        cpu = self.device.type == "cpu"
+        small = self.num_tasks * X.shape[0] ** 2 < cfg.small_problem
+        workers = cfg.fit_workers
+        if workers is None:
+            workers = torch.get_num_threads() if cpu and not small and cfg.num_threads is None else 1
+        workers = max(1, min(int(workers), self.num_tasks))
         threads = cfg.num_threads
-        if (
-            threads is None
-            and self.device.type == "cpu"
-            and self.num_tasks * X.shape[0] ** 2 < cfg.small_problem
-        ):
+        if threads is None and cpu and (small or workers > 1):
             threads = 1
+        # contiguous task shards, one per worker thread
+        edges = [round(self.num_tasks * i / workers) for i in range(workers + 1)]
+        self._shards = [slice(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
         with torch_threads(threads):
-            return self._fit(X, Y, optimize, max_iter)
+            if workers == 1:
+                self._pool = None
+                return self._fit(X, Y, optimize, max_iter)
+            from concurrent.futures import ThreadPoolExecutor
+
+            # each worker pins its own OpenMP team to one thread (a new thread starts from the default)
+            with ThreadPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+                self._pool = pool
+                try:
+                    return self._fit(X, Y, optimize, max_iter)
+                finally:
+                    self._pool = None
+
+    def _map(self, fn):
+        """fn(task_slice) for every shard (in the worker threads when there are several), results in order."""
+        if self._pool is None:
+            return [fn(s) for s in self._shards]
+        return list(self._pool.map(fn, self._shards))
+
+    def _ep(self, K, Yt, warm=(None, None), **kw) -> EPState:
+        """run_ep over the task shards in parallel; K, Yt and the warm sites cover all tasks."""
+
+        def one(s):
+            w = tuple(None if v is None else v[s] for v in warm)
+            return run_ep(K[s], Yt[s], self.likelihood, *w, **kw)
+
+        return EPState.cat(self._map(one))
 
     def _fit(self, X: np.ndarray, Y: np.ndarray, optimize: bool, max_iter: int | None) -> dict[str, Any]:
         cfg = self.config
@@ -151,8 +181,13 @@ class BinaryGPC:
         Yt = torch.from_numpy(Y).to(self.device, torch.float64)
         D = self.kernel.sqdists(Xd)
         theta0 = self.init_theta(D)
+        # float64 throughout: a float32 ML-II was tried, its EP cavities (1/var - tau) lose the site changes
+        # in round-off, EP stalls above tol and L-BFGS stops early (sum log Z -421 instead of -397)
         K0 = self.kernel.K(theta0, D)
-        state0 = run_ep(K0, Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter)
+        parts0 = self._map(lambda s: self._ep_ml2(K0[s], Yt[s], (None, None), cfg.ep_max_iter))
+        if any(p is None for p in parts0):
+            raise EPError("EP failed at the initial hyper-parameters")
+        state0 = EPState.cat(parts0)
         log_Z_before = state0.log_Z.cpu().numpy().copy()
         theta, n_evals, n_lbfgs, ep_iters = theta0, 0, 0, [state0.n_iter]
         warm = (state0.tau, state0.nu)
@@ -162,7 +197,7 @@ class BinaryGPC:
             )
         t_opt = time.perf_counter() - t0
         K = self.kernel.K(theta, D)
-        state = run_ep(K, Yt, self.likelihood, *warm, tol=cfg.ep_tol_final, max_iter=cfg.ep_max_iter)
+        state = self._ep(K, Yt, warm, tol=cfg.ep_tol_final, max_iter=cfg.ep_max_iter)
         self._set_posterior(X32, Y, theta, K, state)
         B = self.kernel.num_blocks
         th = theta.cpu().numpy()
@@ -219,11 +254,19 @@ class BinaryGPC:
             if first is not None and torch.equal(theta, theta0):
                 K, st = first
                 cache["work"] -= st.task_iters  # counted by fit() already
+                g = self._grad(theta, D, K, st)
             else:
-                K = self.kernel.K(theta, D)
-                st = self._ep_ml2(K, Yt, cache["warm"])
-                if st is None:
+
+                def shard(s):  # kernel, EP and gradient of one task shard
+                    K_s = self.kernel.K(theta[s], D)
+                    st_s = self._ep_ml2(K_s, Yt[s], tuple(v[s] for v in cache["warm"]), cfg.ep_max_iter_ml2)
+                    return None if st_s is None else (st_s, self._grad(theta[s], D, K_s, st_s))
+
+                parts = self._map(shard)
+                if any(p is None for p in parts):
                     return 1e300, np.zeros_like(x)
+                st = EPState.cat([p[0] for p in parts])
+                g = torch.cat([p[1] for p in parts])
             cache["ep_iters"].append(st.n_iter)
             cache["work"] += st.task_iters
             total = float(st.log_Z.sum())
@@ -234,8 +277,7 @@ class BinaryGPC:
             cache["trace"].append((time.perf_counter() - t_start, total))
             if total > cache["best"][0]:
                 cache["best"] = (total, theta, cache["warm"])
-            g = 0.5 * self.kernel.grad_contract(theta, D, K, log_marginal_grad_matrix(K, st))
-            return -total, -g.flatten().cpu().numpy()
+            return -total, -g.flatten().cpu().numpy().astype(np.float64)
 
         res = minimize(
             objective,
@@ -250,11 +292,15 @@ class BinaryGPC:
         self._work = cache["work"]
         return theta, cache["evals"], int(res.nit), cache["ep_iters"], warm
 
-    def _ep_ml2(self, K, Yt, warm) -> EPState | None:
-        """EP for one ML-II evaluation, warm-started; None when it fails even cold and damped."""
+    def _grad(self, theta, D, K, st) -> torch.Tensor:
+        """d sum log Z_EP / d theta (T, P) for the tasks of theta (GPML eq. 5.27), in K's precision."""
+        return 0.5 * self.kernel.grad_contract(theta, D, K, log_marginal_grad_matrix(K, st))
+
+    def _ep_ml2(self, K, Yt, warm, max_iter) -> EPState | None:
+        """EP for one ML-II evaluation (one task shard), warm-started; None when it fails even cold and damped."""
         cfg = self.config
         try:
-            return run_ep(K, Yt, self.likelihood, *warm, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter_ml2)
+            return run_ep(K, Yt, self.likelihood, *warm, tol=cfg.ep_tol, max_iter=max_iter)
         except EPError:  # a bad warm start at a far line-search point: start cold and damped
             try:
                 return run_ep(K, Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter, damping=0.5)
@@ -316,19 +362,10 @@ class BinaryGPC:
         if chunk < 1:
             raise ValueError(f"chunk_size: need >= 1, got {chunk_size}")
         N = X.shape[0]
-        n = self._X32.shape[0]
-        T = self.num_tasks
-        log_alpha, log_beta = self.kernel.split(self.theta)
-        neg_inv_2b2 = (-0.5 * torch.exp(-2.0 * log_beta)).to(dtype)[:, :, None, None]  # (T, B, 1, 1)
-        log_amp = (2.0 * log_alpha.sum(-1)).to(dtype)[:, None, None]  # (T, 1, 1)
-        b, kss = self._b.to(dtype), self._kss.to(dtype)
-        tri = LowerTriangularRight(self._W.to(dtype))  # split once, reused by every chunk
-        xtr_t = [x.to(dtype).T.contiguous() for x in self._xtrain_blocks]
-        xtr_sqn = [x.square().sum(0, keepdim=True) for x in xtr_t]  # (1, n), in the working dtype
-        # reused by every chunk: fresh 100 MB temporaries per chunk cost page faults
-        m0, kw = min(chunk, N), {"dtype": dtype, "device": self.device}
-        xbuf, dbuf = torch.empty(m0, X.shape[1], **kw), torch.empty(m0, n, **kw)
-        kbuf = torch.empty(T, m0, n, **kw)
+        workers = self.config.predict_workers
+        if workers is None:
+            workers = torch.get_num_threads() if self.device.type == "cpu" else 1
+        pred = ChunkPredictor(self, dtype)
         bar = None
         if progress:
             from rich.progress import Progress
@@ -336,32 +373,12 @@ class BinaryGPC:
             bar = Progress(transient=False)
             bar.start()
             task = bar.add_task("GPC predict", total=N)
-        read_ahead(X, 0, chunk)
         try:
-            for i in range(0, N, chunk):
-                j = min(i + chunk, N)
-                m = j - i
-                xc = xbuf[:m]
-                # torch converts float16 into the reused buffer ~10x faster than numpy into a fresh array
-                xc.copy_(as_tensor(X[i:j]))
-                release_pages(X, i, j)
-                read_ahead(X, j, j + chunk)  # the next chunk's reads overlap this chunk's matmuls
-                # the squared distances do not depend on the task: one matmul per block, shared by all T
-                log_k = kbuf[:, :m].copy_(log_amp.expand(-1, m, n))
-                d = dbuf[:m]
-                for blk, part in enumerate(self.kernel.parts):
-                    xb = part.block(xc)
-                    torch.mm(xb, xtr_t[blk], out=d)
-                    d.mul_(-2.0).add_(xtr_sqn[blk]).add_(
-                        torch.linalg.vector_norm(xb, dim=-1).square_()[:, None]
-                    ).clamp_min_(0.0)
-                    log_k.addcmul_(neg_inv_2b2[:, blk], d)
-                Ks = log_k.exp_()
-                mean, var = predict_latent(Ks, kss[:, None].expand(-1, m), b, tri)
-                p = self.likelihood.predict(mean, var)
-                yield mean.T.cpu().numpy(), var.T.cpu().numpy(), (i, j, p.T.float().cpu().numpy())
+            for out in pred.stream(X, chunk, workers):
+                yield out
                 if bar is not None:
-                    bar.update(task, advance=m)
+                    i, j, _ = out[2]
+                    bar.update(task, advance=j - i)
         finally:
             if bar is not None:
                 bar.stop()
