@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pytest
 import torch
-from fixtures.labeler import fake_feature_fn
+from fixtures.labeler import FAKE_FEATURES_ALPHA_BOUND, fake_feature_fn
 from fixtures.net import free_port, loopback_config, wait_until
 from fixtures.paths import REPO_ROOT
 from fixtures.signing import signed, trust
@@ -69,6 +69,7 @@ def world(tmp_path):
         web=False,
         durability="normal",
         gpc_max_iter=5,
+        gpc_log_alpha_bound=FAKE_FEATURES_ALPHA_BOUND,
         recognizer="fake",
         feature_timeout_s=5,
         model_trust=trust(),
