@@ -213,15 +213,16 @@ def fit_and_propagate(
     object tracks), one decision per track (a track holding a manual label takes its category); then every
     other proposal gets the category whose probability is >= tau (only its video's declared category under
     controlled capture). Returns (gpc, {proposal_id: GP label}, precision / share against truth)."""
-    from services.labeler.core import DEFAULT_LOG_ALPHA_BOUND
-    from services.labeler.gpc import GPCConfig, OneVsRestGPC
+    from services.labeler.core import LabelerSettings
+    from services.labeler.gpc import OneVsRestGPC
     from services.labeler.propagation import decision_probs, propagate
+    from services.labeler.propagation_run import gpc_config
 
     C = len(CATEGORIES)
     row = {pid: i for i, pid in enumerate(ids)}
     m_ids = [p for p in manual if p in row]
     y = np.array([CATEGORIES.index(manual[p]) for p in m_ids], np.int64)
-    gpc = OneVsRestGPC(C, dims, config=GPCConfig(log_alpha_bound=DEFAULT_LOG_ALPHA_BOUND))  # as the labeler
+    gpc = OneVsRestGPC(C, dims, config=gpc_config(LabelerSettings()))
     gpc.fit(X[[row[p] for p in m_ids]], y, optimize=True)
     chosen = set(m_ids)
     pool = [i for i, pid in enumerate(ids) if pid not in chosen]

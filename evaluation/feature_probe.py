@@ -162,9 +162,10 @@ def score_features(
 ) -> dict[str, Any]:
     """Accuracy of svm / gpc / knn on clean test proposals, and GP-label figures on the training pool."""
     from services.labeler.baseline import LinearSVMBaseline
-    from services.labeler.core import DEFAULT_LOG_ALPHA_BOUND
-    from services.labeler.gpc import GPCConfig, OneVsRestGPC
+    from services.labeler.core import LabelerSettings
+    from services.labeler.gpc import OneVsRestGPC
     from services.labeler.propagation import propagate
+    from services.labeler.propagation_run import gpc_config
 
     C = len(CATEGORIES)
     y = pool.category[manual]
@@ -175,7 +176,7 @@ def score_features(
     out["svm"] = float((svm.predict(x[test])[0] == yt).mean())
     xn = _block_normalise(x, dims)
     out["knn"] = float((y[(xn[test] @ xn[manual].T).argmax(1)] == yt).mean())
-    gpc = OneVsRestGPC(C, dims, config=GPCConfig(max_iter=60, log_alpha_bound=DEFAULT_LOG_ALPHA_BOUND))
+    gpc = OneVsRestGPC(C, dims, config=gpc_config(LabelerSettings(gpc_max_iter=60)))
     gpc.fit(x[manual], y, optimize=True)
     P = gpc.predict_proba(x)
     out["gpc"] = float((P[test].argmax(1) == yt).mean())

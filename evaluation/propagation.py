@@ -167,12 +167,14 @@ def load_replay(store_dir: str | Path, data_dir: str | Path, feature_model: str 
 def fit_predict(data: ReplayData, optimize: bool = True, max_iter: int = 60, train: np.ndarray | None = None):
     """Fit the labeler's one-vs-rest GPCs on the manual labels (or `train`: (N,) labels, -1 = unused) and
     return (N, C) probabilities of every proposal."""
-    from services.labeler.core import DEFAULT_LOG_ALPHA_BOUND
-    from services.labeler.gpc import GPCConfig, OneVsRestGPC
+    from services.labeler.core import LabelerSettings
+    from services.labeler.gpc import OneVsRestGPC
+    from services.labeler.propagation_run import gpc_config
 
     y_all = data.manual if train is None else train
     sel = np.flatnonzero(y_all >= 0)
-    gpc = OneVsRestGPC(len(data.classes), data.block_dims, config=GPCConfig(max_iter=max_iter, log_alpha_bound=DEFAULT_LOG_ALPHA_BOUND))
+    config = gpc_config(LabelerSettings(gpc_max_iter=max_iter))
+    gpc = OneVsRestGPC(len(data.classes), data.block_dims, config=config)
     fit = gpc.fit(data.X[sel], y_all[sel], optimize=optimize)
     return gpc.predict_proba(data.X), fit
 

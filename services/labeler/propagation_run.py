@@ -39,6 +39,7 @@ from services.labeler.store import LabelerError, ProposalStore
 if TYPE_CHECKING:
     from services.labeler.core import LabelerSettings
     from services.labeler.features import FeatureMatrix
+    from services.labeler.gpc import GPCConfig
 
 TRAIN_SOURCES = ("manual", "import")  # the GP learns from people's labels, never from its own
 
@@ -80,6 +81,15 @@ def load_gpc():
     return gpc
 
 
+def gpc_config(settings: LabelerSettings) -> GPCConfig:
+    """The GPCConfig the labeler fits with; offline evaluations call this too, so they fit as the service does."""
+    return load_gpc().GPCConfig(
+        max_iter=settings.gpc_max_iter,
+        chunk_size=settings.predict_chunk,
+        log_alpha_bound=settings.gpc_log_alpha_bound,
+    )
+
+
 def fit(store: ProposalStore, fm: FeatureMatrix, settings: LabelerSettings) -> Fitted:
     gpc_mod = load_gpc()
     train = training_set(store, fm)
@@ -91,11 +101,7 @@ def fit(store: ProposalStore, fm: FeatureMatrix, settings: LabelerSettings) -> F
         len(store.classes),
         fm.block_dims,
         device=settings.device,
-        config=gpc_mod.GPCConfig(
-            max_iter=settings.gpc_max_iter,
-            chunk_size=settings.predict_chunk,
-            log_alpha_bound=settings.gpc_log_alpha_bound,
-        ),
+        config=gpc_config(settings),
     )
     t = time.perf_counter()
     info = gpc.fit(fm.get(train.rows), train.y, optimize=settings.optimize)

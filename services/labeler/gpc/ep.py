@@ -110,9 +110,8 @@ def run_ep(
         raise ValueError(f"y: expected shape {tuple(K.shape[:2])}, got {tuple(y.shape)}")
     lik = likelihood or Probit()
     C, n = y.shape
-    # warm sites may come from another precision (float32 ML-II into the float64 final EP)
-    tau = torch.zeros(C, n, dtype=K.dtype, device=K.device) if tau0 is None else tau0.to(K.dtype, copy=True)
-    nu = torch.zeros_like(tau) if nu0 is None else nu0.to(K.dtype, copy=True)
+    tau = torch.zeros(C, n, dtype=K.dtype, device=K.device) if tau0 is None else tau0.clone()
+    nu = torch.zeros_like(tau) if nu0 is None else nu0.clone()
     step = torch.full((C, 1), float(damping), dtype=K.dtype, device=K.device)
     prev_change = torch.full((C,), float("inf"), dtype=K.dtype, device=K.device)
     # final quantities of each task, filled in as tasks converge; only unconverged tasks are recomputed

@@ -277,7 +277,7 @@ class BinaryGPC:
             cache["trace"].append((time.perf_counter() - t_start, total))
             if total > cache["best"][0]:
                 cache["best"] = (total, theta, cache["warm"])
-            return -total, -g.flatten().cpu().numpy().astype(np.float64)
+            return -total, -g.flatten().cpu().numpy()
 
         res = minimize(
             objective,

@@ -85,11 +85,10 @@ class ChunkPredictor:
 
             def submit() -> None:
                 nxt = next(todo, None)
-                if (
-                    nxt is not None
-                ):  # chunk k uses buffer set k % workers, free once chunk k - workers is done
-                    k, (i, j) = nxt
-                    pending.append(pool.submit(self.chunk, X, i, j, bufs[k % workers], ahead))
+                if nxt is None:
+                    return
+                k, (i, j) = nxt  # chunk k uses buffer set k % workers, free once chunk k - workers is done
+                pending.append(pool.submit(self.chunk, X, i, j, bufs[k % workers], ahead))
 
             for _ in range(workers):
                 submit()
