@@ -103,9 +103,26 @@ def drop_page_cache(path: Path) -> bool:
         os.close(fd)
 
 
+def _vm_hwm() -> int | None:
+    """The kernel's resident high-water mark of this process (VmHWM), bytes; None where /proc has none."""
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
 class PeakRSS:
     """Peak resident memory over a phase: the kernel's VmHWM reset through /proc/self/clear_refs, with a
-    psutil sampler as the fallback (and cross-check)."""
+    psutil sampler as the fallback (and cross-check).
+
+    Resetting VmHWM also resets what getrusage reports, so the process's lifetime peak is kept here: the
+    high-water mark is read before every reset and folded into ``PeakRSS.lifetime`` (see ``lifetime_peak``).
+    """
+
+    lifetime = 0  # bytes, the highest VmHWM read before any reset (or at the end of any phase)
 
     def __init__(self, interval_s: float = 0.05):
         import psutil
@@ -114,13 +131,14 @@ class PeakRSS:
         self.interval_s = interval_s
 
     def __enter__(self) -> PeakRSS:
+        PeakRSS.lifetime = max(PeakRSS.lifetime, _vm_hwm() or 0)
         try:
             with open("/proc/self/clear_refs", "w") as f:
                 f.write("5")
             self._hwm_ok = True
         except OSError:
             self._hwm_ok = False
-        self.sampled_peak = self._proc.memory_info().rss
+        self.start_rss = self.sampled_peak = self._proc.memory_info().rss
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._sample, daemon=True)
         self._t.start()
@@ -133,17 +151,24 @@ class PeakRSS:
     def __exit__(self, *exc):
         self._stop.set()
         self._t.join()
-        self.sampled_peak = max(self.sampled_peak, self._proc.memory_info().rss)
-        self.hwm = None
-        if self._hwm_ok:
-            for line in open("/proc/self/status"):
-                if line.startswith("VmHWM:"):
-                    self.hwm = int(line.split()[1]) * 1024
+        self.end_rss = self._proc.memory_info().rss
+        self.sampled_peak = max(self.sampled_peak, self.end_rss)
+        self.hwm = _vm_hwm() if self._hwm_ok else None
+        PeakRSS.lifetime = max(PeakRSS.lifetime, self.peak_bytes)
         return False
 
     @property
     def peak_bytes(self) -> int:
         return max(self.sampled_peak, self.hwm or 0)
+
+    @classmethod
+    def lifetime_peak(cls) -> int:
+        """The process's peak resident memory so far, across every phase and reset."""
+        import resource
+
+        # ru_maxrss (KiB on Linux) covers a process that never reset VmHWM
+        ru = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        return max(cls.lifetime, _vm_hwm() or 0, ru)
 
 
 def _gpy_fit(
@@ -249,7 +274,6 @@ def run_gpc_bench(
         "versions": _versions(),
     }
 
-    X_lab, y_lab = make_labelled(spec, n_labelled)
     tmp = None
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="weaksight-gpc-bench-")
@@ -258,12 +282,15 @@ def run_gpc_bench(
     path = Path(workdir) / f"unlabelled-{key}.f16"
     t0 = time.perf_counter()
     y_unl_path = path.with_suffix(".labels.npy")
-    if path.exists() and y_unl_path.exists():
-        y_unl = np.load(y_unl_path)
-    else:
-        y_unl = write_unlabelled(spec, n_unlabelled, path, chunk=chunk_size)
-        np.save(y_unl_path, y_unl)
+    with PeakRSS() as mem_gen:  # the bench's own data, not the labeler's work: reported apart
+        X_lab, y_lab = make_labelled(spec, n_labelled)
+        if path.exists() and y_unl_path.exists():
+            y_unl = np.load(y_unl_path)
+        else:
+            y_unl = write_unlabelled(spec, n_unlabelled, path, chunk=chunk_size)
+            np.save(y_unl_path, y_unl)
     res["time_generate_s"] = time.perf_counter() - t0
+    res["generate_peak_rss_bytes"] = mem_gen.peak_bytes
     X_unl = np.memmap(path, dtype=np.float16, mode="r", shape=(n_unlabelled, 2 * dim_per_block))
     res["unlabelled_file_bytes"] = path.stat().st_size
 
@@ -286,7 +313,7 @@ def run_gpc_bench(
         res["spread"] = {
             f"{phase}_{key}": _spread([r[phase][key] for r in runs])
             for phase in ("fit", "propagate")
-            for key in ("time_s", "cpu_s", "peak_rss_bytes")
+            for key in ("time_s", "cpu_s", "peak_rss_bytes", "start_rss_bytes")
         }
         decisions = propagate(P, tau=tau)
         rep = propagation_report(decisions, classes, y_true=y_unl)
@@ -295,7 +322,9 @@ def run_gpc_bench(
 
         res["gpy"] = None
         if gpy_classes > 0:
-            res["gpy"] = _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device)
+            with PeakRSS() as mem_gpy:
+                res["gpy"] = _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device)
+            res["gpy"]["peak_rss_bytes"] = mem_gpy.peak_bytes
     finally:
         del X_unl
         if tmp is not None:
@@ -315,7 +344,21 @@ def run_gpc_bench(
             [r[ph]["load_avg_start"][0] for r in runs for ph in ("fit", "propagate")]
         ),
         "propagate_per_second_worst": n_unlabelled / sp["propagate_time_s"]["max"],
+        # the labeler's work: the highest VmHWM of any fit or propagation phase (each phase resets it)
         "peak_rss_gb": max(sp["fit_peak_rss_bytes"]["max"], sp["propagate_peak_rss_bytes"]["max"]) / 1e9,
+        # the whole process, the bench's data generation and the GPy comparison included
+        "peak_rss_lifetime_gb": PeakRSS.lifetime_peak() / 1e9,
+        "peak_rss_phase_gb": {
+            "generate": res["generate_peak_rss_bytes"] / 1e9,
+            "fit": sp["fit_peak_rss_bytes"]["max"] / 1e9,
+            "propagate": sp["propagate_peak_rss_bytes"]["max"] / 1e9,
+            "gpy": g["peak_rss_bytes"] / 1e9 if g else None,
+        },
+        # resident memory when each fit began (what earlier phases left behind), first and last repeat
+        "fit_start_rss_gb": [
+            runs[0]["fit"]["start_rss_bytes"] / 1e9,
+            runs[-1]["fit"]["start_rss_bytes"] / 1e9,
+        ],
         "speedup_vs_gpy": g.get("speedup"),
         "speedup_vs_gpy_at_equal_lml": g.get("speedup_at_equal_lml"),
         "gpy_lml_minus_ours": g["gpy_sum_lml"] - g["ours_sum_lml"] if g else None,
@@ -346,6 +389,7 @@ def _fit_and_propagate(classes, block_dims, device, X_lab, y_lab, X_unl, chunk_s
         "n_lbfgs_iter": fit["n_lbfgs_iter"],
         "mean_ep_iterations": float(np.mean(fit["ep_iterations"])),
         "peak_rss_bytes": mem_fit.peak_bytes,
+        "start_rss_bytes": mem_fit.start_rss,
     }
     with PeakRSS() as mem_pred:
         t0, c0, load0 = time.perf_counter(), _cpu_s(), os.getloadavg()
@@ -359,6 +403,7 @@ def _fit_and_propagate(classes, block_dims, device, X_lab, y_lab, X_unl, chunk_s
         "per_second": X_unl.shape[0] / t_pred,
         "peak_rss_bytes": mem_pred.peak_bytes,
         "peak_rss_sampled_bytes": mem_pred.sampled_peak,
+        "start_rss_bytes": mem_pred.start_rss,
     }
     return fit_r, prop_r, P
 

@@ -4,11 +4,18 @@ Prediction reads every row once, in order, for all tasks at once. For an ``np.me
 are requested with MADV_WILLNEED while the current chunk is computed (the disk or page-cache reads overlap
 the matmuls instead of stalling the first touch), and the pages of finished chunks are dropped with
 MADV_DONTNEED so resident memory stays at a few chunks (they stay in the page cache).
+
+``release_free_heap`` hands the C heap's free pages back to the kernel after a fit or a propagation: glibc
+keeps what the worker threads freed in their arenas (measured: ~0.35 GB after one paper-scale fit, ~0.65 GB
+after two), which the next phase and the next fit then carried on top of their own peak.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import mmap
+import sys
 import warnings
 from contextlib import contextmanager
 
@@ -58,3 +65,27 @@ def release_pages(X: np.ndarray, row_start: int, row_stop: int) -> None:
 def read_ahead(X: np.ndarray, row_start: int, row_stop: int) -> None:
     """Ask the kernel to start reading rows [row_start, row_stop) of a memmap now (asynchronous)."""
     _advise(X, row_start, row_stop, getattr(mmap, "MADV_WILLNEED", 3))
+
+
+def _malloc_trim():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl has no malloc_trim)
+        return None
+
+
+_MALLOC_TRIM = _malloc_trim()
+
+
+def release_free_heap() -> bool:
+    """Return the C heap's free pages (every malloc arena) to the kernel: glibc's malloc_trim(0).
+
+    Cheap (a walk of the free lists and madvise), and only pages no allocation uses are given back, so the
+    next phase's first allocations fault them in again. False where the C library has no malloc_trim.
+    """
+    if _MALLOC_TRIM is None:
+        return False
+    _MALLOC_TRIM(ctypes.c_size_t(0))
+    return True

@@ -106,3 +106,29 @@ def test_bench_drops_the_memmaps_page_cache(tmp_path):
     np.arange(4096, dtype=np.float16).tofile(path)
     assert drop_page_cache(path) is True
     assert np.fromfile(path, dtype=np.float16)[4095] == np.float16(4095)  # still readable, now from disk
+
+
+def test_prediction_shares_the_chunk_among_workers_and_converts_in_panels(tmp_path, monkeypatch):
+    from services.labeler.gpc import predict as gp
+
+    X, y, Xs = _data(m=1000)
+    gpc = OneVsRestGPC(4, (6, 4), config=GPCConfig(predict_workers=1))
+    gpc.fit(X, y, optimize=False)
+    # one panel per chunk on one worker is the path before the split (the whole chunk converted at once)
+    monkeypatch.setattr(gp, "CONVERT_PANEL_ROWS", 10**9)
+    ref = gpc.predict_proba(Xs, chunk_size=1000)
+    path = tmp_path / "x.f16"
+    Xs.tofile(path)
+    mm = np.memmap(path, dtype=np.float16, mode="r", shape=Xs.shape)
+    shapes, released = [], []
+    buffers, release = gp.ChunkPredictor.buffers, gp.release_pages
+    monkeypatch.setattr(gp.ChunkPredictor, "buffers", lambda s, *a: shapes.append(a) or buffers(s, *a))
+    monkeypatch.setattr(gp, "release_pages", lambda X, a, b: released.append((a, b)) or release(X, a, b))
+    monkeypatch.setattr(gp, "CONVERT_PANEL_ROWS", 7)  # ragged panels inside ragged chunks
+    gpc.config.predict_workers = 2
+    got = gpc.predict_proba(mm, chunk_size=250)
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    assert shapes == [(125, 10), (125, 10)]  # 250 rows in flight, not 250 per worker
+    # every row's memmap pages are released once, panel by panel, as soon as that panel is converted
+    assert sorted(released)[0] == (0, 7) and max(b - a for a, b in released) == 7
+    assert sum(b - a for a, b in released) == 1000 and len(set(released)) == len(released)
