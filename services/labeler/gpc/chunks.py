@@ -89,3 +89,12 @@ def release_free_heap() -> bool:
         return False
     _MALLOC_TRIM(ctypes.c_size_t(0))
     return True
+
+
+@contextmanager
+def heap_released_after():
+    """release_free_heap() when the block ends, however it ends."""
+    try:
+        yield
+    finally:
+        release_free_heap()

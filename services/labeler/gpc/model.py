@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .chunks import release_free_heap, torch_threads
+from .chunks import heap_released_after, torch_threads
 from .ep import EPError, EPState, log_marginal_grad_matrix, posterior, predictive_factors, run_ep
 from .kernels import ProductRBF
 from .likelihoods import Probit
@@ -144,23 +144,20 @@ class BinaryGPC:
         # contiguous task shards, one per worker thread
         edges = [round(self.num_tasks * i / workers) for i in range(workers + 1)]
         self._shards = [slice(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
-        try:
-            with torch_threads(threads):
-                if workers == 1:
-                    self._pool = None
-                    return self._fit(X, Y, optimize, max_iter)
-                from concurrent.futures import ThreadPoolExecutor
+        # the EP and gradient temporaries freed by the workers stay in their malloc arenas: handed back after
+        with heap_released_after(), torch_threads(threads):
+            if workers == 1:
+                self._pool = None
+                return self._fit(X, Y, optimize, max_iter)
+            from concurrent.futures import ThreadPoolExecutor
 
-                # each worker pins its own OpenMP team to one thread (a new thread starts from the default)
-                with ThreadPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
-                    self._pool = pool
-                    try:
-                        return self._fit(X, Y, optimize, max_iter)
-                    finally:
-                        self._pool = None
-        finally:
-            # the EP and gradient temporaries freed by the workers stay in their malloc arenas: hand them back
-            release_free_heap()
+            # each worker pins its own OpenMP team to one thread (a new thread starts from the default)
+            with ThreadPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+                self._pool = pool
+                try:
+                    return self._fit(X, Y, optimize, max_iter)
+                finally:
+                    self._pool = None
 
     def _map(self, fn):
         """fn(task_slice) for every shard (in the worker threads when there are several), results in order."""

@@ -132,3 +132,24 @@ def test_prediction_shares_the_chunk_among_workers_and_converts_in_panels(tmp_pa
     # every row's memmap pages are released once, panel by panel, as soon as that panel is converted
     assert sorted(released)[0] == (0, 7) and max(b - a for a, b in released) == 7
     assert sum(b - a for a, b in released) == 1000 and len(set(released)) == len(released)
+
+
+def test_fit_and_prediction_hand_the_free_heap_back(monkeypatch):
+    import platform
+
+    from services.labeler.gpc import chunks
+
+    # on glibc the real malloc_trim is found and called
+    if platform.libc_ver()[0] == "glibc":
+        assert chunks._MALLOC_TRIM is not None and chunks.release_free_heap() is True
+    calls = []
+    monkeypatch.setattr(chunks, "_MALLOC_TRIM", lambda pad: calls.append(pad.value))
+    X, y, Xs = _data()
+    gpc = OneVsRestGPC(4, (6, 4), config=GPCConfig(fit_workers=2, predict_workers=2))
+    gpc.fit(X, y, optimize=False)
+    assert calls == [0]  # once the fit's worker threads are done, whole free heap (pad 0)
+    gpc.predict_proba(Xs, chunk_size=128)
+    assert calls == [0, 0]  # and once the prediction's buffers are gone
+    with pytest.raises(RuntimeError), chunks.heap_released_after():
+        raise RuntimeError("a failed fit still hands it back")
+    assert calls == [0, 0, 0]
