@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .chunks import torch_threads
+from .chunks import heap_released_after, torch_threads
 from .ep import EPError, EPState, log_marginal_grad_matrix, posterior, predictive_factors, run_ep
 from .kernels import ProductRBF
 from .likelihoods import Probit
@@ -144,7 +144,8 @@ class BinaryGPC:
         # contiguous task shards, one per worker thread
         edges = [round(self.num_tasks * i / workers) for i in range(workers + 1)]
         self._shards = [slice(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
-        with torch_threads(threads):
+        # the EP and gradient temporaries freed by the workers stay in their malloc arenas: handed back after
+        with heap_released_after(), torch_threads(threads):
             if workers == 1:
                 self._pool = None
                 return self._fit(X, Y, optimize, max_iter)

@@ -106,3 +106,50 @@ def test_bench_drops_the_memmaps_page_cache(tmp_path):
     np.arange(4096, dtype=np.float16).tofile(path)
     assert drop_page_cache(path) is True
     assert np.fromfile(path, dtype=np.float16)[4095] == np.float16(4095)  # still readable, now from disk
+
+
+def test_prediction_shares_the_chunk_among_workers_and_converts_in_panels(tmp_path, monkeypatch):
+    from services.labeler.gpc import predict as gp
+
+    X, y, Xs = _data(m=1000)
+    gpc = OneVsRestGPC(4, (6, 4), config=GPCConfig(predict_workers=1))
+    gpc.fit(X, y, optimize=False)
+    # one panel per chunk on one worker is the path before the split (the whole chunk converted at once)
+    monkeypatch.setattr(gp, "CONVERT_PANEL_ROWS", 10**9)
+    ref = gpc.predict_proba(Xs, chunk_size=1000)
+    path = tmp_path / "x.f16"
+    Xs.tofile(path)
+    mm = np.memmap(path, dtype=np.float16, mode="r", shape=Xs.shape)
+    shapes, released = [], []
+    buffers, release = gp.ChunkPredictor.buffers, gp.release_pages
+    monkeypatch.setattr(gp.ChunkPredictor, "buffers", lambda s, *a: shapes.append(a) or buffers(s, *a))
+    monkeypatch.setattr(gp, "release_pages", lambda X, a, b: released.append((a, b)) or release(X, a, b))
+    monkeypatch.setattr(gp, "CONVERT_PANEL_ROWS", 7)  # ragged panels inside ragged chunks
+    gpc.config.predict_workers = 2
+    got = gpc.predict_proba(mm, chunk_size=250)
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    assert shapes == [(125, 10), (125, 10)]  # 250 rows in flight, not 250 per worker
+    # every row's memmap pages are released once, panel by panel, as soon as that panel is converted
+    assert sorted(released)[0] == (0, 7) and max(b - a for a, b in released) == 7
+    assert sum(b - a for a, b in released) == 1000 and len(set(released)) == len(released)
+
+
+def test_fit_and_prediction_hand_the_free_heap_back(monkeypatch):
+    import platform
+
+    from services.labeler.gpc import chunks
+
+    # on glibc the real malloc_trim is found and called
+    if platform.libc_ver()[0] == "glibc":
+        assert chunks._MALLOC_TRIM is not None and chunks.release_free_heap() is True
+    calls = []
+    monkeypatch.setattr(chunks, "_MALLOC_TRIM", lambda pad: calls.append(pad.value))
+    X, y, Xs = _data()
+    gpc = OneVsRestGPC(4, (6, 4), config=GPCConfig(fit_workers=2, predict_workers=2))
+    gpc.fit(X, y, optimize=False)
+    assert calls == [0]  # once the fit's worker threads are done, whole free heap (pad 0)
+    gpc.predict_proba(Xs, chunk_size=128)
+    assert calls == [0, 0]  # and once the prediction's buffers are gone
+    with pytest.raises(RuntimeError), chunks.heap_released_after():
+        raise RuntimeError("a failed fit still hands it back")
+    assert calls == [0, 0, 0]
