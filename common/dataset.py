@@ -208,8 +208,14 @@ def _imread(path: Path, flags: int) -> np.ndarray:
 
 def frame_from_video(reader: VideoReader, i: int, video_id: str) -> tuple[Frame, np.ndarray | None]:
     vf = reader[i]
+    return frame_of(reader, vf, video_id), vf.instance
+
+
+def frame_of(reader: VideoReader, vf: VideoFrame, video_id: str) -> Frame:
+    """The Frame message of one read video frame (its ground truth stays in `vf`)."""
+    i = vf.index
     k = reader.intrinsics
-    frame = Frame(
+    return Frame(
         camera_id=reader.manifest.camera_id or "cam0",
         seq=i,
         intrinsics=CameraIntrinsics(width=k.width, height=k.height, fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy),
@@ -221,4 +227,3 @@ def frame_from_video(reader: VideoReader, i: int, video_id: str) -> tuple[Frame,
         frame_index=i,
         source=str(reader.root),
     )
-    return frame, vf.instance

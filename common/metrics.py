@@ -130,16 +130,35 @@ def match_instances(
 ) -> list[tuple[int, int, float]]:
     """One-to-one matches (gt id, pred id, IoU) with IoU > threshold (Hungarian on IoU)."""
     inter, ga, pa, gids, pids = overlap_table(gt, pred)
+    return [(int(gids[r]), int(pids[c]), v) for r, c, v in _iou_assignment(inter, ga, pa, iou_threshold)]
+
+
+def _iou_assignment(
+    inter: np.ndarray, ga: np.ndarray, pa: np.ndarray, iou_threshold: float
+) -> list[tuple[int, int, float]]:
+    """(gt row, pred column, IoU) of the one-to-one Hungarian matching on IoU, kept above the threshold."""
     if inter.size == 0:
         return []
     union = ga[:, None] + pa[None, :] - inter
     iou = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
     rows, cols = linear_sum_assignment(iou, maximize=True)
     return [
-        (int(gids[r]), int(pids[c]), float(iou[r, c]))
+        (int(r), int(c), float(iou[r, c]))
         for r, c in zip(rows, cols, strict=False)
         if iou[r, c] > iou_threshold
     ]
+
+
+def _pair_f_assignment(
+    inter: np.ndarray, ga: np.ndarray, pa: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """UOIS matching: (pair F matrix, gt rows, pred columns) of the Hungarian matching maximising pair F."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        prec = inter / pa[None, :]
+        rec = inter / ga[:, None]
+        fm = np.nan_to_num(2 * prec * rec / (prec + rec))
+    rows, cols = linear_sum_assignment(fm, maximize=True)
+    return fm, rows, cols
 
 
 def instance_prf(gt: np.ndarray, pred: np.ndarray, iou_threshold: float = INSTANCE_IOU) -> PRF:
@@ -223,11 +242,7 @@ def uois_metrics(gt: np.ndarray, pred: np.ndarray, confident_f: float = UOIS_CON
         return base | _uois_values(0.0, 1.0, 0.0, 1.0, 0, 0) | {"confident_share": 0.0}
     if npr == 0 and ng == 0:
         return base | _uois_values(1.0, 1.0, 1.0, 1.0, 0, 0) | {"confident_share": 1.0}
-    with np.errstate(invalid="ignore", divide="ignore"):
-        prec = inter / pa[None, :]
-        rec = inter / ga[:, None]
-        fm = np.nan_to_num(2 * prec * rec / (prec + rec))
-    rows, cols = linear_sum_assignment(fm, maximize=True)
+    fm, rows, cols = _pair_f_assignment(inter, ga, pa)
     confident = int(np.count_nonzero(fm[rows, cols] > confident_f))
     tp = float(inter[rows, cols].sum())
     p_ov, r_ov = tp / pa.sum(), tp / ga.sum()
@@ -464,6 +479,113 @@ class SemanticAccumulator:
             "mean": mean,
             "total": {"instance": tot_i.as_dict(), "pixel": tot_p.as_dict()},
         }
+
+
+LOST_COVER = 0.5  # an unmatched object is "missed" when proposals cover less than this share of it
+
+
+def category_segmentation_counts(
+    gt: np.ndarray,
+    gt_cat: np.ndarray,
+    pred: np.ndarray,
+    iou_threshold: float = INSTANCE_IOU,
+    confident_f: float = UOIS_CONFIDENT_F,
+) -> dict[int, dict[str, float]]:
+    """Class-agnostic segmentation scored per ground-truth category (one frame), as counts to sum.
+
+    Per category id c of the ground-truth objects (majority of `gt_cat` under each): `num_gt` objects,
+    `found` of them matched at IoU > threshold (the paper's one-to-one matching), `num_pred` proposals whose
+    largest overlap is a c object (proposals on background only count for no category), UOIS pixels
+    (`tp_px` matched intersection by the pair-F matching, `gt_px`, `pred_px` of those proposals), `confident`
+    objects with matched pair F > 0.75, and how each unmatched object was lost: `missed` (proposals cover
+    under half of it), `split` (together they cover half, no single one does), `merged` (one proposal covers
+    half of it but is too large: joined with a neighbour or the background)."""
+    inter, ga, pa, gids, pids = overlap_table(gt, pred)
+    classes = instance_categories(gt, gt_cat)
+    gcat = np.array([classes.get(int(g), 0) for g in gids], np.int64)
+    keys = (
+        "num_gt",
+        "found",
+        "num_pred",
+        "gt_px",
+        "pred_px",
+        "tp_px",
+        "confident",
+        "missed",
+        "split",
+        "merged",
+    )
+    out = {int(c): dict.fromkeys(keys, 0.0) for c in np.unique(gcat)}
+    if len(gids) == 0:
+        return out
+    for c in out:
+        out[c]["num_gt"] = float(np.count_nonzero(gcat == c))
+        out[c]["gt_px"] = float(ga[gcat == c].sum())
+    found = np.zeros(len(gids), bool)
+    for r, _, _ in _iou_assignment(inter, ga, pa, iou_threshold):
+        found[r] = True
+    if len(pids):
+        owner = inter.argmax(0)
+        pcat = np.where(inter.max(0) > 0, gcat[owner], -1)
+        fm, rows, cols = _pair_f_assignment(inter, ga, pa)
+    else:
+        pcat = np.zeros(0, np.int64)
+        rows = cols = np.zeros(0, np.int64)
+    cover_all = inter.sum(1) / np.maximum(ga, 1)
+    cover_best = inter.max(1, initial=0) / np.maximum(ga, 1)
+    for c, d in out.items():
+        of_c = gcat == c
+        d["found"] = float(np.count_nonzero(found & of_c))
+        d["num_pred"] = float(np.count_nonzero(pcat == c))
+        d["pred_px"] = float(pa[pcat == c].sum())
+        sel = of_c[rows]
+        d["tp_px"] = float(inter[rows[sel], cols[sel]].sum())
+        d["confident"] = float(np.count_nonzero(fm[rows[sel], cols[sel]] > confident_f)) if len(rows) else 0.0
+        lost = of_c & ~found
+        d["missed"] = float(np.count_nonzero(lost & (cover_all < LOST_COVER)))
+        d["split"] = float(np.count_nonzero(lost & (cover_all >= LOST_COVER) & (cover_best < LOST_COVER)))
+        d["merged"] = float(np.count_nonzero(lost & (cover_best >= LOST_COVER)))
+    return out
+
+
+@dataclass
+class CategorySegmentationAccumulator:
+    """`category_segmentation_counts` summed over frames (pixels pooled over frames, not averaged per image)."""
+
+    class_names: tuple[str, ...] | list[str] | None = None
+    counts: dict = field(default_factory=dict)
+
+    def add(self, gt: np.ndarray, gt_cat: np.ndarray, pred: np.ndarray) -> None:
+        self._absorb(category_segmentation_counts(gt, gt_cat, pred))
+
+    def merge(self, other: CategorySegmentationAccumulator) -> None:
+        self._absorb(other.counts)
+
+    def _absorb(self, counts: dict[int, dict[str, float]]) -> None:
+        for c, d in counts.items():
+            acc = self.counts.setdefault(c, dict.fromkeys(d, 0.0))
+            for k, v in d.items():
+                acc[k] += v
+
+    def name(self, c: int) -> str:
+        if c == 0:
+            return "uncategorised"
+        return self.class_names[c - 1] if self.class_names and c <= len(self.class_names) else str(c)
+
+    def summary(self) -> dict:
+        """Per category name: instance P/R/F, overlap P/R/F, %75 and the lost objects' counts."""
+        out = {}
+        for c in sorted(self.counts):
+            d = self.counts[c]
+            ov = PRF(d["tp_px"], d["pred_px"], d["gt_px"])
+            out[self.name(c)] = {
+                "objects": d["num_gt"],
+                "instance": PRF(d["found"], d["num_pred"], d["num_gt"]).as_dict(),
+                "overlap": {"precision": ov.precision, "recall": ov.recall, "f": ov.f},
+                "confident_share": d["confident"] / d["num_gt"] if d["num_gt"] else 1.0,
+                "lost": {k: d[k] for k in ("missed", "split", "merged")},
+            }
+        return out
 
 
 def paint(

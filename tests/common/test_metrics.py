@@ -10,9 +10,11 @@ import pytest
 
 from common.metrics import (
     PRF,
+    CategorySegmentationAccumulator,
     SegmentationAccumulator,
     SemanticAccumulator,
     boundary_radius,
+    category_segmentation_counts,
     disk,
     instance_categories,
     instance_prf,
@@ -235,3 +237,54 @@ def test_bad_inputs_are_clear():
         instance_prf(np.zeros((3, 3), float), np.zeros((3, 3), float))
     with pytest.raises(ValueError, match="num_classes"):
         SemanticAccumulator(num_classes=0)
+
+
+def per_category_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Five objects of three categories, each lost (or found) a different way, and a background proposal."""
+    gt = rects(
+        (60, 100), [(0, 0, 10, 10), (0, 20, 10, 30), (20, 0, 30, 20), (40, 0, 50, 10), (40, 10, 50, 20)]
+    )
+    cat = np.zeros_like(gt)
+    for g, c in {1: 3, 2: 3, 3: 4, 4: 5, 5: 5}.items():  # chains, chains, cloth, gloves, gloves
+        cat[gt == g] = c
+    pred = np.zeros_like(gt)
+    pred[0:10, 0:10] = 1  # object 1 found exactly
+    pred[0:10, 20:22] = 2  # object 2: only a fifth covered -> missed
+    pred[20:30, 0:7] = 3  # object 3 in three pieces -> split
+    pred[20:30, 7:14] = 4
+    pred[20:30, 14:20] = 7
+    pred[40:50, 0:20] = 5  # objects 4 and 5 in one proposal -> merged
+    pred[55:60, 50:60] = 6  # on the background: no category's
+    return gt, cat, pred
+
+
+def test_category_counts_say_how_each_object_was_lost():
+    gt, cat, pred = per_category_scene()
+    out = category_segmentation_counts(gt, cat, pred)
+    assert set(out) == {3, 4, 5}
+    chains, cloth, gloves = out[3], out[4], out[5]
+    assert (chains["num_gt"], chains["found"], chains["num_pred"]) == (2, 1, 2)
+    assert (chains["missed"], chains["split"], chains["merged"]) == (1, 0, 0)
+    assert chains["gt_px"] == 200 and chains["pred_px"] == 120 and chains["tp_px"] == 120
+    assert chains["confident"] == 1
+    assert (cloth["found"], cloth["num_pred"], cloth["split"], cloth["missed"]) == (0, 3, 1, 0)
+    assert cloth["tp_px"] == 70  # the pair-F matching keeps one piece
+    assert (gloves["num_gt"], gloves["found"], gloves["num_pred"], gloves["merged"]) == (2, 0, 1, 2)
+
+
+def test_category_accumulator_sums_frames_and_names_categories():
+    gt, cat, pred = per_category_scene()
+    acc = CategorySegmentationAccumulator(("bottles", "cans", "chains", "cloth", "gloves"))
+    acc.add(gt, cat, pred)
+    acc.add(gt, cat, gt)  # a perfect frame
+    s = acc.summary()
+    assert list(s) == ["chains", "cloth", "gloves"]
+    ch = s["chains"]
+    assert ch["objects"] == 4 and ch["instance"]["recall"] == pytest.approx(3 / 4)
+    assert ch["instance"]["precision"] == pytest.approx(3 / 4)
+    assert ch["overlap"]["recall"] == pytest.approx(320 / 400) and ch["overlap"]["precision"] == 1.0
+    assert ch["confident_share"] == pytest.approx(3 / 4)
+    assert s["gloves"]["lost"] == {"missed": 0, "split": 0, "merged": 2}
+    other = CategorySegmentationAccumulator(acc.class_names)
+    other.merge(acc)
+    assert other.summary() == s

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.dataset import Intrinsics, Manifest, VideoFrame, VideoWriter
-from evaluation.segmentation import evaluate_segmentation, results_table
+from evaluation.segmentation import category_table, evaluate_segmentation, results_table
 from services.segmenter.core import SegmenterConfig
 from synth.testscenes import render, tabletop_scene
 
@@ -43,6 +43,16 @@ def test_evaluate_writes_json_overlays_and_scores(dataset, tmp_path):
     assert paper["overall"]["instance"]["f"] < o["instance"]["f"]  # the literal rule splits cans and balls
     table = results_table([res, paper])
     assert table.row_count == 12  # per method: 2 videos, 3 groups (layout, sensor, both), overall
+    # per category (the fixture's category map: every object is a bottle): the same objects as overall
+    cat = res["categories"]["bottles"]
+    assert list(res["categories"]) == ["bottles"] and cat["objects"] == 16
+    assert cat["instance"]["tp"] == o["instance"]["tp"] and cat["instance"]["num_gt"] == 16
+    lost = cat["lost"]
+    assert lost["missed"] + lost["split"] + lost["merged"] == 16 - cat["instance"]["tp"]
+    assert cat["overlap"]["f"] > 0.8
+    assert res["group_categories"]["layout=tabletop"]["bottles"] == cat
+    assert saved["categories"]["bottles"]["objects"] == 16
+    assert category_table([res, paper]).row_count == 2
 
 
 def test_evaluate_refuses_a_folder_without_ground_truth(tmp_path):
