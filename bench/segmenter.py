@@ -55,8 +55,7 @@ def sparse_bin_frames(n: int, seed: int = 0, valid_share: float = 0.27) -> list[
 def synthetic_frames(n: int, seed: int = 0) -> tuple[list[Frame], str]:
     """n synthetic 540x960 frames (several videos), and where they came from."""
     try:
-        from common.dataset import VideoReader
-        from evaluation.segmentation import frame_from_video
+        from common.dataset import VideoReader, frame_from_video
         from synth import generate_video
 
         frames: list[Frame] = []
