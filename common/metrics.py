@@ -496,7 +496,8 @@ def category_segmentation_counts(
     Per category id c of the ground-truth objects (majority of `gt_cat` under each): `num_gt` objects,
     `found` of them matched at IoU > threshold (the paper's one-to-one matching), `num_pred` proposals whose
     largest overlap is a c object (proposals on background only count for no category), UOIS pixels
-    (`tp_px` matched intersection by the pair-F matching, `gt_px`, `pred_px` of those proposals), `confident`
+    (`tp_px` matched intersection by the pair-F matching, `gt_px`, `pred_px` of the proposals matched to c
+    objects or, unmatched, overlapping c objects most), `confident`
     objects with matched pair F > 0.75, and how each unmatched object was lost: `missed` (proposals cover
     under half of it), `split` (together they cover half, no single one does), `merged` (one proposal covers
     half of it but is too large: joined with a neighbour or the background)."""
@@ -525,11 +526,14 @@ def category_segmentation_counts(
     for r, _, _ in _iou_assignment(inter, ga, pa, iou_threshold):
         found[r] = True
     if len(pids):
-        owner = inter.argmax(0)
-        pcat = np.where(inter.max(0) > 0, gcat[owner], -1)
+        # instance counts: a proposal is the category of the object it overlaps most (an IoU > 0.5 match
+        # always is); pixels: of the object the pair-F matching gave it, so that tp_px <= pred_px
+        pcat = np.where(inter.max(0) > 0, gcat[inter.argmax(0)], -1)
         fm, rows, cols = _pair_f_assignment(inter, ga, pa)
+        pcat_px = pcat.copy()
+        pcat_px[cols] = gcat[rows]
     else:
-        pcat = np.zeros(0, np.int64)
+        pcat = pcat_px = np.zeros(0, np.int64)
         rows = cols = np.zeros(0, np.int64)
     cover_all = inter.sum(1) / np.maximum(ga, 1)
     cover_best = inter.max(1, initial=0) / np.maximum(ga, 1)
@@ -537,7 +541,7 @@ def category_segmentation_counts(
         of_c = gcat == c
         d["found"] = float(np.count_nonzero(found & of_c))
         d["num_pred"] = float(np.count_nonzero(pcat == c))
-        d["pred_px"] = float(pa[pcat == c].sum())
+        d["pred_px"] = float(pa[pcat_px == c].sum())
         sel = of_c[rows]
         d["tp_px"] = float(inter[rows[sel], cols[sel]].sum())
         d["confident"] = float(np.count_nonzero(fm[rows[sel], cols[sel]] > confident_f)) if len(rows) else 0.0

@@ -288,3 +288,19 @@ def test_category_accumulator_sums_frames_and_names_categories():
     other = CategorySegmentationAccumulator(acc.class_names)
     other.merge(acc)
     assert other.summary() == s
+
+
+def test_category_overlap_precision_never_exceeds_one():
+    """A proposal the pair-F matching gives to a small object it overlaps less than a large one counts its
+    pixels for the small object's category (else that category's overlap precision could pass 1)."""
+    gt = np.zeros((40, 40), np.int32)
+    gt[0:4, 0:4] = 1  # a small chain
+    gt[0:30, 10:40] = 2  # a large cloth
+    cat = np.where(gt == 1, 3, np.where(gt == 2, 4, 0))
+    pred = np.zeros_like(gt)
+    pred[0:4, 0:20] = 1  # covers the chain and more of the cloth than of the chain
+    pred[4:30, 10:40] = 2
+    out = category_segmentation_counts(gt, cat, pred)
+    for d in out.values():
+        assert d["tp_px"] <= d["pred_px"]
+    assert out[3]["tp_px"] == 16 and out[3]["pred_px"] == 80 and out[3]["num_pred"] == 0
