@@ -234,3 +234,25 @@ def touching_boxes(
         roll_deg=roll_deg,
     )
     return Scene(shapes=[a, b])
+
+
+def chain_links(
+    start: tuple[float, float] = (-0.15, 0.05),
+    links: int = 9,
+    pitch_m: float = 0.03,
+    yaw_deg: float = 0.0,
+    color: tuple[int, int, int] = (120, 122, 128),
+    wire_m: float = 0.008,
+) -> list[Shape]:
+    """A chain lying on the table as boxes: flat links (4 x 1.8 cm, `wire_m` thick) alternating with upright
+    ones (`wire_m` wide, 2.2 cm tall), so that most of it rises less than a centimetre (render gives each
+    link its own id: the chain is ids 1..links when it comes first)."""
+    a = np.deg2rad(yaw_deg)
+    out = []
+    for i in range(links):
+        x, y = start[0] + i * pitch_m * np.cos(a), start[1] + i * pitch_m * np.sin(a)
+        if i % 2 == 0:
+            out.append(Shape("box", (x, y, wire_m / 2), (0.04, 0.018, wire_m), color, yaw_deg=yaw_deg))
+        else:
+            out.append(Shape("box", (x, y, 0.011), (0.04, wire_m, 0.022), color, yaw_deg=yaw_deg))
+    return out

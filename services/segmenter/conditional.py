@@ -33,6 +33,7 @@ from services.segmenter.jit import HAVE_NUMBA
 from services.segmenter.normals import block_normals, smooth_normals
 from services.segmenter.pixels import _pixels_kernel, label_windows, pixel_labels
 from services.segmenter.planes import Plane, ransac_planes
+from services.segmenter.relief import relief_cells
 from services.segmenter.sparse import fill_sparse
 
 if TYPE_CHECKING:
@@ -70,6 +71,12 @@ class ConditionalMethod(Protocol):
     ) -> tuple[tuple, np.ndarray] | None:
         """(normals, intensity) to use once the planes are gone, or None to keep the first ones."""
 
+    def relief(
+        self, p_ok: np.ndarray, idx_ok: np.ndarray, on_plane: np.ndarray, planes: list[Plane],
+        grid_shape: tuple[int, int], cfg: SegmenterConfig,
+    ) -> np.ndarray | None:  # fmt: skip
+        """(h, w) removed cells to take back from the planes (relief.py), or None."""
+
     def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
         """(eh, dh, ev, dv): connectable and distance-ok cell pairs (connect.py)."""
 
@@ -92,6 +99,9 @@ class PaperMethod:
         return block_normals(cells.pts, usable, cfg.distance_threshold_m, step=1, compiled=cfg.compiled)
 
     def after_planes(self, cells: Cells, active: np.ndarray, nrm: tuple, cfg: SegmenterConfig) -> None:
+        return None
+
+    def relief(self, *_: object) -> None:
         return None
 
     def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
@@ -124,6 +134,12 @@ class RefinedMethod:
         # table; removed cells drop out of every later test (their NaNs also switch off the far tests)
         return self.normals(cells, active, cfg), np.where(active, cells.intensity, np.nan).astype(np.float32)
 
+    def relief(
+        self, p_ok: np.ndarray, idx_ok: np.ndarray, on_plane: np.ndarray, planes: list[Plane],
+        grid_shape: tuple[int, int], cfg: SegmenterConfig,
+    ) -> np.ndarray:  # fmt: skip
+        return relief_cells(p_ok, idx_ok, on_plane, planes, grid_shape, cfg)
+
     def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
         eh, dh, ev, dv = refined_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg))
         eh, ev = colour_cuts(cells.rgb, eh, ev, cfg)
@@ -140,7 +156,7 @@ class RefinedMethod:
             return kept
         kept = G.stripe_filter(kept, n, cells, cfg)  # (before the support vote: stripes do not vote)
         kept = G.remnant_filter(G.support_filter(kept, n, cells, planes, cfg), n, cells, planes, cfg)
-        return G.flat_support_filter(kept, n, cells, cfg)
+        return G.flat_support_filter(kept, n, cells, cfg, planes)
 
 
 def _grazing(cells: Cells, cfg: SegmenterConfig) -> float:
@@ -190,6 +206,11 @@ def segment_blocks(
     active = np.zeros(h * w, bool)
     active[idx_ok[~on_plane]] = True
     active = active.reshape(h, w)
+    relief = method.relief(p_ok, idx_ok, on_plane, planes, (h, w), cfg)
+    if relief is not None and relief.any():
+        active |= relief
+    else:
+        relief = None
     timings["planes"] = clock.lap()
     inten = cells.intensity
     again = method.after_planes(cells, active, nrm, cfg)
@@ -207,7 +228,8 @@ def segment_blocks(
     lb, num_dropped, truncated = G.rank(clusters, kept.keep, cfg)
     timings["filter"] = clock.lap()
 
-    labels = pixel_labels(z, lb, cells.zb, cells.s, planes, cells.pts, fx, fy, cx, cy, cfg)
+    exempt = relief & (lb > 0) if relief is not None else None  # low relief: no per-pixel plane test
+    labels = pixel_labels(z, lb, cells.zb, cells.s, planes, cells.pts, fx, fy, cx, cy, cfg, exempt)
     close_px = None
     if min_valid_share(cells.share, cfg) < cfg.min_block_valid_share:  # sparse depth (refined)
         close_px = max(cfg.hole_close_px, cfg.sparse_close_px)  # the gaps between dots, not just specks

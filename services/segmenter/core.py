@@ -132,9 +132,14 @@ class SegmenterConfig(BaseModel):
     support_layer_m: float = Field(
         0.04, ge=0, description="a candidate this close in front of a parallel removed plane lies on it; 0=off"
     )
+    support_keep_layers: bool = Field(True, description="flat plates lying on a parallel removed plane stay")
     support_parallel_deg: float = Field(
         30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )
+    # low relief (refined): cells the planes took that rise above the plane's own scatter (relief.py)
+    relief_sigmas: float = Field(4.0, ge=0, description="come back above this x the plane cells' sigma; 0 = off")
+    relief_min_m: float = Field(0.002, ge=0, description="... and at least this high")
+    relief_min_cells: int = Field(3, ge=1, description="... in 8-connected groups of at least this many cells")
     # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
     sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")
     dense_share: float = Field(0.8, gt=0, le=1, description="frames at least this dense keep the fixed rule")

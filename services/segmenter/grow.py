@@ -258,13 +258,17 @@ def remnant_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
     return Kept(kept.keep & ~on & ~crease, kept.sel, ls)
 
 
-def flat_support_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) -> Kept:
+def flat_support_filter(
+    kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig, planes: list[Plane] | None = None
+) -> Kept:
     """Drop clusters that are one wide flat plate: a wall, a board or a floor patch too small (or with too
     much behind it) for the plane stage. Such a cluster's cell centres scatter less than
     `support_flat_rms_m` off their best plane while it spans at least `support_min_extent_m` one way and
     `support_min_width_m` the other (a uniform plate of side L has standard deviation L / sqrt(12));
     books, boxes and plates are smaller, curved and crumpled things are not flat. Strips at least
-    `support_min_extent_m` long and under `support_strip_width_m` wide go too (rims, board edges)."""
+    `support_min_extent_m` long and under `support_strip_width_m` wide go too (rims, board edges). A plate
+    or strip lying on a parallel removed plane (`support_layer_m`, as planes.py's layers) stays: a cloth
+    spread on the table, a chain stretched out on it."""
     if cfg.support_flat_rms_m <= 0:
         return kept
     ls = kept.ls
@@ -278,7 +282,8 @@ def flat_support_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) 
         for b in range(a, 3):
             v = np.bincount(ls, weights=c[a] * c[b], minlength=n) / cnt - mu[a] * mu[b]
             cov[:, a, b] = cov[:, b, a] = v
-    ev = np.sqrt(np.maximum(np.linalg.eigvalsh(cov), 0))  # ascending: thickness, width, length
+    evals, evecs = np.linalg.eigh(cov)
+    ev = np.sqrt(np.maximum(evals, 0))  # ascending: thickness, width, length
     side = ev * np.sqrt(12)
     flat = (ev[:, 0] < cfg.support_flat_rms_m) & (side[:, 2] >= cfg.support_min_extent_m)
     flat &= side[:, 1] >= cfg.support_min_width_m
@@ -288,6 +293,12 @@ def flat_support_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) 
         area = cnt * (cells.s * np.maximum(mu[2], 0) / cells.fx) ** 2
         strip = (side[:, 2] >= cfg.support_min_extent_m) & (area < cfg.support_strip_width_m * side[:, 2])
         flat |= strip
+    if planes and cfg.support_keep_layers and cfg.support_layer_m > 0 and flat.any():
+        cos_par = np.cos(np.deg2rad(cfg.support_parallel_deg))
+        for p in planes:  # the mean height over the plane, where the plate (or strip) is parallel to it
+            par = np.abs(evecs[:, :, 0] @ p.normal) > cos_par
+            height = mu[0] * p.normal[0] + mu[1] * p.normal[1] + mu[2] * p.normal[2] + p.offset
+            flat &= ~(par & (height > cfg.plane_distance_m / 2) & (height < cfg.support_layer_m))
     return Kept(kept.keep & ~flat, kept.sel, ls)
 
 

@@ -116,11 +116,13 @@ def pixel_labels(
     cx: float,
     cy: float,
     cfg: SegmenterConfig,
+    exempt: np.ndarray | None = None,
 ) -> np.ndarray:
     """Back-project block clusters to pixels: each valid pixel in or next to a cluster's cells joins the
     cell among its own and the 8 around it whose depth it matches best (own cell preferred), so masks follow
     depth edges at pixel resolution. Pixels on a removed plane stay background even inside an object's cell
-    (its base). Only pixels of cells near a cluster are touched (no full-image passes)."""
+    (its base), except in the `exempt` cells (h, w; low relief, relief.py). Only pixels of cells near a
+    cluster are touched (no full-image passes)."""
     H, W = z.shape
     h, w = lb.shape
     out = np.zeros((H, W), np.uint16)
@@ -134,6 +136,8 @@ def pixel_labels(
         pl_arr = np.array([[*p.normal, p.offset] for p in planes], np.float64).reshape(-1, 4)
         near, uniform, cell_near = (np.empty((h, w), bool) for _ in range(3))
         _prep_kernel(lb, px, py, pz, pl_arr, float(lim), near, uniform, cell_near)
+        if exempt is not None:
+            cell_near &= ~exempt
         zbf = np.where(lb > 0, zb, np.inf).astype(np.float32)
         _pixels_kernel(
             np.ascontiguousarray(z, np.float32), lb, zbf, near, uniform, cell_near, int(s), tol, own_pref,
@@ -155,6 +159,8 @@ def pixel_labels(
         d = np.abs(px * pl.normal[0] + py * pl.normal[1] + pz * pl.normal[2] + pl.offset)
         cell_near |= d < lim
     cell_near = cv2.dilate(cell_near.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    if exempt is not None:
+        cell_near &= ~exempt
     bi, bj = np.nonzero(near)
     dy, dx = np.divmod(np.arange(s * s), s)
     v = (bi[:, None] * s + dy[None, :]).ravel()

@@ -1,0 +1,104 @@
+"""Low relief (services/segmenter/relief.py): a chain lying on a table rises less than the plane stage's inlier
+distance; the refined method takes its cells back from the table and proposes it whole (issue 11)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.segmenter.core import Segmenter, SegmenterConfig, labels_from_proposals
+from services.segmenter.planes import Plane
+from services.segmenter.relief import relief_cells
+from synth.testscenes import Scene, Shape, chain_links, render
+
+LINKS = 9
+
+
+@pytest.fixture(scope="module", params=[0.001, 0.006], ids=["quiet", "noisy"])
+def chain_scene(request):
+    """A chain (ids 1..9 -> 1) and a box (-> 2) on a table, at the demo's 960x540."""
+    shapes = chain_links(links=LINKS) + [Shape("box", (0.15, -0.12, 0.05), (0.08, 0.08, 0.1), (200, 50, 50))]
+    frame, inst = render(Scene(shapes=shapes), width=960, height=540, fx=540, noise_m=request.param, seed=1)
+    gt = np.where(inst == 0, 0, np.where(inst <= LINKS, 1, 2))
+    return frame, gt
+
+
+def ious(gt: np.ndarray, pred: np.ndarray) -> list[tuple[float, int]]:
+    """Per ground-truth object: the best IoU of a proposal and how many proposals overlap it by a tenth."""
+    out = []
+    for g in (1, 2):
+        gm = gt == g
+        best, parts = 0.0, 0
+        for p in np.unique(pred[gm]):
+            if p == 0:
+                continue
+            pm = pred == p
+            best = max(best, (gm & pm).sum() / (gm | pm).sum())
+            parts += int((gm & pm).sum() > 0.1 * gm.sum())
+        out.append((best, parts))
+    return out
+
+
+def test_chain_on_a_table_is_one_proposal(chain_scene):
+    frame, gt = chain_scene
+    pset = Segmenter(SegmenterConfig(time_budget_ms=1e6)).process(frame)
+    pred = labels_from_proposals(pset)
+    (chain_iou, chain_parts), (box_iou, _) = ious(gt, pred)
+    assert chain_iou > 0.7 and chain_parts == 1
+    assert box_iou > 0.85
+    assert len(pset.proposals) == 2  # the table is no proposal, nor bits of it
+
+
+def test_without_relief_the_plane_takes_the_chain(chain_scene):
+    frame, gt = chain_scene
+    pred = labels_from_proposals(
+        Segmenter(SegmenterConfig(relief_sigmas=0, time_budget_ms=1e6)).process(frame)
+    )
+    (chain_iou, _), (box_iou, _) = ious(gt, pred)
+    assert chain_iou < 0.5 and box_iou > 0.85
+
+
+def test_paper_method_has_no_relief_step(chain_scene):
+    frame, gt = chain_scene
+    pred = labels_from_proposals(
+        Segmenter(SegmenterConfig(method="paper", time_budget_ms=1e6)).process(frame)
+    )
+    assert ious(gt, pred)[0][0] < 0.5
+
+
+def _plane_cells(heights: np.ndarray) -> tuple:
+    """A 40 x 40 grid of cells on z = 1 m (plane normal towards the camera), each raised by `heights`."""
+    h, w = heights.shape
+    y, x = np.mgrid[0:h, 0:w] * 0.01
+    pts = np.stack([x.ravel(), y.ravel(), 1.0 - heights.ravel()], 1).astype(np.float32)
+    plane = Plane(np.array([0.0, 0.0, -1.0]), 1.0, h * w)
+    return pts, np.arange(h * w), np.ones(h * w, bool), [plane], (h, w)
+
+
+def test_relief_cells_find_a_low_plateau_not_the_noise():
+    rng = np.random.default_rng(0)
+    heights = rng.normal(0, 0.0008, (40, 40))
+    heights[10:14, 20:30] += 0.006  # a 6 mm plateau: within the 1 cm inlier distance
+    heights[30, 5] += 0.006  # one raised cell: noise, not an object
+    cfg = SegmenterConfig(relief_sigmas=4.0)
+    got = relief_cells(*_plane_cells(heights), cfg)
+    assert got[10:14, 20:30].all()
+    assert not got[30, 5] and got.sum() == 40
+    assert not relief_cells(*_plane_cells(heights), SegmenterConfig(relief_sigmas=0)).any()
+    # a plane noisier than the inlier distance allows gives nothing back
+    loud = rng.normal(0, 0.004, (40, 40))
+    assert not relief_cells(*_plane_cells(loud), cfg).any()
+
+
+def test_a_cloth_spread_on_the_table_is_kept():
+    """A flat plate 34 x 20 cm, 1.2 cm thick, lying on the table: wide and flat as a wall patch, but a layer on
+    the (removed, parallel) table, so the flat-support filter keeps it."""
+    cloth = Shape("box", (0.0, 0.0, 0.006), (0.34, 0.2, 0.012), (200, 80, 120))
+    frame, inst = render(Scene(shapes=[cloth]), width=960, height=540, fx=540, noise_m=0.001, seed=2)
+    pred = labels_from_proposals(Segmenter(SegmenterConfig(time_budget_ms=1e6)).process(frame))
+    gm = inst == 1
+    assert np.bincount(pred[gm]).argmax() > 0
+    p = pred == np.bincount(pred[gm]).argmax()
+    assert (gm & p).sum() / (gm | p).sum() > 0.8
+    off = SegmenterConfig(support_keep_layers=False, time_budget_ms=1e6)
+    assert not labels_from_proposals(Segmenter(off).process(frame))[gm].any()
