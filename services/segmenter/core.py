@@ -140,6 +140,7 @@ class SegmenterConfig(BaseModel):
     # low relief (refined): cells the planes took that rise above the plane's own scatter (relief.py)
     relief_sigmas: float = Field(4.0, ge=0, description="come back above this x the plane cells' sigma; 0 = off")
     relief_min_m: float = Field(0.002, ge=0, description="... and at least this high")
+    relief_tall_m: float = Field(0.025, gt=0, description="... and touch no cell higher than this above the plane")
     relief_min_cells: int = Field(3, ge=1, description="... in 8-connected groups of at least this many cells")
     # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
     sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")

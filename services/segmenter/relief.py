@@ -6,7 +6,8 @@ their highest bits (a chain's upright links) survive as fragments below the size
 depth averages its pixels, so the table's own cells scatter far less than that around the plane: a removed
 cell that rises more than `relief_sigmas` times that scatter (a robust sigma of the plane's own cells, at
 least `relief_min_m`) is not table. Such cells come back when they form a group of at least
-`relief_min_cells` cells (single cells are noise, flying pixels at an object's base); their pixels then
+`relief_min_cells` cells (single cells are noise, flying pixels at an object's base) and do not touch a
+cell higher than `relief_tall_m` (the foot of a tall object, where cells mix it with the table); their pixels then
 skip the pixel stage's per-pixel plane test, which a pixel's noise (2-9 mm on a time-of-flight sensor at a
 grazing angle) cannot pass or fail at these heights.
 """
@@ -22,6 +23,7 @@ if TYPE_CHECKING:
     from services.segmenter.core import SegmenterConfig
     from services.segmenter.planes import Plane
 
+_K3 = np.ones((3, 3), np.uint8)
 MAD_TO_SIGMA = 1.4826  # a normal distribution's sigma over its median absolute deviation
 MIN_PLANE_CELLS = 50  # fewer of a plane's cells give no usable scatter
 
@@ -53,10 +55,19 @@ def relief_cells(
     # compared in units of the scatter at the plane's median depth, scaled by (z / that depth)^2
     zq = np.maximum(q[:, 2], np.float32(1e-3))
     cand = np.zeros(len(q), bool)
+    rest = p_ok[~on_plane]
     for j in range(len(planes)):
         sel = k == j
         if np.count_nonzero(sel) < MIN_PLANE_CELLS:
             continue
+        # no cell at the foot of a tall object: a cell straddling its outline mixes table and object
+        # depths into a mean just above the table, and a ring of them would bridge it to its neighbours
+        pl = planes[j]
+        tall = np.zeros(h * w, np.uint8)
+        tall[
+            idx_ok[~on_plane][rest @ pl.normal.astype(np.float32) + np.float32(pl.offset) > cfg.relief_tall_m]
+        ] = 1
+        foot = cv2.dilate(tall.reshape(h, w), _K3).ravel()[gi] > 0
         zz = zq[sel]
         zz = (zz / np.median(zz)) ** 2
         rj = dk[sel] / zz
@@ -65,7 +76,7 @@ def relief_cells(
         lim = med + max(cfg.relief_sigmas * sigma, cfg.relief_min_m)
         if lim >= cfg.plane_distance_m:  # a plane this noisy hides nothing the inlier distance does not
             continue
-        cand[sel] = (rj > lim) & (dk[sel] > med + cfg.relief_min_m)
+        cand[sel] = (rj > lim) & (dk[sel] > med + cfg.relief_min_m) & ~foot[sel]
     if not cand.any():
         return out.reshape(h, w)
     img = np.zeros(h * w, np.uint8)

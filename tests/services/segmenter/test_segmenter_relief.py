@@ -102,3 +102,20 @@ def test_a_cloth_spread_on_the_table_is_kept():
     assert (gm & p).sum() / (gm | p).sum() > 0.8
     off = SegmenterConfig(support_keep_layers=False, time_budget_ms=1e6)
     assert not labels_from_proposals(Segmenter(off).process(frame))[gm].any()
+
+
+def test_relief_cells_skip_the_foot_of_a_tall_object():
+    """Cells straddling a tall box's outline average it with the table into a few millimetres: a ring that
+    must not come back (it would bridge the box to its neighbours), while a low plateau beside it does."""
+    rng = np.random.default_rng(1)
+    heights = rng.normal(0, 0.0008, (40, 40))
+    heights[10:20, 10:20] = 0.06  # a 6 cm box: not on the plane
+    heights[9, 9:21] = heights[20, 9:21] = 0.005  # its foot ring, mixed cells
+    heights[9:21, 9] = heights[9:21, 20] = 0.005
+    heights[30:34, 25:35] = 0.006  # a low plateau elsewhere
+    pts, idx, on_plane, planes, shape = _plane_cells(heights)
+    on_plane = heights.ravel() < 0.01
+    got = relief_cells(pts, idx, on_plane, planes, shape, SegmenterConfig())
+    assert got[30:34, 25:35].all() and not got[9:21, 9:21].any()
+    no_foot_rule = relief_cells(pts, idx, on_plane, planes, shape, SegmenterConfig(relief_tall_m=1.0))
+    assert no_foot_rule[9, 9:21].all()
