@@ -6,8 +6,9 @@ Methods (``SegmenterConfig.method``):
   sigma_d = 2 cm, sigma_s = 10 degrees between normals, sigma_c = 8 intensity levels.
 - ``"refined"`` (default): the same cells and thresholds, plus what scores better on ground truth: normals
   over a wider baseline and smoothed, convex creases connect up to a larger angle (box top to side, the
-  curve of a can), colour alone connects only nearly aligned surfaces, and fragments below the size limit
-  merge into their neighbour instead of being dropped.
+  curve of a can), colour alone connects only nearly aligned surfaces, fragments below the size limit
+  merge into their neighbour instead of being dropped, and objects lower than the plane inlier distance
+  (a chain, a cloth lying on the table) come back from the planes (services/segmenter/relief.py).
 - ``"dbscan"``: the comparison baseline, Open3D plane removal + ``cluster_dbscan`` on a voxel grid
   (services/segmenter/baseline.py), with the same proposal outputs.
 
@@ -132,9 +133,15 @@ class SegmenterConfig(BaseModel):
     support_layer_m: float = Field(
         0.04, ge=0, description="a candidate this close in front of a parallel removed plane lies on it; 0=off"
     )
+    support_keep_layers: bool = Field(True, description="flat plates lying on a parallel removed plane stay")
     support_parallel_deg: float = Field(
         30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )
+    # low relief (refined): cells the planes took that rise above the plane's own scatter (relief.py)
+    relief_sigmas: float = Field(4.0, ge=0, description="come back above this x the plane cells' sigma; 0 = off")
+    relief_min_m: float = Field(0.002, ge=0, description="... and at least this high")
+    relief_tall_m: float = Field(0.025, gt=0, description="... and touch no cell higher than this above the plane")
+    relief_min_cells: int = Field(3, ge=1, description="... in 8-connected groups of at least this many cells")
     # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
     sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")
     dense_share: float = Field(0.8, gt=0, le=1, description="frames at least this dense keep the fixed rule")
