@@ -31,14 +31,18 @@ def eval_cmd(
         str, typer.Option("--methods", help="comma-separated methods")
     ] = "refined,paper,dbscan",
     max_frames: Annotated[int | None, typer.Option("--max-frames", help="per video")] = None,
+    relief: Annotated[
+        bool, typer.Option("--relief", help="refined: with the low-relief stage on (SegmenterConfig.low_relief)")
+    ] = False,
 ) -> None:
     """Score segmentation methods against ground-truth instance maps."""
     from evaluation.segmentation import evaluate_segmentation, print_results
-    from services.segmenter.core import SegmenterConfig
+    from services.segmenter.core import LOW_RELIEF, SegmenterConfig
 
     results = []
     for m in [m.strip() for m in methods.split(",") if m.strip()]:
-        cfg = SegmenterConfig(method=m, time_budget_ms=60000 if m == "dbscan" else 1000)
+        extra = LOW_RELIEF if relief and m == "refined" else {}
+        cfg = SegmenterConfig(method=m, time_budget_ms=60000 if m == "dbscan" else 1000, **extra)
         try:
             results.append(evaluate_segmentation(dataset, cfg, out, max_frames))
         except FileNotFoundError as e:

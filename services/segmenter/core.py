@@ -41,6 +41,10 @@ class BudgetExceeded(RuntimeError):
     pass
 
 
+# the low-relief settings measured in docs/BENCHMARKS.md (issue 13): 4 sigma of the plane's own cell scatter
+LOW_RELIEF = {"relief_sigmas": 4.0, "support_keep_layers": True}
+
+
 class SegmenterConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -133,12 +137,14 @@ class SegmenterConfig(BaseModel):
     support_layer_m: float = Field(
         0.04, ge=0, description="a candidate this close in front of a parallel removed plane lies on it; 0=off"
     )
-    support_keep_layers: bool = Field(True, description="flat plates lying on a parallel removed plane stay")
+    support_keep_layers: bool = Field(False, description="flat plates lying on a parallel removed plane stay")
     support_parallel_deg: float = Field(
         30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )
-    # low relief (refined): cells the planes took that rise above the plane's own scatter (relief.py)
-    relief_sigmas: float = Field(4.0, ge=0, description="come back above this x the plane cells' sigma; 0 = off")
+    # low relief (refined): cells the planes took that rise above the plane's own scatter (relief.py). Off by
+    # default (LOW_RELIEF turns it on): it finds chains, cloth and plates, but it also cuts low fragments off
+    # pipe joints and gloves, which the GP then labelled chains (docs/FEATURES.md, fourth session)
+    relief_sigmas: float = Field(0.0, ge=0, description="come back above this x the plane cells' sigma; 0 = off")
     relief_min_m: float = Field(0.002, ge=0, description="... and at least this high")
     relief_tall_m: float = Field(0.025, gt=0, description="... and touch no cell higher than this above the plane")
     relief_min_cells: int = Field(3, ge=1, description="... in 8-connected groups of at least this many cells")
@@ -191,6 +197,11 @@ class SegmenterConfig(BaseModel):
     @classmethod
     def paper(cls, **kw) -> SegmenterConfig:
         return cls(method="paper", **kw)
+
+    @classmethod
+    def low_relief(cls, **kw) -> SegmenterConfig:
+        """The refined method with the low-relief stage on (chains, cloth and plates lying on the table)."""
+        return cls(**(LOW_RELIEF | kw))
 
 
 class Clock:

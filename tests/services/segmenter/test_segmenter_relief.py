@@ -41,7 +41,7 @@ def ious(gt: np.ndarray, pred: np.ndarray) -> list[tuple[float, int]]:
 
 def test_chain_on_a_table_is_one_proposal(chain_scene):
     frame, gt = chain_scene
-    pset = Segmenter(SegmenterConfig(time_budget_ms=1e6)).process(frame)
+    pset = Segmenter(SegmenterConfig.low_relief(time_budget_ms=1e6)).process(frame)
     pred = labels_from_proposals(pset)
     (chain_iou, chain_parts), (box_iou, _) = ious(gt, pred)
     assert chain_iou > 0.7 and chain_parts == 1
@@ -50,10 +50,9 @@ def test_chain_on_a_table_is_one_proposal(chain_scene):
 
 
 def test_without_relief_the_plane_takes_the_chain(chain_scene):
+    """The default refined method leaves low relief to the plane (the stage is opt-in: SegmenterConfig.low_relief)."""
     frame, gt = chain_scene
-    pred = labels_from_proposals(
-        Segmenter(SegmenterConfig(relief_sigmas=0, time_budget_ms=1e6)).process(frame)
-    )
+    pred = labels_from_proposals(Segmenter(SegmenterConfig(time_budget_ms=1e6)).process(frame))
     (chain_iou, _), (box_iou, _) = ious(gt, pred)
     assert chain_iou < 0.5 and box_iou > 0.85
 
@@ -95,12 +94,12 @@ def test_a_cloth_spread_on_the_table_is_kept():
     the (removed, parallel) table, so the flat-support filter keeps it."""
     cloth = Shape("box", (0.0, 0.0, 0.006), (0.34, 0.2, 0.012), (200, 80, 120))
     frame, inst = render(Scene(shapes=[cloth]), width=960, height=540, fx=540, noise_m=0.001, seed=2)
-    pred = labels_from_proposals(Segmenter(SegmenterConfig(time_budget_ms=1e6)).process(frame))
+    pred = labels_from_proposals(Segmenter(SegmenterConfig.low_relief(time_budget_ms=1e6)).process(frame))
     gm = inst == 1
     assert np.bincount(pred[gm]).argmax() > 0
     p = pred == np.bincount(pred[gm]).argmax()
     assert (gm & p).sum() / (gm | p).sum() > 0.8
-    off = SegmenterConfig(support_keep_layers=False, time_budget_ms=1e6)
+    off = SegmenterConfig.low_relief(support_keep_layers=False, time_budget_ms=1e6)
     assert not labels_from_proposals(Segmenter(off).process(frame))[gm].any()
 
 
@@ -115,7 +114,7 @@ def test_relief_cells_skip_the_foot_of_a_tall_object():
     heights[30:34, 25:35] = 0.006  # a low plateau elsewhere
     pts, idx, on_plane, planes, shape = _plane_cells(heights)
     on_plane = heights.ravel() < 0.01
-    got = relief_cells(pts, idx, on_plane, planes, shape, SegmenterConfig())
+    got = relief_cells(pts, idx, on_plane, planes, shape, SegmenterConfig.low_relief())
     assert got[30:34, 25:35].all() and not got[9:21, 9:21].any()
-    no_foot_rule = relief_cells(pts, idx, on_plane, planes, shape, SegmenterConfig(relief_tall_m=1.0))
+    no_foot_rule = relief_cells(pts, idx, on_plane, planes, shape, SegmenterConfig.low_relief(relief_tall_m=1.0))
     assert no_foot_rule[9, 9:21].all()
