@@ -14,6 +14,10 @@ Two families, both class-agnostic (segmentation) and per category (recognised se
 
 Label images: (H, W) integer arrays, 0 = background, any positive id = one object (ids need not be
 contiguous). Category maps: (H, W) integer category ids, 0 = background.
+
+Longer than 500 lines because the per-category segmentation view (`category_segmentation_counts`: how each
+unmatched object was lost, missed / split / merged) runs on this module's matching (`_compact`,
+`_iou_assignment`, `_pair_f_assignment`); a module of its own would have to export those private helpers.
 """
 
 from __future__ import annotations
