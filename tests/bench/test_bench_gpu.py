@@ -21,9 +21,12 @@ def test_gpu_bench_runs_every_part_on_the_cpu() -> None:
     assert [r["precision"] for r in res["nets"]] == ["fp32"] and res["nets"][0]["proposals_per_s"] > 0
     assert res["training"] and all(r["samples_per_s"] > 0 for r in res["training"])
     assert res["gpc"]["fit_optimize_all_s"] > 0 and res["gpc"]["propagate_s"] > 0
-    # the bench only opens its window once a first semantic result came back (else TimeoutError); the paper
-    # nets on a loaded CPU may then give none inside a 2 s window, so only the stages' work is checked here
-    assert res["pipeline"][0]["published"] > 0 and res["pipeline"][0]["segmented"] > 0
+    # the bench only opens its window once a first semantic result came back (quick mode raises TimeoutError
+    # otherwise), so a row without "error" means bridge -> segmenter -> recognizer answered; inside the 2 s
+    # window a loaded CPU may segment nothing (CI under a concurrent demo: 0 frames), so only the bridge's
+    # publishing is asserted there
+    row = res["pipeline"][0]
+    assert "error" not in row and row["published"] > 0
     assert res["summary"]["paper_nets_best_proposals_per_s"] > 0
 
 
