@@ -37,12 +37,12 @@ def eval_cmd(
 ) -> None:
     """Score segmentation methods against ground-truth instance maps."""
     from evaluation.segmentation import evaluate_segmentation, print_results
-    from services.segmenter.core import LOW_RELIEF, SegmenterConfig
+    from services.segmenter.core import SegmenterConfig
 
     results = []
     for m in [m.strip() for m in methods.split(",") if m.strip()]:
-        extra = LOW_RELIEF if relief and m == "refined" else {}
-        cfg = SegmenterConfig(method=m, time_budget_ms=60000 if m == "dbscan" else 1000, **extra)
+        make = SegmenterConfig.low_relief if relief and m == "refined" else SegmenterConfig
+        cfg = make(method=m, time_budget_ms=60000 if m == "dbscan" else 1000)
         try:
             results.append(evaluate_segmentation(dataset, cfg, out, max_frames))
         except FileNotFoundError as e:

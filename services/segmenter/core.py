@@ -7,8 +7,9 @@ Methods (``SegmenterConfig.method``):
 - ``"refined"`` (default): the same cells and thresholds, plus what scores better on ground truth: normals
   over a wider baseline and smoothed, convex creases connect up to a larger angle (box top to side, the
   curve of a can), colour alone connects only nearly aligned surfaces, fragments below the size limit
-  merge into their neighbour instead of being dropped, and objects lower than the plane inlier distance
-  (a chain, a cloth lying on the table) come back from the planes (services/segmenter/relief.py).
+  merge into their neighbour instead of being dropped. Opt-in (``SegmenterConfig.low_relief()``): objects
+  lower than the plane inlier distance (a chain, a cloth lying on the table) come back from the planes
+  (services/segmenter/relief.py).
 - ``"dbscan"``: the comparison baseline, Open3D plane removal + ``cluster_dbscan`` on a voxel grid
   (services/segmenter/baseline.py), with the same proposal outputs.
 
