@@ -227,8 +227,15 @@ class ProposalResult(BaseModel):
     class_index: int = Field(-1, description="index into SemanticResult.classes; -1 when unusable")
     class_name: str = ""
     probability: float = 0.0
-    probabilities: list[float] = Field(default_factory=list)
+    probabilities: list[float] = Field(
+        default_factory=list, description="per class; track-fused (mean over the object's views) when tracked"
+    )
     box: tuple[int, int, int, int] | None = None
+    track_id: int = Field(-1, description="the object's track in this camera's stream; -1 when not tracked")
+    views: int = Field(1, description="views of the track fused into probabilities, this frame's included")
+    frame_probabilities: list[float] = Field(
+        default_factory=list, description="this frame's own per-class probabilities when tracked, else []"
+    )
 
 
 class SemanticResult(Message):

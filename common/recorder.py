@@ -190,7 +190,10 @@ class _McapFile:
 
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.stream = path.open("wb")
+        # written under a side name and renamed once the header is on disk: a reader that finds `path`
+        # (a viewer tailing the recording, a test) never sees an empty file without the MCAP magic
+        partial = path.with_name(path.name + ".part")
+        self.stream = partial.open("wb")
         comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}[
             compression
         ]
@@ -204,6 +207,7 @@ class _McapFile:
         self.opened = time.monotonic()
         self.first_ns = 0
         self.stream.flush()
+        os.replace(partial, path)
 
     def size(self) -> int:
         return self.stream.tell()

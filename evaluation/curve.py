@@ -33,6 +33,7 @@ import numpy as np
 
 from common.categories import CATEGORIES
 from common.messages import ProposalSet, TrainJob, TrainSample
+from common.tracks import DEFAULT_RADIUS_M, StreamTracks
 from evaluation.scoring import GroundTruthCache, SystemScorer
 
 DEFAULT_BUDGETS = (1, 2, 5, 10, 20)
@@ -53,6 +54,7 @@ class CurveConfig:
     max_crop_side: int = 128  # crops are shrunk to this for fine-tuning (memory); the lite net sees 64
     rule: str = "exclusive"  # the live labeler's decision rule (services.labeler.core.LabelerSettings)
     tracks: bool = True  # one decision per object track, as the live labeler
+    track_fusion: bool = True  # every system's test scores fused over each object's views, as the recognizer
     n_boot: int = 1000
 
     def __post_init__(self) -> None:
@@ -79,20 +81,34 @@ def test_features(rec: Any, sets: Sequence[ProposalSet]) -> dict[tuple[str, int]
     return out
 
 
-def predictions_from_scores(
-    sets: Sequence[ProposalSet], feats: dict[tuple[str, int], np.ndarray], fn: Callable[[np.ndarray], Any]
+def class_score_predictions(
+    sets: Sequence[ProposalSet],
+    scores: dict[tuple[str, int], np.ndarray],
+    fuse: bool = True,
+    radius: float = DEFAULT_RADIUS_M,
 ) -> dict:
-    """{(video, frame): ({index: class}, {index: score})} from fn(X) -> (labels (N,), scores (N,))."""
+    """{(video, frame): ({index: class}, {index: score})} from per-class scores (N, C) of each frame's proposals.
+
+    With `fuse`, each proposal's scores are first averaged over the views of its object so far, in the order
+    of `sets` (`common.tracks.StreamTracks`, what the live recognizer does to its probabilities), so a
+    baseline scored beside weaksight gets the same temporal fusion.
+    """
+    tracks = StreamTracks(radius) if fuse else None
     out = {}
     for ps in sets:
         key = (ps.video, ps.frame_index)
-        if key not in feats:
+        S = scores.get(key)
+        if S is None or not len(ps.proposals):
             out[key] = ({}, {})
             continue
-        lab, sc = fn(feats[key])
+        S = np.asarray(S, np.float64)
+        if tracks is not None:
+            cen = np.array([p.centroid for p in ps.proposals], np.float64)
+            _, S, _ = tracks.update(ps.camera_id, ps.video, cen, ps.pose, S)
+        lab = S.argmax(1)
         out[key] = (
             {p.index: CATEGORIES[int(k)] for p, k in zip(ps.proposals, lab, strict=True)},
-            {p.index: float(s) for p, s in zip(ps.proposals, sc, strict=True)},
+            {p.index: float(S[j, k]) for j, (p, k) in enumerate(zip(ps.proposals, lab, strict=True))},
         )
     return out
 
@@ -344,7 +360,7 @@ def run_curve(
             gpc_pred = per_frame(P_test)
             # the SVM baseline on the same labels and features
             svm = LinearSVMBaseline(C, block_dims=dims).fit(Xm, y)
-            lab_svm, sc_svm = svm.predict(X_test) if len(X_test) else (np.zeros(0), np.zeros(0))
+            S_svm = svm.decision_function(X_test) if len(X_test) else np.zeros((0, C))
             # weaksight: fine-tune on manual + GP labels exactly as the trainer service does
             samples = [TrainSample(proposal_id=p, label=manual[p], source="manual") for p in m_ids]
             samples += [TrainSample(proposal_id=p, label=c, source="gp") for p, c in gp.items()]
@@ -365,16 +381,17 @@ def run_curve(
             )
             jr = core.run_job(job, crops.get([s.proposal_id for s in samples]), seed=cfg.seed)
             rec = Recognizer(
-                RecognizerConfig(checkpoint=str(jr.model_path), label_map=False, device=cfg.device)
+                RecognizerConfig(
+                    checkpoint=str(jr.model_path),
+                    label_map=False,
+                    device=cfg.device,
+                    track_fusion=cfg.track_fusion,
+                )
             )
             preds = {
                 "weaksight": recognizer_predictions(rec, test_sets),
-                "baseline": predictions_from_scores(
-                    test_sets, per_frame(np.stack([lab_svm, sc_svm], 1)), lambda a: (a[:, 0], a[:, 1])
-                ),
-                "gpc": predictions_from_scores(
-                    test_sets, gpc_pred, lambda P: (P.argmax(1), P.max(1) if P.size else P)
-                ),
+                "baseline": class_score_predictions(test_sets, per_frame(S_svm), cfg.track_fusion),
+                "gpc": class_score_predictions(test_sets, gpc_pred, cfg.track_fusion),
             }
             scores = score_systems(test_sets, preds, gt, cfg.n_boot, cfg.seed, geometry)
             for s in SYSTEMS:

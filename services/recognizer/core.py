@@ -22,6 +22,7 @@ from common.messages import Proposal, ProposalResult, ProposalSet, RLEMask, Sema
 from common.model.checkpoint import import_torchvision_vgg16, load_checkpoint
 from common.model.nets import TwoStreamNet, build_model, fuse_conv_bn_
 from common.model.preprocess import check_crops, prepare_batch
+from common.tracks import DEFAULT_MAX_GAP_FRAMES, DEFAULT_RADIUS_M, StreamTracks
 
 DEFAULT_VERSION_UNTRAINED = "default-untrained"
 DEFAULT_VERSION_IMAGENET = "default-imagenet"  # paper arch with an imported ImageNet VGG16 RGB-Net
@@ -43,6 +44,11 @@ class RecognizerConfig:
     label_map: bool = True  # build the pixel-wise label / confidence maps
     cloud: bool = False  # build the (N, 5) semantic point cloud from proposal.points
     max_cloud_points: int = 2000  # per proposal; more are subsampled with a fixed stride
+    # temporal fusion: a proposal's probabilities are the mean over every view of its object so far (the
+    # object tracked by world centroid, common/tracks.py); needs the set's pose, else per-frame
+    track_fusion: bool = True
+    track_radius_m: float = DEFAULT_RADIUS_M
+    track_max_gap_frames: int = DEFAULT_MAX_GAP_FRAMES
 
     def __post_init__(self) -> None:
         if self.arch not in ("paper", "lite"):
@@ -53,6 +59,12 @@ class RecognizerConfig:
             raise ValueError(f"recognizer.min_mask_pixels: must be >= 1, got {self.min_mask_pixels}")
         if not self.classes:
             raise ValueError("recognizer.classes: need at least one class")
+        if not self.track_radius_m > 0:
+            raise ValueError(f"recognizer.track_radius_m: must be > 0, got {self.track_radius_m}")
+        if self.track_max_gap_frames < 1:
+            raise ValueError(
+                f"recognizer.track_max_gap_frames: must be >= 1, got {self.track_max_gap_frames}"
+            )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> RecognizerConfig:
@@ -160,7 +172,9 @@ class Recognizer:
             self.active = self.load_slot(self.config.checkpoint)
         else:
             self.active = self.default_slot()
-        self.counters: dict[str, int] = {"frames": 0, "proposals": 0, "unusable": 0, "swaps": 0}
+        self.counters: dict[str, int] = {"frames": 0, "proposals": 0, "unusable": 0, "swaps": 0, "fused": 0}
+        self._tracks = StreamTracks(self.config.track_radius_m, self.config.track_max_gap_frames)
+        self._tracks_lock = threading.Lock()
 
     # ------------------------------------------------------------------------------------------ models
 
@@ -320,15 +334,25 @@ class Recognizer:
         by_size: dict[int, list[int]] = {}
         for i in usable:
             by_size.setdefault(pset.proposals[i].rgb_crop.shape[0], []).append(i)
+        order: list[int] = []
+        parts: list[np.ndarray] = []
         for idx in by_size.values():
             rgb = np.stack([pset.proposals[i].rgb_crop for i in idx])
             depth = np.stack([pset.proposals[i].depth_crop for i in idx])
-            probs = self._forward(slot.model, rgb, depth, pset.depth_scale, feats=False)
-            for i, pr in zip(idx, probs, strict=True):
+            parts.append(self._forward(slot.model, rgb, depth, pset.depth_scale, feats=False))
+            order.extend(idx)
+        if order:
+            probs = np.concatenate(parts)
+            fused, track_ids, views = self._fuse(pset, slot.version, order, probs)
+            for j, i in enumerate(order):
+                pr = fused[j]
                 k = int(np.argmax(pr))
                 r = results[i]
                 r.class_index, r.class_name, r.probability = k, classes[k], float(pr[k])
                 r.probabilities = [float(v) for v in pr]
+                if track_ids[j] >= 0:
+                    r.frame_probabilities = [float(v) for v in probs[j]]
+                    r.track_id, r.views = int(track_ids[j]), int(views[j])
         t2 = time.perf_counter()
 
         label_map = confidence_map = cloud = None
@@ -362,6 +386,19 @@ class Recognizer:
                 "total": (t3 - t0) * 1e3,
             },
         )
+
+    def _fuse(
+        self, pset: ProposalSet, version: str, order: list[int], probs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Track-fused probabilities (m, C), track ids (m,) (-1: not tracked) and views (m,) of `order`."""
+        pose = pset.pose if self.config.track_fusion else None
+        centroids = np.array([pset.proposals[i].centroid for i in order], np.float64)
+        with self._tracks_lock:  # a new video or a new model starts a fresh memory
+            ids, fused, views = self._tracks.update(
+                pset.camera_id, (pset.video, version), centroids, pose, probs
+            )
+            self.counters["fused"] += int((views > 1).sum())
+        return fused, ids, views
 
     @staticmethod
     def _maps(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.tracks import link_tracks, track_mean, track_sizes, world_points
+from common.tracks import TrackMemory, link_tracks, match_frame, track_mean, track_sizes, world_points
 
 
 def test_world_points_applies_camera_to_world_pose():
@@ -105,3 +105,37 @@ def test_labeler_links_posed_proposals_and_labels_a_manual_labels_track(tmp_path
             dec[m]["label"] == c and dec[m]["confidence"] == pytest.approx(1.0) for m in mates
         )
     lab.close()
+
+
+def test_match_frame_nearest_first_one_point_per_track():
+    means = np.array([[0, 0, 0], [1, 0, 0]], float)
+    pts = np.array([[0.02, 0, 0], [0.01, 0, 0], [1.5, 0, 0]], float)
+    # the nearer point takes track 0; the other has no free track within the radius; the far one none
+    assert match_frame(pts, means, 0.03).tolist() == [-1, 0, -1]
+    assert match_frame(np.zeros((0, 3)), means, 0.03).tolist() == []
+    assert match_frame(pts, np.zeros((0, 3)), 0.03).tolist() == [-1, -1, -1]
+
+
+def test_track_memory_fuses_the_views_of_each_object_causally():
+    mem = TrackMemory(radius=0.03, max_gap_frames=2)
+    a, b = [0.0, 0, 0], [1.0, 0, 0]
+    ids, fused, views = mem.update(np.array([a, b]), np.array([[0.9, 0.1], [0.2, 0.8]]))
+    assert ids.tolist() == [0, 1] and views.tolist() == [1, 1]
+    np.testing.assert_allclose(fused, [[0.9, 0.1], [0.2, 0.8]])
+    # next frame: object a (1 cm off) and b in the other order, and a proposal without a pose (NaN)
+    ids, fused, views = mem.update(
+        np.array([[1.0, 0.01, 0], [0.01, 0, 0], [np.nan, 0, 0]]),
+        np.array([[0.6, 0.4], [0.3, 0.7], [0.5, 0.5]]),
+    )
+    assert ids.tolist() == [1, 0, -1] and views.tolist() == [2, 2, 1]
+    np.testing.assert_allclose(fused, [[0.4, 0.6], [0.6, 0.4], [0.5, 0.5]])  # running means; NaN: its own
+    # b unseen for max_gap_frames updates is forgotten: it comes back as a new track with one view
+    mem.update(np.array([a]), np.array([[1.0, 0.0]]))
+    mem.update(np.array([a]), np.array([[1.0, 0.0]]))
+    ids, fused, views = mem.update(np.array([b, a]), np.array([[0.0, 1.0], [1.0, 0.0]]))
+    assert ids.tolist() == [2, 0] and views.tolist() == [1, 5] and len(mem) == 2
+    np.testing.assert_allclose(fused[1], [(0.9 + 0.3 + 1 + 1 + 1) / 5, (0.1 + 0.7) / 5])
+    with pytest.raises(ValueError, match="evidence"):
+        mem.update(np.zeros((2, 3)), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="radius"):
+        TrackMemory(radius=0)

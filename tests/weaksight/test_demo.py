@@ -131,6 +131,17 @@ def test_summary_holds_real_numbers(demo_run) -> None:
     assert s["wall_s"] > 0
 
 
+def test_live_results_fuse_each_objects_views_and_both_systems_are_scored_per_frame(demo_run) -> None:
+    out, _ = demo_run
+    res = json.loads((out / "results.json").read_text())
+    tf = res["track_fusion"]
+    assert tf["enabled"] and 0 < tf["fused"] <= tf["results"] and tf["mean_views"] > 1, tf
+    sc = res["scores"]
+    for k in ("ours", "baseline", "ours_per_frame", "baseline_per_frame"):
+        assert 0.0 <= sc[k]["mean"]["instance"]["f"] <= 1.0, k
+    assert "frame by frame (no temporal fusion)" in (out / "results.md").read_text()
+
+
 def test_learning_curve_and_loss_plot_are_written(demo_run) -> None:
     out, _ = demo_run
     curve = json.loads((out / "curve.json").read_text())

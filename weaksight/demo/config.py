@@ -68,6 +68,9 @@ class DemoConfig(BaseModel):
     train_replay_fps: float = Field(16.0, gt=0)
     test_replay_fps: float = Field(10.0, gt=0)
     device: str = "cpu"
+    track_fusion: bool = Field(
+        True, description="the recognizer (and the scored baseline) fuse each object's views over the video"
+    )
     # --- evaluation (evaluation/): intervals, oracle proposals, GP without capture, the learning curve -----
     bootstrap_replicates: int = Field(2000, ge=100, description="resamples of the test objects per interval")
     oracle: bool = Field(True, description="also score the recognizer on ground-truth masks as proposals")

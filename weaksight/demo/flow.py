@@ -426,6 +426,8 @@ class Demo:
                 f"net.device={c.device}",
                 "--set",
                 "net.cloud=true",
+                "--set",
+                f"net.track_fusion={str(c.track_fusion).lower()}",
             ],
             "trainer": [
                 "--set",

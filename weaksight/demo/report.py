@@ -27,10 +27,11 @@ if TYPE_CHECKING:
 
 
 def baseline_predictions(
-    demo: Demo, rec: Any, feats_test: dict[tuple[str, int], np.ndarray]
+    demo: Demo, rec: Any, feats_test: dict[tuple[str, int], np.ndarray], fuse: bool
 ) -> dict[tuple[str, int], tuple[dict[int, str], dict[int, float]]]:
-    """The linear SVM on manual labels, applied to every test proposal (pretrained-net features)."""
-    from evaluation.curve import predictions_from_scores
+    """The linear SVM on manual labels, applied to every test proposal (pretrained-net features); with `fuse`
+    its per-class margins are averaged over each object's views, as the live recognizer fuses its own."""
+    from evaluation.curve import class_score_predictions
     from services.labeler.baseline import LinearSVMBaseline
 
     man = demo.manual_crops
@@ -41,16 +42,26 @@ def baseline_predictions(
     net = rec.active.model
     svm = LinearSVMBaseline(len(CATEGORIES), block_dims=(net.rgb.feature_dim, net.depth.feature_dim))
     svm.fit(xm.astype(np.float32), ym)
-    return predictions_from_scores(demo.test_sets, feats_test, svm.predict)
+    margins = {k: svm.decision_function(f) for k, f in feats_test.items()}
+    return class_score_predictions(demo.test_sets, margins, fuse)
 
 
 def ours_predictions(
-    sem: list[SemanticResult],
+    sem: list[SemanticResult], per_frame: bool = False
 ) -> dict[tuple[str, int], tuple[dict[int, str], dict[int, float]]]:
+    """Classes and confidences the live recognizer published; `per_frame`: from each frame's own
+    probabilities (`frame_probabilities`, before temporal fusion) where the result was fused."""
     out = {}
     for s in sem:
-        cls = {r.index: r.class_name for r in s.results if r.usable}
-        sc = {r.index: r.probability for r in s.results if r.usable}
+        cls, sc = {}, {}
+        for r in s.results:
+            if not r.usable:
+                continue
+            if per_frame and r.frame_probabilities:
+                k = int(np.argmax(r.frame_probabilities))
+                cls[r.index], sc[r.index] = s.classes[k], float(r.frame_probabilities[k])
+            else:
+                cls[r.index], sc[r.index] = r.class_name, r.probability
         out[(s.video, s.frame_index)] = (cls, sc)
     return out
 
@@ -166,6 +177,19 @@ def _ci(v: Any) -> str:
     return "-" if not v else f"[{100 * v[0]:.1f}%, {100 * v[1]:.1f}%]"
 
 
+def _per_frame_rows(scores: dict[str, Any]) -> list[str]:
+    """Both systems without temporal fusion (each frame on its own), when the run fused: what fusion adds."""
+    out = []
+    for key, name in (("ours_per_frame", "weaksight"), ("baseline_per_frame", "SVM baseline")):
+        s = scores.get(key)
+        if s:
+            out.append(
+                f"| {name}, frame by frame (no temporal fusion) | {_frac(s['mean']['instance']['f'])} | "
+                f"{_ci(s.get('ci95', {}).get('instance', {}).get('f'))} | {_frac(s['mean']['pixel']['f'])} |"
+            )
+    return out
+
+
 def markdown(rows: list[dict[str, Any]], result: dict) -> str:
     cols = list(rows[0])
     sm = result.get("summary", {})
@@ -184,6 +208,7 @@ def markdown(rows: list[dict[str, Any]], result: dict) -> str:
         f"| weaksight on oracle proposals (ground-truth masks) | {_frac(sm.get('oracle_instance_f'))} | "
         f"{_ci(result.get('oracle', {}).get('ci95', {}).get('instance', {}).get('f'))} | "
         f"{_frac(result.get('oracle', {}).get('mean', {}).get('pixel', {}).get('f'))} |",
+        *_per_frame_rows(result.get("scores", {})),
         "",
         f"GP labels: precision {_frac(sm.get('gp_precision'))} without controlled capture, labelled share "
         f"{_frac(sm.get('gp_labelled_share'))} of {sm.get('unlabelled_proposals')} unlabelled proposals; "
@@ -265,7 +290,11 @@ def oracle_run(demo: Demo, gt: Any) -> dict:
     from services.recognizer.core import Recognizer, RecognizerConfig
 
     c = demo.cfg
-    rec = Recognizer(RecognizerConfig(checkpoint=str(demo.model_path()), device=c.device, label_map=False))
+    rec = Recognizer(
+        RecognizerConfig(
+            checkpoint=str(demo.model_path()), device=c.device, label_map=False, track_fusion=c.track_fusion
+        )
+    )
     side = next((ps.proposals[0].rgb_crop.shape[0] for ps in demo.test_sets if ps.proposals), 224)
     frames = [(ps.video, ps.frame_index) for ps in demo.test_sets]
     return oracle_scores(rec, gt, frames, side, c.bootstrap_replicates)
@@ -292,12 +321,22 @@ def score_and_report(demo: Demo) -> None:
     feats_test = test_features(rec_pre, demo.test_sets)
     preds = {
         "ours": ours_predictions(demo.semantic),
-        "baseline": baseline_predictions(demo, rec_pre, feats_test),
+        "baseline": baseline_predictions(demo, rec_pre, feats_test, c.track_fusion),
     }
+    if c.track_fusion:  # what temporal fusion adds to each system: both also scored frame by frame
+        preds["ours_per_frame"] = ours_predictions(demo.semantic, per_frame=True)
+        preds["baseline_per_frame"] = baseline_predictions(demo, rec_pre, feats_test, False)
     t = announce("scoring weaksight and the SVM baseline (bootstrap over test objects)")
     scores = score_systems(demo.test_sets, preds, gt, c.bootstrap_replicates, c.seed)
     ours, base = scores["ours"], scores["baseline"]
-    demo.result["scores"] = {"ours": ours, "baseline": base}
+    demo.result["scores"] = scores
+    usable = [r for sr in demo.semantic for r in sr.results if r.usable]
+    demo.result["track_fusion"] = {
+        "enabled": c.track_fusion,
+        "results": len(usable),
+        "fused": sum(r.views > 1 for r in usable),  # classified by more than this frame's view
+        "mean_views": float(np.mean([r.views for r in usable])) if usable else 0.0,
+    }
     timings["score"] = time.perf_counter() - t
     chance = 1.0 / len(CATEGORIES)
     demo.result["chance_level"] = chance
@@ -471,6 +510,7 @@ def learning_curve(demo: Demo, gt: Any, feats_test: dict) -> dict:
         seed=c.seed,
         device=c.device,
         n_boot=c.bootstrap_replicates,
+        track_fusion=c.track_fusion,
     )
     truth = {}
     for pid in demo.proposal_meta:

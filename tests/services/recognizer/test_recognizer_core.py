@@ -114,6 +114,36 @@ def test_cloud_in_world_frame_with_pose(rec: Recognizer) -> None:
     assert np.allclose(world[:, :3], cam[:, :3] + np.float32([1, 2, 3]), atol=1e-5)
 
 
+def test_track_fusion_averages_the_views_of_one_object() -> None:
+    rec = Recognizer(RecognizerConfig(arch="lite", seed=3))
+    pose = np.eye(4).tolist()
+    moved = [[1, 0, 0, 0.05], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]  # camera 5 cm to the right
+    first = make_proposal(0, (2, 2, 20, 20), seed=1)
+    # the same object from the moved camera: 5 cm further left in the camera frame, other pixels
+    second = make_proposal(0, (6, 2, 24, 20), seed=2, centroid=(-0.05, 0.0, 0.8))
+    far = make_proposal(1, (40, 30, 60, 44), seed=3, centroid=(0.3, 0.1, 0.9))
+    r1 = rec.recognize(make_set([first], pose=pose)).results[0]
+    assert (r1.track_id, r1.views) == (0, 1) and r1.probabilities == r1.frame_probabilities
+    res = rec.recognize(make_set([second, far], seq=1, pose=moved)).results
+    assert [(r.track_id, r.views) for r in res] == [(0, 2), (1, 1)]
+    mean = (np.array(r1.frame_probabilities) + np.array(res[0].frame_probabilities)) / 2
+    np.testing.assert_allclose(res[0].probabilities, mean, atol=1e-6)
+    assert res[0].probability == pytest.approx(mean.max(), abs=1e-6) and res[0].class_index == int(
+        mean.argmax()
+    )
+    assert rec.counters["fused"] == 1
+    # another video starts a fresh memory; without a pose, or with fusion off, every frame stands alone
+    other = make_set([second], seq=2, pose=moved).model_copy(update={"video": "other"})
+    assert rec.recognize(other).results[0].views == 1
+    alone = rec.recognize(make_set([second], seq=3)).results[0]
+    assert (alone.track_id, alone.views, alone.frame_probabilities) == (-1, 1, [])
+    off = Recognizer(RecognizerConfig(arch="lite", seed=3, track_fusion=False))
+    off.recognize(make_set([first], pose=pose))
+    assert off.recognize(make_set([second], seq=1, pose=moved)).results[0].views == 1
+    with pytest.raises(ValueError, match="track_radius_m"):
+        RecognizerConfig(track_radius_m=0)
+
+
 def test_features_api(rec: Recognizer) -> None:
     rgb = np.random.default_rng(0).integers(0, 255, (5, S, S, 3), dtype=np.uint8)
     depth = np.full((5, S, S), 800, np.uint16)
