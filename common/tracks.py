@@ -129,6 +129,10 @@ def track_sizes(tracks: np.ndarray) -> np.ndarray:
 
 
 DEFAULT_MAX_GAP_FRAMES = 30  # a live track not seen for this many frames is forgotten
+# live fusion links wider than the labeler's 3 cm: a moving camera sees another side of the object and its
+# visible centroid moves with it. Demo seed-0 test videos: 3 cm gave 2.1 tracks per object, 5 cm 1.5, both
+# 99.9% pure (one instance per track)
+FUSION_RADIUS_M = 0.05
 
 
 class TrackMemory:

@@ -33,7 +33,7 @@ import numpy as np
 
 from common.categories import CATEGORIES
 from common.messages import ProposalSet, TrainJob, TrainSample
-from common.tracks import DEFAULT_RADIUS_M, StreamTracks
+from common.tracks import FUSION_RADIUS_M, StreamTracks
 from evaluation.scoring import GroundTruthCache, SystemScorer
 
 DEFAULT_BUDGETS = (1, 2, 5, 10, 20)
@@ -85,7 +85,7 @@ def class_score_predictions(
     sets: Sequence[ProposalSet],
     scores: dict[tuple[str, int], np.ndarray],
     fuse: bool = True,
-    radius: float = DEFAULT_RADIUS_M,
+    radius: float = FUSION_RADIUS_M,
 ) -> dict:
     """{(video, frame): ({index: class}, {index: score})} from per-class scores (N, C) of each frame's proposals.
 

@@ -22,7 +22,7 @@ from common.messages import Proposal, ProposalResult, ProposalSet, RLEMask, Sema
 from common.model.checkpoint import import_torchvision_vgg16, load_checkpoint
 from common.model.nets import TwoStreamNet, build_model, fuse_conv_bn_
 from common.model.preprocess import check_crops, prepare_batch
-from common.tracks import DEFAULT_MAX_GAP_FRAMES, DEFAULT_RADIUS_M, StreamTracks
+from common.tracks import DEFAULT_MAX_GAP_FRAMES, FUSION_RADIUS_M, StreamTracks
 
 DEFAULT_VERSION_UNTRAINED = "default-untrained"
 DEFAULT_VERSION_IMAGENET = "default-imagenet"  # paper arch with an imported ImageNet VGG16 RGB-Net
@@ -47,7 +47,7 @@ class RecognizerConfig:
     # temporal fusion: a proposal's probabilities are the mean over every view of its object so far (the
     # object tracked by world centroid, common/tracks.py); needs the set's pose, else per-frame
     track_fusion: bool = True
-    track_radius_m: float = DEFAULT_RADIUS_M
+    track_radius_m: float = FUSION_RADIUS_M
     track_max_gap_frames: int = DEFAULT_MAX_GAP_FRAMES
 
     def __post_init__(self) -> None:
