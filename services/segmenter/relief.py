@@ -6,8 +6,9 @@ their highest bits (a chain's upright links) survive as fragments below the size
 depth averages its pixels, so the table's own cells scatter far less than that around the plane: a removed
 cell that rises more than `relief_sigmas` times that scatter (a robust sigma of the plane's own cells, at
 least `relief_min_m`) is not table. Such cells come back when they form a group of at least
-`relief_min_cells` cells (single cells are noise, flying pixels at an object's base) and do not touch a
-cell higher than `relief_tall_m` (the foot of a tall object, where cells mix it with the table); their pixels then
+`relief_min_cells` cells (single cells are noise, flying pixels at an object's base) and no cell of the group
+touches a cell higher than `relief_tall_m` (a group at the foot of a tall object is that object's low part, or
+cells mixing it with the table; apart it would be a fragment); their pixels then
 skip the pixel stage's per-pixel plane test, which a pixel's noise (2-9 mm on a time-of-flight sensor at a
 grazing angle) cannot pass or fail at these heights.
 """
@@ -55,6 +56,7 @@ def relief_cells(
     # compared in units of the scatter at the plane's median depth, scaled by (z / that depth)^2
     zq = np.maximum(q[:, 2], np.float32(1e-3))
     cand = np.zeros(len(q), bool)
+    foot = np.zeros(len(q), bool)
     rest = p_ok[~on_plane]
     for j in range(len(planes)):
         sel = k == j
@@ -67,7 +69,7 @@ def relief_cells(
         tall[
             idx_ok[~on_plane][rest @ pl.normal.astype(np.float32) + np.float32(pl.offset) > cfg.relief_tall_m]
         ] = 1
-        foot = cv2.dilate(tall.reshape(h, w), _K3).ravel()[gi] > 0
+        foot[sel] = cv2.dilate(tall.reshape(h, w), _K3).ravel()[gi[sel]] > 0
         zz = zq[sel]
         zz = (zz / np.median(zz)) ** 2
         rj = dk[sel] / zz
@@ -76,12 +78,16 @@ def relief_cells(
         lim = med + max(cfg.relief_sigmas * sigma, cfg.relief_min_m)
         if lim >= cfg.plane_distance_m:  # a plane this noisy hides nothing the inlier distance does not
             continue
-        cand[sel] = (rj > lim) & (dk[sel] > med + cfg.relief_min_m) & ~foot[sel]
+        cand[sel] = (rj > lim) & (dk[sel] > med + cfg.relief_min_m)
     if not cand.any():
         return out.reshape(h, w)
     img = np.zeros(h * w, np.uint8)
     img[gi[cand]] = 1
     n, lab, stats, _ = cv2.connectedComponentsWithStats(img.reshape(h, w), connectivity=8)
-    big = stats[:, cv2.CC_STAT_AREA] >= cfg.relief_min_cells
-    big[0] = False
-    return big[lab]
+    keep = stats[:, cv2.CC_STAT_AREA] >= cfg.relief_min_cells
+    keep[0] = False
+    # a group that reaches the foot of a tall object is that object's low part (a pipe joint's flange, a
+    # glove's fingers), not an object of its own: as a separate proposal it would be a fragment the GP
+    # mislabels, so the whole group stays with the table, as without this stage
+    keep[np.unique(lab.ravel()[gi[cand & foot]])] = False
+    return keep[lab]

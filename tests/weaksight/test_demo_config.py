@@ -30,3 +30,15 @@ def test_bad_value_names_the_field() -> None:
         load_demo_config(None, {"tau": 1.5})
     with pytest.raises(ConfigError, match="demo.not_a_knob"):
         load_demo_config(None, {"not_a_knob": 1})
+
+
+def test_low_relief_switch_reaches_the_segmenter_config() -> None:
+    from common.config import parse_overrides
+    from services.segmenter.core import SegmenterConfig
+    from services.segmenter.node import SegmenterNodeConfig
+    from weaksight.demo.flow import low_relief_sets
+
+    args = low_relief_sets()
+    cfg = SegmenterNodeConfig(**parse_overrides(args[1::2]))
+    assert cfg.segmenter == SegmenterConfig.low_relief() != SegmenterConfig()
+    assert load_demo_config(None, parse_overrides(["segmenter_low_relief=true"])).segmenter_low_relief

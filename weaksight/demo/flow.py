@@ -58,6 +58,13 @@ def service_of(name: str) -> str:
     return name.split("-")[0]
 
 
+def low_relief_sets() -> list[str]:
+    """A segmenter service's `--set` arguments for the refined method's low-relief stage."""
+    from services.segmenter.core import LOW_RELIEF
+
+    return [a for k, v in LOW_RELIEF.items() for a in ("--set", f"segmenter.{k}={json.dumps(v)}")]
+
+
 class StepFailed(RuntimeError):
     pass
 
@@ -374,10 +381,13 @@ class Demo:
         # the recognizer and the labeler trust only that key's .pub
         pub = self.out / "trainer" / "registry" / "signing.pub"
         trust = ["--set", "model_trust.trusted_keys=" + json.dumps([str(pub)])]
+        # both segmenters alike: the model is trained on proposals cut the way it will see them live
+        relief = low_relief_sets() if c.segmenter_low_relief else []
         sets = {
             # the training ingest: every recorded frame of the training camera is segmented, whatever the
             # machine's load; frames wait (in memory, then spilled to disk) instead of being skipped
             "segmenter": [
+                *relief,
                 "--set",
                 f"camera={TRAIN_CAMERA}",
                 "--set",
@@ -395,6 +405,7 @@ class Demo:
             # frame that arrives while it is busy is skipped and counted, the latency has no backlog in it);
             # no outbox: test proposals are recognised, never stored for training
             LIVE_SEGMENTER: [
+                *relief,
                 "--set",
                 f"camera={TEST_CAMERA}",
                 "--set",

@@ -112,9 +112,12 @@ def test_relief_cells_skip_the_foot_of_a_tall_object():
     heights[9, 9:21] = heights[20, 9:21] = 0.005  # its foot ring, mixed cells
     heights[9:21, 9] = heights[9:21, 20] = 0.005
     heights[30:34, 25:35] = 0.006  # a low plateau elsewhere
+    heights[12:16, 21:27] = 0.006  # and one against the box's foot: the box's low part (a flange)
     pts, idx, on_plane, planes, shape = _plane_cells(heights)
     on_plane = heights.ravel() < 0.01
     got = relief_cells(pts, idx, on_plane, planes, shape, SegmenterConfig.low_relief())
     assert got[30:34, 25:35].all() and not got[9:21, 9:21].any()
+    # the whole group touching the foot stays with the table, not only its cells next to the box
+    assert not got[12:16, 21:27].any() and got.sum() == 40
     no_foot_rule = relief_cells(pts, idx, on_plane, planes, shape, SegmenterConfig.low_relief(relief_tall_m=1.0))
     assert no_foot_rule[9, 9:21].all()
