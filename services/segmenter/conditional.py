@@ -35,6 +35,7 @@ from services.segmenter.jit import HAVE_NUMBA
 from services.segmenter.normals import block_normals, smooth_normals
 from services.segmenter.pixels import _pixels_kernel, label_windows, pixel_labels
 from services.segmenter.planes import Plane, ransac_planes
+from services.segmenter.planes import warm_up as warm_up_planes
 from services.segmenter.relief import relief_cells
 from services.segmenter.sparse import fill_sparse
 
@@ -143,7 +144,9 @@ class RefinedMethod:
         return relief_cells(p_ok, idx_ok, on_plane, planes, grid_shape, cfg)
 
     def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
-        eh, dh, ev, dv = refined_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg))
+        eh, dh, ev, dv = refined_links(
+            cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg)
+        )
         eh, ev = colour_cuts(cells.rgb, eh, ev, cfg)
         return eh, dh, ev, dv
 
@@ -254,6 +257,7 @@ def warm_up_kernels() -> None:
     from services.segmenter.core import SegmenterConfig
     from services.segmenter.proposals import _close_gaps, _cluster_points, _rle_kernel
 
+    warm_up_planes()
     z = np.ones((4, 4), np.float32)
     paper_links((z, z, z), (z, z, z), z, SegmenterConfig(method="paper"))
     refined_links((z, z, z), (z, z, z), z, SegmenterConfig(method="refined"))

@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from services.segmenter.jit import HAVE_NUMBA, njit
+
 if TYPE_CHECKING:
     from services.segmenter.core import SegmenterConfig
 
@@ -46,6 +48,80 @@ def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     u0, u1, u2 = u[:, 0], u[:, 1], u[:, 2]
     v0, v1, v2 = v[:, 0], v[:, 1], v[:, 2]
     return np.stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0], 1)
+
+
+def _hypotheses_kernel(pts, pos, flat_idx, first, off, h, w, hyp, hoff):
+    """Plane hypotheses through the triplets, in float32 like the numpy code in `ransac_planes` (the same
+    products, left-to-right sums and divisions: the same bits)."""
+    for t in range(first.shape[0]):
+        a = first[t]
+        fi, fj = flat_idx[a] // w, flat_idx[a] % w
+        b = pos[min(max(fi + off[0, 0, t], 0), h - 1) * w + min(max(fj + off[0, 1, t], 0), w - 1)]
+        c = pos[min(max(fi + off[1, 0, t], 0), h - 1) * w + min(max(fj + off[1, 1, t], 0), w - 1)]
+        good = b >= 0 and c >= 0
+        b, c = max(b, 0), max(c, 0)
+        u0, u1, u2 = pts[b, 0] - pts[a, 0], pts[b, 1] - pts[a, 1], pts[b, 2] - pts[a, 2]
+        v0, v1, v2 = pts[c, 0] - pts[a, 0], pts[c, 1] - pts[a, 1], pts[c, 2] - pts[a, 2]
+        x, y, z = u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0
+        norm = np.sqrt(x * x + y * y + z * z)
+        if norm < 1e-9 or not good:
+            norm = np.float32(np.inf)
+        x, y, z = x / norm, y / norm, z / norm
+        hyp[t, 0], hyp[t, 1], hyp[t, 2] = x, y, z
+        hoff[t] = -(x * pts[a, 0] + y * pts[a, 1] + z * pts[a, 2])
+
+
+def _inliers_kernel(pts, normals, n, po, thr, cos_lim, fmask, out):
+    """`fmask & (|pts . n + po| < thr) & (|normals . n| > cos_lim)` in one pass; returns the count."""
+    count = 0
+    for i in range(pts.shape[0]):
+        ok = False
+        if fmask[i] and abs(pts[i, 0] * n[0] + pts[i, 1] * n[1] + pts[i, 2] * n[2] + po) < thr:
+            ok = abs(normals[i, 0] * n[0] + normals[i, 1] * n[1] + normals[i, 2] * n[2]) > cos_lim
+        out[i] = ok
+        count += ok
+    return count
+
+
+def _rows_mean_kernel(q):
+    """q.mean(0, dtype=np.float64): numpy sums the rows of a C-ordered array one after another too."""
+    s0 = s1 = s2 = 0.0
+    for i in range(q.shape[0]):
+        s0 += np.float64(q[i, 0])
+        s1 += np.float64(q[i, 1])
+        s2 += np.float64(q[i, 2])
+    n = q.shape[0]
+    return np.array([s0 / n, s1 / n, s2 / n])
+
+
+def _take_kernel(pts, sel, count):
+    """pts[sel] (`count` rows)."""
+    out = np.empty((count, 3), pts.dtype)
+    k = 0
+    for i in range(pts.shape[0]):
+        if sel[i]:
+            out[k, 0], out[k, 1], out[k, 2] = pts[i, 0], pts[i, 1], pts[i, 2]
+            k += 1
+    return out
+
+
+_hypotheses_kernel = njit(_hypotheses_kernel)
+_inliers_kernel = njit(_inliers_kernel)
+_rows_mean_kernel = njit(_rows_mean_kernel)
+_take_kernel = njit(_take_kernel)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the RANSAC kernels on a tiny input."""
+    if not HAVE_NUMBA:
+        return
+    pts = np.ones((4, 3), np.float32)
+    hyp, hoff = np.empty((2, 3), np.float32), np.empty(2, np.float32)
+    _hypotheses_kernel(pts, np.zeros(4, np.int64), np.arange(4), np.zeros(2, np.int64),
+                       np.zeros((2, 2, 2), np.int64), 2, 2, hyp, hoff)  # fmt: skip
+    sel = np.ones(4, bool)
+    count = _inliers_kernel(pts, pts, pts[0], np.float32(0), np.float32(9), np.float32(0), sel, sel.copy())
+    _rows_mean_kernel(_take_kernel(pts, sel, count))
 
 
 def ransac_planes(
@@ -79,6 +155,7 @@ def ransac_planes(
     pos[flat_idx] = np.arange(total)
     radius = max(3, min(h, w) // 6)
     k = cfg.ransac_iterations
+    jit = cfg.compiled and HAVE_NUMBA  # (kernels with the numpy code's bits, below)
     for _ in range(cfg.max_planes + 2 * extra + 3):  # a few rejected support candidates at most
         if len(planes) >= cfg.max_planes + extra:
             break
@@ -86,17 +163,21 @@ def ransac_planes(
         if len(free) < need_small:
             break
         first = free[rng.integers(0, len(free), k)]
-        fi, fj = np.divmod(flat_idx[first], w)
         off = rng.integers(-radius, radius + 1, (2, 2, k))
-        second = pos[_clamp(fi + off[0, 0], h) * w + _clamp(fj + off[0, 1], w)]
-        third = pos[_clamp(fi + off[1, 0], h) * w + _clamp(fj + off[1, 1], w)]
-        good = (second >= 0) & (third >= 0)
-        a, b, c = pts[first], pts[np.maximum(second, 0)], pts[np.maximum(third, 0)]
-        hyp = _cross(b - a, c - a)
-        norm = np.linalg.norm(hyp, axis=1, keepdims=True)
-        norm[(norm[:, 0] < 1e-9) | ~good] = np.inf
-        hyp = (hyp / norm).astype(np.float32)
-        hoff = -(hyp * a).sum(1)
+        if jit:
+            hyp, hoff = np.empty((k, 3), np.float32), np.empty(k, np.float32)
+            _hypotheses_kernel(pts, pos, flat_idx, first, off, h, w, hyp, hoff)
+        else:
+            fi, fj = np.divmod(flat_idx[first], w)
+            second = pos[_clamp(fi + off[0, 0], h) * w + _clamp(fj + off[0, 1], w)]
+            third = pos[_clamp(fi + off[1, 0], h) * w + _clamp(fj + off[1, 1], w)]
+            good = (second >= 0) & (third >= 0)
+            a, b, c = pts[first], pts[np.maximum(second, 0)], pts[np.maximum(third, 0)]
+            hyp = _cross(b - a, c - a)
+            norm = np.linalg.norm(hyp, axis=1, keepdims=True)
+            norm[(norm[:, 0] < 1e-9) | ~good] = np.inf
+            hyp = (hyp / norm).astype(np.float32)
+            hoff = -(hyp * a).sum(1)
         sample = free[rng.integers(0, len(free), min(len(free), cfg.ransac_sample_points))]
         sp, sn = pts[sample], normals[sample]
         inl = np.abs(sp @ hyp.T + hoff) < thr
@@ -108,27 +189,30 @@ def ransac_planes(
             break
         fmask = ~on_plane
 
-        def inliers(pn: np.ndarray, po: float, fmask: np.ndarray = fmask) -> np.ndarray:
+        def inliers(pn: np.ndarray, po: float, fmask: np.ndarray = fmask) -> tuple[np.ndarray, int]:
             n32 = pn.astype(np.float32)
+            if jit:
+                sel = np.empty(total, bool)
+                return sel, int(_inliers_kernel(pts, normals, n32, np.float32(po), thr, cos_lim, fmask, sel))
             with np.errstate(invalid="ignore"):
-                return fmask & (np.abs(pts @ n32 + np.float32(po)) < thr) & (np.abs(normals @ n32) > cos_lim)
+                sel = fmask & (np.abs(pts @ n32 + np.float32(po)) < thr) & (np.abs(normals @ n32) > cos_lim)
+            return sel, int(np.count_nonzero(sel))
 
         for _refit in range(cfg.ransac_refits):  # least squares on the inliers (smallest scatter axis)
-            sel = inliers(pn, po)
-            if sel.sum() < 3:
+            sel, count = inliers(pn, po)
+            if count < 3:
                 break
-            q = pts[sel]
+            q = _take_kernel(pts, sel, count) if jit else pts[sel]
             if len(q) > 5000:
                 q = q[rng.integers(0, len(q), 5000)]
-            mu = q.mean(0, dtype=np.float64)
+            mu = _rows_mean_kernel(q) if jit else q.mean(0, dtype=np.float64)
             qc = q - mu
             _, vecs = np.linalg.eigh(qc.T @ qc)
             pn = vecs[:, 0]
             po = float(-pn @ mu)
         if po < 0:
             pn, po = -pn, -po
-        sel = inliers(pn, po)
-        count = int(sel.sum())
+        sel, count = inliers(pn, po)
         large = count >= need and len(planes) < cfg.max_planes and not support_phase
         if not large:
             if not small or count < need_small:
