@@ -128,7 +128,7 @@ class RefinedMethod:
             cells.pts, usable, cfg.distance_threshold_m, step=cfg.normal_step_blocks, compiled=cfg.compiled,
             grazing=_grazing(cells, cfg),
         )  # fmt: skip
-        return smooth_normals(nrm, cfg.normal_smoothing_blocks)
+        return smooth_normals(nrm, cfg.normal_smoothing_blocks, compiled=cfg.compiled)
 
     def after_planes(
         self, cells: Cells, active: np.ndarray, nrm: tuple, cfg: SegmenterConfig
@@ -262,6 +262,7 @@ def warm_up_kernels() -> None:
     paper_links((z, z, z), (z, z, z), z, SegmenterConfig(method="paper"))
     refined_links((z, z, z), (z, z, z), z, SegmenterConfig(method="refined"))
     block_normals((z, z, z), np.ones((4, 4), bool), 0.02)
+    smooth_normals(block_normals((z, z, z), np.ones((4, 4), bool), 0.02), 1)
     make_cells(z, z > 0, np.zeros((4, 4, 3), np.uint8), 1.0, 1.0, 0.0, 0.0, SegmenterConfig(block_px=1))
     _rle_kernel(np.ones((2, 2), bool), 1, 1, 4, 4, np.zeros(16, np.uint32))
     _rle_kernel(np.ones((4, 4), bool)[1:3, 1:3], 1, 1, 4, 4, np.zeros(16, np.uint32))  # a view of a mask

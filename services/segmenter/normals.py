@@ -138,21 +138,54 @@ def block_normals(
     return nx * inv, ny * inv, nz * inv
 
 
-def smooth_normals(n: tuple, radius: int) -> tuple:
+def _zero_nan_kernel(nx, ny, nz, good, ox, oy, oz):
+    """np.where(good, c, 0) of the three channels, good = isfinite(nx), in one pass."""
+    h, w = nx.shape
+    for i in range(h):
+        for j in range(w):
+            g = np.isfinite(nx[i, j])
+            good[i, j] = g
+            ox[i, j] = nx[i, j] if g else np.float32(0)
+            oy[i, j] = ny[i, j] if g else np.float32(0)
+            oz[i, j] = nz[i, j] if g else np.float32(0)
+
+
+def _unit_kernel(ax, ay, az, good, nx, ny, nz):
+    """The smoothed sums back to unit length, in float32 as the numpy code (NaN where none or ~0)."""
+    h, w = ax.shape
+    tiny = np.float32(1e-12)
+    for i in range(h):
+        for j in range(w):
+            x, y, z = ax[i, j], ay[i, j], az[i, j]
+            norm = np.sqrt(x * x + y * y + z * z)
+            if good[i, j] and norm > tiny:
+                inv = np.float32(1.0) / norm
+                nx[i, j], ny[i, j], nz[i, j] = x * inv, y * inv, z * inv
+            else:
+                nx[i, j] = ny[i, j] = nz[i, j] = np.nan
+
+
+_zero_nan_kernel = njit(_zero_nan_kernel)
+_unit_kernel = njit(_unit_kernel)
+
+
+def smooth_normals(n: tuple, radius: int, compiled: bool = True) -> tuple:
     if radius <= 0:
         return n
-    good = np.isfinite(n[0])
     k = 2 * radius + 1
-    acc = [
-        cv2.boxFilter(
-            np.where(good, c, 0).astype(np.float32),
-            -1,
-            (k, k),
-            normalize=False,
-            borderType=cv2.BORDER_CONSTANT,
-        )
-        for c in n
-    ]
+    jit = compiled and HAVE_NUMBA and all(c.dtype == np.float32 and c.ndim == 2 for c in n)
+    if jit:
+        good = np.empty(n[0].shape, bool)
+        zeroed = tuple(np.empty(n[0].shape, np.float32) for _ in range(3))
+        _zero_nan_kernel(*n, good, *zeroed)
+    else:
+        good = np.isfinite(n[0])
+        zeroed = tuple(np.where(good, c, 0).astype(np.float32) for c in n)
+    acc = [cv2.boxFilter(c, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT) for c in zeroed]
+    if jit:
+        out = tuple(np.empty(n[0].shape, np.float32) for _ in range(3))
+        _unit_kernel(*acc, good, *out)
+        return out
     norm = np.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2)
     with np.errstate(invalid="ignore", divide="ignore"):
         inv = np.where(good & (norm > 1e-12), 1.0 / norm, np.nan).astype(np.float32)
