@@ -189,7 +189,9 @@ def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
     counts = np.maximum(np.bincount(ls, minlength=n), 1)
     best, best_score = None, None
     for sup in sorted(planes, key=lambda p: -p.inliers):
-        height = (pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset).ravel()
+        height = (
+            pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset
+        ).ravel()
         hs = height[kept.sel]
         mean_h = np.bincount(ls, weights=hs, minlength=n) / counts
         low = np.full(n, np.inf, np.float32)
@@ -242,7 +244,11 @@ def remnant_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
     on = np.zeros(n, bool)
     near_counts = []
     for pl in planes:
-        h = c[0] * np.float32(pl.normal[0]) + c[1] * np.float32(pl.normal[1]) + c[2] * np.float32(pl.normal[2])
+        h = (
+            c[0] * np.float32(pl.normal[0])
+            + c[1] * np.float32(pl.normal[1])
+            + c[2] * np.float32(pl.normal[2])
+        )
         h += np.float32(pl.offset)
         mean = np.bincount(ls, weights=h, minlength=n) / cnt
         rms = np.sqrt(np.bincount(ls, weights=h * h, minlength=n) / cnt)
@@ -282,7 +288,11 @@ def flat_support_filter(
         for b in range(a, 3):
             v = np.bincount(ls, weights=c[a] * c[b], minlength=n) / cnt - mu[a] * mu[b]
             cov[:, a, b] = cov[:, b, a] = v
-    evals, evecs = np.linalg.eigh(cov)
+    # only the kept clusters' shapes matter (the result is kept.keep & ~flat), and LAPACK solves every 3x3
+    # matrix on its own: the same eigenpairs as over all n labels, most of them single-cell fragments
+    idx = np.flatnonzero(kept.keep)
+    evals, evecs = np.zeros((n, 3)), np.zeros((n, 3, 3))
+    evals[idx], evecs[idx] = np.linalg.eigh(cov[idx])
     ev = np.sqrt(np.maximum(evals, 0))  # ascending: thickness, width, length
     side = ev * np.sqrt(12)
     flat = (ev[:, 0] < cfg.support_flat_rms_m) & (side[:, 2] >= cfg.support_min_extent_m)
