@@ -80,8 +80,11 @@ class ConditionalMethod(Protocol):
     ) -> np.ndarray | None:  # fmt: skip
         """(h, w) removed cells to take back from the planes (relief.py), or None."""
 
-    def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
-        """(eh, dh, ev, dv): connectable and distance-ok cell pairs (connect.py)."""
+    def links(
+        self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig, active: np.ndarray | None = None
+    ) -> tuple:  # fmt: skip
+        """(eh, dh, ev, dv): connectable and distance-ok cell pairs (connect.py); pairs with a cell outside
+        `active` may come back False (grow and merge_fragments use pairs of active cells only)."""
 
     def merge(
         self, cl: G.Clusters, cells: Cells, active: np.ndarray, dh: np.ndarray, dv: np.ndarray, fx: float,
@@ -107,7 +110,9 @@ class PaperMethod:
     def relief(self, *_: object) -> None:
         return None
 
-    def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
+    def links(
+        self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig, active: np.ndarray | None = None
+    ) -> tuple:  # fmt: skip
         return paper_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled)
 
     def merge(self, cl: G.Clusters, *_: object) -> G.Clusters:
@@ -143,9 +148,11 @@ class RefinedMethod:
     ) -> np.ndarray:  # fmt: skip
         return relief_cells(p_ok, idx_ok, on_plane, planes, grid_shape, cfg)
 
-    def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
+    def links(
+        self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig, active: np.ndarray | None = None
+    ) -> tuple:  # fmt: skip
         eh, dh, ev, dv = refined_links(
-            cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg)
+            cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg), active=active
         )
         eh, ev = colour_cuts(cells.rgb, eh, ev, cfg)
         return eh, dh, ev, dv
@@ -223,7 +230,7 @@ def segment_blocks(
         nrm, inten = again
         timings["normals"] += clock.lap()
 
-    eh, dh, ev, dv = method.links(cells, nrm, inten, cfg)
+    eh, dh, ev, dv = method.links(cells, nrm, inten, cfg, active)
     clusters = G.grow(cells, active, eh, ev)
     num_raw = clusters.n - 1
     clusters = method.merge(clusters, cells, active, dh, dv, fx, cfg)

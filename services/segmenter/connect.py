@@ -195,9 +195,10 @@ def _paper_kernel(px, py, pz, nx, ny, nz, inten, sd2, cos_s, sig_c, eh, dh, ev, 
 _paper_kernel = njit(_paper_kernel)
 
 
-def _refined_kernel(px, py, pz, nx, ny, nz, inten, flat_only, sd2, cos_s, sig_c, cos_convex, cos_colour,
+def _refined_kernel(px, py, pz, nx, ny, nz, inten, act, flat_only, sd2, cos_s, sig_c, cos_convex, cos_colour,
                     sanity, colour_cut, far_lim2, glim, eh, dh, ev, dv):  # noqa: ANN001  # fmt: skip
-    """`_refined_edges` (with `flat_cells` when `flat_only`) for both axes in one compiled pass."""
+    """`_refined_edges` (with `flat_cells` when `flat_only`) for both axes in one compiled pass; pairs with a
+    cell outside `act` are left False (flat_cells still sees every cell: a cell's neighbours decide it)."""
     h, w = px.shape
     flat = np.ones((h, w), np.bool_)
     if flat_only:
@@ -232,6 +233,8 @@ def _refined_kernel(px, py, pz, nx, ny, nz, inten, flat_only, sd2, cos_s, sig_c,
                     if i + 1 >= h:
                         continue
                     i2, j2, ia, ja, ib, jb = i + 1, j, i - 1, j, i + 2, j
+                if not (act[i, j] and act[i2, j2]):
+                    continue
                 dx = px[i2, j2] - px[i, j]
                 dy = py[i2, j2] - py[i, j]
                 dz = pz[i2, j2] - pz[i, j]
@@ -326,9 +329,11 @@ def refined_links(
     cfg: SegmenterConfig,
     compiled: bool = True,
     grazing: float | None = None,
+    active: np.ndarray | None = None,
 ) -> tuple:
     """(eh, dh, ev, dv): the refined connectability and C_d of every horizontal and vertical cell pair;
-    `grazing` overrides `cfg.grazing_steps` (the segmenter uses it on sparse frames only)."""
+    `grazing` overrides `cfg.grazing_steps` (the segmenter uses it on sparse frames only). With `active`
+    (h, w) the compiled pass may leave pairs with an inactive cell False: the segmenter masks them anyway."""
     g = cfg.grazing_steps if grazing is None else grazing
     if not (compiled and HAVE_NUMBA):
         flat = flat_cells(pts, nrm, cfg) if cfg.flat_links_only else None
@@ -338,8 +343,10 @@ def refined_links(
         )
     out = _outputs(inten.shape)
     f32 = np.float32
+    act = np.ones(inten.shape, np.bool_) if active is None else np.ascontiguousarray(active, np.bool_)
     _refined_kernel(
         *_kernel_inputs(pts, nrm, inten),
+        act,
         cfg.flat_links_only,
         f32(cfg.distance_threshold_m**2),
         f32(np.cos(np.deg2rad(cfg.normal_angle_deg))),
