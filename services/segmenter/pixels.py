@@ -71,9 +71,9 @@ def _prep_kernel(lb, px, py, pz, planes, lim, near, uniform, cell_near):
     """`pixel_labels`' cell masks in two passes, as its numpy code makes them: near = a cluster cell in the
     3x3 around (cv2.dilate), uniform = the 3x3 around is all this cell's label (outside the grid: 0),
     cell_near = a cell in the 3x3 around whose centre lies within `lim` of a plane (float64 like numpy's
-    float32 x float64 products)."""
+    float32 x float64 products). cell_near is only made for the near cells, the only ones the pixel pass
+    reads (False elsewhere), and a cell's plane test only when a near cell asks for it."""
     h, w = lb.shape
-    close = np.zeros((h, w), np.bool_)
     for i in range(h):
         for j in range(w):
             lab = lb[i, j]
@@ -87,17 +87,24 @@ def _prep_kernel(lb, px, py, pz, planes, lim, near, uniform, cell_near):
                     uni = uni and v == lab
             near[i, j] = anyc
             uniform[i, j] = uni
-            x, y, z = np.float64(px[i, j]), np.float64(py[i, j]), np.float64(pz[i, j])
-            for k in range(planes.shape[0]):
-                if abs(x * planes[k, 0] + y * planes[k, 1] + z * planes[k, 2] + planes[k, 3]) < lim:
-                    close[i, j] = True
-                    break
+    close = np.zeros((h, w), np.int8)  # 0: not tested yet, 1: far from every plane, 2: close to one
     for i in range(h):
         for j in range(w):
             c = False
-            for ni in range(max(i - 1, 0), min(i + 2, h)):
-                for nj in range(max(j - 1, 0), min(j + 2, w)):
-                    c = c or close[ni, nj]
+            if near[i, j]:
+                for ni in range(max(i - 1, 0), min(i + 2, h)):
+                    for nj in range(max(j - 1, 0), min(j + 2, w)):
+                        if close[ni, nj] == 0:
+                            close[ni, nj] = 1
+                            x, y, z = np.float64(px[ni, nj]), np.float64(py[ni, nj]), np.float64(pz[ni, nj])
+                            for k in range(planes.shape[0]):
+                                if (
+                                    abs(x * planes[k, 0] + y * planes[k, 1] + z * planes[k, 2] + planes[k, 3])
+                                    < lim
+                                ):
+                                    close[ni, nj] = 2
+                                    break
+                        c = c or close[ni, nj] == 2
             cell_near[i, j] = c
 
 
