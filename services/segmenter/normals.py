@@ -24,6 +24,9 @@ def _normals_kernel(px, py, pz, ok, lim, step, glim, nx, ny, nz):
     have = np.zeros(2, np.bool_)
     for i in range(h):
         for j in range(w):
+            if not ok[i, j]:  # (after the planes most of the grid: their cells are not usable)
+                nx[i, j] = ny[i, j] = nz[i, j] = np.nan
+                continue
             t[:] = 0
             for axis in range(2):
                 for side in range(2):  # forward (k -> k+step), then backward (k-step -> k)
@@ -53,7 +56,7 @@ def _normals_kernel(px, py, pz, ok, lim, step, glim, nx, ny, nz):
             cy_ = az * bx - ax * bz
             cz_ = ax * by - ay * bx
             norm = np.sqrt(cx_ * cx_ + cy_ * cy_ + cz_ * cz_)
-            if not ok[i, j] or norm < 1e-12:
+            if norm < 1e-12:
                 nx[i, j] = np.nan
                 ny[i, j] = np.nan
                 nz[i, j] = np.nan
