@@ -83,6 +83,16 @@ def _inliers_kernel(pts, normals, n, po, thr, cos_lim, fmask, out):
     return count
 
 
+def _score_kernel(dist, cos, hoff, thr, cos_lim):
+    """Per hypothesis t, the sample points with |dist[:, t] + hoff[t]| < thr and |cos[:, t]| > cos_lim."""
+    counts = np.zeros(dist.shape[1], np.int64)
+    for i in range(dist.shape[0]):
+        for t in range(dist.shape[1]):
+            if abs(dist[i, t] + hoff[t]) < thr and abs(cos[i, t]) > cos_lim:
+                counts[t] += 1
+    return counts
+
+
 def _rows_mean_kernel(q):
     """q.mean(0, dtype=np.float64): numpy sums the rows of a C-ordered array one after another too."""
     s0 = s1 = s2 = 0.0
@@ -108,6 +118,7 @@ def _take_kernel(pts, sel, count):
 _hypotheses_kernel = njit(_hypotheses_kernel)
 _inliers_kernel = njit(_inliers_kernel)
 _rows_mean_kernel = njit(_rows_mean_kernel)
+_score_kernel = njit(_score_kernel)
 _take_kernel = njit(_take_kernel)
 
 
@@ -122,6 +133,7 @@ def warm_up() -> None:
     sel = np.ones(4, bool)
     count = _inliers_kernel(pts, pts, pts[0], np.float32(0), np.float32(9), np.float32(0), sel, sel.copy())
     _rows_mean_kernel(_take_kernel(pts, sel, count))
+    _score_kernel(pts @ hyp.T, pts @ hyp.T, hoff, np.float32(1), np.float32(0))
 
 
 def ransac_planes(
@@ -180,10 +192,13 @@ def ransac_planes(
             hoff = -(hyp * a).sum(1)
         sample = free[rng.integers(0, len(free), min(len(free), cfg.ransac_sample_points))]
         sp, sn = pts[sample], normals[sample]
-        inl = np.abs(sp @ hyp.T + hoff) < thr
-        with np.errstate(invalid="ignore"):
-            inl &= np.abs(sn @ hyp.T) > cos_lim
-        best = int(np.argmax(np.count_nonzero(inl, axis=0)))
+        if jit:  # (the products stay BLAS's: the kernel only counts)
+            best = int(np.argmax(_score_kernel(sp @ hyp.T, sn @ hyp.T, hoff, thr, cos_lim)))
+        else:
+            inl = np.abs(sp @ hyp.T + hoff) < thr
+            with np.errstate(invalid="ignore"):
+                inl &= np.abs(sn @ hyp.T) > cos_lim
+            best = int(np.argmax(np.count_nonzero(inl, axis=0)))
         pn, po = hyp[best].astype(np.float64), float(hoff[best])
         if not np.isfinite(pn).all() or pn @ pn < 0.5:
             break
