@@ -185,14 +185,12 @@ def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
     front of a cabinet."""
     if not planes:
         return kept
-    pts, ls = cells.pts, kept.ls
+    ls = kept.ls
+    c = [p.ravel()[kept.sel] for p in cells.pts]  # (elementwise below: the same heights as over the grid)
     counts = np.maximum(np.bincount(ls, minlength=n), 1)
     best, best_score = None, None
     for sup in sorted(planes, key=lambda p: -p.inliers):
-        height = (
-            pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset
-        ).ravel()
-        hs = height[kept.sel]
+        hs = c[0] * sup.normal[0] + c[1] * sup.normal[1] + c[2] * sup.normal[2] + sup.offset
         mean_h = np.bincount(ls, weights=hs, minlength=n) / counts
         low = np.full(n, np.inf, np.float32)
         np.minimum.at(low, ls, hs.astype(np.float32))
