@@ -134,6 +134,8 @@ def warm_up() -> None:
     count = _inliers_kernel(pts, pts, pts[0], np.float32(0), np.float32(9), np.float32(0), sel, sel.copy())
     _rows_mean_kernel(_take_kernel(pts, sel, count))
     _score_kernel(pts @ hyp.T, pts @ hyp.T, hoff, np.float32(1), np.float32(0))
+    k, f = np.zeros(1, np.int64), np.float32(0)
+    _behind_kernel(pts, sel, np.zeros(4, np.int32), pts[0], f, f, f, f, k, k, np.zeros(1, np.int8), hoff)
 
 
 def ransac_planes(
@@ -301,6 +303,8 @@ def _bounding(
         return False
     if dots and _layer_on(pts, main, pn, planes, plane_id, cfg, flat_idx, grid_shape):
         return False
+    if cfg.compiled and HAVE_NUMBA:
+        return _behind_compiled(pts, sel, plane_id, planes, pn, po, main_len, cfg)
     rest = ~sel  # removed planes count: an object's face has its (removed) floor behind it
     n_rest = int(rest.sum())
     if n_rest == 0:
@@ -318,6 +322,60 @@ def _bounding(
         crossing = cos < np.cos(np.deg2rad(cfg.support_parallel_deg))
         behind &= ~np.r_[crossing & one_side, False][pid]  # (index -1: no plane)
     return int(behind.sum()) <= cfg.support_max_behind_share * n_rest
+
+
+def _behind_kernel(pts, sel, plane_id, n32, po, lo, hi, far, n_back, n_front, excl, d):
+    """The rest of `_bounding` in two passes over the cells off the candidate: with `excl` None-like (-1) the
+    first pass fills d (pts . n + po, float32 as numpy's), n_back / n_front per removed plane and returns the
+    cell count; the second counts the cells behind it (`lo` > d > `far`, or on a removed plane not in excl)."""
+    n_rest = 0
+    behind = 0
+    first = excl[0] < 0
+    for i in range(pts.shape[0]):
+        if sel[i]:
+            continue
+        n_rest += 1
+        if first:
+            v = pts[i, 0] * n32[0] + pts[i, 1] * n32[1] + pts[i, 2] * n32[2] + po
+            d[i] = v
+            p = plane_id[i]
+            if p >= 0:
+                if v < lo:
+                    n_back[p] += 1
+                if v > hi:
+                    n_front[p] += 1
+        else:
+            v, p = d[i], plane_id[i]
+            if v < lo and (v > far or p >= 0) and not (p >= 0 and excl[p] > 0):
+                behind += 1
+    return n_rest if first else behind
+
+
+_behind_kernel = njit(_behind_kernel)
+
+
+def _behind_compiled(
+    pts: np.ndarray, sel: np.ndarray, plane_id: np.ndarray, planes: list[Plane], pn: np.ndarray, po: float,
+    main_len: float, cfg: SegmenterConfig,
+) -> bool:  # fmt: skip
+    """`_bounding`'s test of what lies behind the candidate, compiled (the numpy code's float32 values and
+    comparisons: numpy compares float32 with a Python float in float32)."""
+    f32 = np.float32
+    k = max(len(planes), 1)
+    n_back, n_front, d = np.zeros(k, np.int64), np.zeros(k, np.int64), np.empty(len(pts), np.float32)
+    lo, hi, far = f32(-0.03), f32(0.03), f32(-cfg.support_behind_max_m)
+    args = (pts, sel, plane_id, pn.astype(f32), f32(po), lo, hi, far, n_back, n_front)
+    n_rest = _behind_kernel(*args, np.full(k, -1, np.int8), d)
+    if n_rest == 0:
+        return True
+    excl = np.zeros(k, np.int8)
+    if planes:
+        cos = np.abs(np.array([p.normal for p in planes]) @ pn)
+        one_side = n_front <= cfg.support_front_share * (n_back + n_front)
+        if not one_side.all():  # a wall larger than any object may cross a floor on both sides
+            one_side |= main_len >= cfg.support_wall_extent_m
+        excl[:] = (cos < np.cos(np.deg2rad(cfg.support_parallel_deg))) & one_side
+    return int(_behind_kernel(*args, excl, d)) <= cfg.support_max_behind_share * n_rest
 
 
 def _layer_on(
