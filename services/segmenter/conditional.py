@@ -231,7 +231,7 @@ def segment_blocks(
         timings["normals"] += clock.lap()
 
     eh, dh, ev, dv = method.links(cells, nrm, inten, cfg, active)
-    clusters = G.grow(cells, active, eh, ev)
+    clusters = G.grow(cells, active, eh, ev, cfg.compiled)
     num_raw = clusters.n - 1
     clusters = method.merge(clusters, cells, active, dh, dv, fx, cfg)
     timings["cluster"] = clock.lap()
@@ -265,6 +265,7 @@ def warm_up_kernels() -> None:
     from services.segmenter.proposals import _close_gaps, _cluster_points, _rle_kernel
 
     warm_up_planes()
+    G.warm_up()
     z = np.ones((4, 4), np.float32)
     paper_links((z, z, z), (z, z, z), z, SegmenterConfig(method="paper"))
     refined_links((z, z, z), (z, z, z), z, SegmenterConfig(method="refined"))

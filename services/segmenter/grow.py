@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from services.segmenter.jit import HAVE_NUMBA, njit
+
 if TYPE_CHECKING:
     from services.segmenter.cells import Cells
     from services.segmenter.core import SegmenterConfig
@@ -41,18 +43,34 @@ def _components(active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> tuple[np.
     return lab[::2, ::2].copy(), int(n)
 
 
-def _sizes(lab: np.ndarray, weights: np.ndarray, n: int) -> np.ndarray:
-    sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
+def _sizes_kernel(lab, weights, n):
+    """np.bincount(lab, weights, minlength=n): the weights as doubles, added in index order (the same sums)."""
+    out = np.zeros(n)
+    for i in range(lab.size):
+        out[lab[i]] += np.float64(weights[i])
+    return out
+
+
+_sizes_kernel = njit(_sizes_kernel)
+
+
+def _sizes(lab: np.ndarray, weights: np.ndarray, n: int, compiled: bool = False) -> np.ndarray:
+    if compiled and HAVE_NUMBA:  # (bincount converts both arrays first: ~0.1 ms a call on the cell grid)
+        sizes = _sizes_kernel(lab.ravel(), weights, n)
+    else:
+        sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
     sizes[0] = 0
     return sizes
 
 
-def grow(cells: Cells, active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> Clusters:
+def grow(
+    cells: Cells, active: np.ndarray, eh: np.ndarray, ev: np.ndarray, compiled: bool = False
+) -> Clusters:
     """Connected components of the active cells over the connectable pairs between two active cells."""
     lab, n = _components(active, eh & active[_AH] & active[_BH], ev & active[_AV] & active[_BV])
     lab[~active] = 0
     weights = (cells.share * (cells.s * cells.s)).ravel()
-    return Clusters(lab, n, _sizes(lab, weights, n), weights)
+    return Clusters(lab, n, _sizes(lab, weights, n, compiled), weights)
 
 
 def _merge_fragments(
@@ -143,7 +161,7 @@ def merge_fragments(
         tiny = (tiny < cfg.fragment_extent_m) & touching
     mapping = _merge_fragments(lab, cl.sizes, pairs, cfg.fragment_points, tiny)
     lab = mapping[lab]
-    return Clusters(lab, n, _sizes(lab, cl.weights, n), cl.weights)
+    return Clusters(lab, n, _sizes(lab, cl.weights, n, cfg.compiled), cl.weights)
 
 
 @dataclass
@@ -321,3 +339,11 @@ def rank(cl: Clusters, keep: np.ndarray, cfg: SegmenterConfig) -> tuple[np.ndarr
     lut[order] = np.arange(1, len(order) + 1, dtype=np.uint16)
     num_dropped = int(np.count_nonzero(sizes[1:] > 0)) - len(order) - truncated
     return lut[cl.lab], max(num_dropped, 0), truncated
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the size kernel for both label types (grow's, merging's)."""
+    if HAVE_NUMBA:
+        w = np.ones(4, np.float32)
+        for dt in (np.int32, np.int64):
+            _sizes_kernel(np.zeros(4, dt), w, 2)
