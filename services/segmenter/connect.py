@@ -198,7 +198,8 @@ _paper_kernel = njit(_paper_kernel)
 def _refined_kernel(px, py, pz, nx, ny, nz, inten, act, flat_only, sd2, cos_s, sig_c, cos_convex, cos_colour,
                     sanity, colour_cut, far_lim2, glim, eh, dh, ev, dv):  # noqa: ANN001  # fmt: skip
     """`_refined_edges` (with `flat_cells` when `flat_only`) for both axes in one compiled pass; pairs with a
-    cell outside `act` are left False (flat_cells still sees every cell: a cell's neighbours decide it)."""
+    cell outside `act` are left False (flat_cells still sees every pair with an active cell: a cell's
+    neighbours decide it)."""
     h, w = px.shape
     flat = np.ones((h, w), np.bool_)
     if flat_only:
@@ -210,7 +211,7 @@ def _refined_kernel(px, py, pz, nx, ny, nz, inten, act, flat_only, sd2, cos_s, s
             for j in range(w):
                 for axis in range(2):
                     i2, j2 = (i, j + 1) if axis == 1 else (i + 1, j)
-                    if i2 >= h or j2 >= w:
+                    if i2 >= h or j2 >= w or not (act[i, j] or act[i2, j2]):  # (flat is read on active pairs)
                         continue
                     d2 = (
                         (px[i2, j2] - px[i, j]) ** 2
