@@ -32,9 +32,55 @@ class Clusters:
     weights: np.ndarray  # (h * w,) pixels with depth per cell
 
 
-def _components(active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> tuple[np.ndarray, int]:
-    """Connected components of the block graph, via a node/edge image and OpenCV's 4-connected labelling."""
+def _find(parent, k):
+    while parent[k] != k:
+        parent[k] = parent[parent[k]]  # (path halving)
+        k = parent[k]
+    return k
+
+
+def _components_kernel(active, eh, ev, lab):
+    """`_components` by union-find on the cell grid, numbered as OpenCV numbers the node/edge image: in the
+    raster order of each component's first cell (a component's first pixel there is always a node)."""
     h, w = active.shape
+    parent = np.arange(h * w)
+    for i in range(h):
+        for j in range(w):
+            if not active[i, j]:
+                continue
+            k = i * w + j
+            for nb, linked in ((k + 1, j + 1 < w and eh[i, min(j, w - 2)]), (k + w, i + 1 < h and ev[min(i, h - 2), j])):  # fmt: skip
+                if linked:
+                    a, b = _find(parent, k), _find(parent, nb)
+                    if a != b:
+                        parent[max(a, b)] = min(a, b)
+    root_lab = np.zeros(h * w, np.int32)
+    n = 1
+    for i in range(h):
+        for j in range(w):
+            lab[i, j] = 0
+            if active[i, j]:
+                r = _find(parent, i * w + j)
+                if root_lab[r] == 0:
+                    root_lab[r] = n
+                    n += 1
+                lab[i, j] = root_lab[r]
+    return n
+
+
+_find = njit(_find)
+_components_kernel = njit(_components_kernel)
+
+
+def _components(
+    active: np.ndarray, eh: np.ndarray, ev: np.ndarray, compiled: bool = False
+) -> tuple[np.ndarray, int]:
+    """Connected components of the block graph, via a node/edge image and OpenCV's 4-connected labelling
+    (compiled: the same labels by union-find, without the image; checked against OpenCV in the tests)."""
+    h, w = active.shape
+    if compiled and HAVE_NUMBA:
+        lab = np.empty((h, w), np.int32)
+        return lab, int(_components_kernel(active, eh, ev, lab))
     grid = np.zeros((2 * h - 1, 2 * w - 1), np.uint8)
     grid[::2, ::2] = active
     grid[::2, 1::2] = eh
@@ -67,7 +113,7 @@ def grow(
     cells: Cells, active: np.ndarray, eh: np.ndarray, ev: np.ndarray, compiled: bool = False
 ) -> Clusters:
     """Connected components of the active cells over the connectable pairs between two active cells."""
-    lab, n = _components(active, eh & active[_AH] & active[_BH], ev & active[_AV] & active[_BV])
+    lab, n = _components(active, eh & active[_AH] & active[_BH], ev & active[_AV] & active[_BV], compiled)
     lab[~active] = 0
     weights = (cells.share * (cells.s * cells.s)).ravel()
     return Clusters(lab, n, _sizes(lab, weights, n, compiled), weights)
@@ -347,3 +393,6 @@ def warm_up() -> None:
         w = np.ones(4, np.float32)
         for dt in (np.int32, np.int64):
             _sizes_kernel(np.zeros(4, dt), w, 2)
+        _components_kernel(
+            np.ones((2, 2), bool), np.ones((2, 1), bool), np.ones((1, 2), bool), np.empty((2, 2), np.int32)
+        )

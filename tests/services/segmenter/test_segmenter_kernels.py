@@ -1,6 +1,7 @@
-"""The segmenter's numba kernels give the numpy path's results bit for bit (RLE, cells, hole closing), and the
-full proposals (masks, boxes, crops, 3D statistics) are pinned by hashes like the labels in
-test_segmenter_golden.py (issue 16 sped the cell and proposal stages up with these hashes unchanged)."""
+"""The segmenter's numba kernels give the numpy path's results bit for bit (RLE, cells, hole closing, grid
+components and sizes, RANSAC inliers), and the full proposals (masks, boxes, crops, 3D statistics) are pinned
+by hashes like the labels in test_segmenter_golden.py (issue 16 sped the cell and proposal stages up with these
+hashes unchanged)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,39 @@ from services.segmenter.jit import HAVE_NUMBA
 from services.segmenter.proposals import _rle_from_crop
 
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
+
+
+@needs_numba
+def test_grid_kernels_match_opencv_and_numpy() -> None:
+    """Union-find components number the cells as OpenCV numbers the node/edge image; the size loop adds as
+    bincount; the RANSAC inlier pass is numpy's float32 test (random grids, links, planes)."""
+    from services.segmenter.grow import _components, _sizes
+    from services.segmenter.planes import _inliers_kernel
+
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        h, w = (int(v) for v in rng.integers(3, 40, 2))
+        active = rng.random((h, w)) < rng.random()
+        eh = (rng.random((h, w - 1)) < rng.random()) & active[:, :-1] & active[:, 1:]
+        ev = (rng.random((h - 1, w)) < rng.random()) & active[:-1] & active[1:]
+        lab, n = _components(active, eh, ev, compiled=False)
+        lab[~active] = 0
+        lab2, n2 = _components(active, eh, ev, compiled=True)
+        assert n2 == n and lab2.tobytes() == lab.tobytes()
+        wts = (rng.integers(0, 17, h * w) * rng.random()).astype(np.float32)
+        assert _sizes(lab, wts, n, True).tobytes() == _sizes(lab, wts, n, False).tobytes()
+    pts = rng.normal(size=(5000, 3)).astype(np.float32)
+    nrm = rng.normal(size=(5000, 3)).astype(np.float32)
+    nrm[::97] = np.nan
+    fmask = rng.random(5000) < 0.8
+    for _ in range(50):
+        n32 = rng.normal(size=3).astype(np.float32)
+        po, thr, cos_lim = np.float32(rng.normal()), np.float32(rng.random()), np.float32(rng.random())
+        with np.errstate(invalid="ignore"):
+            ref = fmask & (np.abs(pts @ n32 + po) < thr) & (np.abs(nrm @ n32) > cos_lim)
+        sel = np.empty(5000, bool)
+        assert _inliers_kernel(pts, nrm, n32, po, thr, cos_lim, fmask, sel) == ref.sum()
+        assert (sel == ref).all()
 
 
 @needs_numba
