@@ -289,27 +289,31 @@ def _crops(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The S x S RGB and depth crops: a square window centred on the box, `crop_margin` wider, zero outside
     the mask, resized (INTER_AREA when it shrinks the RGB, else INTER_LINEAR; depth INTER_NEAREST). Compiled,
-    a shrink reads only the mask's pixels and never builds the window (cvexact.py: the same bytes as cv2)."""
+    the depth and a shrink's RGB read only the mask's pixels and never build the window (cvexact.py: the
+    same bytes as cv2)."""
     S = cfg.crop_size
     side = max(int(round(max(box[2] - box[0], box[3] - box[1]) * (1 + 2 * cfg.crop_margin))), 2)
     ccy, ccx = (box[1] + box[3]) / 2, (box[0] + box[2]) / 2
     tab = area_table(side, S) if compiled and side > S else None
-    if tab is None:  # cv2 (an upscale is cheap; an integer factor is OpenCV's other area path)
+    if tab is None:  # cv2 for the RGB (an upscale is cheap; an integer factor is OpenCV's other area path)
         mwin = _square_crop_mask(mtight, box, ccy, ccx, side)
         rgbw = _square_crop(color, ccy, ccx, side)
         rgbw = cv2.bitwise_and(rgbw, rgbw, mask=mwin)
-        depw = _square_crop(depth, ccy, ccx, side)
-        depw = cv2.bitwise_and(depw, depw, mask=mwin)
         rgb = cv2.resize(rgbw, (S, S), interpolation=cv2.INTER_AREA if side > S else cv2.INTER_LINEAR)
-        return rgb, cv2.resize(depw, (S, S), interpolation=cv2.INTER_NEAREST)
+        if not compiled:
+            depw = _square_crop(depth, ccy, ccx, side)
+            depw = cv2.bitwise_and(depw, depw, mask=mwin)
+            return rgb, cv2.resize(depw, (S, S), interpolation=cv2.INTER_NEAREST)
     wy0, wx0 = int(round(ccy - side / 2)), int(round(ccx - side / 2))
     ry0, rx0 = box[1] - wy0, box[0] - wx0  # the mask's place in the window, clipped to it
     hh, ww = mtight.shape
     sy0, sx0, sy1, sx1 = max(ry0, 0), max(rx0, 0), min(ry0 + hh, side), min(rx0 + ww, side)
     mt = np.ascontiguousarray(mtight[sy0 - ry0 : max(sy1 - ry0, 0), sx0 - rx0 : max(sx1 - rx0, 0)])
     depth_crop = np.zeros((S, S), depth.dtype)
-    xy = nn_offsets(side, S)
+    xy = nn_offsets(side, S)  # (INTER_NEAREST's map, an upscale's as a shrink's)
     _crop_nn(depth, mt, sy0, sx0, wy0, wx0, xy, xy, depth_crop)
+    if tab is None:
+        return rgb, depth_crop
     rgb_crop = np.zeros((S, S, 3), np.uint8)
     _crop_area(color, mt, sy0, sx0, wy0, wx0, *tab, *tab[:3], rgb_crop.reshape(-1))
     return rgb_crop, depth_crop
