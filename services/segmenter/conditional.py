@@ -35,6 +35,7 @@ from services.segmenter.jit import HAVE_NUMBA
 from services.segmenter.normals import block_normals, smooth_normals
 from services.segmenter.pixels import _pixels_kernel, label_windows, pixel_labels
 from services.segmenter.planes import Plane, ransac_planes
+from services.segmenter.planes import warm_up as warm_up_planes
 from services.segmenter.relief import relief_cells
 from services.segmenter.sparse import fill_sparse
 
@@ -79,8 +80,11 @@ class ConditionalMethod(Protocol):
     ) -> np.ndarray | None:  # fmt: skip
         """(h, w) removed cells to take back from the planes (relief.py), or None."""
 
-    def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
-        """(eh, dh, ev, dv): connectable and distance-ok cell pairs (connect.py)."""
+    def links(
+        self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig, active: np.ndarray | None = None
+    ) -> tuple:  # fmt: skip
+        """(eh, dh, ev, dv): connectable and distance-ok cell pairs (connect.py); pairs with a cell outside
+        `active` may come back False (grow and merge_fragments use pairs of active cells only)."""
 
     def merge(
         self, cl: G.Clusters, cells: Cells, active: np.ndarray, dh: np.ndarray, dv: np.ndarray, fx: float,
@@ -106,7 +110,9 @@ class PaperMethod:
     def relief(self, *_: object) -> None:
         return None
 
-    def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
+    def links(
+        self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig, active: np.ndarray | None = None
+    ) -> tuple:  # fmt: skip
         return paper_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled)
 
     def merge(self, cl: G.Clusters, *_: object) -> G.Clusters:
@@ -127,7 +133,7 @@ class RefinedMethod:
             cells.pts, usable, cfg.distance_threshold_m, step=cfg.normal_step_blocks, compiled=cfg.compiled,
             grazing=_grazing(cells, cfg),
         )  # fmt: skip
-        return smooth_normals(nrm, cfg.normal_smoothing_blocks)
+        return smooth_normals(nrm, cfg.normal_smoothing_blocks, compiled=cfg.compiled)
 
     def after_planes(
         self, cells: Cells, active: np.ndarray, nrm: tuple, cfg: SegmenterConfig
@@ -142,8 +148,12 @@ class RefinedMethod:
     ) -> np.ndarray:  # fmt: skip
         return relief_cells(p_ok, idx_ok, on_plane, planes, grid_shape, cfg)
 
-    def links(self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig) -> tuple:
-        eh, dh, ev, dv = refined_links(cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg))
+    def links(
+        self, cells: Cells, nrm: tuple, inten: np.ndarray, cfg: SegmenterConfig, active: np.ndarray | None = None
+    ) -> tuple:  # fmt: skip
+        eh, dh, ev, dv = refined_links(
+            cells.pts, nrm, inten, cfg, compiled=cfg.compiled, grazing=_grazing(cells, cfg), active=active
+        )
         eh, ev = colour_cuts(cells.rgb, eh, ev, cfg)
         return eh, dh, ev, dv
 
@@ -220,8 +230,8 @@ def segment_blocks(
         nrm, inten = again
         timings["normals"] += clock.lap()
 
-    eh, dh, ev, dv = method.links(cells, nrm, inten, cfg)
-    clusters = G.grow(cells, active, eh, ev)
+    eh, dh, ev, dv = method.links(cells, nrm, inten, cfg, active)
+    clusters = G.grow(cells, active, eh, ev, cfg.compiled)
     num_raw = clusters.n - 1
     clusters = method.merge(clusters, cells, active, dh, dv, fx, cfg)
     timings["cluster"] = clock.lap()
@@ -254,10 +264,13 @@ def warm_up_kernels() -> None:
     from services.segmenter.core import SegmenterConfig
     from services.segmenter.proposals import _close_gaps, _cluster_points, _rle_kernel
 
+    warm_up_planes()
+    G.warm_up()
     z = np.ones((4, 4), np.float32)
     paper_links((z, z, z), (z, z, z), z, SegmenterConfig(method="paper"))
     refined_links((z, z, z), (z, z, z), z, SegmenterConfig(method="refined"))
     block_normals((z, z, z), np.ones((4, 4), bool), 0.02)
+    smooth_normals(block_normals((z, z, z), np.ones((4, 4), bool), 0.02), 1)
     make_cells(z, z > 0, np.zeros((4, 4, 3), np.uint8), 1.0, 1.0, 0.0, 0.0, SegmenterConfig(block_px=1))
     _rle_kernel(np.ones((2, 2), bool), 1, 1, 4, 4, np.zeros(16, np.uint32))
     _rle_kernel(np.ones((4, 4), bool)[1:3, 1:3], 1, 1, 4, 4, np.zeros(16, np.uint32))  # a view of a mask

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from services.segmenter.jit import HAVE_NUMBA, njit
+
 if TYPE_CHECKING:
     from services.segmenter.cells import Cells
     from services.segmenter.core import SegmenterConfig
@@ -30,9 +32,55 @@ class Clusters:
     weights: np.ndarray  # (h * w,) pixels with depth per cell
 
 
-def _components(active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> tuple[np.ndarray, int]:
-    """Connected components of the block graph, via a node/edge image and OpenCV's 4-connected labelling."""
+def _find(parent, k):
+    while parent[k] != k:
+        parent[k] = parent[parent[k]]  # (path halving)
+        k = parent[k]
+    return k
+
+
+def _components_kernel(active, eh, ev, lab):
+    """`_components` by union-find on the cell grid, numbered as OpenCV numbers the node/edge image: in the
+    raster order of each component's first cell (a component's first pixel there is always a node)."""
     h, w = active.shape
+    parent = np.arange(h * w)
+    for i in range(h):
+        for j in range(w):
+            if not active[i, j]:
+                continue
+            k = i * w + j
+            for nb, linked in ((k + 1, j + 1 < w and eh[i, min(j, w - 2)]), (k + w, i + 1 < h and ev[min(i, h - 2), j])):  # fmt: skip
+                if linked:
+                    a, b = _find(parent, k), _find(parent, nb)
+                    if a != b:
+                        parent[max(a, b)] = min(a, b)
+    root_lab = np.zeros(h * w, np.int32)
+    n = 1
+    for i in range(h):
+        for j in range(w):
+            lab[i, j] = 0
+            if active[i, j]:
+                r = _find(parent, i * w + j)
+                if root_lab[r] == 0:
+                    root_lab[r] = n
+                    n += 1
+                lab[i, j] = root_lab[r]
+    return n
+
+
+_find = njit(_find)
+_components_kernel = njit(_components_kernel)
+
+
+def _components(
+    active: np.ndarray, eh: np.ndarray, ev: np.ndarray, compiled: bool = False
+) -> tuple[np.ndarray, int]:
+    """Connected components of the block graph, via a node/edge image and OpenCV's 4-connected labelling
+    (compiled: the same labels by union-find, without the image; checked against OpenCV in the tests)."""
+    h, w = active.shape
+    if compiled and HAVE_NUMBA:
+        lab = np.empty((h, w), np.int32)
+        return lab, int(_components_kernel(active, eh, ev, lab))
     grid = np.zeros((2 * h - 1, 2 * w - 1), np.uint8)
     grid[::2, ::2] = active
     grid[::2, 1::2] = eh
@@ -41,18 +89,34 @@ def _components(active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> tuple[np.
     return lab[::2, ::2].copy(), int(n)
 
 
-def _sizes(lab: np.ndarray, weights: np.ndarray, n: int) -> np.ndarray:
-    sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
+def _sizes_kernel(lab, weights, n):
+    """np.bincount(lab, weights, minlength=n): the weights as doubles, added in index order (the same sums)."""
+    out = np.zeros(n)
+    for i in range(lab.size):
+        out[lab[i]] += np.float64(weights[i])
+    return out
+
+
+_sizes_kernel = njit(_sizes_kernel)
+
+
+def _sizes(lab: np.ndarray, weights: np.ndarray, n: int, compiled: bool = False) -> np.ndarray:
+    if compiled and HAVE_NUMBA:  # (bincount converts both arrays first: ~0.1 ms a call on the cell grid)
+        sizes = _sizes_kernel(lab.ravel(), weights, n)
+    else:
+        sizes = np.bincount(lab.ravel(), weights=weights, minlength=n)
     sizes[0] = 0
     return sizes
 
 
-def grow(cells: Cells, active: np.ndarray, eh: np.ndarray, ev: np.ndarray) -> Clusters:
+def grow(
+    cells: Cells, active: np.ndarray, eh: np.ndarray, ev: np.ndarray, compiled: bool = False
+) -> Clusters:
     """Connected components of the active cells over the connectable pairs between two active cells."""
-    lab, n = _components(active, eh & active[_AH] & active[_BH], ev & active[_AV] & active[_BV])
+    lab, n = _components(active, eh & active[_AH] & active[_BH], ev & active[_AV] & active[_BV], compiled)
     lab[~active] = 0
     weights = (cells.share * (cells.s * cells.s)).ravel()
-    return Clusters(lab, n, _sizes(lab, weights, n), weights)
+    return Clusters(lab, n, _sizes(lab, weights, n, compiled), weights)
 
 
 def _merge_fragments(
@@ -143,7 +207,7 @@ def merge_fragments(
         tiny = (tiny < cfg.fragment_extent_m) & touching
     mapping = _merge_fragments(lab, cl.sizes, pairs, cfg.fragment_points, tiny)
     lab = mapping[lab]
-    return Clusters(lab, n, _sizes(lab, cl.weights, n), cl.weights)
+    return Clusters(lab, n, _sizes(lab, cl.weights, n, cfg.compiled), cl.weights)
 
 
 @dataclass
@@ -185,12 +249,12 @@ def support_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
     front of a cabinet."""
     if not planes:
         return kept
-    pts, ls = cells.pts, kept.ls
+    ls = kept.ls
+    c = [p.ravel()[kept.sel] for p in cells.pts]  # (elementwise below: the same heights as over the grid)
     counts = np.maximum(np.bincount(ls, minlength=n), 1)
     best, best_score = None, None
     for sup in sorted(planes, key=lambda p: -p.inliers):
-        height = (pts[0] * sup.normal[0] + pts[1] * sup.normal[1] + pts[2] * sup.normal[2] + sup.offset).ravel()
-        hs = height[kept.sel]
+        hs = c[0] * sup.normal[0] + c[1] * sup.normal[1] + c[2] * sup.normal[2] + sup.offset
         mean_h = np.bincount(ls, weights=hs, minlength=n) / counts
         low = np.full(n, np.inf, np.float32)
         np.minimum.at(low, ls, hs.astype(np.float32))
@@ -242,7 +306,11 @@ def remnant_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
     on = np.zeros(n, bool)
     near_counts = []
     for pl in planes:
-        h = c[0] * np.float32(pl.normal[0]) + c[1] * np.float32(pl.normal[1]) + c[2] * np.float32(pl.normal[2])
+        h = (
+            c[0] * np.float32(pl.normal[0])
+            + c[1] * np.float32(pl.normal[1])
+            + c[2] * np.float32(pl.normal[2])
+        )
         h += np.float32(pl.offset)
         mean = np.bincount(ls, weights=h, minlength=n) / cnt
         rms = np.sqrt(np.bincount(ls, weights=h * h, minlength=n) / cnt)
@@ -282,7 +350,11 @@ def flat_support_filter(
         for b in range(a, 3):
             v = np.bincount(ls, weights=c[a] * c[b], minlength=n) / cnt - mu[a] * mu[b]
             cov[:, a, b] = cov[:, b, a] = v
-    evals, evecs = np.linalg.eigh(cov)
+    # only the kept clusters' shapes matter (the result is kept.keep & ~flat), and LAPACK solves every 3x3
+    # matrix on its own: the same eigenpairs as over all n labels, most of them single-cell fragments
+    idx = np.flatnonzero(kept.keep)
+    evals, evecs = np.zeros((n, 3)), np.zeros((n, 3, 3))
+    evals[idx], evecs[idx] = np.linalg.eigh(cov[idx])
     ev = np.sqrt(np.maximum(evals, 0))  # ascending: thickness, width, length
     side = ev * np.sqrt(12)
     flat = (ev[:, 0] < cfg.support_flat_rms_m) & (side[:, 2] >= cfg.support_min_extent_m)
@@ -313,3 +385,14 @@ def rank(cl: Clusters, keep: np.ndarray, cfg: SegmenterConfig) -> tuple[np.ndarr
     lut[order] = np.arange(1, len(order) + 1, dtype=np.uint16)
     num_dropped = int(np.count_nonzero(sizes[1:] > 0)) - len(order) - truncated
     return lut[cl.lab], max(num_dropped, 0), truncated
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the size kernel for both label types (grow's, merging's)."""
+    if HAVE_NUMBA:
+        w = np.ones(4, np.float32)
+        for dt in (np.int32, np.int64):
+            _sizes_kernel(np.zeros(4, dt), w, 2)
+        _components_kernel(
+            np.ones((2, 2), bool), np.ones((2, 1), bool), np.ones((1, 2), bool), np.empty((2, 2), np.int32)
+        )
