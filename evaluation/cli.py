@@ -32,8 +32,9 @@ def eval_cmd(
     ] = "refined,paper,dbscan",
     max_frames: Annotated[int | None, typer.Option("--max-frames", help="per video")] = None,
     relief: Annotated[
-        bool, typer.Option("--relief", help="refined: with the low-relief stage on (SegmenterConfig.low_relief)")
-    ] = False,
+        bool,
+        typer.Option("--relief/--no-relief", help="refined: the low-relief stage on (the default) or off"),
+    ] = True,
 ) -> None:
     """Score segmentation methods against ground-truth instance maps."""
     from evaluation.segmentation import evaluate_segmentation, print_results
@@ -41,7 +42,7 @@ def eval_cmd(
 
     results = []
     for m in [m.strip() for m in methods.split(",") if m.strip()]:
-        make = SegmenterConfig.low_relief if relief and m == "refined" else SegmenterConfig
+        make = SegmenterConfig.low_relief if relief else SegmenterConfig.without_relief
         cfg = make(method=m, time_budget_ms=60000 if m == "dbscan" else 1000)
         try:
             results.append(evaluate_segmentation(dataset, cfg, out, max_frames))

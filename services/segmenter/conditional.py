@@ -5,7 +5,7 @@
 1. cells.py   - s x s pixel cells ("voxels") about `cell_size_m` wide: mean 3D point and intensity;
 2. normals.py - normals from neighbouring-cell differences (one-sided across depth jumps);
 3. planes.py  - RANSAC removal of large planes;
-   relief.py  - (refined, opt-in) removed cells that rise clearly above their plane's scatter come back (a chain,
+   relief.py  - (refined) removed cells that rise clearly above their plane's scatter come back (a chain,
                 a flat cloth on the table);
 4. connect.py - the connectability test on every horizontal and vertical cell pair: the paper's rule
                 C = C_d AND (C_s OR C_c), or the refined rule beside it;

@@ -7,9 +7,9 @@ Methods (``SegmenterConfig.method``):
 - ``"refined"`` (default): the same cells and thresholds, plus what scores better on ground truth: normals
   over a wider baseline and smoothed, convex creases connect up to a larger angle (box top to side, the
   curve of a can), colour alone connects only nearly aligned surfaces, fragments below the size limit
-  merge into their neighbour instead of being dropped. Opt-in (``SegmenterConfig.low_relief()``): objects
-  lower than the plane inlier distance (a chain, a cloth lying on the table) come back from the planes
-  (services/segmenter/relief.py).
+  merge into their neighbour instead of being dropped, and objects lower than the plane inlier distance
+  (a chain, a cloth lying on the table) come back from the planes (services/segmenter/relief.py; off with
+  ``SegmenterConfig.without_relief()``).
 - ``"dbscan"``: the comparison baseline, Open3D plane removal + ``cluster_dbscan`` on a voxel grid
   (services/segmenter/baseline.py), with the same proposal outputs.
 
@@ -42,8 +42,10 @@ class BudgetExceeded(RuntimeError):
     pass
 
 
-# the low-relief settings measured in docs/BENCHMARKS.md (issue 13): 4 sigma of the plane's own cell scatter
+# the low-relief settings measured in docs/BENCHMARKS.md (issue 13): 4 sigma of the plane's own cell scatter;
+# the refined default since the fifth session (docs/FEATURES.md); NO_RELIEF is the stage off
 LOW_RELIEF = {"relief_sigmas": 4.0, "support_keep_layers": True}
+NO_RELIEF = {"relief_sigmas": 0.0, "support_keep_layers": False}
 
 
 class SegmenterConfig(BaseModel):
@@ -138,14 +140,14 @@ class SegmenterConfig(BaseModel):
     support_layer_m: float = Field(
         0.04, ge=0, description="a candidate this close in front of a parallel removed plane lies on it; 0=off"
     )
-    support_keep_layers: bool = Field(False, description="flat plates lying on a parallel removed plane stay")
+    support_keep_layers: bool = Field(True, description="flat plates lying on a parallel removed plane stay")
     support_parallel_deg: float = Field(
         30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )
-    # low relief (refined): cells the planes took that rise above the plane's own scatter (relief.py). Off by
-    # default (LOW_RELIEF turns it on): it finds chains, cloth and plates, but it also cuts low fragments off
-    # pipe joints and gloves, which the GP then labelled chains (docs/FEATURES.md, fourth session)
-    relief_sigmas: float = Field(0.0, ge=0, description="come back above this x the plane cells' sigma; 0 = off")
+    # low relief (refined): cells the planes took that rise above the plane's own scatter (relief.py): chains,
+    # cloth and plates on the table. A group reaching a tall object's foot stays with the table (it cut
+    # fragments off pipe joints and gloves that the GP labelled chains: docs/FEATURES.md, fourth session)
+    relief_sigmas: float = Field(4.0, ge=0, description="come back above this x the plane cells' sigma; 0 = off")
     relief_min_m: float = Field(0.002, ge=0, description="... and at least this high")
     relief_tall_m: float = Field(0.025, gt=0, description="... and touch no cell higher than this above the plane")
     relief_min_cells: int = Field(3, ge=1, description="... in 8-connected groups of at least this many cells")
@@ -203,6 +205,12 @@ class SegmenterConfig(BaseModel):
     def low_relief(cls, **kw) -> SegmenterConfig:
         """The refined method with the low-relief stage on (chains, cloth and plates lying on the table)."""
         return cls(**(LOW_RELIEF | kw))
+
+    @classmethod
+    def without_relief(cls, **kw) -> SegmenterConfig:
+        """The refined method as before the low-relief stage: the planes keep every cell within their inlier
+        distance."""
+        return cls(**(NO_RELIEF | kw))
 
 
 class Clock:

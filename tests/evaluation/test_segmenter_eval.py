@@ -71,20 +71,20 @@ def test_bench_smoke():
     assert all(r["median ms"] > 0 for r in fig["rows"])
 
 
-def test_cli_relief_flag_turns_the_low_relief_stage_on_for_refined_only(monkeypatch, tmp_path):
+def test_cli_relief_flag_turns_the_low_relief_stage_off(monkeypatch, tmp_path):
     from typer.testing import CliRunner
 
     import evaluation.segmentation as seg
     from evaluation.cli import app
-    from services.segmenter.core import LOW_RELIEF
+    from services.segmenter.core import LOW_RELIEF, NO_RELIEF
 
     seen = []
     monkeypatch.setattr(seg, "evaluate_segmentation", lambda d, cfg, out, mf: seen.append(cfg) or {})
     monkeypatch.setattr(seg, "print_results", lambda results: None)
     args = ["segmentation", str(tmp_path), "--methods", "refined,paper", "--out", str(tmp_path)]
     assert CliRunner().invoke(app, args).exit_code == 0
-    assert CliRunner().invoke(app, args + ["--relief"]).exit_code == 0
-    plain, paper, relief, paper2 = seen
-    assert plain.relief_sigmas == 0 and not plain.support_keep_layers
+    assert CliRunner().invoke(app, args + ["--no-relief"]).exit_code == 0
+    relief, paper, plain, paper2 = seen
     assert relief.relief_sigmas == LOW_RELIEF["relief_sigmas"] and relief.support_keep_layers
-    assert paper2.relief_sigmas == 0 and paper2.method == "paper"
+    assert plain.relief_sigmas == NO_RELIEF["relief_sigmas"] and not plain.support_keep_layers
+    assert paper.method == paper2.method == "paper"  # the paper method has no relief stage either way

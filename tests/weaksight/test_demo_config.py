@@ -38,7 +38,8 @@ def test_low_relief_switch_reaches_the_segmenter_config() -> None:
     from services.segmenter.node import SegmenterNodeConfig
     from weaksight.demo.flow import low_relief_sets
 
-    args = low_relief_sets()
-    cfg = SegmenterNodeConfig(**parse_overrides(args[1::2]))
-    assert cfg.segmenter == SegmenterConfig.low_relief() != SegmenterConfig()
-    assert load_demo_config(None, parse_overrides(["segmenter_low_relief=true"])).segmenter_low_relief
+    for on, want in ((True, SegmenterConfig.low_relief()), (False, SegmenterConfig.without_relief())):
+        cfg = SegmenterNodeConfig(**parse_overrides(low_relief_sets(on)[1::2]))
+        assert cfg.segmenter == want
+    assert SegmenterConfig.low_relief() != SegmenterConfig.without_relief()
+    assert not load_demo_config(None, parse_overrides(["segmenter_low_relief=false"])).segmenter_low_relief

@@ -69,7 +69,7 @@ class DemoConfig(BaseModel):
     test_replay_fps: float = Field(10.0, gt=0)
     device: str = "cpu"
     segmenter_low_relief: bool = Field(
-        False, description="the refined segmenter's low-relief stage (chains, cloth, plates on the table)"
+        True, description="the refined segmenter's low-relief stage (chains, cloth, plates on the table)"
     )
     track_fusion: bool = Field(
         True, description="the recognizer (and the scored baseline) fuse each object's views over the video"

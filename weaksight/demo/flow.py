@@ -58,11 +58,12 @@ def service_of(name: str) -> str:
     return name.split("-")[0]
 
 
-def low_relief_sets() -> list[str]:
-    """A segmenter service's `--set` arguments for the refined method's low-relief stage."""
-    from services.segmenter.core import LOW_RELIEF
+def low_relief_sets(on: bool) -> list[str]:
+    """A segmenter service's `--set` arguments turning the refined method's low-relief stage on or off."""
+    from services.segmenter.core import LOW_RELIEF, NO_RELIEF
 
-    return [a for k, v in LOW_RELIEF.items() for a in ("--set", f"segmenter.{k}={json.dumps(v)}")]
+    settings = LOW_RELIEF if on else NO_RELIEF
+    return [a for k, v in settings.items() for a in ("--set", f"segmenter.{k}={json.dumps(v)}")]
 
 
 class StepFailed(RuntimeError):
@@ -382,7 +383,7 @@ class Demo:
         pub = self.out / "trainer" / "registry" / "signing.pub"
         trust = ["--set", "model_trust.trusted_keys=" + json.dumps([str(pub)])]
         # both segmenters alike: the model is trained on proposals cut the way it will see them live
-        relief = low_relief_sets() if c.segmenter_low_relief else []
+        relief = low_relief_sets(c.segmenter_low_relief)
         sets = {
             # the training ingest: every recorded frame of the training camera is segmented, whatever the
             # machine's load; frames wait (in memory, then spilled to disk) instead of being skipped

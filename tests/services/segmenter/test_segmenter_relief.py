@@ -41,7 +41,8 @@ def ious(gt: np.ndarray, pred: np.ndarray) -> list[tuple[float, int]]:
 
 def test_chain_on_a_table_is_one_proposal(chain_scene):
     frame, gt = chain_scene
-    pset = Segmenter(SegmenterConfig.low_relief(time_budget_ms=1e6)).process(frame)
+    assert SegmenterConfig() == SegmenterConfig.low_relief()  # the refined default
+    pset = Segmenter(SegmenterConfig(time_budget_ms=1e6)).process(frame)
     pred = labels_from_proposals(pset)
     (chain_iou, chain_parts), (box_iou, _) = ious(gt, pred)
     assert chain_iou > 0.7 and chain_parts == 1
@@ -50,9 +51,9 @@ def test_chain_on_a_table_is_one_proposal(chain_scene):
 
 
 def test_without_relief_the_plane_takes_the_chain(chain_scene):
-    """The default refined method leaves low relief to the plane (the stage is opt-in: SegmenterConfig.low_relief)."""
+    """Without the stage (SegmenterConfig.without_relief) the plane takes the chain."""
     frame, gt = chain_scene
-    pred = labels_from_proposals(Segmenter(SegmenterConfig(time_budget_ms=1e6)).process(frame))
+    pred = labels_from_proposals(Segmenter(SegmenterConfig.without_relief(time_budget_ms=1e6)).process(frame))
     (chain_iou, _), (box_iou, _) = ious(gt, pred)
     assert chain_iou < 0.5 and box_iou > 0.85
 
