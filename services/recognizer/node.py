@@ -44,6 +44,8 @@ from common.messages import (
     FeatureRequest,
     ModelAnnouncement,
     ProposalSet,
+    RegistryRecord,
+    RegistryVersion,
     SemanticResult,
     WeightsChunk,
     WeightsChunkRequest,
@@ -67,6 +69,12 @@ class RecognizerNodeConfig(ServiceConfig):
     follow_announcements: bool = Field(True, description="hot-swap to models the trainer announces")
     fetch_deployed_on_start: bool = Field(
         True, description="ask the registry for its deployed model at start"
+    )
+    deployed_check_s: float = Field(
+        10.0,
+        ge=0,
+        description="ask the registry this often which model it deployed; a change no announcement brought is "
+        "followed (0 = only at start)",
     )
     fetch_timeout_s: float = Field(30.0, gt=0, description="per chunk query")
     model_trust: ModelTrust = Field(
@@ -96,6 +104,13 @@ class RecognizerNode(Service):
             WeightsChunk,
             doc="the announced fetch_key; 'deployed' at start",
         ),
+        Queries(
+            "model_registry_api",
+            RegistryVersion,
+            RegistryRecord,
+            verb=("show",),
+            doc="the deployed version, every deployed_check_s",
+        ),
     )
 
     def __init__(self, bus: Bus, config: RecognizerNodeConfig, core: Recognizer | None = None):
@@ -110,6 +125,7 @@ class RecognizerNode(Service):
         self.swap_log: list[dict[str, Any]] = []
         self.max_frame_ms = 0.0
         self.registry = RegistryClient(bus, config.fetch_timeout_s)  # weights download
+        self._registry_deployed: str | None = None  # the registry's deployed version as last heard
         self.model_verifier = config.model_trust.verifier(bus.keys.prefix)
 
     # --- setup ---------------------------------------------------------------------------------------
@@ -235,15 +251,41 @@ class RecognizerNode(Service):
         slot = self.core.load_slot(blob, version=record.version or None)
         self._remember(slot)
         self.core.stage(slot)
+        self._registry_deployed = record.version or None
         self.log.info("staged the registry's deployed model %s", slot.version)
+
+    def _check_deployed(self) -> None:
+        """Follow the registry's deployed version when it changed and no announcement said so: an announcement
+        is sent once, and a link that dropped while a loaded machine stalled past the lease loses it. Only a
+        change is followed, so a rollback asked of this recognizer alone is not undone."""
+        try:
+            version = self.registry.show("deployed").version
+        except BusError as e:  # no registry, or nothing deployed yet
+            self.log.debug("deployed check: %s", e)
+            return
+        if version != self._registry_deployed:
+            self._registry_deployed = version
+            if version != self.core.active.version:
+                self.count("deploys_caught_up")
+                self.log.info(
+                    "the registry deployed %s without an announcement reaching us: following", version
+                )
+                self._fetch(version, "deploy", {})
 
     def _announcement_loop(self) -> None:
         if self.config.fetch_deployed_on_start:
             with self.handling("fetch deployed"):
                 self._fetch_deployed()
+        next_check = time.monotonic() + self.config.deployed_check_s
         while self.running:
             ann = self.announcements.recv(0.2)
+            if ann is None and self.config.deployed_check_s > 0 and time.monotonic() >= next_check:
+                next_check = time.monotonic() + self.config.deployed_check_s
+                with self.handling("deployed check"):
+                    self._check_deployed()
             if ann is not None:
+                if ann.action == "deploy" and ann.version:
+                    self._registry_deployed = ann.version
                 refusal = self.model_verifier.screen(ann, self.keys.model_fetch(ann.version or "deployed"))
                 if refusal and ann.action != "registered":
                     self._refuse(f"model_announce: {refusal}")

@@ -37,12 +37,20 @@ import numpy as np
 import typer
 from rich.console import Console
 
-from common.bus import BusConfig, Delivery, ZenohBus
+from common.bus import BusConfig, BusError, Delivery, ZenohBus
 from common.categories import CATEGORIES
 from common.config import ConfigError, parse_overrides
 from common.dataset import VideoReader, find_videos
 from common.masks import rle_decode
-from common.messages import ModelAnnouncement, ProposalSet, SemanticResult, ServiceStatus, TrainProgress
+from common.messages import (
+    ModelAnnouncement,
+    ModelInfo,
+    ProposalSet,
+    SemanticResult,
+    ServiceStatus,
+    TrainProgress,
+)
+from common.protocols.registry import RegistryClient
 from evaluation.truth import ProposalTruth, proposal_truth
 from weaksight.demo.config import DemoConfig, load_demo_config
 
@@ -702,11 +710,19 @@ class Demo:
                     "job_id"
                 ]
 
-            def deployed() -> ModelAnnouncement | None:
+            registry = RegistryClient(self.bus, timeout=10.0)
+
+            def deployed() -> ModelAnnouncement | ModelInfo | None:
                 for a in cap.items:
                     if a.action == "deploy" and a.job_id == self.job_id:
                         return a
-                return None
+                # the registry's word too: an announcement lost while a link was down (a loaded machine
+                # stalled past the lease) must not leave the demo waiting for the whole timeout
+                try:
+                    info = registry.show("deployed")
+                except BusError:  # a ProtocolError too: no registry answer yet
+                    return None
+                return info if info.job_id == self.job_id else None
 
             ann = wait_until(deployed, c.timeout_s, f"the trainer to finish job {self.job_id}", poll=1.0)
         finally:

@@ -233,6 +233,49 @@ def test_fetch_from_the_trainers_registry_server(net: MemoryNetwork, tmp_path) -
         time.sleep(0.3)
 
 
+def test_a_deploy_whose_announcement_was_lost_is_caught_up_from_the_registry(
+    net: MemoryNetwork, tmp_path
+) -> None:
+    """The registry deploys a version and no announcement arrives (a link down under load): the periodic check
+    follows it; a rollback asked of this recognizer alone is not undone by the next checks."""
+    tnode = pytest.importorskip("services.trainer.node")
+    treg = pytest.importorskip("services.trainer.registry")
+    from common.model.checkpoint import save_checkpoint
+
+    reg = treg.ModelRegistry(tmp_path / "reg")
+    versions = []
+    for i, classes in enumerate((["x", "y"], ["x", "y", "z"])):
+        save_checkpoint(build_model("lite", classes), tmp_path / f"m{i}.pt", {"kind": "finetune"})
+        versions.append(
+            reg.register(tmp_path / f"m{i}.pt", treg.ModelRecord(version="", arch="lite", classes=classes))
+        )
+    reg.promote(versions[0].version)
+    tnode.RegistryServer(MemoryBus(network=net), reg, chunk_bytes=50_000)
+    node = start_node(
+        net,
+        fetch_deployed_on_start=True,
+        deployed_check_s=0.2,
+        model_trust={"trusted_keys": [str(tmp_path / "reg" / "signing.pub")]},
+    )
+
+    def running(version: str) -> bool:
+        node.core._current()  # a staged model becomes active at the next frame
+        return node.core.active.version == version
+
+    try:
+        wait_until(lambda: running(versions[0].version), 10, what="the deployed model at start")
+        reg.promote(versions[1].version)  # deployed, never announced
+        wait_until(lambda: running(versions[1].version), 20, what="the unannounced deploy followed")
+        assert node.counters.get("deploys_caught_up") == 1
+        node._on_rollback({})  # this recognizer only: the registry still says versions[1]
+        assert running(versions[0].version)
+        time.sleep(1.0)  # five more checks
+        assert running(versions[0].version) and node.counters.get("deploys_caught_up") == 1
+    finally:
+        node.stop()
+        time.sleep(0.3)
+
+
 def test_untrusted_models_are_counted_and_never_loaded(net: MemoryNetwork) -> None:
     """What an attacker on the bus tries: weights from its own key, unsigned or self-signed announcements,
     other bytes than the signed ones, a control deploy of an unsigned record. Nothing is loaded; each is
