@@ -126,6 +126,7 @@ class RecognizerNode(Service):
         self.max_frame_ms = 0.0
         self.registry = RegistryClient(bus, config.fetch_timeout_s)  # weights download
         self._registry_deployed: str | None = None  # the registry's deployed version as last heard
+        self._deployed_known = False  # a first check only learns it (unless the start fetch already did)
         self.model_verifier = config.model_trust.verifier(bus.keys.prefix)
 
     # --- setup ---------------------------------------------------------------------------------------
@@ -238,6 +239,7 @@ class RecognizerNode(Service):
 
     def _fetch_deployed(self) -> None:
         """At start: adopt the registry's deployed model when a registry answers (else keep the default)."""
+        self._deployed_known = True  # from now on every deployed version the checks see is followed
         try:
             blob, record = self.registry.fetch_bytes(self.keys.model_fetch("deployed"))
         except BusError as e:
@@ -263,7 +265,11 @@ class RecognizerNode(Service):
         except BusError as e:  # no registry, or nothing deployed yet
             self.log.debug("deployed check: %s", e)
             return
-        if version != self._registry_deployed:
+        if (
+            not self._deployed_known
+        ):  # fetch_deployed_on_start off: what is deployed now is not ours to follow
+            self._deployed_known, self._registry_deployed = True, version
+        elif version != self._registry_deployed:
             self._registry_deployed = version
             if version != self.core.active.version:
                 self.count("deploys_caught_up")
@@ -276,16 +282,16 @@ class RecognizerNode(Service):
         if self.config.fetch_deployed_on_start:
             with self.handling("fetch deployed"):
                 self._fetch_deployed()
-        next_check = time.monotonic() + self.config.deployed_check_s
+        next_check = time.monotonic()  # the first check at once
         while self.running:
             ann = self.announcements.recv(0.2)
             if ann is None and self.config.deployed_check_s > 0 and time.monotonic() >= next_check:
-                next_check = time.monotonic() + self.config.deployed_check_s
+                next_check = time.monotonic()  # the first check at once
                 with self.handling("deployed check"):
                     self._check_deployed()
             if ann is not None:
                 if ann.action == "deploy" and ann.version:
-                    self._registry_deployed = ann.version
+                    self._deployed_known, self._registry_deployed = True, ann.version
                 refusal = self.model_verifier.screen(ann, self.keys.model_fetch(ann.version or "deployed"))
                 if refusal and ann.action != "registered":
                     self._refuse(f"model_announce: {refusal}")
