@@ -286,16 +286,16 @@ class RecognizerNode(Service):
         while self.running:
             ann = self.announcements.recv(0.2)
             if ann is None and self.config.deployed_check_s > 0 and time.monotonic() >= next_check:
-                next_check = time.monotonic()  # the first check at once
+                next_check = time.monotonic() + self.config.deployed_check_s
                 with self.handling("deployed check"):
                     self._check_deployed()
             if ann is not None:
-                if ann.action == "deploy" and ann.version:
-                    self._deployed_known, self._registry_deployed = True, ann.version
                 refusal = self.model_verifier.screen(ann, self.keys.model_fetch(ann.version or "deployed"))
                 if refusal and ann.action != "registered":
                     self._refuse(f"model_announce: {refusal}")
                     continue
+                if ann.action == "deploy" and ann.version:  # a trusted announcement: the registry's word
+                    self._deployed_known, self._registry_deployed = True, ann.version
             else:
                 try:
                     job = self._jobs.get_nowait()

@@ -276,6 +276,20 @@ def test_a_deploy_whose_announcement_was_lost_is_caught_up_from_the_registry(
         time.sleep(0.3)
 
 
+def test_the_deployed_check_asks_the_registry_once_per_interval(net: MemoryNetwork) -> None:
+    node = start_node(net, deployed_check_s=0.5)  # no registry on this bus: every check fails fast
+    calls: list[float] = []
+    show = node.registry.show
+    node.registry.show = lambda version: calls.append(time.monotonic()) or show(version)
+    try:
+        time.sleep(2.0)
+    finally:
+        node.stop()
+        time.sleep(0.3)
+    # not at every 0.2 s wake-up of the announcement loop: at most one check per 0.5 s
+    assert 1 <= len(calls) <= 5 and all(np.diff(calls) >= 0.45), calls
+
+
 def test_untrusted_models_are_counted_and_never_loaded(net: MemoryNetwork) -> None:
     """What an attacker on the bus tries: weights from its own key, unsigned or self-signed announcements,
     other bytes than the signed ones, a control deploy of an unsigned record. Nothing is loaded; each is
