@@ -135,6 +135,14 @@ DEFAULT_MAX_GAP_FRAMES = 30  # a live track not seen for this many frames is for
 FUSION_RADIUS_M = 0.05
 
 
+def _check_track_args(radius: float, max_gap_frames: int) -> tuple[float, int]:
+    if not radius > 0:
+        raise ValueError(f"radius: must be > 0 metres, got {radius}")
+    if max_gap_frames < 1:
+        raise ValueError(f"max_gap_frames: must be >= 1, got {max_gap_frames}")
+    return radius, max_gap_frames
+
+
 class TrackMemory:
     """Online tracks of one live stream: each frame's proposals are linked as they arrive (causal).
 
@@ -145,11 +153,7 @@ class TrackMemory:
     """
 
     def __init__(self, radius: float = DEFAULT_RADIUS_M, max_gap_frames: int = DEFAULT_MAX_GAP_FRAMES):
-        if not radius > 0:
-            raise ValueError(f"radius: must be > 0 metres, got {radius}")
-        if max_gap_frames < 1:
-            raise ValueError(f"max_gap_frames: must be >= 1, got {max_gap_frames}")
-        self.radius, self.max_gap_frames = radius, max_gap_frames
+        self.radius, self.max_gap_frames = _check_track_args(radius, max_gap_frames)
         self.reset()
 
     def reset(self) -> None:
@@ -219,8 +223,7 @@ class StreamTracks:
     """
 
     def __init__(self, radius: float = DEFAULT_RADIUS_M, max_gap_frames: int = DEFAULT_MAX_GAP_FRAMES):
-        TrackMemory(radius, max_gap_frames)  # validates the arguments
-        self.radius, self.max_gap_frames = radius, max_gap_frames
+        self.radius, self.max_gap_frames = _check_track_args(radius, max_gap_frames)
         self.streams: dict[str, tuple[object, TrackMemory]] = {}
 
     def update(

@@ -26,12 +26,12 @@ if TYPE_CHECKING:
     from weaksight.demo.flow import Demo
 
 
-def baseline_predictions(
-    demo: Demo, rec: Any, feats_test: dict[tuple[str, int], np.ndarray], fuse: bool
-) -> dict[tuple[str, int], tuple[dict[int, str], dict[int, float]]]:
-    """The linear SVM on manual labels, applied to every test proposal (pretrained-net features); with `fuse`
-    its per-class margins are averaged over each object's views, as the live recognizer fuses its own."""
-    from evaluation.curve import class_score_predictions
+def baseline_margins(
+    demo: Demo, rec: Any, feats_test: dict[tuple[str, int], np.ndarray]
+) -> dict[tuple[str, int], np.ndarray]:
+    """The linear SVM on manual labels, applied to every test proposal (pretrained-net features): its
+    per-class margins per frame (`evaluation.curve.class_score_predictions` turns them into predictions,
+    fused over each object's views as the live recognizer fuses its own, or frame by frame)."""
     from services.labeler.baseline import LinearSVMBaseline
 
     man = demo.manual_crops
@@ -42,8 +42,7 @@ def baseline_predictions(
     net = rec.active.model
     svm = LinearSVMBaseline(len(CATEGORIES), block_dims=(net.rgb.feature_dim, net.depth.feature_dim))
     svm.fit(xm.astype(np.float32), ym)
-    margins = {k: svm.decision_function(f) for k, f in feats_test.items()}
-    return class_score_predictions(demo.test_sets, margins, fuse)
+    return {k: svm.decision_function(f) for k, f in feats_test.items()}
 
 
 def ours_predictions(
@@ -306,7 +305,7 @@ def announce(what: str) -> float:
 
 
 def score_and_report(demo: Demo) -> None:
-    from evaluation.curve import score_systems, test_features
+    from evaluation.curve import class_score_predictions, score_systems, test_features
     from evaluation.scoring import GroundTruthCache
     from services.recognizer.core import Recognizer, RecognizerConfig
 
@@ -319,13 +318,14 @@ def score_and_report(demo: Demo) -> None:
     t = announce("features of the test proposals (pretrained nets) for the SVM baseline and the curve")
     rec_pre = Recognizer(RecognizerConfig(checkpoint=str(demo.pretrained), device=c.device, label_map=False))
     feats_test = test_features(rec_pre, demo.test_sets)
+    margins = baseline_margins(demo, rec_pre, feats_test)
     preds = {
         "ours": ours_predictions(demo.semantic),
-        "baseline": baseline_predictions(demo, rec_pre, feats_test, c.track_fusion),
+        "baseline": class_score_predictions(demo.test_sets, margins, c.track_fusion),
     }
     if c.track_fusion:  # what temporal fusion adds to each system: both also scored frame by frame
         preds["ours_per_frame"] = ours_predictions(demo.semantic, per_frame=True)
-        preds["baseline_per_frame"] = baseline_predictions(demo, rec_pre, feats_test, False)
+        preds["baseline_per_frame"] = class_score_predictions(demo.test_sets, margins, False)
     t = announce("scoring weaksight and the SVM baseline (bootstrap over test objects)")
     scores = score_systems(demo.test_sets, preds, gt, c.bootstrap_replicates, c.seed)
     ours, base = scores["ours"], scores["baseline"]
