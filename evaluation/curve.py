@@ -228,21 +228,19 @@ def fit_and_propagate(
     multi-class `rule` over its probabilities and, with `tracks` ({proposal_id: track id}, the labeler's
     object tracks), one decision per track (a track holding a manual label takes its category); then every
     other proposal gets the category whose probability is >= tau (only its video's declared category under
-    controlled capture). Returns (gpc, {proposal_id: GP label}, precision / share against truth)."""
+    controlled capture), refitted on the surest decisions as the labeler does (LabelerSettings.refit_*). Returns (gpc, {proposal_id: GP label}, precision / share against truth)."""
     from services.labeler.core import LabelerSettings
     from services.labeler.gpc import OneVsRestGPC
-    from services.labeler.propagation import decision_probs, propagate
+    from services.labeler.propagation import confident_seeds, decision_probs, propagate
     from services.labeler.propagation_run import gpc_config
 
     C = len(CATEGORIES)
+    settings = LabelerSettings()
     row = {pid: i for i, pid in enumerate(ids)}
     m_ids = [p for p in manual if p in row]
     y = np.array([CATEGORIES.index(manual[p]) for p in m_ids], np.int64)
-    gpc = OneVsRestGPC(C, dims, config=gpc_config(LabelerSettings()))
-    gpc.fit(X[[row[p] for p in m_ids]], y, optimize=True)
     chosen = set(m_ids)
     pool = [i for i, pid in enumerate(ids) if pid not in chosen]
-    P_pool = gpc.predict_proba(X[pool]) if pool else np.zeros((0, C))
     allowed = None
     if captures:
         allowed = np.ones((len(pool), C), bool)
@@ -251,15 +249,36 @@ def fit_and_propagate(
             if cat is not None:
                 allowed[k] = False
                 allowed[k, CATEGORIES.index(cat)] = True
+    X_train = X[[row[p] for p in m_ids]]
+    groups = None
     if tracks:
-        from services.labeler.tracks import tracked_decision_probs
+        g = np.array([tracks.get(ids[i], -1) for i in pool], np.int64)
+        g[g < 0] = g.max(initial=-1) + 1 + np.arange(int((g < 0).sum()))
+        groups = g
 
-        P_train = gpc.predict_proba(X[[row[p] for p in m_ids]])
-        targets = [ids[i] for i in pool]
-        P_dec, _ = tracked_decision_probs(tracks, P_pool, targets, P_train, y, m_ids, allowed, rule)
-    else:
-        P_dec = decision_probs(P_pool, rule, allowed)  # type: ignore[arg-type]
-    res = propagate(P_dec, tau=tau)
+    def fit_decide(Xf: np.ndarray, yf: np.ndarray) -> tuple[Any, Any]:
+        gpc = OneVsRestGPC(C, dims, config=gpc_config(settings))
+        gpc.fit(Xf, yf, optimize=True)
+        P_pool = gpc.predict_proba(X[pool]) if pool else np.zeros((0, C))
+        if tracks:
+            from services.labeler.tracks import tracked_decision_probs
+
+            targets = [ids[i] for i in pool]
+            P_train = gpc.predict_proba(X_train)
+            P_dec, _ = tracked_decision_probs(tracks, P_pool, targets, P_train, y, m_ids, allowed, rule)
+        else:
+            P_dec = decision_probs(P_pool, rule, allowed)  # type: ignore[arg-type]
+        return gpc, propagate(P_dec, tau=tau)
+
+    gpc, res = fit_decide(X_train, y)
+    seeds_used = 0
+    for _ in range(settings.refit_rounds):  # the labeler's refit (services.labeler.propagation)
+        pick = confident_seeds(res, groups, settings.refit_min_prob, settings.refit_per_class)
+        if not len(pick):
+            break
+        seeds_used = len(pick)
+        rows = np.array(pool, np.int64)[pick]
+        gpc, res = fit_decide(np.concatenate([X_train, X[rows]]), np.concatenate([y, res.labels[pick]]))
     gp = {ids[pool[k]]: CATEGORIES[int(lab)] for k, lab in enumerate(res.labels) if lab >= 0}
     correct = sum(1 for pid, c in gp.items() if (truth.get(pid) or [None])[0] == c)
     prop = {
@@ -272,6 +291,7 @@ def fit_and_propagate(
         "tau": tau,
         "rule": rule,
         "tracks": bool(tracks),
+        "refit_seeds": seeds_used,
     }
     return gpc, gp, prop
 

@@ -42,11 +42,11 @@ from services.labeler.features import (
     features_for_sets,
 )
 from services.labeler.params import ListQuery
-from services.labeler.propagation import REASONS
+from services.labeler.propagation import REASONS, REFIT_MIN_PROB, REFIT_PER_CLASS
 from services.labeler.propagation_run import TRAIN_SOURCES
 from services.labeler.queue import DEFAULT_LEASE_S, JobQueue
 from services.labeler.store import IngestResult, LabelerError, ProposalStore
-from services.labeler.tracks import DEFAULT_RADIUS_M, PoseStore
+from services.labeler.tracks import DEFAULT_RADIUS_M, PoseStore, proposal_tracks
 
 log = logging.getLogger("weaksight.labeler")
 DEFAULT_TAU = 0.7  # tau: the paper's propagation threshold
@@ -83,6 +83,11 @@ class LabelerSettings:
     rule: str = "exclusive"
     tracks: bool = True  # decide per object track (same object across frames, by world centroid)
     track_radius_m: float = DEFAULT_RADIUS_M
+    # refit (propagation.py): fit again on the people's labels plus the surest decisions, one view per track;
+    # 0 = the paper's single fit
+    refit_rounds: int = 1
+    refit_min_prob: float = REFIT_MIN_PROB
+    refit_per_class: int = REFIT_PER_CLASS
 
 
 class Labeler:
@@ -263,13 +268,27 @@ class Labeler:
             raise LabelerError(
                 "propagate: no features stored yet (connect a recognizer or compute features first)"
             )
+        track_of = proposal_tracks(self.store, self.poses, s.track_radius_m) if s.tracks else None
+
+        def fit_and_decide(fitted: run.Fitted) -> tuple[run.Predictions, Any, dict[str, Any] | None]:
+            pred = run.predict(self.store, fm, fitted, s, progress)
+            result, track_info = run.decide(
+                self.store, pred, tau, s.policy, controlled, poses=self.poses, train=fitted.train,
+                rule=s.rule, tracks=s.tracks, radius=s.track_radius_m, track_of=track_of,
+            )  # fmt: skip
+            return pred, result, track_info
+
         fitted = run.fit(self.store, fm, s)
+        pred, result, track_info = fit_and_decide(fitted)
+        refits = []
+        for _ in range(s.refit_rounds):  # again on the people's labels and the surest decisions just made
+            seeds = run.refit_seeds(pred, result, track_of[0] if track_of else None, s)
+            if not len(seeds.rows):
+                break
+            refits.append({"seeds": len(seeds.rows), "assigned_before": int(result.assigned.sum())})
+            fitted = run.fit(self.store, fm, s, seeds)
+            pred, result, track_info = fit_and_decide(fitted)
         run.save_gp(self.root / "gp", fitted)
-        pred = run.predict(self.store, fm, fitted, s, progress)
-        result, track_info = run.decide(
-            self.store, pred, tau, s.policy, controlled, poses=self.poses, train=fitted.train,
-            rule=s.rule, tracks=s.tracks, radius=s.track_radius_m,
-        )  # fmt: skip
         run_id = uuid.uuid4().hex
         changes = run.record_labels(self.store, pred.ids, result, fitted.gp_model_id, run_id)
         if changes.event_id is not None:
@@ -281,6 +300,7 @@ class Labeler:
                 "gp_model_id": fitted.gp_model_id,
                 "feature_model": fm.model_version,
                 "n_train": int(len(fitted.train.y)),
+                "refits": refits,
                 "controlled": controlled,
                 "rule": s.rule,
                 "tracks": track_info,

@@ -30,6 +30,12 @@ each optional, turn the binary outputs into the probabilities the rule above thr
 * tracks (`track_probs`): the proposals of one physical object across a video's frames (common/tracks.py)
   share one decision, made on the mean of their probabilities: a view the GP misreads is outvoted by the
   others. A track holding a person's label (all of one category) takes that category with probability 1.
+
+Refit (`confident_seeds`, beyond the paper): with ~5 labels per category the GP only reaches the nearest
+neighbours of the labelled objects (mostly their own tracks). Its most confident decisions of one run, one
+view per object track and at least ``REFIT_MIN_PROB``, are added to the people's labels as training points
+of a second fit, whose decisions replace the first's; the people's labels stay the only anchors of their
+tracks, and every run starts again from the people's labels only.
 """
 
 from __future__ import annotations
@@ -47,6 +53,10 @@ Rule = Literal["ovr", "exclusive"]
 RULES = ("ovr", "exclusive")
 ODDS_CLIP = 1e-6  # probabilities are clipped to [ODDS_CLIP, 1 - ODDS_CLIP] before taking odds
 REASONS = ("assigned", "below_tau", "ambiguous_rejected", "tie")
+# refit seeds: a decision at least this sure (well above tau) of a view of a track no seed holds yet, at most
+# REFIT_PER_CLASS per category, the surest first
+REFIT_MIN_PROB = 0.9
+REFIT_PER_CLASS = 30
 
 
 @dataclass(frozen=True)
@@ -247,6 +257,38 @@ def decision_probs(
         if allowed is not None:
             P = np.where(allowed, P, 0.0).astype(np.float32)
     return P
+
+
+def confident_seeds(
+    result: PropagationResult,
+    groups: np.ndarray | None = None,
+    min_prob: float = REFIT_MIN_PROB,
+    per_class: int = REFIT_PER_CLASS,
+) -> np.ndarray:
+    """Rows of `result` to refit the GP on (see the module docstring): assigned, confidence >= `min_prob`, at
+    most one per group (groups (N,) int: object tracks; None: every row its own), at most `per_class` per
+    category, the most confident first. Returns the row indices, ascending."""
+    n = len(result)
+    if not 0.0 < min_prob <= 1.0:
+        raise ValueError(f"min_prob: must be in (0, 1], got {min_prob}")
+    if per_class < 0:
+        raise ValueError(f"per_class: must be >= 0, got {per_class}")
+    g = np.arange(n) if groups is None else np.asarray(groups, np.int64)
+    if g.shape != (n,):
+        raise ValueError(f"groups: expected shape ({n},), got {g.shape}")
+    ok = np.flatnonzero(result.assigned & (result.confidence >= min_prob))
+    ok = ok[np.argsort(-result.confidence[ok], kind="stable")]
+    taken: set[int] = set()
+    count: dict[int, int] = {}
+    out = []
+    for i in ok:
+        c, t = int(result.labels[i]), int(g[i])
+        if t in taken or count.get(c, 0) >= per_class:
+            continue
+        taken.add(t)
+        count[c] = count.get(c, 0) + 1
+        out.append(int(i))
+    return np.array(sorted(out), np.int64)
 
 
 def predictive_entropy(probs: np.ndarray) -> np.ndarray:

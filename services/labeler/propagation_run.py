@@ -5,6 +5,8 @@
 2. ``predict``   every other proposal that has features: probabilities (N, C) and predictive entropy.
 3. ``decide``    a category or none per proposal: the tau rule of propagation.py, restricted by the videos'
                  capture declarations (the paper's controlled capture).
+   ``refit``     (settings.refit_rounds times) the surest decisions, one view per object track, join the
+                 people's labels as training points of a new fit (``refit_seeds``); predict and decide again.
 4. ``record_labels``  assigned -> a ``gp`` label, no longer assigned but GP-labelled before -> label removed,
                  as one undoable event; a person's label given while the GP was fitting wins.
 5. ``evaluate``  the report: GP labels per category and, where ground truth is known, precision and recall of
@@ -56,8 +58,9 @@ class TrainingSet:
 class Fitted:
     gpc: Any  # OneVsRestGPC (gpc/ loads torch, so it is imported only when a run fits)
     fit: dict[str, Any]  # what OneVsRestGPC.fit reported (log marginal likelihood, hyperparameters...)
-    train: TrainingSet
+    train: TrainingSet  # the people's labels: the anchors of their tracks, never predicted
     time_s: float
+    seeds: TrainingSet | None = None  # the GP's own surest decisions it was also fitted on (refit)
 
     @property
     def gp_model_id(self) -> str:
@@ -90,7 +93,10 @@ def gpc_config(settings: LabelerSettings) -> GPCConfig:
     )
 
 
-def fit(store: ProposalStore, fm: FeatureMatrix, settings: LabelerSettings) -> Fitted:
+def fit(
+    store: ProposalStore, fm: FeatureMatrix, settings: LabelerSettings, seeds: TrainingSet | None = None
+) -> Fitted:
+    """GPCs on the people's labels, plus `seeds` (refit) as further training points when given."""
     gpc_mod = load_gpc()
     train = training_set(store, fm)
     if len(train.rows) < 2:
@@ -103,9 +109,30 @@ def fit(store: ProposalStore, fm: FeatureMatrix, settings: LabelerSettings) -> F
         device=settings.device,
         config=gpc_config(settings),
     )
+    rows, y = train.rows, train.y
+    if seeds is not None and len(seeds.rows):
+        rows, y = np.concatenate([rows, seeds.rows]), np.concatenate([y, seeds.y])
     t = time.perf_counter()
-    info = gpc.fit(fm.get(train.rows), train.y, optimize=settings.optimize)
-    return Fitted(gpc, info, train, time.perf_counter() - t)
+    info = gpc.fit(fm.get(rows), y, optimize=settings.optimize)
+    return Fitted(gpc, info, train, time.perf_counter() - t, seeds)
+
+
+def refit_seeds(
+    pred: Predictions, result: PropagationResult, track_of: dict[str, int] | None, settings
+) -> TrainingSet:
+    """The decisions a refit trains on (propagation.confident_seeds): one view per object track."""
+    from services.labeler.propagation import confident_seeds
+
+    groups = None
+    if track_of:
+        g = np.array([track_of.get(pid, -1) for pid in pred.ids], np.int64)
+        lone = g < 0  # not in the track listing: a track of its own
+        g[lone] = g.max(initial=-1) + 1 + np.arange(int(lone.sum()))
+        groups = g
+    pick = confident_seeds(result, groups, settings.refit_min_prob, settings.refit_per_class)
+    if pred.rows is None:
+        raise LabelerError("refit: the predictions carry no feature rows")
+    return TrainingSet(pred.rows[pick], result.labels[pick].astype(np.int64), [pred.ids[i] for i in pick])
 
 
 def save_gp(folder: Path, fitted: Fitted) -> Path:
@@ -138,6 +165,7 @@ class Predictions:
     entropy: np.ndarray  # (N,) predictive entropy (nats), the active-learning score
     time_s: float
     train_probs: np.ndarray | None = None  # (M, C) the training examples' own probabilities (track anchors)
+    rows: np.ndarray | None = None  # (N,) feature rows of `ids`
 
 
 def predict(
@@ -157,7 +185,7 @@ def predict(
     P = P_all[rows[has]]
     dt = time.perf_counter() - t
     ent = predictive_entropy(P) if len(P) else np.zeros(0)
-    return Predictions(ids, P, ent, dt, P_all[fitted.train.rows])
+    return Predictions(ids, P, ent, dt, P_all[fitted.train.rows], rows[has])
 
 
 # --- 3. decide ------------------------------------------------------------------------------------------
@@ -188,6 +216,7 @@ def decide(
     rule: str = "ovr",
     tracks: bool = False,
     radius: float | None = None,
+    track_of: tuple[dict[str, int], int] | None = None,
 ) -> tuple[PropagationResult, dict[str, Any] | None]:
     """A category (or none) for every predicted proposal, and a summary of the object tracks used (None
     without). With ``controlled``, a proposal of a video declared as captured with one category may only get
@@ -202,7 +231,7 @@ def decide(
     if tracks and poses is not None and train is not None and pred.train_probs is not None:
         probs, info = decision_probs_for(
             store, poses, pred.probs, pred.ids, pred.train_probs, train.y, train.ids, allowed,
-            rule=rule, tracks=True, radius=DEFAULT_RADIUS_M if radius is None else radius,
+            rule=rule, tracks=True, radius=DEFAULT_RADIUS_M if radius is None else radius, track_of=track_of,
         )  # fmt: skip
     else:
         probs = decision_probs(pred.probs, rule, allowed)  # type: ignore[arg-type]

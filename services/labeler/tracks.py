@@ -105,16 +105,17 @@ def decision_probs_for(
     rule: str = "exclusive",
     tracks: bool = True,
     radius: float = DEFAULT_RADIUS_M,
+    track_of: tuple[dict[str, int], int] | None = None,
 ) -> tuple[np.ndarray, dict[str, Any] | None]:
     """The probabilities the labeler thresholds at tau for the target proposals (propagation.decision_probs):
     the multi-class rule, then with ``tracks`` the mean along each object track, where a track holding
     people's labels (train_ids, y: the GP's training set) takes their category. Returns them and a summary of
-    the tracks (None without)."""
+    the tracks (None without). `track_of`: proposal_tracks' answer when the caller has it already."""
     from services.labeler.propagation import decision_probs
 
     if not tracks:
         return decision_probs(P, rule, allowed), None  # type: ignore[arg-type]
-    track_of, n_pose = proposal_tracks(store, poses, radius)
+    track_of, n_pose = track_of if track_of is not None else proposal_tracks(store, poses, radius)
     Pd, n = tracked_decision_probs(track_of, P, target_ids, P_train, y, train_ids, allowed, rule)
     total = len(target_ids) + len(train_ids)
     info = {"n_tracks": n, "mean_size": round(total / max(1, n), 2), "radius_m": radius}
