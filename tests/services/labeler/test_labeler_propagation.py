@@ -207,3 +207,29 @@ def test_decision_probs_applies_capture_then_rule_then_tracks():
     np.testing.assert_allclose(decision_probs(P, "ovr"), P)
     with pytest.raises(ValueError, match="rule"):
         decision_probs(P, "softmax")  # type: ignore[arg-type]
+
+
+def test_confident_seeds_one_per_track_surest_first_and_capped():
+    from services.labeler.propagation import confident_seeds
+
+    P = np.array(
+        [
+            [0.95, 0.0],  # 0: track 0
+            [0.97, 0.0],  # 1: track 0, surer: taken instead of row 0
+            [0.92, 0.0],  # 2: track 1
+            [0.91, 0.0],  # 3: track 2, but category 0 is full at per_class=2
+            [0.80, 0.0],  # 4: assigned at tau, below min_prob
+            [0.0, 0.99],  # 5: track 3
+            [0.5, 0.0],  # 6: not assigned
+        ],
+        np.float32,
+    )
+    res = propagate(P, 0.7)
+    groups = np.array([0, 0, 1, 2, 4, 3, 5])
+    assert confident_seeds(res, groups, min_prob=0.9, per_class=2).tolist() == [1, 2, 5]
+    assert confident_seeds(res, None, min_prob=0.9, per_class=10).tolist() == [0, 1, 2, 3, 5]
+    assert confident_seeds(res, groups, min_prob=0.9, per_class=0).tolist() == []
+    with pytest.raises(ValueError, match="groups"):
+        confident_seeds(res, groups[:3])
+    with pytest.raises(ValueError, match="min_prob"):
+        confident_seeds(res, groups, min_prob=0.0)

@@ -416,3 +416,22 @@ def test_controlled_capture_restricts_a_video_to_its_category(tmp_path):
     assert a_labels <= {captured}
     b_labels = {d["label"] for pid, d in dec.items() if videos[pid] == "vidB" and d["label"] is not None}
     assert len(b_labels) > 1  # an undeclared video still competes over every category
+
+
+def test_refit_trains_on_its_surest_decisions_but_anchors_only_peoples_labels(tmp_path):
+    from dataclasses import replace
+
+    lab, truth = fake_labeler(tmp_path)
+    manual = label_per_class(lab, truth, 2)
+    lab.settings = replace(lab.settings, refit_rounds=0)
+    once = lab.propagate(tau=0.7)
+    assert once["refits"] == []
+    lab.settings = replace(lab.settings, refit_rounds=1, refit_min_prob=0.7, refit_per_class=2)
+    rep = lab.propagate(tau=0.7)
+    (refit,) = rep["refits"]
+    assert 0 < refit["seeds"] <= 2 * len(CATEGORIES)
+    assert rep["n_train"] == len(manual)  # the seeds are the GP's, not people's labels
+    dec = lab.store.gp_decisions()
+    assert len(dec) == len(truth) - len(manual)  # the seeds are decided again like every other proposal
+    assert {r["proposal_id"] for r in lab.store.current_labels(["manual"])} == set(manual)
+    lab.close()
