@@ -240,7 +240,7 @@ def curve_cmd(
     budgets: Annotated[str, typer.Option("--budgets", help="manual labels per category")] = "1,2,5,10,20",
     iterations_scale: Annotated[
         float, typer.Option("--iterations-scale", help="fine-tune per budget, x the preset's iterations")
-    ] = 0.5,
+    ] = 1.5,
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="folder for curve.json/png (default RUN)")
     ] = None,

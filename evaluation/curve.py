@@ -37,6 +37,7 @@ from common.tracks import FUSION_RADIUS_M, StreamTracks
 from evaluation.scoring import GroundTruthCache, SystemScorer
 
 DEFAULT_BUDGETS = (1, 2, 5, 10, 20)
+DEFAULT_ITERATIONS_SCALE = 1.5
 SYSTEMS = ("weaksight", "baseline", "gpc")
 
 
@@ -47,7 +48,10 @@ class CurveConfig:
     eta: float = 1.0
     arch: str = "lite"
     preset: str = "cpu"
-    iterations_scale: float = 0.5  # of the preset's fine-tuning iterations, per budget
+    # of the preset's fine-tuning iterations, per budget. At 0.5 (120 iterations) the net had not converged and
+    # fell below the SVM it should beat from 2 labels per category on (seed 2: 23.9% vs 27.9% at 5, 26.8% vs
+    # 39.4% at 20); at 1.5 (360) 40.6% vs 27.9% and 47.8% vs 39.4%, for ~13 s more per budget
+    iterations_scale: float = DEFAULT_ITERATIONS_SCALE
     controlled: bool = False  # restrict propagation to each video's declared capture category
     seed: int = 0
     device: str = "cpu"

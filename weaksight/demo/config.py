@@ -82,7 +82,7 @@ class DemoConfig(BaseModel):
     )
     curve_budgets: list[int] = Field(default_factory=lambda: [1, 2, 5, 10, 20], description="[] = no curve")
     curve_iterations_scale: float = Field(
-        0.5, gt=0, description="the curve's fine-tune per budget, x the preset's iterations"
+        1.5, gt=0, description="the curve's fine-tune per budget, x the preset's iterations"
     )
     # --- robustness check: kill this service once mid-demo (the launcher must restart it) -----------
     kill_service: str | None = None
