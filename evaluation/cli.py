@@ -349,11 +349,21 @@ def propagation_cmd(
         str | None, typer.Option("--features", help="feature model (default: the run's last GP run)")
     ] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="write the rows here")] = None,
+    refit: Annotated[
+        int, typer.Option("--refit", help="also replay the labeler's opt-in refit this many times")
+    ] = 0,
 ) -> None:
     """GP-label precision and labelled share of each decision rule, with and without controlled capture."""
     import time
 
-    from evaluation.propagation import fit_predict, load_replay, replay_rules, to_json, truth_summary
+    from evaluation.propagation import (
+        fit_predict,
+        load_replay,
+        replay_refit,
+        replay_rules,
+        to_json,
+        truth_summary,
+    )
 
     try:
         data = load_replay(run / "labeler", run / "data", feature_model)
@@ -363,6 +373,8 @@ def propagation_cmd(
     t0 = time.perf_counter()
     P, _ = fit_predict(data)
     rows = replay_rules(data, P, tau, radius)
+    if refit:
+        rows += replay_refit(data, P, tau, radius, refit)
     info = truth_summary(data) | {"features": data.feature_model, "fit_predict_s": time.perf_counter() - t0}
     console.print(info)
     console.print(

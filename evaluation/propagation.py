@@ -238,6 +238,43 @@ def replay_rules(
     return out
 
 
+def replay_refit(
+    data: ReplayData,
+    P: np.ndarray,
+    tau: float = 0.7,
+    radius: float | None = None,
+    rounds: int = 1,
+    min_prob: float | None = None,
+    per_class: int | None = None,
+) -> list[dict[str, Any]]:
+    """The labeler's opt-in refit (services.labeler.propagation.confident_seeds) replayed from the first fit's
+    probabilities P: exclusive rule, one decision per track, then `rounds` times a fit on the manual labels
+    plus the surest decisions (one view per track). One scored row per refit, without controlled capture."""
+    from common.tracks import DEFAULT_RADIUS_M, link_tracks
+    from services.labeler.propagation import REFIT_MIN_PROB, REFIT_PER_CLASS, confident_seeds, decision_probs
+    from services.labeler.propagation import propagate as tau_rule
+
+    tracks = link_tracks(data.video, data.frame, data.world, radius or DEFAULT_RADIUS_M)
+    res = tau_rule(decision_probs(P, "exclusive", None, tracks, data.manual), tau=tau)
+    out = []
+    for k in range(rounds):
+        pick = confident_seeds(
+            res,
+            tracks,
+            REFIT_MIN_PROB if min_prob is None else min_prob,
+            REFIT_PER_CLASS if per_class is None else per_class,
+            eligible=data.manual < 0,  # the labeler decides (and seeds from) the unlabelled proposals only
+        )
+        train = data.manual.copy()
+        train[pick] = res.labels[pick]
+        P2, _ = fit_predict(data, train=train)
+        res = tau_rule(decision_probs(P2, "exclusive", None, tracks, data.manual), tau=tau)
+        s = score(data, res.labels)
+        s.update({"variant": f"refit {k + 1}", "controlled": False, "tau": tau, "seeds": int(len(pick))})
+        out.append(s)
+    return out
+
+
 def truth_summary(data: ReplayData) -> dict[str, Any]:
     return {
         "proposals": len(data.ids),

@@ -264,10 +264,13 @@ def confident_seeds(
     groups: np.ndarray | None = None,
     min_prob: float = REFIT_MIN_PROB,
     per_class: int = REFIT_PER_CLASS,
+    eligible: np.ndarray | None = None,
 ) -> np.ndarray:
     """Rows of `result` to refit the GP on (see the module docstring): assigned, confidence >= `min_prob`, at
     most one per group (groups (N,) int: object tracks; None: every row its own), at most `per_class` per
-    category, the most confident first. Returns the row indices, ascending."""
+    category, the most confident first; only `eligible` rows ((N,) bool; None: all) may seed. Views of a
+    track anchored by a person's label are decided at 1.0, so they are seeds first. Returns row indices,
+    ascending."""
     n = len(result)
     if not 0.0 < min_prob <= 1.0:
         raise ValueError(f"min_prob: must be in (0, 1], got {min_prob}")
@@ -276,7 +279,10 @@ def confident_seeds(
     g = np.arange(n) if groups is None else np.asarray(groups, np.int64)
     if g.shape != (n,):
         raise ValueError(f"groups: expected shape ({n},), got {g.shape}")
-    ok = np.flatnonzero(result.assigned & (result.confidence >= min_prob))
+    sure = result.assigned & (result.confidence >= min_prob)
+    if eligible is not None:
+        sure &= np.asarray(eligible, bool)
+    ok = np.flatnonzero(sure)
     ok = ok[np.argsort(-result.confidence[ok], kind="stable")]
     taken: set[int] = set()
     count: dict[int, int] = {}

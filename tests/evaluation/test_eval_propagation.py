@@ -56,3 +56,23 @@ def test_replay_rules_scores_every_variant_both_ways():
     assert rows[("exclusive+tracks", False)]["n_correct"] == 3
     assert rows[("exclusive+tracks", True)]["n_labelled"] == 2  # b ruled out: the object's two views only
     assert rows[("ovr+tracks", False)]["n_labelled"] == 3 and rows[("ovr+tracks", False)]["precision"] == 1.0
+
+
+def test_replay_refit_seeds_from_the_first_fit_and_scores_the_second():
+    from evaluation.propagation import replay_refit
+
+    # two objects of three views each (tracks by world point) and one lone view; a person labelled one view of
+    # each object: their tracks are anchored, so one other view of each is a seed (at 1.0); the lone view is
+    # a sure a (0.97): the third seed
+    rng = np.random.default_rng(0)
+    d = _data(
+        truth=[0, 0, 0, 1, 1, 1, 0],
+        manual=[0, -1, -1, 1, -1, -1, -1],
+        world=[[0, 0, 0]] * 3 + [[1, 1, 1]] * 3 + [[2, 2, 2]],
+    )
+    d.X = np.concatenate([rng.normal(0, 0.1, (3, 2)), rng.normal(3, 0.1, (3, 2)), rng.normal(0, 0.1, (1, 2))])
+    d.X = d.X.astype(np.float32)
+    P = np.array([[0.9, 0.1]] * 3 + [[0.1, 0.9]] * 3 + [[0.97, 0.01]], np.float32)
+    (row,) = replay_refit(d, P, rounds=1)
+    assert row["variant"] == "refit 1" and row["seeds"] == 3 and not row["controlled"]
+    assert row["n_unlabelled"] == 5 and 0 <= row["n_labelled"] <= 5

@@ -22,7 +22,9 @@ probs = arrays(
     np.float32,
     st.tuples(st.integers(1, 30), st.integers(1, 6)),
     # float32 values exactly (newer hypothesis refuses elements the dtype cannot represent); near tau on purpose
-    elements=st.sampled_from([float(np.float32(v)) for v in (0.0, 0.1, 0.5, 0.69, 0.7, 0.71, 0.8, 0.95, 1.0)]),
+    elements=st.sampled_from(
+        [float(np.float32(v)) for v in (0.0, 0.1, 0.5, 0.69, 0.7, 0.71, 0.8, 0.95, 1.0)]
+    ),
 )
 
 
@@ -229,6 +231,8 @@ def test_confident_seeds_one_per_track_surest_first_and_capped():
     assert confident_seeds(res, groups, min_prob=0.9, per_class=2).tolist() == [1, 2, 5]
     assert confident_seeds(res, None, min_prob=0.9, per_class=10).tolist() == [0, 1, 2, 3, 5]
     assert confident_seeds(res, groups, min_prob=0.9, per_class=0).tolist() == []
+    eligible = np.array([True, False, True, True, True, True, True])  # row 1 may not seed: row 0 does
+    assert confident_seeds(res, groups, min_prob=0.9, per_class=2, eligible=eligible).tolist() == [0, 2, 5]
     with pytest.raises(ValueError, match="groups"):
         confident_seeds(res, groups[:3])
     with pytest.raises(ValueError, match="min_prob"):
