@@ -84,9 +84,9 @@ class LabelerSettings:
     tracks: bool = True  # decide per object track (same object across frames, by world centroid)
     track_radius_m: float = DEFAULT_RADIUS_M
     # refit (propagation.py): fit again on the people's labels plus the surest decisions, one view per track;
-    # 0 = the paper's single fit. Off by default: on seed 2 it raised the self-training round's GP labels from
-    # 13.5% to 26.7% of the pool but their precision from 96.5% to 90.9%, and the live F fell 55.0% -> 52.2%
-    refit_rounds: int = 0
+    # 0 = the paper's single fit. On the demo's self-training round (seeds 0-2, `weaksight eval propagation
+    # --refit 1`): 95.3/96.8/96.1% correct on 18.3/14.9/16.1% of the pool -> 92.8/93.3/92.6% on 28.3/26.4/24.2%
+    refit_rounds: int = 1
     refit_min_prob: float = REFIT_MIN_PROB
     refit_per_class: int = REFIT_PER_CLASS
 

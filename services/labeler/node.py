@@ -81,7 +81,7 @@ class LabelerCoreConfig(BaseModel):
     tracks: bool = Field(True, description="one decision per object track (same object across frames)")
     track_radius_m: float = Field(DEFAULT_RADIUS_M, gt=0, description="track linking distance, metres")
     refit_rounds: int = Field(
-        0, ge=0, description="refits on the surest decisions too (0: the paper's one fit)"
+        1, ge=0, description="refits on the surest decisions too (0: the paper's one fit)"
     )
     refit_min_prob: float = Field(REFIT_MIN_PROB, gt=0, le=1, description="a refit seed's least probability")
     refit_per_class: int = Field(REFIT_PER_CLASS, ge=0, description="most refit seeds per category")
