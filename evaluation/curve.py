@@ -232,11 +232,13 @@ def fit_and_propagate(
     multi-class `rule` over its probabilities and, with `tracks` ({proposal_id: track id}, the labeler's
     object tracks), one decision per track (a track holding a manual label takes its category); then every
     other proposal gets the category whose probability is >= tau (only its video's declared category under
-    controlled capture), refitted on the surest decisions as the labeler does (LabelerSettings.refit_*). Returns (gpc, {proposal_id: GP label}, precision / share against truth)."""
+    controlled capture), refitted on the surest decisions as the labeler does (LabelerSettings.refit_*).
+    Returns (gpc, {proposal_id: GP label}, precision / share against truth)."""
     from services.labeler.core import LabelerSettings
     from services.labeler.gpc import OneVsRestGPC
     from services.labeler.propagation import confident_seeds, decision_probs, propagate
     from services.labeler.propagation_run import gpc_config
+    from services.labeler.tracks import track_ids, tracked_decision_probs
 
     C = len(CATEGORIES)
     settings = LabelerSettings()
@@ -254,19 +256,13 @@ def fit_and_propagate(
                 allowed[k] = False
                 allowed[k, CATEGORIES.index(cat)] = True
     X_train = X[[row[p] for p in m_ids]]
-    groups = None
-    if tracks:
-        g = np.array([tracks.get(ids[i], -1) for i in pool], np.int64)
-        g[g < 0] = g.max(initial=-1) + 1 + np.arange(int((g < 0).sum()))
-        groups = g
+    groups = track_ids(tracks, [ids[i] for i in pool]) if tracks else None
 
     def fit_decide(Xf: np.ndarray, yf: np.ndarray) -> tuple[Any, Any]:
         gpc = OneVsRestGPC(C, dims, config=gpc_config(settings))
         gpc.fit(Xf, yf, optimize=True)
         P_pool = gpc.predict_proba(X[pool]) if pool else np.zeros((0, C))
         if tracks:
-            from services.labeler.tracks import tracked_decision_probs
-
             targets = [ids[i] for i in pool]
             P_train = gpc.predict_proba(X_train)
             P_dec, _ = tracked_decision_probs(tracks, P_pool, targets, P_train, y, m_ids, allowed, rule)

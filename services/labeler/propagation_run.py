@@ -60,7 +60,6 @@ class Fitted:
     fit: dict[str, Any]  # what OneVsRestGPC.fit reported (log marginal likelihood, hyperparameters...)
     train: TrainingSet  # the people's labels: the anchors of their tracks, never predicted
     time_s: float
-    seeds: TrainingSet | None = None  # the GP's own surest decisions it was also fitted on (refit)
 
     @property
     def gp_model_id(self) -> str:
@@ -114,24 +113,20 @@ def fit(
         rows, y = np.concatenate([rows, seeds.rows]), np.concatenate([y, seeds.y])
     t = time.perf_counter()
     info = gpc.fit(fm.get(rows), y, optimize=settings.optimize)
-    return Fitted(gpc, info, train, time.perf_counter() - t, seeds)
+    return Fitted(gpc, info, train, time.perf_counter() - t)
 
 
 def refit_seeds(
-    pred: Predictions, result: PropagationResult, track_of: dict[str, int] | None, settings
+    pred: Predictions, result: PropagationResult, track_of: dict[str, int] | None, settings: LabelerSettings
 ) -> TrainingSet:
     """The decisions a refit trains on (propagation.confident_seeds): one view per object track."""
     from services.labeler.propagation import confident_seeds
+    from services.labeler.tracks import track_ids
 
-    groups = None
-    if track_of:
-        g = np.array([track_of.get(pid, -1) for pid in pred.ids], np.int64)
-        lone = g < 0  # not in the track listing: a track of its own
-        g[lone] = g.max(initial=-1) + 1 + np.arange(int(lone.sum()))
-        groups = g
-    pick = confident_seeds(result, groups, settings.refit_min_prob, settings.refit_per_class)
     if pred.rows is None:
         raise LabelerError("refit: the predictions carry no feature rows")
+    groups = track_ids(track_of, pred.ids) if track_of else None
+    pick = confident_seeds(result, groups, settings.refit_min_prob, settings.refit_per_class)
     return TrainingSet(pred.rows[pick], result.labels[pick].astype(np.int64), [pred.ids[i] for i in pick])
 
 

@@ -123,6 +123,14 @@ def decision_probs_for(
     return Pd, info
 
 
+def track_ids(track_of: dict[str, int], ids: Sequence[str]) -> np.ndarray:
+    """(N,) track id of each proposal id; one not in the listing (stored meanwhile) is a track of its own."""
+    t = np.array([track_of.get(pid, -1) for pid in ids], np.int64)
+    lone = t < 0
+    t[lone] = t.max(initial=-1) + 1 + np.arange(int(lone.sum()))
+    return t
+
+
 def tracked_decision_probs(
     track_of: dict[str, int],
     P: np.ndarray,
@@ -137,10 +145,7 @@ def tracked_decision_probs(
     along as anchors of their tracks. Returns the target rows' probabilities and the number of tracks."""
     from services.labeler.propagation import decision_probs
 
-    ids = list(target_ids) + list(train_ids)
-    t = np.array([track_of.get(pid, -1) for pid in ids], np.int64)
-    lone = t < 0  # not in the listing (stored meanwhile): a track of its own
-    t[lone] = t.max(initial=-1) + 1 + np.arange(int(lone.sum()))
+    t = track_ids(track_of, list(target_ids) + list(train_ids))
     anchors = np.concatenate([np.full(len(target_ids), -1, np.int64), np.asarray(y, np.int64)])
     A = None if allowed is None else np.vstack([allowed, np.ones((len(train_ids), P.shape[1]), bool)])
     Pd = decision_probs(np.vstack([P, P_train]), rule, A, t, anchors)  # type: ignore[arg-type]

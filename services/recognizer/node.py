@@ -265,9 +265,8 @@ class RecognizerNode(Service):
         except BusError as e:  # no registry, or nothing deployed yet
             self.log.debug("deployed check: %s", e)
             return
-        if (
-            not self._deployed_known
-        ):  # fetch_deployed_on_start off: what is deployed now is not ours to follow
+        # fetch_deployed_on_start off: what is deployed now is not ours to follow
+        if not self._deployed_known:
             self._deployed_known, self._registry_deployed = True, version
         elif version != self._registry_deployed:
             self._registry_deployed = version
