@@ -7,7 +7,12 @@ leading task axis: K is (C, n, n), sites are (C, n). The C one-vs-rest problems 
 its own hyper-parameters), so one batched Cholesky serves all of them.
 
 Parallel updates converge to the same fixed point as the sequential sweep; for log-concave sites like the
-probit they are usually as fast, and a per-task damping kicks in if a task oscillates.
+probit they are usually as fast, and a per-task damping kicks in if a task oscillates. Where the prior is large
+and nearly constant (ML-II drives alpha up on well-separated classes: K ~ 7e5 everywhere) they converge slowly
+and monotonically, along one direction (measured: each sweep shrinks the error by 0.85, the error direction the
+same to a cosine of 0.99999; 90 sweeps to 1e-9). ``accel`` > 0 applies Anderson acceleration (type II, that
+many past sweeps) to the site update, which extrapolates along such a direction: the same fixed point in half to
+a third of the sweeps there, about as many where plain EP is already fast (tests).
 
 log Z_EP is GPML eq. 3.65 written as in Algorithm 3.5 (terms 3.73/3.74), with no term that diverges when a
 site precision tends to zero. Its gradient is GPML eq. 5.27,
@@ -27,6 +32,7 @@ from .likelihoods import Probit
 MIN_SITE_PRECISION = 1e-12  # probit sites are positive in exact arithmetic; guard round-off
 DAMPING_SHRINK = 0.5  # a task whose site change grows is damped by this factor...
 MIN_DAMPING = 0.1  # ...down to this
+MAX_RATE = 0.99  # estimated contraction per sweep is capped here (distance <= 100 x the change)
 
 
 class EPError(RuntimeError):
@@ -47,8 +53,9 @@ class EPState:
     log_Z: torch.Tensor  # (C,) log Z_EP
     n_iter: int
     task_iters: int  # posterior recomputations summed over tasks (the cost)
-    max_change: torch.Tensor  # (C,) last relative site change
+    max_change: torch.Tensor  # (C,) last relative site change / (1 - rate): distance to the fixed point
     converged: torch.Tensor  # (C,) bool
+    rate: torch.Tensor | None = None  # (C,) contraction of a plain sweep as last measured (0: not measured)
 
     _TENSORS = ("tau", "nu", "tau_cav", "nu_cav", "L", "mu", "var", "log_Z", "max_change", "converged")
 
@@ -58,6 +65,8 @@ class EPState:
         if len(states) == 1:
             return states[0]
         kw = {k: torch.cat([getattr(s, k) for s in states]) for k in EPState._TENSORS}
+        if all(s.rate is not None for s in states):
+            kw["rate"] = torch.cat([s.rate for s in states])
         return EPState(
             **kw, n_iter=max(s.n_iter for s in states), task_iters=sum(s.task_iters for s in states)
         )
@@ -99,10 +108,13 @@ def run_ep(
     tol: float = 1e-6,
     max_iter: int = 200,
     damping: float = 1.0,
+    accel: int = 0,
+    rate0: torch.Tensor | None = None,
 ) -> EPState:
     """Parallel EP to convergence: max relative change of any site parameter below ``tol`` for every task.
 
     K: (C, n, n) float64 prior covariances; y: (C, n) targets in {-1, +1}; tau0/nu0: warm start (C, n).
+    accel: Anderson acceleration over this many past sweeps (0: plain damped updates); see ``_Anderson``.
     """
     if K.ndim != 3 or K.shape[-1] != K.shape[-2]:
         raise ValueError(f"K: expected (C, n, n), got {tuple(K.shape)}")
@@ -119,6 +131,11 @@ def run_ep(
     L_out = torch.empty_like(K)
     change = torch.full((C,), float("inf"), dtype=K.dtype, device=K.device)
     active = torch.arange(C, device=K.device)
+    aa = _Anderson(C, n, int(accel), K.dtype, K.device) if accel > 0 else None
+    # contraction of a plain sweep, per task (from the warm start's state when given): the distance to the
+    # fixed point is about change / (1 - rate), which is what ``tol`` bounds
+    rate = torch.zeros(C, dtype=K.dtype, device=K.device) if rate0 is None else rate0.clone()
+    plain = torch.zeros(C, dtype=torch.bool, device=K.device)  # the last step was a plain one
     it = work = 0
     while True:
         Ka, ya = (K, y) if active.numel() == C else (K[active], y[active])
@@ -136,8 +153,12 @@ def run_ep(
         )
         if not bool(torch.isfinite(ch).all()):
             raise EPError("EP produced non-finite site parameters")
-        change[active] = ch
-        done = (ch < tol) | (it >= max_iter)
+        # a plain step that shrank the change measures the contraction
+        pa = plain[active] & (ch < prev_change[active])
+        rate[active[pa]] = (ch[pa] / prev_change[active[pa]]).clamp_max(MAX_RATE)
+        dist = ch / (1.0 - rate[active])
+        change[active] = dist
+        done = (dist < tol) | (it >= max_iter)
         for k, v in (("tau_cav", tau_cav), ("nu_cav", nu_cav), ("mu", mu), ("var", var), ("log_Zh", log_Zh)):
             out[k][active] = v
         L_out[active] = L
@@ -145,12 +166,19 @@ def run_ep(
             break
         keep = ~done
         a = active[keep]
-        # a growing change means the parallel update overshoots: damp that task
+        # a growing change means the parallel update overshoots: damp that task (after an extrapolated step,
+        # the extrapolation is what overshot: its history is dropped instead)
         grow = ch[keep] > prev_change[a]
+        if aa is not None:
+            grow = aa.overshot(a, grow)
         step[a[grow]] = (step[a[grow]] * DAMPING_SHRINK).clamp_min(MIN_DAMPING)
         prev_change[a] = ch[keep]
-        tau[a] = ta[keep] + step[a] * (tau_new[keep] - ta[keep])
-        nu[a] = na[keep] + step[a] * (nu_new[keep] - na[keep])
+        if aa is None:
+            tau[a] = ta[keep] + step[a] * (tau_new[keep] - ta[keep])
+            nu[a] = na[keep] + step[a] * (nu_new[keep] - na[keep])
+        else:
+            tau[a], nu[a] = aa.step(a, ta[keep], na[keep], tau_new[keep], nu_new[keep], step[a])
+        plain[a] = True if aa is None else ~aa.extrapolated[a]
         active = a
         it += 1
     log_Z = log_marginal(tau, nu, out["tau_cav"], out["nu_cav"], L_out, out["mu"], out["log_Zh"])
@@ -167,7 +195,86 @@ def run_ep(
         work,
         change,
         change < tol,
+        rate,
     )
+
+
+class _Anderson:
+    """Anderson acceleration (type II, Walker and Ni 2011) of the parallel EP update, per task.
+
+    x = (tau, nu) are the sites, r = G(x) - x the update EP's moment matching proposes. With the last ``memory``
+    differences dX, dR of x and r, gamma = argmin ||r - dR gamma|| (rows scaled by each block's mean |x|, so tau
+    and nu weigh alike) and x_next = x + beta r - (dX + beta dR) gamma, beta the task's damping; gamma = 0 (no
+    history) is the plain update. Fixed points are unchanged: the update is zero exactly where r is. Safeguards:
+    an extrapolated step that would make a site precision non-positive is replaced by the plain one, and a task
+    whose change grew after an extrapolated step starts its history again.
+    """
+
+    def __init__(self, C: int, n: int, memory: int, dtype, device):
+        self.m, self.n = memory, n
+        z = {"dtype": dtype, "device": device}
+        self.dX = torch.zeros(C, memory, 2 * n, **z)
+        self.dR = torch.zeros(C, memory, 2 * n, **z)
+        self.last_x = torch.zeros(C, 2 * n, **z)
+        self.last_r = torch.zeros(C, 2 * n, **z)
+        zi = {"dtype": torch.long, "device": device}
+        self.count, self.pos = torch.zeros(C, **zi), torch.zeros(C, **zi)
+        self.has_last = torch.zeros(C, dtype=torch.bool, device=device)
+        self.extrapolated = torch.zeros(C, dtype=torch.bool, device=device)
+        self.steps = 0  # extrapolated task updates (for tests and profiles)
+
+    def overshot(self, a: torch.Tensor, grow: torch.Tensor) -> torch.Tensor:
+        """Tasks a whose change grew: drop the history of those that took an extrapolated step; the rest
+        (plain steps that overshot) are returned to be damped."""
+        ex = self.extrapolated[a]
+        reset = a[grow & ex]
+        self.count[reset] = 0
+        self.pos[reset] = 0
+        self.has_last[reset] = False
+        return grow & ~ex
+
+    def step(self, a, tau, nu, tau_new, nu_new, beta):
+        n = self.n
+        x = torch.cat([tau, nu], -1)
+        r = torch.cat([tau_new - tau, nu_new - nu], -1)
+        hl = self.has_last[a]
+        if bool(hl.any()):
+            u = a[hl]
+            p = self.pos[u]
+            self.dX[u, p] = x[hl] - self.last_x[u]
+            self.dR[u, p] = r[hl] - self.last_r[u]
+            self.pos[u] = (p + 1) % self.m
+            self.count[u] = (self.count[u] + 1).clamp_max(self.m)
+        self.last_x[a], self.last_r[a], self.has_last[a] = x, r, True
+        new = x + beta * r
+        self.extrapolated[a] = False
+        use = self.count[a] > 0
+        if bool(use.any()):
+            u = a[use]
+            cols = (torch.arange(self.m, device=x.device)[None, :] < self.count[u][:, None]).to(x.dtype)
+            xs = x[use]
+            scale = torch.cat(
+                [
+                    xs[:, :n].abs().mean(-1, keepdim=True).expand(-1, n),
+                    xs[:, n:].abs().mean(-1, keepdim=True).expand(-1, n),
+                ],
+                -1,
+            )
+            w = 1.0 / scale.clamp_min(torch.finfo(x.dtype).tiny)
+            R = (self.dR[u] * cols[:, :, None] * w[:, None, :]).transpose(-1, -2)  # (A, 2n, m)
+            # minimum-norm least squares: unused (zero) history columns get gamma = 0
+            gamma = torch.linalg.lstsq(R, (r[use] * w)[:, :, None], driver="gelsd").solution
+            b = beta[use]
+            corr = ((self.dX[u] + b[:, :, None] * self.dR[u]) * cols[:, :, None]).transpose(-1, -2) @ gamma
+            cand = xs + b * r[use] - corr[..., 0]
+            ok = (cand[:, :n] > 0).all(-1) & torch.isfinite(cand).all(-1)
+            new[use.nonzero()[ok, 0]] = cand[ok]
+            self.extrapolated[u[ok]] = True
+            self.steps += int(ok.sum())
+            bad = u[~ok]
+            self.count[bad] = 0
+            self.pos[bad] = 0
+        return new[:, :n], new[:, n:]
 
 
 def log_marginal(tau, nu, tau_cav, nu_cav, L, mu, log_Zh) -> torch.Tensor:

@@ -1,9 +1,9 @@
 """GP classifiers for label propagation: batched binary GPCs and the one-vs-rest wrapper the labeler uses.
 
 Inference is EP (``ep.py``), the kernel the product of per-block RBFs (``kernels.py``), the likelihood probit
-(``likelihoods.py``). ML-II maximises sum_c log Z_EP,c over the (C, 2B) log hyper-parameters with L-BFGS-B
-(scipy) on the analytic gradient; the tasks are independent, so the sum's Hessian is block diagonal and the
-shared line search costs little. Each objective evaluation warm-starts EP from the previous site parameters.
+(``likelihoods.py``). ML-II maximises each task's log Z_EP,c over its 2B log hyper-parameters with its own
+L-BFGS-B (scipy) on the analytic gradient (``ml2.py``: the tasks share nothing but the inputs), each evaluation's
+EP warm-started from the previous one's sites and Anderson-accelerated (``ep.py``).
 
 Training runs in float64 (EP needs it). Prediction streams the inputs in sequential chunks into reused buffers;
 the test-train distances (float32 matmuls, the cost at 163K x 8192) are computed once per block and shared by
@@ -28,35 +28,33 @@ from .chunks import heap_released_after, torch_threads
 from .ep import EPError, EPState, log_marginal_grad_matrix, posterior, predictive_factors, run_ep
 from .kernels import ProductRBF
 from .likelihoods import Probit
+from .ml2 import TaskFit, fit_task, merged_trace
 from .predict import ChunkPredictor
 
 STATE_VERSION = 1
 
 
-# nats: warm-start EP from the last point unless it was this much worse than the best
-WARM_FROM_LAST_WITHIN = 1.0
-
-
 @dataclass
 class GPCConfig:
-    ep_tol: float = 1e-4  # EP convergence during ML-II (relative site change)
+    ep_tol: float = 1e-6  # EP convergence during ML-II (estimated distance to the fixed point, run_ep)
     ep_tol_final: float = 1e-9  # EP convergence of the model that is kept
     ep_max_iter: int = 300
     max_iter: int = 60  # L-BFGS iterations of ML-II
     lbfgs_pgtol: float = 1e-4  # stop when every |d log Z / d theta| is below this...
     lbfgs_ftol: float = 2e-5  # ...or when sum log Z improves by less than this fraction in an iteration
     ep_max_iter_ml2: int = 40  # far line-search points need not converge fully
+    ep_accel: int = 5  # Anderson acceleration of EP over this many past sweeps (ep.py); 0: plain updates
     log_alpha_init: float = 0.0  # alpha_b = 1, prior variance 1
     log_alpha_bound: float = 4.6  # each alpha_b within [1/100, 100]
     log_beta_span: float = 4.6  # each beta_b within the median-distance init x/÷ 100
     chunk_size: int = 4096  # test points per prediction chunk
     num_threads: int | None = None  # torch CPU threads while fitting; None: 1 (see fit_workers)
-    # tasks * n^2 below which one thread wins (thread sync costs more than it saves)
+    # tasks * n^2 below which one thread fits (a second one saves little on small matrices)
     small_problem: int = 1_000_000
-    # CPU: the tasks are split into this many shards, each fitted in its own Python thread with one torch
-    # thread (EP and the gradient are independent per task). None: torch's thread count for problems above
-    # small_problem, else 1. Faster than 2 OpenMP threads on one batch, and far steadier on a loaded machine:
-    # OpenMP's per-call barriers wait for a descheduled thread (cholesky_inverse took 30x its 1-thread CPU).
+    # CPU: whole tasks (start EP, ML-II, final EP: ml2.fit_task) are handed out to this many Python threads
+    # with one torch thread each. None: torch's thread count for problems above small_problem, else 1. Faster
+    # than 2 OpenMP threads on one batch, and far steadier on a loaded machine: OpenMP's per-call barriers wait
+    # for a descheduled thread (cholesky_inverse took 30x its 1-thread CPU).
     fit_workers: int | None = None
     # the same for prediction: chunks computed by this many threads (predict.py); None: torch's thread count
     predict_workers: int | None = None
@@ -141,9 +139,7 @@ class BinaryGPC:
         threads = cfg.num_threads
         if threads is None and cpu and (small or workers > 1):
             threads = 1
-        # contiguous task shards, one per worker thread
-        edges = [round(self.num_tasks * i / workers) for i in range(workers + 1)]
-        self._shards = [slice(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+        self._workers = workers
         # the EP and gradient temporaries freed by the workers stay in their malloc arenas: handed back after
         with heap_released_after(), torch_threads(threads):
             if workers == 1:
@@ -159,21 +155,6 @@ class BinaryGPC:
                 finally:
                     self._pool = None
 
-    def _map(self, fn):
-        """fn(task_slice) for every shard (in the worker threads when there are several), results in order."""
-        if self._pool is None:
-            return [fn(s) for s in self._shards]
-        return list(self._pool.map(fn, self._shards))
-
-    def _ep(self, K, Yt, warm=(None, None), **kw) -> EPState:
-        """run_ep over the task shards in parallel; K, Yt and the warm sites cover all tasks."""
-
-        def one(s):
-            w = tuple(None if v is None else v[s] for v in warm)
-            return run_ep(K[s], Yt[s], self.likelihood, *w, **kw)
-
-        return EPState.cat(self._map(one))
-
     def _fit(self, X: np.ndarray, Y: np.ndarray, optimize: bool, max_iter: int | None) -> dict[str, Any]:
         cfg = self.config
         t0 = time.perf_counter()
@@ -184,127 +165,77 @@ class BinaryGPC:
         theta0 = self.init_theta(D)
         # float64 throughout: a float32 ML-II was tried, its EP cavities (1/var - tau) lose the site changes
         # in round-off, EP stalls above tol and L-BFGS stops early (sum log Z -421 instead of -397)
-        K0 = self.kernel.K(theta0, D)
-        parts0 = self._map(lambda s: self._ep_ml2(K0[s], Yt[s], (None, None), cfg.ep_max_iter))
-        if any(p is None for p in parts0):
-            raise EPError("EP failed at the initial hyper-parameters")
-        state0 = EPState.cat(parts0)
-        log_Z_before = state0.log_Z.cpu().numpy().copy()
-        theta, n_evals, n_lbfgs, ep_iters = theta0, 0, 0, [state0.n_iter]
-        warm = (state0.tau, state0.nu)
-        if optimize:
-            theta, n_evals, n_lbfgs, ep_iters, warm = self._ml2(
-                theta0, D, Yt, (K0, state0), max_iter or cfg.max_iter
-            )
-        t_opt = time.perf_counter() - t0
+        iters = int(max_iter or cfg.max_iter)
+
+        def one(t: int) -> TaskFit:  # a whole task, start to tight EP (ml2.py), in a worker thread if any
+            return fit_task(self, theta0[t : t + 1], D, Yt[t : t + 1], optimize, iters, t0)
+
+        if self._pool is None:
+            fits = [one(t) for t in range(self.num_tasks)]
+        else:  # tasks handed out one at a time: a worker whose task ends early takes the next
+            fits = list(self._pool.map(one, range(self.num_tasks)))
+        theta = torch.cat([f.theta for f in fits])
+        state = EPState.cat([f.state for f in fits])
         K = self.kernel.K(theta, D)
-        state = self._ep(K, Yt, warm, tol=cfg.ep_tol_final, max_iter=cfg.ep_max_iter)
         self._set_posterior(X32, Y, theta, K, state)
         B = self.kernel.num_blocks
         th = theta.cpu().numpy()
+        work = sum(f.work for f in fits)
         info = {
-            "log_marginal_likelihood_before": log_Z_before.tolist(),
+            "log_marginal_likelihood_before": [float(f.start.log_Z.sum()) for f in fits],
             "log_marginal_likelihood_after": state.log_Z.cpu().numpy().tolist(),
             "alpha": np.exp(th[:, :B]).tolist(),
             "beta": np.exp(th[:, B:]).tolist(),
             "optimized": bool(optimize),
-            "n_objective_evals": n_evals,
-            "n_lbfgs_iter": n_lbfgs,
-            "ep_iterations": ep_iters,
-            "ep_task_iterations": getattr(self, "_work", 0) if optimize else 0,
+            # each task runs its own L-BFGS-B: evaluations and iterations summed over tasks, and per task
+            "n_objective_evals": sum(f.n_evals for f in fits),
+            "n_lbfgs_iter": sum(f.n_lbfgs for f in fits),
+            "n_objective_evals_per_task": [f.n_evals for f in fits],
+            "n_lbfgs_iter_per_task": [f.n_lbfgs for f in fits],
+            "ep_iterations": [i for f in fits for i in f.ep_iters],  # EP sweeps per task evaluation
+            "ep_task_iterations": work,
             # every EP posterior recomputation of the fit, summed over tasks: start, ML-II and the final EP
-            "ep_task_iterations_total": state0.task_iters
-            + state.task_iters
-            + (self._work if optimize else 0),
+            "ep_task_iterations_total": sum(f.start.task_iters + f.state.task_iters for f in fits) + work,
             "ep_converged": state.converged.cpu().numpy().tolist(),
-            "time_optimize_s": t_opt,
-            "trace": list(getattr(self, "_trace", [])) if optimize else [],  # (seconds, sum log Z) per eval
+            "time_optimize_s": max(f.time_optimize_s for f in fits),
+            # (seconds, sum log Z of each task's best point so far) after every task evaluation
+            "trace": merged_trace(fits) if optimize else [],
             "time_s": time.perf_counter() - t0,
             "model_id": self.model_id,
         }
         self.fit_info = info
         return info
 
-    def _ml2(self, theta0, D, Yt, start, max_iter):
-        from scipy.optimize import minimize
-
-        cfg = self.config
-        T, P = theta0.shape
-        B = self.kernel.num_blocks
-        lo = theta0.clone()
-        hi = theta0.clone()
-        lo[:, :B], hi[:, :B] = -cfg.log_alpha_bound, cfg.log_alpha_bound
-        lo[:, B:] -= cfg.log_beta_span
-        hi[:, B:] += cfg.log_beta_span
-        bounds = list(zip(lo.flatten().tolist(), hi.flatten().tolist(), strict=True))
-        cache = {
-            "warm": (start[1].tau, start[1].nu),
-            "start": start,  # EP at theta0 is already converged: the first evaluation reuses it
-            "best": (-np.inf, theta0, (start[1].tau, start[1].nu)),
-            "evals": 0,
-            "work": 0,
-            "ep_iters": [],
-            "trace": [],
-        }
-        t_start = time.perf_counter()
-
-        def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
-            cache["evals"] += 1
-            theta = torch.from_numpy(x.reshape(T, P)).to(self.device, torch.float64)
-            first, cache["start"] = cache["start"], None
-            if first is not None and torch.equal(theta, theta0):
-                K, st = first
-                cache["work"] -= st.task_iters  # counted by fit() already
-                g = self._grad(theta, D, K, st)
-            else:
-
-                def shard(s):  # kernel, EP and gradient of one task shard
-                    K_s = self.kernel.K(theta[s], D)
-                    st_s = self._ep_ml2(K_s, Yt[s], tuple(v[s] for v in cache["warm"]), cfg.ep_max_iter_ml2)
-                    return None if st_s is None else (st_s, self._grad(theta[s], D, K_s, st_s))
-
-                parts = self._map(shard)
-                if any(p is None for p in parts):
-                    return 1e300, np.zeros_like(x)
-                st = EPState.cat([p[0] for p in parts])
-                g = torch.cat([p[1] for p in parts])
-            cache["ep_iters"].append(st.n_iter)
-            cache["work"] += st.task_iters
-            total = float(st.log_Z.sum())
-            if not np.isfinite(total):
-                return 1e300, np.zeros_like(x)
-            if total > cache["best"][0] - WARM_FROM_LAST_WITHIN:
-                cache["warm"] = (st.tau, st.nu)  # else keep the sites of a better point (a rejected step)
-            cache["trace"].append((time.perf_counter() - t_start, total))
-            if total > cache["best"][0]:
-                cache["best"] = (total, theta, cache["warm"])
-            return -total, -g.flatten().cpu().numpy()
-
-        res = minimize(
-            objective,
-            theta0.flatten().cpu().numpy(),
-            jac=True,
-            method="L-BFGS-B",
-            bounds=bounds,
-            options={"maxiter": int(max_iter), "gtol": cfg.lbfgs_pgtol, "ftol": cfg.lbfgs_ftol},
-        )
-        _, theta, warm = cache["best"]
-        self._trace = cache["trace"]
-        self._work = cache["work"]
-        return theta, cache["evals"], int(res.nit), cache["ep_iters"], warm
-
     def _grad(self, theta, D, K, st) -> torch.Tensor:
         """d sum log Z_EP / d theta (T, P) for the tasks of theta (GPML eq. 5.27), in K's precision."""
         return 0.5 * self.kernel.grad_contract(theta, D, K, log_marginal_grad_matrix(K, st))
 
-    def _ep_ml2(self, K, Yt, warm, max_iter) -> EPState | None:
-        """EP for one ML-II evaluation (one task shard), warm-started; None when it fails even cold and damped."""
+    def _ep_ml2(self, K, Yt, warm, max_iter, rate0=None) -> EPState | None:
+        """EP for one ML-II evaluation, warm-started (sites, and the contraction rate measured there); None when
+        it fails even cold and damped."""
         cfg = self.config
         try:
-            return run_ep(K, Yt, self.likelihood, *warm, tol=cfg.ep_tol, max_iter=max_iter)
+            return run_ep(
+                K,
+                Yt,
+                self.likelihood,
+                *warm,
+                tol=cfg.ep_tol,
+                max_iter=max_iter,
+                accel=cfg.ep_accel,
+                rate0=rate0,
+            )
         except EPError:  # a bad warm start at a far line-search point: start cold and damped
             try:
-                return run_ep(K, Yt, self.likelihood, tol=cfg.ep_tol, max_iter=cfg.ep_max_iter, damping=0.5)
+                return run_ep(
+                    K,
+                    Yt,
+                    self.likelihood,
+                    tol=cfg.ep_tol,
+                    max_iter=cfg.ep_max_iter,
+                    damping=0.5,
+                    accel=cfg.ep_accel,
+                )
             except EPError:
                 return None
 

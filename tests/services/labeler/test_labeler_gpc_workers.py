@@ -29,7 +29,7 @@ def _data(n=60, m=700, d=(6, 4), classes=4, seed=0):
 
 def test_sharded_fit_equals_one_batch():
     X, y, Xs = _data()
-    # at fixed hyper-parameters the shards (2 + 2, 2 + 1 + 1 tasks) do each task's EP exactly as one batch does
+    # at fixed hyper-parameters 1, 2 or 3 workers (each task's EP on its own) give the same EP
     fixed = []
     for workers in (1, 2, 3):
         gpc = OneVsRestGPC(4, (6, 4), config=GPCConfig(fit_workers=workers, predict_workers=1))
@@ -54,10 +54,10 @@ def test_default_workers_follow_torch_threads_for_large_problems_only():
     X, y, _ = _data(n=40)
     small = OneVsRestGPC(4, (6, 4))
     small.fit(X, y, optimize=False)
-    assert len(small._shards) == 1  # 4 x 60^2 is below small_problem: one thread, one batch
+    assert small._workers == 1  # 4 x 60^2 is below small_problem: one thread
     big = OneVsRestGPC(4, (6, 4), config=GPCConfig(small_problem=1))
     big.fit(X, y, optimize=False)
-    assert [(s.start, s.stop) for s in big._shards] == [(0, 2), (2, 4)]
+    assert big._workers == 2
 
 
 @pytest.mark.parametrize("workers,chunk", [(2, 128), (3, 250), (4, 700), (2, 10_000)])
