@@ -373,31 +373,34 @@ def _fit_and_propagate(classes, block_dims, device, X_lab, y_lab, X_unl, chunk_s
 
     gpc = OneVsRestGPC(classes, block_dims, device=device)
     with PeakRSS() as mem_fit:
-        c0, load0 = _cpu_s(), os.getloadavg()
+        c0, load0, ru0 = _cpu_s(), os.getloadavg(), _rusage()
         fit = gpc.fit(X_lab, y_lab, optimize=True)
-        cpu_fit = _cpu_s() - c0
+        cpu_fit, ru_fit = _cpu_s() - c0, _rusage(ru0)
     fit_r = {
         "time_s": fit["time_s"],
         "cpu_s": cpu_fit,  # process CPU time: a load-independent check of the wall time
+        **ru_fit,
         # the machine is shared: its 1/5/15-minute load averages when the phase started and ended
         "load_avg_start": load0,
         "load_avg_end": os.getloadavg(),
         "ep_task_iterations_total": fit.get("ep_task_iterations_total"),
         "log_marginal_likelihood_before": fit["log_marginal_likelihood_before"],
         "log_marginal_likelihood_after": fit["log_marginal_likelihood_after"],
-        "n_objective_evals": fit["n_objective_evals"],
+        "n_objective_evals": fit["n_objective_evals"],  # task evaluations (each task runs its own L-BFGS-B)
         "n_lbfgs_iter": fit["n_lbfgs_iter"],
-        "mean_ep_iterations": float(np.mean(fit["ep_iterations"])),
+        "n_objective_evals_per_task": fit.get("n_objective_evals_per_task"),
+        "mean_ep_iterations": float(np.mean(fit["ep_iterations"])),  # EP sweeps per task evaluation
         "peak_rss_bytes": mem_fit.peak_bytes,
         "start_rss_bytes": mem_fit.start_rss,
     }
     with PeakRSS() as mem_pred:
-        t0, c0, load0 = time.perf_counter(), _cpu_s(), os.getloadavg()
+        t0, c0, load0, ru0 = time.perf_counter(), _cpu_s(), os.getloadavg(), _rusage()
         P = gpc.predict_proba(X_unl, chunk_size=chunk_size, progress=progress)
-        t_pred, cpu_pred = time.perf_counter() - t0, _cpu_s() - c0
+        t_pred, cpu_pred, ru_pred = time.perf_counter() - t0, _cpu_s() - c0, _rusage(ru0)
     prop_r = {
         "time_s": t_pred,
         "cpu_s": cpu_pred,
+        **ru_pred,
         "load_avg_start": load0,
         "load_avg_end": os.getloadavg(),
         "per_second": X_unl.shape[0] / t_pred,
@@ -416,6 +419,23 @@ def _spread(values) -> dict[str, float]:
 def _cpu_s() -> float:
     t = os.times()
     return t.user + t.system
+
+
+def _rusage(since: dict[str, float] | None = None) -> dict[str, float]:
+    """The process's system CPU seconds, page faults and context switches (getrusage), or their change since
+    an earlier reading: where a phase's CPU goes beyond its own computation (faulting in freed heap pages,
+    waiting on a lock or a descheduled thread)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    now = {
+        "sys_cpu_s": r.ru_stime,
+        "minor_faults": r.ru_minflt,
+        "major_faults": r.ru_majflt,
+        "voluntary_switches": r.ru_nvcsw,
+        "involuntary_switches": r.ru_nivcsw,
+    }
+    return now if since is None else {k: v - since[k] for k, v in now.items()}
 
 
 def _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device) -> dict[str, Any]:
@@ -457,6 +477,8 @@ def _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device) -> d
         "gpy_cpu_s": cpu_gpy,
         "speedup_cpu": cpu_gpy / cpu_ours,
         "ours_time_to_reach_gpy_lml_s": reach,
+        "ours_n_objective_evals": ofit["n_objective_evals"],
+        "ours_ep_task_iterations_total": ofit["ep_task_iterations_total"],
         "speedup_at_equal_lml": None if reach is None else float(sum(gpy_t)) / reach,
         "lbfgs_ftol_both": GPY_LBFGS_FTOL,
         "ours_log_marginal_likelihood": ours_lml,

@@ -27,12 +27,14 @@ from dataclasses import dataclass
 
 import torch
 
+from . import lapack
 from .likelihoods import Probit
 
 MIN_SITE_PRECISION = 1e-12  # probit sites are positive in exact arithmetic; guard round-off
 DAMPING_SHRINK = 0.5  # a task whose site change grows is damped by this factor...
 MIN_DAMPING = 0.1  # ...down to this
 MAX_RATE = 0.99  # estimated contraction per sweep is capped here (distance <= 100 x the change)
+WEAK_SITE = 1e-2  # tau_i var_i below this: var_i by the triangular solve (1 - (B^-1)_ii would cancel)
 
 
 class EPError(RuntimeError):
@@ -56,6 +58,7 @@ class EPState:
     max_change: torch.Tensor  # (C,) last relative site change / (1 - rate): distance to the fixed point
     converged: torch.Tensor  # (C,) bool
     rate: torch.Tensor | None = None  # (C,) contraction of a plain sweep as last measured (0: not measured)
+    Linv: torch.Tensor | None = None  # (C, n, n) L^-1 where the posterior formed it (posterior(inverse=True))
 
     _TENSORS = ("tau", "nu", "tau_cav", "nu_cav", "L", "mu", "var", "log_Z", "max_change", "converged")
 
@@ -65,8 +68,9 @@ class EPState:
         if len(states) == 1:
             return states[0]
         kw = {k: torch.cat([getattr(s, k) for s in states]) for k in EPState._TENSORS}
-        if all(s.rate is not None for s in states):
-            kw["rate"] = torch.cat([s.rate for s in states])
+        for opt in ("rate", "Linv"):
+            if all(getattr(s, opt) is not None for s in states):
+                kw[opt] = torch.cat([getattr(s, opt) for s in states])
         return EPState(
             **kw, n_iter=max(s.n_iter for s in states), task_iters=sum(s.task_iters for s in states)
         )
@@ -86,8 +90,51 @@ def _cholesky(B: torch.Tensor) -> torch.Tensor:
     )
 
 
-def posterior(K: torch.Tensor, tau: torch.Tensor, nu: torch.Tensor):
-    """Posterior marginals of N(f | 0, K) times the Gaussian sites: (L, mu, var)."""
+def posterior(K: torch.Tensor, tau: torch.Tensor, nu: torch.Tensor, inverse: bool = False):
+    """Posterior marginals of N(f | 0, K) times the Gaussian sites: (L, mu, var), and L^-1 as a fourth value
+    when ``inverse`` (None where it was not formed).
+
+    On the CPU in float64 the variances come from diag(B^-1) (``lapack.py``: a Cholesky and a triangular
+    inverse, 2/3 n^3, instead of a Cholesky and a full triangular solve, 4/3 n^3), with the textbook form for
+    the sites where that subtraction would cancel (``WEAK_SITE``); elsewhere, and if that Cholesky fails, the
+    textbook form throughout (torch, with jitter when needed).
+    """
+    if lapack.usable(K):
+        out = _posterior_from_inverse(K, tau, nu)
+        if out is not None:
+            return out if inverse else out[:3]
+    L, mu, var = _posterior_solve(K, tau, nu)
+    return (L, mu, var, None) if inverse else (L, mu, var)
+
+
+def _posterior_from_inverse(K, tau, nu):
+    """(L, mu, var, L^-1) from L^-1: tau_i var_i = 1 - (B^-1)_ii (S^1/2 Sigma S^1/2 = I - B^-1 exactly), and
+    mu = Sigma nu = K (nu - S^1/2 B^-1 S^1/2 K nu). None when the Cholesky fails."""
+    sS = torch.sqrt(tau)
+    B = sS[:, :, None] * K * sS[:, None, :]
+    B.diagonal(dim1=-2, dim2=-1).add_(1.0)
+    factors = lapack.cholesky_and_inverse(B)
+    if factors is None:
+        return None
+    L, Linv = factors
+    q = 1.0 - Linv.square().sum(-2)  # tau_i var_i
+    var = q / tau
+    weak = ~(q >= WEAK_SITE)  # also tau = 0 (0 / 0)
+    for c in weak.any(-1).nonzero()[:, 0].tolist():
+        if bool((tau[c] == 0).all()):  # no site information at all (a cold start): the prior
+            var[c] = K[c].diagonal()
+            continue
+        J = weak[c].nonzero()[:, 0]
+        VJ = Linv[c] @ (sS[c, :, None] * K[c][:, J])  # those columns of L^-1 S^1/2 K
+        var[c, J] = K[c].diagonal()[J] - VJ.square().sum(0)
+    Knu = K @ nu[:, :, None]
+    w = Linv.mT @ (Linv @ (sS[:, :, None] * Knu))  # B^-1 S^1/2 K nu
+    mu = (K @ (nu[:, :, None] - sS[:, :, None] * w))[..., 0]
+    return L, mu, var.clamp_min(torch.finfo(K.dtype).tiny), Linv
+
+
+def _posterior_solve(K, tau, nu):
+    """(L, mu, var) the textbook way: V = L^-1 S^1/2 K, var = diag(K) - diag(V^T V)."""
     sS = torch.sqrt(tau)
     B = sS[:, :, None] * K * sS[:, None, :]
     B.diagonal(dim1=-2, dim2=-1).add_(1.0)
@@ -129,6 +176,7 @@ def run_ep(
     # final quantities of each task, filled in as tasks converge; only unconverged tasks are recomputed
     out = {k: torch.empty_like(tau) for k in ("tau_cav", "nu_cav", "mu", "var", "log_Zh")}
     L_out = torch.empty_like(K)
+    Linv_out, Linv_ok = None, True  # L^-1 of every task's last posterior, if each one formed it
     change = torch.full((C,), float("inf"), dtype=K.dtype, device=K.device)
     active = torch.arange(C, device=K.device)
     aa = _Anderson(C, n, int(accel), K.dtype, K.device) if accel > 0 else None
@@ -140,7 +188,7 @@ def run_ep(
     while True:
         Ka, ya = (K, y) if active.numel() == C else (K[active], y[active])
         ta, na = tau[active], nu[active]
-        L, mu, var = posterior(Ka, ta, na)
+        L, mu, var, Linv = posterior(Ka, ta, na, inverse=True)
         work += int(active.numel())
         tau_cav = (1.0 / var - ta).clamp_min(MIN_SITE_PRECISION)
         nu_cav = mu / var - na
@@ -162,6 +210,12 @@ def run_ep(
         for k, v in (("tau_cav", tau_cav), ("nu_cav", nu_cav), ("mu", mu), ("var", var), ("log_Zh", log_Zh)):
             out[k][active] = v
         L_out[active] = L
+        if Linv is None:
+            Linv_ok = False
+        elif Linv_ok:
+            if Linv_out is None:
+                Linv_out = torch.zeros_like(K)
+            Linv_out[active] = Linv
         if bool(done.all()):
             break
         keep = ~done
@@ -196,6 +250,7 @@ def run_ep(
         change,
         change < tol,
         rate,
+        Linv_out if Linv_ok else None,
     )
 
 
@@ -294,6 +349,10 @@ def predictive_factors(K: torch.Tensor, state: EPState) -> tuple[torch.Tensor, t
     """b = nu - S^1/2 B^-1 S^1/2 K nu (C, n) and W = L^-1 S^1/2 (C, n, n): mean = k*^T b, var = k** - ||W k*||^2."""
     sS = torch.sqrt(state.tau)
     Knu = (K @ state.nu[:, :, None])[..., 0]
+    if state.Linv is not None:
+        W = state.Linv * sS[:, None, :]
+        b = state.nu - (W.mT @ (W @ Knu[:, :, None]))[..., 0]  # W^T W = S^1/2 B^-1 S^1/2
+        return b, W
     b = state.nu - sS * torch.cholesky_solve((sS * Knu)[:, :, None], state.L)[..., 0]
     W = torch.linalg.solve_triangular(state.L, torch.diag_embed(sS), upper=False)
     return b, W
@@ -302,11 +361,15 @@ def predictive_factors(K: torch.Tensor, state: EPState) -> tuple[torch.Tensor, t
 def log_marginal_grad_matrix(K: torch.Tensor, state: EPState) -> torch.Tensor:
     """A = b b^T - S^1/2 B^-1 S^1/2, so that d log Z_EP / d theta = 1/2 sum(A * dK/dtheta) (GPML eq. 5.27).
 
-    B^-1 comes from the Cholesky factor EP already has (potri, ~2/3 n^3): cheaper than forming L^-1 S^1/2 with a
-    triangular solve and squaring it (n^3 + 2 n^3), which only prediction needs.
+    B^-1 comes from the factor EP already has: L^-T L^-1 from its L^-1 (lauum, n^3/3) where the posterior
+    formed it, else potri on L (~2/3 n^3); either is cheaper than forming L^-1 S^1/2 with a triangular solve
+    and squaring it (n^3 + 2 n^3).
     """
     sS = torch.sqrt(state.tau)
-    Binv = torch.cholesky_inverse(state.L)
+    if state.Linv is not None:
+        Binv = lapack.inverse_from_inverse_factor(state.Linv)
+    else:
+        Binv = torch.cholesky_inverse(state.L)
     Knu = (K @ state.nu[:, :, None])[..., 0]
     b = state.nu - sS * (Binv @ (sS * Knu)[:, :, None])[..., 0]
     return b[:, :, None] * b[:, None, :] - sS[:, :, None] * Binv * sS[:, None, :]

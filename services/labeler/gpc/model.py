@@ -12,6 +12,7 @@ every task. A memmap has the pages of finished chunks released, so resident memo
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -27,6 +28,7 @@ import torch
 from .chunks import heap_released_after, torch_threads
 from .ep import EPError, EPState, log_marginal_grad_matrix, posterior, predictive_factors, run_ep
 from .kernels import ProductRBF
+from .lapack import single_threaded_blas
 from .likelihoods import Probit
 from .ml2 import TaskFit, fit_task, merged_trace
 from .predict import ChunkPredictor
@@ -141,7 +143,9 @@ class BinaryGPC:
             threads = 1
         self._workers = workers
         # the EP and gradient temporaries freed by the workers stay in their malloc arenas: handed back after
-        with heap_released_after(), torch_threads(threads):
+        # one BLAS thread per worker: the posterior's LAPACK calls go through scipy's OpenBLAS (lapack.py)
+        blas = single_threaded_blas() if threads == 1 else contextlib.nullcontext()
+        with heap_released_after(), torch_threads(threads), blas:
             if workers == 1:
                 self._pool = None
                 return self._fit(X, Y, optimize, max_iter)
@@ -347,9 +351,10 @@ class BinaryGPC:
         K = self.kernel.K(theta, Dm)
         tau = torch.as_tensor(np.asarray(d["site_tau"], dtype=np.float64), device=dev)
         nu = torch.as_tensor(np.asarray(d["site_nu"], dtype=np.float64), device=dev)
-        L, mu, var = posterior(K, tau, nu)
+        L, mu, var, Linv = posterior(K, tau, nu, inverse=True)
         nan = torch.full_like(tau[:, 0], float("nan"))
-        st = EPState(tau, nu, tau, nu, L, mu, var, nan, 0, 0, nan, torch.ones_like(nan, dtype=torch.bool))
+        ok = torch.ones_like(nan, dtype=torch.bool)
+        st = EPState(tau, nu, tau, nu, L, mu, var, nan, 0, 0, nan, ok, Linv=Linv)
         self._set_posterior(X32, np.asarray(d["Y_train"]), theta, K, st)
         if d.get("model_id") and d["model_id"] != self.model_id:
             raise ValueError(
