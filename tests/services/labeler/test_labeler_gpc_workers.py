@@ -39,15 +39,14 @@ def test_sharded_fit_equals_one_batch():
     for lz, p in fixed[1:]:
         np.testing.assert_allclose(lz, fixed[0][0], atol=1e-9)
         np.testing.assert_allclose(p, fixed[0][1], atol=1e-6)
-    # with ML-II the L-BFGS path moves with BLAS round-off; the optimum it reaches does not, to well within
-    # the 0.05 nats per task the bench holds to
+    # with ML-II too: each task is fitted whole in one thread (ml2.py), the same computation whichever thread
     opt = []
     for workers in (1, 2):
         gpc = OneVsRestGPC(4, (6, 4), config=GPCConfig(fit_workers=workers))
         info = gpc.fit(X, y, optimize=True)
         opt.append(np.array(info["log_marginal_likelihood_after"]))
         assert (opt[-1] > np.array(info["log_marginal_likelihood_before"]) + 0.1).all()
-    np.testing.assert_allclose(opt[1], opt[0], atol=1e-2)
+    np.testing.assert_array_equal(opt[1], opt[0])
 
 
 def test_default_workers_follow_torch_threads_for_large_problems_only():
