@@ -28,11 +28,16 @@ WARM_FROM_LAST_WITHIN = 1.0
 
 @dataclass
 class TaskFit:
-    """One task's fit: hyper-parameters (1, 2B), EP at the start and the kept (tight) EP, and the counts."""
+    """One task's fit: hyper-parameters (1, 2B), the kept (tight) EP, log Z at the start, and the counts.
+
+    Only the kept EP's (n, n) factors are held (4 MB a task at n = 524, until the fit joins them): the start's
+    are dropped once its ML-II ends."""
 
     theta: torch.Tensor
-    start: EPState
-    state: EPState
+    state: EPState | None
+    start_log_Z: float
+    start_work: int  # EP posterior recomputations at the start (cold EP at theta0)
+    final_work: int = 0  # ... of the kept EP
     n_evals: int = 0
     n_lbfgs: int = 0
     ep_iters: list[int] = field(default_factory=list)  # EP sweeps per objective evaluation
@@ -48,25 +53,35 @@ def fit_task(gpc, theta0, D, y, optimize: bool, max_iter: int, t_fit: float) -> 
     start = gpc._ep_ml2(K0, y, (None, None), cfg.ep_max_iter)
     if start is None:
         raise EPError("EP failed at the initial hyper-parameters")
-    fit = TaskFit(theta0, start, start)
-    warm = (start.tau, start.nu)
+    fit = TaskFit(theta0, None, float(start.log_Z.sum()), start.task_iters)
+    warm, rate = (start.tau, start.nu), start.rate
     if optimize:
-        warm = _lbfgs(gpc, fit, D, y, K0, max_iter, t_fit)
+        warm, rate = _lbfgs(gpc, fit, D, y, (K0, start), max_iter, t_fit)
+    del K0, start
     fit.time_optimize_s = time.perf_counter() - t_fit
     K = gpc.kernel.K(fit.theta, D)
     fit.state = run_ep(
-        K, y, gpc.likelihood, *warm, tol=cfg.ep_tol_final, max_iter=cfg.ep_max_iter, accel=cfg.ep_accel
+        K,
+        y,
+        gpc.likelihood,
+        *warm,
+        tol=cfg.ep_tol_final,
+        max_iter=cfg.ep_max_iter,
+        accel=cfg.ep_accel,
+        rate0=rate,
     )
+    fit.final_work = fit.state.task_iters
     return fit
 
 
-def _lbfgs(gpc, fit: TaskFit, D, y, K0, max_iter, t_fit):
-    """L-BFGS-B on -log Z over the task's log hyper-parameters; sets fit.theta (the best point) and the counts,
-    returns the best point's EP sites (the final EP's warm start)."""
+def _lbfgs(gpc, fit: TaskFit, D, y, first, max_iter, t_fit):
+    """L-BFGS-B on -log Z over the task's log hyper-parameters from fit.theta, whose kernel and EP are
+    ``first``; sets fit.theta (the best point) and the counts, returns the best point's EP sites and rate
+    (the final EP's warm start)."""
     from scipy.optimize import minimize
 
     cfg = gpc.config
-    theta0, start = fit.theta, fit.start
+    theta0, start = fit.theta, first[1]
     T, P = theta0.shape
     B = gpc.kernel.num_blocks
     lo, hi = theta0.clone(), theta0.clone()
@@ -75,7 +90,8 @@ def _lbfgs(gpc, fit: TaskFit, D, y, K0, max_iter, t_fit):
     hi[:, B:] += cfg.log_beta_span
     bounds = list(zip(lo.flatten().tolist(), hi.flatten().tolist(), strict=True))
     sites0 = (start.tau, start.nu)
-    cache = {"warm": sites0, "rate": start.rate, "first": (K0, start), "best": (-np.inf, theta0, sites0)}
+    cache = {"warm": sites0, "rate": start.rate, "first": first, "best": (-np.inf, theta0, sites0, None)}
+    del first, start
 
     def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
         fit.n_evals += 1
@@ -99,7 +115,7 @@ def _lbfgs(gpc, fit: TaskFit, D, y, K0, max_iter, t_fit):
             cache["rate"] = st.rate
         fit.trace.append((time.perf_counter() - t_fit, total))
         if total > cache["best"][0]:
-            cache["best"] = (total, theta, cache["warm"])
+            cache["best"] = (total, theta, cache["warm"], cache["rate"])
         return -total, -g.flatten().cpu().numpy()
 
     res = minimize(
@@ -110,15 +126,15 @@ def _lbfgs(gpc, fit: TaskFit, D, y, K0, max_iter, t_fit):
         bounds=bounds,
         options={"maxiter": int(max_iter), "gtol": cfg.lbfgs_pgtol, "ftol": cfg.lbfgs_ftol},
     )
-    _, fit.theta, warm = cache["best"]
+    _, fit.theta, warm, rate = cache["best"]
     fit.n_lbfgs = int(res.nit)
-    return warm
+    return warm, rate
 
 
 def merged_trace(fits: list[TaskFit]) -> list[tuple[float, float]]:
     """(seconds, sum over tasks of each task's best log Z so far) after every evaluation of any task, in time
     order: what the fit would have kept had it stopped then (tasks not yet started count at their start)."""
-    best = [float(f.start.log_Z.sum()) for f in fits]
+    best = [f.start_log_Z for f in fits]
     events = sorted((t, i, v) for i, f in enumerate(fits) for t, v in f.trace)
     out = []
     for t, i, v in events:

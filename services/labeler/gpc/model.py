@@ -166,6 +166,7 @@ class BinaryGPC:
         Xd = torch.from_numpy(X32).to(self.device, torch.float64)
         Yt = torch.from_numpy(Y).to(self.device, torch.float64)
         D = self.kernel.sqdists(Xd)
+        del Xd  # 8 bytes a feature: 34 MB at 524 x 8192
         theta0 = self.init_theta(D)
         # float64 throughout: a float32 ML-II was tried, its EP cavities (1/var - tau) lose the site changes
         # in round-off, EP stalls above tol and L-BFGS stops early (sum log Z -421 instead of -397)
@@ -180,13 +181,16 @@ class BinaryGPC:
             fits = list(self._pool.map(one, range(self.num_tasks)))
         theta = torch.cat([f.theta for f in fits])
         state = EPState.cat([f.state for f in fits])
+        for f in fits:
+            f.state = None  # joined: not held twice
         K = self.kernel.K(theta, D)
         self._set_posterior(X32, Y, theta, K, state)
+        state.Linv = None  # prediction's factors are formed from it: not kept with the model
         B = self.kernel.num_blocks
         th = theta.cpu().numpy()
         work = sum(f.work for f in fits)
         info = {
-            "log_marginal_likelihood_before": [float(f.start.log_Z.sum()) for f in fits],
+            "log_marginal_likelihood_before": [f.start_log_Z for f in fits],
             "log_marginal_likelihood_after": state.log_Z.cpu().numpy().tolist(),
             "alpha": np.exp(th[:, :B]).tolist(),
             "beta": np.exp(th[:, B:]).tolist(),
@@ -199,7 +203,7 @@ class BinaryGPC:
             "ep_iterations": [i for f in fits for i in f.ep_iters],  # EP sweeps per task evaluation
             "ep_task_iterations": work,
             # every EP posterior recomputation of the fit, summed over tasks: start, ML-II and the final EP
-            "ep_task_iterations_total": sum(f.start.task_iters + f.state.task_iters for f in fits) + work,
+            "ep_task_iterations_total": sum(f.start_work + f.final_work for f in fits) + work,
             "ep_converged": state.converged.cpu().numpy().tolist(),
             "time_optimize_s": max(f.time_optimize_s for f in fits),
             # (seconds, sum log Z of each task's best point so far) after every task evaluation

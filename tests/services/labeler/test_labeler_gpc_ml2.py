@@ -149,10 +149,6 @@ def test_per_task_fit_is_the_same_on_any_number_of_workers():
 
 
 def test_merged_trace_keeps_each_tasks_best_so_far():
-    class _S:
-        def __init__(self, v):
-            self.log_Z = torch.tensor([v])
-
-    a = TaskFit(None, _S(-10.0), None, trace=[(0.1, -10.0), (0.3, -8.0), (0.5, -9.0)])
-    b = TaskFit(None, _S(-20.0), None, trace=[(0.2, -20.0), (0.4, -15.0)])
+    a = TaskFit(None, None, -10.0, 0, trace=[(0.1, -10.0), (0.3, -8.0), (0.5, -9.0)])
+    b = TaskFit(None, None, -20.0, 0, trace=[(0.2, -20.0), (0.4, -15.0)])
     assert merged_trace([a, b]) == [(0.1, -30.0), (0.2, -30.0), (0.3, -28.0), (0.4, -23.0), (0.5, -23.0)]
