@@ -188,6 +188,9 @@ def _gpy_fit(
             active_dims=list(range(edges[b], edges[b + 1])),
         )
         kern = k if kern is None else kern * k
+    # GPy's EP visits the sites in a fresh random order every sweep (np.random.permutation): seeded, so its
+    # ML-II path, optimum and time are the same from run to run (unseeded they moved by 2x, see BENCHMARKS.md)
+    np.random.seed(0)
     t0 = time.perf_counter()
     m = GPy.models.GPClassification(X, Y01[:, None], kernel=kern, inference_method=EP(ep_mode="nested"))
     m.optimize("lbfgsb", max_iters=max_iters, messages=False)
@@ -372,6 +375,7 @@ def _fit_and_propagate(classes, block_dims, device, X_lab, y_lab, X_unl, chunk_s
     from services.labeler.gpc import OneVsRestGPC
 
     gpc = OneVsRestGPC(classes, block_dims, device=device)
+    probe = _probe_gflops()
     with PeakRSS() as mem_fit:
         c0, load0, ru0 = _cpu_s(), os.getloadavg(), _rusage()
         fit = gpc.fit(X_lab, y_lab, optimize=True)
@@ -380,6 +384,9 @@ def _fit_and_propagate(classes, block_dims, device, X_lab, y_lab, X_unl, chunk_s
         "time_s": fit["time_s"],
         "cpu_s": cpu_fit,  # process CPU time: a load-independent check of the wall time
         **ru_fit,
+        # the machine's speed just before: float64 GEMM GFLOP per CPU second of one thread (a vCPU whose host
+        # core is shared runs slower per CPU second: the same fit then takes more CPU, not only more wall)
+        "probe_gflops_before": probe,
         # the machine is shared: its 1/5/15-minute load averages when the phase started and ended
         "load_avg_start": load0,
         "load_avg_end": os.getloadavg(),
@@ -421,6 +428,31 @@ def _cpu_s() -> float:
     return t.user + t.system
 
 
+def _probe_gflops(n: int = 384, reps: int = 12) -> float:
+    """GFLOP per thread-CPU second of ``reps`` float64 n x n matmuls on one torch thread (~0.1 s)."""
+    import torch
+
+    from services.labeler.gpc.chunks import torch_threads
+
+    with torch_threads(1):
+        a = torch.rand(n, n, dtype=torch.float64)
+        a @ a
+        t = time.thread_time()
+        for _ in range(reps):
+            a @ a
+        dt = max(time.thread_time() - t, 1e-9)
+    return 2.0 * n**3 * reps / dt / 1e9
+
+
+def _steal_s() -> float:
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 def _rusage(since: dict[str, float] | None = None) -> dict[str, float]:
     """The process's system CPU seconds, page faults and context switches (getrusage), or their change since
     an earlier reading: where a phase's CPU goes beyond its own computation (faulting in freed heap pages,
@@ -429,6 +461,7 @@ def _rusage(since: dict[str, float] | None = None) -> dict[str, float]:
 
     r = resource.getrusage(resource.RUSAGE_SELF)
     now = {
+        "steal_s": _steal_s(),  # the whole machine's CPU time taken by the hypervisor, all CPUs
         "sys_cpu_s": r.ru_stime,
         "minor_faults": r.ru_minflt,
         "major_faults": r.ru_majflt,
@@ -443,6 +476,7 @@ def _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device) -> d
     import torch
 
     from services.labeler.gpc import BinaryGPC, GPCConfig
+    from services.labeler.gpc.lapack import single_threaded_blas
 
     cols = np.r_[0:gpy_dim, dim_per_block : dim_per_block + gpy_dim]
     Xs = np.ascontiguousarray(X_lab[:, cols], dtype=np.float64)
@@ -457,10 +491,13 @@ def _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device) -> d
     c0 = _cpu_s()
     theta0 = ours.init_theta(ours.kernel.sqdists(torch.from_numpy(Xs)))[0].numpy()
     gpy_t, gpy_lml = [], []
-    for c in range(gpy_classes):
-        t, lml = _gpy_fit(Xs, (Y[c] > 0).astype(int), theta0, (gpy_dim, gpy_dim), max_iters=1000)
-        gpy_t.append(t)
-        gpy_lml.append(lml)
+    # one BLAS thread, as ours (setting OPENBLAS_NUM_THREADS above comes after numpy has started OpenBLAS):
+    # with two, GPy's time and its optimum moved between runs (182 s and 340 s, log Z 0.04 nats apart)
+    with single_threaded_blas():
+        for c in range(gpy_classes):
+            t, lml = _gpy_fit(Xs, (Y[c] > 0).astype(int), theta0, (gpy_dim, gpy_dim), max_iters=1000)
+            gpy_t.append(t)
+            gpy_lml.append(lml)
     cpu_gpy = _cpu_s() - c0
     ours_lml = ofit["log_marginal_likelihood_after"]
     # ours' first objective evaluation at or above GPy's final sum log Z (the equal-likelihood time)
@@ -481,6 +518,7 @@ def _compare_gpy(X_lab, y_lab, dim_per_block, gpy_dim, gpy_classes, device) -> d
         "ours_ep_task_iterations_total": ofit["ep_task_iterations_total"],
         "speedup_at_equal_lml": None if reach is None else float(sum(gpy_t)) / reach,
         "lbfgs_ftol_both": GPY_LBFGS_FTOL,
+        "blas_threads_both": 1,
         "ours_log_marginal_likelihood": ours_lml,
         "gpy_log_marginal_likelihood": gpy_lml,
         "ours_sum_lml": float(np.sum(ours_lml)),

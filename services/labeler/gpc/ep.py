@@ -158,7 +158,13 @@ def run_ep(
     accel: int = 0,
     rate0: torch.Tensor | None = None,
 ) -> EPState:
-    """Parallel EP to convergence: max relative change of any site parameter below ``tol`` for every task.
+    """Parallel EP to convergence: for every task, the largest relative change of a site parameter in one
+    sweep, divided by (1 - the measured contraction rate of a plain sweep), below ``tol``.
+
+    The division makes ``tol`` bound the distance to the fixed point rather than the last step: where EP
+    contracts by 0.85 a sweep, a change of 1e-4 leaves the sites ~6e-4 away, and at K ~ 7e5 that put the
+    ML-II gradient off by ~1 (it is ~1e-3 at the optimum). The rate is measured from two plain sweeps, or
+    taken from ``rate0`` (a warm start's ``EPState.rate``) until then; without either it is 0 (the plain test).
 
     K: (C, n, n) float64 prior covariances; y: (C, n) targets in {-1, +1}; tau0/nu0: warm start (C, n).
     accel: Anderson acceleration over this many past sweeps (0: plain damped updates); see ``_Anderson``.

@@ -24,6 +24,11 @@ from .ep import EPError, EPState, run_ep
 
 # nats: warm-start EP from the last point unless it was this much worse than the best
 WARM_FROM_LAST_WITHIN = 1.0
+# L-BFGS-B stopped on its relative-decrease test with a projected gradient above this is restarted from its
+# best point, at most this many times (measured: one task of a 60-label replay stopped at |g| = 1.1, 0.16 nats
+# short of the joint optimisation's log Z)
+RESTART_ABOVE_PG = 0.05
+LBFGS_RESTARTS = 2
 
 
 @dataclass
@@ -40,6 +45,7 @@ class TaskFit:
     final_work: int = 0  # ... of the kept EP
     n_evals: int = 0
     n_lbfgs: int = 0
+    n_restarts: int = 0  # L-BFGS-B restarts from the best point (RESTART_ABOVE_PG)
     ep_iters: list[int] = field(default_factory=list)  # EP sweeps per objective evaluation
     work: int = 0  # EP posterior recomputations of the ML-II evaluations (the start's and final EP's apart)
     trace: list[tuple[float, float]] = field(default_factory=list)  # (s since the fit began, log Z) per eval
@@ -114,20 +120,33 @@ def _lbfgs(gpc, fit: TaskFit, D, y, first, max_iter, t_fit):
             cache["warm"] = (st.tau, st.nu)  # else keep the sites of a better point (a rejected step)
             cache["rate"] = st.rate
         fit.trace.append((time.perf_counter() - t_fit, total))
+        gx = -g.flatten().cpu().numpy()
         if total > cache["best"][0]:
             cache["best"] = (total, theta, cache["warm"], cache["rate"])
-        return -total, -g.flatten().cpu().numpy()
+            cache["best_grad"] = gx
+        return -total, gx
 
-    res = minimize(
-        objective,
-        theta0.flatten().cpu().numpy(),
-        jac=True,
-        method="L-BFGS-B",
-        bounds=bounds,
-        options={"maxiter": int(max_iter), "gtol": cfg.lbfgs_pgtol, "ftol": cfg.lbfgs_ftol},
-    )
+    x, left = theta0.flatten().cpu().numpy(), int(max_iter)
+    lo_x, hi_x = lo.flatten().cpu().numpy(), hi.flatten().cpu().numpy()
+    for _ in range(1 + LBFGS_RESTARTS):
+        res = minimize(
+            objective,
+            x,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=bounds,
+            options={"maxiter": left, "gtol": cfg.lbfgs_pgtol, "ftol": cfg.lbfgs_ftol},
+        )
+        fit.n_lbfgs += int(res.nit)
+        left -= int(res.nit)
+        # a stop on a small decrease right after a rejected far trial point can leave a steep gradient: the
+        # short step's curvature pair misleads the next direction. Start afresh from the best point then.
+        x = cache["best"][1].flatten().cpu().numpy()
+        pg = np.abs(np.clip(x - cache.get("best_grad", 0.0), lo_x, hi_x) - x).max()
+        if left <= 0 or pg <= RESTART_ABOVE_PG or "REDUCTION" not in str(res.message).upper():
+            break
+        fit.n_restarts += 1
     _, fit.theta, warm, rate = cache["best"]
-    fit.n_lbfgs = int(res.nit)
     return warm, rate
 
 

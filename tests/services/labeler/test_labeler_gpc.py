@@ -274,6 +274,7 @@ def test_quick_benchmark_runs(tmp_path):
     assert r["repeats"][1]["propagate"]["max_abs_proba_diff_vs_first"] < 1e-6
     fit = r["repeats"][0]["fit"]  # where a phase's CPU goes besides its computation
     assert fit["sys_cpu_s"] >= 0 and fit["minor_faults"] >= 0 and "involuntary_switches" in fit
+    assert fit["steal_s"] >= 0 and fit["probe_gflops_before"] > 0
     assert fit["n_objective_evals"] == sum(fit["n_objective_evals_per_task"])
     assert abs(s["gpy_lml_minus_ours"]) < 1e-2 * r["settings"]["gpy_classes"]
     assert r["report"]["n_assigned"] > 0 and s["gp_label_precision"] > 0.5

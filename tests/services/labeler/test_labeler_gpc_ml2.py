@@ -152,3 +152,33 @@ def test_merged_trace_keeps_each_tasks_best_so_far():
     a = TaskFit(None, None, -10.0, 0, trace=[(0.1, -10.0), (0.3, -8.0), (0.5, -9.0)])
     b = TaskFit(None, None, -20.0, 0, trace=[(0.2, -20.0), (0.4, -15.0)])
     assert merged_trace([a, b]) == [(0.1, -30.0), (0.2, -30.0), (0.3, -28.0), (0.4, -23.0), (0.5, -23.0)]
+
+
+def test_lbfgs_stopped_on_a_small_decrease_with_a_steep_gradient_is_restarted(monkeypatch):
+    # the first L-BFGS-B run is cut short and reported as a relative-decrease stop (what a short step after a
+    # rejected far trial point does): the task restarts from its best point and reaches the same optimum
+    import scipy.optimize
+
+    from services.labeler.gpc import ml2
+
+    X, y = _data()
+    ref = OneVsRestGPC(4, (6, 4)).fit(X, y, optimize=True)
+    real = scipy.optimize.minimize
+    calls = []
+
+    def cut_short(fun, x0, **kw):
+        calls.append(x0.copy())
+        if len(calls) % 2 == 1:  # every task's first run: two iterations, then "converged"
+            res = real(fun, x0, **{**kw, "options": {**kw["options"], "maxiter": 2}})
+            res.message = "CONVERGENCE: RELATIVE REDUCTION OF F <= FACTR*EPSMCH"
+            return res
+        return real(fun, x0, **kw)
+
+    monkeypatch.setattr(scipy.optimize, "minimize", cut_short)
+    fits = []
+    monkeypatch.setattr(ml2, "TaskFit", lambda *a, **k: fits.append(TaskFit(*a, **k)) or fits[-1])
+    got = OneVsRestGPC(4, (6, 4)).fit(X, y, optimize=True)
+    assert len(calls) == 8 and all(f.n_restarts == 1 for f in fits)
+    np.testing.assert_allclose(
+        got["log_marginal_likelihood_after"], ref["log_marginal_likelihood_after"], atol=1e-3
+    )
