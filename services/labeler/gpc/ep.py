@@ -282,7 +282,6 @@ class _Anderson:
         self.count, self.pos = torch.zeros(C, **zi), torch.zeros(C, **zi)
         self.has_last = torch.zeros(C, dtype=torch.bool, device=device)
         self.extrapolated = torch.zeros(C, dtype=torch.bool, device=device)
-        self.steps = 0  # extrapolated task updates (for tests and profiles)
 
     def overshot(self, a: torch.Tensor, grow: torch.Tensor) -> torch.Tensor:
         """Tasks a whose change grew: drop the history of those that took an extrapolated step; the rest
@@ -331,7 +330,6 @@ class _Anderson:
             ok = (cand[:, :n] > 0).all(-1) & torch.isfinite(cand).all(-1)
             new[use.nonzero()[ok, 0]] = cand[ok]
             self.extrapolated[u[ok]] = True
-            self.steps += int(ok.sum())
             bad = u[~ok]
             self.count[bad] = 0
             self.pos[bad] = 0

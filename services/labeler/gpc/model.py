@@ -43,7 +43,7 @@ class GPCConfig:
     ep_max_iter: int = 300
     max_iter: int = 60  # L-BFGS iterations of ML-II
     lbfgs_pgtol: float = 1e-4  # stop when every |d log Z / d theta| is below this...
-    lbfgs_ftol: float = 2e-5  # ...or when sum log Z improves by less than this fraction in an iteration
+    lbfgs_ftol: float = 2e-5  # ...or when a task's log Z improves by less than this fraction in an iteration
     ep_max_iter_ml2: int = 40  # far line-search points need not converge fully
     ep_accel: int = 5  # Anderson acceleration of EP over this many past sweeps (ep.py); 0: plain updates
     log_alpha_init: float = 0.0  # alpha_b = 1, prior variance 1
