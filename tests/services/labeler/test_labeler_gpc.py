@@ -179,8 +179,9 @@ def test_gradient_matrix_from_b_inverse_equals_textbook_form():
 
 
 def test_fast_ml2_matches_the_tightly_converged_reference(monkeypatch):
-    # the fast path (warm-started EP converged to 1e-4 per evaluation, the first evaluation reusing the start's
-    # EP, the gradient from B^-1) against EP converged to 1e-10 at every evaluation with the textbook gradient;
+    # the fast path (warm-started, Anderson-accelerated EP converged to ep_tol per evaluation, the first
+    # evaluation reusing the start's EP, the gradient from B^-1) against EP converged to 1e-10 at every
+    # evaluation with the textbook gradient;
     # L-BFGS runs to a tight stop in both so that only the fast path's shortcuts can make them differ
     from services.labeler.gpc import GPCConfig
     from services.labeler.gpc import model as gpc_model
