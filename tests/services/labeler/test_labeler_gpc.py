@@ -179,8 +179,9 @@ def test_gradient_matrix_from_b_inverse_equals_textbook_form():
 
 
 def test_fast_ml2_matches_the_tightly_converged_reference(monkeypatch):
-    # the fast path (warm-started EP converged to 1e-4 per evaluation, the first evaluation reusing the start's
-    # EP, the gradient from B^-1) against EP converged to 1e-10 at every evaluation with the textbook gradient;
+    # the fast path (warm-started, Anderson-accelerated EP converged to ep_tol per evaluation, the first
+    # evaluation reusing the start's EP, the gradient from B^-1) against EP converged to 1e-10 at every
+    # evaluation with the textbook gradient;
     # L-BFGS runs to a tight stop in both so that only the fast path's shortcuts can make them differ
     from services.labeler.gpc import GPCConfig
     from services.labeler.gpc import model as gpc_model
@@ -272,5 +273,9 @@ def test_quick_benchmark_runs(tmp_path):
     sp = s["propagate_s_spread"]
     assert sp["n"] == 2 and sp["min"] <= sp["median"] <= sp["max"] == s["propagate_s"]
     assert r["repeats"][1]["propagate"]["max_abs_proba_diff_vs_first"] < 1e-6
+    fit = r["repeats"][0]["fit"]  # where a phase's CPU goes besides its computation
+    assert fit["sys_cpu_s"] >= 0 and fit["minor_faults"] >= 0 and "involuntary_switches" in fit
+    assert fit["steal_s"] >= 0 and fit["probe_gflops_before"] > 0
+    assert fit["n_objective_evals"] == sum(fit["n_objective_evals_per_task"])
     assert abs(s["gpy_lml_minus_ours"]) < 1e-2 * r["settings"]["gpy_classes"]
     assert r["report"]["n_assigned"] > 0 and s["gp_label_precision"] > 0.5
