@@ -47,6 +47,7 @@ class BudgetExceeded(RuntimeError):
 # the refined default since the fifth session (docs/FEATURES.md); NO_RELIEF is the stage off
 LOW_RELIEF = {"relief_sigmas": 4.0, "support_keep_layers": True}
 NO_RELIEF = {"relief_sigmas": 0.0, "support_keep_layers": False}
+WARM_UP_BUDGET_MS = 600_000.0  # the start-up frame compiles kernels: no budget
 
 
 class SegmenterConfig(BaseModel):
@@ -86,23 +87,33 @@ class SegmenterConfig(BaseModel):
         0.0, ge=0, description="cut any edge with a larger intensity step; 0=off"
     )
     colour_split: float = Field(
-        0.0, ge=0, description="cut links across a chromaticity step above this (services/segmenter/colour.py); 0=off"
+        0.0,
+        ge=0,
+        description="cut links across a chromaticity step above this (services/segmenter/colour.py); 0=off",
     )
     grazing_steps: float = Field(
-        2.0, ge=0, description="dot patterns: C_d and normals accept steps up to this x sigma_d between alike ones; <=1 off"
+        2.0,
+        ge=0,
+        description="dot patterns: C_d and normals accept steps up to this x sigma_d between alike ones; <=1 off",
     )
     merge_fragments: bool = True
     refined_block_depth_std_m: float = Field(0.02, gt=0, description="the mixed-cell limit in refined mode")
     support_filter: bool = Field(True, description="keep clusters standing on the largest plane (refined)")
     support_max_gap_m: float = Field(0.25, gt=0, description="a cluster's lowest point at most this above it")
     support_touch_m: float = Field(0.03, gt=0, description="the support is the plane most clusters touch so")
-    support_rise_m: float = Field(0.01, ge=0, description="... and rise from (mean height above their lowest)")
+    support_rise_m: float = Field(
+        0.01, ge=0, description="... and rise from (mean height above their lowest)"
+    )
     stripe_width_cells: float = Field(2.0, ge=0, description="dot patterns: drop stripes this thin; 0 = off")
     stripe_min_cells: float = Field(6.0, ge=1, description="... and at least this long (cells)")
     remnant_spread: float = Field(
-        1.5, ge=0, description="dot patterns: drop clusters within this x plane_distance_m of removed planes; 0=off"
+        1.5,
+        ge=0,
+        description="dot patterns: drop clusters within this x plane_distance_m of removed planes; 0=off",
     )
-    remnant_corner_share: float = Field(0.2, gt=0, le=1, description="... a crease: this share by each of two")
+    remnant_corner_share: float = Field(
+        0.2, gt=0, le=1, description="... a crease: this share by each of two"
+    )
     fragment_points: int = Field(
         400, ge=0, description="clusters below this (pixels) merge into a touching neighbour"
     )
@@ -127,7 +138,9 @@ class SegmenterConfig(BaseModel):
     support_flat_rms_m: float = Field(
         0.006, ge=0, description="... if flatter than this (RMS off its plane); 0 = keep flat clusters"
     )
-    support_strip_width_m: float = Field(0.03, ge=0, description="... and so is a long strip narrower than this")
+    support_strip_width_m: float = Field(
+        0.03, ge=0, description="... and so is a long strip narrower than this"
+    )
     support_max_behind_share: float = Field(
         0.1, ge=0, le=1, description="... with at most this share of the other cells behind it"
     )
@@ -135,11 +148,15 @@ class SegmenterConfig(BaseModel):
     support_front_share: float = Field(
         0.1, ge=0, le=1, description="... if at most this share of that plane lies before the candidate"
     )
-    support_layer_ring: float = Field(0.4, ge=0, le=1, description="... and that plane is this share around it")
+    support_layer_ring: float = Field(
+        0.4, ge=0, le=1, description="... and that plane is this share around it"
+    )
     support_wall_extent_m: float = Field(0.4, ge=0, description="... or if its main piece spans this")
     support_band_width_m: float = Field(0.05, ge=0, description="a support plane's main piece is this wide")
     support_layer_m: float = Field(
-        0.04, ge=0, description="a candidate this close in front of a parallel removed plane lies on it; 0=off"
+        0.04,
+        ge=0,
+        description="a candidate this close in front of a parallel removed plane lies on it; 0=off",
     )
     support_keep_layers: bool = Field(True, description="flat plates lying on a parallel removed plane stay")
     support_parallel_deg: float = Field(
@@ -148,17 +165,29 @@ class SegmenterConfig(BaseModel):
     # low relief (refined): cells the planes took that rise above the plane's own scatter (relief.py): chains,
     # cloth and plates on the table. A group reaching a tall object's foot stays with the table (it cut
     # fragments off pipe joints and gloves that the GP labelled chains: docs/FEATURES.md, fourth session)
-    relief_sigmas: float = Field(4.0, ge=0, description="come back above this x the plane cells' sigma; 0 = off")
+    relief_sigmas: float = Field(
+        4.0, ge=0, description="come back above this x the plane cells' sigma; 0 = off"
+    )
     relief_min_m: float = Field(0.002, ge=0, description="... and at least this high")
-    relief_tall_m: float = Field(0.025, gt=0, description="... and touch no cell higher than this above the plane")
-    relief_min_cells: int = Field(3, ge=1, description="... in 8-connected groups of at least this many cells")
+    relief_tall_m: float = Field(
+        0.025, gt=0, description="... and touch no cell higher than this above the plane"
+    )
+    relief_min_cells: int = Field(
+        3, ge=1, description="... in 8-connected groups of at least this many cells"
+    )
     # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
     sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")
     dense_share: float = Field(0.8, gt=0, le=1, description="frames at least this dense keep the fixed rule")
     sparse_fill_px: int = Field(3, ge=0, le=16, description="labels grow this far into pixels without depth")
-    sparse_close_px: int = Field(9, ge=0, le=63, description="... and masks close gaps this wide (hole_close_px)")
-    sparse_guided_px: int = Field(0, ge=0, le=16, description="... and this much further short of colour edges")
-    sparse_edge_step: float = Field(24.0, ge=0, description="... a colour edge: a channel step above this in 3x3")
+    sparse_close_px: int = Field(
+        9, ge=0, le=63, description="... and masks close gaps this wide (hole_close_px)"
+    )
+    sparse_guided_px: int = Field(
+        0, ge=0, le=16, description="... and this much further short of colour edges"
+    )
+    sparse_edge_step: float = Field(
+        24.0, ge=0, description="... a colour edge: a channel step above this in 3x3"
+    )
 
     # cluster size limits
     min_cluster_points: int = Field(150, ge=1, description="pixels with depth")
@@ -181,6 +210,9 @@ class SegmenterConfig(BaseModel):
     compiled: bool = Field(True, description="use the numba edge kernel when numba is installed")
     keep_cells: bool = Field(False, description="keep per-cell arrays in the block result (inspection)")
     time_budget_ms: float = Field(1000.0, gt=0, description="per frame; past it the frame is a timeout")
+    timeout_retries: int = Field(
+        1, ge=0, le=3, description="a timed-out frame is tried again this many times (a one-off stall)"
+    )
     seed: int = 0
 
     @model_validator(mode="after")
@@ -315,7 +347,7 @@ class Segmenter:
 
     def __init__(self, config: SegmenterConfig | None = None, warm_up: bool = True):
         self.config = config or SegmenterConfig()
-        self.counters = {"frames": 0, "ok": 0, "empty": 0, "error": 0, "timeout": 0}
+        self.counters = {"frames": 0, "ok": 0, "empty": 0, "error": 0, "timeout": 0, "retried": 0}
         if warm_up and self.config.compiled:  # (the proposal kernels serve the dbscan baseline too)
             from services.segmenter.conditional import warm_up_kernels
 
@@ -325,11 +357,37 @@ class Segmenter:
             warm_up_pixels()
             d = np.ones((2, 2), np.uint16)
             _metres_kernel(d, np.float32(1), np.empty((2, 2), np.float32), np.empty((2, 2), bool))
+            self._warm_up_frame()
+
+    def _warm_up_frame(self) -> None:
+        """One synthetic tabletop through every stage, without a budget and not counted (services/segmenter/
+        warmup.py: the specialisations the tiny-input warm-ups miss)."""
+        from services.segmenter.warmup import warm_up_frame
+
+        saved = self.config
+        self.config = saved.model_copy(update={"time_budget_ms": WARM_UP_BUDGET_MS})
+        try:
+            self._attempt(warm_up_frame())
+        finally:
+            self.config = saved
 
     def process(self, frame: Frame) -> ProposalSet:
+        """The frame's ProposalSet; a timeout is tried again up to `timeout_retries` times, since its usual
+        cause is not the frame (a kernel compiled on first use, a stall of a loaded machine) and a timed-out
+        frame's objects are lost to the labeler's pool."""
+        self.counters["frames"] += 1
+        pset = self._attempt(frame)
+        for _ in range(self.config.timeout_retries):
+            if pset.status != "timeout":
+                break
+            self.counters["retried"] += 1
+            pset = self._attempt(frame)
+        self.counters[pset.status] += 1
+        return pset
+
+    def _attempt(self, frame: Frame) -> ProposalSet:
         cfg = self.config
         clock = Clock(cfg.time_budget_ms)
-        self.counters["frames"] += 1
         try:
             shape = tuple(int(x) for x in np.shape(frame.depth)[:2])
             image_size = shape if len(shape) == 2 else (0, 0)
@@ -393,5 +451,4 @@ class Segmenter:
         pset.timings_ms = {k: round(float(v), 3) for k, v in timings.items()}
         pset.status = status
         pset.error = msg
-        self.counters[status] += 1
         return pset

@@ -9,6 +9,7 @@ from common.masks import rle_decode, rle_encode
 from common.messages import CameraIntrinsics, Frame
 from services.segmenter.core import Segmenter, SegmenterConfig, labels_from_proposals
 from services.segmenter.proposals import _rle_from_crop
+from services.segmenter.warmup import warm_up_frame
 from synth.testscenes import Scene, Shape, render, tabletop_scene, touching_boxes
 
 W, H = 640, 360
@@ -281,6 +282,39 @@ def test_300_objects_bounded():
     tight = Segmenter(SegmenterConfig(time_budget_ms=1))
     out = tight.process(frame)
     assert out.status == "timeout" and out.proposals == [] and tight.counters["timeout"] == 1
+    assert tight.counters["retried"] == 1  # tried once more before it counts as a timeout
+
+
+def test_a_timeout_is_tried_again_and_counted_once():
+    class StallsOnce(
+        Segmenter
+    ):  # the first attempt stalls (a kernel compiled on first use), the next does not
+        stalls = 1
+
+        def _attempt(self, frame):
+            if self.stalls:
+                self.stalls -= 1
+                pset = super()._attempt(frame)
+                pset.status, pset.proposals = "timeout", []
+                return pset
+            return super()._attempt(frame)
+
+    frame = warm_up_frame()
+    seg = StallsOnce(SegmenterConfig(time_budget_ms=1e6), warm_up=False)
+    out = seg.process(frame)
+    assert out.status == "ok" and len(out.proposals) == 2
+    assert seg.counters == {"frames": 1, "ok": 1, "empty": 0, "error": 0, "timeout": 0, "retried": 1}
+    never = StallsOnce(SegmenterConfig(time_budget_ms=1e6, timeout_retries=0), warm_up=False)
+    assert never.process(frame).status == "timeout" and never.counters["timeout"] == 1
+
+
+def test_the_start_up_frame_reaches_every_stage_and_is_not_counted():
+    seg = Segmenter(SegmenterConfig())
+    assert seg.counters == {"frames": 0, "ok": 0, "empty": 0, "error": 0, "timeout": 0, "retried": 0}
+    out = Segmenter(SegmenterConfig(time_budget_ms=1e6), warm_up=False).process(warm_up_frame())
+    # the box and the 8 mm flat object (the relief stage's case): the planes and proposal stages both ran
+    assert out.status == "ok" and len(out.proposals) == 2, out.error
+    assert {"cells", "planes", "cluster", "pixels", "proposals"} <= set(out.timings_ms)
 
 
 def test_config_validation_names_the_field():
