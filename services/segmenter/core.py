@@ -364,12 +364,7 @@ class Segmenter:
         warmup.py: the specialisations the tiny-input warm-ups miss)."""
         from services.segmenter.warmup import warm_up_frame
 
-        saved = self.config
-        self.config = saved.model_copy(update={"time_budget_ms": WARM_UP_BUDGET_MS})
-        try:
-            self._attempt(warm_up_frame())
-        finally:
-            self.config = saved
+        self._attempt(warm_up_frame(), WARM_UP_BUDGET_MS)
 
     def process(self, frame: Frame) -> ProposalSet:
         """The frame's ProposalSet; a timeout is tried again up to `timeout_retries` times, since its usual
@@ -385,9 +380,10 @@ class Segmenter:
         self.counters[pset.status] += 1
         return pset
 
-    def _attempt(self, frame: Frame) -> ProposalSet:
+    def _attempt(self, frame: Frame, budget_ms: float | None = None) -> ProposalSet:
+        """One try at the frame within `budget_ms` (default: the config's), not counted."""
         cfg = self.config
-        clock = Clock(cfg.time_budget_ms)
+        clock = Clock(cfg.time_budget_ms if budget_ms is None else budget_ms)
         try:
             shape = tuple(int(x) for x in np.shape(frame.depth)[:2])
             image_size = shape if len(shape) == 2 else (0, 0)

@@ -291,13 +291,13 @@ def test_a_timeout_is_tried_again_and_counted_once():
     ):  # the first attempt stalls (a kernel compiled on first use), the next does not
         stalls = 1
 
-        def _attempt(self, frame):
+        def _attempt(self, frame, budget_ms=None):
             if self.stalls:
                 self.stalls -= 1
-                pset = super()._attempt(frame)
+                pset = super()._attempt(frame, budget_ms)
                 pset.status, pset.proposals = "timeout", []
                 return pset
-            return super()._attempt(frame)
+            return super()._attempt(frame, budget_ms)
 
     frame = warm_up_frame()
     seg = StallsOnce(SegmenterConfig(time_budget_ms=1e6), warm_up=False)
