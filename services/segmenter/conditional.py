@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from services.segmenter import grow as G
+from services.segmenter.appearance import colour_relief_cells, trim_to_colour
+from services.segmenter.appearance import warm_up as warm_up_appearance
 from services.segmenter.cells import Cells, choose_block_px, make_cells, min_valid_share
 from services.segmenter.colour import colour_cuts
 from services.segmenter.connect import paper_links, refined_links
@@ -96,8 +98,11 @@ class ConditionalMethod(Protocol):
     ) -> G.Clusters:  # fmt: skip
         """Clusters after merging (or not)."""
 
-    def keep(self, kept: G.Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> G.Kept:
-        """Clusters kept after the size limits."""
+    def keep(
+        self, kept: G.Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig,
+        relief: np.ndarray | None = None,
+    ) -> G.Kept:  # fmt: skip
+        """Clusters kept after the size limits (`relief`: the cells taken back from the planes)."""
 
 
 class PaperMethod:
@@ -167,11 +172,14 @@ class RefinedMethod:
     ) -> G.Clusters:  # fmt: skip
         return merge_fragments(cl, cells, active, dh, dv, fx, cfg) if cfg.merge_fragments else cl
 
-    def keep(self, kept: G.Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> G.Kept:
+    def keep(
+        self, kept: G.Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig,
+        relief: np.ndarray | None = None,
+    ) -> G.Kept:  # fmt: skip
         if not cfg.support_filter:
             return kept
         kept = G.stripe_filter(kept, n, cells, cfg)  # (before the support vote: stripes do not vote)
-        kept = G.remnant_filter(G.support_filter(kept, n, cells, planes, cfg), n, cells, planes, cfg)
+        kept = G.remnant_filter(G.support_filter(kept, n, cells, planes, cfg), n, cells, planes, cfg, relief)
         return G.flat_support_filter(kept, n, cells, cfg, planes)
 
 
@@ -235,11 +243,15 @@ def segment_blocks(
     else:
         p_ok = np.stack([c.ravel()[idx_ok] for c in cells.pts], 1)
         n_ok = np.stack([c.ravel()[idx_ok] for c in nrm], 1)
-    planes, on_plane = ransac_planes(p_ok, n_ok, (h, w), idx_ok, cfg, rng, cells.dots)
+    planes, on_plane, plane_id = ransac_planes(p_ok, n_ok, (h, w), idx_ok, cfg, rng, cells.dots)
     active = np.zeros(h * w, bool)
     active[idx_ok[~on_plane]] = True
     active = active.reshape(h, w)
     relief = method.relief(p_ok, idx_ok, on_plane, planes, (h, w), cfg)
+    tint = None
+    if cfg.method == "refined" and cfg.colour_relief_sigmas > 0:
+        tint = colour_relief_cells(cells, p_ok, idx_ok, plane_id, planes, relief, cfg)
+        relief = tint.cells if relief is None else relief | tint.cells
     if relief is not None and relief.any():
         active |= relief
     else:
@@ -257,7 +269,7 @@ def segment_blocks(
     clusters = method.merge(clusters, cells, active, dh, dv, fx, cfg)
     timings["cluster"] = clock.lap()
 
-    kept = method.keep(G.size_filter(clusters, cells, fx, cfg), clusters.n, cells, planes, cfg)
+    kept = method.keep(G.size_filter(clusters, cells, fx, cfg), clusters.n, cells, planes, cfg, relief)
     lb, num_dropped, truncated = G.rank(clusters, kept.keep, cfg)
     timings["filter"] = clock.lap()
 
@@ -268,6 +280,8 @@ def segment_blocks(
         close_px = max(cfg.hole_close_px, cfg.sparse_close_px)  # the gaps between dots, not just specks
         labels = fill_sparse(labels, valid, lb, cells.s, cfg.sparse_fill_px, color, cfg.sparse_guided_px,
                              cfg.sparse_edge_step)  # fmt: skip
+    if tint is not None and tint.cells.any():
+        labels = trim_to_colour(labels, color, lb, tint, cells.s, cfg)
     slices = label_windows(lb, cells.s)  # a label's pixels lie within one cell of its cells
     timings["pixels"] = clock.lap()
     kept_cells = None
@@ -291,6 +305,7 @@ def warm_up_kernels() -> None:
     _stack_kernel(np.arange(2), v, v, v, v, v, v)
     warm_up_fragments()
     warm_up_relief()
+    warm_up_appearance()
     z = np.ones((4, 4), np.float32)
     paper_links((z, z, z), (z, z, z), z, SegmenterConfig(method="paper"))
     refined_links((z, z, z), (z, z, z), z, SegmenterConfig(method="refined"))

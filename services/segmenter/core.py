@@ -175,6 +175,21 @@ class SegmenterConfig(BaseModel):
     relief_min_cells: int = Field(
         3, ge=1, description="... in 8-connected groups of at least this many cells"
     )
+    # colour relief (refined): what the planes took that differs from them in chromaticity (appearance.py)
+    colour_relief_sigmas: float = Field(
+        4.0, ge=0, description="come back beyond this x the plane cells' chromaticity sigma; 0 = off"
+    )
+    colour_relief_min: float = Field(0.05, ge=0, description="... and at least this far in chromaticity")
+    colour_relief_min_cells: int = Field(8, ge=1, description="... in 8-connected groups of this many cells")
+    colour_trim_min: float = Field(
+        0.03, ge=0, description="their objects' pixels this close to the plane's chromaticity are plane"
+    )
+    colour_relief_ring: float = Field(
+        0.25, ge=0, le=1, description="... with this share of the cells around them of the plane's colour"
+    )
+    relief_keep_share: float = Field(
+        0.5, gt=0, le=1, description="clusters with this share of such cells are no plane's remnant"
+    )
     # sparse depth (refined): cells accept support relative to the frame's density (services/segmenter/sparse.py)
     sparse_support: bool = Field(True, description="scale min_block_valid_share by the frame's depth density")
     dense_share: float = Field(0.8, gt=0, le=1, description="frames at least this dense keep the fixed rule")

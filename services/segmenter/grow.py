@@ -288,12 +288,20 @@ def stripe_filter(kept: Kept, n: int, cells: Cells, cfg: SegmenterConfig) -> Kep
     return Kept(kept.keep & ~stripe, kept.sel, ls)
 
 
-def remnant_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: SegmenterConfig) -> Kept:
+def remnant_filter(
+    kept: Kept,
+    n: int,
+    cells: Cells,
+    planes: list[Plane],
+    cfg: SegmenterConfig,
+    relief: np.ndarray | None = None,
+) -> Kept:
     """Under a dot pattern, drop what is left of the removed planes: clusters lying in one (their cells' mean
     distance to it under `plane_distance_m`, and their spread under `remnant_spread` times that), and the
     creases where two of them meet (a bin's corners, the seam of a wall and its floor), whose cells are nearly
     all within `remnant_spread` x `plane_distance_m` of a removed plane, a share `remnant_corner_share` of
-    them by each of two planes. The RANSAC inliers miss them, their normals being bent or their cells noisy."""
+    them by each of two planes. The RANSAC inliers miss them, their normals being bent or their cells noisy.
+    Clusters mostly of `relief` cells (taken back from the planes: relief.py) are objects lying on them."""
     if not cells.dots or not planes or cfg.remnant_spread <= 0 or len(kept.ls) == 0:
         return kept
     ls, sel = kept.ls, kept.sel
@@ -321,7 +329,10 @@ def remnant_filter(kept: Kept, n: int, cells: Cells, planes: list[Plane], cfg: S
     if len(planes) >= 2:
         by_plane = np.sort(np.stack(near_counts), axis=0) / cnt  # ascending over planes
         crease = (share_any >= 1 - cfg.remnant_corner_share / 2) & (by_plane[-2] >= cfg.remnant_corner_share)
-    return Kept(kept.keep & ~on & ~crease, kept.sel, ls)
+    drop = on | crease
+    if relief is not None:
+        drop &= np.bincount(ls, weights=relief.ravel()[sel], minlength=n) < cfg.relief_keep_share * cnt
+    return Kept(kept.keep & ~drop, kept.sel, ls)
 
 
 def flat_support_filter(

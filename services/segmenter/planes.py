@@ -170,8 +170,9 @@ def ransac_planes(
     cfg: SegmenterConfig,
     rng: np.random.Generator,
     dots: bool = False,
-) -> tuple[list[Plane], np.ndarray]:
-    """Remove large planes one after another; returns the planes and the per-point 'on a plane' flags.
+) -> tuple[list[Plane], np.ndarray, np.ndarray]:
+    """Remove large planes one after another; returns the planes, the per-point 'on a plane' flags and which
+    plane removed each point (-1: none).
 
     `pts`/`normals` are (N, 3) for the valid cells whose flat grid indices are `flat_idx`. Triplets are
     drawn near each other on the grid (a plane is locally likely), scored on a sample in one matrix product.
@@ -275,7 +276,7 @@ def ransac_planes(
         plane_id[sel] = len(planes)
         planes.append(Plane(pn.astype(np.float64), po, count))
         on_plane |= sel
-    return planes, on_plane
+    return planes, on_plane, plane_id
 
 
 def _extent(q: np.ndarray) -> float:
@@ -341,7 +342,10 @@ def _bounding(
         return True
     d = pts[rest] @ pn.astype(np.float32) + np.float32(po)
     pid = plane_id[rest]
-    behind = (d < -0.03) & ((d > -cfg.support_behind_max_m) | (pid >= 0))
+    # a removed plane far behind counts (the floor under a table, seen past a layer of flat objects on it),
+    # unless the candidate is longer than any object: a shelf's board with the room's floor far below it
+    far_counts = main_len < cfg.support_wall_extent_m
+    behind = (d < -0.03) & ((d > -cfg.support_behind_max_m) | ((pid >= 0) & far_counts))
     if planes:
         cos = np.abs(np.array([p.normal for p in planes]) @ pn)
         n_back = np.bincount(pid[(d < -0.03) & (pid >= 0)], minlength=len(planes))
@@ -357,7 +361,8 @@ def _bounding(
 def _behind_kernel(pts, sel, plane_id, n32, po, lo, hi, far, n_back, n_front, excl, d):
     """The rest of `_bounding` in two passes over the cells off the candidate: with `excl` None-like (-1) the
     first pass fills d (pts . n + po, float32 as numpy's), n_back / n_front per removed plane and returns the
-    cell count; the second counts the cells behind it (`lo` > d > `far`, or on a removed plane not in excl)."""
+    cell count; the second counts the cells behind it (`lo` > d > `far`, or on a removed plane not in excl:
+    excl 1 never counts, excl 2 not past `far`)."""
     n_rest = 0
     behind = 0
     first = excl[0] < 0
@@ -376,7 +381,7 @@ def _behind_kernel(pts, sel, plane_id, n32, po, lo, hi, far, n_back, n_front, ex
                     n_front[p] += 1
         else:
             v, p = d[i], plane_id[i]
-            if v < lo and (v > far or p >= 0) and not (p >= 0 and excl[p] > 0):
+            if v < lo and (v > far or (p >= 0 and excl[p] != 2)) and not (p >= 0 and excl[p] == 1):
                 behind += 1
     return n_rest if first else behind
 
@@ -405,6 +410,8 @@ def _behind_compiled(
         if not one_side.all():  # a wall larger than any object may cross a floor on both sides
             one_side |= main_len >= cfg.support_wall_extent_m
         excl[:] = (cos < np.cos(np.deg2rad(cfg.support_parallel_deg))) & one_side
+        if main_len >= cfg.support_wall_extent_m:  # (as the numpy code's far_counts)
+            excl[excl == 0] = 2
     return int(_behind_kernel(*args, excl, d)) <= cfg.support_max_behind_share * n_rest
 
 

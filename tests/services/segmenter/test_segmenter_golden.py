@@ -64,7 +64,7 @@ GOLDEN = {
     ("touching-apart", "paper"): "6f44678e4df438ba",
     ("touching-alike", "refined"): "331cb667d9e72cb9",
     ("touching-alike", "paper"): "729afff1e5b5470b",
-    ("real-0", "refined"): "e9f694d443460b2d",  # the low-relief stage on by default: one low object more
+    ("real-0", "refined"): "78c9f8f63983994e",  # colour relief: the white bowls reach their rims
     ("real-0", "paper"): "2dfcd2f52b27a136",
     ("real-4", "refined"): "a956cbb4234679f5",
     ("real-4", "paper"): "519f90031c9af59b",
