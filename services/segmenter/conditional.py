@@ -39,7 +39,7 @@ from services.segmenter.fragments import warm_up as warm_up_fragments
 from services.segmenter.jit import HAVE_NUMBA, njit
 from services.segmenter.normals import block_normals, smooth_normals
 from services.segmenter.pixels import _pixels_kernel, label_windows, pixel_labels
-from services.segmenter.planes import Plane, ransac_planes
+from services.segmenter.planes import Plane, ransac_planes, release_over
 from services.segmenter.planes import warm_up as warm_up_planes
 from services.segmenter.relief import relief_cells
 from services.segmenter.relief import warm_up as warm_up_relief
@@ -244,10 +244,17 @@ def segment_blocks(
         p_ok = np.stack([c.ravel()[idx_ok] for c in cells.pts], 1)
         n_ok = np.stack([c.ravel()[idx_ok] for c in nrm], 1)
     planes, on_plane, plane_id = ransac_planes(p_ok, n_ok, (h, w), idx_ok, cfg, rng, cells.dots)
+    released = None
+    if cfg.method == "refined":
+        released = release_over(p_ok, on_plane, plane_id, planes, idx_ok, (h, w), cfg)
     active = np.zeros(h * w, bool)
     active[idx_ok[~on_plane]] = True
     active = active.reshape(h, w)
     relief = method.relief(p_ok, idx_ok, on_plane, planes, (h, w), cfg)
+    if released is not None and released.any():  # (no per-pixel plane test for them either)
+        grid = np.zeros(h * w, bool)
+        grid[idx_ok[released]] = True
+        relief = grid.reshape(h, w) if relief is None else relief | grid.reshape(h, w)
     tint = None
     if cfg.method == "refined" and cfg.colour_relief_sigmas > 0:
         tint = colour_relief_cells(cells, p_ok, idx_ok, plane_id, planes, relief, cfg)

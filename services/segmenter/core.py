@@ -162,6 +162,17 @@ class SegmenterConfig(BaseModel):
     support_parallel_deg: float = Field(
         30.0, gt=0, le=90, description="removed planes within this angle count as behind a candidate"
     )
+    # a plane under another (a shelf's front face under its board): its inliers above the other are an object
+    # standing there, flush with the face (planes.py's release_over)
+    over_release_m: float = Field(
+        0.02, ge=0, description="cells this far above a plane that most of their plane lies under; 0 = off"
+    )
+    over_under_share: float = Field(0.75, gt=0, le=1, description="... 'most': this share of its inliers")
+    over_edge_cells: int = Field(8, ge=0, description="... that it meets along this many cells")
+    over_edge_drop_m: float = Field(0.1, ge=0, description="... at most this far under it")
+    over_up_deg: float = Field(
+        45.0, gt=0, le=90, description="... if that plane faces up: its normal this close to the image's up"
+    )
     # low relief (refined): cells the planes took that rise above the plane's own scatter (relief.py): chains,
     # cloth and plates on the table. A group reaching a tall object's foot stays with the table (it cut
     # fragments off pipe joints and gloves that the GP labelled chains: docs/FEATURES.md, fourth session)

@@ -311,13 +311,19 @@ def remnant_filter(
     near_any = np.zeros(len(ls), bool)
     on = np.zeros(n, bool)
     near_counts = []
-    for pl in planes:
+
+    def height(pl: Plane) -> np.ndarray:
         h = (
             c[0] * np.float32(pl.normal[0])
             + c[1] * np.float32(pl.normal[1])
             + c[2] * np.float32(pl.normal[2])
         )
-        h += np.float32(pl.offset)
+        return h + np.float32(pl.offset)
+
+    for pl in planes:
+        h = height(pl)
+        for k in pl.under:  # standing on a plane this one lies under (planes.release_over): not its remnant
+            h[height(planes[k]) > cfg.over_release_m] = np.float32(1.0)
         mean = np.bincount(ls, weights=h, minlength=n) / cnt
         rms = np.sqrt(np.bincount(ls, weights=h * h, minlength=n) / cnt)
         on |= (np.abs(mean) < cfg.plane_distance_m) & (rms < near_lim)

@@ -136,23 +136,28 @@ def test_trim_to_colour_unlabels_the_planes_colour_next_to_the_object(compiled: 
     assert (out[30:34, 30:34] == 2).all()
 
 
-def test_a_shelf_board_with_the_room_floor_far_below_is_support():
-    # a compartment of world seed 30 whose board is too small in the image for a large plane: the room's floor,
-    # 40 cm below it and parallel, kept it from being support, and the board came back as one big proposal
-    from synth.objects import World as W30
+def synth_test_frame(world_seed: int, video: int, layout: str) -> tuple[Frame, np.ndarray]:
+    """Frame 0 of test video `video` of `weaksight synth scenes --seed world_seed --layouts bin,shelf
+    --sensors structured_light --objects 8` (the generator's seeds), and its instance map."""
     from synth.video import iter_video_frames
 
     k, _, frames = iter_video_frames(
-        split="test", num_objects=8, num_frames=1, seed=30 * 100003 + 50000 + 5, world=W30(seed=30),
-        layout="shelf", sensor="structured_light", valid_share=0.27,
+        split="test", num_objects=8, num_frames=1, seed=world_seed * 100003 + 50000 + video,
+        world=World(seed=world_seed), layout=layout, sensor="structured_light", valid_share=0.27,
     )  # fmt: skip
     vf = next(frames)
     intr = CameraIntrinsics(width=960, height=540, fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy)
-    frame = Frame(camera_id="t", seq=0, intrinsics=intr, color=vf.color, depth=vf.depth)
+    return Frame(camera_id="t", seq=0, intrinsics=intr, color=vf.color, depth=vf.depth), vf.instance
+
+
+def test_a_shelf_board_with_the_room_floor_far_below_is_support():
+    # a compartment of world seed 30 whose board is too small in the image for a large plane: the room's floor,
+    # 40 cm below it and parallel, kept it from being support, and the board came back as one big proposal
+    frame, instance = synth_test_frame(30, 5, "shelf")
     ps = Segmenter(SegmenterConfig(time_budget_ms=30000)).process(frame)
     assert ps.status == "ok", ps.error
     pred = labels_from_proposals(ps)
-    background = vf.instance == 0
+    background = instance == 0
     assert max(((pred == p.index + 1) & background).sum() for p in ps.proposals) < 0.02 * pred.size
 
 

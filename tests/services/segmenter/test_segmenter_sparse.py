@@ -134,9 +134,13 @@ def test_grazing_steps_join_a_board_and_keep_a_depth_jump(compiled):
         pts = (x, y, zz)
         nrm = block_normals(pts, np.ones((h, w), bool), 0.02, compiled=compiled, grazing=2.0)
         assert np.isfinite(nrm[0][:, 1:-1]).all()  # (the end cells have one step only: no normal)
-        _, dh, _, _ = refined_links(pts, nrm, np.zeros((h, w), np.float32), cfg, compiled=compiled, grazing=2.0)
+        _, dh, _, _ = refined_links(
+            pts, nrm, np.zeros((h, w), np.float32), cfg, compiled=compiled, grazing=2.0
+        )
         assert bool(dh[:, 5].all()) is want
-        _, dh0, _, _ = refined_links(pts, nrm, np.zeros((h, w), np.float32), cfg, compiled=compiled, grazing=0)
+        _, dh0, _, _ = refined_links(
+            pts, nrm, np.zeros((h, w), np.float32), cfg, compiled=compiled, grazing=0
+        )
         assert not dh0[:, 5].any()
 
 

@@ -1,0 +1,29 @@
+"""Plane removal (planes.py): a plane under a board gives back what stands on the board in its plane."""
+
+from __future__ import annotations
+
+import numpy as np
+from test_segmenter_appearance import synth_test_frame  # the same folder: on sys.path, as pytest imports it
+
+from services.segmenter.core import Segmenter, SegmenterConfig, labels_from_proposals
+
+
+def _best_iou(pred: np.ndarray, obj: np.ndarray) -> float:
+    ids = np.unique(pred[obj])
+    return max(
+        (np.count_nonzero((pred == i) & obj) / np.count_nonzero((pred == i) | obj) for i in ids if i),
+        default=0.0,
+    )
+
+
+def test_a_can_flush_with_the_shelf_front_is_one_proposal():
+    # world seed 29, test video 3: a can at the board's front edge, its front in the plane of the shelf's front
+    # face below the board. RANSAC took a third of it as that face; the rest was dropped as the face's remnant
+    frame, instance = synth_test_frame(29, 3, "shelf")
+    can = instance == 5
+    ious = {}
+    for release in (0.02, 0.0):
+        ps = Segmenter(SegmenterConfig(time_budget_ms=30000, over_release_m=release)).process(frame)
+        assert ps.status == "ok", ps.error
+        ious[release] = _best_iou(labels_from_proposals(ps), can)
+    assert ious[0.02] > 0.75 and ious[0.0] < 0.1, ious
