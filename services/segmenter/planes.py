@@ -331,25 +331,6 @@ def release_over(
             rows = rows[hk <= lim]
         pl.under = tuple(under)
     return released
-    nrm = np.array([p.normal for p in planes], np.float32)
-    off = np.array([p.offset for p in planes], np.float32)
-    cos_par = np.cos(np.deg2rad(cfg.support_parallel_deg))
-    up = -nrm[:, 1] >= np.cos(np.deg2rad(cfg.over_up_deg))  # (camera frame: y points down the image)
-    lim = np.float32(cfg.over_release_m)
-    for j, pl in enumerate(planes):
-        rows = np.flatnonzero(plane_id == j)
-        under = []
-        for k in range(len(planes)):
-            if k == j or not up[k] or abs(float(nrm[j] @ nrm[k])) > cos_par:
-                continue
-            hk = pts[rows] @ nrm[k] + off[k]
-            if np.count_nonzero(hk < lim) >= cfg.over_under_share * len(rows):
-                under.append(k)
-                free = rows[hk > lim]
-                on_plane[free], plane_id[free], released[free] = False, -1, True
-                rows = rows[hk <= lim]
-        pl.under = tuple(under)
-    return released
 
 
 def _extent(q: np.ndarray) -> float:
