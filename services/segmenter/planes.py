@@ -164,6 +164,8 @@ def warm_up() -> None:
     _score_kernel(pts @ hyp.T, pts @ hyp.T, hoff, np.float32(1), np.float32(0))
     k, f = np.zeros(1, np.int64), np.float32(0)
     _behind_kernel(pts, sel, np.zeros(4, np.int32), pts[0], f, f, f, f, k, k, np.zeros(1, np.int8), hoff)
+    _moments_kernel(pts, sel, np.zeros(10))
+    _span_kernel(pts, sel, np.eye(3)[:2].copy(), np.zeros(2), np.zeros(2))
 
 
 def ransac_planes(
@@ -333,17 +335,65 @@ def release_over(
     return released
 
 
-def _extent(q: np.ndarray) -> float:
-    """Length of a point set along its main axis."""
-    return _sides(q)[0]
-
-
-def _sides(q: np.ndarray) -> tuple[float, float]:
-    """Length of a point set along its main axis and its width along the second one."""
-    axes = np.linalg.svd(q[:: max(1, len(q) // 500)] - q.mean(0), full_matrices=False)[2][:2]
-    proj = q @ axes.T.astype(np.float32)
+def _sides(pts: np.ndarray, sel: np.ndarray, compiled: bool = True) -> tuple[float, float]:
+    """Length of the selected points along their main axis and their width along the second one (the
+    covariance's axes, in float64)."""
+    if compiled and HAVE_NUMBA:
+        mom = _moments_kernel(pts, sel, np.zeros(10))
+        if mom[0] == 0:
+            return 0.0, 0.0
+        mu = mom[1:4] / mom[0]
+        cov = (
+            np.array([[mom[4], mom[5], mom[6]], [mom[5], mom[7], mom[8]], [mom[6], mom[8], mom[9]]]) / mom[0]
+        )
+        cov -= np.outer(mu, mu)
+        axes = np.ascontiguousarray(np.linalg.eigh(cov)[1][:, ::-1][:, :2].T)
+        lo, hi = _span_kernel(pts, sel, axes, np.full(2, np.inf), np.full(2, -np.inf))
+        side = hi - lo
+        return float(side[0]), float(side[1])
+    q = pts[sel].astype(np.float64)
+    if len(q) == 0:
+        return 0.0, 0.0
+    mu = q.mean(0)
+    cov = (q.T @ q) / len(q) - np.outer(mu, mu)
+    proj = q @ np.linalg.eigh(cov)[1][:, ::-1][:, :2]
     side = proj.max(0) - proj.min(0)
-    return float(side[0]), float(side[1]) if len(side) > 1 else 0.0
+    return float(side[0]), float(side[1])
+
+
+@njit
+def _moments_kernel(pts, sel, mom):
+    """`_sides`' count, sums and second moments (float64) of the selected rows."""
+    for i in range(pts.shape[0]):
+        if sel[i]:
+            x, y, z = np.float64(pts[i, 0]), np.float64(pts[i, 1]), np.float64(pts[i, 2])
+            mom[0] += 1
+            mom[1] += x
+            mom[2] += y
+            mom[3] += z
+            mom[4] += x * x
+            mom[5] += x * y
+            mom[6] += x * z
+            mom[7] += y * y
+            mom[8] += y * z
+            mom[9] += z * z
+    return mom
+
+
+@njit
+def _span_kernel(pts, sel, axes, lo, hi):
+    """`_sides`' projections' minimum and maximum on the two axes."""
+    for i in range(pts.shape[0]):
+        if sel[i]:
+            for a in range(2):
+                v = (
+                    np.float64(pts[i, 0]) * axes[a, 0]
+                    + np.float64(pts[i, 1]) * axes[a, 1]
+                    + np.float64(pts[i, 2]) * axes[a, 2]
+                )
+                lo[a] = min(lo[a], v)
+                hi[a] = max(hi[a], v)
+    return lo, hi
 
 
 def _main_piece(sel: np.ndarray, flat_idx: np.ndarray, grid_shape: tuple[int, int]) -> np.ndarray:
@@ -378,10 +428,12 @@ def _bounding(
     object's face has its support behind it, parallel to it. Nor is what lies more than `support_behind_max_m` behind and on no removed plane:
     the room seen past a shelf's board, noisy and far (a removed parallel plane counts at any depth: the
     floor under a table behind a layer of flat objects on it)."""
-    if _extent(pts[sel]) < cfg.support_min_extent_m:
+    jit = cfg.compiled and HAVE_NUMBA
+    sides = _sides(pts, sel, jit)
+    if sides[0] < cfg.support_min_extent_m:
         return False
     main = _main_piece(sel, flat_idx, grid_shape)
-    main_len, main_width = _sides(pts[main])
+    main_len, main_width = sides if main is sel else _sides(pts, main, jit)
     # under a dot pattern (only there: on a D435's dense frames they cost 8 points of overlap F): the side
     # of a pipe or a stick is long but a band, and a cloth lying on the floor is a layer on it
     if dots and main_width < cfg.support_band_width_m:
