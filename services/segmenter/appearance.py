@@ -236,6 +236,7 @@ def colour_relief_cells(
                                   np.empty(len(gi), bool))  # fmt: skip
     else:
         cand = _candidates(rgb, gi, k, med, sig, cfg)
+    none = Tint(none.cells, none.plane, med, sig)  # (no cells, but the models: trim_to_colour's)
     if not cand.any():
         return none
     if fast:
@@ -276,18 +277,31 @@ def colour_relief_cells(
 
 
 def trim_to_colour(
-    labels: np.ndarray, color: np.ndarray, lb: np.ndarray, tint: Tint, s: int, cfg: SegmenterConfig
+    labels: np.ndarray,
+    color: np.ndarray,
+    lb: np.ndarray,
+    tint: Tint,
+    s: int,
+    cfg: SegmenterConfig,
+    removed: np.ndarray | None = None,
 ) -> np.ndarray:
     """Unlabel the pixels of the clusters holding colour-relief cells that, within a cell of those cells, have
-    their plane's colour: the board between a cloth's edge and its outline cells' borders. `labels` (H, W)
-    pixel labels, `color` (H, W, 3), `lb` (h, w) cell labels, `s` the cell side; changed in place."""
-    objs = np.unique(lb[tint.cells])
+    their plane's colour: the board between a cloth's edge and its outline cells' borders. Under a dot pattern
+    (`removed`: (h, w) int32, the plane that removed each cell, -1 none) every cluster's pixels within a cell
+    of a removed cell: a mask there follows the dots, a cell past the object's outline. `labels` (H, W) pixel
+    labels, `color` (H, W, 3), `lb` (h, w) cell labels, `s` the cell side; changed in place."""
+    if removed is not None:
+        objs, around = np.unique(lb), removed
+    else:
+        objs, around = np.unique(lb[tint.cells]), tint.plane
     objs = objs[objs > 0]
     if not len(objs) or np.isnan(tint.med[:, 0]).all():
         return labels
-    # each cell around a colour-relief cell takes its plane (the largest index around: planes rarely meet)
-    plane = cv2.dilate((tint.plane + 1).astype(np.uint8), _K3).astype(np.int32) - 1
+    # each cell around such a cell takes its plane (the largest index around: planes rarely meet)
+    plane = cv2.dilate((around + 1).astype(np.uint8), _K3).astype(np.int32) - 1
     ii, jj = np.nonzero(plane >= 0)
+    if not len(ii):
+        return labels
     r0, r1 = ii.min() * s, min((ii.max() + 1) * s, labels.shape[0])
     c0, c1 = jj.min() * s, min((jj.max() + 1) * s, labels.shape[1])
     trim_min = np.float32(cfg.colour_trim_min)

@@ -287,7 +287,11 @@ def segment_blocks(
         close_px = max(cfg.hole_close_px, cfg.sparse_close_px)  # the gaps between dots, not just specks
         labels = fill_sparse(labels, valid, lb, cells.s, cfg.sparse_fill_px, color, cfg.sparse_guided_px,
                              cfg.sparse_edge_step)  # fmt: skip
-    if tint is not None and tint.cells.any():
+    if tint is not None and cells.dots:
+        removed = np.full(h * w, -1, np.int32)
+        removed[idx_ok] = plane_id  # (the cells taken back too: relief.py's and the colour relief's)
+        labels = trim_to_colour(labels, color, lb, tint, cells.s, cfg, removed.reshape(h, w))
+    elif tint is not None and tint.cells.any():
         labels = trim_to_colour(labels, color, lb, tint, cells.s, cfg)
     slices = label_windows(lb, cells.s)  # a label's pixels lie within one cell of its cells
     timings["pixels"] = clock.lap()

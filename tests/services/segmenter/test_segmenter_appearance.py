@@ -200,3 +200,25 @@ def test_colour_kernels_match_numpy():
         assert np.array_equal(ref, got)
         seen[2] += ref.sum()
     assert (seen > 0).all(), seen
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_trim_to_colour_under_dots_trims_every_mask_beside_a_removed_cell(compiled: bool):
+    """Under a dot pattern every cluster's pixels of its plane's colour, within a cell of that plane's removed
+    cells, go (a can's mask a cell past its outline), not only those of colour-relief clusters."""
+    s, h, w = 4, 10, 10
+    color = np.zeros((h * s, w * s, 3), np.uint8)
+    color[:] = GREEN
+    color[8:24, 8:22] = RED  # the object; its mask reaches two pixel columns of floor at 22-23
+    lb = np.zeros((h, w), np.uint16)
+    lb[2:6, 2:6] = 1
+    removed = np.zeros((h, w), np.int32)  # the floor's cells, all but the object's
+    removed[2:6, 2:6] = -1
+    med = (np.array([[56, 110]]) / 236).astype(np.float32)
+    tint = Tint(np.zeros((h, w), bool), np.full((h, w), -1, np.int32), med, np.full((1, 2), 1e-3, np.float32))
+    labels = np.zeros((h * s, w * s), np.uint16)
+    labels[8:24, 8:24] = 1
+    cfg = SegmenterConfig(compiled=compiled)
+    out = trim_to_colour(labels.copy(), color, lb, tint, s, cfg, removed)
+    assert (out[8:24, 8:22] == 1).all() and (out[8:24, 22:24] == 0).all()
+    assert (trim_to_colour(labels.copy(), color, lb, tint, s, cfg) == labels).all()  # no colour-relief cells
