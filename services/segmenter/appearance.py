@@ -299,6 +299,8 @@ def trim_to_colour(
         return labels
     # each cell around such a cell takes its plane (the largest index around: planes rarely meet)
     plane = cv2.dilate((around + 1).astype(np.uint8), _K3).astype(np.int32) - 1
+    # (a label's pixels lie within a cell of its cells: only there is there anything to trim)
+    plane[cv2.dilate(np.isin(lb, objs).astype(np.uint8), _K3) == 0] = -1
     ii, jj = np.nonzero(plane >= 0)
     if not len(ii):
         return labels
@@ -308,9 +310,7 @@ def trim_to_colour(
     if cfg.compiled and HAVE_NUMBA:
         is_obj = np.zeros(int(objs.max()) + 1, bool)
         is_obj[objs] = True
-        _trim_kernel(
-            labels, color, plane, s, r0, r1, c0, c1, is_obj, tint.med, trim_min, np.float32(MIN_CHROMA_SUM)
-        )
+        _trim_kernel(labels, color, plane, s, is_obj, tint.med, trim_min, np.float32(MIN_CHROMA_SUM))
         return labels
     win = (slice(r0, r1), slice(c0, c1))
     pl = np.repeat(np.repeat(plane, s, 0), s, 1)[win]
@@ -329,24 +329,31 @@ def trim_to_colour(
 
 
 @njit
-def _trim_kernel(labels, color, plane, s, r0, r1, c0, c1, is_obj, med, trim_min, min_sum):
-    """`trim_to_colour`'s pixel pass over the window rows r0:r1, columns c0:c1."""
-    for y in range(r0, r1):
-        for x in range(c0, c1):
-            v = labels[y, x]
-            if v == 0 or v >= is_obj.shape[0] or not is_obj[v]:
-                continue
-            j = plane[y // s, x // s]
+def _trim_kernel(labels, color, plane, s, is_obj, med, trim_min, min_sum):
+    """`trim_to_colour`'s pixel pass over the cells that have a plane."""
+    h, w = plane.shape
+    for cy in range(h):
+        for cx in range(w):
+            j = plane[cy, cx]
             if j < 0 or np.isnan(med[j, 0]):
                 continue
-            r, g, b = np.float32(color[y, x, 0]), np.float32(color[y, x, 1]), np.float32(color[y, x, 2])
-            total = r + g + b
-            if not total >= min_sum:
-                continue
-            den = max(total, np.float32(1.0))
-            dr, dg = r / den - med[j, 0], g / den - med[j, 1]
-            if np.sqrt(dr * dr + dg * dg) <= trim_min:
-                labels[y, x] = 0
+            for y in range(cy * s, min((cy + 1) * s, labels.shape[0])):
+                for x in range(cx * s, min((cx + 1) * s, labels.shape[1])):
+                    v = labels[y, x]
+                    if v == 0 or v >= is_obj.shape[0] or not is_obj[v]:
+                        continue
+                    r, g, b = (
+                        np.float32(color[y, x, 0]),
+                        np.float32(color[y, x, 1]),
+                        np.float32(color[y, x, 2]),
+                    )
+                    total = r + g + b
+                    if not total >= min_sum:
+                        continue
+                    den = max(total, np.float32(1.0))
+                    dr, dg = r / den - med[j, 0], g / den - med[j, 1]
+                    if np.sqrt(dr * dr + dg * dg) <= trim_min:
+                        labels[y, x] = 0
 
 
 def warm_up() -> None:
@@ -365,5 +372,6 @@ def warm_up() -> None:
         cand, gi, k, pts, np.arange(4), cand, med[:, :1].repeat(3, 1), med[0, :1], f, 2, 2, cand.copy()
     )
     lab = np.ones((2, 2), np.uint16)
-    _trim_kernel(lab, np.zeros((2, 2, 3), np.uint8), np.zeros((1, 1), np.int32), 2, 0, 2, 0, 2, np.ones(2, bool),
-                 med, f, f)  # fmt: skip
+    _trim_kernel(
+        lab, np.zeros((2, 2, 3), np.uint8), np.zeros((1, 1), np.int32), 2, np.ones(2, bool), med, f, f
+    )
