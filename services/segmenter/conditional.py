@@ -4,9 +4,12 @@
 
 1. cells.py   - s x s pixel cells ("voxels") about `cell_size_m` wide: mean 3D point and intensity;
 2. normals.py - normals from neighbouring-cell differences (one-sided across depth jumps);
-3. planes.py  - RANSAC removal of large planes;
+3. planes.py  - RANSAC removal of large planes, then support planes (walls, boards); (refined) a plane
+                under a board gives back what stands on the board in its plane (`release_over`);
    relief.py  - (refined) removed cells that rise clearly above their plane's scatter come back (a chain,
                 a flat cloth on the table);
+   appearance.py - (refined) ... and removed cells whose colour is not their plane's (a cloth on a bin's
+                floor, too flat for any height test under a dot pattern);
 4. connect.py - the connectability test on every horizontal and vertical cell pair: the paper's rule
                 C = C_d AND (C_s OR C_c), or the refined rule beside it;
    colour.py  - (refined, optional) colour cuts: no links across a chromaticity edge;
@@ -14,7 +17,7 @@
                 stripes and what is left of the removed planes);
    fragments.py - (refined) fragment merging;
 6. pixels.py  - back to pixel masks that follow depth edges to the pixel (sparse.py: over the gaps between
-                dots).
+                dots; appearance.py: masks lose the pixels of their support's colour).
 
 What differs between "paper" and "refined" is one `ConditionalMethod` object, chosen once per frame from the
 config (`method_for`). The cell loops have numba kernels (`cache=True`) with the same results as the numpy
