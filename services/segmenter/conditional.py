@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from services.segmenter import grow as G
-from services.segmenter.appearance import colour_relief_cells, trim_to_colour
+from services.segmenter.appearance import colour_relief_cells, split_two_colours, trim_to_colour
 from services.segmenter.appearance import warm_up as warm_up_appearance
 from services.segmenter.cells import Cells, choose_block_px, make_cells, min_valid_share
 from services.segmenter.colour import colour_cuts
@@ -277,6 +277,12 @@ def segment_blocks(
     clusters = G.grow(cells, active, eh, ev, cfg.compiled)
     num_raw = clusters.n - 1
     clusters = method.merge(clusters, cells, active, dh, dv, fx, cfg)
+    if cfg.method == "refined" and cfg.two_colour_min > 0 and cells.dots and cells.rgb is not None:
+        lab2, n2 = split_two_colours(clusters.lab, clusters.n, cells.rgb, cfg, cells.pts, planes)
+        if n2 > clusters.n:
+            clusters = G.Clusters(
+                lab2, n2, G._sizes(lab2, clusters.weights, n2, cfg.compiled), clusters.weights
+            )
     timings["cluster"] = clock.lap()
 
     kept = method.keep(G.size_filter(clusters, cells, fx, cfg), clusters.n, cells, planes, cfg, relief)

@@ -168,6 +168,13 @@ class SegmenterConfig(BaseModel):
         0.02, ge=0, description="cells this far above a plane that most of their plane lies under; 0 = off"
     )
     over_under_share: float = Field(0.75, gt=0, le=1, description="... 'most': this share of its inliers")
+    two_colour_min: float = Field(
+        0.08,
+        ge=0,
+        description="dot patterns: split clusters of two tight colours this far apart (appearance.py); 0 = off",
+    )
+    two_colour_cells: int = Field(12, ge=1, description="... each part at least this many cells")
+    two_colour_step_m: float = Field(0.03, ge=0, description="... one part this much higher over the support")
     over_edge_cells: int = Field(8, ge=0, description="... that it meets along this many cells")
     over_edge_drop_m: float = Field(0.1, ge=0, description="... at most this far under it")
     over_up_deg: float = Field(

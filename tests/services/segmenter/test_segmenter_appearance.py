@@ -222,3 +222,35 @@ def test_trim_to_colour_under_dots_trims_every_mask_beside_a_removed_cell(compil
     out = trim_to_colour(labels.copy(), color, lb, tint, s, cfg, removed)
     assert (out[8:24, 8:22] == 1).all() and (out[8:24, 22:24] == 0).all()
     assert (trim_to_colour(labels.copy(), color, lb, tint, s, cfg) == labels).all()  # no colour-relief cells
+
+
+def _two_part_cluster(top: float, pattern: str) -> tuple[np.ndarray, np.ndarray, tuple, list[Plane]]:
+    """A 12 x 20 cell cluster on a floor facing up (y = 0.5 m, camera frame): its left half red and its right
+    half grey ('halves') or the two colours in a checker of 2-cell squares; the red part `top` m higher."""
+    h, w = 16, 24
+    lab = np.zeros((h, w), np.int32)
+    lab[2:14, 2:22] = 1
+    rgb = np.full((h, w, 3), 120, np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    red = (xx < 12) if pattern == "halves" else ((yy // 2 + xx // 2) % 2 == 0)
+    rgb[red] = (200, 40, 40)
+    x, z = (xx * 0.01).astype(np.float32), np.full((h, w), 1.0, np.float32)
+    y = np.where(red, 0.5 - 0.02 - top, 0.5 - 0.02).astype(np.float32)
+    return lab, rgb, (x, y, z), [Plane(np.array([0.0, -1.0, 0.0]), 0.5, 1000)]
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_two_colours_split_a_stack_not_a_two_tone_object_or_a_texture(compiled: bool):
+    from services.segmenter.appearance import split_two_colours
+
+    cfg = SegmenterConfig(compiled=compiled)
+    lab, rgb, pts, planes = _two_part_cluster(0.05, "halves")  # a red box on a grey plate
+    out, n = split_two_colours(lab, 2, rgb, cfg, pts, planes)
+    assert n == 3 and (out[2:14, 2:12] == 1).all() and (out[2:14, 12:22] == 2).all()
+    lab, rgb, pts, planes = _two_part_cluster(0.0, "halves")  # one object, two colours side by side
+    assert split_two_colours(lab, 2, rgb, cfg, pts, planes)[1] == 2
+    lab, rgb, pts, planes = _two_part_cluster(0.05, "checker")  # a texture: many pieces of each colour
+    assert split_two_colours(lab, 2, rgb, cfg, pts, planes)[1] == 2
+    lab, rgb, pts, planes = _two_part_cluster(0.05, "halves")
+    off = cfg.model_copy(update={"two_colour_min": 0.0})
+    assert split_two_colours(lab, 2, rgb, off, pts, planes)[1] == 2
