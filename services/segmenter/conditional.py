@@ -5,7 +5,7 @@
 1. cells.py   - s x s pixel cells ("voxels") about `cell_size_m` wide: mean 3D point and intensity;
 2. normals.py - normals from neighbouring-cell differences (one-sided across depth jumps);
 3. planes.py  - RANSAC removal of large planes, then support planes (walls, boards); (refined) a plane
-                under a board gives back what stands on the board in its plane (`release_over`);
+                under a board gives back what stands on the board in its plane (faces.py);
    relief.py  - (refined) removed cells that rise clearly above their plane's scatter come back (a chain,
                 a flat cloth on the table);
    appearance.py - (refined) ... and removed cells whose colour is not their plane's (a cloth on a bin's
@@ -15,7 +15,7 @@
    colour.py  - (refined, optional) colour cuts: no links across a chromaticity edge;
 5. grow.py    - connected components of the cell graph, size and support filters (under a dot pattern also
                 stripes and what is left of the removed planes);
-   fragments.py - (refined) fragment merging;
+   fragments.py - (refined) fragment merging; stacks.py - (dot patterns) stacks split by colour;
 6. pixels.py  - back to pixel masks that follow depth edges to the pixel (sparse.py: over the gaps between
                 dots; appearance.py: masks lose the pixels of their support's colour).
 
@@ -32,21 +32,24 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from services.segmenter import grow as G
-from services.segmenter.appearance import colour_relief_cells, split_two_colours, trim_to_colour
+from services.segmenter.appearance import colour_relief_cells, trim_to_colour
 from services.segmenter.appearance import warm_up as warm_up_appearance
 from services.segmenter.cells import Cells, choose_block_px, make_cells, min_valid_share
 from services.segmenter.colour import colour_cuts
 from services.segmenter.connect import paper_links, refined_links
+from services.segmenter.faces import release_over
 from services.segmenter.fragments import merge_fragments
 from services.segmenter.fragments import warm_up as warm_up_fragments
 from services.segmenter.jit import HAVE_NUMBA, njit
 from services.segmenter.normals import block_normals, smooth_normals
 from services.segmenter.pixels import _pixels_kernel, label_windows, pixel_labels
-from services.segmenter.planes import Plane, ransac_planes, release_over
+from services.segmenter.planes import Plane, ransac_planes
 from services.segmenter.planes import warm_up as warm_up_planes
 from services.segmenter.relief import relief_cells
 from services.segmenter.relief import warm_up as warm_up_relief
 from services.segmenter.sparse import fill_sparse
+from services.segmenter.stacks import split_two_colours
+from services.segmenter.stacks import warm_up as warm_up_stacks
 
 if TYPE_CHECKING:
     from services.segmenter.core import Clock, SegmenterConfig
@@ -326,6 +329,7 @@ def warm_up_kernels() -> None:
     warm_up_fragments()
     warm_up_relief()
     warm_up_appearance()
+    warm_up_stacks()
     z = np.ones((4, 4), np.float32)
     paper_links((z, z, z), (z, z, z), z, SegmenterConfig(method="paper"))
     refined_links((z, z, z), (z, z, z), z, SegmenterConfig(method="refined"))

@@ -20,15 +20,14 @@ import cv2
 import numpy as np
 
 from services.segmenter.jit import HAVE_NUMBA, njit
+from services.segmenter.sides import _sides
+from services.segmenter.sides import warm_up as sides_warm_up
 
 if TYPE_CHECKING:
     from services.segmenter.core import SegmenterConfig
 
 
 _K3 = np.ones((3, 3), np.uint8)
-EDGE_GAP_CELLS = (
-    3  # two planes meeting at an edge: their inliers this close on the grid (mixed cells between)
-)
 
 
 @dataclass
@@ -36,7 +35,7 @@ class Plane:
     normal: np.ndarray  # (3,) unit, oriented towards the camera
     offset: float  # n . p + offset = 0 on the plane (offset > 0: camera on the normal's side)
     inliers: int
-    under: tuple[int, ...] = ()  # the removed planes this one lies under (release_over)
+    under: tuple[int, ...] = ()  # the removed planes this one lies under (faces.release_over)
 
     def distance(self, pts: np.ndarray) -> np.ndarray:
         return np.abs(pts @ self.normal + self.offset)
@@ -164,8 +163,7 @@ def warm_up() -> None:
     _score_kernel(pts @ hyp.T, pts @ hyp.T, hoff, np.float32(1), np.float32(0))
     k, f = np.zeros(1, np.int64), np.float32(0)
     _behind_kernel(pts, sel, np.zeros(4, np.int32), pts[0], f, f, f, f, k, k, np.zeros(1, np.int8), hoff)
-    _moments_kernel(pts, sel, np.zeros(10))
-    _span_kernel(pts, sel, np.eye(3)[:2].copy(), np.zeros(2), np.zeros(2))
+    sides_warm_up()
 
 
 def ransac_planes(
@@ -283,117 +281,6 @@ def ransac_planes(
         planes.append(Plane(pn.astype(np.float64), po, count))
         on_plane |= sel
     return planes, on_plane, plane_id
-
-
-def release_over(
-    pts: np.ndarray,
-    on_plane: np.ndarray,
-    plane_id: np.ndarray,
-    planes: list[Plane],
-    flat_idx: np.ndarray,
-    grid_shape: tuple[int, int],
-    cfg: SegmenterConfig,
-) -> np.ndarray:
-    """RANSAC's planes are infinite: a can standing at a shelf board's front edge, its front flush with the
-    shelf's front face below the board, is that face's inliers. A plane that meets another plane facing up (a
-    board, a floor: its normal within `over_up_deg` of the image's up, -y), not parallel, along an edge (at
-    least `over_edge_cells` of its cells within EDGE_GAP_CELLS of that plane's, at most `over_edge_drop_m`
-    under it: a board's thickness) and lies mostly
-    under it gives back its inliers more than `over_release_m` above that plane (`on_plane`, `plane_id`
-    changed in place) and records it in `under`, for the remnant filter. A bin's walls stand above its floor and
-    keep theirs; a board lies behind the face in front of it, but the face does not face up; the room's walls
-    seen past a table meet the floor, not the table. Returns the (N,) flags of the cells given back."""
-    released = np.zeros(len(pts), bool)
-    if cfg.over_release_m <= 0 or len(planes) < 2:
-        return released
-    nrm = np.array([p.normal for p in planes], np.float32)
-    off = np.array([p.offset for p in planes], np.float32)
-    cos_par = np.cos(np.deg2rad(cfg.support_parallel_deg))
-    up = -nrm[:, 1] >= np.cos(np.deg2rad(cfg.over_up_deg))  # (camera frame: y points down the image)
-    lim = np.float32(cfg.over_release_m)
-    grid = np.full(grid_shape[0] * grid_shape[1], -1, np.int32)
-    grid[flat_idx] = plane_id
-    grid = grid.reshape(grid_shape)
-    for j, pl in enumerate(planes):
-        rows = np.flatnonzero(plane_id == j)
-        under = []
-        for k in np.flatnonzero(up):
-            if k == j or abs(float(nrm[j] @ nrm[k])) > cos_par:
-                continue
-            hk = pts[rows] @ nrm[k] + off[k]
-            if np.count_nonzero(hk < lim) < cfg.over_under_share * len(rows):
-                continue
-            near = cv2.dilate((grid == k).astype(np.uint8), _K3, iterations=EDGE_GAP_CELLS)
-            beside = near.ravel()[flat_idx[rows]] > 0
-            if np.count_nonzero(beside & (hk > -cfg.over_edge_drop_m)) < cfg.over_edge_cells:
-                continue
-            under.append(int(k))
-            free = rows[hk > lim]
-            on_plane[free], plane_id[free], released[free] = False, -1, True
-            rows = rows[hk <= lim]
-        pl.under = tuple(under)
-    return released
-
-
-def _sides(pts: np.ndarray, sel: np.ndarray, compiled: bool = True) -> tuple[float, float]:
-    """Length of the selected points along their main axis and their width along the second one (the
-    covariance's axes, in float64)."""
-    if compiled and HAVE_NUMBA:
-        mom = _moments_kernel(pts, sel, np.zeros(10))
-        if mom[0] == 0:
-            return 0.0, 0.0
-        mu = mom[1:4] / mom[0]
-        cov = (
-            np.array([[mom[4], mom[5], mom[6]], [mom[5], mom[7], mom[8]], [mom[6], mom[8], mom[9]]]) / mom[0]
-        )
-        cov -= np.outer(mu, mu)
-        axes = np.ascontiguousarray(np.linalg.eigh(cov)[1][:, ::-1][:, :2].T)
-        lo, hi = _span_kernel(pts, sel, axes, np.full(2, np.inf), np.full(2, -np.inf))
-        side = hi - lo
-        return float(side[0]), float(side[1])
-    q = pts[sel].astype(np.float64)
-    if len(q) == 0:
-        return 0.0, 0.0
-    mu = q.mean(0)
-    cov = (q.T @ q) / len(q) - np.outer(mu, mu)
-    proj = q @ np.linalg.eigh(cov)[1][:, ::-1][:, :2]
-    side = proj.max(0) - proj.min(0)
-    return float(side[0]), float(side[1])
-
-
-@njit
-def _moments_kernel(pts, sel, mom):
-    """`_sides`' count, sums and second moments (float64) of the selected rows."""
-    for i in range(pts.shape[0]):
-        if sel[i]:
-            x, y, z = np.float64(pts[i, 0]), np.float64(pts[i, 1]), np.float64(pts[i, 2])
-            mom[0] += 1
-            mom[1] += x
-            mom[2] += y
-            mom[3] += z
-            mom[4] += x * x
-            mom[5] += x * y
-            mom[6] += x * z
-            mom[7] += y * y
-            mom[8] += y * z
-            mom[9] += z * z
-    return mom
-
-
-@njit
-def _span_kernel(pts, sel, axes, lo, hi):
-    """`_sides`' projections' minimum and maximum on the two axes."""
-    for i in range(pts.shape[0]):
-        if sel[i]:
-            for a in range(2):
-                v = (
-                    np.float64(pts[i, 0]) * axes[a, 0]
-                    + np.float64(pts[i, 1]) * axes[a, 1]
-                    + np.float64(pts[i, 2]) * axes[a, 2]
-                )
-                lo[a] = min(lo[a], v)
-                hi[a] = max(hi[a], v)
-    return lo, hi
 
 
 def _main_piece(sel: np.ndarray, flat_idx: np.ndarray, grid_shape: tuple[int, int]) -> np.ndarray:

@@ -241,7 +241,7 @@ def _two_part_cluster(top: float, pattern: str) -> tuple[np.ndarray, np.ndarray,
 
 @pytest.mark.parametrize("compiled", [True, False])
 def test_two_colours_split_a_stack_not_a_two_tone_object_or_a_texture(compiled: bool):
-    from services.segmenter.appearance import split_two_colours
+    from services.segmenter.stacks import split_two_colours
 
     cfg = SegmenterConfig(compiled=compiled)
     lab, rgb, pts, planes = _two_part_cluster(0.05, "halves")  # a red box on a grey plate

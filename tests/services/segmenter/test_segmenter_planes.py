@@ -35,7 +35,7 @@ def test_a_can_flush_with_the_shelf_front_is_one_proposal():
 def test_sides_kernel_matches_numpy():
     """A point set's length and width along its covariance axes: the moment kernels give numpy's (a 40 x 10 cm
     board in any pose, with noise), and an empty selection is (0, 0)."""
-    from services.segmenter.planes import _sides
+    from services.segmenter.sides import _sides
 
     rng = np.random.default_rng(2)
     for _ in range(30):
