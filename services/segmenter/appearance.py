@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from services.segmenter import colour
 from services.segmenter.jit import HAVE_NUMBA, njit, njit_inline
 from services.segmenter.relief import MAD_TO_SIGMA, MIN_PLANE_CELLS
 
@@ -42,10 +43,8 @@ class Tint:
 
 
 def chromaticity(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(..., 2) float32 (r, g) / (r + g + b) and (...,) bool: bright enough for it to mean something."""
-    rgb = rgb.astype(np.float32)
-    total = rgb.sum(-1)
-    return rgb[..., :2] / np.maximum(total, 1)[..., None], total >= MIN_CHROMA_SUM
+    """colour.chromaticity with this module's darker floor (single pixels and sparse cells)."""
+    return colour.chromaticity(rgb, MIN_CHROMA_SUM)
 
 
 def _unlike(c: np.ndarray, med: np.ndarray, sigma: np.ndarray, cfg: SegmenterConfig) -> np.ndarray:

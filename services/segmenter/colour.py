@@ -18,13 +18,12 @@ if TYPE_CHECKING:
 DARK = 40.0  # below this mean channel value (0-255) a cell's chromaticity is noise
 
 
-def chromaticity(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(h, w, 2) normalised r and g of the cell colours, and the cells bright enough to trust them."""
+def chromaticity(rgb: np.ndarray, min_sum: float = 3 * DARK) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 2) float32 (r, g) / (r + g + b), and (...,) bool: r + g + b >= `min_sum`, bright enough for the
+    chromaticity to mean something."""
     c = rgb.astype(np.float32)
     total = c.sum(-1)
-    bright = total >= 3 * DARK
-    chroma = c[..., :2] / np.maximum(total, 1)[..., None]
-    return chroma, bright
+    return c[..., :2] / np.maximum(total, 1)[..., None], total >= min_sum
 
 
 def _cut(chroma: np.ndarray, bright: np.ndarray, axis: int, lim2: float) -> np.ndarray:

@@ -221,6 +221,10 @@ def _stack_kernel(idx, px, py, pz, nx, ny, nz):
 _stack_kernel = njit(_stack_kernel)
 
 
+def _union(a: np.ndarray | None, b: np.ndarray) -> np.ndarray:
+    return b if a is None else a | b
+
+
 def segment_blocks(
     z: np.ndarray,
     valid: np.ndarray,
@@ -260,11 +264,11 @@ def segment_blocks(
     if released is not None and released.any():  # (no per-pixel plane test for them either)
         grid = np.zeros(h * w, bool)
         grid[idx_ok[released]] = True
-        relief = grid.reshape(h, w) if relief is None else relief | grid.reshape(h, w)
+        relief = _union(relief, grid.reshape(h, w))
     tint = None
     if cfg.method == "refined" and cfg.colour_relief_sigmas > 0:
         tint = colour_relief_cells(cells, p_ok, idx_ok, plane_id, planes, relief, cfg)
-        relief = tint.cells if relief is None else relief | tint.cells
+        relief = _union(relief, tint.cells)
     if relief is not None and relief.any():
         active |= relief
     else:

@@ -320,10 +320,12 @@ def remnant_filter(
         )
         return h + np.float32(pl.offset)
 
-    for pl in planes:
-        h = height(pl)
-        for k in pl.under:  # standing on a plane this one lies under (planes.release_over): not its remnant
-            h[height(planes[k]) > cfg.over_release_m] = np.float32(1.0)
+    heights = [height(pl) for pl in planes]
+    for pl, h in zip(planes, heights, strict=True):
+        if pl.under:  # standing on a plane this one lies under (faces.release_over): not its remnant
+            h = h.copy()
+            for k in pl.under:
+                h[heights[k] > cfg.over_release_m] = np.float32(1.0)
         mean = np.bincount(ls, weights=h, minlength=n) / cnt
         rms = np.sqrt(np.bincount(ls, weights=h * h, minlength=n) / cnt)
         on |= (np.abs(mean) < cfg.plane_distance_m) & (rms < near_lim)
