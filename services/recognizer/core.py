@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
@@ -243,13 +244,21 @@ class Recognizer:
     # ------------------------------------------------------------------------------------------ inference
 
     def _forward(
-        self, model: TwoStreamNet, rgb: np.ndarray, depth: np.ndarray, depth_scale: float, feats: bool
+        self,
+        model: TwoStreamNet,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        depth_scale: float,
+        feats: bool,
+        between: Callable[[], None] | None = None,
     ):
         dtype = next(model.parameters()).dtype
         outs = []
         bs = self.config.batch_size
         with torch.inference_mode():
             for i in range(0, len(rgb), bs):
+                if between is not None:
+                    between()
                 r, d = prepare_batch(rgb[i : i + bs], depth[i : i + bs], depth_scale, model.input_size)
                 r = r.to(self.device, dtype, non_blocking=True)
                 d = d.to(self.device, dtype, non_blocking=True)
@@ -269,15 +278,21 @@ class Recognizer:
         return self._forward(model, rgb_crops, depth_crops, depth_scale, feats=True)
 
     def features_with_version(
-        self, rgb_crops: np.ndarray, depth_crops: np.ndarray, depth_scale: float
+        self,
+        rgb_crops: np.ndarray,
+        depth_crops: np.ndarray,
+        depth_scale: float,
+        between: Callable[[], None] | None = None,
     ) -> tuple[np.ndarray, str, tuple[int, int]]:
-        """features() plus the model version and block dims it used (one snapshot, safe across a swap)."""
+        """features() plus the model version and block dims it used (one snapshot, safe across a swap).
+        `between` is called before each batch of `batch_size` crops (the node's LiveFirst.wait)."""
         check_crops(rgb_crops, depth_crops)
         slot = self._current()
         dims = slot.model.feature_dims
         if len(rgb_crops) == 0:
             return np.zeros((0, sum(dims)), np.float16), slot.version, dims
-        return self._forward(slot.model, rgb_crops, depth_crops, depth_scale, feats=True), slot.version, dims
+        out = self._forward(slot.model, rgb_crops, depth_crops, depth_scale, feats=True, between=between)
+        return out, slot.version, dims
 
     def classify_crops(
         self, rgb_crops: np.ndarray, depth_crops: np.ndarray, depth_scale: float

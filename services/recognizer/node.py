@@ -5,6 +5,9 @@ Inputs / outputs (keys from common/keys.py):
 - ``<prefix>/cam/<camera>/proposals`` (ProposalSet) -> ``<prefix>/cam/<camera>/semantic`` (SemanticResult), one per
   frame. Keep-newest by default: when the node falls behind, older sets are skipped and counted (`skipped`).
 - ``<prefix>/recognizer/<instance>/features`` queryable: FeatureRequest -> FeatureReply ([fc7_RGB, fc7_D], float16).
+  Live frames first: each batch of a request waits (at most ``feature_yield_s``) while a frame is being
+  recognised (`LiveFirst`), so a labeler recomputing every stored proposal's features after a deploy does
+  not make the live stream drop frames.
 - ``<prefix>/models/announce`` (ModelAnnouncement): ``deploy`` fetches the weights by `fetch_key`, loads them in a
   background thread beside the running model and stages them; the main loop switches between two frames, so no
   message is lost and the only pause is the batch in flight. ``rollback`` returns to the previous version (or
@@ -29,7 +32,8 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from typing import Any, Literal
 
 import numpy as np
@@ -81,10 +85,51 @@ class RecognizerNodeConfig(ServiceConfig):
         default_factory=ModelTrust, description="whose signed models to load (common/signing.py)"
     )
     serve_features: bool = True
+    feature_yield_s: float = Field(
+        0.5,
+        ge=0,
+        description="a feature batch waits at most this long for the live frame in progress (0: never waits)",
+    )
 
     @property
     def proposals_delivery(self) -> str:
         return "latest" if self.keep_newest else "reliable"
+
+
+class LiveFirst:
+    """Bulk work yields to live frames. The labeler's feature requests after a deploy are minutes of work (a
+    demo's 11,881 stored proposals); run beside the live stream on the same cores they made it skip 28 of 180
+    frames at a 212 ms median latency. Each feature batch waits until no frame is being recognised, at most
+    `max_wait_s` (a saturated stream cannot starve the labeler: its requests time out after 60 s)."""
+
+    def __init__(self, max_wait_s: float):
+        self.max_wait_s = max_wait_s
+        self._cond = threading.Condition()
+        self._live = 0
+        self.waits = 0  # batches that found a frame in progress
+        self.timeouts = 0  # ... and ran beside it after max_wait_s
+
+    @contextmanager
+    def live(self) -> Iterator[None]:
+        with self._cond:
+            self._live += 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._live -= 1
+                self._cond.notify_all()
+
+    def wait(self) -> None:
+        """Return once no live frame is in progress, or after max_wait_s."""
+        if self.max_wait_s <= 0:
+            return
+        with self._cond:
+            if self._live == 0:
+                return
+            self.waits += 1
+            if not self._cond.wait_for(lambda: self._live == 0, self.max_wait_s):
+                self.timeouts += 1
 
 
 class RecognizerNode(Service):
@@ -128,6 +173,7 @@ class RecognizerNode(Service):
         self._registry_deployed: str | None = None  # the registry's deployed version as last heard
         self._deployed_known = False  # a first check only learns it (unless the start fetch already did)
         self.model_verifier = config.model_trust.verifier(bus.keys.prefix)
+        self.live_first = LiveFirst(config.feature_yield_s)
 
     # --- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -175,7 +221,7 @@ class RecognizerNode(Service):
     # --- main loop -----------------------------------------------------------------------------------
     def loop(self) -> None:
         for pset in self.receive(self.proposals):
-            with self.handling(pset):
+            with self.handling(pset), self.live_first.live():
                 self.handle(pset)
             self.skipped = self.proposals.stats.dropped + self.proposals.stats.lost
 
@@ -204,6 +250,8 @@ class RecognizerNode(Service):
             model_is_default=float(self.core.active.is_default),
             swaps=float(self.core.counters.get("swaps", 0)),
             max_frame_ms=self.max_frame_ms,
+            feature_batches_waited=float(self.live_first.waits),
+            feature_batches_ran_beside=float(self.live_first.timeouts),
         )
         st.counters[f"model:{self.core.active.version}"] = 1.0
         return st
@@ -212,7 +260,7 @@ class RecognizerNode(Service):
     def _on_features(self, msg: FeatureRequest) -> FeatureReply:
         try:
             feats, version, dims = self.core.features_with_version(
-                msg.rgb_crops, msg.depth_crops, msg.depth_scale
+                msg.rgb_crops, msg.depth_crops, msg.depth_scale, between=self.live_first.wait
             )
         except ValueError as e:
             self.record_error(f"features: {e}")

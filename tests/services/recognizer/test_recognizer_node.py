@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -17,7 +18,7 @@ from common.model.nets import build_model
 from common.protocols import registry as registry_protocol
 from common.protocols.registry import RegistryClient
 from services.recognizer.core import DEFAULT_VERSION_UNTRAINED, RecognizerConfig
-from services.recognizer.node import RecognizerNode, RecognizerNodeConfig, request_rollback
+from services.recognizer.node import LiveFirst, RecognizerNode, RecognizerNodeConfig, request_rollback
 from synth.proposals import make_proposal, make_set
 
 torch.set_num_threads(1)
@@ -175,6 +176,60 @@ def test_feature_queryable(net: MemoryNetwork) -> None:
         bad = FeatureRequest.model_construct(rgb_crops=rgb, depth_crops=depth.astype(np.int32))
         rep = client.request_one(client.keys.features("rec0"), bad, FeatureReply)
         assert "depth_crops" in rep.error and rep.features.shape[0] == 0
+    finally:
+        node.stop()
+        time.sleep(0.3)
+
+
+def test_live_first_holds_bulk_work_while_a_frame_is_recognised() -> None:
+    gate = LiveFirst(max_wait_s=30.0)
+    gate.wait()  # no frame in progress: no wait
+    done = threading.Event()
+
+    def batch() -> None:
+        gate.wait()
+        done.set()
+
+    with gate.live():
+        t = threading.Thread(target=batch)
+        t.start()
+        assert not done.wait(0.3)  # held while the frame is in progress
+    assert done.wait(5.0)  # and released when it ends
+    t.join()
+    assert (gate.waits, gate.timeouts) == (1, 0)
+    short = LiveFirst(max_wait_s=0.01)
+    with short.live():
+        short.wait()  # a frame that never ends: the batch runs after max_wait_s
+    assert (short.waits, short.timeouts) == (1, 1)
+    never = LiveFirst(max_wait_s=0.0)
+    with never.live():
+        never.wait()
+    assert never.waits == 0
+
+
+def test_a_feature_request_waits_for_the_live_frame_batch_by_batch(net: MemoryNetwork) -> None:
+    client = MemoryBus(network=net)
+    node = start_node(net, follow_announcements=False, feature_yield_s=30.0)
+    try:
+        rgb = np.random.default_rng(1).integers(0, 255, (20, 32, 32, 3), dtype=np.uint8)
+        depth = np.full((20, 32, 32), 900, np.uint16)
+        calls = []
+        feats, _, _ = node.core.features_with_version(rgb, depth, 0.001, between=lambda: calls.append(1))
+        assert len(calls) == 3  # before each batch of 8
+        assert np.array_equal(feats, node.core.features(rgb, depth, 0.001))
+        replies: list[FeatureReply] = []
+        req = FeatureRequest(proposal_ids=[str(i) for i in range(20)], rgb_crops=rgb, depth_crops=depth)
+        ask = threading.Thread(
+            target=lambda: replies.append(client.request_one(client.keys.features("rec0"), req, FeatureReply))
+        )
+        with node.live_first.live():  # a live frame in progress
+            ask.start()
+            wait_until(lambda: node.live_first.waits == 1, 10.0)
+            time.sleep(0.2)
+            assert not replies  # held (up to feature_yield_s) while the frame is in progress
+        ask.join(10.0)
+        assert replies and np.array_equal(replies[0].features, feats)
+        assert node.status().counters["feature_batches_waited"] >= 1
     finally:
         node.stop()
         time.sleep(0.3)
