@@ -5,7 +5,7 @@ Inputs / outputs (keys from common/keys.py):
 - ``<prefix>/cam/<camera>/proposals`` (ProposalSet) -> ``<prefix>/cam/<camera>/semantic`` (SemanticResult), one per
   frame. Keep-newest by default: when the node falls behind, older sets are skipped and counted (`skipped`).
 - ``<prefix>/recognizer/<instance>/features`` queryable: FeatureRequest -> FeatureReply ([fc7_RGB, fc7_D], float16).
-  Live frames first: each batch of a request waits (at most ``feature_yield_s``) while a frame is being
+  Live frames first: each batch of a request waits (at most ``feature_yield_s``) while frames are being
   recognised (`LiveFirst`), so a labeler recomputing every stored proposal's features after a deploy does
   not make the live stream drop frames.
 - ``<prefix>/models/announce`` (ModelAnnouncement): ``deploy`` fetches the weights by `fetch_key`, loads them in a
@@ -29,10 +29,11 @@ queryable is `common.protocols.features`' server: a request that does not decode
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any, Literal
 
@@ -88,7 +89,10 @@ class RecognizerNodeConfig(ServiceConfig):
     feature_yield_s: float = Field(
         0.5,
         ge=0,
-        description="a feature batch waits at most this long for the live frame in progress (0: never waits)",
+        description="a feature batch waits at most this long for the live stream to pause (0: never waits)",
+    )
+    feature_quiet_s: float = Field(
+        0.25, ge=0, description="... the stream has paused once no frame has ended for this long"
     )
 
     @property
@@ -97,17 +101,20 @@ class RecognizerNodeConfig(ServiceConfig):
 
 
 class LiveFirst:
-    """Bulk work yields to live frames. The labeler's feature requests after a deploy are minutes of work (a
-    demo's 11,881 stored proposals); run beside the live stream on the same cores they made it skip 28 of 180
-    frames at a 212 ms median latency. Each feature batch waits until no frame is being recognised, at most
-    `max_wait_s` (a saturated stream cannot starve the labeler: its requests time out after 60 s)."""
+    """Bulk work yields to a live stream. The labeler's feature requests after a deploy are minutes of work (a
+    demo's 11,881 stored proposals); run beside a 10 fps live stream on the same two cores they made it skip
+    28 of 180 frames at a 212 ms median latency. Each feature batch waits until no frame is being recognised
+    and none has ended for `quiet_s` (a batch between two frames still holds the CPU the next one needs), at
+    most `max_wait_s`: a stream that never pauses cannot starve the labeler (a batch a `max_wait_s` still
+    runs; its requests time out only after 60 s)."""
 
-    def __init__(self, max_wait_s: float):
-        self.max_wait_s = max_wait_s
+    def __init__(self, max_wait_s: float, quiet_s: float = 0.0, clock: Callable[[], float] = time.monotonic):
+        self.max_wait_s, self.quiet_s, self._clock = max_wait_s, quiet_s, clock
         self._cond = threading.Condition()
         self._live = 0
-        self.waits = 0  # batches that found a frame in progress
-        self.timeouts = 0  # ... and ran beside it after max_wait_s
+        self._last_end = -math.inf
+        self.waits = 0  # batches that found the stream busy
+        self.timeouts = 0  # ... and ran anyway after max_wait_s
 
     @contextmanager
     def live(self) -> Iterator[None]:
@@ -118,18 +125,32 @@ class LiveFirst:
         finally:
             with self._cond:
                 self._live -= 1
+                self._last_end = self._clock()
                 self._cond.notify_all()
 
+    def _busy_for(self) -> float:
+        """Seconds until the stream counts as quiet (0: now; inf while a frame is in progress)."""
+        if self._live:
+            return math.inf
+        return max(0.0, self._last_end + self.quiet_s - self._clock())
+
     def wait(self) -> None:
-        """Return once no live frame is in progress, or after max_wait_s."""
+        """Return once the stream is quiet, or after max_wait_s."""
         if self.max_wait_s <= 0:
             return
         with self._cond:
-            if self._live == 0:
+            busy = self._busy_for()
+            if busy == 0:
                 return
             self.waits += 1
-            if not self._cond.wait_for(lambda: self._live == 0, self.max_wait_s):
-                self.timeouts += 1
+            deadline = self._clock() + self.max_wait_s
+            while busy > 0:
+                left = deadline - self._clock()
+                if left <= 0:
+                    self.timeouts += 1
+                    return
+                self._cond.wait(min(busy, left))
+                busy = self._busy_for()
 
 
 class RecognizerNode(Service):
@@ -173,7 +194,7 @@ class RecognizerNode(Service):
         self._registry_deployed: str | None = None  # the registry's deployed version as last heard
         self._deployed_known = False  # a first check only learns it (unless the start fetch already did)
         self.model_verifier = config.model_trust.verifier(bus.keys.prefix)
-        self.live_first = LiveFirst(config.feature_yield_s)
+        self.live_first = LiveFirst(config.feature_yield_s, config.feature_quiet_s)
 
     # --- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:

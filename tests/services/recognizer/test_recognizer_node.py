@@ -207,6 +207,23 @@ def test_live_first_holds_bulk_work_while_a_frame_is_recognised() -> None:
     assert never.waits == 0
 
 
+def test_live_first_waits_for_the_stream_to_pause() -> None:
+    now = [100.0]
+    gate = LiveFirst(max_wait_s=30.0, quiet_s=0.25, clock=lambda: now[0])
+    with gate.live():
+        pass  # a frame ended at t = 100
+    done = threading.Event()
+    t = threading.Thread(target=lambda: (gate.wait(), done.set()))
+    t.start()
+    assert not done.wait(0.3)  # the clock has not moved since the frame ended: not quiet yet
+    now[0] = 100.3  # the stream has paused for 0.3 s
+    assert done.wait(5.0)
+    t.join()
+    assert (gate.waits, gate.timeouts) == (1, 0)
+    gate.wait()  # quiet already: no wait
+    assert gate.waits == 1
+
+
 def test_a_feature_request_waits_for_the_live_frame_batch_by_batch(net: MemoryNetwork) -> None:
     client = MemoryBus(network=net)
     node = start_node(net, follow_announcements=False, feature_yield_s=30.0)
