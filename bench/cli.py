@@ -29,6 +29,11 @@ BENCHES: dict[str, tuple[str, str, str]] = {
     "labeler-store": ("bench.labeler_store", "run_labeler_store_bench", "durable proposal ingest"),
     "record": ("bench.record", "run_record_bench", "MCAP recorder CPU and drops, one camera at 10 fps"),
     "pipeline": ("bench.pipeline", "run_pipeline_bench", "bridge -> segmenter -> recognizer, N cameras"),
+    "live-first": (
+        "bench.pipeline",
+        "run_live_first_bench",
+        "the live pipeline at 10 fps beside a labeler's feature recompute, live-first off and on",
+    ),
     "gpu": (
         "bench.gpu",
         "run_gpu_bench",

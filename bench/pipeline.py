@@ -10,6 +10,10 @@ congestion control at the sender, the same rule before the wire; on the reliable
 stream there must be none), the CPU each process used (% of a core, and ms per semantic result: the figure
 that survives a machine shared with other work), and the load average. The unpaced bridges run at a lower
 priority (`bridge_nice`), so the load generator does not take the CPU of the stages it measures.
+
+`weaksight bench live-first`: one camera paced like the demo's live replay (10 fps) beside a labeler's
+feature recompute (`_FeatureLoad`: 64-crop feature requests to the recognizer, back to back), with the
+recognizer's live-first rule (services/recognizer/node.py `LiveFirst`) off and on, and without the load.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import numpy as np
 from bench.procs import free_port, stop_all
 from common.bus import BusConfig, Delivery, ZenohBus
 from common.messages import SemanticResult, ServiceStatus
+from common.protocols.features import FeatureClient
 
 WARMUP_TIMEOUT_S = 180.0  # first results need model loading and numba compilation in fresh processes
 SETTLE_S = 3.0  # after the first result, before the measured window: every camera up to speed
@@ -70,6 +75,36 @@ class _Collector:
         self.thread.join(timeout=2)
 
 
+class _FeatureLoad:
+    """A labeler recomputing its store's features after a deploy: `crops`-crop FeatureRequests of `side`-px
+    crops (the segmenter's) to the recognizer, one after another, in its own thread."""
+
+    def __init__(self, bus: ZenohBus, instance: str, crops: int = 64, side: int = 224, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        self.rgb = rng.integers(0, 256, (crops, side, side, 3), dtype=np.uint8)
+        self.depth = rng.integers(500, 1500, (crops, side, side), dtype=np.uint16)
+        self.client = FeatureClient(bus, instance, timeout=60.0)
+        self.answered: list[tuple[float, int]] = []  # (time, crops)
+        self.errors = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            try:
+                feats, _, _ = self.client(self.rgb, self.depth, 0.001)
+            except Exception:  # counted; the load goes on, as a labeler's retry does
+                self.errors += 1
+                self.stop.wait(0.5)
+                continue
+            self.answered.append((time.time(), len(feats)))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=65)
+
+
 def _statuses(bus: ZenohBus) -> dict[str, ServiceStatus]:
     out: dict[str, ServiceStatus] = {}
     for _key, data, err in bus.request_raw(bus.keys.status(), None, 3.0):
@@ -107,6 +142,8 @@ def run_one(
     device: str,
     rate_hz: float = 0.0,
     bridge_nice: int = BRIDGE_NICE,
+    feature_load: bool = False,
+    recognizer_set: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -130,10 +167,12 @@ def run_one(
     start(
         "recognizer",
         [*py, "recognizer", "run", *bus_flags, "--instance", "bench-recognizer"]
-        + ["--set", f"net.arch={arch}", "--set", f"net.device={device}", "--set", "net.cloud=true"],
+        + ["--set", f"net.arch={arch}", "--set", f"net.device={device}", "--set", "net.cloud=true"]
+        + [a for kv in recognizer_set for a in ("--set", kv)],
     )
     bus = ZenohBus(BusConfig(connect=[endpoint], multicast_scouting=False, listen=["tcp/127.0.0.1:0"]))
     collector = _Collector(bus)
+    load: _FeatureLoad | None = None
     try:
         deadline = time.monotonic() + WARMUP_TIMEOUT_S
         while len({k.split("/")[-2] for k in bus.alive(bus.keys.alive())} & {"segmenter", "recognizer"}) < 2:
@@ -163,6 +202,8 @@ def run_one(
         for name, p in procs.items():
             if name.startswith("bridge") and bridge_nice:
                 _renice(p.pid, bridge_nice)
+        if feature_load:
+            load = _FeatureLoad(bus, "bench-recognizer")
         time.sleep(SETTLE_S)
         before = _statuses(bus)
         cpu0 = {n: _cpu_s(p.pid) for n, p in procs.items()}
@@ -172,6 +213,8 @@ def run_one(
         cpu1 = {n: _cpu_s(p.pid) for n, p in procs.items()}
         after = _statuses(bus)
     finally:
+        if load is not None:
+            load.close()
         collector.close()
         bus.close()
         stop_all(procs.values(), grace_s=10.0)
@@ -224,6 +267,11 @@ def run_one(
         "cpu_ms_per_result": {k: round(1e3 * (cpu1[k] - cpu0[k]) / n, 1) if n else None for k in procs},
         "window_s": round(t1 - t0, 2),
         "load_avg": [round(x, 2) for x in os.getloadavg()],
+        "feature_crops_per_s": (
+            round(sum(k for t, k in load.answered if t0 <= t < t1) / (t1 - t0), 1) if load else None
+        ),
+        "feature_errors": load.errors if load else None,
+        "feature_batches_waited": delta("bench-recognizer", "", "feature_batches_waited"),
     }
 
 
@@ -296,3 +344,49 @@ def run_pipeline_bench(
             "window_s": seconds,
         },
     }
+
+
+def run_live_first_bench(
+    seconds: float = 30.0,
+    rate_hz: float = 10.0,
+    frames: int = 24,
+    objects: int = 6,
+    seed: int = 0,
+    quick: bool = False,
+    data_dir: str | Path | None = None,
+) -> dict[str, Any]:
+    """One camera at `rate_hz` (the demo's live replay: 10 fps) with the lite nets: without a feature load,
+    then beside a labeler's recompute with the recognizer's live-first rule off (feature_yield_s = 0) and on
+    (its defaults). quick=True (CI): the last only, a 3 s window on a 4-frame video, no figure meant."""
+    if quick:
+        seconds, frames = 3.0, 4
+    root = Path(data_dir) if data_dir else Path(tempfile.gettempdir()) / "weaksight-bench-data"
+    video = _dataset(root, frames, objects, seed)
+    runs = (("no feature load", False, ()), ("load, live-first off", True, ("feature_yield_s=0",)),
+            ("load, live-first on", True, ()))  # fmt: skip
+    if quick:  # one start of the processes, not three (CI)
+        runs = runs[-1:]
+    rows = []
+    for name, load, sets in runs:
+        r = run_one(1, video, seconds, "lite", "cpu", rate_hz, 0, feature_load=load, recognizer_set=sets)
+        rows.append(
+            {"run": name}
+            | {
+                k: r[k]
+                for k in (
+                    "results_per_s",
+                    "latency_median_ms",
+                    "latency_p90_ms",
+                    "published",
+                    "results",
+                    "recognizer_dropped",
+                    "feature_crops_per_s",
+                    "feature_errors",
+                    "feature_batches_waited",
+                    "errors",
+                )
+            }
+            | {f"cpu_{k}": v for k, v in r["cpu_percent"].items()}
+            | {"load_avg_1m": r["load_avg"][0]}
+        )
+    return {"rows": rows, "settings": {"rate_hz": rate_hz, "window_s": seconds, "video_frames": frames}}

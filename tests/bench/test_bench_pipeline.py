@@ -35,3 +35,13 @@ def test_quick_pipeline_bench_produces_semantic_results(tmp_path) -> None:
     assert row["recognised"] + row["recognizer_dropped"] <= row["segmented"] + 2
     assert row["recognizer_gaps"] == 0
     assert row["cpu_ms_per_result_segmenter"] > 0 and row["cpu_ms_per_result_recognizer"] > 0
+
+
+def test_quick_live_first_bench_holds_the_feature_load_back(tmp_path) -> None:
+    from bench.pipeline import run_live_first_bench
+
+    (on,) = run_live_first_bench(quick=True, data_dir=tmp_path)["rows"]
+    assert on["run"] == "load, live-first on" and on["results"] > 0 and on["errors"] == 0
+    assert on["feature_crops_per_s"] > 0 and on["feature_errors"] == 0
+    # a 10 fps stream never pauses for feature_quiet_s: the load's batches wait for it
+    assert on["feature_batches_waited"] > 0
