@@ -53,6 +53,20 @@ from common.messages import Message, ServiceStatus
 M = TypeVar("M", bound=Message)
 
 
+def lower_thread_priority(by: int) -> bool:
+    """Raise the calling thread's nice value by `by` (Linux: nice is per thread, and threads it starts
+    inherit it), so that its work takes only the CPU that normal-priority threads leave. For background work
+    beside a live stream (the labeler's feature recomputes). Returns False where the OS cannot do it."""
+    if by <= 0:
+        return False
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + by))
+    except (AttributeError, OSError):  # not Linux, or not allowed
+        return False
+    return True
+
+
 def default_instance() -> str:
     return f"{socket.gethostname().split('.')[0]}-{os.getpid()}".replace("_", "-")
 

@@ -50,7 +50,7 @@ from common.messages import (
     TrainJob,
 )
 from common.protocols.base import ProtocolError, Refused
-from common.service import Service
+from common.service import Service, lower_thread_priority
 from common.signing import ModelTrust
 from services.labeler.api import LocalLabeler
 from services.labeler.core import DEFAULT_LOG_ALPHA_BOUND, DEFAULT_TAU, Labeler, LabelerSettings
@@ -116,6 +116,9 @@ class LabelerConfig(ServiceConfig):
     recognizer: str = Field("*", description="recognizer instance answering feature requests")
     feature_timeout_s: float = Field(60.0, gt=0)
     features: bool = Field(True, description="compute features of new proposals through the recognizer")
+    feature_nice: int = Field(
+        10, ge=0, le=19, description="the feature thread's nice increment: background work (0: off)"
+    )
     settings: LabelerCoreConfig = Field(
         default_factory=LabelerCoreConfig, description="store, propagation and job settings of the core"
     )
@@ -322,7 +325,9 @@ class LabelerNode(Service):
             self.log.info("%d stored proposals without features: queued for them", len(missing))
 
     def _feature_worker(self) -> None:
-        """Features of new proposals (batched) and full recomputes after a deploy, off the ingest path."""
+        """Features of new proposals (batched) and full recomputes after a deploy, off the ingest path, at a
+        lower OS priority (`feature_nice`): minutes of work after a deploy, beside a live stream."""
+        lower_thread_priority(self.cfg.feature_nice)
         while self.running:
             try:
                 version = self._deploy.get_nowait()

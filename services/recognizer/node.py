@@ -29,12 +29,11 @@ queryable is `common.protocols.features`' server: a request that does not decode
 
 from __future__ import annotations
 
-import math
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
+from concurrent.futures import Future
 from typing import Any, Literal
 
 import numpy as np
@@ -59,9 +58,10 @@ from common.protocols import control
 from common.protocols import features as feature_protocol
 from common.protocols.control import ControlClient, ControlReply, RecognizerState
 from common.protocols.registry import RegistryClient
-from common.service import Service
+from common.service import Service, lower_thread_priority
 from common.signing import ModelTrust, SignatureError, check_blob
 from services.recognizer.core import ModelSlot, Recognizer, RecognizerConfig
+from services.recognizer.priority import LiveFirst
 
 
 class RecognizerNodeConfig(ServiceConfig):
@@ -92,7 +92,13 @@ class RecognizerNodeConfig(ServiceConfig):
         description="a feature batch waits at most this long for the live stream to pause (0: never waits)",
     )
     feature_quiet_s: float = Field(
-        0.25, ge=0, description="... the stream has paused once no frame has ended for this long"
+        0.0, ge=0, description="... the stream has paused once no frame has ended for this long"
+    )
+    feature_nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="the feature thread's nice increment: bulk requests take the CPU live frames leave (0: off)",
     )
 
     @property
@@ -100,57 +106,7 @@ class RecognizerNodeConfig(ServiceConfig):
         return "latest" if self.keep_newest else "reliable"
 
 
-class LiveFirst:
-    """Bulk work yields to a live stream. The labeler's feature requests after a deploy are minutes of work (a
-    demo's 11,881 stored proposals); run beside a 10 fps live stream on the same two cores they made it skip
-    28 of 180 frames at a 212 ms median latency. Each feature batch waits until no frame is being recognised
-    and none has ended for `quiet_s` (a batch between two frames still holds the CPU the next one needs), at
-    most `max_wait_s`: a stream that never pauses cannot starve the labeler (a batch a `max_wait_s` still
-    runs; its requests time out only after 60 s)."""
-
-    def __init__(self, max_wait_s: float, quiet_s: float = 0.0, clock: Callable[[], float] = time.monotonic):
-        self.max_wait_s, self.quiet_s, self._clock = max_wait_s, quiet_s, clock
-        self._cond = threading.Condition()
-        self._live = 0
-        self._last_end = -math.inf
-        self.waits = 0  # batches that found the stream busy
-        self.timeouts = 0  # ... and ran anyway after max_wait_s
-
-    @contextmanager
-    def live(self) -> Iterator[None]:
-        with self._cond:
-            self._live += 1
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._live -= 1
-                self._last_end = self._clock()
-                self._cond.notify_all()
-
-    def _busy_for(self) -> float:
-        """Seconds until the stream counts as quiet (0: now; inf while a frame is in progress)."""
-        if self._live:
-            return math.inf
-        return max(0.0, self._last_end + self.quiet_s - self._clock())
-
-    def wait(self) -> None:
-        """Return once the stream is quiet, or after max_wait_s."""
-        if self.max_wait_s <= 0:
-            return
-        with self._cond:
-            busy = self._busy_for()
-            if busy == 0:
-                return
-            self.waits += 1
-            deadline = self._clock() + self.max_wait_s
-            while busy > 0:
-                left = deadline - self._clock()
-                if left <= 0:
-                    self.timeouts += 1
-                    return
-                self._cond.wait(min(busy, left))
-                busy = self._busy_for()
+FEATURE_JOB_TIMEOUT_S = 300.0  # a handler gives up on the feature thread (a stopping node) after this long
 
 
 class RecognizerNode(Service):
@@ -195,6 +151,9 @@ class RecognizerNode(Service):
         self._deployed_known = False  # a first check only learns it (unless the start fetch already did)
         self.model_verifier = config.model_trust.verifier(bus.keys.prefix)
         self.live_first = LiveFirst(config.feature_yield_s, config.feature_quiet_s)
+        # feature requests are answered on one thread of their own, at a lower priority (feature_nice)
+        self._feature_jobs: queue.Queue[tuple[FeatureRequest, Future] | None] = queue.Queue()
+        self._feature_thread: threading.Thread | None = None
 
     # --- setup ---------------------------------------------------------------------------------------
     def setup(self) -> None:
@@ -214,6 +173,10 @@ class RecognizerNode(Service):
             )
             self._loader.start()
         if cfg.serve_features:
+            self._feature_thread = threading.Thread(
+                target=self._feature_loop, name="recognizer-features", daemon=True
+            )
+            self._feature_thread.start()
             serve = feature_protocol.server(
                 self.bus.codec,
                 self._on_features,
@@ -229,8 +192,11 @@ class RecognizerNode(Service):
 
     def teardown(self) -> None:
         self._jobs.put(None)
+        self._feature_jobs.put(None)
         if self._loader is not None:
             self._loader.join(timeout=5.0)
+        if self._feature_thread is not None:
+            self._feature_thread.join(timeout=5.0)
 
     def _publisher(self, camera: str) -> Publisher[SemanticResult]:
         pub = self._semantic.get(camera)
@@ -279,6 +245,21 @@ class RecognizerNode(Service):
 
     # --- features ------------------------------------------------------------------------------------
     def _on_features(self, msg: FeatureRequest) -> FeatureReply:
+        fut: Future[FeatureReply] = Future()
+        self._feature_jobs.put((msg, fut))
+        return fut.result(timeout=FEATURE_JOB_TIMEOUT_S)
+
+    def _feature_loop(self) -> None:
+        if self.config.feature_nice and not lower_thread_priority(self.config.feature_nice):
+            self.log.info("feature thread: the OS does not lower a thread's priority here")
+        while (job := self._feature_jobs.get()) is not None:
+            msg, fut = job
+            try:
+                fut.set_result(self._features(msg))
+            except BaseException as e:  # the request's handler raises it (logged and answered there)
+                fut.set_exception(e)
+
+    def _features(self, msg: FeatureRequest) -> FeatureReply:
         try:
             feats, version, dims = self.core.features_with_version(
                 msg.rgb_crops, msg.depth_crops, msg.depth_scale, between=self.live_first.wait

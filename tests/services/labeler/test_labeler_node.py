@@ -4,6 +4,7 @@ crops for trainers, feature requests to a recognizer and recompute on a model de
 from __future__ import annotations
 
 import json
+import os
 import threading
 
 import numpy as np
@@ -218,6 +219,10 @@ def test_model_deploy_recomputes_every_stored_feature(world):
     m2 = node.core.features.matrix_for("rec-v2")
     assert m2.n_valid() == 24
     assert not np.allclose(m2.get([0]), node.core.features.matrix_for("rec-v1").get([0]))
+    # the recompute is background work: its thread runs feature_nice (10) below the others
+    (worker,) = [t for t in threading.enumerate() if t.name == "labeler-features"]
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert os.getpriority(os.PRIO_PROCESS, worker.native_id) == min(19, mine + 10)
 
 
 def test_over_zenoh_nothing_is_lost(tmp_path, endpoint):

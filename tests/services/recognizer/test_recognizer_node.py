@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -18,7 +19,8 @@ from common.model.nets import build_model
 from common.protocols import registry as registry_protocol
 from common.protocols.registry import RegistryClient
 from services.recognizer.core import DEFAULT_VERSION_UNTRAINED, RecognizerConfig
-from services.recognizer.node import LiveFirst, RecognizerNode, RecognizerNodeConfig, request_rollback
+from services.recognizer.node import RecognizerNode, RecognizerNodeConfig, request_rollback
+from services.recognizer.priority import LiveFirst
 from synth.proposals import make_proposal, make_set
 
 torch.set_num_threads(1)
@@ -247,6 +249,10 @@ def test_a_feature_request_waits_for_the_live_frame_batch_by_batch(net: MemoryNe
         ask.join(10.0)
         assert replies and np.array_equal(replies[0].features, feats)
         assert node.status().counters["feature_batches_waited"] >= 1
+        # answered on the node's own feature thread, feature_nice (10) below the node's other threads
+        (worker,) = [t for t in threading.enumerate() if t.name == "recognizer-features"]
+        mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        assert os.getpriority(os.PRIO_PROCESS, worker.native_id) == min(19, mine + 10)
     finally:
         node.stop()
         time.sleep(0.3)
