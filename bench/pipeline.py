@@ -13,7 +13,8 @@ priority (`bridge_nice`), so the load generator does not take the CPU of the sta
 
 `weaksight bench live-first`: one camera paced like the demo's live replay (10 fps) beside a labeler's
 feature recompute (`_FeatureLoad`: 64-crop feature requests to the recognizer, back to back), with the
-recognizer's live-first rule (services/recognizer/node.py `LiveFirst`) off and on, and without the load.
+recognizer's live-first rules (services/recognizer/priority.py, node.py's feature thread) off and on, and
+without the load.
 """
 
 from __future__ import annotations
@@ -356,16 +357,19 @@ def run_live_first_bench(
     data_dir: str | Path | None = None,
 ) -> dict[str, Any]:
     """One camera at `rate_hz` (the demo's live replay: 10 fps) with the lite nets: without a feature load,
-    then beside a labeler's recompute with the recognizer's live-first rule off (feature_yield_s = 0) and on
-    (its defaults). quick=True (CI): the last only, a 3 s window on a 4-frame video, no figure meant."""
+    then beside a labeler's recompute with the recognizer's live-first rules off (feature_yield_s = 0,
+    feature_nice = 0), on (its defaults: batches wait for a frame in progress, the feature thread at a lower
+    priority) and on with the pause rule (feature_quiet_s = 0.25). quick=True (CI): the defaults only, a 3 s
+    window on a 4-frame video, no figure meant."""
     if quick:
         seconds, frames = 3.0, 4
     root = Path(data_dir) if data_dir else Path(tempfile.gettempdir()) / "weaksight-bench-data"
     video = _dataset(root, frames, objects, seed)
-    runs = (("no feature load", False, ()), ("load, live-first off", True, ("feature_yield_s=0",)),
-            ("load, live-first on", True, ()))  # fmt: skip
-    if quick:  # one start of the processes, not three (CI)
-        runs = runs[-1:]
+    off = ("feature_yield_s=0", "feature_nice=0")
+    runs = (("no feature load", False, ()), ("load, live-first off", True, off),
+            ("load, live-first on", True, ()), ("load, on + pause rule", True, ("feature_quiet_s=0.25",)))  # fmt: skip
+    if quick:  # one start of the processes, not four (CI)
+        runs = runs[2:3]
     rows = []
     for name, load, sets in runs:
         r = run_one(1, video, seconds, "lite", "cpu", rate_hz, 0, feature_load=load, recognizer_set=sets)

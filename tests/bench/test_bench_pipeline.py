@@ -43,5 +43,5 @@ def test_quick_live_first_bench_holds_the_feature_load_back(tmp_path) -> None:
     (on,) = run_live_first_bench(quick=True, data_dir=tmp_path)["rows"]
     assert on["run"] == "load, live-first on" and on["results"] > 0 and on["errors"] == 0
     assert on["feature_crops_per_s"] > 0 and on["feature_errors"] == 0
-    # a 10 fps stream never pauses for feature_quiet_s: the load's batches wait for it
+    # back to back, some of the load's batches find a frame in progress and wait for it
     assert on["feature_batches_waited"] > 0
