@@ -276,6 +276,16 @@ def run_one(
     }
 
 
+def _table_row(r: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
+    """One run_one result as a flat table row: `keys`, then each process's CPU and the load average."""
+    return (
+        {k: r[k] for k in keys}
+        | {f"cpu_{k}": v for k, v in r["cpu_percent"].items()}
+        | {f"cpu_ms_per_result_{k}": v for k, v in r["cpu_ms_per_result"].items()}
+        | {"load_avg_1m": r["load_avg"][0]}
+    )
+
+
 def run_pipeline_bench(
     cameras: tuple[int, ...] = (1, 2, 4),
     seconds: float = 20.0,
@@ -304,34 +314,10 @@ def run_pipeline_bench(
             if quick:
                 raise
             rows.append({"cameras": n, "error": str(e)})
-    table = [
-        {
-            k: r[k]
-            for k in (
-                "cameras",
-                "results_per_s",
-                "latency_median_ms",
-                "latency_p90_ms",
-                "published",
-                "segmented",
-                "recognised",
-                "results",
-                "segmenter_dropped",
-                "segmenter_gaps",
-                "recognizer_dropped",
-                "recognizer_gaps",
-                "sink_dropped",
-                "sink_gaps",
-                "errors",
-            )
-        }
-        | {f"cpu_{k}": v for k, v in r["cpu_percent"].items()}
-        | {f"cpu_ms_per_result_{k}": v for k, v in r["cpu_ms_per_result"].items()}
-        | {"load_avg_1m": r["load_avg"][0]}
-        if "error" not in r
-        else r
-        for r in rows
-    ]
+    keys = ("cameras", "results_per_s", "latency_median_ms", "latency_p90_ms", "published", "segmented",
+            "recognised", "results", "segmenter_dropped", "segmenter_gaps", "recognizer_dropped",
+            "recognizer_gaps", "sink_dropped", "sink_gaps", "errors")  # fmt: skip
+    table = [_table_row(r, keys) if "error" not in r else r for r in rows]
     return {
         "rows": table,
         "settings": {
@@ -370,27 +356,10 @@ def run_live_first_bench(
             ("load, live-first on", True, ()), ("load, on + pause rule", True, ("feature_quiet_s=0.25",)))  # fmt: skip
     if quick:  # one start of the processes, not four (CI)
         runs = runs[2:3]
+    keys = ("results_per_s", "latency_median_ms", "latency_p90_ms", "published", "results", "recognizer_dropped",
+            "feature_crops_per_s", "feature_errors", "feature_batches_waited", "errors")  # fmt: skip
     rows = []
     for name, load, sets in runs:
         r = run_one(1, video, seconds, "lite", "cpu", rate_hz, 0, feature_load=load, recognizer_set=sets)
-        rows.append(
-            {"run": name}
-            | {
-                k: r[k]
-                for k in (
-                    "results_per_s",
-                    "latency_median_ms",
-                    "latency_p90_ms",
-                    "published",
-                    "results",
-                    "recognizer_dropped",
-                    "feature_crops_per_s",
-                    "feature_errors",
-                    "feature_batches_waited",
-                    "errors",
-                )
-            }
-            | {f"cpu_{k}": v for k, v in r["cpu_percent"].items()}
-            | {"load_avg_1m": r["load_avg"][0]}
-        )
+        rows.append({"run": name} | _table_row(r, keys))
     return {"rows": rows, "settings": {"rate_hz": rate_hz, "window_s": seconds, "video_frames": frames}}

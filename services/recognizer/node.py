@@ -5,9 +5,10 @@ Inputs / outputs (keys from common/keys.py):
 - ``<prefix>/cam/<camera>/proposals`` (ProposalSet) -> ``<prefix>/cam/<camera>/semantic`` (SemanticResult), one per
   frame. Keep-newest by default: when the node falls behind, older sets are skipped and counted (`skipped`).
 - ``<prefix>/recognizer/<instance>/features`` queryable: FeatureRequest -> FeatureReply ([fc7_RGB, fc7_D], float16).
-  Live frames first: each batch of a request waits (at most ``feature_yield_s``) while frames are being
-  recognised (`LiveFirst`), so a labeler recomputing every stored proposal's features after a deploy does
-  not make the live stream drop frames.
+  Live frames first: requests are answered on a thread of their own at a lower OS priority
+  (``feature_nice``), and each batch waits (at most ``feature_yield_s``) while a frame is being recognised
+  (`LiveFirst`), so a labeler recomputing every stored proposal's features after a deploy does not make the
+  live stream drop frames.
 - ``<prefix>/models/announce`` (ModelAnnouncement): ``deploy`` fetches the weights by `fetch_key`, loads them in a
   background thread beside the running model and stages them; the main loop switches between two frames, so no
   message is lost and the only pause is the batch in flight. ``rollback`` returns to the previous version (or

@@ -18,8 +18,8 @@ class LiveFirst:
     demo's 11,881 stored proposals); run beside a 10 fps live stream on the same two cores they made it skip
     28 of 180 frames at a 212 ms median latency. Each feature batch waits until no frame is being recognised
     and none has ended for `quiet_s` (a batch between two frames still holds the CPU the next one needs), at
-    most `max_wait_s`: a stream that never pauses cannot starve the labeler (a batch a `max_wait_s` still
-    runs; its requests time out only after 60 s)."""
+    most `max_wait_s`: a stream that never pauses cannot starve the labeler (one batch per `max_wait_s`
+    still runs; its requests time out only after 60 s)."""
 
     def __init__(self, max_wait_s: float, quiet_s: float = 0.0, clock: Callable[[], float] = time.monotonic):
         self.max_wait_s, self.quiet_s, self._clock = max_wait_s, quiet_s, clock
